@@ -1,0 +1,202 @@
+"""Parameters of the denoiser: one pydantic model tree for the library, CLI and service.
+
+Every length is optional. Left unset (``None``) it is derived from the cloud itself — from the
+median nearest-neighbour spacing ``s̄`` and, for the neighbourhood sizes, from the estimated
+noise level — so a scan in millimetres and the same scan in metres get the same result, scaled.
+:func:`core.pipeline.resolve_params` fills every ``None`` with an absolute value; the resolved
+tree is what the library reports back (:attr:`core.pipeline.Result.params`).
+
+The paper's literal settings (k = 12 neighbours, ``size`` = 6, hard mapping, one pass) are
+:meth:`DenoiseParams.paper`.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LargeScaleParams(_Model):
+    """Stage 1: radius-count outlier deletion + improved fuzzy c-means (paper Sec. 3.1)."""
+
+    enabled: bool = Field(True, description="Run stage 1 (large-scale noise).")
+    radius: float | None = Field(
+        None,
+        gt=0,
+        description="Absolute radius r of the neighbour sphere, in the cloud's units. "
+        "Unset: max(radius_factor · s̄, noise_radius_factor · σ̂) with s̄ the median "
+        "nearest-neighbour spacing and σ̂ the estimated noise level.",
+    )
+    radius_factor: float = Field(
+        2.5, gt=0, le=50, description="r as a multiple of the median spacing s̄ (when radius unset)."
+    )
+    noise_radius_factor: float = Field(
+        2.0,
+        ge=0,
+        le=20,
+        description="Lower bound of r as a multiple of the estimated noise level σ̂, so the "
+        "sphere spans the noisy band (0 disables; when radius unset).",
+    )
+    min_neighbors: int | None = Field(
+        None,
+        ge=1,
+        le=10_000,
+        description="The paper's `size`: a point with fewer neighbours (other than itself) "
+        "inside the sphere is deleted as an outlier. Unset: max(3, ⌊min_neighbors_fraction · "
+        "median ball count⌋).",
+    )
+    min_neighbors_fraction: float = Field(
+        0.25,
+        gt=0,
+        le=1,
+        description="min_neighbors as a fraction of the median neighbour count (when unset).",
+    )
+    residual_threshold: float | None = Field(
+        4.0,
+        gt=0,
+        le=100,
+        description="Also delete points whose offset along the local normal from the fuzzy "
+        "cluster centre exceeds this multiple of the estimated noise level σ̂ (catches "
+        "outliers close to the surface that the count test misses). null disables.",
+    )
+    clusters: int = Field(2, ge=1, le=4, description="Number C of fuzzy clusters per sphere.")
+    fuzziness: float = Field(
+        2.0, gt=1, le=5, description="Fuzzifier m of Eq. (1); the paper uses 2."
+    )
+    gamma: float = Field(
+        1.0,
+        ge=0,
+        le=3,
+        description="Exponent of the improved-FCM distance d·(d/ρ)^γ (Liu et al. 2005); "
+        "0 gives standard FCM.",
+    )
+    mapping: Literal["soft", "hard"] = Field(
+        "soft",
+        description="How a point becomes its cluster centre: 'soft' = centres weighted by "
+        "the point's memberships u^m; 'hard' = centre of its highest-membership cluster "
+        "(the paper's literal reading).",
+    )
+    max_iterations: int = Field(50, ge=1, le=500, description="FCM iteration cap.")
+    tolerance: float = Field(
+        1e-4,
+        gt=0,
+        le=0.1,
+        description="FCM stops when no centre moves more than tolerance · r.",
+    )
+
+
+class SmallScaleParams(_Model):
+    """Stage 2: normals/curvature, joint-domain mean shift, clustering, trilateral filter."""
+
+    enabled: bool = Field(True, description="Run stage 2 (small-scale noise).")
+    k: int | None = Field(
+        None,
+        ge=3,
+        le=256,
+        description="Nearest neighbours (including the point) for PCA normals and "
+        "curvature (Eq. 2-4) and for the filter. The paper uses 12. Unset: grows with the "
+        "estimated noise level, between 12 and k_max.",
+    )
+    k_max: int = Field(64, ge=3, le=256, description="Upper bound of the automatic k.")
+    spatial_bandwidth: float | None = Field(
+        None,
+        gt=0,
+        description="Spatial window h_s of the mean shift (absolute). Unset: "
+        "spatial_bandwidth_factor · (distance to the k-th neighbour, median).",
+    )
+    spatial_bandwidth_factor: float = Field(
+        1.0, gt=0, le=10, description="h_s as a multiple of the median k-neighbour radius."
+    )
+    normal_bandwidth: float = Field(
+        0.5,
+        gt=0,
+        le=2,
+        description="Range bandwidth h_n for normals, in units of the sign-free normal "
+        "distance sqrt(2 - 2|a·b|) (0 = parallel, sqrt 2 = perpendicular).",
+    )
+    curvature_bandwidth: float | None = Field(
+        None,
+        gt=0,
+        le=1,
+        description="Range bandwidth h_κ for surface variation. Unset: max(2·std κ, 0.02).",
+    )
+    kernel: Literal["gaussian", "epanechnikov"] = Field(
+        "gaussian", description="Shape of the mean-shift range kernel (Eq. 6)."
+    )
+    max_iterations: int = Field(20, ge=1, le=200, description="Mean-shift iteration cap.")
+    tolerance: float = Field(
+        1e-3, gt=0, le=0.5, description="Mean shift stops when modes move less than tolerance·h_s."
+    )
+    sigma_spatial: float | None = Field(
+        None, gt=0, description="σ1 of the trilateral filter (Eq. 8), absolute. Unset: h_s / 2."
+    )
+    sigma_offset: float | None = Field(
+        None,
+        gt=0,
+        description="σ2: offset-along-normal kernel width, absolute. Unset: twice the "
+        "median over points of the std of the offsets.",
+    )
+    sigma_curvature: float | None = Field(
+        None, gt=0, le=1, description="σ3: curvature-difference kernel. Unset: max(std κ, 0.01)."
+    )
+    min_segment_size: int = Field(
+        5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
+    )
+    passes: int = Field(
+        1, ge=1, le=5, description="Repetitions of stage 2 on its own output (Step 5)."
+    )
+
+
+class OutputParams(_Model):
+    """What the written PLY contains."""
+
+    removed: Literal["drop", "keep"] = Field(
+        "drop",
+        description="'drop' deletes outliers and invalid points; 'keep' returns every input "
+        "point (removed ones unmoved) with `label` marking them.",
+    )
+    normals: bool = Field(True, description="Add nx, ny, nz (consistently oriented).")
+    segments: bool = Field(True, description="Add the `segment` id of each kept point.")
+    encoding: Literal["same", "ascii", "binary_little_endian", "binary_big_endian"] = Field(
+        "same", description="PLY encoding of the output; 'same' = the input's."
+    )
+
+
+class DenoiseParams(_Model):
+    """All parameters of :func:`core.denoise`. Every field is optional."""
+
+    large_scale: LargeScaleParams = Field(default_factory=LargeScaleParams)
+    small_scale: SmallScaleParams = Field(default_factory=SmallScaleParams)
+    output: OutputParams = Field(default_factory=OutputParams)
+
+    @classmethod
+    def paper(cls) -> DenoiseParams:
+        """The settings of Ni, Gu & Wang (2014) taken literally.
+
+        k = 12 neighbours, ``size`` = 6, hard mapping, standard-width windows, no
+        noise-adaptive growth and no residual test.
+        """
+        return cls(
+            large_scale=LargeScaleParams(
+                min_neighbors=6, mapping="hard", noise_radius_factor=0, residual_threshold=None
+            ),
+            small_scale=SmallScaleParams(k=12),
+        )
+
+
+class Scale(_Model):
+    """Scale measures of one cloud, from which the defaults are derived."""
+
+    spacing: float = Field(description="Median nearest-neighbour distance s̄ (cloud units).")
+    noise: float = Field(description="Estimated noise level σ̂ along the normal (cloud units).")
+
+
+class ResolvedParams(DenoiseParams):
+    """:class:`DenoiseParams` with every length and count filled in (absolute values)."""
+
+    scale: Scale
