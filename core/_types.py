@@ -13,5 +13,7 @@ Normals = npt.NDArray[np.float64]
 Floats = npt.NDArray[np.float64]
 #: ``int64`` indices into a point array; ``-1`` pads ragged neighbour rows.
 Indices = npt.NDArray[np.int64]
+#: ``int64`` counts per point.
+Counts = npt.NDArray[np.int64]
 #: Boolean masks.
 Mask = npt.NDArray[np.bool_]

@@ -1,0 +1,127 @@
+"""Local surface features from neighbourhoods: PCA normals and surface variation.
+
+Implements Eq. (2)–(4) of Ni, Gu & Wang (2014): the covariance of a point's neighbourhood,
+its eigen-decomposition, the normal as the eigenvector of the smallest eigenvalue and the
+curvature estimate ("surface variation", Pauly et al. 2002) κ = λ0 / (λ0 + λ1 + λ2).
+Everything is one batched ``eigh`` over an ``(n, 3, 3)`` stack.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core._types import Floats, Mask, Normals, Points
+from core.neighbors import NeighborIndex, chunks
+
+
+@dataclass(frozen=True)
+class LocalFrames:
+    """PCA of every point's neighbourhood.
+
+    Attributes
+    ----------
+    normals : (n, 3) float64 ndarray
+        Unit eigenvector of the smallest eigenvalue (sign arbitrary).
+    axes : (n, 3) float64 ndarray
+        Unit eigenvector of the largest eigenvalue (first principal axis).
+    eigenvalues : (n, 3) float64 ndarray
+        λ0 ≤ λ1 ≤ λ2 of the neighbourhood covariance (cloud units squared).
+    curvature : (n,) float64 ndarray
+        Surface variation λ0 / (λ0 + λ1 + λ2) in [0, 1/3]; 0 where undefined.
+    valid : (n,) bool ndarray
+        False where the neighbourhood has fewer than 3 points or is degenerate
+        (all points coincide or are collinear): such points keep their position.
+    """
+
+    normals: Normals
+    axes: Normals
+    eigenvalues: Floats
+    curvature: Floats
+    valid: Mask
+
+
+def weighted_covariance(
+    neighbors: Points, weights: Floats
+) -> tuple[Points, Floats]:
+    """Weighted mean and covariance of a batch of neighbourhoods (Eq. 2).
+
+    Parameters
+    ----------
+    neighbors : (b, k, 3) float64 ndarray
+        Gathered neighbour coordinates.
+    weights : (b, k) float64 ndarray
+        Non-negative weights (0 masks a padded slot); each row must have a positive sum.
+
+    Returns
+    -------
+    mean : (b, 3) float64 ndarray
+    cov : (b, 3, 3) float64 ndarray
+    """
+    total = weights.sum(axis=1)
+    w = weights / total[:, None]
+    mean = np.einsum("bk,bkd->bd", w, neighbors)
+    centred = neighbors - mean[:, None, :]
+    cov = np.einsum("bk,bkd,bke->bde", w, centred, centred)
+    return mean, cov
+
+
+def local_frames(points: Points, idx: NeighborIndex, mask: Mask | None = None) -> LocalFrames:
+    """PCA normals, principal axes and surface variation over neighbourhoods (Eq. 2–4).
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+        Data points the indices refer to.
+    idx : (q, k) int32 ndarray
+        Neighbourhood of each of the ``q`` query points (padded slots may hold ``n`` when
+        ``mask`` marks them False).
+    mask : (q, k) bool ndarray, optional
+        Which slots are real neighbours; all of them by default.
+
+    Returns
+    -------
+    LocalFrames
+        One frame per query point.
+    """
+    q = idx.shape[0]
+    normals = np.zeros((q, 3))
+    axes = np.zeros((q, 3))
+    eigenvalues = np.zeros((q, 3))
+    padded = np.vstack([points, np.zeros((1, 3))])
+    for part in chunks(q):
+        nb = padded[idx[part]]
+        w = np.ones(nb.shape[:2]) if mask is None else mask[part].astype(np.float64)
+        _, cov = weighted_covariance(nb, w)
+        evals, evecs = np.linalg.eigh(cov)
+        normals[part] = evecs[:, :, 0]
+        axes[part] = evecs[:, :, 2]
+        eigenvalues[part] = np.maximum(evals, 0.0)
+    count = idx.shape[1] if mask is None else mask.sum(axis=1)
+    total = eigenvalues.sum(axis=1)
+    # A neighbourhood is usable when it spans a plane: the two largest eigenvalues must be
+    # clearly positive relative to the spread (rules out coincident and collinear points).
+    scale = np.maximum(total, np.finfo(np.float64).tiny)
+    valid = (np.asarray(count) >= 3) & (eigenvalues[:, 1] > 1e-12 * scale) & (total > 0)
+    curvature = np.where(valid, eigenvalues[:, 0] / scale, 0.0)
+    return LocalFrames(normals, axes, eigenvalues, curvature, valid)
+
+
+def sign_free_distance(a: Normals, b: Normals) -> Floats:
+    """Distance between unoriented unit normals, δ(a, b) = sqrt(2 − 2|a·b|) ∈ [0, √2].
+
+    ``a`` and ``b`` broadcast against each other over leading axes; the last axis is 3.
+    """
+    dot = np.abs(np.einsum("...d,...d->...", a, b))
+    return np.sqrt(np.maximum(2.0 - 2.0 * dot, 0.0))
+
+
+def orient_outward(points: Points, normals: Normals) -> Normals:
+    """Flip normals to point away from the cloud's centroid (a simple consistent orientation).
+
+    Used only where normals are written out: the filters themselves are sign-free.
+    """
+    outward = points - points.mean(axis=0) if len(points) else points
+    flip = np.einsum("nd,nd->n", normals, outward) < 0
+    return np.where(flip[:, None], -normals, normals)

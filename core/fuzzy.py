@@ -1,0 +1,160 @@
+"""Batched improved fuzzy c-means over many small point sets at once.
+
+Stage 1 of Ni, Gu & Wang (2014) clusters the points inside every point's sphere with fuzzy
+c-means (FCM, Bezdek 1981; the paper's Eq. 1). We run all spheres of a chunk in lock step as
+padded ``(b, K, 3)`` arrays with a mask, so the cost is a handful of array operations per
+iteration instead of a Python loop per sphere; spheres that have converged drop out of the
+active set.
+
+"Improved" FCM (Liu et al. 2005) makes short distances shorter and long ones longer before the
+membership update: ``d̃_ij = d_ij · (d_ij / ρ_j)^γ`` with ``ρ_j`` the fuzzy radius of cluster
+``j``. The centre update stays the membership-weighted mean.
+
+References
+----------
+.. [1] Ni, H., Gu, X., Wang, X. (2014). Fuzzy c-Means and Mean Shift Algorithm for 3D-Point
+       Clouds Denoising. (Sec. 3.1, Eq. 1.)
+.. [2] Bezdek, J. C. (1981). Pattern Recognition with Fuzzy Objective Function Algorithms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core._types import Floats, Mask, Points
+
+
+@dataclass(frozen=True)
+class FuzzyResult:
+    """FCM output for a batch of ``b`` point sets of up to ``K`` points and ``C`` clusters.
+
+    Attributes
+    ----------
+    centres : (b, C, 3) float64 ndarray
+    memberships : (b, K, C) float64 ndarray
+        Rows sum to 1 over clusters on real slots, 0 on padded slots.
+    iterations : int
+        Iterations run until the last set converged (or the cap).
+    """
+
+    centres: Points
+    memberships: Floats
+    iterations: int
+
+
+def initial_centres(neighbors: Points, mask: Mask, axes: Points, clusters: int) -> Points:
+    """Deterministic FCM start: extremes along the first principal axis, then farthest points.
+
+    Parameters
+    ----------
+    neighbors : (b, K, 3) float64 ndarray
+    mask : (b, K) bool ndarray
+    axes : (b, 3) float64 ndarray
+        First principal axis of each set.
+    clusters : int
+        C in 1..4. C = 1 starts at the mean.
+
+    Returns
+    -------
+    (b, C, 3) float64 ndarray
+    """
+    rows = np.arange(len(neighbors))
+    w = mask.astype(np.float64)
+    mean = np.einsum("bk,bkd->bd", w, neighbors) / w.sum(axis=1)[:, None]
+    if clusters == 1:
+        return mean[:, None, :]
+    t = np.einsum("bkd,bd->bk", neighbors - mean[:, None, :], axes)
+    lo = np.argmin(np.where(mask, t, np.inf), axis=1)
+    hi = np.argmax(np.where(mask, t, -np.inf), axis=1)
+    chosen = [neighbors[rows, lo], neighbors[rows, hi]]
+    # Farthest point sampling for C >= 3: the point farthest from all chosen centres.
+    nearest = np.minimum(
+        np.linalg.norm(neighbors - chosen[0][:, None], axis=2),
+        np.linalg.norm(neighbors - chosen[1][:, None], axis=2),
+    )
+    for _ in range(2, clusters):
+        far = np.argmax(np.where(mask, nearest, -np.inf), axis=1)
+        chosen.append(neighbors[rows, far])
+        nearest = np.minimum(nearest, np.linalg.norm(neighbors - chosen[-1][:, None], axis=2))
+    return np.stack(chosen, axis=1)
+
+
+def _memberships(d: Floats, mask: Mask, exponent: float) -> Floats:
+    """Membership update u_ij = d_ij^(−p) / Σ_l d_il^(−p), p = 2/(m−1) (Eq. 1 minimiser).
+
+    ``d`` is (b, K, C) and strictly positive. Dividing by the row minimum first keeps the
+    powers finite however small the distances are.
+    """
+    ratio = d.min(axis=2, keepdims=True) / d
+    inv = ratio**exponent
+    u = inv / inv.sum(axis=2, keepdims=True)
+    return np.where(mask[:, :, None], u, 0.0)
+
+
+def fuzzy_c_means(
+    neighbors: Points,
+    mask: Mask,
+    initial: Points,
+    *,
+    fuzziness: float = 2.0,
+    gamma: float = 1.0,
+    max_iterations: int = 50,
+    tolerance: float = 1e-6,
+) -> FuzzyResult:
+    """Improved fuzzy c-means on a batch of padded point sets.
+
+    Parameters
+    ----------
+    neighbors : (b, K, 3) float64 ndarray
+        Points of each set; padded slots hold anything finite.
+    mask : (b, K) bool ndarray
+        True on real points. Every set needs at least one.
+    initial : (b, C, 3) float64 ndarray
+        Starting centres (see :func:`initial_centres`).
+    fuzziness : float
+        Fuzzifier m > 1 of Eq. (1).
+    gamma : float
+        Improved-FCM exponent γ ≥ 0 (0 = standard FCM).
+    max_iterations : int
+        Iteration cap.
+    tolerance : float
+        Absolute: a set has converged when no centre moved more than this (cloud units).
+
+    Returns
+    -------
+    FuzzyResult
+    """
+    centres = initial.copy()
+    b, k, c = len(neighbors), neighbors.shape[1], initial.shape[1]
+    if c == 1:
+        u = np.broadcast_to(mask[:, :, None], (b, k, 1)).astype(np.float64)
+        w = u[:, :, 0] ** fuzziness
+        centres = (np.einsum("bk,bkd->bd", w, neighbors) / w.sum(axis=1)[:, None])[:, None]
+        return FuzzyResult(centres, u, 1)
+    exponent = 2.0 / (fuzziness - 1.0)
+    memberships = np.zeros((b, k, c))
+    active = np.arange(b)
+    iterations = 0
+    # Floor on distances: a point sitting exactly on a centre would divide by zero.
+    floor = max(tolerance * 1e-3, np.finfo(np.float64).tiny)
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported below
+        nb, m, cen = neighbors[active], mask[active], centres[active]
+        d = np.sqrt(((nb[:, :, None, :] - cen[:, None, :, :]) ** 2).sum(axis=3)) + floor
+        if gamma > 0:
+            # Fuzzy radius ρ_j from the current memberships (uniform on the first pass).
+            prev = memberships[active] if iterations > 1 else _memberships(d, m, exponent)
+            um = prev**fuzziness
+            rho = np.sqrt((um * d**2).sum(axis=1) / np.maximum(um.sum(axis=1), floor))
+            d = d * (d / np.maximum(rho[:, None, :], floor)) ** gamma
+        u = _memberships(d, m, exponent)
+        um = u**fuzziness
+        new = np.einsum("bkc,bkd->bcd", um, nb) / np.maximum(um.sum(axis=1), floor)[:, :, None]
+        moved = np.sqrt(((new - cen) ** 2).sum(axis=2)).max(axis=1)
+        centres[active] = new
+        memberships[active] = u
+        active = active[moved > tolerance]
+        if len(active) == 0:
+            break
+    return FuzzyResult(centres, memberships, iterations)

@@ -1,0 +1,222 @@
+"""Joint spatial–range mean shift and mode clustering (Sec. 3.3 and Step 3 of the paper).
+
+Every point is a sample ``x_j = (position, normal, curvature)`` of the joint domain. From each
+point we climb to the local mode of the density estimate (Eq. 5–7) with a flat spatial window
+of radius ``h_s`` times a range kernel over the normal and curvature differences:
+
+    w_j = [|p_j − y_s| ≤ h_s] · g(δ(n_j, y_n)² / h_n² + (κ_j − y_κ)² / h_κ²)
+
+with ``δ(a, b) = sqrt(2 − 2|a·b|)`` the sign-free normal distance (normals from PCA have no
+sign, so they are sign-aligned to the current mode before averaging). The candidates of a point
+are its k nearest neighbours, computed once. All points of a chunk iterate in lock step and
+drop out once they have converged.
+
+Points whose modes are close in all three parts and that are k-neighbours of each other form a
+segment (union–find via connected components); segments smaller than ``min_size`` are merged
+into the neighbouring segment whose mode is nearest in range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from core._types import Floats, Mask, Normals, Points
+from core.features import sign_free_distance
+from core.neighbors import NeighborIndex, chunks
+
+#: ``(n,) int32`` segment id of every point.
+Segments = npt.NDArray[np.int32]
+
+Kernel = Literal["gaussian", "epanechnikov"]
+
+
+@dataclass(frozen=True)
+class Modes:
+    """The mode reached from every point (n of them).
+
+    Attributes
+    ----------
+    positions : (n, 3) float64 ndarray
+    normals : (n, 3) float64 ndarray
+        Filtered unit normals (sign follows the point's own PCA normal).
+    curvature : (n,) float64 ndarray
+        Filtered surface variation.
+    """
+
+    positions: Points
+    normals: Normals
+    curvature: Floats
+
+
+def range_kernel(squared: Floats, kernel: Kernel) -> Floats:
+    """Profile of the range kernel at a squared normalised distance (Eq. 6)."""
+    if kernel == "gaussian":
+        return np.exp(-0.5 * squared)
+    return np.maximum(1.0 - squared, 0.0)
+
+
+def range_distance2(
+    n_a: Normals, k_a: Floats, n_b: Normals, k_b: Floats, h_n: float, h_k: float
+) -> Floats:
+    """Squared normalised range distance δ(n_a, n_b)²/h_n² + (κ_a − κ_b)²/h_κ² (broadcasting)."""
+    return (sign_free_distance(n_a, n_b) / h_n) ** 2 + ((k_a - k_b) / h_k) ** 2
+
+
+def mean_shift(
+    points: Points,
+    normals: Normals,
+    curvature: Floats,
+    idx: NeighborIndex,
+    *,
+    spatial_bandwidth: float,
+    normal_bandwidth: float,
+    curvature_bandwidth: float,
+    kernel: Kernel = "gaussian",
+    max_iterations: int = 20,
+    tolerance: float = 1e-3,
+) -> Modes:
+    """Climb from every point to its mode in the joint domain (Eq. 5–7).
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+    normals : (n, 3) float64 ndarray
+        Unit PCA normals (any sign).
+    curvature : (n,) float64 ndarray
+        Surface variation.
+    idx : (n, k) int32 ndarray
+        Candidate neighbours of every point (its k nearest, itself first).
+    spatial_bandwidth : float
+        Radius h_s of the flat spatial window (cloud units).
+    normal_bandwidth, curvature_bandwidth : float
+        Range bandwidths h_n (δ units) and h_κ.
+    kernel : {"gaussian", "epanechnikov"}
+        Range kernel profile.
+    max_iterations : int
+    tolerance : float
+        A point has converged when its mode moved less than ``tolerance · h_s``.
+
+    Returns
+    -------
+    Modes
+    """
+    positions = points.copy()
+    mode_n = normals.copy()
+    mode_k = curvature.copy()
+    h_s2 = spatial_bandwidth**2
+    step = tolerance * spatial_bandwidth
+    for part in chunks(len(points)):
+        cand = idx[part]
+        xj, nj, kj = points[cand], normals[cand], curvature[cand]
+        y_s, y_n, y_k = positions[part], mode_n[part], mode_k[part]
+        active = np.arange(len(cand))
+        for _ in range(max_iterations):
+            xa, na, ka = xj[active], nj[active], kj[active]
+            ys, yn, yk = y_s[active], y_n[active], y_k[active]
+            inside = ((xa - ys[:, None]) ** 2).sum(axis=2) <= h_s2
+            d2 = range_distance2(na, ka, yn[:, None], yk[:, None], normal_bandwidth,
+                                 curvature_bandwidth)
+            w = np.where(inside, range_kernel(d2, kernel), 0.0)
+            total = w.sum(axis=1)
+            alive = total > 0
+            w = w[alive] / total[alive, None]
+            active, xa, na, ka = active[alive], xa[alive], na[alive], ka[alive]
+            sign = np.sign(np.einsum("bkd,bd->bk", na, yn[alive]))
+            new_s = np.einsum("bk,bkd->bd", w, xa)
+            new_n = np.einsum("bk,bkd->bd", w * sign, na)
+            new_n /= np.maximum(np.linalg.norm(new_n, axis=1, keepdims=True), 1e-300)
+            new_k = np.einsum("bk,bk->b", w, ka)
+            moved = np.linalg.norm(new_s - ys[alive], axis=1)
+            y_s[active], y_n[active], y_k[active] = new_s, new_n, new_k
+            active = active[moved > step]
+            if len(active) == 0:
+                break
+        positions[part], mode_n[part], mode_k[part] = y_s, y_n, y_k
+    # Keep each filtered normal on the side of the point's own normal.
+    flip = np.einsum("nd,nd->n", mode_n, normals) < 0
+    mode_n[flip] *= -1.0
+    return Modes(positions, mode_n, mode_k)
+
+
+def cluster_modes(
+    modes: Modes,
+    idx: NeighborIndex,
+    *,
+    spatial_bandwidth: float,
+    normal_bandwidth: float,
+    curvature_bandwidth: float,
+    min_size: int = 5,
+) -> Segments:
+    """Segment the cloud: k-neighbours whose modes agree within all bandwidths join (Step 3).
+
+    Parameters
+    ----------
+    modes : Modes
+    idx : (n, k) int32 ndarray
+        k-nearest-neighbour graph (itself first).
+    spatial_bandwidth, normal_bandwidth, curvature_bandwidth : float
+        Two modes agree when their positions are within h_s, their normals within h_n (δ
+        units) and their curvatures within h_κ.
+    min_size : int
+        Segments with fewer points merge into the neighbouring segment whose mode is nearest
+        in range (up to three sweeps; a segment with no larger neighbour stays).
+
+    Returns
+    -------
+    (n,) int32 ndarray
+        Segment ids 0..S−1, numbered in order of each segment's first point.
+    """
+    n = len(idx)
+    rows, cols = [], []
+    for part in chunks(n):
+        i = np.broadcast_to(np.arange(part.start, part.stop)[:, None], idx[part].shape)
+        j = idx[part]
+        close = (
+            (np.linalg.norm(modes.positions[i] - modes.positions[j], axis=2) <= spatial_bandwidth)
+            & (sign_free_distance(modes.normals[i], modes.normals[j]) <= normal_bandwidth)
+            & (np.abs(modes.curvature[i] - modes.curvature[j]) <= curvature_bandwidth)
+        )
+        rows.append(i[close])
+        cols.append(j[close])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    labels = labels.astype(np.int64)
+    for _ in range(3):
+        small = np.bincount(labels)[labels] < min_size
+        if not small.any():
+            break
+        labels = _merge_small(labels, small, modes, idx, normal_bandwidth, curvature_bandwidth)
+    # Renumber 0..S-1 by first occurrence.
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    order = np.argsort(np.argsort(first))
+    return order[inverse].astype(np.int32)
+
+
+def _merge_small(
+    labels: npt.NDArray[np.int64],
+    small: Mask,
+    modes: Modes,
+    idx: NeighborIndex,
+    h_n: float,
+    h_k: float,
+) -> npt.NDArray[np.int64]:
+    """Give every point of a small segment the label of its range-nearest neighbour outside."""
+    who = np.flatnonzero(small)
+    cand = idx[who]
+    d2 = range_distance2(
+        modes.normals[who][:, None], modes.curvature[who][:, None],
+        modes.normals[cand], modes.curvature[cand], h_n, h_k,
+    )
+    d2 = np.where(small[cand], np.inf, d2)
+    best = np.argmin(d2, axis=1)
+    found = np.isfinite(d2[np.arange(len(who)), best])
+    out = labels.copy()
+    out[who[found]] = labels[cand[found, best[found]]]
+    return out

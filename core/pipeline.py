@@ -1,0 +1,442 @@
+"""The two-stage denoiser of Ni, Gu & Wang (2014): orchestration, defaults and the result.
+
+:func:`denoise` takes an ``(n, 3)`` array, :func:`denoise_cloud` a :class:`~core.plyio.PlyCloud`
+(and returns the cloud to write, honouring :class:`~core.params.OutputParams`).
+
+Steps
+-----
+1. Convert and validate: NaN/Inf rows are labelled ``invalid`` and set aside.
+2. Measure the cloud (:func:`measure_scale`): median spacing s̄ and noise level σ̂, from which
+   every unset parameter is derived (:func:`resolve_params`).
+3. Stage 1, large-scale noise (:mod:`core.large_scale`): outliers deleted, the rest mapped to
+   fuzzy cluster centres.
+4. Stage 2, small-scale noise, ``passes`` times: PCA normals and curvature
+   (:mod:`core.features`), joint mean shift and segmentation (:mod:`core.mean_shift`), trilateral
+   filter along the normal (:mod:`core.trilateral`).
+
+Degenerate input
+----------------
+* no points, or no finite point: :class:`~core.errors.DegenerateInputError`;
+* fewer finite points than a stage needs (stage 2: ``k + 1``; stage 1: ``MIN_POINTS``):
+  :class:`~core.errors.DegenerateInputError` naming the requirement;
+* all points coincide (zero spacing): :class:`~core.errors.DegenerateInputError`;
+* a neighbourhood with fewer than 3 distinct points or collinear points: that point is left
+  where it is (not an error).
+
+References
+----------
+.. [1] Ni, H., Gu, X., Wang, X. (2014). Fuzzy c-Means and Mean Shift Algorithm for 3D-Point
+       Clouds Denoising.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from core._types import Indices, Normals, Points
+from core.errors import DegenerateInputError
+from core.features import local_frames, orient_outward
+from core.large_scale import remove_large_scale_noise, sphere_counts
+from core.mean_shift import cluster_modes, mean_shift
+from core.neighbors import build_tree, knn
+from core.params import DenoiseParams, LargeScaleParams, ResolvedParams, Scale, SmallScaleParams
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from core.plyio import PlyCloud
+from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
+
+#: Smallest cloud either stage accepts (a spacing and a plane need a few points).
+MIN_POINTS = 4
+#: Neighbours used to measure the cloud (spacing, k-neighbour radius, noise).
+_SCALE_K = 16
+#: sqrt(λ0) of a k-point PCA underestimates the noise σ (the fit absorbs k−3 of the 3k
+#: degrees of freedom... roughly); this factor undoes it for k = _SCALE_K.
+_PCA_NOISE_BIAS = 1.1
+
+Progress = Callable[[str, float], None]
+
+
+class Label(IntEnum):
+    """What happened to each input point."""
+
+    KEPT = 0
+    OUTLIER = 1
+    INVALID = 2
+
+
+@dataclass(frozen=True)
+class Result:
+    """Output of :func:`denoise` for ``n`` input points of which ``m`` are kept.
+
+    Attributes
+    ----------
+    points : (m, 3) float64 ndarray
+        Denoised positions of the kept points, in input order.
+    source_index : (m,) int64 ndarray
+        Input index of each kept point.
+    labels : (n,) uint8 ndarray
+        :class:`Label` of every input point.
+    segments : (m,) int32 ndarray
+        Segment id of each kept point (0..S−1); all 0 when stage 2 is off.
+    normals : (m, 3) float64 ndarray
+        Unit normals of the kept points, oriented away from the centroid.
+    params : ResolvedParams
+        Every parameter with its absolute value.
+    counts : dict[str, int]
+        ``input``, ``kept``, ``outlier``, ``invalid``, ``segments``.
+    timings_ms : dict[str, float]
+        Wall time of ``scale``, ``large_scale``, ``small_scale`` and ``total`` (ms).
+    """
+
+    points: Points
+    source_index: Indices
+    labels: npt.NDArray[np.uint8]
+    segments: npt.NDArray[np.int32]
+    normals: Normals
+    params: ResolvedParams
+    counts: dict[str, int] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def measure_scale(points: Points) -> tuple[Scale, float]:
+    """Median spacing s̄, noise level σ̂ and median 12-neighbour radius of a cloud.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+        Finite points, n ≥ MIN_POINTS.
+
+    Returns
+    -------
+    scale : Scale
+        ``spacing`` = median distance to the nearest *distinct* point; ``noise`` = median
+        over points of sqrt(λ0) of the PCA of the 16 nearest neighbours (bias-corrected).
+    radius12 : float
+        Median distance to the 12th nearest other point.
+
+    Raises
+    ------
+    DegenerateInputError
+        When all points coincide.
+    """
+    tree = build_tree(points)
+    dist, idx = knn(tree, points, _SCALE_K + 1)
+    positive = dist[:, 1:][dist[:, 1:] > 0]
+    if len(positive) == 0:
+        raise DegenerateInputError("all points coincide: the cloud has no extent",
+                                   n_points=len(points))
+    nearest = np.where(dist[:, 1:] > 0, dist[:, 1:], np.inf).min(axis=1)
+    spacing = float(np.median(nearest[np.isfinite(nearest)]))
+    frames = local_frames(points, idx)
+    noise = _PCA_NOISE_BIAS * float(np.median(np.sqrt(frames.eigenvalues[:, 0])))
+    radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
+    return Scale(spacing=spacing, noise=noise), radius12
+
+
+def resolve_params(
+    params: DenoiseParams, scale: Scale, radius12: float, n_points: int
+) -> ResolvedParams:
+    """Fill every unset length and count of ``params`` from the cloud's scale.
+
+    Lengths that depend on stage 1's output (mean-shift and filter widths) are filled in by
+    :func:`denoise` once known.
+    """
+    ls = params.large_scale
+    if ls.radius is None:
+        ls = ls.model_copy(
+            update={"radius": max(ls.radius_factor * scale.spacing,
+                                  ls.noise_radius_factor * scale.noise)}
+        )
+    ss = params.small_scale
+    if ss.k is None:
+        # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
+        # neighbourhood thinner than the noise band is noise itself.
+        growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
+        k = int(np.clip(round(12 * max(1.0, growth)), 12, ss.k_max))
+        ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
+    return ResolvedParams(
+        large_scale=ls, small_scale=ss, output=params.output, scale=scale
+    )
+
+
+def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {arr.shape}")
+    if len(arr) == 0:
+        raise DegenerateInputError("the cloud has no points", n_points=0, required=MIN_POINTS)
+    finite = np.isfinite(arr).all(axis=1)
+    n_finite = int(finite.sum())
+    if n_finite == 0:
+        raise DegenerateInputError("the cloud has no finite point (all NaN/Inf)", n_points=0,
+                                   required=MIN_POINTS)
+    if n_finite < MIN_POINTS:
+        raise DegenerateInputError(
+            f"the cloud has {n_finite} finite points; at least {MIN_POINTS} are needed",
+            n_points=n_finite, required=MIN_POINTS,
+        )
+    return arr, finite
+
+
+def denoise(
+    points: npt.ArrayLike,
+    params: DenoiseParams | None = None,
+    *,
+    progress: Progress | None = None,
+) -> Result:
+    """Denoise a point cloud with the two-stage method of Ni, Gu & Wang (2014).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        Coordinates in any unit; rows with NaN/Inf are labelled ``invalid``.
+    params : DenoiseParams, optional
+        Defaults derived from the cloud's own spacing when omitted.
+    progress : callable(stage, fraction), optional
+        Called with ``stage`` in {"large_scale", "small_scale"} and a fraction in [0, 1].
+
+    Returns
+    -------
+    Result
+
+    Raises
+    ------
+    ValueError
+        ``points`` is not (n, 3).
+    DegenerateInputError
+        See the module docstring.
+    """
+    params = params or DenoiseParams()
+    report: Progress = progress or (lambda stage, fraction: None)
+    clock = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    # 1. Convert and validate.
+    arr, finite = _validate(points)
+    source = np.flatnonzero(finite)
+    work = arr[finite]
+
+    # 2. Measure; resolve the defaults that depend only on the input.
+    scale, radius12 = measure_scale(work)
+    resolved = resolve_params(params, scale, radius12, len(work))
+    timings["scale"] = _ms(clock)
+
+    # 3. Stage 1.
+    start = time.perf_counter()
+    outlier = np.zeros(len(work), dtype=bool)
+    if resolved.large_scale.enabled:
+        report("large_scale", 0.0)
+        work, outlier, resolved = _stage_one(work, resolved)
+        report("large_scale", 1.0)
+    timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
+
+    # 4. Stage 2, on the kept points.
+    kept = np.flatnonzero(~outlier)
+    work = work[kept]
+    start = time.perf_counter()
+    segments = np.zeros(len(work), dtype=np.int32)
+    normals = np.zeros_like(work)
+    if resolved.small_scale.enabled:
+        work, normals, segments, resolved = _stage_two(work, resolved, report)
+    elif len(work) >= MIN_POINTS:
+        normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
+    timings["small_scale"] = _ms(start) if resolved.small_scale.enabled else 0.0
+    timings["total"] = _ms(clock)
+
+    labels = np.full(len(arr), Label.INVALID, dtype=np.uint8)
+    labels[source] = Label.OUTLIER
+    labels[source[kept]] = Label.KEPT
+    counts = {
+        "input": len(arr),
+        "kept": len(kept),
+        "outlier": int(outlier.sum()),
+        "invalid": int((~finite).sum()),
+        "segments": int(segments.max()) + 1 if len(segments) else 0,
+    }
+    return Result(
+        points=work,
+        source_index=source[kept].astype(np.int64),
+        labels=labels,
+        segments=segments,
+        normals=orient_outward(work, normals),
+        params=resolved,
+        counts=counts,
+        timings_ms=timings,
+    )
+
+
+def _stage_one(
+    points: Points, resolved: ResolvedParams
+) -> tuple[Points, npt.NDArray[np.bool_], ResolvedParams]:
+    """Run stage 1 and fill in ``min_neighbors`` from the median sphere count."""
+    ls = resolved.large_scale
+    assert ls.radius is not None  # filled by resolve_params
+    tree = build_tree(points)
+    counts = sphere_counts(tree, points, ls.radius)
+    if ls.min_neighbors is None:
+        derived = max(3, int(ls.min_neighbors_fraction * float(np.median(counts))))
+        ls = ls.model_copy(update={"min_neighbors": derived})
+    assert ls.min_neighbors is not None
+    result = remove_large_scale_noise(
+        points,
+        tree,
+        radius=ls.radius,
+        min_neighbors=ls.min_neighbors,
+        clusters=ls.clusters,
+        fuzziness=ls.fuzziness,
+        gamma=ls.gamma,
+        mapping=ls.mapping,
+        max_iterations=ls.max_iterations,
+        tolerance=ls.tolerance,
+        residual_threshold=ls.residual_threshold,
+        counts=counts,
+    )
+    return result.points, result.outlier, resolved.model_copy(update={"large_scale": ls})
+
+
+def _stage_two(
+    points: Points, resolved: ResolvedParams, report: Progress
+) -> tuple[Points, Normals, npt.NDArray[np.int32], ResolvedParams]:
+    """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept."""
+    ss: SmallScaleParams = resolved.small_scale
+    assert ss.k is not None
+    if len(points) < ss.k + 1:
+        raise DegenerateInputError(
+            f"stage 2 needs at least k + 1 = {ss.k + 1} points, {len(points)} remain",
+            n_points=len(points), required=ss.k + 1,
+        )
+    segments = np.zeros(len(points), dtype=np.int32)
+    normals = np.zeros_like(points)
+    for p in range(ss.passes):
+        step = 1.0 / ss.passes
+        dist, idx = knn(build_tree(points), points, ss.k)
+        frames = local_frames(points, idx)
+        if p == 0:
+            ss = _resolve_widths(ss, points, dist, frames.normals, frames.curvature, idx)
+        assert ss.spatial_bandwidth is not None and ss.curvature_bandwidth is not None
+        report("small_scale", step * (p + 0.2))
+        modes = mean_shift(
+            points, frames.normals, frames.curvature, idx,
+            spatial_bandwidth=ss.spatial_bandwidth,
+            normal_bandwidth=ss.normal_bandwidth,
+            curvature_bandwidth=ss.curvature_bandwidth,
+            kernel=ss.kernel,
+            max_iterations=ss.max_iterations,
+            tolerance=ss.tolerance,
+        )
+        report("small_scale", step * (p + 0.6))
+        segments = cluster_modes(
+            modes, idx,
+            spatial_bandwidth=ss.spatial_bandwidth,
+            normal_bandwidth=ss.normal_bandwidth,
+            curvature_bandwidth=ss.curvature_bandwidth,
+            min_size=ss.min_segment_size,
+        )
+        assert ss.sigma_spatial and ss.sigma_offset and ss.sigma_curvature
+        widths = TrilateralWidths(ss.sigma_spatial, ss.sigma_offset, ss.sigma_curvature)
+        filtered, _ = trilateral_filter(
+            points, modes, segments, idx, widths,
+            normal_bandwidth=ss.normal_bandwidth,
+            curvature_bandwidth=ss.curvature_bandwidth,
+            kernel=ss.kernel,
+        )
+        # Degenerate neighbourhoods (collinear, coincident) stay where they are.
+        points = np.where(frames.valid[:, None], filtered, points)
+        normals = modes.normals
+        report("small_scale", step * (p + 1))
+    return points, normals, segments, resolved.model_copy(update={"small_scale": ss})
+
+
+def _resolve_widths(
+    ss: SmallScaleParams,
+    points: Points,
+    dist: npt.NDArray[np.float64],
+    normals: Normals,
+    curvature: npt.NDArray[np.float64],
+    idx: npt.NDArray[np.int32],
+) -> SmallScaleParams:
+    """Data-derived mean-shift bandwidths and trilateral widths (DESIGN §2)."""
+    update: dict[str, float] = {}
+    h_s = ss.spatial_bandwidth
+    if h_s is None:
+        h_s = ss.spatial_bandwidth_factor * float(np.median(dist[:, -1]))
+        update["spatial_bandwidth"] = h_s
+    spread = float(np.std(curvature))
+    if ss.curvature_bandwidth is None:
+        update["curvature_bandwidth"] = max(2.0 * spread, 0.02)
+    if ss.sigma_spatial is None:
+        update["sigma_spatial"] = h_s / 2.0
+    if ss.sigma_offset is None:
+        # Twice the typical offset spread, so inliers of the local surface all count and only
+        # the far side of a crease is cut off; floor for a perfect plane.
+        update["sigma_offset"] = max(2.0 * offset_spread(points, normals, idx), 1e-9 * h_s)
+    if ss.sigma_curvature is None:
+        update["sigma_curvature"] = max(spread, 0.01)
+    return ss.model_copy(update=update)
+
+
+def denoise_cloud(
+    cloud: PlyCloud,
+    params: DenoiseParams | None = None,
+    *,
+    progress: Progress | None = None,
+) -> tuple[PlyCloud, Result]:
+    """Denoise a PLY cloud and build the cloud to write back (see :class:`OutputParams`).
+
+    The output keeps every vertex property of the kept points and every other element
+    (vertex-index lists re-indexed), and adds ``label`` (uint8), ``source_index`` (int32),
+    ``segment`` (int32, when ``output.segments``) and ``nx ny nz`` (float32, when
+    ``output.normals``; not added when the input already has them — they are overwritten).
+
+    Parameters
+    ----------
+    cloud : PlyCloud
+    params : DenoiseParams, optional
+    progress : callable(stage, fraction), optional
+
+    Returns
+    -------
+    out : PlyCloud
+    result : Result
+    """
+    params = params or DenoiseParams()
+    result = denoise(cloud.points(), params, progress=progress)
+    out_params = params.output
+    n = cloud.vertex_count
+    if out_params.removed == "drop":
+        out = cloud.take_vertices(result.source_index).with_points(result.points)
+        rows = result.source_index
+        extra: dict[str, np.ndarray] = {"label": result.labels[rows]}
+        segment = result.segments
+        normals = result.normals
+    else:
+        positions = cloud.points()
+        positions[result.source_index] = result.points
+        out = cloud.with_points(positions)
+        rows = np.arange(n)
+        extra = {"label": result.labels}
+        segment = np.full(n, -1, dtype=np.int32)
+        segment[result.source_index] = result.segments
+        normals = np.zeros((n, 3))
+        normals[result.source_index] = result.normals
+    extra["source_index"] = rows.astype(np.int32)
+    if out_params.segments:
+        extra["segment"] = segment.astype(np.int32)
+    if out_params.normals:
+        for axis, name in enumerate(("nx", "ny", "nz")):
+            extra[name] = normals[:, axis].astype(np.float32)
+    out = out.with_vertex_properties(extra)
+    if out_params.encoding != "same":
+        out = out.with_encoding(out_params.encoding)
+    return out, result
+
+
+def _ms(start: float) -> float:
+    return round((time.perf_counter() - start) * 1000.0, 3)
