@@ -1,0 +1,71 @@
+# syntax=docker/dockerfile:1
+# scanclean production image.
+#
+#   docker build -f docker/Dockerfile -t scanclean .
+#   docker run --rm -p 8000:8000 -v scanclean-data:/data scanclean
+#
+# BASE_IMAGE must provide Debian-style `python3` (3.11+) with the venv module:
+# the official python:3.11-slim image, or a local Debian bookworm base with
+# python3 + python3-venv installed (docker/smoke.sh builds one).
+ARG BASE_IMAGE=python:3.11-slim
+
+# ---------------------------------------------------------------- build stage
+FROM ${BASE_IMAGE} AS build
+# Path of a CA bundle mounted into the build (never copied into an image), for
+# networks whose TLS goes through their own certificate authority. Empty: the
+# base image's default trust store.
+ARG PIP_CERT=
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PYTHONDONTWRITEBYTECODE=1
+WORKDIR /src
+RUN python3 -m venv /opt/build-venv
+COPY . /src
+# The project wheel, then every dependency as a wheel, so the runtime stage
+# installs offline from /wheels.
+RUN set -eu; \
+    if [ -n "${PIP_CERT}" ]; then export PIP_CERT; else unset PIP_CERT; fi; \
+    /opt/build-venv/bin/pip wheel --no-deps --wheel-dir /wheels . ; \
+    /opt/build-venv/bin/pip wheel --wheel-dir /wheels /wheels/scanclean-*.whl
+
+# -------------------------------------------------------------- runtime stage
+FROM ${BASE_IMAGE} AS runtime
+ENV PATH=/opt/venv/bin:${PATH} \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    # one BLAS/OpenMP thread per worker process: parallelism comes from workers
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    NUMEXPR_NUM_THREADS=1 \
+    # service settings (all overridable at run time with -e / environment:)
+    SCANCLEAN_HOST=0.0.0.0 \
+    SCANCLEAN_PORT=8000 \
+    SCANCLEAN_DATA_DIR=/data
+
+RUN groupadd --gid 10001 scanclean \
+ && useradd --no-log-init --uid 10001 --gid scanclean --home-dir /data --no-create-home \
+        --shell /usr/sbin/nologin scanclean \
+ && mkdir -p /data \
+ && chown scanclean:scanclean /data
+
+# the wheels are bind-mounted from the build stage: they never land in a layer
+RUN --mount=type=bind,from=build,source=/wheels,target=/tmp/wheels \
+    set -eu; \
+    python3 -m venv /opt/venv; \
+    /opt/venv/bin/pip install --no-index --no-cache-dir --disable-pip-version-check \
+        --find-links /tmp/wheels scanclean; \
+    /opt/venv/bin/pip uninstall -y --disable-pip-version-check pip setuptools; \
+    /opt/venv/bin/python -c "import core, service"
+
+WORKDIR /data
+VOLUME ["/data"]
+EXPOSE 8000
+USER 10001:10001
+
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('SCANCLEAN_PORT', '8000'), timeout=4)" || exit 1
+
+STOPSIGNAL SIGTERM
+# exec form: the server is PID 1 and receives SIGTERM itself (graceful shutdown)
+CMD ["scanclean", "serve"]

@@ -1,0 +1,335 @@
+#!/usr/bin/env bash
+# Container smoke test: build the production image, run it, use it, stop it.
+#
+#   bash docker/smoke.sh            (from the repo root, as root; CI runs it the same way)
+#
+# Without a Docker engine or a reachable registry this uses buildah (vfs storage, chroot
+# isolation, host network) and, unless SCANCLEAN_SMOKE_BASE_IMAGE names a base image already
+# in the local store, a Debian bookworm base made with debootstrap + Debian's python3 (the
+# root filesystem tarball is cached under docker/.cache/, which git ignores).
+#
+# Steps: install missing tools -> local base -> build image -> inspect its config -> start a
+# container on a free loopback port -> wait for /readyz -> docker/smoke_client.py uploads a
+# real scan and checks the cleaned PLY and labels -> the server process runs as non-root,
+# exec form -> SIGTERM to it -> exit code 0 within SCANCLEAN_SMOKE_STOP_TIMEOUT seconds.
+#
+# Knobs (environment): SCANCLEAN_SMOKE_BASE_IMAGE (skip the local base), SCANCLEAN_SMOKE_IMAGE
+# (tag, default localhost/scanclean:latest), SCANCLEAN_SMOKE_SCAN (PLY to upload),
+# SCANCLEAN_SMOKE_READY_TIMEOUT (s, default 120), SCANCLEAN_SMOKE_STOP_TIMEOUT (s, default 20),
+# SCANCLEAN_SMOKE_REBUILD_BASE=1 (rebuild the local base from scratch).
+set -euo pipefail
+
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+ROOT=$PWD
+CACHE=$ROOT/docker/.cache
+LOGS=$CACHE/logs
+IMAGE=${SCANCLEAN_SMOKE_IMAGE:-localhost/scanclean:latest}
+LOCAL_BASE=localhost/scanclean-base:bookworm
+BASE_TARBALL=$CACHE/base-bookworm-python3.tar
+READY_TIMEOUT=${SCANCLEAN_SMOKE_READY_TIMEOUT:-120}
+STOP_TIMEOUT=${SCANCLEAN_SMOKE_STOP_TIMEOUT:-20}
+CA_BUNDLE=/etc/ssl/certs/ca-certificates.crt
+B=(buildah --storage-driver vfs)
+START=$SECONDS
+
+PASSED=0
+DONE=0
+CTR=""
+RUN_PID=""
+SERVER_PID=""
+ROOTFS=""
+
+mkdir -p "$LOGS"
+
+say() { echo "smoke: $*"; }
+ok() {
+    PASSED=$((PASSED + 1))
+    say "ok - $*"
+}
+show_log() { # file [lines]
+    if [ -s "$1" ]; then
+        echo "----- last ${2:-40} lines of $1"
+        tail -n "${2:-40}" "$1"
+        echo "-----"
+    fi
+}
+fail() {
+    say "FAIL - $*"
+    [ -n "$RUN_PID" ] && show_log "$LOGS/server.log" 60
+    echo "smoke: $PASSED passed, 1 failed"
+    echo "SMOKE FAIL: $* ($((SECONDS - START)) s)"
+    DONE=1
+    exit 1
+}
+
+cleanup() {
+    local rc=$?
+    if [ -n "$SERVER_PID" ] && kill -0 "$SERVER_PID" 2>/dev/null; then
+        kill -KILL "$SERVER_PID" 2>/dev/null || true
+    fi
+    if [ -n "$RUN_PID" ] && kill -0 "$RUN_PID" 2>/dev/null; then
+        kill -TERM "$RUN_PID" 2>/dev/null || true
+        wait "$RUN_PID" 2>/dev/null || true
+    fi
+    if [ -n "$CTR" ]; then
+        "${B[@]}" rm "$CTR" >/dev/null 2>&1 || true
+    fi
+    if [ -n "$ROOTFS" ] && [ -d "$ROOTFS" ]; then
+        rm -rf --one-file-system "$ROOTFS" || true
+    fi
+    if [ "$DONE" = 0 ] && [ "$rc" != 0 ]; then
+        echo "smoke: $PASSED passed, 1 failed"
+        echo "SMOKE FAIL: aborted (exit $rc) ($((SECONDS - START)) s)"
+    fi
+}
+trap cleanup EXIT
+trap 'exit 130' INT TERM
+
+# ------------------------------------------------------------------ 1. tools
+missing=()
+command -v buildah >/dev/null || missing+=(buildah)
+command -v podman >/dev/null || missing+=(podman)
+command -v debootstrap >/dev/null || missing+=(debootstrap)
+command -v python3 >/dev/null || missing+=(python3)
+python3 -c 'import ensurepip, venv' 2>/dev/null || missing+=(python3-venv)
+if [ "${#missing[@]}" -gt 0 ]; then
+    [ "$(id -u)" = 0 ] || fail "missing ${missing[*]}: run as root (or install them) first"
+    say "installing ${missing[*]}"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq >"$LOGS/apt.log" 2>&1 || { show_log "$LOGS/apt.log"; fail "apt-get update"; }
+    apt-get install -y -qq "${missing[@]}" >>"$LOGS/apt.log" 2>&1 ||
+        { show_log "$LOGS/apt.log"; fail "apt-get install ${missing[*]}"; }
+fi
+[ "$(id -u)" = 0 ] || fail "run as root: buildah with vfs storage and chroot isolation needs it"
+ok "tools: $(buildah --version | cut -d' ' -f1-3)"
+
+# client interpreter: the project venv, a system python with the modules, or a private venv
+CLIENT_PY=""
+for py in "$ROOT/.venv/bin/python" python3 "$CACHE/client-venv/bin/python"; do
+    if command -v "$py" >/dev/null && "$py" -c 'import httpx, numpy, plyfile' 2>/dev/null; then
+        CLIENT_PY=$py
+        break
+    fi
+done
+if [ -z "$CLIENT_PY" ]; then
+    say "creating a client venv under docker/.cache (httpx, numpy, plyfile)"
+    python3 -m venv "$CACHE/client-venv"
+    "$CACHE/client-venv/bin/pip" install -q httpx numpy plyfile >"$LOGS/client-venv.log" 2>&1 ||
+        { show_log "$LOGS/client-venv.log"; fail "pip install of the client's modules"; }
+    CLIENT_PY=$CACHE/client-venv/bin/python
+fi
+ok "client python: $CLIENT_PY"
+
+# ------------------------------------------------------------- 2. base image
+if [ -n "${SCANCLEAN_SMOKE_BASE_IMAGE:-}" ]; then
+    BASE=$SCANCLEAN_SMOKE_BASE_IMAGE
+    "${B[@]}" inspect --type image "$BASE" >/dev/null 2>&1 ||
+        fail "base image $BASE is not in the local store"
+    ok "base image $BASE (given)"
+else
+    BASE=$LOCAL_BASE
+    if [ "${SCANCLEAN_SMOKE_REBUILD_BASE:-0}" = 1 ]; then
+        rm -f "$BASE_TARBALL"
+        "${B[@]}" rmi "$LOCAL_BASE" >/dev/null 2>&1 || true
+    fi
+    if "${B[@]}" inspect --type image "$LOCAL_BASE" >/dev/null 2>&1; then
+        ok "base image $LOCAL_BASE (already in the local store)"
+    else
+        if [ ! -s "$BASE_TARBALL" ]; then
+            say "debootstrap bookworm + python3, python3-venv (about a minute)"
+            ROOTFS=$(mktemp -d "$CACHE/rootfs.XXXXXX")
+            t0=$SECONDS
+            nice debootstrap --variant=minbase --include=python3,python3-venv \
+                bookworm "$ROOTFS" >"$LOGS/debootstrap.log" 2>&1 ||
+                { show_log "$LOGS/debootstrap.log"; fail "debootstrap"; }
+            chroot "$ROOTFS" apt-get clean
+            rm -rf "${ROOTFS:?}"/var/lib/apt/lists/* "$ROOTFS"/var/cache/apt/*.bin \
+                "$ROOTFS"/usr/share/doc/* "$ROOTFS"/usr/share/man/* "$ROOTFS"/usr/share/info/* \
+                "$ROOTFS"/var/log/apt/* "$ROOTFS"/var/log/*.log \
+                "$ROOTFS"/etc/resolv.conf "$ROOTFS"/etc/hostname
+            chroot "$ROOTFS" python3 -c 'import ensurepip, venv' ||
+                fail "the debootstrapped root has no usable python3 with venv"
+            tar --numeric-owner -C "$ROOTFS" -cf "$BASE_TARBALL.tmp" .
+            mv "$BASE_TARBALL.tmp" "$BASE_TARBALL"
+            rm -rf --one-file-system "$ROOTFS"
+            ROOTFS=""
+            say "root filesystem cached in ${BASE_TARBALL#"$ROOT"/} ($((SECONDS - t0)) s)"
+        fi
+        podman --storage-driver vfs import --quiet \
+            --change 'ENV LANG=C.UTF-8' --change 'CMD ["/bin/bash"]' \
+            "$BASE_TARBALL" "$LOCAL_BASE" >"$LOGS/import.log" 2>&1 ||
+            { show_log "$LOGS/import.log"; fail "podman import of the base"; }
+        ok "base image $LOCAL_BASE imported from ${BASE_TARBALL#"$ROOT"/}"
+    fi
+fi
+
+# ------------------------------------------------------------------ 3. build
+image_id() { "${B[@]}" images --noheading --no-trunc --format '{{.ID}}' "$1" 2>/dev/null | head -n1; }
+old_id=$(image_id "$IMAGE" || true)
+build=(--format docker --isolation chroot --network host --build-arg "BASE_IMAGE=$BASE")
+if [ -s "$CA_BUNDLE" ]; then
+    # the host's CA bundle for pip in the build stage, mounted only while RUN steps run
+    build+=(--volume "$CA_BUNDLE:/host-ca.crt:ro" --build-arg PIP_CERT=/host-ca.crt)
+fi
+say "building $IMAGE from $BASE"
+t0=$SECONDS
+nice "${B[@]}" bud "${build[@]}" -f docker/Dockerfile -t "$IMAGE" . >"$LOGS/build.log" 2>&1 ||
+    { show_log "$LOGS/build.log" 60; fail "image build"; }
+new_id=$(image_id "$IMAGE")
+if [ -n "$old_id" ] && [ "$old_id" != "$new_id" ]; then
+    "${B[@]}" rmi "$old_id" >/dev/null 2>&1 || true # the previous smoke build, now untagged
+fi
+size=$("${B[@]}" images --format '{{.Size}}' "$IMAGE" | head -n1)
+ok "image built in $((SECONDS - t0)) s ($size)"
+
+# ---------------------------------------------------------- 4. image config
+"${B[@]}" inspect --type image "$IMAGE" >"$LOGS/inspect.json"
+IMAGE_UID=$(python3 - "$LOGS/inspect.json" <<'EOF'
+import json, sys
+config = json.load(open(sys.argv[1]))["Docker"]["config"]
+problems = []
+user = (config.get("User") or "").split(":")[0]
+if user in ("", "0", "root"):
+    problems.append(f"USER is {config.get('User')!r}: the image would run as root")
+cmd = config.get("Cmd") or []
+entry = config.get("Entrypoint") or []
+argv = entry + cmd
+if not argv or argv[0] in ("/bin/sh", "sh", "/bin/bash", "bash"):
+    problems.append(f"command {argv!r} is not exec form")
+if "scanclean" not in " ".join(argv) or "serve" not in argv:
+    problems.append(f"command {argv!r} does not run `scanclean serve`")
+test = " ".join((config.get("Healthcheck") or {}).get("Test") or [])
+if "/healthz" not in test:
+    problems.append("no HEALTHCHECK against /healthz")
+if "8000/tcp" not in (config.get("ExposedPorts") or {}):
+    problems.append("port 8000 is not exposed")
+if "/data" not in (config.get("Volumes") or {}):
+    problems.append("/data is not a declared volume")
+env = dict(e.split("=", 1) for e in config.get("Env") or [])
+if env.get("SCANCLEAN_DATA_DIR") != "/data":
+    problems.append("SCANCLEAN_DATA_DIR is not /data")
+if any(k.startswith("PIP_") for k in env):
+    problems.append("a PIP_* build setting leaked into the image's environment")
+if problems:
+    sys.exit("; ".join(problems))
+uid = user
+if not uid.isdigit():
+    sys.exit(f"USER {user!r} is not numeric: cannot compare it with the process uid")
+print(uid)
+EOF
+) || fail "image config"
+mapfile -t CMD < <(python3 -c '
+import json, sys
+c = json.load(open(sys.argv[1]))["Docker"]["config"]
+print("\n".join((c.get("Entrypoint") or []) + (c.get("Cmd") or [])))' "$LOGS/inspect.json")
+ok "image config: USER uid $IMAGE_UID, command ${CMD[*]} (exec form), HEALTHCHECK, EXPOSE 8000, VOLUME /data"
+
+CTR=$("${B[@]}" from --name "scanclean-smoke-$$" "$IMAGE")
+run=("${B[@]}" run --isolation chroot --network host)
+"${run[@]}" "$CTR" -- test ! -s /host-ca.crt ||
+    fail "the build's CA bundle is inside the image (/host-ca.crt is not empty)"
+"${run[@]}" "$CTR" -- python -c 'import core, service' ||
+    fail "the image's python cannot import core and service"
+ok "no CA bundle baked in; core and service import in the image"
+
+# ------------------------------------------------------------------ 5. start
+PORT=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+URL=http://127.0.0.1:$PORT
+say "starting the container on $URL"
+"${run[@]}" \
+    -e SCANCLEAN_HOST=127.0.0.1 -e SCANCLEAN_PORT="$PORT" -e SCANCLEAN_WORKERS=1 \
+    "$CTR" -- "${CMD[@]}" >"$LOGS/server.log" 2>&1 &
+RUN_PID=$!
+t0=$SECONDS
+"$CLIENT_PY" docker/smoke_client.py wait --url "$URL" --timeout "$READY_TIMEOUT" --pid "$RUN_PID" ||
+    fail "the server did not become ready"
+ok "/readyz 200 after $((SECONDS - t0)) s"
+
+# -------------------------------------------------------- 6. server process
+# chroot isolation has no PID namespace: the container's processes are host processes,
+# descendants of the `buildah run` process. The server is the top-most one running the
+# image's command (buildah's own helpers are named buildah-chroot-*).
+read -r SERVER_PID SERVER_UID SERVER_PARENT SERVER_ARGS < <(python3 - "$RUN_PID" "${CMD[0]}" <<'EOF'
+import os, sys
+root, name = int(sys.argv[1]), os.path.basename(sys.argv[2])
+procs = {}
+for entry in os.listdir("/proc"):
+    if not entry.isdigit():
+        continue
+    try:
+        with open(f"/proc/{entry}/stat") as f:
+            ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        with open(f"/proc/{entry}/cmdline", "rb") as f:
+            argv = [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
+        with open(f"/proc/{entry}/status") as f:
+            uid = next(int(l.split()[1]) for l in f if l.startswith("Uid:"))
+    except (OSError, StopIteration, IndexError, ValueError):
+        continue
+    procs[int(entry)] = (ppid, uid, argv)
+def depth_below_root(pid):
+    depth = 0
+    while pid in procs and pid != root:
+        pid, depth = procs[pid][0], depth + 1
+    return depth if pid == root else None
+def runs_command(argv):
+    return any(os.path.basename(a) == name for a in argv[:2]) and not argv[0].startswith("buildah")
+found = sorted((d, pid) for pid, (_, _, argv) in procs.items()
+               if runs_command(argv) and (d := depth_below_root(pid)) is not None)
+if not found:
+    sys.exit(f"no process running {name} under buildah run pid {root}")
+pid = found[0][1]
+ppid, uid, argv = procs[pid]
+parent = procs.get(ppid, (0, 0, ["?"]))[2]
+print(pid, uid, os.path.basename(parent[0]) if parent else "?", " ".join(argv))
+EOF
+) || fail "could not find the server process on the host"
+[ -n "${SERVER_PID:-}" ] || fail "could not find the server process on the host"
+[ "$SERVER_UID" != 0 ] || fail "the server process $SERVER_PID runs as root"
+[ "$SERVER_UID" = "$IMAGE_UID" ] ||
+    fail "the server process runs as uid $SERVER_UID, not the image's USER $IMAGE_UID"
+case "$SERVER_PARENT" in
+    sh | bash | dash) fail "the server was started by a shell ($SERVER_PARENT): not exec form" ;;
+esac
+ok "server process $SERVER_PID ($SERVER_ARGS) runs as uid $SERVER_UID, non-root, started by $SERVER_PARENT"
+
+# ------------------------------------------------------------------ 7. use it
+SCAN=${SCANCLEAN_SMOKE_SCAN:-}
+if [ -z "$SCAN" ]; then
+    for candidate in ../shared/data/scans/stanford_bunny/raw/bun045.ply core/data/*.ply; do
+        if [ -s "$candidate" ]; then
+            SCAN=$candidate
+            break
+        fi
+    done
+fi
+scan_arg=()
+[ -n "$SCAN" ] && scan_arg=(--scan "$SCAN")
+t0=$SECONDS
+"$CLIENT_PY" docker/smoke_client.py check --url "$URL" "${scan_arg[@]}" ||
+    fail "denoise round trip"
+ok "denoise round trip with ${SCAN:-a synthetic scan} in $((SECONDS - t0)) s"
+kill -0 "$SERVER_PID" 2>/dev/null || fail "the server process died during the round trip"
+
+# ------------------------------------------------------------------- 8. stop
+say "SIGTERM to server process $SERVER_PID"
+t0=$SECONDS
+kill -TERM "$SERVER_PID"
+deadline=$((SECONDS + STOP_TIMEOUT))
+while kill -0 "$RUN_PID" 2>/dev/null && [ "$SECONDS" -lt "$deadline" ]; do
+    sleep 0.2
+done
+if kill -0 "$RUN_PID" 2>/dev/null; then
+    fail "the container was still running ${STOP_TIMEOUT} s after SIGTERM"
+fi
+rc=0
+wait "$RUN_PID" || rc=$?
+RUN_PID=""
+SERVER_PID=""
+[ "$rc" = 0 ] || { show_log "$LOGS/server.log"; fail "the container exited with code $rc after SIGTERM"; }
+ok "exit code 0, $((SECONDS - t0)) s after SIGTERM"
+
+"${B[@]}" rm "$CTR" >/dev/null
+CTR=""
+DONE=1
+echo "smoke: $PASSED passed, 0 failed"
+echo "SMOKE PASS ($((SECONDS - START)) s; logs in docker/.cache/logs)"
