@@ -23,22 +23,25 @@ services:
       SCANCLEAN_HOST: 0.0.0.0
       SCANCLEAN_PORT: 8000
       SCANCLEAN_DATA_DIR: /data
-      # denoising worker processes (one BLAS thread each); keep <= the cpus limit
+      # denoising worker processes (one job each, one BLAS thread each): <= the cpus limit
       SCANCLEAN_WORKERS: ${SCANCLEAN_WORKERS:-2}
-      # jobs waiting for a worker before POSTs get 503 + Retry-After
-      SCANCLEAN_MAX_QUEUE: ${SCANCLEAN_MAX_QUEUE:-16}
-      # uploads larger than this get 413
+      # jobs that may wait for a worker; beyond it new jobs get 503 + Retry-After
+      SCANCLEAN_QUEUE_SIZE: ${SCANCLEAN_QUEUE_SIZE:-16}
+      # request bodies larger than this get 413
       SCANCLEAN_MAX_UPLOAD_BYTES: ${SCANCLEAN_MAX_UPLOAD_BYTES:-268435456}
-      # a job running longer than this fails (its worker is stopped)
+      # scans declaring more vertices than this are refused
+      SCANCLEAN_MAX_POINTS: ${SCANCLEAN_MAX_POINTS:-5000000}
+      # a job running longer than this is killed and fails
       SCANCLEAN_JOB_TIMEOUT_S: ${SCANCLEAN_JOB_TIMEOUT_S:-600}
-      # finished jobs and their files are removed after this
+      # finished jobs and their files are deleted this long after they end
       SCANCLEAN_JOB_TTL_S: ${SCANCLEAN_JOB_TTL_S:-86400}
-      # comma-separated bearer tokens; empty = no authentication
+      # /readyz fails (503) when the data volume has less free space than this
+      SCANCLEAN_MIN_FREE_BYTES: ${SCANCLEAN_MIN_FREE_BYTES:-268435456}
+      # comma-separated bearer keys (Authorization: Bearer KEY); empty = open service
       SCANCLEAN_API_KEYS: ${SCANCLEAN_API_KEYS:-}
-      # on SIGTERM: stop admitting, let running jobs finish for up to this long
-      SCANCLEAN_SHUTDOWN_GRACE_S: ${SCANCLEAN_SHUTDOWN_GRACE_S:-25}
-      # Dask scheduler address (tcp://host:8786) to scale out; empty = local process pool
-      SCANCLEAN_EXECUTOR_ADDRESS: ${SCANCLEAN_EXECUTOR_ADDRESS:-}
+      # on SIGTERM: stop admitting, give running jobs this long (< stop_grace_period)
+      SCANCLEAN_SHUTDOWN_GRACE_S: ${SCANCLEAN_SHUTDOWN_GRACE_S:-30}
+      # debug | info | warning | error (JSON-lines log on stdout)
       SCANCLEAN_LOG_LEVEL: ${SCANCLEAN_LOG_LEVEL:-info}
     deploy:
       resources:
@@ -57,7 +60,7 @@ services:
       retries: 3
     # SIGTERM first; SIGKILL only after this (longer than SCANCLEAN_SHUTDOWN_GRACE_S)
     stop_signal: SIGTERM
-    stop_grace_period: 30s
+    stop_grace_period: 45s
     restart: unless-stopped
     cap_drop:
       - ALL

@@ -249,7 +249,7 @@ ok "/readyz 200 after $((SECONDS - t0)) s"
 # chroot isolation has no PID namespace: the container's processes are host processes,
 # descendants of the `buildah run` process. The server is the top-most one running the
 # image's command (buildah's own helpers are named buildah-chroot-*).
-read -r SERVER_PID SERVER_UID SERVER_PARENT SERVER_ARGS < <(python3 - "$RUN_PID" "${CMD[0]}" <<'EOF'
+read -r SERVER_PID SERVER_UID SERVER_PARENT N_PROCS N_ROOT SERVER_ARGS < <(python3 - "$RUN_PID" "${CMD[0]}" <<'EOF'
 import os, sys
 root, name = int(sys.argv[1]), os.path.basename(sys.argv[2])
 procs = {}
@@ -280,17 +280,24 @@ if not found:
 pid = found[0][1]
 ppid, uid, argv = procs[pid]
 parent = procs.get(ppid, (0, 0, ["?"]))[2]
-print(pid, uid, os.path.basename(parent[0]) if parent else "?", " ".join(argv))
+# every process of the container (not buildah's own helpers) must be non-root
+inside = [p for p, (_, _, a) in procs.items()
+          if a and not os.path.basename(a[0]).startswith("buildah")
+          and depth_below_root(p) is not None]
+as_root = sum(1 for p in inside if procs[p][1] == 0)
+print(pid, uid, os.path.basename(parent[0]) if parent else "?", len(inside), as_root,
+      " ".join(argv))
 EOF
 ) || fail "could not find the server process on the host"
 [ -n "${SERVER_PID:-}" ] || fail "could not find the server process on the host"
 [ "$SERVER_UID" != 0 ] || fail "the server process $SERVER_PID runs as root"
 [ "$SERVER_UID" = "$IMAGE_UID" ] ||
     fail "the server process runs as uid $SERVER_UID, not the image's USER $IMAGE_UID"
+[ "$N_ROOT" = 0 ] || fail "$N_ROOT of the container's $N_PROCS processes run as root"
 case "$SERVER_PARENT" in
     sh | bash | dash) fail "the server was started by a shell ($SERVER_PARENT): not exec form" ;;
 esac
-ok "server process $SERVER_PID ($SERVER_ARGS) runs as uid $SERVER_UID, non-root, started by $SERVER_PARENT"
+ok "server process $SERVER_PID ($SERVER_ARGS) runs as uid $SERVER_UID, started by $SERVER_PARENT; $N_PROCS container process(es), none as root"
 
 # ------------------------------------------------------------------ 7. use it
 SCAN=${SCANCLEAN_SMOKE_SCAN:-}

@@ -27,6 +27,9 @@ from plyfile import PlyData, PlyElement
 
 KEPT, OUTLIER, INVALID = 0, 1, 2
 VALID_LABELS = {KEPT, OUTLIER, INVALID}
+LABEL_NAMES = {KEPT: "kept", OUTLIER: "outlier", INVALID: "invalid"}
+#: where POST /v1/denoise names its job (the first one present is used)
+JOB_ID_HEADERS = ("X-Job-Id", "Scanclean-Job-Id")
 
 
 class SmokeError(Exception):
@@ -102,6 +105,16 @@ def vertex_count(ply: PlyData) -> int:
     return int(ply["vertex"].count)
 
 
+def parse_counts(header: str) -> dict[str, int]:
+    """`kept=1;outlier=2` -> {"kept": 1, "outlier": 2} (unparsable parts are skipped)."""
+    counts = {}
+    for part in header.split(";"):
+        name, _, value = part.strip().partition("=")
+        if name and value.strip().isdigit():
+            counts[name] = int(value)
+    return counts
+
+
 def check(url: str, scan: Path | None, params: str | None, timeout: float) -> dict[str, Any]:
     if scan is not None:
         payload, name = scan.read_bytes(), scan.name
@@ -133,8 +146,11 @@ def check(url: str, scan: Path | None, params: str | None, timeout: float) -> di
             response.status_code == 200,
             f"POST /v1/denoise -> {response.status_code} {response.text[:1000]}",
         )
-        job_id = response.headers.get("X-Job-Id", "")
-        require(bool(job_id), f"POST /v1/denoise: no X-Job-Id header ({dict(response.headers)})")
+        job_id = next((response.headers[h] for h in JOB_ID_HEADERS if h in response.headers), "")
+        require(
+            bool(job_id),
+            f"POST /v1/denoise: no job id header {JOB_ID_HEADERS} ({dict(response.headers)})",
+        )
         log(f"POST /v1/denoise 200 in {elapsed:.1f} s, job {job_id}, {len(response.content)} B")
 
         cleaned = read_ply(response.content, "cleaned PLY")
@@ -194,6 +210,15 @@ def check(url: str, scan: Path | None, params: str | None, timeout: float) -> di
                     "source_index points at vertices the labels endpoint did not keep",
                 )
 
+        header_counts = parse_counts(response.headers.get("Scanclean-Counts", ""))
+        for value, label_name in LABEL_NAMES.items():
+            if label_name in header_counts:
+                require(
+                    header_counts[label_name] == counts.get(value, 0),
+                    f"Scanclean-Counts says {label_name}={header_counts[label_name]}, "
+                    f"the labels endpoint has {counts.get(value, 0)}",
+                )
+
         metrics = client.get("/metrics")
         if metrics.status_code != 200:
             log(f"note: GET /metrics -> {metrics.status_code} (not checked)")
@@ -202,11 +227,7 @@ def check(url: str, scan: Path | None, params: str | None, timeout: float) -> di
         "job_id": job_id,
         "input_vertices": n_in,
         "output_vertices": n_out,
-        "label_counts": {
-            "kept": n_kept,
-            "outlier": counts.get(OUTLIER, 0),
-            "invalid": counts.get(INVALID, 0),
-        },
+        "label_counts": {name: counts.get(value, 0) for value, name in LABEL_NAMES.items()},
         "denoise_seconds": round(elapsed, 2),
     }
     log("summary " + json.dumps(summary))
