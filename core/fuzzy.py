@@ -1,10 +1,13 @@
 """Batched improved fuzzy c-means over many small point sets at once.
 
 Stage 1 of Ni, Gu & Wang (2014) clusters the points inside every point's sphere with fuzzy
-c-means (FCM, Bezdek 1981; the paper's Eq. 1). We run all spheres of a chunk in lock step as
-padded ``(b, K, 3)`` arrays with a mask, so the cost is a handful of array operations per
-iteration instead of a Python loop per sphere; spheres that have converged drop out of the
-active set.
+c-means (FCM, Bezdek 1981; the paper's Eq. 1). All spheres of a chunk come as padded
+``(b, K, 3)`` arrays with a mask; the iterations run in a compiled kernel
+(:func:`core._kernels.fcm_sets`), each set stopping as soon as its centres settle.
+
+Each iteration: distances ``d_ij`` to the centres; improved distances; memberships
+``u_ij = d_ij^(−p) / Σ_l d_il^(−p)`` with ``p = 2/(m−1)``; centres ``c_j = Σ_i u_ij^m x_i /
+Σ_i u_ij^m``.
 
 "Improved" FCM (Liu et al. 2005) makes short distances shorter and long ones longer before the
 membership update: ``d̃_ij = d_ij · (d_ij / ρ_j)^γ`` with ``ρ_j`` the fuzzy radius of cluster
@@ -23,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core._kernels import fcm_sets
 from core._types import Floats, Mask, Points
 
 
@@ -81,18 +85,6 @@ def initial_centres(neighbors: Points, mask: Mask, axes: Points, clusters: int) 
     return np.stack(chosen, axis=1)
 
 
-def _memberships(d: Floats, mask: Mask, exponent: float) -> Floats:
-    """Membership update u_ij = d_ij^(−p) / Σ_l d_il^(−p), p = 2/(m−1) (Eq. 1 minimiser).
-
-    ``d`` is (b, K, C) and strictly positive. Dividing by the row minimum first keeps the
-    powers finite however small the distances are.
-    """
-    ratio = d.min(axis=2, keepdims=True) / d
-    inv = ratio**exponent
-    u = inv / inv.sum(axis=2, keepdims=True)
-    return np.where(mask[:, :, None], u, 0.0)
-
-
 def fuzzy_c_means(
     neighbors: Points,
     mask: Mask,
@@ -133,28 +125,16 @@ def fuzzy_c_means(
         w = u[:, :, 0] ** fuzziness
         centres = (np.einsum("bk,bkd->bd", w, neighbors) / w.sum(axis=1)[:, None])[:, None]
         return FuzzyResult(centres, u, 1)
-    exponent = 2.0 / (fuzziness - 1.0)
-    memberships = np.zeros((b, k, c))
-    active = np.arange(b)
-    iterations = 0
     # Floor on distances: a point sitting exactly on a centre would divide by zero.
-    floor = max(tolerance * 1e-3, np.finfo(np.float64).tiny)
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported below
-        nb, m, cen = neighbors[active], mask[active], centres[active]
-        d = np.sqrt(((nb[:, :, None, :] - cen[:, None, :, :]) ** 2).sum(axis=3)) + floor
-        if gamma > 0:
-            # Fuzzy radius ρ_j from the current memberships (uniform on the first pass).
-            prev = memberships[active] if iterations > 1 else _memberships(d, m, exponent)
-            um = prev**fuzziness
-            rho = np.sqrt((um * d**2).sum(axis=1) / np.maximum(um.sum(axis=1), floor))
-            d = d * (d / np.maximum(rho[:, None, :], floor)) ** gamma
-        u = _memberships(d, m, exponent)
-        um = u**fuzziness
-        new = np.einsum("bkc,bkd->bcd", um, nb) / np.maximum(um.sum(axis=1), floor)[:, :, None]
-        moved = np.sqrt(((new - cen) ** 2).sum(axis=2)).max(axis=1)
-        centres[active] = new
-        memberships[active] = u
-        active = active[moved > tolerance]
-        if len(active) == 0:
-            break
-    return FuzzyResult(centres, memberships, iterations)
+    floor = max(tolerance * 1e-3, 1e-300)
+    centres, memberships, iterations = fcm_sets(
+        np.ascontiguousarray(neighbors),
+        np.ascontiguousarray(mask),
+        centres,
+        float(fuzziness),
+        float(gamma),
+        int(max_iterations),
+        float(tolerance),
+        floor,
+    )
+    return FuzzyResult(centres, memberships, int(iterations.max(initial=0)))

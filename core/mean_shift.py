@@ -8,8 +8,8 @@ of radius ``h_s`` times a range kernel over the normal and curvature differences
 
 with ``δ(a, b) = sqrt(2 − 2|a·b|)`` the sign-free normal distance (normals from PCA have no
 sign, so they are sign-aligned to the current mode before averaging). The candidates of a point
-are its k nearest neighbours, computed once. All points of a chunk iterate in lock step and
-drop out once they have converged.
+are its k nearest neighbours, computed once; the iterations run in a compiled kernel
+(:func:`core._kernels.mean_shift_modes`), each point stopping once its mode settles.
 
 Points whose modes are close in all three parts and that are k-neighbours of each other form a
 segment (union–find via connected components); segments smaller than ``min_size`` are merged
@@ -26,6 +26,7 @@ import numpy.typing as npt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from core._kernels import mean_shift_modes
 from core._types import Floats, Mask, Normals, Points
 from core.features import sign_free_distance
 from core.neighbors import NeighborIndex, chunks
@@ -106,41 +107,18 @@ def mean_shift(
     -------
     Modes
     """
-    positions = points.copy()
-    mode_n = normals.copy()
-    mode_k = curvature.copy()
-    h_s2 = spatial_bandwidth**2
-    step = tolerance * spatial_bandwidth
-    for part in chunks(len(points)):
-        cand = idx[part]
-        xj, nj, kj = points[cand], normals[cand], curvature[cand]
-        y_s, y_n, y_k = positions[part], mode_n[part], mode_k[part]
-        active = np.arange(len(cand))
-        for _ in range(max_iterations):
-            xa, na, ka = xj[active], nj[active], kj[active]
-            ys, yn, yk = y_s[active], y_n[active], y_k[active]
-            inside = ((xa - ys[:, None]) ** 2).sum(axis=2) <= h_s2
-            d2 = range_distance2(na, ka, yn[:, None], yk[:, None], normal_bandwidth,
-                                 curvature_bandwidth)
-            w = np.where(inside, range_kernel(d2, kernel), 0.0)
-            total = w.sum(axis=1)
-            alive = total > 0
-            w = w[alive] / total[alive, None]
-            active, xa, na, ka = active[alive], xa[alive], na[alive], ka[alive]
-            sign = np.sign(np.einsum("bkd,bd->bk", na, yn[alive]))
-            new_s = np.einsum("bk,bkd->bd", w, xa)
-            new_n = np.einsum("bk,bkd->bd", w * sign, na)
-            new_n /= np.maximum(np.linalg.norm(new_n, axis=1, keepdims=True), 1e-300)
-            new_k = np.einsum("bk,bk->b", w, ka)
-            moved = np.linalg.norm(new_s - ys[alive], axis=1)
-            y_s[active], y_n[active], y_k[active] = new_s, new_n, new_k
-            active = active[moved > step]
-            if len(active) == 0:
-                break
-        positions[part], mode_n[part], mode_k[part] = y_s, y_n, y_k
-    # Keep each filtered normal on the side of the point's own normal.
-    flip = np.einsum("nd,nd->n", mode_n, normals) < 0
-    mode_n[flip] *= -1.0
+    positions, mode_n, mode_k = mean_shift_modes(
+        np.ascontiguousarray(points),
+        np.ascontiguousarray(normals),
+        np.ascontiguousarray(curvature),
+        np.ascontiguousarray(idx),
+        float(spatial_bandwidth),
+        float(normal_bandwidth),
+        float(curvature_bandwidth),
+        kernel == "gaussian",
+        int(max_iterations),
+        float(tolerance * spatial_bandwidth),
+    )
     return Modes(positions, mode_n, mode_k)
 
 
@@ -211,8 +189,12 @@ def _merge_small(
     who = np.flatnonzero(small)
     cand = idx[who]
     d2 = range_distance2(
-        modes.normals[who][:, None], modes.curvature[who][:, None],
-        modes.normals[cand], modes.curvature[cand], h_n, h_k,
+        modes.normals[who][:, None],
+        modes.curvature[who][:, None],
+        modes.normals[cand],
+        modes.curvature[cand],
+        h_n,
+        h_k,
     )
     d2 = np.where(small[cand], np.inf, d2)
     best = np.argmin(d2, axis=1)

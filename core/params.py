@@ -81,9 +81,9 @@ class LargeScaleParams(_Model):
         "the point's memberships u^m; 'hard' = centre of its highest-membership cluster "
         "(the paper's literal reading).",
     )
-    max_iterations: int = Field(50, ge=1, le=500, description="FCM iteration cap.")
+    max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(
-        1e-4,
+        1e-3,
         gt=0,
         le=0.1,
         description="FCM stops when no centre moves more than tolerance · r.",

@@ -1,0 +1,182 @@
+"""Compiled inner loops (numba) for the two iterative solvers.
+
+Fuzzy c-means over every point's sphere and the joint-domain mean shift both iterate a few
+dozen times over small neighbourhoods. In numpy each iteration materialises several
+``(n, K, C)`` temporaries, which made stage 1 take ~90 s per million points (measured: 2.8 s
+for 30k points at 50 iterations); these kernels keep one neighbourhood in registers and run
+the points in parallel, with no temporaries (see ``bench/speed.py`` for the figures).
+
+Each kernel is the literal transcription of the numpy-level description in
+:mod:`core.fuzzy` and :mod:`core.mean_shift`; those modules hold the documentation.
+Kernels are compiled on first use and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(parallel=True, cache=True)
+def fcm_sets(nb, mask, init, m, gamma, max_iter, tol, floor):  # type: ignore[no-untyped-def]
+    """Improved FCM on padded sets; returns (centres (b,C,3), memberships (b,K,C), iters (b,))."""
+    b, k, _ = nb.shape
+    c = init.shape[1]
+    p = 2.0 / (m - 1.0)
+    centres = init.copy()
+    u_out = np.zeros((b, k, c))
+    iters = np.zeros(b, np.int32)
+    for s in prange(b):
+        d = np.empty((k, c))
+        u = np.zeros((k, c))
+        cen = centres[s].copy()
+        for it in range(max_iter):
+            # Distances to the current centres.
+            for i in range(k):
+                if mask[s, i]:
+                    for j in range(c):
+                        dx = nb[s, i, 0] - cen[j, 0]
+                        dy = nb[s, i, 1] - cen[j, 1]
+                        dz = nb[s, i, 2] - cen[j, 2]
+                        d[i, j] = math.sqrt(dx * dx + dy * dy + dz * dz) + floor
+            if gamma > 0.0:
+                if it == 0:
+                    _memberships(d, mask[s], p, u)
+                # Improved distances d·(d/ρ_j)^γ, ρ_j the fuzzy radius of cluster j.
+                for j in range(c):
+                    num = 0.0
+                    den = 0.0
+                    for i in range(k):
+                        if mask[s, i]:
+                            w = _pow(u[i, j], m)
+                            num += w * d[i, j] * d[i, j]
+                            den += w
+                    rho = max(math.sqrt(num / max(den, floor)), floor)
+                    for i in range(k):
+                        if mask[s, i]:
+                            d[i, j] = d[i, j] * _pow(d[i, j] / rho, gamma)
+            _memberships(d, mask[s], p, u)
+            # Centre update: membership-weighted means.
+            moved = 0.0
+            for j in range(c):
+                sw = 0.0
+                sx = 0.0
+                sy = 0.0
+                sz = 0.0
+                for i in range(k):
+                    if mask[s, i]:
+                        w = _pow(u[i, j], m)
+                        sw += w
+                        sx += w * nb[s, i, 0]
+                        sy += w * nb[s, i, 1]
+                        sz += w * nb[s, i, 2]
+                sw = max(sw, floor)
+                nx, ny, nz = sx / sw, sy / sw, sz / sw
+                mv = math.sqrt(
+                    (nx - cen[j, 0]) ** 2 + (ny - cen[j, 1]) ** 2 + (nz - cen[j, 2]) ** 2
+                )
+                moved = max(moved, mv)
+                cen[j, 0], cen[j, 1], cen[j, 2] = nx, ny, nz
+            iters[s] = it + 1
+            if moved <= tol:
+                break
+        centres[s] = cen
+        u_out[s] = u
+    return centres, u_out, iters
+
+
+@njit(cache=True, inline="always")
+def _pow(x, e):  # type: ignore[no-untyped-def]
+    """x**e with the common exponents (m = 2 → p = 2, γ = 1) as plain products: pow() is
+    the kernel's hot spot otherwise."""
+    if e == 2.0:
+        return x * x
+    if e == 1.0:
+        return x
+    return x**e
+
+
+@njit(cache=True)
+def _memberships(d, mask, p, u):  # type: ignore[no-untyped-def]
+    """u_ij = (d_min/d_ij)^p / Σ_l (d_min/d_il)^p on real slots (Eq. 1 minimiser)."""
+    k, c = d.shape
+    for i in range(k):
+        if not mask[i]:
+            for j in range(c):
+                u[i, j] = 0.0
+            continue
+        dmin = d[i, 0]
+        for j in range(1, c):
+            dmin = min(dmin, d[i, j])
+        total = 0.0
+        for j in range(c):
+            u[i, j] = _pow(dmin / d[i, j], p)
+            total += u[i, j]
+        for j in range(c):
+            u[i, j] /= total
+
+
+@njit(parallel=True, cache=True)
+def mean_shift_modes(  # type: ignore[no-untyped-def]
+    points, normals, curvature, idx, h_s, h_n, h_k, gaussian, max_iter, step
+):
+    """Joint-domain mean shift from every point; returns (positions, normals, curvature)."""
+    n, k = idx.shape
+    pos = points.copy()
+    nrm = normals.copy()
+    cur = curvature.copy()
+    h_s2 = h_s * h_s
+    inv_n2 = 1.0 / (h_n * h_n)
+    inv_k2 = 1.0 / (h_k * h_k)
+    for i in prange(n):
+        yx, yy, yz = points[i, 0], points[i, 1], points[i, 2]
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        yk = curvature[i]
+        for _ in range(max_iter):
+            sw = 0.0
+            sx = sy = sz = 0.0
+            tx = ty = tz = 0.0
+            sk = 0.0
+            for s in range(k):
+                j = idx[i, s]
+                dx = points[j, 0] - yx
+                dy = points[j, 1] - yy
+                dz = points[j, 2] - yz
+                if dx * dx + dy * dy + dz * dz > h_s2:
+                    continue
+                dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
+                dn2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2
+                dk = curvature[j] - yk
+                r2 = dn2 + dk * dk * inv_k2
+                w = math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
+                if w == 0.0:
+                    continue
+                sgn = w if dot >= 0.0 else -w
+                sw += w
+                sx += w * points[j, 0]
+                sy += w * points[j, 1]
+                sz += w * points[j, 2]
+                tx += sgn * normals[j, 0]
+                ty += sgn * normals[j, 1]
+                tz += sgn * normals[j, 2]
+                sk += w * curvature[j]
+            if sw == 0.0:
+                break
+            ox, oy, oz = sx / sw, sy / sw, sz / sw
+            norm = math.sqrt(tx * tx + ty * ty + tz * tz)
+            if norm > 0.0:
+                nx, ny, nz = tx / norm, ty / norm, tz / norm
+            yk = sk / sw
+            moved = math.sqrt((ox - yx) ** 2 + (oy - yy) ** 2 + (oz - yz) ** 2)
+            yx, yy, yz = ox, oy, oz
+            if moved <= step:
+                break
+        pos[i, 0], pos[i, 1], pos[i, 2] = yx, yy, yz
+        # Keep the filtered normal on the side of the point's own normal.
+        if nx * normals[i, 0] + ny * normals[i, 1] + nz * normals[i, 2] < 0.0:
+            nx, ny, nz = -nx, -ny, -nz
+        nrm[i, 0], nrm[i, 1], nrm[i, 2] = nx, ny, nz
+        cur[i] = yk
+    return pos, nrm, cur
