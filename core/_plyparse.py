@@ -60,8 +60,13 @@ def dtype_of(type_name: str) -> np.dtype[Any]:
 
 def check_name(name: str, what: str) -> None:
     """Raise ``ValueError`` unless ``name`` is usable as one header token."""
-    if not name or len(name.split()) != 1 or name != name.strip() or not name.isprintable():
-        raise ValueError(f"{what} name {name!r} must be one non-empty token without whitespace")
+    if not valid_name(name):
+        raise ValueError(f"{what} name {name!r} must be one printable token without whitespace")
+
+
+def valid_name(name: str) -> bool:
+    """Whether ``name`` can stand as one header token."""
+    return bool(name) and name.split() == [name] and name.isprintable()
 
 
 @dataclass(frozen=True)
@@ -101,6 +106,8 @@ class ListProperty:
             raise ValueError(f"list property {self.name!r}: wrong dtype")
         if self.counts.ndim != 1 or self.values.ndim != 1 or self.counts.sum() != self.values.size:
             raise ValueError(f"list property {self.name!r}: counts do not match the values")
+        if self.counts.size and self.counts.min() < 0:
+            raise ValueError(f"list property {self.name!r}: negative counts")
         _freeze(self, "counts")
         _freeze(self, "values")
 
@@ -234,9 +241,11 @@ def parse_header(data: bytes) -> Header:
     pos, lineno = data.index(b"\n") + 1, 1
     while True:
         end = data.find(b"\n", pos)
-        if end < 0:  # only reachable when 'end_header' occurs but not as a header line
-            raise PlyFormatError("the header has no 'end_header' line", line=lineno)
-        raw, pos, lineno = data[pos:end].rstrip(b"\r"), end + 1, lineno + 1
+        if end < 0:
+            if pos >= len(data):  # 'end_header' occurs in the file, but not as a header line
+                raise PlyFormatError("the header has no 'end_header' line", line=lineno)
+            end = len(data)
+        raw, pos, lineno = data[pos:end].rstrip(b"\r"), min(end + 1, len(data)), lineno + 1
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError:
@@ -294,6 +303,8 @@ def _parse_element(
             line=lineno,
             element=words[1],
         )
+    if not valid_name(words[1]):
+        raise PlyFormatError(f"bad element name '{words[1]}'", line=lineno)
     if words[1] in seen:
         raise PlyFormatError(f"duplicate element '{words[1]}'", line=lineno, element=words[1])
     return words[1], int(words[2]), [], lineno
@@ -314,6 +325,8 @@ def _parse_property(
             element=element[0],
         )
     name = words[-1]
+    if not valid_name(name):
+        raise PlyFormatError(f"bad property name '{name}'", line=lineno, element=element[0])
     for t in types:
         if t not in PLY_TYPES:
             raise PlyFormatError(
@@ -563,8 +576,7 @@ def _binary_lists(data: bytes, pos: int, spec: ElementSpec, order: str) -> tuple
     if fixed is not None:
         return fixed
     steps = _binary_row_starts(data, pos, spec, order)
-    failed = np.flatnonzero(steps[1:] > len(data) - pos)
-    n_ok = int(failed[0]) if failed.size else spec.count
+    n_ok = steps.size - 1
     buf = np.frombuffer(data, np.uint8)
     ptr = steps[:n_ok] + pos
     props: list[Property] = []
@@ -635,37 +647,72 @@ def _binary_fixed_counts(
 
 
 def _binary_row_starts(data: bytes, pos: int, spec: ElementSpec, order: str) -> Indices:
-    """``(count + 1,)`` byte offsets (relative to ``pos``) of each row start, then the end.
+    """Byte offsets (relative to ``pos``) of the rows that fit in the data, then their end.
 
-    ``next[p]`` (where a row starting at byte ``p`` would end) is computed for every byte at
-    once; squaring the jump table (``jump = jump[jump]``) doubles the rows covered per step, so
-    the row starts come out in ``log2(count)`` vectorised steps. Offsets past the data are
-    ``len(data) - pos + 1``.
+    Returns ``(k + 1,) int64`` with ``k <= spec.count``; ``k < spec.count`` means row ``k``
+    (starting at the last offset) runs past the data. The data is walked in windows of
+    :data:`_WINDOW` bytes (wider if one row needs it); see :func:`_walk`.
     """
-    size = len(data) - pos
-    beyond = size + 1
-    ends = np.arange(size + 2, dtype=np.int64)
+    size, window = len(data) - pos, _WINDOW
+    found, at, rows = [np.zeros(1, np.int64)], 0, 0
+    while rows < spec.count:
+        width = min(window, size - at)
+        steps = _walk(_row_ends(data, pos + at, width, spec, order), spec.count - rows)
+        if steps.size == 1:  # not even one row fits in this window
+            if at + width == size:
+                break
+            window *= 2
+            continue
+        found.append(steps[1:] + at)
+        rows += steps.size - 1
+        at += int(steps[-1])
+    return np.concatenate(found)
+
+
+_WINDOW = 1 << 21
+
+
+def _row_ends(data: bytes, start: int, width: int, spec: ElementSpec, order: str) -> Indices:
+    """``(width + 2,)``: where a row beginning at each byte of the window would end.
+
+    Offsets are relative to ``start``; ``width + 1`` stands for "past the window".
+    """
+    beyond = width + 1
+    ends = np.arange(width + 2, dtype=np.int64)
     for p in spec.props:
         if p.count_type is None:
             ends = ends + dtype_of(p.type_name).itemsize
         else:
             code = order + PLY_TYPES[p.count_type]
-            width = np.dtype(code).itemsize
-            readable = ends <= size - width
+            size = np.dtype(code).itemsize
+            readable = ends <= width - size
             at = np.ndarray(
-                (max(size - width + 1, 0),), code, buffer=data, offset=pos, strides=(1,)
+                (max(width - size + 1, 0),), code, buffer=data, offset=start, strides=(1,)
             )
             counts = np.zeros(ends.size, np.int64)
             counts[readable] = np.maximum(at[ends[readable]], 0)
-            step = ends + width + counts * dtype_of(p.type_name).itemsize
+            step = ends + size + counts * dtype_of(p.type_name).itemsize
             ends = np.where(readable, step, beyond)
         np.minimum(ends, beyond, out=ends)
+    return ends
+
+
+def _walk(ends: Indices, limit: int) -> Indices:
+    """Row starts ``0, ends[0], ends[ends[0]], ...`` (at most ``limit + 1``) inside the window.
+
+    Pointer doubling: with ``jump = ends`` composed with itself ``2^k`` times, the starts of
+    rows ``2^k .. 2^(k+1) - 1`` are ``jump[starts of rows 0 .. 2^k - 1]``; so ``log2(limit)``
+    vectorised steps instead of a Python loop over rows. Stops at the first row past the window.
+    """
+    beyond = ends.size - 1
     steps, jump = np.zeros(1, np.int64), ends
-    while steps.size < spec.count + 1:
-        steps = np.concatenate([steps, jump[steps]])
-        if steps.size < spec.count + 1:
-            jump = jump[jump]
-    return steps[: spec.count + 1]
+    while steps.size < limit + 1:
+        more = jump[steps]
+        steps = np.concatenate([steps, more])
+        if more[-1] >= beyond:
+            break
+        jump = jump[jump]
+    return steps[: min(limit + 1, int(np.searchsorted(steps, beyond)))]
 
 
 def _gather(

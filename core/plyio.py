@@ -222,6 +222,10 @@ class PlyCloud:
             self, elements=tuple(new_vertex if e is vertex else e for e in self.elements)
         )
 
+    def with_encoding(self, encoding: Encoding) -> PlyCloud:
+        """A copy that :func:`write_ply` writes in ``encoding`` by default."""
+        return replace(self, encoding=_check_encoding(encoding))
+
     @classmethod
     def from_points(
         cls,
