@@ -1,0 +1,139 @@
+"""The app factory. The lifespan owns the worker pool and the job store."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from service.errors import install_error_handlers
+from service.executor import Executor, ProcessPool
+from service.jobs import JobStore
+from service.metrics import Metrics
+from service.middleware import RequestContextMiddleware
+from service.models import Problem
+from service.routes import denoise, health, jobs, reference
+from service.settings import Settings, settings_from_env
+from service.views import JOB_UPLOAD_SCHEMA
+
+log = logging.getLogger("scanclean.service")
+
+API_VERSION = "1.0.0"
+DESCRIPTION = """\
+Point-cloud denoising (fuzzy c-means + mean shift) as a job service.
+
+Submit a PLY scan with `POST /v1/jobs` (or `POST /v1/denoise` for one call), poll
+`GET /v1/jobs/{id}`, fetch `/result` and `/labels`. Every error is
+`application/problem+json` (RFC 9457) with a stable relative `type` URI `/problems/<slug>`,
+described by `GET /problems/<slug>`.
+"""
+
+ExecutorFactory = Callable[[Settings, Metrics], Executor]
+
+
+def default_executor(settings: Settings, metrics: Metrics) -> Executor:
+    """The local process pool, sized by the settings."""
+    return ProcessPool(
+        settings.workers,
+        settings.queue_size,
+        settings.job_timeout_s,
+        env={"SCANCLEAN_TEST_FAULT": settings.test_fault},
+        on_restart=lambda reason: metrics.pool_restarts.labels(reason).inc(),
+    )
+
+
+def create_app(
+    settings: Settings | None = None, *, executor_factory: ExecutorFactory = default_executor
+) -> FastAPI:
+    """Build the app.
+
+    Parameters
+    ----------
+    settings : Settings, optional
+        Defaults to the environment (``SCANCLEAN_*``).
+    executor_factory : callable, optional
+        Builds the executor at start-up; the local process pool by default.
+    """
+    settings = settings or settings_from_env()
+    metrics = Metrics()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        executor = executor_factory(settings, metrics)
+        store = JobStore(settings, executor, metrics)
+        await asyncio.to_thread(executor.start)
+        await asyncio.to_thread(store.open)
+        metrics.bind_pool(
+            lambda: float(executor.stats().queued), lambda: float(executor.stats().running)
+        )
+        app.state.store = store
+        if not settings.api_keys:
+            log.warning("no API keys configured (SCANCLEAN_API_KEYS): the service runs open")
+        log.info(
+            "service started",
+            extra={"workers": settings.workers, "data_dir": str(settings.data_dir)},
+        )
+        sweeper = asyncio.create_task(_sweep_forever(store))
+        try:
+            yield
+        finally:
+            store.draining = True
+            sweeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sweeper
+            await asyncio.to_thread(store.close)
+            log.info("service stopped")
+
+    app = FastAPI(
+        title="scanclean",
+        version=API_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics
+    install_error_handlers(app)
+    for module in (jobs, denoise, reference, health):
+        app.include_router(module.router)
+    app.add_middleware(RequestContextMiddleware, metrics=metrics)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+async def _sweep_forever(store: JobStore) -> None:
+    interval = max(1.0, min(60.0, store.settings.job_ttl_s / 4))
+    while True:
+        await asyncio.sleep(interval)
+        removed = await asyncio.to_thread(store.sweep)
+        if removed:
+            log.info("expired jobs removed", extra={"count": removed})
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's schema plus the hand-declared pieces (upload body, problem document)."""
+    if app.openapi_schema is None:
+        schema = get_openapi(
+            title=app.title,
+            version=app.version,
+            description=app.description,
+            routes=app.routes,
+            tags=[
+                {"name": "jobs", "description": "Asynchronous denoising jobs."},
+                {"name": "denoise", "description": "One-shot denoising."},
+                {"name": "reference", "description": "Parameter schema and problem types."},
+                {"name": "operations", "description": "Health, readiness, metrics."},
+            ],
+        )
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components["JobUpload"] = JOB_UPLOAD_SCHEMA
+        problem_schema = Problem.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, sub in problem_schema.pop("$defs", {}).items():
+            components.setdefault(name, sub)
+        components["Problem"] = problem_schema
+        app.openapi_schema = schema
+    return app.openapi_schema

@@ -1,0 +1,49 @@
+"""``scanclean serve``: run the service under uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+
+from service.settings import Settings
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="scanclean serve",
+        description="Run the scanclean REST service. Flags override the SCANCLEAN_* "
+        "environment variables.",
+    )
+    p.add_argument("--host", help="bind address (SCANCLEAN_HOST)")
+    p.add_argument("--port", type=int, help="TCP port (SCANCLEAN_PORT)")
+    p.add_argument("--workers", type=int, help="worker processes (SCANCLEAN_WORKERS)")
+    return p
+
+
+def serve_main(argv: list[str]) -> int:
+    """Parse ``--host --port --workers``, build the app and serve it until stopped.
+
+    Returns
+    -------
+    int
+        Exit status (0 after a clean shutdown).
+    """
+    import uvicorn
+
+    from service.app import create_app
+    from service.logs import configure_logging, uvicorn_log_config
+
+    args = _parser().parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items() if v is not None}
+    settings = Settings(**overrides)
+    configure_logging(settings.log_level)
+    app = create_app(settings)
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_config=uvicorn_log_config(settings.log_level),
+        access_log=False,
+        timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s)),
+        lifespan="on",
+    )
+    return 0

@@ -1,0 +1,168 @@
+"""Every error the service answers, mapped to ``application/problem+json`` in one place.
+
+* :class:`ServiceError` — raised by routes and helpers with a problem slug from
+  :data:`service.problems.PROBLEM_TYPES`;
+* :class:`core.errors.ScancleanError` — a library error (one family → one problem type);
+* FastAPI's ``RequestValidationError`` → ``invalid-request`` listing each field;
+* Starlette's ``HTTPException`` from routing → ``not-found`` / ``method-not-allowed``;
+* anything else → ``internal-error`` (logged with its traceback, never shown).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from core.errors import ScancleanError
+from service.problems import PROBLEM_TYPES, problem, problem_from_core
+
+log = logging.getLogger("scanclean.service")
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+
+
+class ServiceError(Exception):
+    """An error with a problem type, raised anywhere in the HTTP layer.
+
+    Parameters
+    ----------
+    slug : str
+        Key of :data:`service.problems.PROBLEM_TYPES`.
+    detail : str
+        What went wrong, for a person.
+    job_id : str, optional
+        The job concerned.
+    headers : mapping, optional
+        Extra response headers (``Retry-After``, ``WWW-Authenticate``).
+    **extra
+        Further members of the problem document (``errors=[...]``).
+    """
+
+    def __init__(
+        self,
+        slug: str,
+        detail: str,
+        *,
+        job_id: str | None = None,
+        headers: Mapping[str, str] | None = None,
+        **extra: Any,
+    ) -> None:
+        if slug not in PROBLEM_TYPES:
+            raise KeyError(slug)
+        super().__init__(detail)
+        self.slug = slug
+        self.detail = detail
+        self.job_id = job_id
+        self.headers = dict(headers or {})
+        self.extra = extra
+
+    def document(self, instance: str | None = None) -> dict[str, Any]:
+        """The problem document."""
+        return problem(self.slug, self.detail, job_id=self.job_id, instance=instance, **self.extra)
+
+
+def problem_response(
+    doc: Mapping[str, Any], headers: Mapping[str, str] | None = None
+) -> JSONResponse:
+    """A response carrying the problem document ``doc`` with its status."""
+    return JSONResponse(
+        dict(doc), status_code=int(doc["status"]), headers=headers, media_type=PROBLEM_MEDIA_TYPE
+    )
+
+
+def field_errors(errors: Sequence[Any], *, drop_prefix: int = 0) -> list[dict[str, str]]:
+    """pydantic/FastAPI error dicts → ``[{"field", "message", "type"}]``."""
+    out = []
+    for err in errors:
+        loc = [str(p) for p in err.get("loc", ())][drop_prefix:]
+        out.append(
+            {
+                "field": ".".join(loc) or "(root)",
+                "message": str(err.get("msg", "")),
+                "type": str(err.get("type", "")),
+            }
+        )
+    return out
+
+
+async def _service_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ServiceError)
+    return problem_response(exc.document(request.url.path), exc.headers)
+
+
+async def _core_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ScancleanError)
+    doc = problem_from_core(exc)
+    doc["instance"] = request.url.path
+    return problem_response(doc)
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = field_errors(exc.errors())
+    fields = ", ".join(e["field"] for e in errors)
+    doc = problem(
+        "invalid-request",
+        f"invalid request: {fields}" if fields else "invalid request",
+        instance=request.url.path,
+        errors=errors,
+    )
+    return problem_response(doc)
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    headers = dict(exc.headers or {})
+    if exc.status_code == 404:
+        doc = problem("not-found", f"no resource at {request.url.path}")
+    elif exc.status_code == 405:
+        allow = headers.get("Allow", headers.get("allow", ""))
+        doc = problem(
+            "method-not-allowed", f"{request.method} is not allowed here; allowed: {allow}"
+        )
+    else:  # not raised by our routes; keep the status, shape it as a problem
+        doc = problem("invalid-request", str(exc.detail))
+        doc["status"] = exc.status_code
+        doc["title"] = "HTTP error"
+    doc["instance"] = request.url.path
+    return problem_response(doc, headers)
+
+
+async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.error("unhandled %s", type(exc).__name__, exc_info=exc)
+    return problem_response(
+        problem(
+            "internal-error",
+            "an unexpected error occurred; it has been logged",
+            instance=request.url.path,
+        )
+    )
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register every mapping above on ``app``."""
+    app.add_exception_handler(ServiceError, _service_error)
+    app.add_exception_handler(ScancleanError, _core_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected)
+
+
+def problem_responses(*slugs: str) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for the problem types an operation can answer."""
+    by_status: dict[int, list[str]] = {}
+    for slug in slugs:
+        by_status.setdefault(PROBLEM_TYPES[slug].status, []).append(slug)
+    return {
+        status: {
+            "description": "Problem: " + ", ".join(f"`{s}`" for s in group),
+            "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+        }
+        for status, group in sorted(by_status.items())
+    }

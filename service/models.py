@@ -1,0 +1,147 @@
+"""Response bodies of the API (pydantic), as documented in ``openapi.json``."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from core.params import DenoiseParams, ResolvedParams
+from service.jobfiles import JobStatus
+
+
+class FieldError(BaseModel):
+    """One invalid field of a request."""
+
+    field: str = Field(description="Dotted path of the field ('large_scale.radius', 'scan').")
+    message: str = Field(description="Why it is invalid.")
+    type: str = Field(description="Machine-readable kind of error (pydantic's error type).")
+
+
+class Problem(BaseModel):
+    """An RFC 9457 problem document (``application/problem+json``).
+
+    ``type`` is a stable relative URI ``/problems/<slug>``; ``GET /problems/<slug>`` describes
+    it. Members beyond the standard five carry context: ``job_id``, ``errors`` (field errors),
+    and for malformed PLY files ``element``, ``line``, ``row``, ``property``, ``offset``.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(description="Problem type URI, e.g. '/problems/malformed-ply'.")
+    title: str = Field(description="Short summary of the problem type.")
+    status: int = Field(description="HTTP status code of this occurrence.")
+    detail: str = Field(description="What went wrong here, in words a person can act on.")
+    instance: str | None = Field(None, description="Path of the request that failed.")
+    job_id: str | None = Field(None, description="The job concerned, where there is one.")
+    errors: list[FieldError] | None = Field(None, description="Invalid fields, for 422s.")
+
+
+class ProblemTypeInfo(BaseModel):
+    """Description of one problem type (the target of a problem's ``type`` URI)."""
+
+    type: str
+    title: str
+    status: int
+    description: str
+
+
+class Progress(BaseModel):
+    """Where the job is."""
+
+    stage: str = Field(
+        description="'queued', 'starting', 'large_scale', 'small_scale', 'done', or the "
+        "stage it stopped in."
+    )
+    fraction: float = Field(ge=0, le=1, description="Completed fraction of the stage.")
+
+
+class Counts(BaseModel):
+    """Points per label, and segments."""
+
+    input: int = Field(description="Input vertices.")
+    kept: int = Field(description="Points kept (label 0).")
+    outlier: int = Field(description="Points deleted by stage 1 (label 1).")
+    invalid: int = Field(description="Points with NaN/Inf coordinates (label 2).")
+    segments: int = Field(description="Segments found by stage 2.")
+
+
+class Timings(BaseModel):
+    """Per-stage wall time in milliseconds (a disabled stage reports 0)."""
+
+    scale: float = Field(0.0, description="Measuring spacing and noise level.")
+    large_scale: float
+    small_scale: float
+    total: float
+
+
+class Stats(BaseModel):
+    """What the run measured."""
+
+    counts: Counts
+    timings_ms: Timings
+    output_points: int = Field(description="Vertices in result.ply.")
+    peak_rss_bytes: int = Field(description="Peak resident memory of the worker process.")
+
+
+class InputInfo(BaseModel):
+    """The uploaded scan."""
+
+    filename: str | None = Field(description="Filename the client gave the `scan` part.")
+    bytes: int = Field(description="Size of the upload.")
+    points: int = Field(description="Vertex count declared in the PLY header.")
+
+
+class Links(BaseModel):
+    """Related resources."""
+
+    self: str
+    result: str = Field(description="The cleaned PLY (once succeeded).")
+    labels: str = Field(description="Label per input point (once succeeded).")
+
+
+class Job(BaseModel):
+    """A denoising job."""
+
+    id: str = Field(description="Unguessable job id.")
+    status: JobStatus
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    progress: Progress
+    input: InputInfo
+    params: DenoiseParams = Field(description="The parameters as requested (defaults filled).")
+    resolved_params: ResolvedParams | None = Field(
+        description="Every length and count as used (absolute values), once the job ran."
+    )
+    stats: Stats | None = Field(description="Counts, timings and memory, once succeeded.")
+    error: Problem | None = Field(description="Why the job failed or was cancelled.")
+    links: Links
+
+
+class Labels(BaseModel):
+    """One label per input point, in input order."""
+
+    job_id: str
+    count: int = Field(description="Number of labels (= input vertices).")
+    legend: dict[str, int] = Field(description="Label names and their values.")
+    labels: list[int] = Field(description="0 = kept, 1 = outlier, 2 = invalid.")
+
+
+class Health(BaseModel):
+    """Liveness."""
+
+    status: str = Field(description="Always 'ok' when the process answers.")
+
+
+class Readiness(BaseModel):
+    """Readiness: whether new jobs would be admitted and run."""
+
+    ready: bool
+    draining: bool = Field(description="Shutting down: new jobs are refused.")
+    workers: int = Field(description="Configured worker processes.")
+    workers_alive: int
+    queued: int
+    running: int
+    disk_free_bytes: int
+    min_free_bytes: int

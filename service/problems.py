@@ -1,0 +1,149 @@
+"""The catalogue of problem types (RFC 9457) and the mapping of core errors onto them.
+
+Pure Python (no web framework), so the worker process builds the same problem documents the
+HTTP layer serves. Type URIs are relative references, ``/problems/<slug>``: resolved against
+the service's own address they point at ``GET /problems/<slug>``, which describes the type.
+They are stable: clients may switch on them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
+
+#: Prefix of every problem ``type``.
+TYPE_PREFIX = "/problems/"
+
+
+@dataclass(frozen=True)
+class ProblemType:
+    """One kind of problem: its slug (last part of the type URI), title and HTTP status."""
+
+    slug: str
+    title: str
+    status: int
+    description: str
+
+    @property
+    def uri(self) -> str:
+        """The ``type`` member of documents of this kind."""
+        return TYPE_PREFIX + self.slug
+
+
+_TYPES = [
+    ProblemType("malformed-ply", "Malformed PLY file", 422,
+                "The scan is not a PLY file the service can read; detail names the line, "
+                "element or property."),
+    ProblemType("degenerate-input", "Cloud cannot be denoised", 422,
+                "The file is valid but the cloud cannot be processed as asked (no finite "
+                "point, fewer points than a stage needs)."),
+    ProblemType("invalid-params", "Invalid parameters", 422,
+                "The params field is not valid JSON for the parameter model, or the values "
+                "cannot be used together; `errors` lists each field and why."),
+    ProblemType("invalid-request", "Invalid request", 422,
+                "The request is not shaped as documented (missing form field, bad header, "
+                "bad query parameter); `errors` lists what."),
+    ProblemType("idempotency-key-reused", "Idempotency-Key reused", 422,
+                "This Idempotency-Key was already used with a different request body."),
+    ProblemType("unsupported-media-type", "Unsupported media type", 415,
+                "Uploads must be multipart/form-data with a `scan` file part."),
+    ProblemType("not-acceptable", "Not acceptable", 406,
+                "None of the media types in Accept can be produced for this resource."),
+    ProblemType("unauthorized", "Missing or invalid API key", 401,
+                "Send `Authorization: Bearer <key>` with a key configured on the service."),
+    ProblemType("not-found", "Not found", 404, "No resource at this path."),
+    ProblemType("method-not-allowed", "Method not allowed", 405,
+                "The resource exists but does not support this method; see Allow."),
+    ProblemType("unknown-job", "Unknown job", 404,
+                "No job with this id is visible to the caller (never existed, expired, "
+                "deleted, or owned by another key)."),
+    ProblemType("result-not-ready", "Result not ready", 409,
+                "The job has not finished yet; poll GET /v1/jobs/{id} until it has."),
+    ProblemType("job-failed", "Job did not succeed", 409,
+                "The job failed or was cancelled, so it has no result; see its `error`."),
+    ProblemType("upload-too-large", "Upload too large", 413,
+                "The request body exceeds the service's byte cap (max_upload_bytes)."),
+    ProblemType("too-many-points", "Too many points", 413,
+                "The PLY header declares more vertices than the service accepts (max_points)."),
+    ProblemType("overloaded", "Service overloaded", 503,
+                "The job queue is full; retry after the number of seconds in Retry-After."),
+    ProblemType("draining", "Service shutting down", 503,
+                "The service is shutting down and admits no new jobs; retry elsewhere or later."),
+    ProblemType("worker-crashed", "Worker process crashed", 502,
+                "The worker process running the job died (crash, out-of-memory kill). The job "
+                "failed; other jobs are unaffected. Retrying may succeed."),
+    ProblemType("timed-out", "Job timed out", 504,
+                "The job ran longer than the service's per-job timeout and was stopped."),
+    ProblemType("cancelled", "Job cancelled", 409,
+                "The job was cancelled (by DELETE or by a shutdown) before it finished."),
+    ProblemType("server-restarted", "Interrupted by a restart", 503,
+                "The service restarted while the job was running; submit it again."),
+    ProblemType("internal-error", "Internal error", 500,
+                "An unexpected error; the log has the details under the request id."),
+]  # fmt: skip
+
+#: Every problem type, by slug.
+PROBLEM_TYPES: dict[str, ProblemType] = {t.slug: t for t in _TYPES}
+
+
+def problem(
+    slug: str,
+    detail: str,
+    *,
+    job_id: str | None = None,
+    instance: str | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Build a problem document (a JSON object) of type ``slug``.
+
+    Raises
+    ------
+    KeyError
+        ``slug`` is not in :data:`PROBLEM_TYPES`.
+    """
+    kind = PROBLEM_TYPES[slug]
+    doc: dict[str, Any] = {
+        "type": kind.uri,
+        "title": kind.title,
+        "status": kind.status,
+        "detail": detail,
+    }
+    if instance is not None:
+        doc["instance"] = instance
+    if job_id is not None:
+        doc["job_id"] = job_id
+    doc.update({k: v for k, v in extra.items() if v is not None})
+    return doc
+
+
+def problem_from_core(exc: ScancleanError, *, job_id: str | None = None) -> dict[str, Any]:
+    """Map a library error onto its problem document (one family → one type)."""
+    if isinstance(exc, PlyFormatError):
+        return problem(
+            "malformed-ply",
+            str(exc),
+            job_id=job_id,
+            element=exc.element,
+            line=exc.line,
+            row=exc.row,
+            property=exc.prop,
+            offset=exc.offset,
+        )
+    if isinstance(exc, DegenerateInputError):
+        return problem(
+            "degenerate-input",
+            str(exc),
+            job_id=job_id,
+            n_points=exc.n_points,
+            required=exc.required,
+        )
+    if isinstance(exc, ParameterError):
+        return problem(
+            "invalid-params",
+            str(exc),
+            job_id=job_id,
+            errors=[{"field": exc.field, "message": exc.message, "type": "parameter_error"}],
+        )
+    return problem("degenerate-input", str(exc) or type(exc).__name__, job_id=job_id)

@@ -1,0 +1,103 @@
+"""``POST /v1/denoise``: one call in, the cleaned PLY out."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import FileResponse, JSONResponse
+
+from service import jobfiles
+from service.deps import OwnerDep, StoreDep
+from service.errors import ServiceError, problem_response, problem_responses
+from service.jobfiles import JobStatus
+from service.logs import job_id_var
+from service.problems import problem
+from service.routes.jobs import IdempotencyKey
+from service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, receive_job_request
+
+router = APIRouter(tags=["denoise"])
+
+_HEADERS: dict[str, Any] = {
+    name: {"description": text, "schema": {"type": "string"}}
+    for name, text in {
+        "Server-Timing": "Per-stage times in ms: upload, queue, large_scale, small_scale, "
+        "total (the pipeline).",
+        "Scanclean-Job-Id": "Id of the job; labels and stats stay at /v1/jobs/{id} until it "
+        "expires.",
+        "Scanclean-Counts": "Points per label: input=..;kept=..;outlier=..;invalid=..;segments=..",
+        "Content-Location": "URL of this result as a job resource.",
+        "Link": "The job and its labels (rel=job, rel=labels).",
+    }.items()
+}
+
+
+@router.post(
+    "/v1/denoise",
+    summary="Denoise a scan in one call",
+    response_class=FileResponse,
+    response_model=None,
+    openapi_extra=UPLOAD_REQUEST_BODY,
+    responses={
+        200: {
+            "description": "The cleaned PLY.",
+            "content": BINARY_CONTENT,
+            "headers": _HEADERS,
+        },
+        **problem_responses(
+            "unauthorized", "invalid-request", "invalid-params", "malformed-ply",
+            "degenerate-input", "idempotency-key-reused", "unsupported-media-type",
+            "upload-too-large", "too-many-points", "overloaded", "draining", "cancelled",
+            "worker-crashed", "timed-out",
+        ),
+    },
+)  # fmt: skip
+async def denoise(
+    request: Request,
+    store: StoreDep,
+    owner: OwnerDep,
+    idempotency_key: IdempotencyKey = None,
+) -> FileResponse | JSONResponse:
+    """Same inputs as `POST /v1/jobs`; waits for the job and answers with the cleaned PLY.
+
+    Errors of the job itself (malformed body, degenerate cloud, crash, timeout) come back as
+    the job's problem document, with its status.
+    """
+    t0 = time.perf_counter()
+    upload, params = await receive_job_request(request, store)
+    upload_ms = (time.perf_counter() - t0) * 1000
+    state, _ = store.admit(upload, owner=owner, params=params, idempotency_key=idempotency_key)
+    job_id = state.id
+    job_id_var.set(job_id)
+    final = await store.wait(job_id)
+    if final is None or not final.status.finished:
+        raise ServiceError(
+            "cancelled", f"job {job_id} was cancelled before it finished", job_id=job_id
+        )
+    links = {
+        "Scanclean-Job-Id": job_id,
+        "Link": f'</v1/jobs/{job_id}>; rel="job", </v1/jobs/{job_id}/labels>; rel="labels"',
+    }
+    if final.status is not JobStatus.SUCCEEDED:
+        doc = final.error or problem("internal-error", "the job failed without a reason")
+        return problem_response({**doc, "instance": request.url.path}, links)
+    job_dir = store.job_dir(job_id)
+    stats = jobfiles.read_json(job_dir / jobfiles.STATS) or {}
+    timings = {"upload": upload_ms}
+    if final.started_at is not None:
+        timings["queue"] = max(0.0, (final.started_at - final.created_at) * 1000)
+    timings.update({k: float(v) for k, v in stats.get("timings_ms", {}).items()})
+    counts = stats.get("counts", {})
+    stem = (final.filename or "scan").removesuffix(".ply") or "scan"
+    return FileResponse(
+        job_dir / jobfiles.RESULT,
+        media_type="application/octet-stream",
+        filename=f"{stem}.clean.ply",
+        headers={
+            **links,
+            "Server-Timing": ", ".join(f"{k};dur={v:.1f}" for k, v in timings.items()),
+            "Scanclean-Counts": ";".join(f"{k}={int(v)}" for k, v in counts.items()),
+            "Content-Location": f"/v1/jobs/{job_id}/result",
+        },
+    )

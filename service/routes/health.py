@@ -1,0 +1,58 @@
+"""Liveness, readiness and metrics."""
+
+from __future__ import annotations
+
+import shutil
+
+from fastapi import APIRouter, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from service.deps import MetricsDep, SettingsDep, StoreDep
+from service.models import Health, Readiness
+
+router = APIRouter(tags=["operations"])
+_PROM_TYPE = CONTENT_TYPE_LATEST.split(";")[0]
+
+
+@router.get("/healthz", summary="Liveness")
+async def healthz() -> Health:
+    """200 whenever the process serves requests."""
+    return Health(status="ok")
+
+
+@router.get(
+    "/readyz",
+    summary="Readiness",
+    response_model=Readiness,
+    responses={503: {"model": Readiness, "description": "Not ready (see the fields)."}},
+)
+async def readyz(store: StoreDep, settings: SettingsDep) -> JSONResponse:
+    """Ready when at least one worker process is alive, the data disk has headroom and the
+    service is not draining; 503 with the same body otherwise."""
+    stats = store.executor.stats()
+    free = shutil.disk_usage(settings.data_dir).free
+    ready = stats.alive > 0 and free >= settings.min_free_bytes and not store.draining
+    body = Readiness(
+        ready=ready,
+        draining=store.draining,
+        workers=stats.workers,
+        workers_alive=stats.alive,
+        queued=stats.queued,
+        running=stats.running,
+        disk_free_bytes=free,
+        min_free_bytes=settings.min_free_bytes,
+    )
+    return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {_PROM_TYPE: {"schema": {"type": "string"}}}}},
+)  # fmt: skip
+async def metrics(metrics: MetricsDep) -> Response:
+    """Requests, jobs by outcome, queue depth, running jobs, stage durations, points
+    processed, pool restarts."""
+    return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,180 @@
+"""``/v1/jobs``: submit a scan, poll it, fetch its result and labels, cancel it."""
+
+from __future__ import annotations
+
+import io
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import FileResponse
+
+from service import jobfiles
+from service.deps import OwnerDep, StoreDep
+from service.errors import ServiceError, problem_responses
+from service.jobfiles import JobState, JobStatus
+from service.jobs import JobStore
+from service.logs import job_id_var
+from service.models import Job, Labels
+from service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, job_view, receive_job_request
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+NPY_MEDIA_TYPE = "application/x-npy"
+_AUTH = ("unauthorized",)
+_LOOKUP = (*_AUTH, "unknown-job")
+LABEL_LEGEND = {"kept": 0, "outlier": 1, "invalid": 2}
+
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        min_length=1,
+        max_length=255,
+        description="Retrying with the same key and the same body returns the same job "
+        "instead of creating another.",
+    ),
+]
+
+
+def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
+    state = store.get(owner, job_id)
+    job_id_var.set(job_id)
+    if not state.status.finished:
+        raise ServiceError(
+            "result-not-ready",
+            f"job {job_id} is {state.status.value}; poll GET /v1/jobs/{job_id} until it has "
+            "succeeded",
+            job_id=job_id,
+            headers={"Retry-After": "1"},
+        )
+    if state.status is not JobStatus.SUCCEEDED:
+        raise ServiceError(
+            "job-failed",
+            f"job {job_id} {state.status.value} and has no result; see its 'error'",
+            job_id=job_id,
+            job_error=state.error,
+        )
+    return state
+
+
+@router.post(
+    "",
+    status_code=202,
+    summary="Submit a scan for denoising",
+    response_description="The job, queued. `Location` is its URL.",
+    openapi_extra=UPLOAD_REQUEST_BODY,
+    responses={
+        202: {"headers": {"Location": {"description": "Job URL.", "schema": {"type": "string"}}}},
+        **problem_responses(
+            *_AUTH, "invalid-request", "invalid-params", "malformed-ply",
+            "idempotency-key-reused", "unsupported-media-type", "upload-too-large",
+            "too-many-points", "overloaded", "draining",
+        ),
+    },
+)  # fmt: skip
+async def create_job(
+    request: Request,
+    response: Response,
+    store: StoreDep,
+    owner: OwnerDep,
+    idempotency_key: IdempotencyKey = None,
+) -> Job:
+    """Upload a PLY scan (multipart `scan`) with optional `params` (JSON) and queue a job.
+
+    The upload streams to disk with a byte cap; the PLY header is checked (format, vertex
+    count) before the job is queued. The rest of the file is read by the worker: a malformed
+    body makes the job fail with a `malformed-ply` error.
+    """
+    upload, params = await receive_job_request(request, store)
+    state, replayed = store.admit(
+        upload, owner=owner, params=params, idempotency_key=idempotency_key
+    )
+    job_id_var.set(state.id)
+    response.headers["Location"] = f"/v1/jobs/{state.id}"
+    if replayed:
+        response.headers["Idempotent-Replayed"] = "true"
+    return job_view(store, state)
+
+
+@router.get("/{job_id}", summary="Job status", responses=problem_responses(*_LOOKUP))
+async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
+    """Status, progress, timestamps, parameters, statistics and error of a job."""
+    return job_view(store, store.get(owner, job_id))
+
+
+@router.get(
+    "/{job_id}/result",
+    summary="The cleaned PLY",
+    response_class=FileResponse,
+    responses={
+        200: {
+            "content": BINARY_CONTENT,
+            "description": "The cleaned cloud, same PLY encoding as the input unless "
+            "params.output.encoding says otherwise.",
+        },
+        **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
+    },
+)  # fmt: skip
+async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> FileResponse:
+    """The result of a succeeded job (409 `result-not-ready` before, `job-failed` if failed)."""
+    state = _finished_job(store, owner, job_id)
+    stem = (state.filename or "scan").removesuffix(".ply") or "scan"
+    return FileResponse(
+        store.job_dir(job_id) / jobfiles.RESULT,
+        media_type="application/octet-stream",
+        filename=f"{stem}.clean.ply",
+    )
+
+
+@router.get(
+    "/{job_id}/labels",
+    summary="Label per input point",
+    response_model=Labels,
+    responses={
+        200: {
+            "content": {
+                NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
+            },
+            "description": "JSON by default; a `(n,) uint8` .npy file with `format=npy` or "
+            f"`Accept: {NPY_MEDIA_TYPE}`.",
+        },
+        **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
+    },
+)
+async def get_labels(
+    job_id: str,
+    request: Request,
+    store: StoreDep,
+    owner: OwnerDep,
+    format: Annotated[
+        Literal["json", "npy"] | None,
+        Query(description="Force the representation (overrides Accept)."),
+    ] = None,
+) -> Response:
+    """One label per input point, in input order: 0 kept, 1 outlier, 2 invalid."""
+    _finished_job(store, owner, job_id)
+    path = store.job_dir(job_id) / jobfiles.LABELS
+    wants_npy = format == "npy" or (
+        format is None and NPY_MEDIA_TYPE in request.headers.get("accept", "")
+    )
+    if wants_npy:
+        return Response(path.read_bytes(), media_type=NPY_MEDIA_TYPE)
+    labels = np.load(io.BytesIO(path.read_bytes()), allow_pickle=False)
+    body = Labels(
+        job_id=job_id, count=int(labels.size), legend=LABEL_LEGEND, labels=labels.tolist()
+    )
+    return Response(body.model_dump_json(), media_type="application/json")
+
+
+@router.delete(
+    "/{job_id}",
+    status_code=204,
+    summary="Cancel and delete a job",
+    responses=problem_responses(*_LOOKUP),
+)
+async def delete_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Response:
+    """Cancel a queued or running job (its worker process is stopped) and delete its files.
+    A finished job's files are deleted."""
+    job_id_var.set(job_id)
+    await store.delete(owner, job_id)
+    return Response(status_code=204)

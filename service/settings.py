@@ -1,0 +1,93 @@
+"""Service settings, read from ``SCANCLEAN_*`` environment variables (pydantic-settings).
+
+Never instantiate at import time: the app takes a :class:`Settings` (``create_app(settings)``)
+and routes read it through :func:`service.deps.get_settings`, which tests can override.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+#: Values of ``SCANCLEAN_TEST_FAULT``. Test-only fault injection, never set it in production.
+TestFault = Literal["", "crash-worker", "hang-worker"]
+
+
+class Settings(BaseSettings):
+    """Everything the service can be configured with.
+
+    Each field is the environment variable ``SCANCLEAN_<NAME>`` (upper case).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="SCANCLEAN_", extra="ignore", frozen=True)
+
+    host: str = Field("127.0.0.1", description="Address uvicorn binds to.")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0 = any free port).")
+    workers: int = Field(2, ge=1, le=64, description="Worker processes (one job each at a time).")
+    data_dir: Path = Field(
+        Path(".scanclean-data"), description="Root of the job folders (DATA_DIR/jobs/<id>/)."
+    )
+    max_upload_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024, description="Cap on a whole request body, in bytes."
+    )
+    max_points: int = Field(
+        5_000_000, ge=1, description="Cap on the vertex count declared in the PLY header."
+    )
+    queue_size: int = Field(
+        16, ge=0, description="Jobs that may wait for a worker; beyond it new jobs get 503."
+    )
+    job_timeout_s: float = Field(
+        600.0, gt=0, description="A job running longer is killed and fails (timed-out)."
+    )
+    job_ttl_s: float = Field(
+        24 * 3600.0, gt=0, description="Finished jobs are deleted this long after they end."
+    )
+    shutdown_grace_s: float = Field(
+        30.0, ge=0, description="On shutdown, running jobs get this long before being cancelled."
+    )
+    min_free_bytes: int = Field(
+        256 * 1024 * 1024, ge=0, description="/readyz fails when the data disk has less free."
+    )
+    api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
+        (), description="Comma-separated bearer keys. Empty: the service runs open."
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field(
+        "info", description="Level of the JSON-lines log."
+    )
+    test_fault: TestFault = Field(
+        "",
+        description="TEST ONLY. 'crash-worker': the worker os._exit()s mid-job; "
+        "'hang-worker': the worker sleeps forever mid-job.",
+    )
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return tuple(k.strip() for k in value.split(",") if k.strip())
+        return value
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower(cls, value: object) -> object:
+        return value.lower() if isinstance(value, str) else value
+
+    @property
+    def jobs_dir(self) -> Path:
+        """Folder holding one sub-folder per job."""
+        return self.data_dir / "jobs"
+
+    @property
+    def tmp_dir(self) -> Path:
+        """Folder for uploads still being received (same file system as :attr:`jobs_dir`)."""
+        return self.data_dir / "tmp"
+
+
+@lru_cache(maxsize=1)
+def settings_from_env() -> Settings:
+    """The settings of the environment, read once per process."""
+    return Settings()

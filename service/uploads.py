@@ -1,0 +1,229 @@
+"""Receive a multipart upload straight to disk, with a byte cap.
+
+The body is read chunk by chunk from ``request.stream()`` and fed to python-multipart's
+streaming parser; the ``scan`` part goes to ``input.ply`` in a fresh folder under
+``DATA_DIR/tmp/`` and never sits in memory whole. The cap is checked against
+``Content-Length`` before reading and against the bytes received while reading (chunked
+bodies). On any failure — too large, malformed, client gone — the folder is removed, so a
+half-received upload leaves nothing behind. The caller moves a complete folder into
+``DATA_DIR/jobs/`` with one rename.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from python_multipart.exceptions import FormParserError
+from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect, Request
+
+from service.errors import ServiceError
+from service.jobfiles import INPUT
+
+#: Form fields of an upload.
+SCAN_FIELD = "scan"
+PARAMS_FIELD = "params"
+#: Cap on the ``params`` part (JSON text).
+MAX_PARAMS_BYTES = 64 * 1024
+
+
+@dataclass
+class Upload:
+    """A complete upload in its temporary folder."""
+
+    folder: Path
+    filename: str | None = None
+    scan_bytes: int = 0
+    params_raw: bytes | None = None
+    scan_sha256: str = ""
+
+    @property
+    def scan_path(self) -> Path:
+        """The uploaded PLY."""
+        return self.folder / INPUT
+
+    def discard(self) -> None:
+        """Delete the folder."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+@dataclass
+class _PartState:
+    upload: Upload
+    header_field: bytearray = field(default_factory=bytearray)
+    header_value: bytearray = field(default_factory=bytearray)
+    headers: dict[str, str] = field(default_factory=dict)
+    target: str | None = None
+    file: IO[bytes] | None = None
+    params: bytearray = field(default_factory=bytearray)
+    seen: set[str] = field(default_factory=set)
+    hasher: hashlib._Hash = field(default_factory=hashlib.sha256)
+    ended: bool = False
+
+    def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self.header_field += data[start:end]
+
+    def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self.header_value += data[start:end]
+
+    def on_header_end(self) -> None:
+        name = self.header_field.decode("latin-1").strip().lower()
+        self.headers[name] = self.header_value.decode("latin-1").strip()
+        self.header_field.clear()
+        self.header_value.clear()
+
+    def on_headers_finished(self) -> None:
+        _, options = parse_options_header(self.headers.get("content-disposition", ""))
+        name = options.get(b"name", b"").decode("utf-8", errors="replace")
+        if name not in (SCAN_FIELD, PARAMS_FIELD):
+            raise _bad_form(name or "(unnamed)", "unknown form field; expected 'scan' and 'params'")
+        if name in self.seen:
+            raise _bad_form(name, "given more than once")
+        self.seen.add(name)
+        self.target = name
+        if name == SCAN_FIELD:
+            raw = options.get(b"filename")
+            if raw is not None:
+                self.upload.filename = Path(raw.decode("utf-8", errors="replace")).name[:255]
+            self.file = self.upload.scan_path.open("wb")
+
+    def on_part_data(self, data: bytes, start: int, end: int) -> None:
+        chunk = data[start:end]
+        if self.target == SCAN_FIELD and self.file is not None:
+            self.file.write(chunk)
+            self.hasher.update(chunk)
+            self.upload.scan_bytes += len(chunk)
+        elif self.target == PARAMS_FIELD:
+            self.params += chunk
+            if len(self.params) > MAX_PARAMS_BYTES:
+                raise _bad_form(PARAMS_FIELD, f"longer than {MAX_PARAMS_BYTES} bytes")
+
+    def on_part_end(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+        if self.target == PARAMS_FIELD:
+            self.upload.params_raw = bytes(self.params)
+        self.target = None
+        self.headers = {}
+
+    def on_end(self) -> None:
+        self.ended = True
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+
+def _bad_form(name: str, message: str) -> ServiceError:
+    return ServiceError(
+        "invalid-request",
+        f"form field '{name}': {message}",
+        errors=[{"field": name, "message": message, "type": "form"}],
+    )
+
+
+def _too_large(limit: int) -> ServiceError:
+    return ServiceError(
+        "upload-too-large", f"the request body exceeds the limit of {limit} bytes", limit=limit
+    )
+
+
+def check_content_length(request: Request, max_bytes: int) -> None:
+    """Refuse before reading a body whose declared length exceeds ``max_bytes``.
+
+    Raises
+    ------
+    ServiceError
+        ``upload-too-large``.
+    """
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > max_bytes:
+        raise _too_large(max_bytes)
+
+
+def multipart_boundary(request: Request) -> bytes:
+    """The boundary of a ``multipart/form-data`` request.
+
+    Raises
+    ------
+    ServiceError
+        ``unsupported-media-type`` for anything else.
+    """
+    ctype, options = parse_options_header(request.headers.get("content-type"))
+    boundary = options.get(b"boundary")
+    if ctype != b"multipart/form-data" or not boundary:
+        raise ServiceError(
+            "unsupported-media-type",
+            "send multipart/form-data with a 'scan' file part and an optional 'params' part "
+            f"(got {ctype.decode('latin-1') or 'no content type'!r})",
+        )
+    return boundary
+
+
+async def receive_upload(request: Request, *, tmp_root: Path, max_bytes: int) -> Upload:
+    """Stream the multipart body of ``request`` into a new folder under ``tmp_root``.
+
+    Raises
+    ------
+    ServiceError
+        ``unsupported-media-type``, ``upload-too-large`` (declared or received), or
+        ``invalid-request`` (malformed multipart, missing ``scan``, unknown field, client
+        disconnected). The folder is removed in every case.
+    """
+    check_content_length(request, max_bytes)
+    boundary = multipart_boundary(request)
+    tmp_root.mkdir(parents=True, exist_ok=True)
+    folder = tmp_root / secrets.token_urlsafe(12)
+    folder.mkdir()
+    upload = Upload(folder)
+    state = _PartState(upload)
+    try:
+        parser = MultipartParser(
+            boundary,
+            {
+                "on_header_field": state.on_header_field,
+                "on_header_value": state.on_header_value,
+                "on_header_end": state.on_header_end,
+                "on_headers_finished": state.on_headers_finished,
+                "on_part_data": state.on_part_data,
+                "on_part_end": state.on_part_end,
+                "on_end": state.on_end,
+            },
+        )
+        received = 0
+        try:
+            async for chunk in request.stream():
+                received += len(chunk)
+                if received > max_bytes:
+                    raise _too_large(max_bytes)
+                parser.write(chunk)
+            parser.finalize()
+        except FormParserError as exc:
+            raise ServiceError("invalid-request", f"malformed multipart body: {exc}") from None
+        except ClientDisconnect:
+            raise ServiceError(
+                "invalid-request", "the client disconnected before the upload ended"
+            ) from None
+        if not state.ended:
+            raise ServiceError("invalid-request", "the multipart body ended before its last part")
+        if SCAN_FIELD not in state.seen:
+            raise ServiceError(
+                "invalid-request",
+                "form field 'scan' (the PLY file) is required",
+                errors=[{"field": SCAN_FIELD, "message": "required", "type": "missing"}],
+            )
+        upload.scan_sha256 = state.hasher.hexdigest()
+        return upload
+    except BaseException:
+        state.close()
+        upload.discard()
+        raise
+    finally:
+        state.close()

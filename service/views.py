@@ -1,0 +1,145 @@
+"""Shared pieces of the job routes: reading a job request, shaping a job response."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from fastapi import Request
+from pydantic import ValidationError
+
+from core.params import DenoiseParams, ResolvedParams
+from service import jobfiles
+from service.errors import ServiceError, field_errors
+from service.jobfiles import JobState, JobStatus
+from service.jobs import JobStore
+from service.models import InputInfo, Job, Links, Problem, Progress, Stats
+from service.uploads import Upload, receive_upload
+
+#: The documented request body of ``POST /v1/jobs`` and ``POST /v1/denoise`` (the body is
+#: parsed by :mod:`service.uploads`, not by FastAPI, so it is declared here by hand).
+UPLOAD_REQUEST_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {"$ref": "#/components/schemas/JobUpload"},
+                "encoding": {"params": {"contentType": "application/json"}},
+            }
+        },
+    }
+}
+
+#: A binary response body.
+BINARY_CONTENT: dict[str, Any] = {
+    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+}
+
+#: Component schema of that body.
+JOB_UPLOAD_SCHEMA: dict[str, Any] = {
+    "title": "JobUpload",
+    "type": "object",
+    "required": ["scan"],
+    "additionalProperties": False,
+    "properties": {
+        "scan": {
+            "type": "string",
+            "format": "binary",
+            "description": "The PLY file (ascii, binary_little_endian or binary_big_endian). "
+            "At most max_upload_bytes for the whole body and max_points vertices.",
+        },
+        "params": {
+            "$ref": "#/components/schemas/DenoiseParams",
+            "description": "Parameters as a JSON object (every field optional); see "
+            "GET /v1/params/schema.",
+        },
+    },
+}
+
+
+def parse_params(raw: bytes | None) -> DenoiseParams:
+    """Validate the ``params`` part; absent or blank means the defaults.
+
+    Raises
+    ------
+    ServiceError
+        ``invalid-params`` with one entry per invalid field.
+    """
+    if raw is None or not raw.strip():
+        return DenoiseParams()
+    try:
+        return DenoiseParams.model_validate_json(raw)
+    except ValidationError as exc:
+        errors = field_errors(exc.errors())
+        fields = ", ".join(e["field"] for e in errors)
+        raise ServiceError("invalid-params", f"invalid params: {fields}", errors=errors) from None
+
+
+async def receive_job_request(request: Request, store: JobStore) -> tuple[Upload, DenoiseParams]:
+    """Stream the upload to disk and validate its params (removing the upload on error)."""
+    if store.draining:
+        raise ServiceError(
+            "draining", "the service is shutting down and admits no new jobs",
+            headers={"Retry-After": "30"},
+        )  # fmt: skip
+    upload = await receive_upload(
+        request, tmp_root=store.settings.tmp_dir, max_bytes=store.settings.max_upload_bytes
+    )
+    try:
+        return upload, parse_params(upload.params_raw)
+    except BaseException:
+        upload.discard()
+        raise
+
+
+def _ts(value: float | None) -> datetime | None:
+    return None if value is None else datetime.fromtimestamp(value, tz=UTC)
+
+
+def _progress(store: JobStore, state: JobState) -> Progress:
+    if state.status is JobStatus.QUEUED:
+        return Progress(stage="queued", fraction=0.0)
+    if state.status is JobStatus.SUCCEEDED:
+        return Progress(stage="done", fraction=1.0)
+    raw = jobfiles.read_json(store.job_dir(state.id) / jobfiles.PROGRESS)
+    if not isinstance(raw, dict):
+        return Progress(stage="starting", fraction=0.0)
+    fraction = min(max(float(raw.get("fraction", 0.0)), 0.0), 1.0)
+    return Progress(stage=str(raw.get("stage", "starting")), fraction=fraction)
+
+
+def job_links(job_id: str) -> Links:
+    """Links of a job."""
+    base = f"/v1/jobs/{job_id}"
+    return Links(self=base, result=f"{base}/result", labels=f"{base}/labels")
+
+
+def job_view(store: JobStore, state: JobState) -> Job:
+    """The API representation of a job."""
+    job_dir = store.job_dir(state.id)
+    raw_params = jobfiles.read_json(job_dir / jobfiles.PARAMS)
+    stats_raw = (
+        jobfiles.read_json(job_dir / jobfiles.STATS)
+        if state.status is JobStatus.SUCCEEDED
+        else None
+    )
+    stats = resolved = None
+    if isinstance(stats_raw, dict):
+        stats = Stats.model_validate(stats_raw)
+        resolved = ResolvedParams.model_validate(stats_raw["resolved_params"])
+    return Job(
+        id=state.id,
+        status=state.status,
+        created_at=datetime.fromtimestamp(state.created_at, tz=UTC),
+        started_at=_ts(state.started_at),
+        finished_at=_ts(state.finished_at),
+        progress=_progress(store, state),
+        input=InputInfo(
+            filename=state.filename, bytes=state.input_bytes, points=state.input_points
+        ),
+        params=DenoiseParams.model_validate(raw_params or {}),
+        resolved_params=resolved,
+        stats=stats,
+        error=Problem.model_validate(state.error) if state.error else None,
+        links=job_links(state.id),
+    )
