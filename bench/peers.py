@@ -1,0 +1,191 @@
+"""The benchmarked methods: scanclean and its peers, all on an in-memory ``(n, 3)`` array.
+
+Every method is ``f(points) -> MethodOutput`` and times itself; ``timings_ms["total"]`` is the
+algorithm alone, ``"convert"`` the copy into and out of the peer's own structure (Open3D's
+``PointCloud``, CGAL's ``Point_set_3``), reported apart.
+
+========================  ========================================================================
+``noisy``                 the input unchanged (baseline)
+``o3d-stat``              Open3D ``remove_statistical_outlier(nb_neighbors=20, std_ratio=2.0)``
+``o3d-radius``            Open3D ``remove_radius_outlier(nb_points=6, radius=5 s̄)``, s̄ the median
+                          nearest-neighbour distance (timed): a planar sample at spacing s̄ has
+                          about 17 points in that ball, so few surface points fall below 6
+``cgal-bilateral-k12``    CGAL ``remove_outliers`` (k = 24, threshold_percent = 100,
+                          threshold_distance = 2 × ``compute_average_spacing(k=6)``: CGAL's
+                          manual example for an unknown outlier ratio), ``jet_estimate_normals``
+                          (k = 12), then 3 × ``bilateral_smooth_point_set`` (k = 12, 25°)
+``cgal-bilateral-k120``   the same with k = 120 for normals and smoothing: CGAL's example setting
+                          (k = 120, sharpness 25°, 3 iterations)
+``cgal-jet-k24``          CGAL ``jet_smooth_point_set`` (k = 24), a smoother only: no removal
+``cgal-jet-k120``         the same with k = 120
+``scanclean``             ``core.denoise(points, DenoiseParams())``
+``scanclean-paper``       ``core.denoise(points, DenoiseParams.paper())``: the paper's settings
+========================  ========================================================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+from bench.common import MethodOutput, Stopwatch, median_spacing
+from core._types import Indices, Normals, Points
+
+Method = Callable[[Points], MethodOutput]
+
+
+def noisy(points: Points) -> MethodOutput:
+    """The input, unchanged."""
+    return MethodOutput(points.copy(), np.arange(len(points)), None, {"total": 0.0})
+
+
+# --- Open3D ------------------------------------------------------------------------------------
+
+
+def _o3d_cloud(points: Points) -> Any:
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+
+def _import_open3d() -> None:
+    """Import Open3D before the clock starts (only what a method needs: RSS is per method)."""
+    import open3d  # noqa: F401
+
+
+def _import_cgal() -> None:
+    """Import the CGAL modules before the clock starts."""
+    from CGAL import CGAL_Kernel, CGAL_Point_set_3, CGAL_Point_set_processing_3  # noqa: F401
+
+
+def _o3d_result(cloud: Any, index: Any, sw: Stopwatch) -> MethodOutput:
+    with sw.section("convert"):
+        pts = np.asarray(cloud.points, dtype=np.float64).copy()
+        kept = np.asarray(index, dtype=np.int64)
+    return MethodOutput(pts, kept, None, sw.timings())
+
+
+def o3d_statistical(points: Points) -> MethodOutput:
+    """Open3D statistical outlier removal, 20 neighbours, 2 standard deviations."""
+    _import_open3d()
+    sw = Stopwatch()
+    with sw.section("convert"):
+        cloud = _o3d_cloud(points)
+    with sw.section("outliers"):
+        out, index = cloud.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.0)
+    return _o3d_result(out, index, sw)
+
+
+def o3d_radius(points: Points) -> MethodOutput:
+    """Open3D radius outlier removal: fewer than 6 points within 5 s̄ → removed."""
+    _import_open3d()
+    sw = Stopwatch()
+    with sw.section("convert"):
+        cloud = _o3d_cloud(points)
+    with sw.section("spacing"):
+        radius = 5.0 * median_spacing(points)
+    with sw.section("outliers"):
+        out, index = cloud.remove_radius_outlier(nb_points=6, radius=radius)
+    return _o3d_result(out, index, sw)
+
+
+# --- CGAL --------------------------------------------------------------------------------------
+
+
+def _cgal_set(points: Points) -> tuple[Any, Any]:
+    """A ``Point_set_3`` holding ``points`` and an int map ``idx`` with each input index."""
+    from CGAL.CGAL_Kernel import Point_3
+    from CGAL.CGAL_Point_set_3 import Point_set_3
+
+    ps = Point_set_3()
+    for x, y, z in points.tolist():
+        ps.insert(Point_3(x, y, z))
+    idx = ps.add_int_map("idx")
+    for i, handle in enumerate(ps.indices()):
+        idx.set(handle, i)
+    return ps, idx
+
+
+def _cgal_arrays(ps: Any, idx: Any) -> tuple[Points, Indices, Normals | None]:
+    kept = np.fromiter((idx.get(h) for h in ps.indices()), dtype=np.int64)
+    pts = np.array([(p.x(), p.y(), p.z()) for p in ps.points()], dtype=np.float64)
+    normals = None
+    if ps.has_normal_map():
+        normals = np.array([(v.x(), v.y(), v.z()) for v in ps.normals()], dtype=np.float64)
+    return pts.reshape(-1, 3), kept, normals if normals is None else normals.reshape(-1, 3)
+
+
+def cgal_bilateral(
+    points: Points, *, k: int, sharpness: float = 25.0, iterations: int = 3
+) -> MethodOutput:
+    """CGAL ``remove_outliers`` → ``jet_estimate_normals`` → ``bilateral_smooth_point_set``."""
+    from CGAL import CGAL_Point_set_processing_3 as psp
+
+    _import_cgal()
+    sw = Stopwatch()
+    with sw.section("convert"):
+        ps, idx = _cgal_set(points)
+    with sw.section("outliers"):
+        spacing = psp.compute_average_spacing(ps, 6)
+        psp.remove_outliers(ps, 24, 0.0, 100.0, 2.0 * spacing)
+        ps.collect_garbage()
+    with sw.section("normals"):
+        psp.jet_estimate_normals(ps, k)
+    with sw.section("smooth"):
+        for _ in range(iterations):
+            psp.bilateral_smooth_point_set(ps, k, 0.0, sharpness)
+    with sw.section("convert"):
+        pts, kept, normals = _cgal_arrays(ps, idx)
+    return MethodOutput(pts, kept, normals, sw.timings())
+
+
+def cgal_jet(points: Points, *, k: int) -> MethodOutput:
+    """CGAL ``jet_smooth_point_set`` (degree-2 jets); no point is removed."""
+    from CGAL import CGAL_Point_set_processing_3 as psp
+
+    _import_cgal()
+    sw = Stopwatch()
+    with sw.section("convert"):
+        ps, idx = _cgal_set(points)
+    with sw.section("smooth"):
+        psp.jet_smooth_point_set(ps, k)
+    with sw.section("convert"):
+        pts, kept, _ = _cgal_arrays(ps, idx)
+    return MethodOutput(pts, kept, None, sw.timings())
+
+
+# --- scanclean ---------------------------------------------------------------------------------
+
+
+def scanclean(points: Points, *, paper: bool = False) -> MethodOutput:
+    """``core.denoise`` with the default parameters, or the paper's literal ones."""
+    from core import DenoiseParams, denoise
+
+    params = DenoiseParams.paper() if paper else DenoiseParams()
+    result = denoise(points, params)
+    timings = {key: float(value) for key, value in result.timings_ms.items()}
+    return MethodOutput(result.points, result.source_index, result.normals, timings)
+
+
+METHODS: dict[str, Method] = {
+    "noisy": noisy,
+    "o3d-stat": o3d_statistical,
+    "o3d-radius": o3d_radius,
+    "cgal-bilateral-k12": partial(cgal_bilateral, k=12),
+    "cgal-bilateral-k120": partial(cgal_bilateral, k=120),
+    "cgal-jet-k24": partial(cgal_jet, k=24),
+    "cgal-jet-k120": partial(cgal_jet, k=120),
+    "scanclean": scanclean,
+    "scanclean-paper": partial(scanclean, paper=True),
+}
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name`` (``ValueError`` listing the known ones otherwise)."""
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}") from None

@@ -1,0 +1,204 @@
+"""Accuracy of scanclean and its peers on shapes with a known true surface.
+
+Usage::
+
+    python -m bench.quality [--quick] [--cases NAME ...] [--methods NAME ...] [--n 30000]
+
+Cases are ``<shape>-n<noise %>-o<outliers %>`` for shape in sphere, torus, cube, fandisk, noise
+0.5/1/2 % of the bounding-box diagonal and outliers 0/10/30 % of the surface points, and
+``bunny-<scan>`` / ``bunny-<scan>-o10`` for the six raw bunny scans (without / with 10 %
+injected outliers). ``--cases`` takes full names or a family (``cube``, ``bunny``).
+``--quick`` runs a small subset. One table per case, one row per method (see
+:mod:`bench.metrics` for the definitions), then a summary against the issue's targets; JSON
+in ``bench/results/quality[-quick].json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import traceback
+from collections.abc import Sequence
+from typing import Any
+
+from bench.common import machine, table, write_json
+from bench.metrics import evaluate
+from bench.peers import METHODS, get_method
+from bench.shapes import BUNNY_SCANS, Case, bunny_case, synthetic_case
+
+SHAPES = ("sphere", "torus", "cube", "fandisk")
+NOISES = (0.5, 1.0, 2.0)
+OUTLIERS = (0.0, 10.0, 30.0)
+QUICK = (
+    "sphere-n1-o10",
+    "torus-n1-o30",
+    "cube-n1-o10",
+    "cube-n2-o0",
+    "fandisk-n1-o10",
+    "bunny-bun000",
+    "bunny-bun000-o10",
+)
+_SYNTHETIC = r"(sphere|torus|cube|plane|fandisk)-n[\d.]+-o[\d.]+"
+PEERS = tuple(m for m in METHODS if m not in ("noisy",) and not m.startswith("scanclean"))
+
+
+def all_cases() -> list[str]:
+    """Every case name, in run order."""
+    names = [f"{s}-n{n:g}-o{o:g}" for s in SHAPES for n in NOISES for o in OUTLIERS]
+    return names + [f"bunny-{scan}{sfx}" for scan in BUNNY_SCANS for sfx in ("", "-o10")]
+
+
+def select_cases(requested: Sequence[str] | None, *, quick: bool) -> list[str]:
+    """Expand families (``cube``, ``bunny``) and check names."""
+    if not requested:
+        return list(QUICK) if quick else all_cases()
+    names: list[str] = []
+    known = all_cases()
+    for item in requested:
+        family = [c for c in known if c.split("-")[0] == item]
+        if family:
+            names += family
+        elif (
+            re.fullmatch(r"(sphere|torus|cube|plane|fandisk)-n[\d.]+-o[\d.]+", item)
+            or item in known
+        ):
+            names.append(item)
+        else:
+            raise SystemExit(f"unknown case {item!r}; e.g. {', '.join(QUICK)}")
+    return names
+
+
+def build_case(name: str, n_points: int, seed: int) -> Case:
+    """The case called ``name``."""
+    if name.startswith("bunny-"):
+        scan, _, outliers = name.removeprefix("bunny-").partition("-o")
+        return bunny_case(scan, outliers=float(outliers or 0) / 100, seed=seed)
+    shape, noise, outliers = re.fullmatch(r"(\w+)-n([\d.]+)-o([\d.]+)", name).groups()  # type: ignore[union-attr]
+    return synthetic_case(
+        shape, n_points, noise=float(noise) / 100, outliers=float(outliers) / 100, seed=seed
+    )
+
+
+def _unit(case: Case) -> tuple[float, str]:
+    """Scale and name of the length unit the tables use for ``case``."""
+    if case.name.startswith("bunny-"):
+        return 1e6, "µm"
+    return 1e3 / case.diagonal, "‰diag"
+
+
+COLUMNS = [
+    ("method", "method", ""),
+    ("mean_u", "mean", ".3f"),
+    ("p95_u", "p95", ".3f"),
+    ("chamfer_u", "chamfer", ".3f"),
+    ("precision", "prec", ".3f"),
+    ("recall", "recall", ".3f"),
+    ("recall_far", "rec>3σ", ".4f"),
+    ("surface_deleted_pct", "surf del %", ".2f"),
+    ("crease_normal_error", "crease °", ".1f"),
+    ("time_s", "time s", ".2f"),
+]
+
+
+def run_case(case: Case, methods: Sequence[str]) -> list[dict[str, Any]]:
+    """Run every method on ``case``; one row per method (errors recorded, not raised)."""
+    scale, _ = _unit(case)
+    rows: list[dict[str, Any]] = []
+    for name in methods:
+        row: dict[str, Any] = {"method": name}
+        try:
+            out = get_method(name)(case.points)
+            row |= evaluate(case, out)
+            row["timings_ms"] = out.timings_ms
+            row["time_s"] = out.timings_ms["total"] / 1e3
+        except Exception as exc:  # a peer failing must not stop the benchmark
+            traceback.print_exc(file=sys.stderr)
+            row["error"] = f"{type(exc).__name__}: {exc}"
+            row["method"] = f"{name} (failed)"
+        for key in ("mean", "p95", "chamfer"):
+            value = row.get(key)
+            row[f"{key}_u"] = None if value is None else value * scale
+        rows.append(row)
+    return rows
+
+
+def summarise(name: str, case: Case, rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """scanclean against the best peer, and the issue's outlier targets."""
+    scale, unit = _unit(case)
+    by = {r["method"]: r for r in rows}
+    peers = [r for r in rows if r["method"] in PEERS and r.get("mean") is not None]
+    ours = by.get("scanclean", {})
+    best = min(peers, key=lambda r: r["mean"]) if peers else None
+    summary: dict[str, Any] = {"case": name, "unit": unit}
+    if best is not None and ours.get("mean") is not None:
+        summary |= {
+            "scanclean_mean": ours["mean"] * scale,
+            "best_peer": best["method"],
+            "best_peer_mean": best["mean"] * scale,
+            "ratio": ours["mean"] / best["mean"],
+        }
+    far, deleted = ours.get("recall_far"), ours.get("surface_deleted_pct")
+    summary["recall_far"] = far
+    summary["surface_deleted_pct"] = deleted
+    summary["mean_ok"] = "yes" if summary.get("ratio", 2.0) <= 1.0 else "NO"
+    summary["outliers_ok"] = (
+        "–" if far is None else ("yes" if far >= 0.995 and (deleted or 0) <= 0.5 else "NO")
+    )
+    return summary
+
+
+SUMMARY_COLUMNS = [
+    ("case", "case", ""),
+    ("unit", "unit", ""),
+    ("scanclean_mean", "scanclean mean", ".3f"),
+    ("best_peer", "best peer (mean)", ""),
+    ("best_peer_mean", "its mean", ".3f"),
+    ("ratio", "ours/best", ".2f"),
+    ("mean_ok", "≤ best?", ""),
+    ("recall_far", "rec>3σ", ".4f"),
+    ("surface_deleted_pct", "surf del %", ".2f"),
+    ("outliers_ok", "≥.995 & ≤.5 %?", ""),
+]
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a small subset of the cases")
+    parser.add_argument("--cases", nargs="+", help="case names or families (default: all)")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--n", type=int, default=30_000, help="surface points per synthetic case")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    names = select_cases(args.cases, quick=args.quick)
+    out_name = "quality-quick" if args.quick and not args.cases else "quality"
+    payload: dict[str, Any] = {"machine": machine(), "args": vars(args), "cases": {}}
+    summaries: list[dict[str, Any]] = []
+    for name in names:
+        case = build_case(name, args.n, args.seed)
+        rows = run_case(case, args.methods)
+        _, unit = _unit(case)
+        n_out = int(case.is_outlier.sum())
+        print(
+            f"\n### {name}: {len(case.points):,} points ({n_out:,} outliers), "
+            f"σ = {case.sigma:.4g}, lengths in {unit}\n"
+        )
+        print(table(rows, COLUMNS), flush=True)
+        summaries.append(summarise(name, case, rows))
+        payload["cases"][name] = {
+            "n_points": len(case.points),
+            "n_outliers": n_out,
+            "sigma": case.sigma,
+            "diagonal": case.diagonal,
+            "rows": [{k: v for k, v in r.items() if not k.endswith("_u")} for r in rows],
+        }
+        payload["summary"] = summaries
+        write_json(out_name, payload)
+    print("\n### Summary: scanclean (default) against the best peer by mean distance\n")
+    print(table(summaries, SUMMARY_COLUMNS))
+    print(f"\nJSON: bench/results/{out_name}.json")
+
+
+if __name__ == "__main__":
+    main()
