@@ -1,0 +1,421 @@
+"""In-process API tests (httpx over ASGI, lifespan running, one real worker process)."""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from _svc import (
+    assert_problem,
+    make_ply,
+    running_app,
+    settings_for,
+    upload,
+    wait_finished,
+)
+from fastapi import FastAPI
+
+from core.params import DenoiseParams
+from core.plyio import read_ply
+
+pytestmark = pytest.mark.anyio
+
+
+@pytest.fixture(scope="module")
+async def api(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> AsyncIterator[tuple[FastAPI, httpx.AsyncClient]]:
+    settings = settings_for(tmp_path_factory.mktemp("api"))
+    async with running_app(settings) as pair:
+        yield pair
+
+
+@pytest.fixture
+def client(api: tuple[FastAPI, httpx.AsyncClient]) -> httpx.AsyncClient:
+    return api[1]
+
+
+@pytest.fixture
+def data_dir(api: tuple[FastAPI, httpx.AsyncClient]) -> Path:
+    path: Path = api[0].state.settings.data_dir
+    return path
+
+
+@pytest.fixture(scope="module")
+async def done_job(api: tuple[FastAPI, httpx.AsyncClient]) -> dict[str, Any]:
+    """One succeeded job on the default sphere, shared by the read-only tests."""
+    client = api[1]
+    r = await client.post("/v1/jobs", files=upload(make_ply(), name="sphere.ply"))
+    assert r.status_code == 202, r.text
+    return await wait_finished(client, r.json()["id"])  # type: ignore[no-any-return]
+
+
+def job_folders(data_dir: Path) -> set[str]:
+    return {p.name for p in (data_dir / "jobs").iterdir()}
+
+
+async def test_create_returns_queued_job_with_location(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/jobs", files=upload(make_ply(seed=1), name="a.ply"))
+    assert r.status_code == 202
+    body = r.json()
+    assert r.headers["location"] == f"/v1/jobs/{body['id']}"
+    assert body["status"] in ("queued", "running")
+    assert body["input"] == {"filename": "a.ply", "bytes": len(make_ply(seed=1)), "points": 410}
+    assert body["params"] == DenoiseParams().model_dump(mode="json")
+    assert body["links"]["result"] == f"/v1/jobs/{body['id']}/result"
+    assert len(body["id"]) == 22
+    await wait_finished(client, body["id"])
+
+
+async def test_succeeded_job_reports_stats_and_resolved_params(done_job: dict[str, Any]) -> None:
+    assert done_job["status"] == "succeeded", done_job
+    counts = done_job["stats"]["counts"]
+    assert counts["input"] == 410
+    assert counts["kept"] + counts["outlier"] + counts["invalid"] == 410
+    assert counts["outlier"] >= 5  # the far-off points
+    assert done_job["stats"]["output_points"] == counts["kept"]
+    assert done_job["stats"]["timings_ms"]["total"] > 0
+    assert done_job["stats"]["peak_rss_bytes"] > 10_000_000
+    assert done_job["resolved_params"]["scale"]["spacing"] > 0
+    assert done_job["resolved_params"]["large_scale"]["radius"] > 0
+    assert done_job["progress"] == {"stage": "done", "fraction": 1.0}
+    assert done_job["started_at"] <= done_job["finished_at"]
+    assert done_job["error"] is None
+
+
+async def test_result_keeps_properties_and_matches_labels(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    job_id = done_job["id"]
+    r = await client.get(f"/v1/jobs/{job_id}/result")
+    assert r.status_code == 200
+    assert r.headers["content-type"] == "application/octet-stream"
+    assert 'filename="sphere.clean.ply"' in r.headers["content-disposition"]
+    cloud = read_ply(r.content)
+    assert cloud.vertex_count == done_job["stats"]["counts"]["kept"]
+    names = cloud.vertex_property_names
+    assert names[:4] == ("x", "y", "z", "intensity")
+    assert {"label", "source_index", "segment", "nx"} <= set(names)
+    source_index = cloud.vertex_property("source_index")
+    # intensity was the input index: kept points keep their own property values
+    np.testing.assert_array_equal(cloud.vertex_property("intensity").astype(int), source_index)
+    assert set(cloud.vertex_property("label").tolist()) == {0}
+    labels = (await client.get(f"/v1/jobs/{job_id}/labels")).json()
+    assert labels["count"] == 410
+    assert labels["legend"] == {"kept": 0, "outlier": 1, "invalid": 2}
+    arr = np.asarray(labels["labels"])
+    assert set(np.flatnonzero(arr == 0).tolist()) == set(source_index.tolist())
+
+
+async def test_labels_as_npy_by_accept_and_by_query(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    url = f"/v1/jobs/{done_job['id']}/labels"
+    as_json = (await client.get(url)).json()["labels"]
+    by_accept = await client.get(url, headers={"Accept": "application/x-npy"})
+    by_query = await client.get(url, params={"format": "npy"})
+    for r in (by_accept, by_query):
+        assert r.status_code == 200
+        assert r.headers["content-type"] == "application/x-npy"
+        arr = np.load(io.BytesIO(r.content))
+        assert arr.dtype == np.uint8
+        assert arr.tolist() == as_json
+
+
+async def test_params_are_used(client: httpx.AsyncClient) -> None:
+    params = {"output": {"removed": "keep", "encoding": "binary_little_endian"}}
+    r = await client.post("/v1/jobs", files=upload(make_ply(seed=2), params))
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["output"]["removed"] == "keep"
+    job = await wait_finished(client, r.json()["id"])
+    assert job["status"] == "succeeded"
+    assert job["resolved_params"]["output"]["removed"] == "keep"
+    cloud = read_ply((await client.get(f"/v1/jobs/{job['id']}/result")).content)
+    assert cloud.vertex_count == 410
+    assert cloud.encoding == "binary_little_endian"
+
+
+@pytest.mark.parametrize(
+    ("params", "field"),
+    [
+        ({"large_scale": {"clusters": 9}}, "large_scale.clusters"),
+        ({"small_scale": {"k": 1}}, "small_scale.k"),
+        ({"nope": 1}, "nope"),
+        ({"output": {"encoding": "utf8"}}, "output.encoding"),
+        ("{not json", "(root)"),
+        ("[1, 2]", "(root)"),
+    ],
+)
+async def test_invalid_params_name_the_field(
+    client: httpx.AsyncClient, data_dir: Path, params: Any, field: str
+) -> None:
+    before = job_folders(data_dir)
+    r = await client.post("/v1/jobs", files=upload(make_ply(), params))
+    body = assert_problem(r, 422, "invalid-params")
+    assert [e["field"] for e in body["errors"]] == [field]
+    assert all(e["message"] and e["type"] for e in body["errors"])
+    assert field in body["detail"]
+    assert job_folders(data_dir) == before
+    assert list((data_dir / "tmp").iterdir()) == []
+
+
+async def test_blank_params_mean_defaults(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/jobs", files=upload(make_ply(seed=3), "  "))
+    assert r.status_code == 202
+    assert r.json()["params"] == DenoiseParams().model_dump(mode="json")
+    await wait_finished(client, r.json()["id"])
+
+
+@pytest.mark.parametrize(
+    ("ply", "line"),
+    [
+        (b"hello world\n", 1),
+        (b"ply\nformat ascii 1.0\nelement vertex many\nend_header\n", 3),
+        (b"ply\nformat utf16 1.0\nelement vertex 3\nend_header\n", 2),
+    ],
+)
+async def test_malformed_header_is_refused_at_upload(
+    client: httpx.AsyncClient, data_dir: Path, ply: bytes, line: int
+) -> None:
+    before = job_folders(data_dir)
+    body = assert_problem(await client.post("/v1/jobs", files=upload(ply)), 422, "malformed-ply")
+    assert body["line"] == line
+    assert job_folders(data_dir) == before
+
+
+async def test_header_without_vertex_element(client: httpx.AsyncClient) -> None:
+    ply = b"ply\nformat ascii 1.0\nelement face 0\nend_header\n"
+    body = assert_problem(await client.post("/v1/jobs", files=upload(ply)), 422, "malformed-ply")
+    assert body["element"] == "vertex"
+
+
+async def test_malformed_body_fails_the_job_with_location(client: httpx.AsyncClient) -> None:
+    truncated = make_ply()[:-2000]
+    r = await client.post("/v1/jobs", files=upload(truncated))
+    assert r.status_code == 202
+    job = await wait_finished(client, r.json()["id"])
+    assert job["status"] == "failed"
+    err = job["error"]
+    assert err["type"] == "/problems/malformed-ply"
+    assert err["job_id"] == job["id"]
+    assert err.get("element") == "vertex" or "line" in err
+    body = assert_problem(await client.get(f"/v1/jobs/{job['id']}/result"), 409, "job-failed")
+    assert body["job_id"] == job["id"]
+    assert body["job_error"]["type"] == "/problems/malformed-ply"
+    assert_problem(await client.get(f"/v1/jobs/{job['id']}/labels"), 409, "job-failed")
+
+
+async def test_degenerate_cloud_fails_the_job(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/jobs", files=upload(make_ply(2, outliers=0)))
+    job = await wait_finished(client, r.json()["id"])
+    assert job["status"] == "failed"
+    assert job["error"]["type"] == "/problems/degenerate-input"
+    assert job["error"]["n_points"] == 2
+
+
+async def test_too_many_points_by_header(client: httpx.AsyncClient, data_dir: Path) -> None:
+    ply = b"ply\nformat ascii 1.0\nelement vertex 20001\nproperty float x\nend_header\n"
+    before = job_folders(data_dir)
+    body = assert_problem(await client.post("/v1/jobs", files=upload(ply)), 413, "too-many-points")
+    assert body["points"] == 20001
+    assert body["limit"] == 20000
+    assert job_folders(data_dir) == before
+
+
+async def test_too_large_by_content_length(client: httpx.AsyncClient, data_dir: Path) -> None:
+    big = b"ply\n" + b"0" * 1_100_000
+    body = assert_problem(await client.post("/v1/jobs", files=upload(big)), 413, "upload-too-large")
+    assert body["limit"] == 1_000_000
+    assert list((data_dir / "tmp").iterdir()) == []
+
+
+async def test_too_large_while_reading_chunked(client: httpx.AsyncClient, data_dir: Path) -> None:
+    boundary = "b0undary"
+    head = (
+        f'--{boundary}\r\nContent-Disposition: form-data; name="scan"; filename="x.ply"\r\n'
+        "Content-Type: application/octet-stream\r\n\r\n"
+    ).encode()
+    sent = 0
+
+    async def body() -> AsyncIterator[bytes]:
+        nonlocal sent
+        yield head
+        for _ in range(40):  # 40 × 64 KiB > 1 MB cap
+            sent += 1
+            yield b"0" * 65536
+
+    r = await client.post(
+        "/v1/jobs",
+        content=body(),
+        headers={"Content-Type": f"multipart/form-data; boundary={boundary}"},
+    )
+    assert "content-length" not in r.request.headers
+    assert_problem(r, 413, "upload-too-large")
+    assert list((data_dir / "tmp").iterdir()) == []
+
+
+async def test_not_multipart_is_415(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/jobs", json={"scan": "x"})
+    assert_problem(r, 415, "unsupported-media-type")
+
+
+async def test_missing_scan_field(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/jobs", files={"params": (None, "{}", "application/json")})
+    body = assert_problem(r, 422, "invalid-request")
+    assert body["errors"][0]["field"] == "scan"
+
+
+async def test_unknown_form_field(client: httpx.AsyncClient) -> None:
+    files = {**upload(make_ply()), "extra": (None, "1")}
+    body = assert_problem(await client.post("/v1/jobs", files=files), 422, "invalid-request")
+    assert body["errors"][0]["field"] == "extra"
+
+
+async def test_broken_multipart(client: httpx.AsyncClient) -> None:
+    r = await client.post(
+        "/v1/jobs",
+        content=b'--xx\r\nContent-Disposition: form-data; name="scan"\r\n\r\nply\n',
+        headers={"Content-Type": "multipart/form-data; boundary=xx"},
+    )
+    assert_problem(r, 422, "invalid-request")
+
+
+@pytest.mark.parametrize("job_id", ["nope", "A" * 22, "../../etc"])
+async def test_unknown_job(client: httpx.AsyncClient, job_id: str) -> None:
+    for method, suffix in [("GET", ""), ("GET", "/result"), ("GET", "/labels"), ("DELETE", "")]:
+        r = await client.request(method, f"/v1/jobs/{job_id}{suffix}")
+        if job_id.startswith(".."):
+            assert_problem(r, 404, "not-found")
+        else:
+            assert assert_problem(r, 404, "unknown-job")["job_id"] == job_id
+
+
+async def test_routing_errors_are_problems(client: httpx.AsyncClient) -> None:
+    body = assert_problem(await client.get("/nowhere"), 404, "not-found")
+    assert body["instance"] == "/nowhere"
+    r = await client.put("/v1/jobs")
+    assert_problem(r, 405, "method-not-allowed")
+    assert "POST" in r.headers["allow"]
+
+
+async def test_query_validation_is_a_problem(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    r = await client.get(f"/v1/jobs/{done_job['id']}/labels", params={"format": "xml"})
+    body = assert_problem(r, 422, "invalid-request")
+    assert body["errors"][0]["field"] == "query.format"
+
+
+async def test_idempotency_key_replays_and_detects_reuse(
+    client: httpx.AsyncClient, data_dir: Path
+) -> None:
+    key = {"Idempotency-Key": "station-7-scan-42"}
+    ply = make_ply(seed=5)
+    first = await client.post("/v1/jobs", files=upload(ply), headers=key)
+    assert first.status_code == 202
+    n_folders = len(job_folders(data_dir))
+    again = await client.post("/v1/jobs", files=upload(ply), headers=key)
+    assert again.status_code == 202
+    assert again.json()["id"] == first.json()["id"]
+    assert again.headers["idempotent-replayed"] == "true"
+    assert len(job_folders(data_dir)) == n_folders
+    other = await client.post("/v1/jobs", files=upload(make_ply(seed=6)), headers=key)
+    body = assert_problem(other, 422, "idempotency-key-reused")
+    assert body["job_id"] == first.json()["id"]
+    await wait_finished(client, first.json()["id"])
+
+
+async def test_delete_finished_job_removes_files(client: httpx.AsyncClient, data_dir: Path) -> None:
+    r = await client.post("/v1/jobs", files=upload(make_ply(seed=7)))
+    job_id = r.json()["id"]
+    await wait_finished(client, job_id)
+    assert (await client.delete(f"/v1/jobs/{job_id}")).status_code == 204
+    assert not (data_dir / "jobs" / job_id).exists()
+    assert_problem(await client.get(f"/v1/jobs/{job_id}"), 404, "unknown-job")
+
+
+async def test_one_shot_denoise(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/denoise", files=upload(make_ply(seed=8), name="s.ply"))
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/octet-stream"
+    timing = dict(part.strip().split(";dur=") for part in r.headers["server-timing"].split(","))
+    assert {"upload", "queue", "large_scale", "small_scale", "total"} <= set(timing)
+    assert float(timing["total"]) > 0
+    counts = dict(kv.split("=") for kv in r.headers["scanclean-counts"].split(";"))
+    cloud = read_ply(r.content)
+    assert cloud.vertex_count == int(counts["kept"])
+    job_id = r.headers["scanclean-job-id"]
+    assert r.headers["content-location"] == f"/v1/jobs/{job_id}/result"
+    labels = (await client.get(f"/v1/jobs/{job_id}/labels")).json()
+    assert labels["labels"].count(0) == int(counts["kept"])
+    job = (await client.get(f"/v1/jobs/{job_id}")).json()
+    assert job["stats"]["counts"]["kept"] == int(counts["kept"])
+
+
+async def test_one_shot_with_bad_file_returns_the_job_problem(client: httpx.AsyncClient) -> None:
+    r = await client.post("/v1/denoise", files=upload(make_ply()[:-3000]))
+    body = assert_problem(r, 422, "malformed-ply")
+    assert body["job_id"] == r.headers["scanclean-job-id"]
+    assert body["instance"] == "/v1/denoise"
+
+
+async def test_params_schema(client: httpx.AsyncClient) -> None:
+    r = await client.get("/v1/params/schema")
+    assert r.status_code == 200
+    assert r.json() == DenoiseParams.model_json_schema()
+
+
+async def test_problem_types_are_described(client: httpx.AsyncClient) -> None:
+    r = await client.get("/problems/malformed-ply")
+    assert r.status_code == 200
+    assert r.json()["type"] == "/problems/malformed-ply"
+    assert r.json()["status"] == 422
+    assert_problem(await client.get("/problems/no-such"), 404, "not-found")
+
+
+async def test_health_ready_metrics(client: httpx.AsyncClient, done_job: dict[str, Any]) -> None:
+    assert (await client.get("/healthz")).json() == {"status": "ok"}
+    ready = await client.get("/readyz")
+    assert ready.status_code == 200
+    assert ready.json()["ready"] is True
+    assert ready.json()["workers_alive"] == 1
+    text = (await client.get("/metrics")).text
+    assert 'scanclean_jobs_total{outcome="succeeded"}' in text
+    succeeded = next(
+        float(line.split()[-1])
+        for line in text.splitlines()
+        if line.startswith('scanclean_jobs_total{outcome="succeeded"}')
+    )
+    assert succeeded >= 1
+    for name in (
+        "scanclean_queue_depth",
+        "scanclean_jobs_running",
+        "scanclean_pool_restarts_total",
+        "scanclean_points_processed_total",
+        'scanclean_stage_duration_seconds_count{stage="large_scale"}',
+        'scanclean_http_requests_total{method="GET",route="/v1/jobs/{job_id}",status="200"}',
+    ):
+        assert name in text, name
+
+
+async def test_request_id_is_echoed_or_made(client: httpx.AsyncClient) -> None:
+    r = await client.get("/healthz", headers={"X-Request-ID": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+    made = (await client.get("/healthz")).headers["x-request-id"]
+    assert len(made) == 16
+    bad = await client.get("/healthz", headers={"X-Request-ID": "no spaces allowed"})
+    assert bad.headers["x-request-id"] != "no spaces allowed"
+
+
+async def test_job_body_is_json_serialisable_problem_free(done_job: dict[str, Any]) -> None:
+    assert json.loads(json.dumps(done_job)) == done_job
+    assert set(done_job) == {
+        "id", "status", "created_at", "started_at", "finished_at", "progress", "input",
+        "params", "resolved_params", "stats", "error", "links",
+    }  # fmt: skip
