@@ -104,16 +104,23 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]
     """
     cells = [[_fmt(r.get(key), spec) for key, _, spec in columns] for r in rows]
     headers = [h for _, h, _ in columns]
+    left = [i == 0 or spec == "" for i, (_, _, spec) in enumerate(columns)]
     widths = [max([len(h)] + [len(c[i]) for c in cells]) for i, h in enumerate(headers)]
 
     def line(values: Sequence[str]) -> str:
-        first, *rest = values
-        parts = [first.ljust(widths[0])] + [
-            v.rjust(w) for v, w in zip(rest, widths[1:], strict=True)
+        parts = [
+            v.ljust(w) if lft else v.rjust(w)
+            for v, w, lft in zip(values, widths, left, strict=True)
         ]
         return "| " + " | ".join(parts) + " |"
 
-    rule = "|" + "|".join("-" * (w + 1) + (":" if i else "-") for i, w in enumerate(widths)) + "|"
+    rule = (
+        "|"
+        + "|".join(
+            "-" * (w + 1) + ("-" if lft else ":") for w, lft in zip(widths, left, strict=True)
+        )
+        + "|"
+    )
     return "\n".join([line(headers), rule, *(line(c) for c in cells)])
 
 

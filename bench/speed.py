@@ -1,0 +1,194 @@
+"""Wall time, throughput and peak memory of scanclean and its peers at several sizes.
+
+Usage::
+
+    python -m bench.speed [--sizes 10000 100000 1000000] [--methods NAME ...] [--budget 150]
+
+Input: a torus at 1 % noise with 10 % outliers, ``size`` points in all, generated once per size
+and stored as ``.npy`` under ``bench/results/cache/``. Each (method, size) runs in a fresh
+subprocess that loads that array and calls the method once, so the peak RSS
+(``ru_maxrss`` of the child) belongs to that run alone; it includes the interpreter, the
+method's libraries and the input array (``RSS before`` shows that baseline). A method whose
+time at the previous size, scaled linearly, exceeds ``--budget`` seconds is skipped; a child is
+killed after 2 × budget. For scanclean the child also times ``core.plyio`` reading the input as
+a binary little-endian PLY and writing it back, reported apart from the algorithm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import RESULTS, machine, table, write_json
+from bench.peers import METHODS, get_method
+from core.synthetic import make_scan
+
+CACHE = RESULTS / "cache"
+DEFAULT_METHODS = tuple(m for m in METHODS if m != "noisy")
+
+
+def input_path(size: int, seed: int = 0) -> Path:
+    """The cached input of ``size`` points (torus, 1 % noise, 10 % outliers)."""
+    path = CACHE / f"speed-torus-{size}-s{seed}.npy"
+    if not path.exists():
+        n_surface = round(size / 1.1)
+        scan = make_scan(
+            "torus", n_surface, noise=0.01, outliers=0.1, rng=np.random.default_rng(seed)
+        )
+        CACHE.mkdir(parents=True, exist_ok=True)
+        np.save(path, scan.points)
+    return path
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * resource.getpagesize() / 2**20
+
+
+def child(method: str, path: Path) -> dict[str, Any]:
+    """Run ``method`` once on the array at ``path``; the measurement as a dict."""
+    points = np.load(path)
+    run = get_method(method)
+    rss_before = _rss_mb()
+    start = time.perf_counter()
+    out = run(points)
+    wall = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    record: dict[str, Any] = {
+        "method": method,
+        "n": len(points),
+        "n_out": len(out.points),
+        "timings_ms": out.timings_ms,
+        "wall_s": wall,
+        "rss_before_mb": rss_before,
+        "peak_rss_mb": peak,
+    }
+    if method.startswith("scanclean"):
+        record |= _ply_io(points)
+    return record
+
+
+def _ply_io(points: np.ndarray[Any, Any]) -> dict[str, float]:
+    from core.plyio import PlyCloud, read_ply, write_ply
+
+    cloud = PlyCloud.from_points(points)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "cloud.ply"
+        start = time.perf_counter()
+        write_ply(path, cloud)
+        written = time.perf_counter()
+        read_ply(path).points()
+        read = time.perf_counter()
+    return {"ply_write_s": written - start, "ply_read_s": read - written}
+
+
+def run_child(method: str, path: Path, timeout: float) -> dict[str, Any]:
+    """:func:`child` in a fresh interpreter (same niceness); an error or timeout is recorded."""
+    cmd = [sys.executable, "-m", "bench.speed", "--child", method, str(path)]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"method": method, "error": f"killed after {timeout:.0f} s"}
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-1:] or [f"exit {proc.returncode}"]
+        return {"method": method, "error": tail[0]}
+    result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return result
+
+
+def _stages(t: dict[str, float]) -> str:
+    parts = [f"{k} {v / 1e3:.2f}" for k, v in t.items() if k not in ("total", "convert")]
+    return " · ".join(parts)
+
+
+COLUMNS = [
+    ("method", "method", ""),
+    ("stages", "stages (s)", ""),
+    ("total_s", "total s", ".2f"),
+    ("convert_s", "convert s", ".2f"),
+    ("pts_per_s", "points/s", ",.0f"),
+    ("peak_rss_mb", "peak RSS MB", ".0f"),
+    ("rss_before_mb", "RSS before MB", ".0f"),
+    ("time_ratio", "time ×scanclean", ".2f"),
+    ("rss_ratio", "RSS ×scanclean", ".2f"),
+]
+
+
+def _row(record: dict[str, Any]) -> dict[str, Any]:
+    if "error" in record:
+        return {"method": record["method"], "stages": record["error"]}
+    t = record["timings_ms"]
+    total = t["total"] / 1e3
+    return {
+        **record,
+        "stages": _stages(t),
+        "total_s": total,
+        "convert_s": t.get("convert", 0.0) / 1e3,
+        "pts_per_s": record["n"] / total if total > 0 else None,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", nargs="+", type=int, default=[10_000, 100_000, 1_000_000])
+    parser.add_argument(
+        "--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS)
+    )
+    parser.add_argument("--budget", type=float, default=150.0, help="seconds per run (see doc)")
+    parser.add_argument("--child", nargs=2, metavar=("METHOD", "NPY"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        print(json.dumps(child(args.child[0], Path(args.child[1]))))
+        return
+
+    payload: dict[str, Any] = {"machine": machine(), "args": vars(args), "sizes": {}}
+    last: dict[str, tuple[int, float]] = {}  # method -> (size, seconds) of its last run
+    for size in sorted(args.sizes):
+        path = input_path(size)
+        rows: list[dict[str, Any]] = []
+        for method in args.methods:
+            if method in last:
+                prev_size, prev_s = last[method]
+                predicted = prev_s * size / prev_size
+                if predicted > args.budget:
+                    note = f"skipped: ~{predicted:.0f} s predicted > budget {args.budget:.0f} s"
+                    rows.append({"method": method, "stages": note, "skipped": True})
+                    continue
+            record = run_child(method, path, timeout=2 * args.budget)
+            row = _row(record)
+            if "total_s" in row:
+                last[method] = (size, row["wall_s"])
+            else:
+                last[method] = (size, float("inf"))
+            rows.append(row)
+        ours = next((r for r in rows if r["method"] == "scanclean" and "total_s" in r), None)
+        for r in rows:
+            if ours is not None and "total_s" in r:
+                r["time_ratio"] = r["total_s"] / ours["total_s"]
+                r["rss_ratio"] = r["peak_rss_mb"] / ours["peak_rss_mb"]
+        print(f"\n### {size:,} points (torus, 1 % noise, 10 % outliers)\n")
+        print(table(rows, COLUMNS))
+        if ours is not None and "ply_read_s" in ours:
+            print(
+                f"\nscanclean PLY I/O (binary little-endian, {size:,} points, core.plyio): "
+                f"read {ours['ply_read_s']:.3f} s, write {ours['ply_write_s']:.3f} s"
+            )
+        sys.stdout.flush()
+        payload["sizes"][str(size)] = rows
+        write_json("speed", payload)
+    print("\nJSON: bench/results/speed.json")
+
+
+if __name__ == "__main__":
+    main()
