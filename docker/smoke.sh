@@ -138,6 +138,7 @@ else
         if [ ! -s "$BASE_TARBALL" ]; then
             say "debootstrap bookworm + python3, python3-venv (about a minute)"
             ROOTFS=$(mktemp -d "$CACHE/rootfs.XXXXXX")
+            chmod 0755 "$ROOTFS" # becomes the image's /: mktemp made it 0700
             t0=$SECONDS
             nice debootstrap --variant=minbase --include=python3,python3-venv \
                 bookworm "$ROOTFS" >"$LOGS/debootstrap.log" 2>&1 ||
