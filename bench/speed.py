@@ -10,7 +10,9 @@ subprocess that loads that array and calls the method once, so the peak RSS
 (``ru_maxrss`` of the child) belongs to that run alone; it includes the interpreter, the
 method's libraries and the input array (``RSS before`` shows that baseline). A method whose
 time at the previous size, scaled linearly, exceeds ``--budget`` seconds is skipped; a child is
-killed after 2 × budget. For scanclean the child also times ``core.plyio`` reading the input as
+killed after 2 × budget. scanclean first runs once on 5,000 of the points so that loading its
+numba kernels (compiled once, cached on disk) is not timed; that warm-up is reported. For
+scanclean the child also times ``core.plyio`` reading the input as
 a binary little-endian PLY and writing it back, reported apart from the algorithm.
 """
 
@@ -60,6 +62,12 @@ def child(method: str, path: Path) -> dict[str, Any]:
     """Run ``method`` once on the array at ``path``; the measurement as a dict."""
     points = np.load(path)
     run = get_method(method)
+    warmup = None
+    if method.startswith("scanclean"):
+        # Load the numba kernels (compiled once, cached on disk) before the clock starts.
+        start = time.perf_counter()
+        run(points[:5000])
+        warmup = time.perf_counter() - start
     rss_before = _rss_mb()
     start = time.perf_counter()
     out = run(points)
@@ -73,6 +81,7 @@ def child(method: str, path: Path) -> dict[str, Any]:
         "wall_s": wall,
         "rss_before_mb": rss_before,
         "peak_rss_mb": peak,
+        "warmup_s": warmup,
     }
     if method.startswith("scanclean"):
         record |= _ply_io(points)
@@ -182,7 +191,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         if ours is not None and "ply_read_s" in ours:
             print(
                 f"\nscanclean PLY I/O (binary little-endian, {size:,} points, core.plyio): "
-                f"read {ours['ply_read_s']:.3f} s, write {ours['ply_write_s']:.3f} s"
+                f"read {ours['ply_read_s']:.3f} s, write {ours['ply_write_s']:.3f} s; "
+                f"warm-up (kernel load, 5,000 points) {ours['warmup_s']:.2f} s"
             )
         sys.stdout.flush()
         payload["sizes"][str(size)] = rows
