@@ -40,10 +40,10 @@ class Problem(BaseModel):
 class ProblemTypeInfo(BaseModel):
     """Description of one problem type (the target of a problem's ``type`` URI)."""
 
-    type: str
-    title: str
-    status: int
-    description: str
+    type: str = Field(description="The type URI, '/problems/<slug>'.")
+    title: str = Field(description="Short summary.")
+    status: int = Field(description="HTTP status of documents of this type.")
+    description: str = Field(description="When it happens and what to do.")
 
 
 class Progress(BaseModel):
@@ -70,9 +70,9 @@ class Timings(BaseModel):
     """Per-stage wall time in milliseconds (a disabled stage reports 0)."""
 
     scale: float = Field(0.0, description="Measuring spacing and noise level.")
-    large_scale: float
-    small_scale: float
-    total: float
+    large_scale: float = Field(description="Stage 1: outlier deletion and fuzzy c-means.")
+    small_scale: float = Field(description="Stage 2: mean shift and trilateral filter.")
+    total: float = Field(description="The whole pipeline.")
 
 
 class Stats(BaseModel):
@@ -95,7 +95,7 @@ class InputInfo(BaseModel):
 class Links(BaseModel):
     """Related resources."""
 
-    self: str
+    self: str = Field(description="This job.")
     result: str = Field(description="The cleaned PLY (once succeeded).")
     labels: str = Field(description="Label per input point (once succeeded).")
 
@@ -105,9 +105,9 @@ class Job(BaseModel):
 
     id: str = Field(description="Unguessable job id.")
     status: JobStatus
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
+    created_at: datetime = Field(description="When the upload was accepted (UTC).")
+    started_at: datetime | None = Field(description="When a worker picked the job up.")
+    finished_at: datetime | None = Field(description="When the job reached its final state.")
     progress: Progress
     input: InputInfo
     params: DenoiseParams = Field(description="The parameters as requested (defaults filled).")
@@ -122,7 +122,7 @@ class Job(BaseModel):
 class Labels(BaseModel):
     """One label per input point, in input order."""
 
-    job_id: str
+    job_id: str = Field(description="The job.")
     count: int = Field(description="Number of labels (= input vertices).")
     legend: dict[str, int] = Field(description="Label names and their values.")
     labels: list[int] = Field(description="0 = kept, 1 = outlier, 2 = invalid.")
@@ -137,11 +137,11 @@ class Health(BaseModel):
 class Readiness(BaseModel):
     """Readiness: whether new jobs would be admitted and run."""
 
-    ready: bool
+    ready: bool = Field(description="All checks pass.")
     draining: bool = Field(description="Shutting down: new jobs are refused.")
     workers: int = Field(description="Configured worker processes.")
-    workers_alive: int
-    queued: int
-    running: int
-    disk_free_bytes: int
-    min_free_bytes: int
+    workers_alive: int = Field(description="Worker processes currently alive.")
+    queued: int = Field(description="Jobs waiting for a worker.")
+    running: int = Field(description="Jobs being processed.")
+    disk_free_bytes: int = Field(description="Free space on the data dir's file system.")
+    min_free_bytes: int = Field(description="Free space below which the service is not ready.")

@@ -22,7 +22,7 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 NPY_MEDIA_TYPE = "application/x-npy"
 _AUTH = ("unauthorized",)
-_LOOKUP = (*_AUTH, "unknown-job")
+_LOOKUP = (*_AUTH, "unknown-job", "invalid-request")
 LABEL_LEGEND = {"kept": 0, "outlier": 1, "invalid": 2}
 
 IdempotencyKey = Annotated[

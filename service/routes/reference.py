@@ -23,7 +23,7 @@ async def params_schema() -> dict[str, Any]:
 @router.get(
     "/problems/{slug}",
     summary="Describe a problem type",
-    responses=problem_responses("not-found"),
+    responses=problem_responses("not-found", "invalid-request"),
 )
 async def problem_type(slug: str) -> ProblemTypeInfo:
     """What a problem `type` URI (`/problems/<slug>`) means."""

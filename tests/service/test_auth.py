@@ -1,0 +1,51 @@
+"""API keys: 401 without a valid key, and a key sees only its own jobs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
+
+pytestmark = pytest.mark.anyio
+
+ALPHA = {"Authorization": "Bearer alpha-key"}
+BETA = {"Authorization": "Bearer beta-key"}
+
+
+async def test_keys_guard_the_job_endpoints(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path, api_keys=("alpha-key", "beta-key"))
+    async with running_app(settings) as (_app, client):
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic YTpi"}):
+            r = await client.post("/v1/jobs", files=upload(make_ply()), headers=headers)
+            assert_problem(r, 401, "unauthorized")
+            assert r.headers["www-authenticate"].startswith("Bearer")
+        assert list((tmp_path / "jobs").iterdir()) == []
+        assert_problem(
+            await client.post("/v1/denoise", files=upload(make_ply())), 401, "unauthorized"
+        )
+
+        r = await client.post("/v1/jobs", files=upload(make_ply()), headers=ALPHA)
+        assert r.status_code == 202
+        job_id = r.json()["id"]
+        client.headers.update(ALPHA)
+        await wait_finished(client, job_id)
+        for suffix in ("", "/result", "/labels"):
+            assert (
+                await client.get(f"/v1/jobs/{job_id}{suffix}", headers=ALPHA)
+            ).status_code == 200
+            other = await client.get(f"/v1/jobs/{job_id}{suffix}", headers=BETA)
+            assert assert_problem(other, 404, "unknown-job")["job_id"] == job_id
+        assert_problem(await client.delete(f"/v1/jobs/{job_id}", headers=BETA), 404, "unknown-job")
+        assert (tmp_path / "jobs" / job_id).exists()
+        # the same Idempotency-Key under two keys names two different jobs
+        key = {"Idempotency-Key": "k1"}
+        a = await client.post("/v1/jobs", files=upload(make_ply(seed=1)), headers=ALPHA | key)
+        b = await client.post("/v1/jobs", files=upload(make_ply(seed=1)), headers=BETA | key)
+        assert a.status_code == b.status_code == 202
+        assert a.json()["id"] != b.json()["id"]
+        # operational endpoints stay open
+        client.headers.clear()
+        assert (await client.get("/healthz")).status_code == 200
+        assert (await client.get("/v1/params/schema")).status_code == 200
+        assert (await client.delete(f"/v1/jobs/{job_id}", headers=ALPHA)).status_code == 204

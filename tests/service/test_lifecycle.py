@@ -1,0 +1,131 @@
+"""Start-up recovery, TTL expiry, draining, graceful shutdown, half-received uploads."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
+
+from service import jobfiles
+from service.app import create_app
+from service.jobfiles import JobState, JobStatus
+from service.jobs import new_job_id
+
+pytestmark = pytest.mark.anyio
+
+
+def plant_job(data_dir: Path, status: JobStatus, *, ply: bytes | None = None) -> str:
+    job_id = new_job_id()
+    job_dir = data_dir / "jobs" / job_id
+    job_dir.mkdir(parents=True)
+    (job_dir / jobfiles.INPUT).write_bytes(ply or make_ply())
+    (job_dir / jobfiles.PARAMS).write_text("{}")
+    jobfiles.write_state(
+        job_dir, JobState(id=job_id, owner="", status=status, created_at=time.time() - 5)
+    )
+    return job_id
+
+
+async def test_restart_fails_running_requeues_queued_and_cleans_debris(tmp_path: Path) -> None:
+    was_running = plant_job(tmp_path, JobStatus.RUNNING)
+    was_queued = plant_job(tmp_path, JobStatus.QUEUED)
+    (tmp_path / "jobs" / "half-admitted").mkdir()
+    (tmp_path / "tmp" / "half-upload").mkdir(parents=True)
+    async with running_app(settings_for(tmp_path)) as (_app, client):
+        failed = (await client.get(f"/v1/jobs/{was_running}")).json()
+        assert failed["status"] == "failed"
+        assert failed["error"]["type"] == "/problems/server-restarted"
+        resumed = await wait_finished(client, was_queued)
+        assert resumed["status"] == "succeeded"
+        assert not (tmp_path / "jobs" / "half-admitted").exists()
+        assert list((tmp_path / "tmp").iterdir()) == []
+
+
+async def test_finished_jobs_expire_after_ttl(tmp_path: Path) -> None:
+    async with running_app(settings_for(tmp_path, job_ttl_s=1.0)) as (_app, client):
+        job_id = (await client.post("/v1/jobs", files=upload(make_ply()))).json()["id"]
+        await wait_finished(client, job_id)
+        deadline = time.monotonic() + 10
+        while (tmp_path / "jobs" / job_id).exists():  # the sweeper deletes the folder
+            assert time.monotonic() < deadline, "job folder not swept"
+            await asyncio.sleep(0.1)
+        assert_problem(await client.get(f"/v1/jobs/{job_id}"), 404, "unknown-job")
+
+
+async def test_draining_refuses_new_jobs_and_is_not_ready(tmp_path: Path) -> None:
+    async with running_app(settings_for(tmp_path)) as (app, client):
+        app.state.store.draining = True
+        r = await client.post("/v1/jobs", files=upload(make_ply()))
+        assert_problem(r, 503, "draining")
+        assert r.headers["retry-after"]
+        ready = await client.get("/readyz")
+        assert ready.status_code == 503
+        assert ready.json()["draining"] is True
+        assert ready.json()["ready"] is False
+        assert list((tmp_path / "jobs").iterdir()) == []
+
+
+async def test_shutdown_cancels_running_jobs_after_grace_and_keeps_queued(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path, test_fault="hang-worker", shutdown_grace_s=0.5)
+    async with running_app(settings) as (_app, client):
+        running = (await client.post("/v1/jobs", files=upload(make_ply(seed=1)))).json()["id"]
+        queued = (await client.post("/v1/jobs", files=upload(make_ply(seed=2)))).json()["id"]
+        deadline = time.monotonic() + 20
+        while (await client.get(f"/v1/jobs/{running}")).json()["status"] != "running":
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.05)
+        t0 = time.monotonic()
+    assert time.monotonic() - t0 < 10
+    cancelled = jobfiles.read_state(tmp_path / "jobs" / running)
+    assert cancelled is not None
+    assert cancelled.status is JobStatus.CANCELLED
+    assert cancelled.error is not None
+    assert cancelled.error["type"] == "/problems/cancelled"
+    assert "shut down" in cancelled.error["detail"]
+    kept = jobfiles.read_state(tmp_path / "jobs" / queued)
+    assert kept is not None
+    assert kept.status is JobStatus.QUEUED
+
+
+async def test_half_received_upload_leaves_nothing(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path)
+    app = create_app(settings)
+    boundary = "zz"
+    part = (
+        f'--{boundary}\r\nContent-Disposition: form-data; name="scan"; filename="a.ply"\r\n\r\n'
+    ).encode() + make_ply()[:5000]
+    messages: list[dict[str, Any]] = [
+        {"type": "http.request", "body": part, "more_body": True},
+        {"type": "http.disconnect"},
+    ]
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/v1/jobs",
+        "raw_path": b"/v1/jobs",
+        "query_string": b"",
+        "root_path": "",
+        "headers": [(b"content-type", f"multipart/form-data; boundary={boundary}".encode())],
+        "client": ("127.0.0.1", 1),
+        "server": ("test", 80),
+    }
+    async with app.router.lifespan_context(app):
+        await app(scope, receive, send)
+    assert sent[0]["status"] == 422
+    assert list((tmp_path / "jobs").iterdir()) == []
+    assert list((tmp_path / "tmp").iterdir()) == []
