@@ -232,8 +232,6 @@ def parse_header(data: bytes) -> Header:
     """
     if not (data.startswith((b"ply\n", b"ply\r\n")) or data.rstrip(b"\r") == b"ply"):
         raise PlyFormatError("not a PLY file: the first line must be 'ply'", line=1)
-    if b"end_header" not in data:
-        raise PlyFormatError("the header has no 'end_header' line")
     encoding: Encoding | None = None
     comments: list[str] = []
     obj_info: list[str] = []
@@ -242,7 +240,7 @@ def parse_header(data: bytes) -> Header:
     while True:
         end = data.find(b"\n", pos)
         if end < 0:
-            if pos >= len(data):  # 'end_header' occurs in the file, but not as a header line
+            if pos >= len(data):
                 raise PlyFormatError("the header has no 'end_header' line", line=lineno)
             end = len(data)
         raw, pos, lineno = data[pos:end].rstrip(b"\r"), min(end + 1, len(data)), lineno + 1
@@ -267,6 +265,8 @@ def parse_header(data: bytes) -> Header:
             elements[-1][2].append(_parse_property(words, lineno, elements[-1]))
         elif keyword == "end_header":
             break
+        elif keyword and b"end_header" not in data:
+            raise PlyFormatError("the header has no 'end_header' line", line=lineno)
         elif keyword:
             raise PlyFormatError(f"unknown header keyword '{keyword}'", line=lineno)
     if encoding is None:
@@ -458,7 +458,7 @@ def _ascii_element(
         short = np.flatnonzero(ptr >= ends)
         if short.size:
             r = int(short[0])
-            raise fail(f"expected more than {lengths[r]} values on the line", r, p.name)
+            raise fail(f"too few values on the line ({lengths[r]}): no '{p.name}'", r, p.name)
         head = values[ptr]
         if p.count_type is None:
             column, bad, message = _convert(head, p.type_name)
@@ -493,7 +493,9 @@ def _ascii_element(
     extra = np.flatnonzero(ptr != ends)
     if extra.size:
         r = int(extra[0])
-        raise fail(f"expected {ptr[r] - starts[r]} values on the line, found {lengths[r]}", r)
+        raise fail(
+            f"too many values on the line ({lengths[r]}; the row has {ptr[r] - starts[r]})", r
+        )
     return PlyElement(spec.name, spec.count, tuple(props))
 
 
