@@ -1,0 +1,93 @@
+"""core.trilateral: the normalised trilateral filter along the normal (Eq. 8, Step 4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.features import local_frames
+from core.mean_shift import Modes, cluster_modes, mean_shift
+from core.neighbors import build_tree, knn
+from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
+
+K = 24
+
+
+def _filter(
+    points: np.ndarray, *, flip: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, Modes]:
+    """Stage 2 once, with the pipeline's default widths (DESIGN §2)."""
+    dist, idx = knn(build_tree(points), points, K)
+    frames = local_frames(points, idx)
+    h_s = float(np.median(dist[:, -1]))
+    h_k = max(2 * float(np.std(frames.curvature)), 0.02)
+    bw = {"spatial_bandwidth": h_s, "normal_bandwidth": 0.5, "curvature_bandwidth": h_k}
+    modes = mean_shift(points, frames.normals, frames.curvature, idx, **bw)
+    segments = cluster_modes(modes, idx, **bw)
+    if flip is not None:
+        modes = Modes(
+            modes.positions,
+            np.where(flip[:, None], -modes.normals, modes.normals),
+            modes.curvature,
+        )
+    widths = TrilateralWidths(
+        spatial=h_s / 2,
+        offset=max(2 * offset_spread(points, frames.normals, idx), 1e-9 * h_s),
+        curvature=max(float(np.std(frames.curvature)), 0.01),
+    )
+    out, shift = trilateral_filter(
+        points, modes, segments, idx, widths, normal_bandwidth=0.5, curvature_bandwidth=h_k
+    )
+    return out, shift, modes
+
+
+def _noisy_plane(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
+    xy = rng.uniform(-1, 1, size=(n, 2))
+    return np.column_stack([xy, sigma * rng.normal(size=n)])
+
+
+def test_perfect_plane_has_zero_displacement(rng: np.random.Generator) -> None:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    flat = np.column_stack([rng.uniform(-1, 1, size=(3000, 2)), np.zeros(3000)])
+    points = flat @ q.T + [10.0, -3.0, 2.0]
+    out, shift, _ = _filter(points)
+    assert np.max(np.abs(shift)) < 1e-9
+    np.testing.assert_allclose(out, points, atol=1e-9)
+
+
+def test_offset_spread_is_zero_on_a_plane_and_the_noise_on_a_noisy_one(
+    rng: np.random.Generator,
+) -> None:
+    flat = _noisy_plane(rng, 3000, 0.0)
+    normals = np.tile([0.0, 0.0, 1.0], (3000, 1))
+    _, idx = knn(build_tree(flat), flat, K)
+    assert offset_spread(flat, normals, idx) == 0.0
+    noisy = _noisy_plane(rng, 3000, 0.01)
+    _, idx = knn(build_tree(noisy), noisy, K)
+    # The std of q_j - v_i along z: sqrt(1 + 1/K)·σ·(K-1)/K-ish; between 0.8σ and 1.2σ.
+    assert offset_spread(noisy, normals, idx) == pytest.approx(0.01, rel=0.2)
+
+
+@pytest.mark.parametrize("sigma", [0.005, 0.01])
+def test_noisy_plane_rms_offset_decreases(rng: np.random.Generator, sigma: float) -> None:
+    points = _noisy_plane(rng, 5000, sigma)
+    out, _, _ = _filter(points)
+    interior = np.all(np.abs(points[:, :2]) < 0.9, axis=1)
+    before = float(np.sqrt(np.mean(points[interior, 2] ** 2)))
+    after = float(np.sqrt(np.mean(out[interior, 2] ** 2)))
+    assert after < 0.7 * before, f"RMS {before:.4g} -> {after:.4g}"
+
+
+def test_points_move_along_their_filtered_normals_only(rng: np.random.Generator) -> None:
+    points = _noisy_plane(rng, 3000, 0.01)
+    out, shift, modes = _filter(points)
+    np.testing.assert_allclose(out - points, shift[:, None] * modes.normals, atol=1e-15)
+
+
+def test_filter_does_not_depend_on_the_sign_of_the_normals(rng: np.random.Generator) -> None:
+    points = _noisy_plane(rng, 3000, 0.01)
+    flip = rng.random(3000) < 0.5
+    a, shift_a, _ = _filter(points)
+    b, shift_b, _ = _filter(points, flip=flip)
+    np.testing.assert_allclose(b, a, atol=1e-12)
+    np.testing.assert_allclose(shift_b, np.where(flip, -shift_a, shift_a), atol=1e-12)
