@@ -69,7 +69,7 @@ def valid_name(name: str) -> bool:
     return bool(name) and name.split() == [name] and name.isprintable()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ScalarProperty:
     """One scalar column: ``values`` is ``(n,)`` in the dtype of ``type_name``."""
 
@@ -88,7 +88,7 @@ class ScalarProperty:
         _freeze(self, "values")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ListProperty:
     """One list column: ``counts`` ``(n,) int64``; ``values`` ``(counts.sum(),)``, row order."""
 
@@ -120,7 +120,7 @@ class ListProperty:
 Property: TypeAlias = ScalarProperty | ListProperty
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlyElement:
     """A named table of ``count`` rows whose columns are ``properties`` (in file order)."""
 
@@ -236,7 +236,7 @@ def parse_header(data: bytes) -> Header:
     comments: list[str] = []
     obj_info: list[str] = []
     elements: list[tuple[str, int, list[PropSpec], int]] = []
-    pos, lineno = data.index(b"\n") + 1, 1
+    pos, lineno = data.find(b"\n") + 1 or len(data), 1
     while True:
         end = data.find(b"\n", pos)
         if end < 0:
@@ -247,7 +247,9 @@ def parse_header(data: bytes) -> Header:
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError:
-            raise PlyFormatError("header line is not text", line=lineno) from None
+            raise PlyFormatError("header line is not UTF-8 text", line=lineno) from None
+        if "\r" in text:
+            raise PlyFormatError("stray carriage return in a header line", line=lineno)
         words = text.split()
         keyword = words[0] if words else ""
         if keyword in ("comment", "obj_info"):
@@ -630,6 +632,8 @@ def _binary_fixed_counts(
             return None
         fields += [(f"c{j}", code), (f"v{j}", order + PLY_TYPES[p.type_name], (first[j],))]
         q += np.dtype(code).itemsize + first[j] * dtype_of(p.type_name).itemsize
+        if q > len(data):
+            return None
     dt = np.dtype(fields)
     if spec.count * dt.itemsize > len(data) - pos:
         return None

@@ -67,7 +67,7 @@ INDEX_LISTS = ("vertex_indices", "vertex_index")
 RASTER_ELEMENTS = ("range_grid",)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlyCloud:
     """A PLY file in memory: a ``vertex`` element with scalar ``x y z``, and anything else.
 

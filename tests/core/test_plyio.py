@@ -349,6 +349,17 @@ def test_with_vertex_properties_rejects(
         read_ply(DATA / "golden_ascii.ply").with_vertex_properties(props)
 
 
+def test_clouds_are_immutable() -> None:
+    cloud = read_ply(DATA / "golden_ascii.ply")
+    red = cloud.vertex_property("red")
+    red[:] = 0  # a copy
+    assert cloud.vertex_property("red")[0] == 255
+    prop = cloud.element("vertex").property("red")
+    assert prop is not None
+    with pytest.raises(ValueError, match="read-only"):
+        prop.values[0] = 1
+
+
 def test_property_lookup_errors() -> None:
     cloud = read_ply(DATA / "golden_ascii.ply")
     with pytest.raises(KeyError, match="no vertex property 'nope'"):
@@ -391,6 +402,9 @@ def _case(name: str, data: bytes, match: str, **fields: object) -> Any:
 MALFORMED = [
     _case("bad magic", b"PLY\nformat ascii 1.0\n", "not a PLY file", line=1),
     _case("empty", b"", "not a PLY file", line=1),
+    _case("magic only", b"ply", "no 'end_header' line"),
+    _case("stray CR", b"ply\nformat ascii 1.0\ncomment a\rb\n", "stray carriage return", line=3),
+    _case("not text", b"ply\nformat ascii 1.0\ncomment \xff\n", "not UTF-8 text", line=3),
     _case("format fields", b"ply\nformat ascii\nend_header\n", "malformed 'format' line", line=2),
     _case("format name", b"ply\nformat binary 1.0\n", "unknown format 'binary'", line=2),
     _case("version", b"ply\nformat ascii 2.0\n", r"unsupported PLY version '2.0'", line=2),
@@ -656,6 +670,7 @@ def test_bunny_reconstruction_faces() -> None:
     assert faces.counts.size == 69_451
     assert np.all(faces.counts == 3)
     assert faces.values.max() < cloud.vertex_count
+    assert_same_cloud(read_ply(ply_bytes(cloud, encoding="binary_little_endian")), cloud)
 
 
 def test_mug_scene_binary_with_nan() -> None:
