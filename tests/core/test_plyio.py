@@ -177,6 +177,20 @@ def test_binary_goldens_agree_with_plyfile() -> None:
 
 
 @pytest.mark.parametrize("encoding", ENCODINGS)
+def test_plyfile_reads_what_we_write(encoding: Encoding) -> None:
+    """An independent reader sees the same values in our output."""
+    cloud = read_ply(DATA / "golden_ascii.ply")
+    theirs = plyfile.PlyData.read(io.BytesIO(ply_bytes(cloud, encoding=encoding)))
+    assert list(theirs.comments) == list(cloud.comments)
+    for name in cloud.vertex_property_names:
+        column = theirs["vertex"][name]
+        assert column.dtype.newbyteorder("=") == cloud.vertex_property(name).dtype
+        np.testing.assert_array_equal(column, cloud.vertex_property(name))
+    faces = [np.asarray(r).tolist() for r in theirs["face"]["vertex_indices"]]
+    assert faces == lists(cloud, "face")
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
 @pytest.mark.parametrize("name", GOLDEN)
 def test_round_trip_every_encoding(name: str, encoding: Encoding) -> None:
     cloud = read_ply(DATA / name)
@@ -223,8 +237,8 @@ def test_zero_vertices_is_an_empty_cloud(encoding: Encoding) -> None:
     assert cloud.comments == ("nothing",)
 
 
-def test_from_points_is_double_binary_little_endian() -> None:
-    pts = np.random.default_rng(3).normal(size=(10, 3))
+def test_from_points_is_double_binary_little_endian(rng: np.random.Generator) -> None:
+    pts = rng.normal(size=(10, 3))
     cloud = PlyCloud.from_points(pts)
     data = ply_bytes(cloud)
     assert data.startswith(b"ply\nformat binary_little_endian 1.0\n")
