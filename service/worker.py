@@ -153,7 +153,11 @@ def worker_loop(conn: Connection) -> None:
     """
     for key, value in WORKER_ENV.items():  # already set by the pool; kept for other launchers
         os.environ.setdefault(key, value)
-    logging.basicConfig(stream=sys.stderr, level=logging.WARNING)
+    from service.logs import JsonFormatter
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter())
+    logging.basicConfig(level=logging.WARNING, handlers=[handler])
     import core.pipeline  # noqa: F401  (pay the import once, before the first job)
 
     conn.send(("ready", None))

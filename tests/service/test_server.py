@@ -1,0 +1,277 @@
+"""Integration: a real server (``python -m service``, uvicorn, 2 worker processes) on a free
+loopback port, driven over HTTP with the raw Stanford bunny scans."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from _svc import REPO, SCANS, make_ply
+
+from core.plyio import read_ply
+from service import jobfiles
+
+pytestmark = pytest.mark.slow
+
+BUNNY = SCANS / "bun045.ply"
+
+
+@dataclass
+class Server:
+    url: str
+    data_dir: Path
+    proc: subprocess.Popen[bytes]
+    log: Path
+
+    def client(self, **kwargs: Any) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=60, **kwargs)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def start_server(tmp: Path, **env: str) -> Server:
+    port = free_port()
+    data_dir = tmp / "data"
+    log = tmp / "server.log"
+    environ = os.environ | {
+        "SCANCLEAN_DATA_DIR": str(data_dir),
+        "SCANCLEAN_WORKERS": "2",
+        "SCANCLEAN_QUEUE_SIZE": "4",
+        "SCANCLEAN_SHUTDOWN_GRACE_S": "30",
+    } | env  # fmt: skip
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port)],
+            env=environ,
+            cwd=REPO,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    server = Server(f"http://127.0.0.1:{port}", data_dir, proc, log)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, log.read_text()
+        try:
+            if httpx.get(server.url + "/readyz", timeout=2).status_code == 200:
+                return server
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    proc.kill()
+    raise AssertionError("server did not become ready:\n" + log.read_text())
+
+
+#: uvicorn shuts down cleanly on SIGTERM, then re-raises the signal (exit status -15).
+CLEAN_EXIT = (0, -signal.SIGTERM)
+
+
+def stop_server(server: Server) -> int:
+    server.proc.send_signal(signal.SIGTERM)
+    try:
+        return server.proc.wait(60)
+    except subprocess.TimeoutExpired:
+        server.proc.kill()
+        raise
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    srv = start_server(tmp_path_factory.mktemp("server"))
+    yield srv
+    assert stop_server(srv) in CLEAN_EXIT, srv.log.read_text()[-3000:]
+    assert '"service stopped"' in srv.log.read_text()
+
+
+def files(ply: bytes, name: str = "scan.ply") -> dict[str, Any]:
+    return {"scan": (name, ply, "application/octet-stream")}
+
+
+def poll(client: httpx.Client, job_id: str, timeout: float = 120) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        body: dict[str, Any] = client.get(f"/v1/jobs/{job_id}").json()
+        if body["status"] in ("succeeded", "failed", "cancelled"):
+            return body
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} did not finish")
+
+
+def wait_running_pid(server: Server, client: httpx.Client, job_id: str) -> int:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if client.get(f"/v1/jobs/{job_id}").json()["status"] == "running":
+            state = jobfiles.read_state(server.data_dir / "jobs" / job_id)
+            assert state is not None
+            assert state.worker_pid is not None
+            return state.worker_pid
+        time.sleep(0.05)
+    raise AssertionError("job never ran")
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); count it as gone
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split(") ")[-1][:1] != "Z"
+
+
+def test_bunny_scan_end_to_end(server: Server) -> None:
+    raw = BUNNY.read_bytes()
+    source = read_ply(raw)
+    with server.client() as client:
+        r = client.post("/v1/jobs", files=files(raw, "bun045.ply"))
+        assert r.status_code == 202, r.text
+        assert r.json()["input"]["points"] == source.vertex_count == 40097
+        job = poll(client, r.json()["id"])
+        assert job["status"] == "succeeded", job
+        counts = job["stats"]["counts"]
+        assert counts["input"] == source.vertex_count
+        assert 0 < counts["outlier"] < counts["kept"]
+
+        result = read_ply(client.get(job["links"]["result"]).content)
+        assert result.vertex_count == counts["kept"]
+        assert result.encoding == source.encoding
+        assert set(source.vertex_property_names) <= set(result.vertex_property_names)
+        assert [e.name for e in result.elements] == [e.name for e in source.elements]
+        idx = result.vertex_property("source_index")
+        for name in source.vertex_property_names:
+            if name not in "xyz":  # every other vertex property is carried over unchanged
+                np.testing.assert_array_equal(
+                    result.vertex_property(name), source.vertex_property(name)[idx]
+                )
+        moved = np.linalg.norm(result.points() - source.points()[idx], axis=1)
+        assert np.median(moved) < 0.001  # denoising moves points by a fraction of a mm
+
+        labels = client.get(job["links"]["labels"]).json()
+        assert labels["count"] == source.vertex_count
+        arr = np.asarray(labels["labels"])
+        np.testing.assert_array_equal(np.flatnonzero(arr == 0), np.sort(idx))
+        assert int((arr == 1).sum()) == counts["outlier"]
+
+
+def test_one_shot_denoise_of_a_bunny_scan(server: Server) -> None:
+    raw = (SCANS / "bun000.ply").read_bytes()
+    with server.client() as client:
+        r = client.post("/v1/denoise", files=files(raw, "bun000.ply"))
+        assert r.status_code == 200, r.text
+        stages = {
+            part.split(";")[0].strip(): float(part.split("dur=")[1])
+            for part in r.headers["server-timing"].split(",")
+        }
+        assert stages["large_scale"] > 0
+        assert stages["small_scale"] > 0
+        assert stages["total"] >= stages["large_scale"]
+        counts = dict(kv.split("=") for kv in r.headers["scanclean-counts"].split(";"))
+        assert read_ply(r.content).vertex_count == int(counts["kept"])
+        job = client.get(f"/v1/jobs/{r.headers['scanclean-job-id']}").json()
+        assert job["stats"]["counts"]["kept"] == int(counts["kept"])
+
+
+def test_cancelling_a_running_job_stops_its_process(server: Server) -> None:
+    with server.client() as client:
+        job_id = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
+        pid = wait_running_pid(server, client, job_id)
+        assert pid_alive(pid)
+        t0 = time.monotonic()
+        assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
+        while pid_alive(pid):
+            assert time.monotonic() - t0 < 2.0, "worker still alive 2 s after DELETE"
+            time.sleep(0.02)
+        assert not (server.data_dir / "jobs" / job_id).exists()
+        assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+        follow_up = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
+        assert poll(client, follow_up)["status"] == "succeeded"
+
+
+def test_killed_worker_fails_only_its_job(server: Server) -> None:
+    with server.client() as client:
+        restarts_before = _metric(client, 'scanclean_pool_restarts_total{reason="crashed"}')
+        victim = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
+        bystander = client.post("/v1/jobs", files=files(make_ply(2000, seed=3))).json()["id"]
+        pid = wait_running_pid(server, client, victim)
+        os.kill(pid, signal.SIGKILL)
+        failed = poll(client, victim)
+        assert failed["status"] == "failed"
+        assert failed["error"]["type"] == "/problems/worker-crashed"
+        assert "signal 9" in failed["error"]["detail"]
+        assert poll(client, bystander)["status"] == "succeeded"
+        after = client.post("/v1/jobs", files=files(make_ply(2000, seed=4))).json()["id"]
+        assert poll(client, after)["status"] == "succeeded"
+        restarts = _metric(client, 'scanclean_pool_restarts_total{reason="crashed"}')
+        assert restarts == restarts_before + 1
+        assert client.get("/readyz").json()["workers_alive"] == 2
+
+
+def _metric(client: httpx.Client, name: str) -> float:
+    for line in client.get("/metrics").text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[-1])
+    raise AssertionError(name)
+
+
+def test_concurrent_uploads_none_lost(server: Server) -> None:
+    clouds = [make_ply(2000, seed=100 + i) for i in range(24)]
+
+    async def one(client: httpx.AsyncClient, ply: bytes) -> tuple[str, Any]:
+        r = await client.post("/v1/jobs", files=files(ply))
+        if r.status_code == 503:
+            assert r.headers["content-type"].startswith("application/problem+json")
+            assert r.json()["type"] == "/problems/overloaded"
+            assert int(r.headers["retry-after"]) >= 1
+            return "refused", None
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        while True:
+            body = (await client.get(f"/v1/jobs/{job_id}")).json()
+            if body["status"] not in ("queued", "running"):
+                return body["status"], job_id
+            await asyncio.sleep(0.1)
+
+    async def main() -> list[tuple[str, Any]]:
+        limits = httpx.Limits(max_connections=32)
+        async with httpx.AsyncClient(base_url=server.url, timeout=120, limits=limits) as client:
+            return await asyncio.wait_for(
+                asyncio.gather(*(one(client, ply) for ply in clouds)), timeout=180
+            )
+
+    before = set((server.data_dir / "jobs").iterdir())
+    outcomes = asyncio.run(main())
+    statuses = [s for s, _ in outcomes]
+    assert len(outcomes) == 24
+    assert set(statuses) <= {"succeeded", "refused"}, statuses
+    assert statuses.count("succeeded") >= 6  # 2 running + 4 queued fit at any time
+    accepted = {job_id for s, job_id in outcomes if s == "succeeded"}
+    created = {p.name for p in set((server.data_dir / "jobs").iterdir()) - before}
+    assert created == accepted  # every admitted upload is a job; no refused one left files
+
+
+def test_sigterm_lets_the_running_job_finish(tmp_path: Path) -> None:
+    srv = start_server(tmp_path)
+    with srv.client() as client:
+        job_id = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
+        wait_running_pid(srv, client, job_id)
+    assert stop_server(srv) in CLEAN_EXIT
+    state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
+    assert state is not None
+    assert state.status.value == "succeeded"
+    assert '"service stopped"' in srv.log.read_text()
