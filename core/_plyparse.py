@@ -71,7 +71,17 @@ def valid_name(name: str) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class ScalarProperty:
-    """One scalar column: ``values`` is ``(n,)`` in the dtype of ``type_name``."""
+    """One scalar column of an element.
+
+    Parameters
+    ----------
+    name : str
+        Property name (one header token).
+    type_name : str
+        PLY type as spelled in the header (``"float"``, ``"uint8"`` ...).
+    values : (n,) ndarray
+        One value per row, in the native-order dtype of ``type_name``; stored read-only.
+    """
 
     name: str
     type_name: str
@@ -90,7 +100,20 @@ class ScalarProperty:
 
 @dataclass(frozen=True, eq=False)
 class ListProperty:
-    """One list column: ``counts`` ``(n,) int64``; ``values`` ``(counts.sum(),)``, row order."""
+    """One list column of an element, as flat arrays.
+
+    Parameters
+    ----------
+    name : str
+        Property name (``"vertex_indices"`` ...).
+    count_type_name, type_name : str
+        PLY types of the per-row count and of the entries, as spelled in the header.
+    counts : (n,) int64 ndarray
+        Number of entries of each row (non-negative).
+    values : (counts.sum(),) ndarray
+        All entries, row after row, in the native-order dtype of ``type_name``; row ``i`` is
+        ``values[offsets[i]:offsets[i + 1]]``. Both arrays are stored read-only.
+    """
 
     name: str
     count_type_name: str
@@ -122,7 +145,17 @@ Property: TypeAlias = ScalarProperty | ListProperty
 
 @dataclass(frozen=True, eq=False)
 class PlyElement:
-    """A named table of ``count`` rows whose columns are ``properties`` (in file order)."""
+    """A named table of rows.
+
+    Parameters
+    ----------
+    name : str
+        Element name (``"vertex"``, ``"face"``, ``"range_grid"`` ...).
+    count : int
+        Number of rows.
+    properties : tuple of ScalarProperty or ListProperty
+        The columns in file order, each with ``count`` rows.
+    """
 
     name: str
     count: int

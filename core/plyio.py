@@ -250,6 +250,8 @@ def read_ply(source: str | os.PathLike[str] | bytes | BinaryIO) -> PlyCloud:
     PlyFormatError
         Any malformed input; ``line`` (header / ASCII), ``element``, ``row``, ``prop`` and
         ``offset`` (binary) say where. A file with zero vertices is not an error.
+    OSError
+        The path cannot be read.
     """
     if isinstance(source, bytes | bytearray | memoryview):
         data = bytes(source)
@@ -265,7 +267,15 @@ def read_ply(source: str | os.PathLike[str] | bytes | BinaryIO) -> PlyCloud:
 def write_ply(
     target: str | os.PathLike[str] | BinaryIO, cloud: PlyCloud, *, encoding: Encoding | None = None
 ) -> None:
-    """Write ``cloud`` to a path or binary stream in ``encoding`` (default ``cloud.encoding``)."""
+    """Write ``cloud`` to a path or binary stream in ``encoding`` (default ``cloud.encoding``).
+
+    Raises
+    ------
+    ValueError
+        Unknown encoding. ``PlyFormatError`` if a list is longer than its count type allows.
+    OSError
+        The path cannot be written.
+    """
     data = ply_bytes(cloud, encoding=encoding)
     if isinstance(target, str | os.PathLike):
         Path(target).write_bytes(data)
@@ -330,7 +340,7 @@ def _new_scalar(
         narrow = np.dtype(np.int32 if values.dtype.kind == "i" else np.uint32)
         info = np.iinfo(narrow)
         if values.size and (values.min() < info.min or values.max() > info.max):
-            raise ValueError(f"property {name!r}: int64 values do not fit PLY {narrow} ")
+            raise ValueError(f"property {name!r}: int64 values do not fit PLY {narrow}")
         values = values.astype(narrow)
     code = values.dtype.str[1:]
     if code not in CANONICAL_TYPES:
