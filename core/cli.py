@@ -200,10 +200,8 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
 
     # 1. Read.
     clock = time.perf_counter()
-    display("read", 0.0)
     cloud = _read(source)
     read_ms = _ms(clock)
-    display("read", 1.0)
 
     # 2. Denoise (``out`` carries the output encoding asked for).
     try:

@@ -13,11 +13,21 @@ Hypothesis runs derandomized (the same examples on every run, no example databas
 from __future__ import annotations
 
 import os
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
+
+# pytest's default ("prepend") import mode puts tests/ on sys.path ahead of the checkout, where
+# the folder tests/core (no __init__.py) would be picked up as a namespace package called
+# ``core`` and hide the real one's __init__ (the public API). The checkout goes first.
+# (The same is achieved by ``pythonpath = ["."]`` in pyproject's pytest settings.)
+_ROOT = str(Path(__file__).resolve().parents[1])
+if sys.path[:1] != [_ROOT]:
+    sys.path.insert(0, _ROOT)
 
 #: Base seed of the suite; change it to re-draw every random input at once.
 SUITE_SEED = 20140101

@@ -1,0 +1,426 @@
+"""core.cli: ``scanclean denoise / info / serve`` run in-process on temporary files."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import re
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.cli import ProgressDisplay, main
+from core.plyio import PlyCloud, read_ply, write_ply
+from core.synthetic import make_scan
+
+
+def _cloud(rng: np.random.Generator, n: int = 3000, *, nan_rows: int = 0) -> PlyCloud:
+    scan = make_scan("sphere", n, noise=0.004, outliers=0.05, rng=rng)
+    points = scan.points.copy()
+    points[:nan_rows] = np.nan
+    cloud = PlyCloud.from_points(points, encoding="binary_little_endian", comments=["test scan"])
+    cloud = cloud.with_vertex_properties({"intensity": np.arange(len(points), dtype=np.float32)})
+    return dataclasses.replace(cloud, obj_info=("scanner unit-test",))
+
+
+@pytest.fixture
+def scan_file(tmp_path: Path, rng: np.random.Generator) -> Path:
+    path = tmp_path / "in.ply"
+    write_ply(path, _cloud(rng))
+    return path
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _one_error_line(err: str) -> str:
+    """The single error line of ``err``: the last line; anything before is progress."""
+    lines = err.strip().splitlines()
+    assert lines, "nothing on stderr"
+    assert "Traceback" not in err
+    errors = [line for line in lines if line.startswith("scanclean: error: ")]
+    assert errors == lines[-1:], err
+    assert all(re.fullmatch(r"scanclean: \w+ \d+% \(.*\)", line) for line in lines[:-1]), err
+    return lines[-1]
+
+
+# -------------------------------------------------------------------------------- denoise
+
+
+def test_denoise_writes_the_cleaned_file_and_a_summary(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "out.ply"
+    code, out, err = _run(capsys, "denoise", str(scan_file), "-o", str(target))
+    assert code == 0, err
+    cloud = read_ply(target)
+    labels_in = read_ply(scan_file).vertex_count
+    # Every input property survives; the added ones follow.
+    assert cloud.vertex_property_names[:4] == ("x", "y", "z", "intensity")
+    assert {"label", "source_index", "segment", "nx", "ny", "nz"} <= set(
+        cloud.vertex_property_names
+    )
+    assert cloud.encoding == "binary_little_endian"
+    assert cloud.comments == ("test scan",)
+    assert cloud.obj_info == ("scanner unit-test",)
+    assert np.all(cloud.vertex_property("label") == 0)
+    assert np.all(np.isfinite(cloud.points()))
+    # The summary: counts per label, segments, scale, per-stage and I/O times.
+    kept = cloud.vertex_count
+    assert f"{labels_in:,} input" in out
+    assert f"{kept:,} kept" in out
+    assert f"{labels_in - kept:,} outlier" in out
+    assert "0 invalid" in out
+    for word in ("segments", "spacing", "noise", "radius", "min_neighbors", "k ", "passes"):
+        assert word in out
+    for stage in ("read", "scale", "large_scale", "small_scale", "denoise", "write"):
+        assert f"{stage} " in out
+    assert len(out.splitlines()) <= 24  # one screen
+    # Progress went to stderr (plain lines: the capture is not a terminal).
+    assert "large_scale 100%" in err
+    assert "small_scale 100%" in err
+
+
+def test_quiet_prints_nothing(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = _run(capsys, "denoise", str(scan_file), "-o", str(tmp_path / "o.ply"), "-q")
+    assert (code, out, err) == (0, "", "")
+    assert (tmp_path / "o.ply").is_file()
+
+
+def test_flags_override_the_params_file(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    params = tmp_path / "p.json"
+    params.write_text(
+        json.dumps({"small_scale": {"k": 20, "passes": 2}, "large_scale": {"mapping": "hard"}})
+    )
+    code, out, err = _run(
+        capsys, "denoise", str(scan_file), "-o", str(tmp_path / "o.ply"),
+        "--params", str(params), "--k", "16",
+    )  # fmt: skip
+    assert code == 0, err
+    assert "k 16 " in out  # the flag won
+    assert "passes 2" in out  # the file's other values stay
+    assert "mapping hard" in out
+
+
+def test_paper_settings(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = _run(
+        capsys, "denoise", str(scan_file), "-o", str(tmp_path / "o.ply"), "--paper"
+    )
+    assert code == 0, err
+    assert "min_neighbors 6 " in out
+    assert "mapping hard" in out
+    assert "k 12 " in out
+    assert "residual off" in out
+
+
+def test_stage_switches_leave_the_points_unchanged(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = tmp_path / "in.ply"
+    cloud = _cloud(rng, nan_rows=5)
+    write_ply(source, cloud)
+    target = tmp_path / "o.ply"
+    code, out, err = _run(
+        capsys, "denoise", str(source), "-o", str(target), "--no-large-scale", "--no-small-scale"
+    )
+    assert code == 0, err
+    result = read_ply(target)
+    np.testing.assert_array_equal(result.points(), cloud.points()[5:])
+    assert "5 invalid" in out
+    assert "stage 1   off" in out
+    assert "stage 2   off" in out
+
+
+def test_keep_removed_and_encoding(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "o.ply"
+    code, _, err = _run(
+        capsys,
+        "denoise",
+        str(scan_file),
+        "-o",
+        str(target),
+        "--keep-removed",
+        "--encoding",
+        "ascii",
+    )
+    assert code == 0, err
+    assert target.read_bytes().startswith(b"ply\nformat ascii 1.0\n")
+    cloud = read_ply(target)
+    assert cloud.vertex_count == read_ply(scan_file).vertex_count
+    labels = cloud.vertex_property("label")
+    assert set(np.unique(labels).tolist()) == {0, 1}
+    np.testing.assert_array_equal(
+        cloud.vertex_property("source_index"), np.arange(cloud.vertex_count)
+    )
+
+
+def test_radius_min_neighbors_and_passes_flags_reach_the_parameters(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = _run(
+        capsys,
+        "denoise",
+        str(scan_file),
+        "-o",
+        str(tmp_path / "o.ply"),
+        "--radius",
+        "0.125",
+        "--min-neighbors",
+        "7",
+        "--passes",
+        "2",
+    )
+    assert code == 0, err
+    assert "radius 0.125 " in out
+    assert "min_neighbors 7 " in out
+    assert "passes 2" in out
+
+
+def test_example(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / "example_clean.ply"
+    code, out, err = _run(capsys, "denoise", "--example", "-o", str(target))
+    assert code == 0, err
+    assert "21,000 input" in out
+    cloud = read_ply(target)
+    assert 19_000 <= cloud.vertex_count < 21_000  # most of the 1,000 outliers went
+    assert any("synthetic" in c for c in cloud.comments)
+
+
+# ----------------------------------------------------------------------------------- info
+
+
+def test_info_prints_the_header_counts_and_spacing(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = tmp_path / "in.ply"
+    write_ply(source, _cloud(rng, 2000, nan_rows=7), encoding="ascii")
+    code, out, err = _run(capsys, "info", str(source))
+    assert code == 0, err
+    assert "format    ascii 1.0" in out
+    assert "element   vertex 2,100: double x, double y, double z, float intensity" in out
+    assert "comment   test scan" in out
+    assert "obj_info  scanner unit-test" in out
+    assert "2,093 finite   7 NaN/Inf" in out
+    spacing = float(out.split("median nearest-neighbour distance ")[1].split()[0])
+    assert 0.01 < spacing < 0.1  # ~ sqrt(4π / 2000) / 2 on the unit sphere
+    assert err == ""
+
+
+def test_info_lists_other_elements(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    source = tmp_path / "tri.ply"
+    source.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
+    )
+    code, out, _ = _run(capsys, "info", str(source))
+    assert code == 0
+    assert "element   face 1: list uchar int vertex_indices" in out
+    assert "n/a" in out  # 3 points: no spacing
+
+
+def test_info_example(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _run(capsys, "info", "--example")
+    assert code == 0
+    assert "binary_little_endian" in out
+    assert "element   vertex 21,000" in out
+
+
+# --------------------------------------------------------------------------------- errors
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("make_args", "status", "needle"),
+    [
+        (lambda d, s: ["denoise", str(d / "missing.ply"), "-o", str(d / "o.ply")], 1,
+         "No such file"),
+        (lambda d, s: ["denoise", str(_write(d / "bad.ply", "hello\n")), "-o", str(d / "o.ply")],
+         1, "bad.ply"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "nodir" / "o.ply")], 1, "nodir"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--params",
+                       str(_write(d / "p.json", "{oops"))], 2, "not valid JSON"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--params",
+                       str(_write(d / "p.json", "[1, 2]"))], 2, "must be a JSON object"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--params",
+                       str(_write(d / "p.json", '{"small_scale": {"kk": 3}}'))], 2,
+         "small_scale.kk: Extra inputs are not permitted"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--params",
+                       str(d / "none.json")], 2, "none.json"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--k", "2"], 2,
+         "small_scale.k [--k]: Input should be greater than or equal to 3"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--passes", "9"], 2,
+         "small_scale.passes"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--k", "abc"], 2,
+         "invalid int value"),
+        (lambda d, s: ["denoise", str(s)], 2, "-o/--output"),
+        (lambda d, s: ["denoise", str(s), "--example", "-o", str(d / "o.ply")], 2, "not both"),
+        (lambda d, s: ["denoise", "-o", str(d / "o.ply")], 2, "missing IN.ply"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--encoding", "utf8"], 2,
+         "invalid choice"),
+        (lambda d, s: ["frobnicate"], 2, "invalid choice"),
+        (lambda d, s: [], 2, "required"),
+        (lambda d, s: ["info", str(d)], 1, "directory"),
+    ],
+)  # fmt: skip
+def test_errors_are_one_line_with_the_right_status(
+    make_args: object,
+    status: int,
+    needle: str,
+    scan_file: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    argv = make_args(tmp_path, scan_file)  # type: ignore[operator]
+    code, out, err = _run(capsys, *argv)
+    assert code == status
+    assert needle in _one_error_line(err)
+    assert out == ""
+    assert not (tmp_path / "o.ply").exists()
+
+
+@pytest.mark.parametrize(
+    ("rows", "needle"),
+    [
+        (0, "no points"),
+        (3, "at least"),
+    ],
+)
+def test_degenerate_clouds_are_data_errors(
+    rows: int, needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = tmp_path / "tiny.ply"
+    write_ply(source, PlyCloud.from_points(np.arange(rows * 3, dtype=float).reshape(rows, 3)))
+    code, _, err = _run(capsys, "denoise", str(source), "-o", str(tmp_path / "o.ply"))
+    assert code == 1
+    assert needle in _one_error_line(err)
+    assert not (tmp_path / "o.ply").exists()
+
+
+def test_all_nan_cloud_is_a_data_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    source = tmp_path / "nan.ply"
+    write_ply(source, PlyCloud.from_points(np.full((10, 3), np.nan)))
+    code, _, err = _run(capsys, "denoise", str(source), "-o", str(tmp_path / "o.ply"))
+    assert code == 1
+    assert "finite" in _one_error_line(err)
+
+
+def test_unexpected_errors_are_one_line_too(
+    scan_file: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import core
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("kaput")
+
+    monkeypatch.setattr(core, "denoise_cloud", boom)
+    monkeypatch.delenv("SCANCLEAN_DEBUG", raising=False)
+    code, _, err = _run(capsys, "denoise", str(scan_file), "-o", str(tmp_path / "o.ply"))
+    assert code == 1
+    assert "internal error: RuntimeError: kaput" in _one_error_line(err)
+
+
+def test_help_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _run(capsys, "--help")
+    assert code == 0
+    assert "denoise" in out
+    assert "info" in out
+    assert "serve" in out
+    code, out, _ = _run(capsys, "denoise", "--help")
+    assert code == 0
+    assert "--no-large-scale" in out
+
+
+# ---------------------------------------------------------------------------------- serve
+
+
+def test_serve_hands_the_rest_of_argv_to_the_service(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[list[str]] = []
+    fake = types.ModuleType("service.cli")
+
+    def serve_main(argv: list[str]) -> int:
+        seen.append(argv)
+        return 3
+
+    fake.serve_main = serve_main  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "service.cli", fake)
+    assert main(["serve", "--port", "8123", "--help"]) == 3
+    assert seen == [["--port", "8123", "--help"]]
+
+
+def test_serve_without_the_service_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "service.cli", None)  # import raises ImportError
+    code, _, err = _run(capsys, "serve")
+    assert code == 1
+    assert "service is not available" in _one_error_line(err)
+
+
+# ------------------------------------------------------------------------------- progress
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_redraws_one_line_on_a_terminal() -> None:
+    stream = _Tty()
+    show = ProgressDisplay(stream)
+    show("large_scale", 0.0)
+    show("large_scale", 0.5)
+    show("large_scale", 0.5)  # unchanged: not redrawn
+    show("small_scale", 1.0)
+    show.close()
+    text = stream.getvalue()
+    assert "\n" not in text
+    assert text.count("\r") == 4  # three draws and the final clear
+    assert "[############------------]  50% large_scale" in text
+    assert text.endswith("\r\x1b[K")
+
+
+def test_progress_writes_plain_lines_elsewhere_and_nothing_when_disabled() -> None:
+    stream = io.StringIO()
+    show = ProgressDisplay(stream)
+    for stage, fraction in [
+        ("large_scale", 0.0),
+        ("large_scale", 1.0),
+        ("small_scale", 0.2),
+        ("small_scale", 0.6),
+        ("small_scale", 1.0),
+    ]:
+        show(stage, fraction)
+    show.close()
+    lines = stream.getvalue().splitlines()
+    assert [line.split(" (")[0] for line in lines] == [
+        "scanclean: large_scale 0%", "scanclean: large_scale 100%",
+        "scanclean: small_scale 20%", "scanclean: small_scale 100%",
+    ]  # fmt: skip
+    quiet = io.StringIO()
+    off = ProgressDisplay(quiet, enabled=False)
+    off("large_scale", 0.5)
+    off.close()
+    assert quiet.getvalue() == ""
