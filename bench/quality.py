@@ -162,6 +162,13 @@ SUMMARY_COLUMNS = [
 ]
 
 
+def _warm_up(methods: Sequence[str]) -> None:
+    """Load scanclean's numba kernels (compiled once, cached on disk) before anything is timed."""
+    for name in methods:
+        if name.startswith("scanclean"):
+            get_method(name)(synthetic_case("sphere", 3000, noise=0.01, outliers=0.1).points)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a small subset of the cases")
@@ -172,6 +179,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     names = select_cases(args.cases, quick=args.quick)
+    _warm_up(args.methods)
     out_name = "quality-quick" if args.quick and not args.cases else "quality"
     payload: dict[str, Any] = {"machine": machine(), "args": vars(args), "cases": {}}
     summaries: list[dict[str, Any]] = []
