@@ -18,6 +18,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from core.errors import ScancleanError
 from service.problems import PROBLEM_TYPES, problem, problem_from_core
@@ -122,7 +123,8 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     if exc.status_code == 404:
         doc = problem("not-found", f"no resource at {request.url.path}")
     elif exc.status_code == 405:
-        allow = headers.get("Allow", headers.get("allow", ""))
+        allow = _allowed_methods(request)
+        headers = {k: v for k, v in headers.items() if k.lower() != "allow"} | {"Allow": allow}
         doc = problem(
             "method-not-allowed", f"{request.method} is not allowed here; allowed: {allow}"
         )
@@ -132,6 +134,17 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
         doc["title"] = "HTTP error"
     doc["instance"] = request.url.path
     return problem_response(doc, headers)
+
+
+def _allowed_methods(request: Request) -> str:
+    """Every method some route accepts at this path (Starlette reports only the first
+    route's)."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "GET"})
+        if match is not Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
 
 
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

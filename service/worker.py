@@ -126,6 +126,21 @@ def run_job(job_dir: Path) -> str:
                 "error": problem_from_core(exc, job_id=state.id),
             }
         )
+    except ArithmeticError as exc:  # overflow / division by zero from extreme parameter values
+        log.warning("job %s: numerical error %r", state.id, exc)
+        final = state.model_copy(
+            update={
+                "status": JobStatus.FAILED,
+                "finished_at": jobfiles.now(),
+                "error": problem(
+                    "invalid-params",
+                    f"the parameters led to a numerical error ({type(exc).__name__}: {exc}); "
+                    "use less extreme values",
+                    job_id=state.id,
+                    errors=[{"field": "(root)", "message": str(exc), "type": "arithmetic"}],
+                ),
+            }
+        )
     except Exception as exc:  # a bug, not the client's input: keep the worker alive
         log.exception("job %s failed unexpectedly", state.id)
         final = state.model_copy(
