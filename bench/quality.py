@@ -142,9 +142,9 @@ def summarise(name: str, case: Case, rows: Sequence[dict[str, Any]]) -> dict[str
     summary["recall_far"] = far
     summary["surface_deleted_pct"] = deleted
     summary["mean_ok"] = "yes" if summary.get("ratio", 2.0) <= 1.0 else "NO"
-    summary["outliers_ok"] = (
-        "–" if far is None else ("yes" if far >= 0.995 and (deleted or 0) <= 0.5 else "NO")
-    )
+    # Issue targets: recall ≥ 0.995 beyond 3σ (where there are outliers), ≤ 0.5 % surface lost.
+    recall_ok = far is None or far >= 0.995
+    summary["outliers_ok"] = "yes" if recall_ok and (deleted or 0.0) <= 0.5 else "NO"
     return summary
 
 
@@ -158,7 +158,7 @@ SUMMARY_COLUMNS = [
     ("mean_ok", "≤ best?", ""),
     ("recall_far", "rec>3σ", ".4f"),
     ("surface_deleted_pct", "surf del %", ".2f"),
-    ("outliers_ok", "≥.995 & ≤.5 %?", ""),
+    ("outliers_ok", "rec≥.995 & del≤.5 %?", ""),
 ]
 
 
