@@ -1,4 +1,3 @@
-# syntax=docker/dockerfile:1
 # scanclean production image.
 #
 #   docker build -f docker/Dockerfile -t scanclean .
@@ -38,6 +37,9 @@ ENV PATH=/opt/venv/bin:${PATH} \
     OPENBLAS_NUM_THREADS=1 \
     MKL_NUM_THREADS=1 \
     NUMEXPR_NUM_THREADS=1 \
+    NUMBA_NUM_THREADS=1 \
+    # numba's compiled-kernel cache: warmed below, writable by the service user
+    NUMBA_CACHE_DIR=/var/cache/scanclean/numba \
     # service settings (all overridable at run time with -e / environment:)
     SCANCLEAN_HOST=0.0.0.0 \
     SCANCLEAN_PORT=8000 \
@@ -46,8 +48,8 @@ ENV PATH=/opt/venv/bin:${PATH} \
 RUN groupadd --gid 10001 scanclean \
  && useradd --no-log-init --uid 10001 --gid scanclean --home-dir /data --no-create-home \
         --shell /usr/sbin/nologin scanclean \
- && mkdir -p /data \
- && chown scanclean:scanclean /data
+ && mkdir -p /data /var/cache/scanclean/numba \
+ && chown -R scanclean:scanclean /data /var/cache/scanclean
 
 # the wheels are bind-mounted from the build stage: they never land in a layer
 RUN --mount=type=bind,from=build,source=/wheels,target=/tmp/wheels \
@@ -58,10 +60,17 @@ RUN --mount=type=bind,from=build,source=/wheels,target=/tmp/wheels \
     /opt/venv/bin/pip uninstall -y --disable-pip-version-check pip setuptools; \
     /opt/venv/bin/python -c "import core, service"
 
+USER 10001:10001
+# Denoise the bundled example once, as the service user: proves the installed CLI works
+# and compiles the numba kernels into NUMBA_CACHE_DIR, so the first request does not pay
+# for the compilation (about 20 s on 2 cores).
+RUN cd /tmp \
+ && scanclean denoise --example -o /tmp/warm-up.ply --quiet \
+ && rm -f /tmp/warm-up.ply
+
 WORKDIR /data
 VOLUME ["/data"]
 EXPOSE 8000
-USER 10001:10001
 
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
     CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('SCANCLEAN_PORT', '8000'), timeout=4)" || exit 1
