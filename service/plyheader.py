@@ -54,7 +54,7 @@ def read_header(path: Path) -> PlyHeader:
         if not words or number == 1 or words[0] in ("comment", "obj_info", "property"):
             continue
         if words[0] == "format":
-            if len(words) != 3 or words[1] not in _FORMATS:
+            if len(words) != 3 or words[1] not in _FORMATS or words[2] != "1.0":
                 expected = f"format <{'|'.join(_FORMATS)}> 1.0"
                 raise PlyFormatError(
                     f"bad format line {raw.strip()!r}: expected '{expected}'",

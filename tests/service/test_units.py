@@ -1,0 +1,201 @@
+"""Unit tests of the pure pieces: problem catalogue, header check, settings, logs, pool."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import pytest
+from _svc import make_ply
+
+from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
+from service import jobfiles
+from service.cli import _parser
+from service.errors import ServiceError, problem_responses
+from service.executor import ExecutorClosedError, ProcessPool, QueueFullError
+from service.jobfiles import JobState, JobStatus
+from service.logs import JsonFormatter, job_id_var, request_id_var
+from service.plyheader import read_header
+from service.problems import PROBLEM_TYPES, problem, problem_from_core
+from service.settings import Settings
+
+
+def test_problem_catalogue_is_consistent() -> None:
+    assert len({t.uri for t in PROBLEM_TYPES.values()}) == len(PROBLEM_TYPES)
+    for slug, kind in PROBLEM_TYPES.items():
+        assert kind.uri == f"/problems/{slug}"
+        assert 400 <= kind.status < 600
+        assert kind.title
+        assert kind.description
+    # client errors never map to 5xx
+    for slug in ("malformed-ply", "invalid-params", "degenerate-input", "too-many-points"):
+        assert PROBLEM_TYPES[slug].status < 500
+
+
+def test_core_errors_map_to_one_type_each() -> None:
+    ply = problem_from_core(PlyFormatError("bad", element="vertex", line=12, row=3), job_id="j")
+    assert ply["type"] == "/problems/malformed-ply"
+    assert (ply["element"], ply["line"], ply["row"], ply["job_id"]) == ("vertex", 12, 3, "j")
+    assert "offset" not in ply  # unknown context is left out, not null
+    deg = problem_from_core(DegenerateInputError("few", n_points=2, required=4))
+    assert (deg["type"], deg["status"], deg["n_points"], deg["required"]) == (
+        "/problems/degenerate-input", 422, 2, 4,
+    )  # fmt: skip
+    par = problem_from_core(ParameterError("too small", field="small_scale.k"))
+    assert par["type"] == "/problems/invalid-params"
+    assert par["errors"] == [
+        {"field": "small_scale.k", "message": "too small", "type": "parameter_error"}
+    ]
+    assert problem_from_core(ScancleanError("x"))["status"] == 422
+
+
+def test_service_error_rejects_unknown_slugs() -> None:
+    with pytest.raises(KeyError, match="no-such"):
+        ServiceError("no-such", "x")
+    doc = ServiceError("overloaded", "full", job_id="j", limit=3).document("/v1/jobs")
+    assert doc == problem("overloaded", "full", job_id="j", instance="/v1/jobs", limit=3)
+
+
+def test_problem_responses_group_by_status() -> None:
+    out = problem_responses("unknown-job", "not-found", "overloaded")
+    assert set(out) == {404, 503}
+    assert "`unknown-job`" in out[404]["description"]
+    assert "`not-found`" in out[404]["description"]
+
+
+def write(tmp_path: Path, data: bytes) -> Path:
+    path = tmp_path / "x.ply"
+    path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary_little_endian", "binary_big_endian"])
+def test_header_of_each_encoding(tmp_path: Path, encoding: str) -> None:
+    header = read_header(write(tmp_path, make_ply(50, outliers=2, encoding=encoding)))
+    assert header.format == encoding
+    assert header.vertex_count == 52
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (b"", "must start with 'ply'"),
+        (b"PLY\n", "must start with 'ply'"),
+        (b"ply\nformat ascii 1.0\nelement vertex 3\n", "no 'end_header'"),
+        (b"ply\nelement vertex 3\nend_header\n", "no 'format' line"),
+        (b"ply\nformat ascii 2\nend_header\n", "bad format line"),
+        (b"ply\nformat ascii 1.0\nelement vertex -1\nend_header\n", "bad element line"),
+        (b"ply\nformat ascii 1.0\nbogus\nend_header\n", "unknown header keyword"),
+        (b"ply\nformat ascii 1.0\nelement face 1\nend_header\n", "no 'vertex' element"),
+    ],
+)
+def test_malformed_headers(tmp_path: Path, data: bytes, match: str) -> None:
+    with pytest.raises(PlyFormatError, match=match):
+        read_header(write(tmp_path, data))
+
+
+def test_real_scan_header() -> None:
+    from _svc import SCANS
+
+    header = read_header(SCANS / "bun045.ply")
+    assert header.format == "ascii"
+    assert header.vertex_count == 40097
+    assert header.elements["range_grid"] == 204800
+
+
+def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("SCANCLEAN_API_KEYS", " a , b,,")
+    monkeypatch.setenv("SCANCLEAN_WORKERS", "3")
+    monkeypatch.setenv("SCANCLEAN_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("SCANCLEAN_LOG_LEVEL", "WARNING")
+    monkeypatch.setenv("SCANCLEAN_TEST_FAULT", "crash-worker")
+    s = Settings()
+    assert s.api_keys == ("a", "b")
+    assert s.workers == 3
+    assert s.jobs_dir == tmp_path / "jobs"
+    assert s.log_level == "warning"
+    assert s.test_fault == "crash-worker"
+    assert Settings(workers=1).workers == 1  # explicit values win over the environment
+    monkeypatch.setenv("SCANCLEAN_TEST_FAULT", "explode")
+    with pytest.raises(ValueError, match="test_fault"):
+        Settings()
+
+
+def test_defaults() -> None:
+    s = Settings(_env_file=None)  # type: ignore[call-arg]
+    assert (s.port, s.workers, s.api_keys) == (8000, 2, ())
+
+
+def test_cli_flags() -> None:
+    args = _parser().parse_args(["--host", "0.0.0.0", "--port", "9", "--workers", "4"])
+    assert (args.host, args.port, args.workers) == ("0.0.0.0", 9, 4)
+    assert _parser().parse_args([]).port is None  # unset flags leave the environment alone
+
+
+def test_json_log_lines_carry_ids() -> None:
+    record = logging.LogRecord(
+        "scanclean.service", logging.INFO, __file__, 1, "hi %s", ("x",), None
+    )
+    record.outcome = "succeeded"
+    t1, t2 = request_id_var.set("req-1"), job_id_var.set("job-1")
+    try:
+        line = json.loads(JsonFormatter().format(record))
+    finally:
+        job_id_var.reset(t2)
+        request_id_var.reset(t1)
+    assert line["msg"] == "hi x"
+    assert line["level"] == "info"
+    assert (line["request_id"], line["job_id"], line["outcome"]) == ("req-1", "job-1", "succeeded")
+    assert line["ts"].endswith("Z")
+
+
+def test_atomic_writes_leave_no_temporaries(tmp_path: Path) -> None:
+    state = JobState(id="j", owner="", created_at=time.time())
+    jobfiles.write_state(tmp_path, state)
+    jobfiles.write_state(tmp_path, state.model_copy(update={"status": JobStatus.RUNNING}))
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]
+    loaded = jobfiles.read_state(tmp_path)
+    assert loaded is not None
+    assert loaded.status is JobStatus.RUNNING
+    assert jobfiles.read_state(tmp_path / "missing") is None
+
+    def boom(_f: object) -> None:
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        jobfiles.atomic_write_with(tmp_path / "state.json", boom)
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]
+
+
+def test_pool_bounds_cancels_queued_and_refuses_after_shutdown(tmp_path: Path) -> None:
+    pool = ProcessPool(1, 1, 30, env={"SCANCLEAN_TEST_FAULT": "hang-worker"})
+    pool.start()
+    try:
+        dirs = []
+        for name in ("a", "b"):
+            d = tmp_path / name
+            d.mkdir()
+            (d / jobfiles.INPUT).write_bytes(make_ply())
+            (d / jobfiles.PARAMS).write_text("{}")
+            jobfiles.write_state(d, JobState(id=name, owner="", created_at=time.time()))
+            dirs.append(d)
+        running = pool.submit("a", dirs[0])
+        queued = pool.submit("b", dirs[1])
+        with pytest.raises(QueueFullError):
+            pool.submit("c", tmp_path)
+        deadline = time.monotonic() + 30
+        while pool.stats().running != 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert pool.cancel("b") is True
+        assert queued.cancelled()
+        assert pool.cancel("nope") is False
+        assert pool.cancel("a") is True
+        assert running.result(timeout=10).kind == "cancelled"
+    finally:
+        pool.shutdown(grace_s=0)
+    with pytest.raises(ExecutorClosedError):
+        pool.submit("d", tmp_path)
+    assert pool.stats().alive == 0
