@@ -42,9 +42,7 @@ class LocalFrames:
     valid: Mask
 
 
-def weighted_covariance(
-    neighbors: Points, weights: Floats
-) -> tuple[Points, Floats]:
+def weighted_covariance(neighbors: Points, weights: Floats) -> tuple[Points, Floats]:
     """Weighted mean and covariance of a batch of neighbourhoods (Eq. 2).
 
     Parameters
@@ -113,8 +111,9 @@ def sign_free_distance(a: Normals, b: Normals) -> Floats:
 
     ``a`` and ``b`` broadcast against each other over leading axes; the last axis is 3.
     """
-    dot = np.abs(np.einsum("...d,...d->...", a, b))
-    return np.sqrt(np.maximum(2.0 - 2.0 * dot, 0.0))
+    dot: Floats = np.abs(np.einsum("...d,...d->...", a, b))
+    distance: Floats = np.sqrt(np.maximum(2.0 - 2.0 * dot, 0.0))
+    return distance
 
 
 def orient_outward(points: Points, normals: Normals) -> Normals:

@@ -66,7 +66,7 @@ def initial_centres(neighbors: Points, mask: Mask, axes: Points, clusters: int) 
     """
     rows = np.arange(len(neighbors))
     w = mask.astype(np.float64)
-    mean = np.einsum("bk,bkd->bd", w, neighbors) / w.sum(axis=1)[:, None]
+    mean: Points = np.einsum("bk,bkd->bd", w, neighbors) / w.sum(axis=1)[:, None]
     if clusters == 1:
         return mean[:, None, :]
     t = np.einsum("bkd,bd->bk", neighbors - mean[:, None, :], axes)

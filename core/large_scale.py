@@ -5,12 +5,12 @@ inside the sphere of radius ``r`` around it. With fewer than ``size`` (``min_nei
 point is an outlier and deleted; otherwise fuzzy c-means clusters the sphere's points and ``p``
 is replaced by its cluster centre (:mod:`core.fuzzy`).
 
-One addition (``residual_threshold``): a stray point that lies close to the surface has plenty
-of neighbours and survives the count test, yet sits several noise widths off the surface. We
-measure each point's offset from the plane through its neighbours' *mapped* positions (which
-lie near the surface, unlike the sphere's own mean, which is pulled towards ``p``) and delete
-points whose offset exceeds ``residual_threshold · σ̂``, σ̂ being the robust spread of those
-offsets over the whole cloud.
+One addition, :func:`surface_outliers` (``residual_threshold``): a stray point close to the
+surface has plenty of neighbours and survives the count test, yet sits several noise widths off
+the surface. Once the cloud is denoised, the pipeline measures each input point's offset from
+the plane through its neighbours' *denoised* positions (which lie on the surface, unlike the
+sphere's own mean, which is pulled towards ``p``) and deletes points whose offset exceeds
+``residual_threshold · σ̂``, σ̂ being the robust spread of those offsets over the cloud.
 """
 
 from __future__ import annotations
@@ -21,15 +21,16 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core._types import Counts, Floats, Indices, Mask, Points
+from core._types import Counts, Floats, Mask, Points
 from core.features import local_frames, weighted_covariance
 from core.fuzzy import fuzzy_c_means, initial_centres
-from core.neighbors import chunks, knn
+from core.neighbors import NeighborIndex, chunks, knn
 
-#: Spheres per FCM batch: bounds the (b, K, C) temporaries to tens of MB.
-_FCM_CHUNK = 16_384
-#: Most points of a sphere that take part in the clustering (the nearest ones).
-_MAX_SPHERE = 64
+#: Spheres per FCM batch: bounds the (b, K, 3) gathers to tens of MB.
+_FCM_CHUNK = 65_536
+#: Nearest neighbours queried per point: the sphere is their part within r, and the residual
+#: test fits a plane to all of them.
+SPHERE_CAP = 32
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
 
@@ -43,31 +44,20 @@ class LargeScaleResult:
     points : (n, 3) float64 ndarray
         Mapped positions (cluster centres); outliers keep their input position.
     outlier : (n,) bool ndarray
-        Points deleted by the count test or the residual test.
+        Points deleted by the count test.
     neighbor_count : (n,) int64 ndarray
-        Points other than ``p`` inside its sphere.
-    residual : (n,) float64 ndarray
-        Offset of each point from its neighbours' mapped surface (cloud units); NaN for
-        count outliers.
-    noise : float
-        Robust noise level σ̂ (cloud units) from the residuals of the count-kept points.
+        Points other than ``p`` inside its sphere (saturates at ``SPHERE_CAP − 1``).
+    neighbors : (n, SPHERE_CAP) int32 ndarray
+        The k-nearest query the stage used (itself first).
+    min_neighbors : int
+        The ``size`` used (given or derived).
     """
 
     points: Points
     outlier: Mask
     neighbor_count: Counts
-    residual: Floats
-    noise: float
-
-
-def sphere_counts(tree: cKDTree, points: Points, radius: float) -> Counts:
-    """Number of other points within ``radius`` of each point ((n,) int64)."""
-    counts = np.empty(len(points), dtype=np.int64)
-    for part in chunks(len(points)):
-        counts[part] = tree.query_ball_point(
-            points[part], radius, return_length=True, workers=-1
-        )
-    return counts - 1
+    neighbors: NeighborIndex
+    min_neighbors: int
 
 
 def remove_large_scale_noise(
@@ -75,17 +65,16 @@ def remove_large_scale_noise(
     tree: cKDTree,
     *,
     radius: float,
-    min_neighbors: int,
+    min_neighbors: int | None,
+    min_neighbors_fraction: float = 0.1,
     clusters: int,
     fuzziness: float,
     gamma: float,
     mapping: Literal["soft", "hard"],
     max_iterations: int,
     tolerance: float,
-    residual_threshold: float | None,
-    counts: Counts | None = None,
 ) -> LargeScaleResult:
-    """Stage 1 of the denoiser.
+    """Stage 1 of the denoiser (Sec. 3.1).
 
     Parameters
     ----------
@@ -94,42 +83,39 @@ def remove_large_scale_noise(
     tree : cKDTree
     radius : float
         Sphere radius r (cloud units).
-    min_neighbors : int
-        The paper's ``size``.
+    min_neighbors : int or None
+        The paper's ``size``; None derives max(3, ⌊min_neighbors_fraction · median count⌋).
+    min_neighbors_fraction : float
     clusters, fuzziness, gamma, max_iterations : see :func:`core.fuzzy.fuzzy_c_means`.
     mapping : {"soft", "hard"}
         "soft": the membership-weighted mean of the centres (weights u^m of ``p``);
         "hard": the centre of ``p``'s highest-membership cluster.
     tolerance : float
         FCM convergence, relative to ``radius``.
-    residual_threshold : float or None
-        Multiple of σ̂ beyond which a point is deleted by the residual test; None disables.
-    counts : (n,) int64 ndarray, optional
-        Precomputed :func:`sphere_counts` for this radius.
 
     Returns
     -------
     LargeScaleResult
+
+    Notes
+    -----
+    One k-nearest query of ``SPHERE_CAP`` neighbours serves the whole stage: the sphere is
+    the part of it within ``radius``, so counts saturate at ``SPHERE_CAP − 1`` (far above any
+    sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
     """
-    n = len(points)
-    if counts is None:
-        counts = sphere_counts(tree, points, radius)
+    dist, idx = knn(tree, points, SPHERE_CAP)
+    inside = dist <= radius
+    counts = inside.sum(axis=1).astype(np.int64) - 1
+    if min_neighbors is None:
+        min_neighbors = max(3, int(min_neighbors_fraction * float(np.median(counts))))
     outlier = counts < min_neighbors
     kept = np.flatnonzero(~outlier)
     mapped = points.copy()
-    residual = np.full(n, np.nan)
-    if len(kept) == 0:
-        return LargeScaleResult(mapped, outlier, counts, residual, 0.0)
-
-    # The sphere's points, nearest first, capped at _MAX_SPHERE (enough for a stable FCM).
-    k_sphere = int(min(_MAX_SPHERE, max(min_neighbors, np.quantile(counts[kept], 0.9)) + 1))
-    padded = np.vstack([points, np.zeros((1, 3))])
     for part in chunks(len(kept), _FCM_CHUNK):
         rows = kept[part]
-        dist, idx = knn(tree, points[rows], k_sphere, upper_bound=radius)
-        mask = np.isfinite(dist)
-        nb = padded[idx]
-        frames = local_frames(points, idx, mask)
+        mask, sel = inside[rows], idx[rows]
+        nb = points[sel]
+        frames = local_frames(points, sel, mask)
         fcm = fuzzy_c_means(
             nb,
             mask,
@@ -146,40 +132,76 @@ def remove_large_scale_noise(
         else:
             best = np.argmax(own, axis=1)
             mapped[rows] = fcm.centres[np.arange(len(rows)), best]
-
-    residual[kept] = _surface_offsets(points, mapped, tree, kept, k_sphere, radius, outlier)
-    noise = _MAD_TO_SIGMA * float(np.median(residual[kept]))
-    if residual_threshold is not None and noise > 0:
-        far = residual > residual_threshold * noise  # NaN compares False
-        outlier = outlier | far
-        mapped[far] = points[far]
-    return LargeScaleResult(mapped, outlier, counts, residual, noise)
+    return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors)
 
 
-def _surface_offsets(
-    points: Points,
-    mapped: Points,
-    tree: cKDTree,
-    rows: Indices,
-    k: int,
-    radius: float,
-    outlier: Mask,
-) -> Floats:
-    """Unsigned offset of each ``points[rows]`` from the plane fitted to its neighbours' mapped
-    positions (the point itself and count outliers excluded)."""
-    out = np.empty(len(rows))
-    padded = np.vstack([mapped, np.zeros((1, 3))])
-    usable = np.append(~outlier, False)
-    for part in chunks(len(rows), _FCM_CHUNK):
-        sel = rows[part]
-        dist, idx = knn(tree, points[sel], k, upper_bound=radius)
-        w = (np.isfinite(dist) & usable[idx]).astype(np.float64)
-        w[:, 0] = 0.0  # not the point itself
-        lonely = w.sum(axis=1) == 0
-        w[lonely, 0] = 1.0
-        mean, cov = weighted_covariance(padded[idx], w)
+def surface_outliers(
+    original: Points,
+    surface: Points,
+    idx: NeighborIndex,
+    threshold: float,
+    usable: Mask | None = None,
+    min_noise: float = 0.0,
+) -> tuple[Mask, Floats, float]:
+    """Points that lie too far off the denoised surface (the residual test).
+
+    Parameters
+    ----------
+    original : (m, 3) float64 ndarray
+        Input positions of the points being judged.
+    surface : (m, 3) float64 ndarray
+        Their denoised positions (same rows).
+    idx : (m, k) int32 ndarray
+        Neighbours of every row among the rows (itself first; column 0 is skipped).
+    threshold : float
+        Multiple of σ̂ beyond which a point is an outlier.
+    usable : (m,) bool ndarray, optional
+        Rows that may serve as neighbours (default: all).
+    min_noise : float
+        Floor of σ̂ (cloud units), so a noise-free cloud does not delete every point that is
+        off its plane by a rounding error.
+
+    Returns
+    -------
+    outlier : (m,) bool ndarray
+    residual : (m,) float64 ndarray
+        Unsigned offset of ``original[i]`` from the plane fitted to its surface-like
+        neighbours' denoised positions (cloud units); inf where fewer than three are
+        surface-like.
+    noise : float
+        σ̂ = 1.4826 · median residual (cloud units).
+    """
+    ok = np.ones(len(original), dtype=bool) if usable is None else usable
+    residual, noise = _residuals(original, surface, idx, ok, min_noise)
+    # Second round: only surface-like neighbours (residual within the threshold) define the
+    # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
+    # than three such neighbours has no surface near it.
+    residual, _ = _residuals(
+        original, surface, idx, ok & (residual <= threshold * noise), min_noise, lonely=np.inf
+    )
+    return residual > threshold * noise, residual, noise
+
+
+def _residuals(
+    original: Points,
+    surface: Points,
+    idx: NeighborIndex,
+    usable: Mask,
+    min_noise: float,
+    lonely: float = 0.0,
+) -> tuple[Floats, float]:
+    """Offsets from the neighbours' plane (see :func:`surface_outliers`) and their σ̂; a row
+    with fewer than three usable neighbours gets ``lonely``."""
+    residual = np.empty(len(original))
+    for part in chunks(len(original), _FCM_CHUNK):
+        sel = idx[part, 1:]
+        w = usable[sel].astype(np.float64)
+        few = w.sum(axis=1) < 3
+        w[few] = 1.0
+        mean, cov = weighted_covariance(surface[sel], w)
         _, evecs = np.linalg.eigh(cov)
-        normal = evecs[:, :, 0]
-        out[part] = np.abs(np.einsum("bd,bd->b", normal, points[sel] - mean))
-        out[part][lonely] = 0.0
-    return out
+        offset = np.abs(np.einsum("bd,bd->b", evecs[:, :, 0], original[part] - mean))
+        residual[part] = np.where(few, lonely, offset)
+    finite = residual[usable & np.isfinite(residual)]
+    noise = _MAD_TO_SIGMA * float(np.median(finite)) if len(finite) else 0.0
+    return residual, max(noise, min_noise)

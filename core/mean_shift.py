@@ -164,8 +164,8 @@ def cluster_modes(
         cols.append(j[close])
     r, c = np.concatenate(rows), np.concatenate(cols)
     graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    labels = labels.astype(np.int64)
+    _, components = connected_components(graph, directed=False)
+    labels: npt.NDArray[np.int64] = components.astype(np.int64)
     for _ in range(3):
         small = np.bincount(labels)[labels] < min_size
         if not small.any():

@@ -29,14 +29,15 @@ class LargeScaleParams(_Model):
         None,
         gt=0,
         description="Absolute radius r of the neighbour sphere, in the cloud's units. "
-        "Unset: max(radius_factor · s̄, noise_radius_factor · σ̂) with s̄ the median "
-        "nearest-neighbour spacing and σ̂ the estimated noise level.",
+        "Unset: max(radius_factor · s̄, noise_radius_factor · σ̂, ρ12) with s̄ the median "
+        "nearest-neighbour spacing, σ̂ the estimated noise level and ρ12 the median distance "
+        "to the 12th nearest neighbour.",
     )
     radius_factor: float = Field(
         2.5, gt=0, le=50, description="r as a multiple of the median spacing s̄ (when radius unset)."
     )
     noise_radius_factor: float = Field(
-        2.0,
+        2.5,
         ge=0,
         le=20,
         description="Lower bound of r as a multiple of the estimated noise level σ̂, so the "
@@ -51,18 +52,19 @@ class LargeScaleParams(_Model):
         "median ball count⌋).",
     )
     min_neighbors_fraction: float = Field(
-        0.25,
+        0.1,
         gt=0,
         le=1,
         description="min_neighbors as a fraction of the median neighbour count (when unset).",
     )
     residual_threshold: float | None = Field(
-        4.0,
+        3.0,
         gt=0,
         le=100,
-        description="Also delete points whose offset along the local normal from the fuzzy "
-        "cluster centre exceeds this multiple of the estimated noise level σ̂ (catches "
-        "outliers close to the surface that the count test misses). null disables.",
+        description="After denoising, also delete points whose offset from the plane through "
+        "their neighbours' denoised positions exceeds this multiple of the robust spread σ̂ of "
+        "those offsets (catches outliers near the surface that the count test misses). "
+        "null disables; needs the large-scale stage enabled.",
     )
     clusters: int = Field(2, ge=1, le=4, description="Number C of fuzzy clusters per sphere.")
     fuzziness: float = Field(

@@ -35,18 +35,19 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree
 
 from core._types import Indices, Normals, Points
 from core.errors import DegenerateInputError
 from core.features import local_frames, orient_outward
-from core.large_scale import remove_large_scale_noise, sphere_counts
+from core.large_scale import remove_large_scale_noise, surface_outliers
 from core.mean_shift import cluster_modes, mean_shift
-from core.neighbors import build_tree, knn
-from core.params import DenoiseParams, LargeScaleParams, ResolvedParams, Scale, SmallScaleParams
-from typing import TYPE_CHECKING
+from core.neighbors import NeighborIndex, build_tree, knn
+from core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 
 if TYPE_CHECKING:
     from core.plyio import PlyCloud
@@ -54,11 +55,15 @@ from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
 
 #: Smallest cloud either stage accepts (a spacing and a plane need a few points).
 MIN_POINTS = 4
-#: Neighbours used to measure the cloud (spacing, k-neighbour radius, noise).
-_SCALE_K = 16
-#: sqrt(λ0) of a k-point PCA underestimates the noise σ (the fit absorbs k−3 of the 3k
-#: degrees of freedom... roughly); this factor undoes it for k = _SCALE_K.
-_PCA_NOISE_BIAS = 1.1
+#: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
+_SCALE_K = (16, 32, 64)
+#: Floor of the residual test's noise level, as a fraction of the spacing.
+_MIN_NOISE = 0.1
+#: Largest number of points measure_scale queries.
+_SCALE_SAMPLE = 20_000
+#: A neighbourhood counts as thin (a piece of surface, not of the noise band) when its radius
+#: exceeds this many noise widths.
+_THIN = 5.0
 
 Progress = Callable[[str, float], None]
 
@@ -105,19 +110,22 @@ class Result:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
-def measure_scale(points: Points) -> tuple[Scale, float]:
+def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
     """Median spacing s̄, noise level σ̂ and median 12-neighbour radius of a cloud.
 
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-        Finite points, n ≥ MIN_POINTS.
+        Finite points, n ≥ MIN_POINTS; ``tree`` is built over them.
+    tree : cKDTree
 
     Returns
     -------
     scale : Scale
-        ``spacing`` = median distance to the nearest *distinct* point; ``noise`` = median
-        over points of sqrt(λ0) of the PCA of the 16 nearest neighbours (bias-corrected).
+        ``spacing`` = median distance to the nearest *distinct* point. ``noise`` = median over
+        points of sqrt(λ0) of the PCA of the k nearest neighbours (bias-corrected), taking the
+        smallest k in (16, 32, 64) whose neighbourhood is at least five times wider than it is
+        thick: a neighbourhood inside the noise band would measure the band's width instead.
     radius12 : float
         Median distance to the 12th nearest other point.
 
@@ -125,17 +133,31 @@ def measure_scale(points: Points) -> tuple[Scale, float]:
     ------
     DegenerateInputError
         When all points coincide.
+
+    Notes
+    -----
+    Clouds above ``_SCALE_SAMPLE`` points are measured on every ⌈n / _SCALE_SAMPLE⌉-th
+    point (against the whole cloud): medians of 20k samples are stable to well under 1 %.
     """
-    tree = build_tree(points)
-    dist, idx = knn(tree, points, _SCALE_K + 1)
-    positive = dist[:, 1:][dist[:, 1:] > 0]
-    if len(positive) == 0:
-        raise DegenerateInputError("all points coincide: the cloud has no extent",
-                                   n_points=len(points))
-    nearest = np.where(dist[:, 1:] > 0, dist[:, 1:], np.inf).min(axis=1)
+    stride = -(-len(points) // _SCALE_SAMPLE)
+    sample = points[::stride]
+    dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
+    others = dist[:, 1:]
+    nearest = np.where(others > 0, others, np.inf).min(axis=1)
+    if not np.isfinite(nearest).any():
+        raise DegenerateInputError(
+            "all points coincide: the cloud has no extent", n_points=len(points)
+        )
     spacing = float(np.median(nearest[np.isfinite(nearest)]))
-    frames = local_frames(points, idx)
-    noise = _PCA_NOISE_BIAS * float(np.median(np.sqrt(frames.eigenvalues[:, 0])))
+    noise = 0.0
+    for k in _SCALE_K:
+        if k + 1 > idx.shape[1]:
+            break
+        frames = local_frames(points, idx[:, : k + 1])
+        # E[λ0] of a (k+1)-point plane fit is about σ²·(k−2)/(k+1): undo that shrinkage.
+        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]))) * np.sqrt((k + 1) / (k - 2))
+        if float(np.median(dist[:, k])) >= _THIN * noise:
+            break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
     return Scale(spacing=spacing, noise=noise), radius12
 
@@ -150,10 +172,12 @@ def resolve_params(
     """
     ls = params.large_scale
     if ls.radius is None:
-        ls = ls.model_copy(
-            update={"radius": max(ls.radius_factor * scale.spacing,
-                                  ls.noise_radius_factor * scale.noise)}
+        # The 12-neighbour radius keeps the median sphere count near 12 or more whatever the
+        # sampling (randomly sampled surfaces have far more gaps than a scanner's raster).
+        radius = max(
+            ls.radius_factor * scale.spacing, ls.noise_radius_factor * scale.noise, radius12
         )
+        ls = ls.model_copy(update={"radius": radius})
     ss = params.small_scale
     if ss.k is None:
         # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
@@ -161,9 +185,7 @@ def resolve_params(
         growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
         k = int(np.clip(round(12 * max(1.0, growth)), 12, ss.k_max))
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
-    return ResolvedParams(
-        large_scale=ls, small_scale=ss, output=params.output, scale=scale
-    )
+    return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 
 
 def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
@@ -172,15 +194,17 @@ def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
         raise ValueError(f"points must have shape (n, 3), got {arr.shape}")
     if len(arr) == 0:
         raise DegenerateInputError("the cloud has no points", n_points=0, required=MIN_POINTS)
-    finite = np.isfinite(arr).all(axis=1)
+    finite = np.asarray(np.isfinite(arr).all(axis=1))
     n_finite = int(finite.sum())
     if n_finite == 0:
-        raise DegenerateInputError("the cloud has no finite point (all NaN/Inf)", n_points=0,
-                                   required=MIN_POINTS)
+        raise DegenerateInputError(
+            "the cloud has no finite point (all NaN/Inf)", n_points=0, required=MIN_POINTS
+        )
     if n_finite < MIN_POINTS:
         raise DegenerateInputError(
             f"the cloud has {n_finite} finite points; at least {MIN_POINTS} are needed",
-            n_points=n_finite, required=MIN_POINTS,
+            n_points=n_finite,
+            required=MIN_POINTS,
         )
     return arr, finite
 
@@ -224,16 +248,18 @@ def denoise(
     work = arr[finite]
 
     # 2. Measure; resolve the defaults that depend only on the input.
-    scale, radius12 = measure_scale(work)
+    scale, radius12 = measure_scale(work, build_tree(work))
     resolved = resolve_params(params, scale, radius12, len(work))
     timings["scale"] = _ms(clock)
 
-    # 3. Stage 1.
+    # 3. Stage 1: count test and FCM mapping.
     start = time.perf_counter()
+    original = work
     outlier = np.zeros(len(work), dtype=bool)
+    stage_one_idx = None
     if resolved.large_scale.enabled:
         report("large_scale", 0.0)
-        work, outlier, resolved = _stage_one(work, resolved)
+        work, outlier, stage_one_idx, resolved = _stage_one(work, resolved)
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
@@ -243,11 +269,32 @@ def denoise(
     start = time.perf_counter()
     segments = np.zeros(len(work), dtype=np.int32)
     normals = np.zeros_like(work)
+    stage_two_idx = None
     if resolved.small_scale.enabled:
-        work, normals, segments, resolved = _stage_two(work, resolved, report)
-    elif len(work) >= MIN_POINTS:
-        normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
+        work, normals, segments, stage_two_idx, resolved = _stage_two(work, resolved, report)
     timings["small_scale"] = _ms(start) if resolved.small_scale.enabled else 0.0
+
+    # 5. Residual test against the denoised surface (part of the large-scale stage).
+    start = time.perf_counter()
+    threshold = resolved.large_scale.residual_threshold
+    if resolved.large_scale.enabled and threshold is not None:
+        floor = _MIN_NOISE * scale.spacing
+        if stage_two_idx is not None:
+            far, _, _ = surface_outliers(
+                original[kept], work, stage_two_idx, threshold, min_noise=floor
+            )
+        else:
+            assert stage_one_idx is not None
+            far_all, _, _ = surface_outliers(
+                original, _scatter(work, kept, original), stage_one_idx, threshold, ~outlier, floor
+            )
+            far = far_all[kept]
+        outlier[kept[far]] = True
+        kept, work, normals = kept[~far], work[~far], normals[~far]
+        segments = _renumber(segments[~far])
+        timings["large_scale"] += _ms(start)
+    if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
+        normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     timings["total"] = _ms(clock)
 
     labels = np.full(len(arr), Label.INVALID, dtype=np.uint8)
@@ -272,58 +319,72 @@ def denoise(
     )
 
 
+def _scatter(values: Points, rows: Indices, like: Points) -> Points:
+    """``like`` with ``values`` written into ``rows``."""
+    out = like.copy()
+    out[rows] = values
+    return out
+
+
+def _renumber(segments: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
+    """Segment ids made consecutive again (0..S−1) after points were removed, order kept."""
+    _, inverse = np.unique(segments, return_inverse=True)
+    return inverse.astype(np.int32)
+
+
 def _stage_one(
     points: Points, resolved: ResolvedParams
-) -> tuple[Points, npt.NDArray[np.bool_], ResolvedParams]:
-    """Run stage 1 and fill in ``min_neighbors`` from the median sphere count."""
+) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams]:
+    """Run stage 1; fills in ``min_neighbors`` when it was derived."""
     ls = resolved.large_scale
     assert ls.radius is not None  # filled by resolve_params
-    tree = build_tree(points)
-    counts = sphere_counts(tree, points, ls.radius)
-    if ls.min_neighbors is None:
-        derived = max(3, int(ls.min_neighbors_fraction * float(np.median(counts))))
-        ls = ls.model_copy(update={"min_neighbors": derived})
-    assert ls.min_neighbors is not None
     result = remove_large_scale_noise(
         points,
-        tree,
+        build_tree(points),
         radius=ls.radius,
         min_neighbors=ls.min_neighbors,
+        min_neighbors_fraction=ls.min_neighbors_fraction,
         clusters=ls.clusters,
         fuzziness=ls.fuzziness,
         gamma=ls.gamma,
         mapping=ls.mapping,
         max_iterations=ls.max_iterations,
         tolerance=ls.tolerance,
-        residual_threshold=ls.residual_threshold,
-        counts=counts,
     )
-    return result.points, result.outlier, resolved.model_copy(update={"large_scale": ls})
+    ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
+    resolved = resolved.model_copy(update={"large_scale": ls})
+    return result.points, result.outlier, result.neighbors, resolved
 
 
 def _stage_two(
     points: Points, resolved: ResolvedParams, report: Progress
-) -> tuple[Points, Normals, npt.NDArray[np.int32], ResolvedParams]:
+) -> tuple[Points, Normals, npt.NDArray[np.int32], NeighborIndex, ResolvedParams]:
     """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept."""
     ss: SmallScaleParams = resolved.small_scale
     assert ss.k is not None
     if len(points) < ss.k + 1:
         raise DegenerateInputError(
             f"stage 2 needs at least k + 1 = {ss.k + 1} points, {len(points)} remain",
-            n_points=len(points), required=ss.k + 1,
+            n_points=len(points),
+            required=ss.k + 1,
         )
     segments = np.zeros(len(points), dtype=np.int32)
     normals = np.zeros_like(points)
+    idx = np.zeros((len(points), 0), dtype=np.int32)
     for p in range(ss.passes):
         step = 1.0 / ss.passes
         dist, idx = knn(build_tree(points), points, ss.k)
         frames = local_frames(points, idx)
         if p == 0:
             ss = _resolve_widths(ss, points, dist, frames.normals, frames.curvature, idx)
-        assert ss.spatial_bandwidth is not None and ss.curvature_bandwidth is not None
+        assert ss.spatial_bandwidth is not None
+        assert ss.curvature_bandwidth is not None
         report("small_scale", step * (p + 0.2))
         modes = mean_shift(
-            points, frames.normals, frames.curvature, idx,
+            points,
+            frames.normals,
+            frames.curvature,
+            idx,
             spatial_bandwidth=ss.spatial_bandwidth,
             normal_bandwidth=ss.normal_bandwidth,
             curvature_bandwidth=ss.curvature_bandwidth,
@@ -333,16 +394,23 @@ def _stage_two(
         )
         report("small_scale", step * (p + 0.6))
         segments = cluster_modes(
-            modes, idx,
+            modes,
+            idx,
             spatial_bandwidth=ss.spatial_bandwidth,
             normal_bandwidth=ss.normal_bandwidth,
             curvature_bandwidth=ss.curvature_bandwidth,
             min_size=ss.min_segment_size,
         )
-        assert ss.sigma_spatial and ss.sigma_offset and ss.sigma_curvature
+        assert ss.sigma_spatial is not None
+        assert ss.sigma_offset is not None
+        assert ss.sigma_curvature is not None
         widths = TrilateralWidths(ss.sigma_spatial, ss.sigma_offset, ss.sigma_curvature)
         filtered, _ = trilateral_filter(
-            points, modes, segments, idx, widths,
+            points,
+            modes,
+            segments,
+            idx,
+            widths,
             normal_bandwidth=ss.normal_bandwidth,
             curvature_bandwidth=ss.curvature_bandwidth,
             kernel=ss.kernel,
@@ -351,7 +419,7 @@ def _stage_two(
         points = np.where(frames.valid[:, None], filtered, points)
         normals = modes.normals
         report("small_scale", step * (p + 1))
-    return points, normals, segments, resolved.model_copy(update={"small_scale": ss})
+    return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
 
 
 def _resolve_widths(

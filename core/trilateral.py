@@ -103,8 +103,14 @@ def trilateral_filter(
         G = np.exp(s1 * (diff**2).sum(axis=2) + s2 * h**2 + s3 * dk**2)
         G *= 1.0 + (segments[j] == segments[part][:, None])
         g = range_kernel(
-            range_distance2(ni[:, None], ki[:, None], modes.normals[j], modes.curvature[j],
-                            normal_bandwidth, curvature_bandwidth),
+            range_distance2(
+                ni[:, None],
+                ki[:, None],
+                modes.normals[j],
+                modes.curvature[j],
+                normal_bandwidth,
+                curvature_bandwidth,
+            ),
             kernel,
         )
         weight = G * g
