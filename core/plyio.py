@@ -363,7 +363,8 @@ def _reindex(element: PlyElement, new_of_old: Indices) -> PlyElement:
             continue
         old = p.values.astype(np.int64)
         valid = (old >= 0) & (old < new_of_old.size)
-        new = np.where(valid, new_of_old[np.where(valid, old, 0)], -1)
+        new = np.full(old.size, -1, np.int64)
+        new[valid] = new_of_old[old[valid]]
         keep = new >= 0
         rows = np.repeat(np.arange(element.count), p.counts)
         counts = np.bincount(rows[keep], minlength=element.count).astype(np.int64)

@@ -61,7 +61,7 @@ def assert_same_cloud(a: PlyCloud, b: PlyCloud) -> None:
 def lists(cloud: PlyCloud, element: str, prop: str = "vertex_indices") -> list[list[int]]:
     p = cloud.element(element).property(prop)
     assert isinstance(p, ListProperty)
-    return [row.tolist() for row in np.split(p.values, p.offsets[1:-1])]
+    return [p.values[a:b].tolist() for a, b in zip(p.offsets[:-1], p.offsets[1:], strict=True)]
 
 
 # ------------------------------------------------------------------------------ golden files
@@ -589,23 +589,52 @@ _TYPES = ("char", "uchar", "short", "ushort", "int", "uint", "float", "double")
 
 
 @st.composite
+def _values(draw: st.DrawFn, type_name: str, size: int) -> npt.NDArray[Any]:
+    return draw(hnp.arrays(_plyparse.dtype_of(type_name), size))
+
+
+@st.composite
+def _lists(draw: st.DrawFn, name: str, rows: int, n_vertices: int) -> ListProperty:
+    count_type = draw(st.sampled_from(("uchar", "char", "ushort", "int", "uint32")))
+    counts = np.array(draw(st.lists(st.integers(0, 5), min_size=rows, max_size=rows)), np.int64)
+    if name in INDEX_NAMES:
+        # mostly valid vertex indices, some pointing at no vertex (-1, n, n + 1)
+        within = st.integers(-1, n_vertices + 1)
+        flat = draw(hnp.arrays(np.int32, int(counts.sum()), elements=within))
+        return ListProperty(name, count_type, "int", counts, flat)
+    type_name = draw(st.sampled_from(_TYPES))
+    return ListProperty(
+        name, count_type, type_name, counts, draw(_values(type_name, int(counts.sum())))
+    )
+
+
+INDEX_NAMES = ("vertex_indices", "vertex_index")
+
+
+@st.composite
 def clouds(draw: st.DrawFn) -> PlyCloud:
+    """Random small clouds: random scalar vertex properties, maybe another element (before or
+    after the vertices) mixing scalar and list columns of every type."""
     n = draw(st.integers(0, 12))
     xyz_type = draw(st.sampled_from(("float", "double")))
     props: list[ScalarProperty] = []
     names = ["x", "y", "z", *draw(st.lists(st.sampled_from("abcdefg"), unique=True, max_size=3))]
     for name in names:
         type_name = xyz_type if name in "xyz" else draw(st.sampled_from(_TYPES))
-        values = draw(hnp.arrays(_plyparse.dtype_of(type_name), n))
-        props.append(ScalarProperty(name, type_name, values))
+        props.append(ScalarProperty(name, type_name, draw(_values(type_name, n))))
     elements = [PlyElement("vertex", n, tuple(props))]
     if draw(st.booleans()):
         rows = draw(st.integers(0, 6))
-        counts = np.array(draw(st.lists(st.integers(0, 5), min_size=rows, max_size=rows)), np.int64)
-        flat = draw(hnp.arrays(np.int32, int(counts.sum()), elements=st.integers(0, max(n - 1, 0))))
-        index = ListProperty("vertex_indices", "uchar", "int", counts, flat)
-        tag = ScalarProperty("tag", "ushort", np.arange(rows, dtype=np.uint16))
-        elements.append(PlyElement("face", rows, (index, tag)))
+        columns: list[ScalarProperty | ListProperty] = []
+        kinds = ["vertex_indices", "texcoord", "tag", "uv"]
+        for name in draw(st.lists(st.sampled_from(kinds), unique=True, min_size=1, max_size=3)):
+            if name in ("tag", "uv"):
+                type_name = draw(st.sampled_from(_TYPES))
+                columns.append(ScalarProperty(name, type_name, draw(_values(type_name, rows))))
+            else:
+                columns.append(draw(_lists(name, rows, n)))
+        other = PlyElement(draw(st.sampled_from(("face", "range_grid"))), rows, tuple(columns))
+        elements.insert(draw(st.integers(0, 1)), other)
     comments = tuple(
         draw(st.lists(st.sampled_from(["", "a comment", "ünïcode  text "]), max_size=2))
     )
@@ -618,6 +647,31 @@ def test_random_clouds_round_trip(cloud: PlyCloud, encoding: Encoding) -> None:
     again = read_ply(ply_bytes(cloud, encoding=encoding))
     assert again.encoding == encoding
     assert_same_cloud(cloud, again)
+
+
+@settings(derandomize=True, max_examples=50, deadline=None)
+@given(cloud=clouds(), data=st.data())
+def test_take_vertices_matches_a_row_by_row_rule(cloud: PlyCloud, data: st.DataObject) -> None:
+    """Re-indexing equals the documented rule applied row by row in plain Python."""
+    n = cloud.vertex_count
+    keep = data.draw(st.permutations(range(n)).flatmap(lambda p: st.just(p[: len(p) // 2])))
+    kept = cloud.take_vertices(np.array(keep, dtype=np.int64))
+    new_of_old = {old: new for new, old in enumerate(keep)}
+    for before in cloud.elements:
+        if before.name == "vertex":
+            continue
+        after = kept.element(before.name)
+        index_props = [p for p in before.properties if p.name in INDEX_NAMES]
+        expected_rows: list[list[list[int]]] = []
+        for row in range(before.count):
+            cells = [lists(cloud, before.name, p.name)[row] for p in index_props]
+            new = [[new_of_old[v] for v in c if v in new_of_old] for c in cells]
+            lost = any(len(a) < len(b) and len(a) < 3 for a, b in zip(new, cells, strict=True))
+            if before.name == "range_grid" or not lost:
+                expected_rows.append(new)
+        assert after.count == len(expected_rows)
+        for j, p in enumerate(index_props):
+            assert lists(kept, after.name, p.name) == [r[j] for r in expected_rows]
 
 
 # -------------------------------------------------------------------------------- real scans
