@@ -162,6 +162,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
 
     payload: dict[str, Any] = {"machine": machine(), "args": vars(args), "sizes": {}}
+    if any(m.startswith("scanclean") for m in args.methods):
+        # Compile scanclean's numba kernels into the on-disk cache once, untimed.
+        run_child("scanclean", input_path(5000), timeout=600)
     last: dict[str, tuple[int, float]] = {}  # method -> (size, seconds) of its last run
     for size in sorted(args.sizes):
         path = input_path(size)
@@ -191,7 +194,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         if ours is not None and "ply_read_s" in ours:
             print(
                 f"\nscanclean PLY I/O (binary little-endian, {size:,} points, core.plyio): "
-                f"read {ours['ply_read_s']:.3f} s, write {ours['ply_write_s']:.3f} s; "
+                f"read {1e3 * ours['ply_read_s']:.1f} ms, "
+                f"write {1e3 * ours['ply_write_s']:.1f} ms; "
                 f"warm-up (kernel load, 5,000 points) {ours['warmup_s']:.2f} s"
             )
         sys.stdout.flush()
