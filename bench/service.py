@@ -1,0 +1,199 @@
+"""Service overhead benchmark: ``python bench/service.py [--rounds N] [--jobs N]``.
+
+On one 40k-point raw bunny scan (``bun000.ply``), in one run:
+
+* **direct**: ``core.pipeline.denoise_cloud`` in this process (read + denoise + write);
+* **one client**: ``POST /v1/denoise`` against a real server (``python -m service``, 2 worker
+  processes), one request at a time. Direct calls and requests are *interleaved* (direct,
+  request, direct, request ...) so both see the same machine load, and the overhead is the
+  median of the paired ratios;
+* **8 clients**: throughput (jobs/min) with 8 concurrent clients, against the ideal of the
+  2 workers each running the direct time back to back.
+
+The service's overhead (upload, queueing, job files, response) should stay under 15 % of the
+direct time. The pipeline's own time inside the worker (``Server-Timing: total``) is reported
+too, which separates the service's cost from CPU contention. BLAS/numba threads are capped at
+1 here as in the workers. Writes ``bench/results/service.json``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and its name would shadow the
+# ``service`` package: drop the folder.
+_HERE = Path(__file__).resolve().parent
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from service.worker import WORKER_ENV  # noqa: E402
+
+os.environ.update(WORKER_ENV)  # before numpy loads
+
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import signal  # noqa: E402
+import socket  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+
+from core.pipeline import denoise_cloud  # noqa: E402
+from core.plyio import read_ply, write_ply  # noqa: E402
+
+REPO = _HERE.parent
+SCAN = REPO.parent / "shared/data/scans/stanford_bunny/raw/bun000.ply"
+CLIENTS = 8
+WORKERS = 2
+
+
+def pct(values: list[float], q: float) -> float:
+    """The ``q``-th percentile (linear interpolation)."""
+    return float(np.percentile(np.asarray(values), q))
+
+
+def direct_once(raw: bytes) -> tuple[float, float]:
+    """Wall time of read + denoise + write in this process, and the pipeline's own time."""
+    t0 = time.perf_counter()
+    out, result = denoise_cloud(read_ply(raw))
+    write_ply(io.BytesIO(), out)
+    return time.perf_counter() - t0, result.timings_ms["total"] / 1000
+
+
+def request_once(client: httpx.Client, raw: bytes) -> tuple[float, float]:
+    """Latency of one ``POST /v1/denoise`` and the pipeline time the worker reported."""
+    t0 = time.perf_counter()
+    r = client.post("/v1/denoise", files={"scan": (SCAN.name, raw)})
+    elapsed = time.perf_counter() - t0
+    r.raise_for_status()
+    timing = dict(p.strip().split(";dur=") for p in r.headers["server-timing"].split(","))
+    return elapsed, float(timing["total"]) / 1000
+
+
+def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """``python -m service`` on a free loopback port, ready."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = os.environ | {
+        "SCANCLEAN_DATA_DIR": str(data_dir),
+        "SCANCLEAN_WORKERS": str(WORKERS),
+        "SCANCLEAN_QUEUE_SIZE": "32",
+        "SCANCLEAN_LOG_LEVEL": "warning",
+    }
+    cmd = [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port)]
+    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            time.sleep(0.1)
+    proc.kill()
+    raise SystemExit("server did not start")
+
+
+async def throughput(url: str, raw: bytes, jobs: int) -> tuple[float, list[float]]:
+    """Jobs per minute with CLIENTS concurrent clients sharing ``jobs`` one-shot requests."""
+    todo = list(range(jobs))
+    latencies: list[float] = []
+
+    async def client_loop(client: httpx.AsyncClient) -> None:
+        while todo:
+            todo.pop()
+            t0 = time.perf_counter()
+            r = await client.post("/v1/denoise", files={"scan": (SCAN.name, raw)})
+            r.raise_for_status()
+            latencies.append(time.perf_counter() - t0)
+
+    limits = httpx.Limits(max_connections=CLIENTS)
+    async with httpx.AsyncClient(base_url=url, timeout=600, limits=limits) as client:
+        t0 = time.perf_counter()
+        await asyncio.gather(*(client_loop(client) for _ in range(CLIENTS)))
+        elapsed = time.perf_counter() - t0
+    return jobs / elapsed * 60, latencies
+
+
+def main(argv: list[str]) -> int:
+    """Run the benchmark and print the table."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=10, help="interleaved direct/request pairs")
+    ap.add_argument("--jobs", type=int, default=16, help="requests of the 8-client run")
+    args = ap.parse_args(argv)
+    raw = SCAN.read_bytes()
+    points = read_ply(raw).vertex_count
+    load_before = os.getloadavg()[0]
+
+    direct: list[tuple[float, float]] = []
+    served: list[tuple[float, float]] = []
+    with tempfile.TemporaryDirectory(prefix="scanclean-bench-") as tmp:
+        proc, url = start_server(Path(tmp))
+        try:
+            with httpx.Client(base_url=url, timeout=600) as client:
+                direct_once(raw)  # warm-up: imports, numba cache, both workers
+                request_once(client, raw)
+                request_once(client, raw)
+                for _ in range(args.rounds):
+                    direct.append(direct_once(raw))
+                    served.append(request_once(client, raw))
+            jobs_per_min, loaded = asyncio.run(throughput(url, raw, args.jobs))
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(60)
+
+    d_wall = [d for d, _ in direct]
+    s_wall = [s for s, _ in served]
+    ratio = statistics.median(s / d for (s, _), (d, _) in zip(served, direct, strict=True))
+    d50 = statistics.median(d_wall)
+    ideal = WORKERS * 60 / d50
+    overhead = f"{(ratio - 1) * 100:+.1f} %"
+    rows = [
+        ("direct denoise_cloud (read+denoise+write)", d_wall, [p for _, p in direct], "—"),
+        ("POST /v1/denoise, 1 client", s_wall, [p for _, p in served], overhead),
+        (f"POST /v1/denoise, {CLIENTS} clients", loaded, [], "(queueing)"),
+    ]  # fmt: skip
+    print(f"\nscan: {SCAN.name}, {points} points; {WORKERS} workers; {os.cpu_count()} cores; "
+          f"load average {load_before:.1f} → {os.getloadavg()[0]:.1f}\n")  # fmt: skip
+    print(f"| {'what':<42} | {'p50 s':>6} | {'p95 s':>6} | {'pipeline p50 s':>14} | "
+          f"{'overhead':>10} |")  # fmt: skip
+    print(f"|{'-' * 44}|{'-' * 8}|{'-' * 8}|{'-' * 16}|{'-' * 12}|")
+    for what, wall, pipe, over in rows:
+        inner = f"{statistics.median(pipe):.3f}" if pipe else "—"
+        print(f"| {what:<42} | {pct(wall, 50):>6.3f} | {pct(wall, 95):>6.3f} | {inner:>14} | "
+              f"{over:>10} |")  # fmt: skip
+    print(
+        f"\nthroughput, {CLIENTS} clients, {args.jobs} jobs: {jobs_per_min:.1f} jobs/min "
+        f"(ideal {WORKERS} workers × direct: {ideal:.1f} jobs/min → {jobs_per_min / ideal:.0%})"
+    )
+    results = REPO / "bench/results"
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "service.json").write_text(
+        json.dumps(
+            {
+                "scan": SCAN.name,
+                "points": points,
+                "direct": direct,
+                "served": served,
+                "loaded_latency_s": loaded,
+                "jobs_per_min": jobs_per_min,
+                "ideal_jobs_per_min": ideal,
+                "overhead_median_ratio": ratio - 1,
+                "load_average": load_before,
+            },
+            indent=2,
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
