@@ -1,0 +1,557 @@
+"""core.pipeline: properties of the whole two-stage denoiser (STYLE habit 9).
+
+Equivariance (translation, rotation, scale, order), a perfect plane stays put, outliers are
+removed, noise along the normal is reduced, creases survive better than isotropic smoothing,
+bad input has a defined outcome, runs are deterministic, stages switch off, and a real raw
+Stanford scan goes through :func:`denoise_cloud` intact.
+
+Thresholds are stated next to each assertion; they come from the issue's targets (recall
+≥ 0.995 of far outliers, ≤ 0.5 % of true surface points deleted) or are round factors.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from core.errors import DegenerateInputError
+from core.features import local_frames
+from core.neighbors import build_tree, knn
+from core.params import DenoiseParams
+from core.pipeline import Label, Result, denoise, denoise_cloud
+from core.plyio import PlyCloud, read_ply
+from core.synthetic import SurfaceName, SyntheticScan, make_scan
+
+BUNNY = (
+    Path(__file__).resolve().parents[2].parent / "shared/data/scans/stanford_bunny/raw/bun045.ply"
+)
+
+#: Issue target: at most this fraction of true surface points may be deleted.
+MAX_SURFACE_LOSS = 0.005
+#: Issue target: recall of outliers clearly off the surface.
+MIN_OUTLIER_RECALL = 0.995
+#: Stated factor by which the RMS distance to the true surface must drop.
+NOISE_REDUCTION = 2.0
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2)))
+
+
+def _rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def _params(**sections: dict[str, object]) -> DenoiseParams:
+    return DenoiseParams.model_validate(sections)
+
+
+def _surface_loss(scan: SyntheticScan, result: Result) -> float:
+    surface = ~scan.is_outlier
+    return float(np.mean(result.labels[surface] != Label.KEPT))
+
+
+def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    """True when the two label arrays group the points identically (ids may differ)."""
+    pairs = np.unique(np.stack([a, b], axis=1), axis=0)
+    return len(pairs) == len(np.unique(a)) == len(np.unique(b))
+
+
+# ----------------------------------------------------------------------- result invariants
+
+
+def test_result_is_complete_and_consistent(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 3000, noise=0.005, outliers=0.05, rng=rng)
+    points = scan.points.copy()
+    points[[3, 99]] = [np.nan, 0.0, np.inf]
+    r = denoise(points)
+    n, m = len(points), r.counts["kept"]
+    assert r.labels.shape == (n,)
+    assert r.labels.dtype == np.uint8
+    assert r.points.shape == r.normals.shape == (m, 3)
+    assert r.source_index.shape == r.segments.shape == (m,)
+    assert np.all(np.diff(r.source_index) > 0)  # input order
+    np.testing.assert_array_equal(np.flatnonzero(r.labels == Label.KEPT), r.source_index)
+    assert r.counts == {
+        "input": n,
+        "kept": int(np.sum(r.labels == Label.KEPT)),
+        "outlier": int(np.sum(r.labels == Label.OUTLIER)),
+        "invalid": 2,
+        "segments": int(r.segments.max()) + 1,
+    }
+    assert set(np.unique(r.segments).tolist()) == set(range(r.counts["segments"]))
+    assert np.all(np.isfinite(r.points))
+    np.testing.assert_allclose(np.linalg.norm(r.normals, axis=1), 1.0, atol=1e-6)
+    # Every length and count is resolved to an absolute value.
+    ls, ss = r.params.large_scale, r.params.small_scale
+    for value in (ls.radius, ls.min_neighbors, ss.k, ss.spatial_bandwidth,
+                  ss.curvature_bandwidth, ss.sigma_spatial, ss.sigma_offset,
+                  ss.sigma_curvature):  # fmt: skip
+        assert value is not None
+        assert value > 0
+    assert r.params.scale.spacing > 0
+    assert {"scale", "large_scale", "small_scale", "total"} <= set(r.timings_ms)
+    assert all(t >= 0 for t in r.timings_ms.values())
+
+
+# ------------------------------------------------------------------------- equivariance
+
+
+@pytest.fixture
+def base_scan(rng: np.random.Generator) -> SyntheticScan:
+    return make_scan("torus", 4000, noise=0.005, outliers=0.05, rng=rng)
+
+
+_Transform = Callable[[np.ndarray], np.ndarray]
+
+
+def _transforms(rng: np.random.Generator) -> dict[str, tuple[_Transform, float]]:
+    """name -> (transform of points, scale factor of lengths)."""
+    rot = _rotation(rng)
+    shift = np.array([123.25, -56.5, 89.0])
+    return {
+        "translation": (lambda p: p + shift, 1.0),
+        "rotation": (lambda p: p @ rot.T, 1.0),
+        "scale_x1000": (lambda p: p * 1000.0, 1000.0),
+        "rigid_and_scale": (lambda p: (p @ rot.T) * 0.001 + shift, 0.001),
+    }
+
+
+@pytest.mark.parametrize("name", ["translation", "rotation", "scale_x1000", "rigid_and_scale"])
+def test_equivariance_under_similarity_transforms(
+    base_scan: SyntheticScan, rng: np.random.Generator, name: str
+) -> None:
+    transform, factor = _transforms(rng)[name]
+    a = denoise(base_scan.points)
+    b = denoise(transform(base_scan.points))
+    # Same decisions ...
+    np.testing.assert_array_equal(b.labels, a.labels)
+    assert _same_partition(a.segments, b.segments)
+    # ... and the same positions, transformed (tolerance relative to the spacing).
+    tol = 1e-6 * b.params.scale.spacing
+    np.testing.assert_allclose(b.points, transform(a.points), rtol=0, atol=tol)
+    # Resolved lengths scale with the cloud; counts do not.
+    assert b.params.scale.spacing == pytest.approx(factor * a.params.scale.spacing, rel=1e-9)
+    assert b.params.large_scale.radius == pytest.approx(
+        factor * a.params.large_scale.radius, rel=1e-9
+    )
+    assert b.params.small_scale.spatial_bandwidth == pytest.approx(
+        factor * a.params.small_scale.spatial_bandwidth, rel=1e-9
+    )
+    assert b.params.small_scale.k == a.params.small_scale.k
+    assert b.params.large_scale.min_neighbors == a.params.large_scale.min_neighbors
+
+
+def test_equivariance_under_point_order(base_scan: SyntheticScan, rng: np.random.Generator) -> None:
+    perm = rng.permutation(len(base_scan.points))
+    a = denoise(base_scan.points)
+    b = denoise(base_scan.points[perm])
+    # Point perm[i] of the input is point i of the permuted input.
+    np.testing.assert_array_equal(b.labels, a.labels[perm])
+    pos_a = np.full((len(perm), 3), np.nan)
+    pos_a[a.source_index] = a.points
+    pos_b = np.full((len(perm), 3), np.nan)
+    pos_b[b.source_index] = b.points
+    tol = 1e-6 * a.params.scale.spacing
+    np.testing.assert_allclose(pos_b, pos_a[perm], rtol=0, atol=tol)
+    seg_a = np.full(len(perm), -1)
+    seg_a[a.source_index] = a.segments
+    seg_b = np.full(len(perm), -1)
+    seg_b[b.source_index] = b.segments
+    assert _same_partition(seg_a[perm], seg_b)
+
+
+# --------------------------------------------------------------------------- perfect plane
+
+
+def _perfect_plane(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A noise-free square patch, randomly placed and oriented; its unit normal."""
+    rot = _rotation(rng)
+    flat = make_scan("plane", 4000, noise=0.0, rng=rng).points
+    return flat @ rot.T + [3.0, -1.0, 7.5], rot[:, 2]
+
+
+def test_perfect_plane_surface_stays_put(rng: np.random.Generator) -> None:
+    points, normal = _perfect_plane(rng)
+    r = denoise(points)
+    offsets = (r.points - points[0]) @ normal
+    assert np.max(np.abs(offsets)) < 1e-9 * r.params.scale.spacing + 1e-12
+    np.testing.assert_allclose(np.abs(r.normals @ normal), 1.0, atol=1e-9)
+    assert r.counts["kept"] >= (1 - MAX_SURFACE_LOSS) * len(points)
+
+
+def test_perfect_plane_points_stay_put(rng: np.random.Generator) -> None:
+    # The interior of a noise-free plane has nothing to remove: the points should not wander
+    # along it either (stated: median move ≤ 0.1 spacing, every move ≤ 0.5 spacing, for points
+    # at least two sphere radii inside the patch).
+    points, _ = _perfect_plane(rng)
+    r = denoise(points)
+    s, radius = r.params.scale.spacing, r.params.large_scale.radius
+    assert radius is not None
+    src = points[r.source_index]
+    centre = points.mean(axis=0)
+    # Patch is the square [-1, 1]² (rotated): inside when both in-plane coordinates are.
+    local = (src - centre) @ np.linalg.svd(points - centre, full_matrices=False)[2][:2].T
+    interior = np.all(np.abs(local) < np.abs(local).max() - 2 * radius, axis=1)
+    moved = np.linalg.norm(r.points - src, axis=1)[interior] / s
+    assert float(np.median(moved)) <= 0.1, f"median move {np.median(moved):.3g} spacings"
+    assert float(moved.max()) <= 0.5, f"largest move {moved.max():.3g} spacings"
+
+
+# -------------------------------------------------------------------------------- outliers
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_outliers_injected_into_a_sphere_are_removed(
+    rng: np.random.Generator, noise: float
+) -> None:
+    scan = make_scan("sphere", 5000, noise=noise, outliers=0.1, rng=rng)
+    r = denoise(scan.points)
+    removed = r.labels != Label.KEPT
+    # "Clearly off the surface": farther than 3σ, and at least two spacings for the clean one.
+    far = scan.is_outlier & (
+        scan.distance(scan.points) > max(3 * scan.noise_sigma, 2 * r.params.scale.spacing)
+    )
+    recall = float(removed[far].mean())
+    precision = float(scan.is_outlier[removed].mean())
+    assert far.sum() > 400
+    assert recall >= MIN_OUTLIER_RECALL, f"recall {recall:.4f} of {far.sum()} far outliers"
+    assert precision >= 0.95, f"precision {precision:.4f}"
+    assert _surface_loss(scan, r) <= MAX_SURFACE_LOSS
+
+
+@pytest.mark.parametrize("surface", ["plane", "sphere", "torus", "cube"])
+def test_clean_noisy_shapes_lose_almost_no_points(
+    rng: np.random.Generator, surface: SurfaceName
+) -> None:
+    # No outliers injected: at most 0.5 % of the (noisy) surface points may be deleted.
+    scan = make_scan(surface, 5000, noise=0.005, rng=rng)
+    r = denoise(scan.points)
+    loss = _surface_loss(scan, r)
+    assert loss <= MAX_SURFACE_LOSS, f"{surface}: {loss:.2%} of surface points deleted"
+
+
+# ------------------------------------------------------------------------- noise reduction
+
+
+@pytest.mark.parametrize("surface", ["plane", "sphere"])
+@pytest.mark.parametrize("noise", [0.005, 0.01])
+def test_noise_along_the_normal_is_reduced(
+    rng: np.random.Generator, surface: SurfaceName, noise: float
+) -> None:
+    scan = make_scan(surface, 5000, noise=noise, noise_direction="normal", rng=rng)
+    r = denoise(scan.points)
+    before = _rms(scan.distance(scan.points))
+    after = _rms(scan.distance(r.points))
+    assert after * NOISE_REDUCTION <= before, (
+        f"{surface} σ={noise:.1%}: RMS {before:.4g} -> {after:.4g} ({before / after:.2f}x)"
+    )
+
+
+def test_more_passes_lower_the_noise(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 5000, noise=0.01, noise_direction="normal", rng=rng)
+    rms = [
+        _rms(scan.distance(denoise(scan.points, _params(small_scale={"passes": p})).points))
+        for p in (1, 3)
+    ]
+    assert rms[1] < rms[0], f"RMS with 1 pass {rms[0]:.4g}, with 3 passes {rms[1]:.4g}"
+
+
+# -------------------------------------------------------------------------------- creases
+
+
+def test_cube_creases_survive_better_than_isotropic_smoothing(rng: np.random.Generator) -> None:
+    scan = make_scan("cube", 8000, noise=0.005, rng=rng)
+    r = denoise(scan.points)
+    k = r.params.small_scale.k
+    assert k is not None
+    # Plain isotropic smoothing with the same neighbourhood: each point -> its k-NN centroid.
+    _, idx = knn(build_tree(scan.points), scan.points, k)
+    smooth = scan.points[idx].mean(axis=1)
+    _, idx_s = knn(build_tree(smooth), smooth, k)
+    smooth_normals = local_frames(smooth, idx_s).normals
+    # Near an edge: the true sample is within 0.1 (≈ 2.5 spacings) of a second face.
+    near = np.sort(np.abs(scan.clean), axis=1)[:, 1] > 0.9
+    near_kept = near[r.source_index]
+
+    def angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.degrees(np.arccos(np.clip(np.abs(np.einsum("nd,nd->n", a, b)), 0, 1)))
+
+    dist_ours = float(scan.distance(r.points)[near_kept].mean())
+    dist_iso = float(scan.distance(smooth)[near].mean())
+    angle_ours = float(angle(r.normals, scan.normals[r.source_index])[near_kept].mean())
+    angle_iso = float(angle(smooth_normals, scan.normals)[near].mean())
+    report = (
+        f"near edges: mean distance {dist_ours:.4g} vs isotropic {dist_iso:.4g}; "
+        f"normal error {angle_ours:.2f}° vs isotropic {angle_iso:.2f}°"
+    )
+    assert dist_ours < dist_iso, report
+    assert angle_ours < angle_iso, report
+
+
+# -------------------------------------------------------------------------------- bad input
+
+
+def test_nan_rows_are_invalid_dropped_and_change_nothing_else(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 3000, noise=0.005, outliers=0.02, rng=rng)
+    bad = rng.choice(len(scan.points), size=40, replace=False)
+    points = scan.points.copy()
+    points[bad[:20], rng.integers(0, 3, 20)] = np.nan
+    points[bad[20:30], 0] = np.inf
+    points[bad[30:], 2] = -np.inf
+    r = denoise(points)
+    np.testing.assert_array_equal(np.flatnonzero(r.labels == Label.INVALID), np.sort(bad))
+    assert r.counts["invalid"] == 40
+    assert not np.isin(r.source_index, bad).any()
+    assert np.all(np.isfinite(r.points))
+    assert np.all(np.isfinite(r.normals))
+    # The invalid rows have no influence on the rest.
+    good = np.setdiff1d(np.arange(len(points)), bad)
+    clean = denoise(points[good])
+    np.testing.assert_array_equal(r.labels[good], clean.labels)
+    assert r.points.tobytes() == clean.points.tobytes()
+
+
+@pytest.mark.parametrize(
+    ("points", "match", "n_points"),
+    [
+        (np.zeros((0, 3)), "no points", 0),
+        (np.full((50, 3), np.nan), "no finite point", 0),
+        (np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), "at least 4", 3),
+        (np.vstack([np.eye(3), np.full((10, 3), np.nan)]), "at least 4", 3),
+        (np.tile([[0.5, -2.0, 3.0]], (100, 1)), "coincide", 100),
+    ],
+    ids=["empty", "all-nan", "three-points", "three-finite", "all-coincident"],
+)
+def test_degenerate_input_raises_a_specific_error(
+    points: np.ndarray, match: str, n_points: int
+) -> None:
+    with pytest.raises(DegenerateInputError, match=match) as info:
+        denoise(points)
+    assert info.value.n_points == n_points
+
+
+def test_too_few_points_for_an_explicit_k(rng: np.random.Generator) -> None:
+    points = rng.normal(size=(10, 3))
+    with pytest.raises(DegenerateInputError, match="k \\+ 1") as info:
+        denoise(points, _params(small_scale={"k": 12}, large_scale={"enabled": False}))
+    assert info.value.required == 13
+    # With k left to the library it shrinks to fit.
+    r = denoise(points)
+    assert r.params.small_scale.k is not None
+    assert r.params.small_scale.k <= 9
+    assert np.all(np.isfinite(r.points))
+
+
+def test_wrong_shape_is_a_value_error() -> None:
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        denoise(np.zeros((10, 2)))
+
+
+def test_collinear_points_stay_on_their_line(rng: np.random.Generator) -> None:
+    t = np.sort(rng.uniform(0, 1, 300))
+    direction = np.array([1.0, 2.0, 2.0]) / 3.0
+    points = np.outer(t, direction) + np.ones(3)
+    r = denoise(points)
+    assert np.all(np.isfinite(r.points))
+    off_line = (r.points - 1.0) - np.outer((r.points - 1.0) @ direction, direction)
+    assert np.max(np.linalg.norm(off_line, axis=1)) < 1e-9
+
+
+def test_duplicated_points_are_handled(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 2000, noise=0.005, rng=rng)
+    points = np.vstack([scan.points, scan.points])
+    r = denoise(points)
+    assert np.all(np.isfinite(r.points))
+    # Both copies of a point are treated alike ...
+    labels = r.labels.reshape(2, -1)
+    np.testing.assert_array_equal(labels[0], labels[1])
+    # ... and duplication does not cost surface points (budget as for a clean shape).
+    loss = 1 - r.counts["kept"] / len(points)
+    assert loss <= MAX_SURFACE_LOSS, f"{loss:.2%} of duplicated surface points deleted"
+
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        # Found by Hypothesis: three coincident points and one more (zero k-radius).
+        np.array([[0.0, 1, 1], [1, 1, 1], [1, 1, 1], [1, 1, 1]]),
+        np.vstack([np.zeros((30, 3)), np.eye(3)]),
+    ],
+    ids=["three-coincident-plus-one", "mostly-coincident"],
+)
+def test_mostly_coincident_clouds_give_a_result_or_a_degenerate_input_error(
+    points: np.ndarray,
+) -> None:
+    try:
+        r = denoise(points)
+    except DegenerateInputError:
+        return
+    assert np.all(np.isfinite(r.points))
+    assert r.labels.shape == (len(points),)
+
+
+_small_clouds = arrays(
+    np.float64,
+    st.tuples(st.integers(0, 60), st.just(3)),
+    elements=st.one_of(
+        st.floats(-10, 10, allow_nan=False), st.sampled_from([0.0, 1.0, np.nan, np.inf])
+    ),
+)
+
+
+@given(points=_small_clouds)
+def test_any_small_cloud_gives_a_result_or_a_degenerate_input_error(points: np.ndarray) -> None:
+    try:
+        r = denoise(points)
+    except DegenerateInputError as exc:
+        error: DegenerateInputError | None = exc
+    else:
+        error = None
+    if error is not None:
+        # Only clouds with too few usable points may be refused.
+        assert error.n_points <= max(len(points), 0)
+        return
+    assert r.labels.shape == (len(points),)
+    assert np.all(np.isfinite(r.points))
+    assert np.all(np.isfinite(r.normals))
+    np.testing.assert_array_equal(r.labels == Label.INVALID, ~np.isfinite(points).all(axis=1))
+
+
+# --------------------------------------------------------------- determinism and switches
+
+
+def test_two_runs_are_byte_identical(base_scan: SyntheticScan) -> None:
+    a, b = denoise(base_scan.points), denoise(base_scan.points)
+    for name in ("points", "labels", "segments", "normals", "source_index"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+    assert a.params == b.params
+    assert a.counts == b.counts
+
+
+def test_resolved_parameters_reproduce_the_run(base_scan: SyntheticScan) -> None:
+    a = denoise(base_scan.points)
+    b = denoise(base_scan.points, a.params)
+    assert b.points.tobytes() == a.points.tobytes()
+    assert b.labels.tobytes() == a.labels.tobytes()
+    assert b.params == a.params
+
+
+def test_both_stages_off_leaves_points_unchanged(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 2000, noise=0.01, outliers=0.05, rng=rng)
+    points = scan.points.copy()
+    points[:7] = np.nan
+    r = denoise(points, _params(large_scale={"enabled": False}, small_scale={"enabled": False}))
+    np.testing.assert_array_equal(r.points, points[7:])
+    np.testing.assert_array_equal(r.source_index, np.arange(7, len(points)))
+    assert r.counts["invalid"] == 7
+    assert r.counts["outlier"] == 0
+    assert r.timings_ms["large_scale"] == 0.0
+    assert r.timings_ms["small_scale"] == 0.0
+
+
+def test_stage_two_alone_removes_nothing_and_stage_one_alone_removes_outliers(
+    rng: np.random.Generator,
+) -> None:
+    scan = make_scan("sphere", 3000, noise=0.005, outliers=0.05, rng=rng)
+    only_two = denoise(scan.points, _params(large_scale={"enabled": False}))
+    assert only_two.counts["outlier"] == 0
+    assert not np.array_equal(only_two.points, scan.points)
+    only_one = denoise(scan.points, _params(small_scale={"enabled": False}))
+    assert only_one.counts["outlier"] >= 0.9 * scan.is_outlier.sum()
+    assert only_one.counts["segments"] == 1
+
+
+def test_progress_is_reported_per_stage(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 2000, noise=0.005, rng=rng)
+    calls: list[tuple[str, float]] = []
+    denoise(scan.points, _params(small_scale={"passes": 2}),
+            progress=lambda stage, f: calls.append((stage, f)))  # fmt: skip
+    stages = [s for s, _ in calls]
+    assert stages.index("large_scale") < stages.index("small_scale")
+    for stage in ("large_scale", "small_scale"):
+        fractions = [f for s, f in calls if s == stage]
+        assert fractions == sorted(fractions)
+        assert fractions[-1] == 1.0
+    assert all(0.0 <= f <= 1.0 for _, f in calls)
+
+
+# ---------------------------------------------------------------------------- denoise_cloud
+
+
+def _cloud(scan: SyntheticScan) -> PlyCloud:
+    cloud = PlyCloud.from_points(scan.points, encoding="binary_big_endian")
+    n = len(scan.points)
+    return cloud.with_vertex_properties(
+        {"intensity": np.arange(n, dtype=np.uint16), "confidence": np.full(n, 0.5, np.float32)}
+    )
+
+
+def test_denoise_cloud_keeps_properties_and_adds_labels(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 2000, noise=0.005, outliers=0.05, rng=rng)
+    out, r = denoise_cloud(_cloud(scan))
+    assert out.vertex_count == r.counts["kept"]
+    assert out.vertex_property_names == (
+        "x", "y", "z", "intensity", "confidence", "label", "source_index", "segment",
+        "nx", "ny", "nz",
+    )  # fmt: skip
+    assert out.encoding == "binary_big_endian"
+    np.testing.assert_array_equal(out.vertex_property("intensity"), r.source_index)
+    np.testing.assert_array_equal(out.vertex_property("source_index"), r.source_index)
+    np.testing.assert_array_equal(out.vertex_property("segment"), r.segments)
+    np.testing.assert_array_equal(out.points(), r.points)  # double stays double
+
+
+def test_denoise_cloud_output_options(rng: np.random.Generator) -> None:
+    scan = make_scan("sphere", 2000, noise=0.005, outliers=0.05, rng=rng)
+    params = _params(output={"removed": "keep", "normals": False, "segments": False,
+                             "encoding": "ascii"})  # fmt: skip
+    out, r = denoise_cloud(_cloud(scan), params)
+    assert out.vertex_count == len(scan.points)
+    assert out.encoding == "ascii"
+    names = out.vertex_property_names
+    assert "nx" not in names
+    assert "segment" not in names
+    np.testing.assert_array_equal(out.vertex_property("label"), r.labels)
+    removed = r.labels != Label.KEPT
+    np.testing.assert_array_equal(out.points()[removed], scan.points[removed])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not BUNNY.is_file(), reason="needs the shared Stanford scans")
+def test_real_raw_bunny_scan() -> None:
+    cloud = read_ply(BUNNY)
+    start = time.perf_counter()
+    out, r = denoise_cloud(cloud)
+    elapsed = time.perf_counter() - start
+    n = cloud.vertex_count
+    assert r.labels.shape == (n,)
+    assert out.vertex_count == r.counts["kept"]
+    assert r.counts["kept"] >= 0.9 * n  # a real scan is mostly surface
+    assert out.vertex_property_names[:3] == ("x", "y", "z")
+    assert out.element("vertex").property("x").type_name == "float"  # float32 stays float32
+    assert out.obj_info == cloud.obj_info
+    # range_grid keeps every raster cell; entries now point at the kept vertices.
+    grid_in, grid_out = cloud.element("range_grid"), out.element("range_grid")
+    assert grid_out.count == grid_in.count == 204_800
+    lin, lout = grid_in.property("vertex_indices"), grid_out.property("vertex_indices")
+    assert lin is not None
+    assert lout is not None
+    new_of_old = np.full(n, -1)
+    new_of_old[r.source_index] = np.arange(len(r.source_index))
+    old = lin.values.astype(np.int64)  # type: ignore[union-attr]
+    expected = new_of_old[old]
+    np.testing.assert_array_equal(lout.values, expected[expected >= 0])  # type: ignore[union-attr]
+    assert elapsed < 30.0, f"{elapsed:.1f} s for {n:,} points"
+    # The smoothing is gentle on a real scan: points move by about a spacing, not more.
+    moved = np.linalg.norm(r.points - cloud.points()[r.source_index], axis=1)
+    assert float(np.median(moved)) < 2 * r.params.scale.spacing
