@@ -11,12 +11,14 @@
 # Steps: install missing tools -> local base -> build image -> inspect its config -> start a
 # container on a free loopback port -> wait for /readyz -> docker/smoke_client.py uploads a
 # real scan and checks the cleaned PLY and labels -> the server process runs as non-root,
-# exec form -> SIGTERM to it -> exit code 0 within SCANCLEAN_SMOKE_STOP_TIMEOUT seconds.
+# exec form -> SIGTERM to it while a second upload is in flight -> that upload is answered
+# and the container exits with code 0 within SCANCLEAN_SMOKE_STOP_TIMEOUT seconds.
 #
 # Knobs (environment): SCANCLEAN_SMOKE_BASE_IMAGE (skip the local base), SCANCLEAN_SMOKE_IMAGE
 # (tag, default localhost/scanclean:latest), SCANCLEAN_SMOKE_SCAN (PLY to upload),
 # SCANCLEAN_SMOKE_READY_TIMEOUT (s, default 120), SCANCLEAN_SMOKE_STOP_TIMEOUT (s, default 20),
-# SCANCLEAN_SMOKE_REBUILD_BASE=1 (rebuild the local base from scratch).
+# SCANCLEAN_SMOKE_REBUILD_BASE=1 (rebuild the local base from scratch),
+# SCANCLEAN_SMOKE_SKIP_BUILD=1 (reuse an image already built under that tag).
 set -euo pipefail
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -172,16 +174,20 @@ if [ -s "$CA_BUNDLE" ]; then
     # the host's CA bundle for pip in the build stage, mounted only while RUN steps run
     build+=(--volume "$CA_BUNDLE:/host-ca.crt:ro" --build-arg PIP_CERT=/host-ca.crt)
 fi
-say "building $IMAGE from $BASE"
-t0=$SECONDS
-nice "${B[@]}" bud "${build[@]}" -f docker/Dockerfile -t "$IMAGE" . >"$LOGS/build.log" 2>&1 ||
-    { show_log "$LOGS/build.log" 60; fail "image build"; }
-new_id=$(image_id "$IMAGE")
-if [ -n "$old_id" ] && [ "$old_id" != "$new_id" ]; then
-    "${B[@]}" rmi "$old_id" >/dev/null 2>&1 || true # the previous smoke build, now untagged
+if [ "${SCANCLEAN_SMOKE_SKIP_BUILD:-0}" = 1 ] && [ -n "$old_id" ]; then
+    ok "image $IMAGE reused (SCANCLEAN_SMOKE_SKIP_BUILD=1)"
+else
+    say "building $IMAGE from $BASE"
+    t0=$SECONDS
+    nice "${B[@]}" bud "${build[@]}" -f docker/Dockerfile -t "$IMAGE" . >"$LOGS/build.log" 2>&1 ||
+        { show_log "$LOGS/build.log" 60; fail "image build"; }
+    new_id=$(image_id "$IMAGE")
+    if [ -n "$old_id" ] && [ "$old_id" != "$new_id" ]; then
+        "${B[@]}" rmi "$old_id" >/dev/null 2>&1 || true # the previous smoke build, now untagged
+    fi
+    size=$("${B[@]}" images --format '{{.Size}}' "$IMAGE" | head -n1)
+    ok "image built in $((SECONDS - t0)) s ($size)"
 fi
-size=$("${B[@]}" images --format '{{.Size}}' "$IMAGE" | head -n1)
-ok "image built in $((SECONDS - t0)) s ($size)"
 
 # ---------------------------------------------------------- 4. image config
 "${B[@]}" inspect --type image "$IMAGE" >"$LOGS/inspect.json"
@@ -319,9 +325,12 @@ ok "denoise round trip with ${SCAN:-a synthetic scan} in $((SECONDS - t0)) s"
 kill -0 "$SERVER_PID" 2>/dev/null || fail "the server process died during the round trip"
 
 # ------------------------------------------------------------------- 8. stop
-say "SIGTERM to server process $SERVER_PID"
+# a second upload is in flight when the SIGTERM arrives: it must still be answered
 t0=$SECONDS
-kill -TERM "$SERVER_PID"
+"$CLIENT_PY" docker/smoke_client.py drain --url "$URL" "${scan_arg[@]}" --pid "$SERVER_PID" \
+    --stop-timeout "$STOP_TIMEOUT" ||
+    fail "graceful shutdown with a job in flight"
+ok "SIGTERM during an upload: the in-flight job was answered, the server stopped"
 deadline=$((SECONDS + STOP_TIMEOUT))
 while kill -0 "$RUN_PID" 2>/dev/null && [ "$SECONDS" -lt "$deadline" ]; do
     sleep 0.2
@@ -334,7 +343,7 @@ wait "$RUN_PID" || rc=$?
 RUN_PID=""
 SERVER_PID=""
 [ "$rc" = 0 ] || { show_log "$LOGS/server.log"; fail "the container exited with code $rc after SIGTERM"; }
-ok "exit code 0, $((SECONDS - t0)) s after SIGTERM"
+ok "container exit code 0 ($((SECONDS - t0)) s for the last upload and the shutdown)"
 
 "${B[@]}" rm "$CTR" >/dev/null
 CTR=""

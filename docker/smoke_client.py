@@ -2,10 +2,14 @@
 
     python docker/smoke_client.py wait --url http://127.0.0.1:PORT [--timeout 120] [--pid PID]
     python docker/smoke_client.py check --url http://127.0.0.1:PORT --scan SCAN.ply
+    python docker/smoke_client.py drain --url http://127.0.0.1:PORT --scan SCAN.ply --pid PID
 
 `wait` polls GET /readyz until it answers 200 (fails early if --pid dies).
 `check` probes /healthz and /readyz, uploads the scan to POST /v1/denoise, parses the
 cleaned PLY, fetches GET /v1/jobs/{id}/labels and checks that the two agree with the input.
+`drain` starts the same upload, waits until /readyz reports the job running, sends SIGTERM
+to the server process --pid and checks that the in-flight request still gets its cleaned PLY
+(graceful shutdown lets running jobs finish).
 Each failed check prints `FAIL: ...` and exits 1. Needs httpx, numpy and plyfile.
 """
 
@@ -15,7 +19,9 @@ import argparse
 import io
 import json
 import os
+import signal
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -115,12 +121,73 @@ def parse_counts(header: str) -> dict[str, int]:
     return counts
 
 
-def check(url: str, scan: Path | None, params: str | None, timeout: float) -> dict[str, Any]:
+def load_scan(scan: Path | None) -> tuple[bytes, str]:
     if scan is not None:
-        payload, name = scan.read_bytes(), scan.name
-    else:
-        log("no scan file given: uploading a synthetic noisy sphere")
-        payload, name = synthetic_scan(), "synthetic_sphere.ply"
+        return scan.read_bytes(), scan.name
+    log("no scan file given: uploading a synthetic noisy sphere")
+    return synthetic_scan(), "synthetic_sphere.ply"
+
+
+def drain(url: str, scan: Path | None, pid: int, timeout: float, stop_timeout: float) -> None:
+    payload, name = load_scan(scan)
+    outcome: dict[str, Any] = {}
+
+    def post() -> None:
+        with httpx.Client(base_url=url, timeout=httpx.Timeout(timeout, connect=10.0)) as client:
+            try:
+                outcome["response"] = client.post(
+                    "/v1/denoise", files={"scan": (name, payload, "application/octet-stream")}
+                )
+            except httpx.HTTPError as exc:
+                outcome["error"] = exc
+
+    worker = threading.Thread(target=post, daemon=True)
+    worker.start()
+    running = False
+    deadline = time.monotonic() + 30.0
+    with httpx.Client(base_url=url, timeout=5.0) as probe:
+        while worker.is_alive() and time.monotonic() < deadline:
+            try:
+                body = probe.get("/readyz").json()
+            except (httpx.HTTPError, ValueError):
+                body = {}
+            if not isinstance(body, dict) or "running" not in body:
+                time.sleep(1.0)  # no job counter to watch: give the upload a moment
+                break
+            if int(body["running"]) >= 1:
+                running = True
+                break
+            time.sleep(0.05)
+    if not worker.is_alive():
+        log("note: the job finished before SIGTERM; the in-flight case was not exercised")
+    log(f"SIGTERM to server process {pid} ({'job running' if running else 'job in flight'})")
+    os.kill(pid, signal.SIGTERM)
+    sent = time.monotonic()
+    worker.join(timeout)
+    require(not worker.is_alive(), f"in-flight POST /v1/denoise unanswered after {timeout} s")
+    if "error" in outcome:
+        exc = outcome["error"]
+        raise SmokeError(f"in-flight POST /v1/denoise lost on SIGTERM: {type(exc).__name__}: {exc}")
+    response = outcome["response"]
+    require(
+        response.status_code == 200,
+        f"in-flight POST /v1/denoise -> {response.status_code} {response.text[:500]}",
+    )
+    answered = time.monotonic() - sent
+    while _alive(pid) and time.monotonic() - sent < stop_timeout:
+        time.sleep(0.05)
+    stopped = time.monotonic() - sent
+    require(not _alive(pid), f"server process {pid} still alive {stop_timeout:.0f} s after SIGTERM")
+    log(
+        f"after SIGTERM: in-flight job answered in {answered:.1f} s, server gone in {stopped:.1f} s"
+    )
+    n_out = vertex_count(read_ply(response.content, "cleaned PLY of the in-flight job"))
+    require(n_out > 0, "cleaned PLY of the in-flight job has 0 vertices")
+    log(f"in-flight job's cleaned PLY has {n_out} vertices")
+
+
+def check(url: str, scan: Path | None, params: str | None, timeout: float) -> dict[str, Any]:
+    payload, name = load_scan(scan)
     n_in = vertex_count(read_ply(payload, f"input {name}"))
     log(f"input {name}: {len(payload)} bytes, {n_in} vertices")
 
@@ -246,10 +313,20 @@ def main(argv: list[str] | None = None) -> int:
     check_parser.add_argument("--scan", type=Path, help="PLY to upload (default: synthetic)")
     check_parser.add_argument("--params", help="JSON string sent as the params field")
     check_parser.add_argument("--timeout", type=float, default=300.0, help="per request, s")
+    drain_parser = sub.add_parser("drain", help="SIGTERM the server during an upload")
+    drain_parser.add_argument("--url", required=True)
+    drain_parser.add_argument("--scan", type=Path, help="PLY to upload (default: synthetic)")
+    drain_parser.add_argument("--pid", type=int, required=True, help="server process to stop")
+    drain_parser.add_argument("--timeout", type=float, default=60.0, help="for the answer, s")
+    drain_parser.add_argument(
+        "--stop-timeout", type=float, default=20.0, help="SIGTERM to process gone, s"
+    )
     args = parser.parse_args(argv)
     try:
         if args.command == "wait":
             wait_ready(args.url, args.timeout, args.pid)
+        elif args.command == "drain":
+            drain(args.url, args.scan, args.pid, args.timeout, args.stop_timeout)
         else:
             check(args.url, args.scan, args.params, args.timeout)
     except SmokeError as exc:
