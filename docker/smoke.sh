@@ -342,7 +342,15 @@ rc=0
 wait "$RUN_PID" || rc=$?
 RUN_PID=""
 SERVER_PID=""
-[ "$rc" = 0 ] || { show_log "$LOGS/server.log"; fail "the container exited with code $rc after SIGTERM"; }
+if [ "$rc" != 0 ]; then
+    show_log "$LOGS/server.log"
+    if grep -q 'subprocess exited on terminated' "$LOGS/server.log"; then
+        # buildah's words for a command killed by the signal: the server did not handle it,
+        # or (uvicorn >= 0.29) shut down gracefully and then re-raised SIGTERM on itself
+        fail "the server died of SIGTERM instead of exiting 0 (buildah run: exit $rc)"
+    fi
+    fail "the container exited with code $rc after SIGTERM"
+fi
 ok "container exit code 0 ($((SECONDS - t0)) s for the last upload and the shutdown)"
 
 "${B[@]}" rm "$CTR" >/dev/null
