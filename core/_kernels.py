@@ -180,3 +180,115 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
         nrm[i, 0], nrm[i, 1], nrm[i, 2] = nx, ny, nz
         cur[i] = yk
     return pos, nrm, cur
+
+
+@njit(parallel=True, cache=True)
+def neighborhood_covariance(points, idx, weights):  # type: ignore[no-untyped-def]
+    """Weighted mean (b,3) and covariance (b,3,3) of points[idx[s]] with weights[s] (Eq. 2).
+
+    Slots with weight 0 are skipped before their index is read, so padded slots may hold any
+    index (e.g. the sentinel n). A row with no weight gets mean and covariance 0.
+    """
+    b, k = idx.shape
+    mean = np.zeros((b, 3))
+    cov = np.zeros((b, 3, 3))
+    for s in prange(b):
+        sw = 0.0
+        mx = my = mz = 0.0
+        for t in range(k):
+            w = weights[s, t]
+            if w == 0.0:
+                continue
+            j = idx[s, t]
+            sw += w
+            mx += w * points[j, 0]
+            my += w * points[j, 1]
+            mz += w * points[j, 2]
+        if sw == 0.0:
+            continue
+        mx /= sw
+        my /= sw
+        mz /= sw
+        cxx = cxy = cxz = cyy = cyz = czz = 0.0
+        for t in range(k):
+            w = weights[s, t]
+            if w == 0.0:
+                continue
+            j = idx[s, t]
+            dx = points[j, 0] - mx
+            dy = points[j, 1] - my
+            dz = points[j, 2] - mz
+            cxx += w * dx * dx
+            cxy += w * dx * dy
+            cxz += w * dx * dz
+            cyy += w * dy * dy
+            cyz += w * dy * dz
+            czz += w * dz * dz
+        mean[s, 0], mean[s, 1], mean[s, 2] = mx, my, mz
+        cov[s, 0, 0], cov[s, 1, 1], cov[s, 2, 2] = cxx / sw, cyy / sw, czz / sw
+        cov[s, 0, 1] = cov[s, 1, 0] = cxy / sw
+        cov[s, 0, 2] = cov[s, 2, 0] = cxz / sw
+        cov[s, 1, 2] = cov[s, 2, 1] = cyz / sw
+    return mean, cov
+
+
+@njit(parallel=True, cache=True)
+def trilateral_shift(  # type: ignore[no-untyped-def]
+    points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
+):
+    """Signed move w_i along normals[i] of Eq. (8) for every point ((n,) float64).
+
+    s1, s2, s3 are −1/(2σ²) of the spatial, offset and curvature Gaussians; the range kernel
+    g between modes uses h_n, h_k as in the mean shift.
+    """
+    n, k = idx.shape
+    shift = np.zeros(n)
+    inv_n2 = 1.0 / (h_n * h_n)
+    inv_k2 = 1.0 / (h_k * h_k)
+    for i in prange(n):
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        num = 0.0
+        den = 0.0
+        for t in range(k):
+            j = idx[i, t]
+            dx = points[j, 0] - points[i, 0]
+            dy = points[j, 1] - points[i, 1]
+            dz = points[j, 2] - points[i, 2]
+            h = dx * nx + dy * ny + dz * nz
+            dk = curvature[j] - curvature[i]
+            big_g = math.exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
+            if segments[j] == segments[i]:
+                big_g *= 2.0
+            dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
+            r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
+            g = math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
+            num += big_g * g * h
+            den += big_g * g
+        if den > 0.0:
+            shift[i] = num / den
+    return shift
+
+
+@njit(parallel=True, cache=True)
+def agreeing_edges(positions, normals, curvature, idx, h_s, h_n, h_k):  # type: ignore[no-untyped-def]
+    """(n,k) bool: does mode i agree with mode idx[i,t] within h_s, h_n (δ units) and h_k?"""
+    n, k = idx.shape
+    close = np.zeros((n, k), np.bool_)
+    h_s2 = h_s * h_s
+    h_n2 = h_n * h_n
+    for i in prange(n):
+        for t in range(k):
+            j = idx[i, t]
+            dx = positions[j, 0] - positions[i, 0]
+            dy = positions[j, 1] - positions[i, 1]
+            dz = positions[j, 2] - positions[i, 2]
+            if dx * dx + dy * dy + dz * dz > h_s2:
+                continue
+            dot = normals[j, 0] * normals[i, 0] + normals[j, 1] * normals[i, 1]
+            dot += normals[j, 2] * normals[i, 2]
+            if max(2.0 - 2.0 * abs(dot), 0.0) > h_n2:
+                continue
+            if abs(curvature[j] - curvature[i]) > h_k:
+                continue
+            close[i, t] = True
+    return close

@@ -39,7 +39,7 @@ from pydantic import ValidationError
 
 import core
 from core._types import Points
-from core.errors import ParameterError, PlyFormatError, ScancleanError
+from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
 from core.params import DenoiseParams, OutputParams
 
 if TYPE_CHECKING:
@@ -196,6 +196,11 @@ def _serve(argv: list[str]) -> int:
 def _cmd_denoise(args: argparse.Namespace) -> int:
     source = _source(args)
     params = build_params(args)
+    target: Path = args.output
+    # Fail before the work, not after it, when OUT.ply cannot be written.
+    if target.is_dir() or not target.parent.is_dir():
+        problem = "is a directory" if target.is_dir() else "its folder does not exist"
+        raise CliError(f"cannot write {target}: {problem}", EXIT_DATA)
     display = ProgressDisplay(sys.stderr, enabled=not args.quiet)
 
     # 1. Read.
@@ -206,16 +211,18 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     # 2. Denoise (``out`` carries the output encoding asked for).
     try:
         out, result = core.denoise_cloud(cloud, params, progress=display)
+    except DegenerateInputError as exc:
+        raise CliError(f"{source}: {exc}", EXIT_DATA) from exc
     finally:
         display.close()
 
     # 3. Write, atomically: a failed run never leaves a half-written OUT.ply.
     clock = time.perf_counter()
-    _write_atomic(args.output, core.ply_bytes(out))
+    _write_atomic(target, core.ply_bytes(out))
     write_ms = _ms(clock)
 
     if not args.quiet:
-        print(denoise_summary(source, args.output, out, result, read_ms, write_ms))
+        print(denoise_summary(source, target, out, result, read_ms, write_ms))
     return EXIT_OK
 
 
@@ -297,14 +304,19 @@ def _validation_text(exc: ValidationError) -> str:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    """Write ``data`` to a temporary file next to ``path``, then rename it into place."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise CliError(f"cannot write {path}: {exc.strerror or exc}", EXIT_DATA) from exc
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise CliError(f"cannot write {path}: {exc.strerror or exc}", EXIT_DATA) from exc
         raise
 
 

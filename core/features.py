@@ -3,7 +3,8 @@
 Implements Eq. (2)–(4) of Ni, Gu & Wang (2014): the covariance of a point's neighbourhood,
 its eigen-decomposition, the normal as the eigenvector of the smallest eigenvalue and the
 curvature estimate ("surface variation", Pauly et al. 2002) κ = λ0 / (λ0 + λ1 + λ2).
-Everything is one batched ``eigh`` over an ``(n, 3, 3)`` stack.
+Covariances come from a compiled kernel that reads the neighbours in place (no ``(n, k, 3)``
+gather); the eigen-decomposition is one batched ``eigh`` over the ``(n, 3, 3)`` stack.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core._kernels import neighborhood_covariance as neighborhood_covariance_kernel
 from core._types import Floats, Mask, Normals, Points
 from core.neighbors import NeighborIndex, chunks
 
@@ -42,26 +44,28 @@ class LocalFrames:
     valid: Mask
 
 
-def weighted_covariance(neighbors: Points, weights: Floats) -> tuple[Points, Floats]:
-    """Weighted mean and covariance of a batch of neighbourhoods (Eq. 2).
+def neighborhood_covariance(
+    points: Points, idx: NeighborIndex, weights: Floats | None = None
+) -> tuple[Points, Floats]:
+    """Weighted mean and covariance of every neighbourhood (Eq. 2), without gathering.
 
     Parameters
     ----------
-    neighbors : (b, k, 3) float64 ndarray
-        Gathered neighbour coordinates.
-    weights : (b, k) float64 ndarray
-        Non-negative weights (0 masks a padded slot); each row must have a positive sum.
+    points : (n, 3) float64 ndarray
+    idx : (b, k) int32 ndarray
+        Neighbour indices into ``points``; slots of weight 0 may hold any index.
+    weights : (b, k) float64 ndarray, optional
+        Non-negative weights; all 1 by default. A row with zero total weight gets 0.
 
     Returns
     -------
     mean : (b, 3) float64 ndarray
     cov : (b, 3, 3) float64 ndarray
     """
-    total = weights.sum(axis=1)
-    w = weights / total[:, None]
-    mean = np.einsum("bk,bkd->bd", w, neighbors)
-    centred = neighbors - mean[:, None, :]
-    cov = np.einsum("bk,bkd,bke->bde", w, centred, centred)
+    w = np.ones(idx.shape) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    mean, cov = neighborhood_covariance_kernel(
+        np.ascontiguousarray(points), np.ascontiguousarray(idx), w
+    )
     return mean, cov
 
 
@@ -87,11 +91,9 @@ def local_frames(points: Points, idx: NeighborIndex, mask: Mask | None = None) -
     normals = np.zeros((q, 3))
     axes = np.zeros((q, 3))
     eigenvalues = np.zeros((q, 3))
-    padded = np.vstack([points, np.zeros((1, 3))])
     for part in chunks(q):
-        nb = padded[idx[part]]
-        w = np.ones(nb.shape[:2]) if mask is None else mask[part].astype(np.float64)
-        _, cov = weighted_covariance(nb, w)
+        w = None if mask is None else mask[part].astype(np.float64)
+        _, cov = neighborhood_covariance(points, idx[part], w)
         evals, evecs = np.linalg.eigh(cov)
         normals[part] = evecs[:, :, 0]
         axes[part] = evecs[:, :, 2]

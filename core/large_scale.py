@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core._types import Counts, Floats, Mask, Points
-from core.features import local_frames, weighted_covariance
+from core.features import local_frames, neighborhood_covariance
 from core.fuzzy import fuzzy_c_means, initial_centres
 from core.neighbors import NeighborIndex, chunks, knn
 
@@ -198,7 +198,7 @@ def _residuals(
         w = usable[sel].astype(np.float64)
         few = w.sum(axis=1) < 3
         w[few] = 1.0
-        mean, cov = weighted_covariance(surface[sel], w)
+        mean, cov = neighborhood_covariance(surface, sel, w)
         _, evecs = np.linalg.eigh(cov)
         offset = np.abs(np.einsum("bd,bd->b", evecs[:, :, 0], original[part] - mean))
         residual[part] = np.where(few, lonely, offset)

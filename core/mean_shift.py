@@ -26,10 +26,10 @@ import numpy.typing as npt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from core._kernels import mean_shift_modes
+from core._kernels import agreeing_edges, mean_shift_modes
 from core._types import Floats, Mask, Normals, Points
 from core.features import sign_free_distance
-from core.neighbors import NeighborIndex, chunks
+from core.neighbors import NeighborIndex
 
 #: ``(n,) int32`` segment id of every point.
 Segments = npt.NDArray[np.int32]
@@ -151,18 +151,17 @@ def cluster_modes(
         Segment ids 0..S−1, numbered in order of each segment's first point.
     """
     n = len(idx)
-    rows, cols = [], []
-    for part in chunks(n):
-        i = np.broadcast_to(np.arange(part.start, part.stop)[:, None], idx[part].shape)
-        j = idx[part]
-        close = (
-            (np.linalg.norm(modes.positions[i] - modes.positions[j], axis=2) <= spatial_bandwidth)
-            & (sign_free_distance(modes.normals[i], modes.normals[j]) <= normal_bandwidth)
-            & (np.abs(modes.curvature[i] - modes.curvature[j]) <= curvature_bandwidth)
-        )
-        rows.append(i[close])
-        cols.append(j[close])
-    r, c = np.concatenate(rows), np.concatenate(cols)
+    close = agreeing_edges(
+        modes.positions,
+        modes.normals,
+        modes.curvature,
+        np.ascontiguousarray(idx),
+        float(spatial_bandwidth),
+        float(normal_bandwidth),
+        float(curvature_bandwidth),
+    )
+    r = np.nonzero(close)[0]
+    c = idx[close]
     graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(n, n))
     _, components = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int64] = components.astype(np.int64)

@@ -370,10 +370,12 @@ def _stage_two(
         )
     segments = np.zeros(len(points), dtype=np.int32)
     normals = np.zeros_like(points)
-    idx = np.zeros((len(points), 0), dtype=np.int32)
+    # One neighbour graph serves every pass: each pass moves points along their normals by
+    # about the noise level, far less than the neighbourhood radius, so the k nearest barely
+    # change while a new query would cost as much as the rest of the pass.
+    dist, idx = knn(build_tree(points), points, ss.k)
     for p in range(ss.passes):
         step = 1.0 / ss.passes
-        dist, idx = knn(build_tree(points), points, ss.k)
         frames = local_frames(points, idx)
         if p == 0:
             ss = _resolve_widths(ss, points, dist, frames.normals, frames.curvature, idx)

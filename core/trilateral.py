@@ -11,7 +11,8 @@ with Gaussians G_σ, r_ij = 1 when i and j share a segment (else 0) and g_ij the
 kernel between the two modes. Two departures from the printed Eq. (8), both needed for it to
 mean anything: the signed offset (as printed every point would move outward) and G_σ3 of the
 curvature *difference* (a Gaussian of its inverse would favour dissimilar curvature). The
-normalisation is the one every bilateral filter has (Fleishman et al. 2003).
+normalisation is the one every bilateral filter has (Fleishman et al. 2003). The sums run in a
+compiled kernel (:func:`core._kernels.trilateral_shift`).
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core._kernels import trilateral_shift
 from core._types import Floats, Points
-from core.mean_shift import Kernel, Modes, Segments, range_distance2, range_kernel
+from core.mean_shift import Kernel, Modes, Segments
 from core.neighbors import NeighborIndex, chunks
 
 
@@ -89,32 +91,18 @@ def trilateral_filter(
     displacement : (n,) float64 ndarray
         Signed move w_i along n_i (cloud units).
     """
-    out = points.copy()
-    shift = np.zeros(len(points))
-    s1 = -0.5 / widths.spatial**2
-    s2 = -0.5 / widths.offset**2
-    s3 = -0.5 / widths.curvature**2
-    for part in chunks(len(points)):
-        j = idx[part]
-        ni, ki = modes.normals[part], modes.curvature[part]
-        diff = points[j] - points[part][:, None]
-        h = np.einsum("bkd,bd->bk", diff, ni)
-        dk = modes.curvature[j] - ki[:, None]
-        G = np.exp(s1 * (diff**2).sum(axis=2) + s2 * h**2 + s3 * dk**2)
-        G *= 1.0 + (segments[j] == segments[part][:, None])
-        g = range_kernel(
-            range_distance2(
-                ni[:, None],
-                ki[:, None],
-                modes.normals[j],
-                modes.curvature[j],
-                normal_bandwidth,
-                curvature_bandwidth,
-            ),
-            kernel,
-        )
-        weight = G * g
-        w = (weight * h).sum(axis=1) / weight.sum(axis=1)  # self has weight > 0: no 0/0
-        shift[part] = w
-        out[part] += w[:, None] * ni
+    shift = trilateral_shift(
+        np.ascontiguousarray(points),
+        np.ascontiguousarray(modes.normals),
+        np.ascontiguousarray(modes.curvature),
+        np.ascontiguousarray(segments),
+        np.ascontiguousarray(idx),
+        -0.5 / widths.spatial**2,
+        -0.5 / widths.offset**2,
+        -0.5 / widths.curvature**2,
+        float(normal_bandwidth),
+        float(curvature_bandwidth),
+        kernel == "gaussian",
+    )
+    out = points + shift[:, None] * modes.normals
     return out, shift
