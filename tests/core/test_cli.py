@@ -256,7 +256,9 @@ def _write(path: Path, text: str) -> Path:
          "No such file"),
         (lambda d, s: ["denoise", str(_write(d / "bad.ply", "hello\n")), "-o", str(d / "o.ply")],
          1, "bad.ply"),
-        (lambda d, s: ["denoise", str(s), "-o", str(d / "nodir" / "o.ply")], 1, "nodir"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d / "nodir" / "o.ply")], 1,
+         "folder does not exist"),
+        (lambda d, s: ["denoise", str(s), "-o", str(d)], 1, "is a directory"),
         (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--params",
                        str(_write(d / "p.json", "{oops"))], 2, "not valid JSON"),
         (lambda d, s: ["denoise", str(s), "-o", str(d / "o.ply"), "--params",
@@ -312,7 +314,9 @@ def test_degenerate_clouds_are_data_errors(
     write_ply(source, PlyCloud.from_points(np.arange(rows * 3, dtype=float).reshape(rows, 3)))
     code, _, err = _run(capsys, "denoise", str(source), "-o", str(tmp_path / "o.ply"))
     assert code == 1
-    assert needle in _one_error_line(err)
+    line = _one_error_line(err)
+    assert needle in line
+    assert str(source) in line
     assert not (tmp_path / "o.ply").exists()
 
 
