@@ -301,7 +301,10 @@ async def test_routing_errors_are_problems(client: httpx.AsyncClient) -> None:
     assert body["instance"] == "/nowhere"
     r = await client.put("/v1/jobs")
     assert_problem(r, 405, "method-not-allowed")
-    assert "POST" in r.headers["allow"]
+    assert r.headers["allow"] == "POST"
+    r = await client.patch("/v1/jobs/" + "A" * 22)
+    assert_problem(r, 405, "method-not-allowed")
+    assert r.headers["allow"] == "DELETE, GET"  # every route at the path, not the first
 
 
 async def test_query_validation_is_a_problem(
