@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from service import jobfiles
-from service.jobfiles import JobStatus
+from service.jobfiles import JobState, JobStatus
 from service.problems import problem, problem_from_core
 
 log = logging.getLogger("scanclean.worker")
@@ -50,6 +50,12 @@ def _fault_hook() -> None:
     if fault == "hang-worker":
         while True:
             time.sleep(3600)
+
+
+def _failed(state: JobState, error: dict[str, Any]) -> JobState:
+    return state.model_copy(
+        update={"status": JobStatus.FAILED, "finished_at": jobfiles.now(), "error": error}
+    )
 
 
 def run_job(job_dir: Path) -> str:
@@ -119,41 +125,19 @@ def run_job(job_dir: Path) -> str:
             update={"status": JobStatus.SUCCEEDED, "finished_at": jobfiles.now()}
         )
     except ScancleanError as exc:
-        final = state.model_copy(
-            update={
-                "status": JobStatus.FAILED,
-                "finished_at": jobfiles.now(),
-                "error": problem_from_core(exc, job_id=state.id),
-            }
-        )
+        final = _failed(state, problem_from_core(exc, job_id=state.id))
     except ArithmeticError as exc:  # overflow / division by zero from extreme parameter values
         log.warning("job %s: numerical error %r", state.id, exc)
-        final = state.model_copy(
-            update={
-                "status": JobStatus.FAILED,
-                "finished_at": jobfiles.now(),
-                "error": problem(
-                    "invalid-params",
-                    f"the parameters led to a numerical error ({type(exc).__name__}: {exc}); "
-                    "use less extreme values",
-                    job_id=state.id,
-                    errors=[{"field": "(root)", "message": str(exc), "type": "arithmetic"}],
-                ),
-            }
+        detail = (
+            f"the parameters led to a numerical error ({type(exc).__name__}: {exc}); "
+            "use less extreme values"
         )
+        errors = [{"field": "(root)", "message": str(exc), "type": "arithmetic"}]
+        final = _failed(state, problem("invalid-params", detail, job_id=state.id, errors=errors))
     except Exception as exc:  # a bug, not the client's input: keep the worker alive
         log.exception("job %s failed unexpectedly", state.id)
-        final = state.model_copy(
-            update={
-                "status": JobStatus.FAILED,
-                "finished_at": jobfiles.now(),
-                "error": problem(
-                    "internal-error",
-                    f"Unexpected {type(exc).__name__} in the worker; the job was not processed.",
-                    job_id=state.id,
-                ),
-            }
-        )
+        detail = f"Unexpected {type(exc).__name__} in the worker; the job was not processed."
+        final = _failed(state, problem("internal-error", detail, job_id=state.id))
     if not job_dir.exists():  # deleted while running (only possible with a foreign executor)
         return JobStatus.CANCELLED.value
     jobfiles.write_state(job_dir, final)

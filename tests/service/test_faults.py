@@ -49,8 +49,14 @@ async def test_hung_job_times_out_and_queue_refuses_overflow(tmp_path: Path) -> 
         r = await client.get(f"/v1/jobs/{first}/result")
         assert_problem(r, 409, "result-not-ready")
         assert r.headers["retry-after"] == "1"
-        running = (await client.get(f"/v1/jobs/{first}")).json()
+        deadline = time.monotonic() + 10
+        while (running := (await client.get(f"/v1/jobs/{first}")).json())["progress"][
+            "stage"
+        ] == "starting":  # running, before the first progress report
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.05)
         assert running["progress"]["stage"] in ("large_scale", "small_scale")
+        assert 0 <= running["progress"]["fraction"] <= 1
         assert running["started_at"] is not None
 
         second = await client.post("/v1/jobs", files=upload(make_ply(seed=2)))
