@@ -8,6 +8,7 @@ import json
 import re
 import sys
 import types
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -285,14 +286,14 @@ def _write(path: Path, text: str) -> Path:
     ],
 )  # fmt: skip
 def test_errors_are_one_line_with_the_right_status(
-    make_args: object,
+    make_args: Callable[[Path, Path], list[str]],
     status: int,
     needle: str,
     scan_file: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    argv = make_args(tmp_path, scan_file)  # type: ignore[operator]
+    argv = make_args(tmp_path, scan_file)
     code, out, err = _run(capsys, *argv)
     assert code == status
     assert needle in _one_error_line(err)

@@ -8,7 +8,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from core.features import local_frames, orient_outward, sign_free_distance, weighted_covariance
+from core.features import (
+    local_frames,
+    neighborhood_covariance,
+    orient_outward,
+    sign_free_distance,
+)
 from core.neighbors import build_tree, knn
 
 
@@ -117,10 +122,14 @@ def test_masked_slots_do_not_change_the_frame(rng: np.random.Generator) -> None:
     np.testing.assert_allclose(np.abs(np.sum(a.normals * b.normals)), 1.0, atol=1e-12)
 
 
-def test_weighted_covariance_matches_numpy(rng: np.random.Generator) -> None:
-    nb = rng.normal(size=(5, 9, 3))
+def test_neighborhood_covariance_matches_numpy(rng: np.random.Generator) -> None:
+    points = rng.normal(size=(40, 3))
+    idx = rng.integers(0, 40, size=(5, 9)).astype(np.int32)
     w = rng.uniform(0.1, 2.0, size=(5, 9))
-    mean, cov = weighted_covariance(nb, w)
+    w[:, -1] = 0.0  # a zero-weight slot may hold any index, even one past the end
+    idx[:, -1] = 40
+    mean, cov = neighborhood_covariance(points, idx, w)
+    nb = points[np.minimum(idx, 39)]
     for b in range(5):
         np.testing.assert_allclose(mean[b], np.average(nb[b], axis=0, weights=w[b]))
         np.testing.assert_allclose(cov[b], np.cov(nb[b].T, aweights=w[b], bias=True), atol=1e-12)

@@ -34,7 +34,7 @@ def test_every_public_name_resolves_to_its_defining_module() -> None:
 
 def test_unknown_attributes_raise_attribute_error() -> None:
     with pytest.raises(AttributeError, match="no attribute 'frobnicate'"):
-        _ = core.frobnicate  # type: ignore[attr-defined]
+        _ = core.frobnicate
 
 
 def test_importing_core_is_light() -> None:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TypedDict
+
 import numpy as np
 import pytest
 
 from core.features import local_frames
-from core.mean_shift import Modes, cluster_modes, mean_shift, range_distance2, range_kernel
+from core.mean_shift import Kernel, Modes, cluster_modes, mean_shift, range_distance2, range_kernel
 from core.neighbors import build_tree, knn
 
 K = 16
@@ -18,7 +20,13 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
     return q if np.linalg.det(q) > 0 else -q
 
 
-def _bandwidths(dist: np.ndarray, curvature: np.ndarray) -> dict[str, float]:
+class Bandwidths(TypedDict):
+    spatial_bandwidth: float
+    normal_bandwidth: float
+    curvature_bandwidth: float
+
+
+def _bandwidths(dist: np.ndarray, curvature: np.ndarray) -> Bandwidths:
     """The pipeline's default reading of DESIGN §2."""
     return {
         "spatial_bandwidth": float(np.median(dist[:, -1])),
@@ -27,11 +35,11 @@ def _bandwidths(dist: np.ndarray, curvature: np.ndarray) -> dict[str, float]:
     }
 
 
-def _shift(points: np.ndarray, **kw: object) -> tuple[Modes, np.ndarray, dict[str, float]]:
+def _shift(points: np.ndarray, kernel: Kernel = "gaussian") -> tuple[Modes, np.ndarray, Bandwidths]:
     dist, idx = knn(build_tree(points), points, K)
     frames = local_frames(points, idx)
     bw = _bandwidths(dist, frames.curvature)
-    modes = mean_shift(points, frames.normals, frames.curvature, idx, **bw, **kw)  # type: ignore[arg-type]
+    modes = mean_shift(points, frames.normals, frames.curvature, idx, **bw, kernel=kernel)
     return modes, idx, bw
 
 
@@ -47,7 +55,7 @@ def _crease(rng: np.random.Generator, n: int, noise: float = 0.0) -> tuple[np.nd
 
 
 @pytest.mark.parametrize("kernel", ["gaussian", "epanechnikov"])
-def test_modes_of_a_plane_stay_on_the_plane(rng: np.random.Generator, kernel: str) -> None:
+def test_modes_of_a_plane_stay_on_the_plane(rng: np.random.Generator, kernel: Kernel) -> None:
     rot = _rotation(rng)
     flat = np.column_stack([rng.uniform(-1, 1, size=(3000, 2)), np.zeros(3000)])
     points = flat @ rot.T + [0.5, -2.0, 3.0]

@@ -13,7 +13,7 @@ from core.neighbors import build_tree, chunks, knn, median_spacing
 
 def _brute(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """(q, n) matrix of all query-to-point distances."""
-    return np.linalg.norm(queries[:, None, :] - points[None, :, :], axis=2)
+    return np.asarray(np.linalg.norm(queries[:, None, :] - points[None, :, :], axis=2))
 
 
 def _cloud_with_duplicates(rng: np.random.Generator, n: int) -> np.ndarray:

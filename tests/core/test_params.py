@@ -125,7 +125,7 @@ def test_paper_values() -> None:
 def test_models_are_frozen() -> None:
     p = DenoiseParams()
     with pytest.raises(ValidationError, match="frozen"):
-        p.small_scale.k = 5
+        p.small_scale.k = 5  # type: ignore[misc]
 
 
 def test_json_round_trip() -> None:

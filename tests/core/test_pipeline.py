@@ -141,12 +141,11 @@ def test_equivariance_under_similarity_transforms(
     np.testing.assert_allclose(b.points, transform(a.points), rtol=0, atol=tol)
     # Resolved lengths scale with the cloud; counts do not.
     assert b.params.scale.spacing == pytest.approx(factor * a.params.scale.spacing, rel=1e-9)
-    assert b.params.large_scale.radius == pytest.approx(
-        factor * a.params.large_scale.radius, rel=1e-9
-    )
-    assert b.params.small_scale.spatial_bandwidth == pytest.approx(
-        factor * a.params.small_scale.spatial_bandwidth, rel=1e-9
-    )
+    for section, name in [("large_scale", "radius"), ("small_scale", "spatial_bandwidth"),
+                          ("small_scale", "sigma_offset")]:  # fmt: skip
+        value_a = getattr(getattr(a.params, section), name)
+        value_b = getattr(getattr(b.params, section), name)
+        assert value_b == pytest.approx(factor * value_a, rel=1e-9), name
     assert b.params.small_scale.k == a.params.small_scale.k
     assert b.params.large_scale.min_neighbors == a.params.large_scale.min_neighbors
 
@@ -284,7 +283,8 @@ def test_cube_creases_survive_better_than_isotropic_smoothing(rng: np.random.Gen
     near_kept = near[r.source_index]
 
     def angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return np.degrees(np.arccos(np.clip(np.abs(np.einsum("nd,nd->n", a, b)), 0, 1)))
+        cos = np.clip(np.abs(np.einsum("nd,nd->n", a, b)), 0, 1)
+        return np.asarray(np.degrees(np.arccos(cos)))
 
     dist_ours = float(scan.distance(r.points)[near_kept].mean())
     dist_iso = float(scan.distance(smooth)[near].mean())
@@ -538,7 +538,9 @@ def test_real_raw_bunny_scan() -> None:
     assert out.vertex_count == r.counts["kept"]
     assert r.counts["kept"] >= 0.9 * n  # a real scan is mostly surface
     assert out.vertex_property_names[:3] == ("x", "y", "z")
-    assert out.element("vertex").property("x").type_name == "float"  # float32 stays float32
+    x = out.element("vertex").property("x")
+    assert x is not None
+    assert x.type_name == "float"  # float32 stays float32
     assert out.obj_info == cloud.obj_info
     # range_grid keeps every raster cell; entries now point at the kept vertices.
     grid_in, grid_out = cloud.element("range_grid"), out.element("range_grid")
@@ -548,9 +550,9 @@ def test_real_raw_bunny_scan() -> None:
     assert lout is not None
     new_of_old = np.full(n, -1)
     new_of_old[r.source_index] = np.arange(len(r.source_index))
-    old = lin.values.astype(np.int64)  # type: ignore[union-attr]
+    old = lin.values.astype(np.int64)
     expected = new_of_old[old]
-    np.testing.assert_array_equal(lout.values, expected[expected >= 0])  # type: ignore[union-attr]
+    np.testing.assert_array_equal(lout.values, expected[expected >= 0])
     assert elapsed < 30.0, f"{elapsed:.1f} s for {n:,} points"
     # The smoothing is gentle on a real scan: points move by about a spacing, not more.
     moved = np.linalg.norm(r.points - cloud.points()[r.source_index], axis=1)

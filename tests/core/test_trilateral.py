@@ -22,8 +22,8 @@ def _filter(
     h_s = float(np.median(dist[:, -1]))
     h_k = max(2 * float(np.std(frames.curvature)), 0.02)
     bw = {"spatial_bandwidth": h_s, "normal_bandwidth": 0.5, "curvature_bandwidth": h_k}
-    modes = mean_shift(points, frames.normals, frames.curvature, idx, **bw)
-    segments = cluster_modes(modes, idx, **bw)
+    modes = mean_shift(points, frames.normals, frames.curvature, idx, **bw)  # type: ignore[arg-type]
+    segments = cluster_modes(modes, idx, **bw)  # type: ignore[arg-type]
     if flip is not None:
         modes = Modes(
             modes.positions,
