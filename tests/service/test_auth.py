@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pytest
@@ -49,3 +50,14 @@ async def test_keys_guard_the_job_endpoints(tmp_path: Path) -> None:
         assert (await client.get("/healthz")).status_code == 200
         assert (await client.get("/v1/params/schema")).status_code == 200
         assert (await client.delete(f"/v1/jobs/{job_id}", headers=ALPHA)).status_code == 204
+
+
+async def test_open_service_warns_at_start(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level(logging.WARNING, logger="scanclean.service"):
+        async with running_app(settings_for(tmp_path)) as (_app, client):
+            r = await client.post("/v1/jobs", files=upload(make_ply()))
+            assert r.status_code == 202  # no key needed
+            await wait_finished(client, r.json()["id"])
+    assert any("runs open" in rec.getMessage() for rec in caplog.records)

@@ -46,7 +46,13 @@ def free_port() -> int:
         return port
 
 
-def start_server(tmp: Path, **env: str) -> Server:
+#: The default command: the service's own entry point (``scanclean serve`` calls the same).
+MODULE = [sys.executable, "-m", "service"]
+#: The console script.
+SCRIPT = [str(Path(sys.executable).parent / "scanclean"), "serve"]
+
+
+def start_server(tmp: Path, command: list[str] = MODULE, *extra: str, **env: str) -> Server:
     port = free_port()
     data_dir = tmp / "data"
     log = tmp / "server.log"
@@ -58,7 +64,7 @@ def start_server(tmp: Path, **env: str) -> Server:
     } | env  # fmt: skip
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port)],
+            [*command, "--host", "127.0.0.1", "--port", str(port), *extra],
             env=environ,
             cwd=REPO,
             stdout=out,
@@ -265,9 +271,12 @@ def test_concurrent_uploads_none_lost(server: Server) -> None:
     assert created == accepted  # every admitted upload is a job; no refused one left files
 
 
-def test_sigterm_lets_the_running_job_finish(tmp_path: Path) -> None:
-    srv = start_server(tmp_path)
+def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
+    """`scanclean serve --workers 1` (flag over SCANCLEAN_WORKERS=2); on SIGTERM the running
+    job finishes before the process exits."""
+    srv = start_server(tmp_path, SCRIPT, "--workers", "1")
     with srv.client() as client:
+        assert client.get("/readyz").json()["workers"] == 1
         job_id = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
         wait_running_pid(srv, client, job_id)
     assert stop_server(srv) in CLEAN_EXIT
