@@ -199,3 +199,17 @@ def test_pool_bounds_cancels_queued_and_refuses_after_shutdown(tmp_path: Path) -
     with pytest.raises(ExecutorClosedError):
         pool.submit("d", tmp_path)
     assert pool.stats().alive == 0
+
+
+def test_pool_protocol_is_satisfied_by_both_executors() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.executor import Executor, FuturesExecutor
+
+    executors: list[Executor] = [
+        ProcessPool(1, 0, 1),
+        FuturesExecutor(ThreadPoolExecutor(1), workers=1, queue_size=0),
+    ]
+    for ex in executors:
+        assert ex.stats().workers == 1
+        ex.shutdown()
