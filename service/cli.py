@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
+
+from pydantic import ValidationError
 
 from service.settings import Settings
 
@@ -25,7 +28,7 @@ def serve_main(argv: list[str]) -> int:
     Returns
     -------
     int
-        Exit status (0 after a clean shutdown).
+        Exit status: 0 after a clean shutdown, 2 for invalid settings (each named on stderr).
     """
     import uvicorn
 
@@ -34,7 +37,13 @@ def serve_main(argv: list[str]) -> int:
 
     args = _parser().parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
-    settings = Settings(**overrides)
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        for err in exc.errors():
+            name = "SCANCLEAN_" + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"scanclean serve: {name}: {err['msg']}", file=sys.stderr)
+        return 2
     configure_logging(settings.log_level)
     app = create_app(settings)
     uvicorn.run(

@@ -81,7 +81,10 @@ class Stats(BaseModel):
     counts: Counts
     timings_ms: Timings
     output_points: int = Field(description="Vertices in result.ply.")
-    peak_rss_bytes: int = Field(description="Peak resident memory of the worker process.")
+    peak_rss_bytes: int = Field(
+        description="Peak resident memory of the worker process (since it started; a worker "
+        "runs one job at a time, so this bounds the job's own peak)."
+    )
 
 
 class InputInfo(BaseModel):

@@ -127,7 +127,7 @@ def run_job(job_dir: Path) -> str:
     except ScancleanError as exc:
         final = _failed(state, problem_from_core(exc, job_id=state.id))
     except ArithmeticError as exc:  # overflow / division by zero from extreme parameter values
-        log.warning("job %s: numerical error %r", state.id, exc)
+        log.warning("numerical error %r", exc, extra={"job_id": state.id})
         detail = (
             f"the parameters led to a numerical error ({type(exc).__name__}: {exc}); "
             "use less extreme values"
@@ -135,7 +135,7 @@ def run_job(job_dir: Path) -> str:
         errors = [{"field": "(root)", "message": str(exc), "type": "arithmetic"}]
         final = _failed(state, problem("invalid-params", detail, job_id=state.id, errors=errors))
     except Exception as exc:  # a bug, not the client's input: keep the worker alive
-        log.exception("job %s failed unexpectedly", state.id)
+        log.exception("job failed unexpectedly", extra={"job_id": state.id})
         detail = f"Unexpected {type(exc).__name__} in the worker; the job was not processed."
         final = _failed(state, problem("internal-error", detail, job_id=state.id))
     if not job_dir.exists():  # deleted while running (only possible with a foreign executor)

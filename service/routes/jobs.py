@@ -64,7 +64,14 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
     response_description="The job, queued. `Location` is its URL.",
     openapi_extra=UPLOAD_REQUEST_BODY,
     responses={
-        202: {"headers": {"Location": {"description": "Job URL.", "schema": {"type": "string"}}}},
+        202: {"headers": {
+            "Location": {"description": "Job URL.", "schema": {"type": "string"}},
+            "Idempotent-Replayed": {
+                "description": "'true' when an earlier job with this Idempotency-Key and "
+                "body was returned instead of a new one.",
+                "schema": {"type": "string"},
+            },
+        }},
         **problem_responses(
             *_AUTH, "invalid-request", "invalid-params", "malformed-ply",
             "idempotency-key-reused", "unsupported-media-type", "upload-too-large",

@@ -213,3 +213,15 @@ def test_pool_protocol_is_satisfied_by_both_executors() -> None:
     for ex in executors:
         assert ex.stats().workers == 1
         ex.shutdown()
+
+
+def test_serve_refuses_bad_settings(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from service.cli import serve_main
+
+    monkeypatch.setenv("SCANCLEAN_QUEUE_SIZE", "lots")
+    assert serve_main(["--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "SCANCLEAN_WORKERS" in err
+    assert "SCANCLEAN_QUEUE_SIZE" in err
