@@ -4,7 +4,7 @@ Randomness is explicit and reproducible: every test that needs it takes ``rng``,
 :class:`numpy.random.Generator` seeded from the test's own id, so a test draws the same
 numbers whether it runs alone, with ``-k``, in parallel or in the whole suite (a single
 generator shared by the session would hand each test different numbers depending on what ran
-before it).
+before it). Set ``SCANCLEAN_TEST_SEED`` to draw a different but equally reproducible set.
 
 Hypothesis runs derandomized (the same examples on every run, no example database) under the
 ``scanclean`` profile; ``HYPOTHESIS_PROFILE=explore`` searches more widely and at random.
@@ -29,8 +29,8 @@ _ROOT = str(Path(__file__).resolve().parents[1])
 if sys.path[:1] != [_ROOT]:
     sys.path.insert(0, _ROOT)
 
-#: Base seed of the suite; change it to re-draw every random input at once.
-SUITE_SEED = 20140101
+#: Base seed of the suite; ``SCANCLEAN_TEST_SEED=N`` re-draws every random input at once.
+SUITE_SEED = int(os.environ.get("SCANCLEAN_TEST_SEED", "20140101"))
 
 settings.register_profile(
     "scanclean",

@@ -39,6 +39,10 @@ MAX_SURFACE_LOSS = 0.005
 MIN_OUTLIER_RECALL = 0.995
 #: Stated factor by which the RMS distance to the true surface must drop.
 NOISE_REDUCTION = 2.0
+#: Positions of transformed inputs must agree to this many spacings. The solvers stop at a
+#: relative tolerance (1e-3 of their window), so a rounding difference can give a point one
+#: iteration more or less (seen: 4e-6 spacings); 1e-4 is far below the method's own precision.
+EQUIVARIANCE_TOL = 1e-4
 
 
 def _rms(x: np.ndarray) -> float:
@@ -136,8 +140,8 @@ def test_equivariance_under_similarity_transforms(
     # Same decisions ...
     np.testing.assert_array_equal(b.labels, a.labels)
     assert _same_partition(a.segments, b.segments)
-    # ... and the same positions, transformed (tolerance relative to the spacing).
-    tol = 1e-6 * b.params.scale.spacing
+    # ... and the same positions, transformed, within EQUIVARIANCE_TOL spacings.
+    tol = EQUIVARIANCE_TOL * b.params.scale.spacing
     np.testing.assert_allclose(b.points, transform(a.points), rtol=0, atol=tol)
     # Resolved lengths scale with the cloud; counts do not.
     assert b.params.scale.spacing == pytest.approx(factor * a.params.scale.spacing, rel=1e-9)
@@ -160,7 +164,7 @@ def test_equivariance_under_point_order(base_scan: SyntheticScan, rng: np.random
     pos_a[a.source_index] = a.points
     pos_b = np.full((len(perm), 3), np.nan)
     pos_b[b.source_index] = b.points
-    tol = 1e-6 * a.params.scale.spacing
+    tol = EQUIVARIANCE_TOL * a.params.scale.spacing
     np.testing.assert_allclose(pos_b, pos_a[perm], rtol=0, atol=tol)
     seg_a = np.full(len(perm), -1)
     seg_a[a.source_index] = a.segments
@@ -209,17 +213,17 @@ def test_perfect_plane_points_stay_put(rng: np.random.Generator) -> None:
 # -------------------------------------------------------------------------------- outliers
 
 
-@pytest.mark.parametrize("noise", [0.0, 0.002])
+@pytest.mark.parametrize("noise", [0.0, 0.002, 0.005])
 def test_outliers_injected_into_a_sphere_are_removed(
     rng: np.random.Generator, noise: float
 ) -> None:
     scan = make_scan("sphere", 5000, noise=noise, outliers=0.1, rng=rng)
     r = denoise(scan.points)
     removed = r.labels != Label.KEPT
-    # "Clearly off the surface": farther than 3σ, and at least two spacings for the clean one.
-    far = scan.is_outlier & (
-        scan.distance(scan.points) > max(3 * scan.noise_sigma, 2 * r.params.scale.spacing)
-    )
+    # "Clearly off the surface": farther than 3σ (the target); for the noise-free
+    # sphere, farther than two spacings.
+    off = 3 * scan.noise_sigma if noise > 0 else 2 * r.params.scale.spacing
+    far = scan.is_outlier & (scan.distance(scan.points) > off)
     recall = float(removed[far].mean())
     precision = float(scan.is_outlier[removed].mean())
     assert far.sum() > 400
@@ -467,7 +471,10 @@ def test_stage_two_alone_removes_nothing_and_stage_one_alone_removes_outliers(
     assert only_two.counts["outlier"] == 0
     assert not np.array_equal(only_two.points, scan.points)
     only_one = denoise(scan.points, _params(small_scale={"enabled": False}))
-    assert only_one.counts["outlier"] >= 0.9 * scan.is_outlier.sum()
+    far = scan.is_outlier & (scan.distance(scan.points) > 3 * scan.noise_sigma)
+    # A switch test (the recall target is asserted in the outlier tests): stage 1 alone
+    # removes most far outliers, and nothing is segmented.
+    assert float(np.mean(only_one.labels[far] != Label.KEPT)) >= 0.9
     assert only_one.counts["segments"] == 1
 
 
