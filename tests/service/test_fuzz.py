@@ -11,6 +11,7 @@ from __future__ import annotations
 import atexit
 import shutil
 import tempfile
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,8 @@ from schemathesis.specs.openapi.checks import positive_data_acceptance
 from service.app import create_app
 
 KEY = "fuzz-key"
+#: Status codes seen per operation.
+SEEN: defaultdict[str, set[int]] = defaultdict(set)
 DATA_DIR = Path(tempfile.mkdtemp(prefix="scanclean-fuzz-"))
 atexit.register(shutil.rmtree, DATA_DIR, True)
 
@@ -59,4 +62,16 @@ def test_api_conforms_to_openapi(case: schemathesis.Case) -> None:
     # "a PLY file" (malformed-ply) nor which parameter values suit a given cloud (the one-shot
     # endpoint answers degenerate-input / invalid-params). Every other check stays on.
     excluded = [positive_data_acceptance] if case.operation.method.upper() == "POST" else []
-    case.call_and_validate(headers={"Authorization": f"Bearer {KEY}"}, excluded_checks=excluded)
+    response = case.call_and_validate(
+        headers={"Authorization": f"Bearer {KEY}"}, excluded_checks=excluded
+    )
+    SEEN[f"{case.operation.method.upper()} {case.operation.path}"].add(response.status_code)
+
+
+@pytest.mark.slow
+def test_fuzzing_reached_the_pipeline() -> None:
+    """The upload strategy really produced accepted uploads (runs after the test above)."""
+    assert SEEN, "run this test together with test_api_conforms_to_openapi"
+    assert 202 in SEEN["POST /v1/jobs"]
+    assert 200 in SEEN["POST /v1/denoise"]
+    assert SEEN["POST /v1/denoise"] & {422}  # and some were refused (params or file)
