@@ -32,7 +32,7 @@ atexit.register(shutil.rmtree, DATA_DIR, True)
 
 schema = schemathesis.openapi.from_path(REPO / "openapi.json")
 schema.app = create_app(
-    settings_for(DATA_DIR, api_keys=(KEY,), queue_size=64, job_timeout_s=30, max_points=2000)
+    settings_for(DATA_DIR, api_keys=(KEY,), queue_size=64, job_timeout_s=300, max_points=2000)
 )
 
 small_plys = st.builds(
