@@ -115,3 +115,17 @@ async def test_crashing_worker_fails_the_job_and_the_pool_recovers(tmp_path: Pat
         while (await client.get("/readyz")).json()["workers_alive"] != 1:
             assert time.monotonic() < deadline
             await asyncio.sleep(0.05)
+
+
+async def test_one_shot_answers_cancelled_when_its_job_is_deleted(tmp_path: Path) -> None:
+    async with running_app(settings_for(tmp_path, test_fault="hang-worker")) as (_app, client):
+        waiting = asyncio.create_task(client.post("/v1/denoise", files=upload(make_ply())))
+        deadline = time.monotonic() + 20
+        while not list((tmp_path / "jobs").iterdir()):
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.05)
+        job_id = next((tmp_path / "jobs").iterdir()).name
+        await wait_status(client, job_id, "running")
+        assert (await client.delete(f"/v1/jobs/{job_id}")).status_code == 204
+        body = assert_problem(await asyncio.wait_for(waiting, 10), 409, "cancelled")
+        assert body["job_id"] == job_id
