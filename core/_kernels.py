@@ -122,7 +122,10 @@ def _memberships(d, mask, p, u):  # type: ignore[no-untyped-def]
 def mean_shift_modes(  # type: ignore[no-untyped-def]
     points, normals, curvature, idx, h_s, h_n, h_k, gaussian, max_iter, step
 ):
-    """Joint-domain mean shift from every point; returns (positions, normals, curvature)."""
+    """Joint-domain mean shift from every point; returns (positions, normals, curvature).
+
+    ``step`` is the convergence tolerance relative to the bandwidths (dimensionless).
+    """
     n, k = idx.shape
     pos = points.copy()
     nrm = normals.copy()
@@ -166,12 +169,18 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
                 break
             ox, oy, oz = sx / sw, sy / sw, sz / sw
             norm = math.sqrt(tx * tx + ty * ty + tz * tz)
+            turned = 0.0
             if norm > 0.0:
-                nx, ny, nz = tx / norm, ty / norm, tz / norm
-            yk = sk / sw
-            moved = math.sqrt((ox - yx) ** 2 + (oy - yy) ** 2 + (oz - yz) ** 2)
-            yx, yy, yz = ox, oy, oz
-            if moved <= step:
+                mx, my, mz = tx / norm, ty / norm, tz / norm
+                turned = max(2.0 - 2.0 * abs(mx * nx + my * ny + mz * nz), 0.0) * inv_n2
+                nx, ny, nz = mx, my, mz
+            ok = sk / sw
+            # Converged when the mode settles in every part of the joint domain, each
+            # measured in its own bandwidth.
+            moved = ((ox - yx) ** 2 + (oy - yy) ** 2 + (oz - yz) ** 2) / h_s2
+            moved = max(moved, turned, (ok - yk) ** 2 * inv_k2)
+            yx, yy, yz, yk = ox, oy, oz, ok
+            if moved <= step * step:
                 break
         pos[i, 0], pos[i, 1], pos[i, 2] = yx, yy, yz
         # Keep the filtered normal on the side of the point's own normal.

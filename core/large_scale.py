@@ -21,8 +21,8 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core._types import Counts, Floats, Mask, Points
-from core.features import local_frames, neighborhood_covariance
+from core._types import Counts, Floats, Mask, Normals, Points
+from core.features import local_frames, neighborhood_covariance, sign_free_distance
 from core.fuzzy import fuzzy_c_means, initial_centres
 from core.neighbors import NeighborIndex, chunks, knn
 
@@ -71,6 +71,7 @@ def remove_large_scale_noise(
     fuzziness: float,
     gamma: float,
     mapping: Literal["soft", "hard"],
+    move: Literal["normal", "free"] = "normal",
     max_iterations: int,
     tolerance: float,
 ) -> LargeScaleResult:
@@ -84,12 +85,15 @@ def remove_large_scale_noise(
     radius : float
         Sphere radius r (cloud units).
     min_neighbors : int or None
-        The paper's ``size``; None derives max(3, ⌊min_neighbors_fraction · median count⌋).
+        The paper's ``size``; None derives max(2, ⌊min_neighbors_fraction · median count⌋).
     min_neighbors_fraction : float
     clusters, fuzziness, gamma, max_iterations : see :func:`core.fuzzy.fuzzy_c_means`.
     mapping : {"soft", "hard"}
         "soft": the membership-weighted mean of the centres (weights u^m of ``p``);
         "hard": the centre of ``p``'s highest-membership cluster.
+    move : {"normal", "free"}
+        "normal": ``p`` moves only along its sphere's PCA normal (the normal part of the way
+        to its target); "free": ``p`` becomes the target.
     tolerance : float
         FCM convergence, relative to ``radius``.
 
@@ -107,7 +111,7 @@ def remove_large_scale_noise(
     inside = dist <= radius
     counts = inside.sum(axis=1).astype(np.int64) - 1
     if min_neighbors is None:
-        min_neighbors = max(3, int(min_neighbors_fraction * float(np.median(counts))))
+        min_neighbors = max(2, int(min_neighbors_fraction * float(np.median(counts))))
     outlier = counts < min_neighbors
     kept = np.flatnonzero(~outlier)
     mapped = points.copy()
@@ -128,10 +132,15 @@ def remove_large_scale_noise(
         own = fcm.memberships[:, 0, :]  # slot 0 is p itself (distance 0)
         if mapping == "soft":
             w = own**fuzziness
-            mapped[rows] = np.einsum("bc,bcd->bd", w, fcm.centres) / w.sum(axis=1)[:, None]
+            target = np.einsum("bc,bcd->bd", w, fcm.centres) / w.sum(axis=1)[:, None]
         else:
-            best = np.argmax(own, axis=1)
-            mapped[rows] = fcm.centres[np.arange(len(rows)), best]
+            target = fcm.centres[np.arange(len(rows)), np.argmax(own, axis=1)]
+        if move == "normal":
+            # Only the part of the move across the surface; degenerate spheres stay put.
+            along = np.einsum("bd,bd->b", target - points[rows], frames.normals)
+            along = np.where(frames.valid, along, 0.0)
+            target = points[rows] + along[:, None] * frames.normals
+        mapped[rows] = target
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors)
 
 
@@ -142,6 +151,8 @@ def surface_outliers(
     threshold: float,
     usable: Mask | None = None,
     min_noise: float = 0.0,
+    normals: Normals | None = None,
+    normal_tolerance: float = 0.25,
 ) -> tuple[Mask, Floats, float]:
     """Points that lie too far off the denoised surface (the residual test).
 
@@ -160,6 +171,11 @@ def surface_outliers(
     min_noise : float
         Floor of σ̂ (cloud units), so a noise-free cloud does not delete every point that is
         off its plane by a rounding error.
+    normals : (m, 3) float64 ndarray, optional
+        Stage 2's filtered normals: only neighbours whose normal is within
+        ``normal_tolerance`` (δ units) of the row's own define its plane, so a point next to
+        a crease is judged against its own face, not against a plane across the crease.
+    normal_tolerance : float
 
     Returns
     -------
@@ -172,12 +188,13 @@ def surface_outliers(
         σ̂ = 1.4826 · median residual (cloud units).
     """
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
-    residual, noise = _residuals(original, surface, idx, ok, min_noise)
+    face = (normals, normal_tolerance) if normals is not None else None
+    residual, noise = _residuals(original, surface, idx, ok, min_noise, face)
     # Second round: only surface-like neighbours (residual within the threshold) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
     # than three such neighbours has no surface near it.
     residual, _ = _residuals(
-        original, surface, idx, ok & (residual <= threshold * noise), min_noise, lonely=np.inf
+        original, surface, idx, ok & (residual <= threshold * noise), min_noise, face, np.inf
     )
     return residual > threshold * noise, residual, noise
 
@@ -188,6 +205,7 @@ def _residuals(
     idx: NeighborIndex,
     usable: Mask,
     min_noise: float,
+    face: tuple[Normals, float] | None,
     lonely: float = 0.0,
 ) -> tuple[Floats, float]:
     """Offsets from the neighbours' plane (see :func:`surface_outliers`) and their σ̂; a row
@@ -196,12 +214,33 @@ def _residuals(
     for part in chunks(len(original), _FCM_CHUNK):
         sel = idx[part, 1:]
         w = usable[sel].astype(np.float64)
-        few = w.sum(axis=1) < 3
-        w[few] = 1.0
-        mean, cov = neighborhood_covariance(surface, sel, w)
-        _, evecs = np.linalg.eigh(cov)
-        offset = np.abs(np.einsum("bd,bd->b", evecs[:, :, 0], original[part] - mean))
-        residual[part] = np.where(few, lonely, offset)
+        if face is None:
+            residual[part] = _plane_offsets(original[part], surface, sel, w, lonely, 3)
+            continue
+        # Next to a crease the neighbours lie on two faces: judge the point against the
+        # face of its own normal and against the other one, and keep the better fit.
+        normals, tolerance = face
+        same = sign_free_distance(normals[sel], normals[part][:, None]) <= tolerance
+        # A face needs a quarter of the neighbourhood: a plane through a handful of points
+        # can pass through anything.
+        least = max(3, sel.shape[1] // 4)
+        residual[part] = np.minimum(
+            _plane_offsets(original[part], surface, sel, w * same, lonely, least),
+            _plane_offsets(original[part], surface, sel, w * ~same, np.inf, least),
+        )
     finite = residual[usable & np.isfinite(residual)]
     noise = _MAD_TO_SIGMA * float(np.median(finite)) if len(finite) else 0.0
     return residual, max(noise, min_noise)
+
+
+def _plane_offsets(
+    queries: Points, surface: Points, sel: NeighborIndex, w: Floats, lonely: float, least: int
+) -> Floats:
+    """|n·(q − mean)| for the weighted PCA plane of ``surface[sel]``; ``lonely`` where fewer
+    than ``least`` neighbours carry weight."""
+    few = (w > 0).sum(axis=1) < least
+    w = np.where(few[:, None], 1.0, w)
+    mean, cov = neighborhood_covariance(surface, sel, w)
+    _, evecs = np.linalg.eigh(cov)
+    offset = np.abs(np.einsum("bd,bd->b", evecs[:, :, 0], queries - mean))
+    return np.where(few, lonely, offset)

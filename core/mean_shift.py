@@ -11,9 +11,10 @@ sign, so they are sign-aligned to the current mode before averaging). The candid
 are its k nearest neighbours, computed once; the iterations run in a compiled kernel
 (:func:`core._kernels.mean_shift_modes`), each point stopping once its mode settles.
 
-Points whose modes are close in all three parts and that are k-neighbours of each other form a
-segment (union–find via connected components); segments smaller than ``min_size`` are merged
-into the neighbouring segment whose mode is nearest in range.
+Points whose modes are close in all three parts (within half the range bandwidths) and that are
+k-neighbours of each other form a segment (union–find via connected components); segments
+smaller than ``min_size`` are merged into the neighbouring segment whose mode is nearest in
+range.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ from core.neighbors import NeighborIndex
 Segments = npt.NDArray[np.int32]
 
 Kernel = Literal["gaussian", "epanechnikov"]
+
+#: Fraction of the range bandwidths within which two neighbouring modes are linked.
+_LINK = 0.5
 
 
 @dataclass(frozen=True)
@@ -101,7 +105,8 @@ def mean_shift(
         Range kernel profile.
     max_iterations : int
     tolerance : float
-        A point has converged when its mode moved less than ``tolerance · h_s``.
+        A point has converged when its mode moved less than ``tolerance`` bandwidths in
+        every part (position in h_s, normal in h_n, curvature in h_κ).
 
     Returns
     -------
@@ -117,7 +122,7 @@ def mean_shift(
         float(curvature_bandwidth),
         kernel == "gaussian",
         int(max_iterations),
-        float(tolerance * spatial_bandwidth),
+        float(tolerance),
     )
     return Modes(positions, mode_n, mode_k)
 
@@ -139,8 +144,10 @@ def cluster_modes(
     idx : (n, k) int32 ndarray
         k-nearest-neighbour graph (itself first).
     spatial_bandwidth, normal_bandwidth, curvature_bandwidth : float
-        Two modes agree when their positions are within h_s, their normals within h_n (δ
-        units) and their curvatures within h_κ.
+        Two modes agree when their positions are within h_s, their normals within h_n / 2
+        (δ units) and their curvatures within h_κ / 2. Joining is transitive, so a link must
+        be tighter than the bandwidth itself: with the full h_n, chains of points across a
+        crease (whose PCA normals turn gradually) join both faces.
     min_size : int
         Segments with fewer points merge into the neighbouring segment whose mode is nearest
         in range (up to three sweeps; a segment with no larger neighbour stays).
@@ -157,8 +164,8 @@ def cluster_modes(
         modes.curvature,
         np.ascontiguousarray(idx),
         float(spatial_bandwidth),
-        float(normal_bandwidth),
-        float(curvature_bandwidth),
+        _LINK * normal_bandwidth,
+        _LINK * curvature_bandwidth,
     )
     r = np.nonzero(close)[0]
     c = idx[close]

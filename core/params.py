@@ -48,7 +48,7 @@ class LargeScaleParams(_Model):
         ge=1,
         le=10_000,
         description="The paper's `size`: a point with fewer neighbours (other than itself) "
-        "inside the sphere is deleted as an outlier. Unset: max(3, ⌊min_neighbors_fraction · "
+        "inside the sphere is deleted as an outlier. Unset: max(2, ⌊min_neighbors_fraction · "
         "median ball count⌋).",
     )
     min_neighbors_fraction: float = Field(
@@ -83,6 +83,13 @@ class LargeScaleParams(_Model):
         "the point's memberships u^m; 'hard' = centre of its highest-membership cluster "
         "(the paper's literal reading).",
     )
+    move: Literal["normal", "free"] = Field(
+        "normal",
+        description="'normal': a point moves only along its sphere's PCA normal, by the normal "
+        "part of the way to its cluster centre (noise lies across the surface; a tangential "
+        "move only resamples it, and shifts even a perfect plane); 'free': the point becomes "
+        "the centre itself (the paper's literal reading).",
+    )
     max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(
         1e-3,
@@ -102,7 +109,8 @@ class SmallScaleParams(_Model):
         le=256,
         description="Nearest neighbours (including the point) for PCA normals and "
         "curvature (Eq. 2-4) and for the filter. The paper uses 12. Unset: grows with the "
-        "estimated noise level, between 12 and k_max.",
+        "estimated noise level, between 24 and k_max (a 12-point plane fit barely smooths "
+        "noise of one spacing or more; see bench/quality.py).",
     )
     k_max: int = Field(64, ge=3, le=256, description="Upper bound of the automatic k.")
     spatial_bandwidth: float | None = Field(
@@ -132,7 +140,11 @@ class SmallScaleParams(_Model):
     )
     max_iterations: int = Field(20, ge=1, le=200, description="Mean-shift iteration cap.")
     tolerance: float = Field(
-        1e-3, gt=0, le=0.5, description="Mean shift stops when modes move less than tolerance·h_s."
+        1e-3,
+        gt=0,
+        le=0.5,
+        description="Mean shift stops when a mode moves less than tolerance "
+        "bandwidths in position, normal and curvature alike.",
     )
     sigma_spatial: float | None = Field(
         None, gt=0, description="σ1 of the trilateral filter (Eq. 8), absolute. Unset: h_s / 2."
@@ -150,7 +162,11 @@ class SmallScaleParams(_Model):
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
     )
     passes: int = Field(
-        1, ge=1, le=5, description="Repetitions of stage 2 on its own output (Step 5)."
+        2,
+        ge=1,
+        le=5,
+        description="Repetitions of stage 2 on its own output (Step 5); the paper runs one. "
+        "Two halve the remaining noise again at ~40 % more stage-2 time (bench/quality.py).",
     )
 
 
@@ -180,14 +196,18 @@ class DenoiseParams(_Model):
     def paper(cls) -> DenoiseParams:
         """The settings of Ni, Gu & Wang (2014) taken literally.
 
-        k = 12 neighbours, ``size`` = 6, hard mapping, standard-width windows, no
-        noise-adaptive growth and no residual test.
+        k = 12 neighbours, ``size`` = 6, hard mapping to the cluster centre itself,
+        standard-width windows, no noise-adaptive growth and no residual test.
         """
         return cls(
             large_scale=LargeScaleParams(
-                min_neighbors=6, mapping="hard", noise_radius_factor=0, residual_threshold=None
+                min_neighbors=6,
+                mapping="hard",
+                move="free",
+                noise_radius_factor=0,
+                residual_threshold=None,
             ),
-            small_scale=SmallScaleParams(k=12),
+            small_scale=SmallScaleParams(k=12, passes=1),
         )
 
 

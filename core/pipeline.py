@@ -57,6 +57,8 @@ from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
 MIN_POINTS = 4
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
 _SCALE_K = (16, 32, 64)
+#: Smallest automatic k of stage 2.
+_K_MIN = 24
 #: Floor of the residual test's noise level, as a fraction of the spacing.
 _MIN_NOISE = 0.1
 #: Largest number of points measure_scale queries.
@@ -183,7 +185,7 @@ def resolve_params(
         # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
         # neighbourhood thinner than the noise band is noise itself.
         growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
-        k = int(np.clip(round(12 * max(1.0, growth)), 12, ss.k_max))
+        k = int(np.clip(round(_K_MIN * max(1.0, growth)), _K_MIN, ss.k_max))
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
     return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 
@@ -281,7 +283,13 @@ def denoise(
         floor = _MIN_NOISE * scale.spacing
         if stage_two_idx is not None:
             far, _, _ = surface_outliers(
-                original[kept], work, stage_two_idx, threshold, min_noise=floor
+                original[kept],
+                work,
+                stage_two_idx,
+                threshold,
+                min_noise=floor,
+                normals=normals,
+                normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
             )
         else:
             assert stage_one_idx is not None
@@ -348,6 +356,7 @@ def _stage_one(
         fuzziness=ls.fuzziness,
         gamma=ls.gamma,
         mapping=ls.mapping,
+        move=ls.move,
         max_iterations=ls.max_iterations,
         tolerance=ls.tolerance,
     )
@@ -378,7 +387,9 @@ def _stage_two(
         step = 1.0 / ss.passes
         frames = local_frames(points, idx)
         if p == 0:
-            ss = _resolve_widths(ss, points, dist, frames.normals, frames.curvature, idx)
+            ss = _resolve_widths(
+                ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx
+            )
         assert ss.spatial_bandwidth is not None
         assert ss.curvature_bandwidth is not None
         report("small_scale", step * (p + 0.2))
@@ -426,17 +437,22 @@ def _stage_two(
 
 def _resolve_widths(
     ss: SmallScaleParams,
+    scale: Scale,
     points: Points,
     dist: npt.NDArray[np.float64],
     normals: Normals,
     curvature: npt.NDArray[np.float64],
     idx: npt.NDArray[np.int32],
 ) -> SmallScaleParams:
-    """Data-derived mean-shift bandwidths and trilateral widths (DESIGN §2)."""
+    """Data-derived mean-shift bandwidths and trilateral widths (DESIGN §2).
+
+    Lengths are floored at the spacing s̄ (> 0 by construction), so clouds made mostly of
+    duplicates still get positive widths.
+    """
     update: dict[str, float] = {}
     h_s = ss.spatial_bandwidth
     if h_s is None:
-        h_s = ss.spatial_bandwidth_factor * float(np.median(dist[:, -1]))
+        h_s = ss.spatial_bandwidth_factor * max(float(np.median(dist[:, -1])), scale.spacing)
         update["spatial_bandwidth"] = h_s
     spread = float(np.std(curvature))
     if ss.curvature_bandwidth is None:
@@ -446,7 +462,7 @@ def _resolve_widths(
     if ss.sigma_offset is None:
         # Twice the typical offset spread, so inliers of the local surface all count and only
         # the far side of a crease is cut off; floor for a perfect plane.
-        update["sigma_offset"] = max(2.0 * offset_spread(points, normals, idx), 1e-9 * h_s)
+        update["sigma_offset"] = max(2.0 * offset_spread(points, normals, idx), 1e-3 * h_s)
     if ss.sigma_curvature is None:
         update["sigma_curvature"] = max(spread, 0.01)
     return ss.model_copy(update=update)
