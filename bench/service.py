@@ -35,12 +35,14 @@ import argparse  # noqa: E402
 import asyncio  # noqa: E402
 import io  # noqa: E402
 import json  # noqa: E402
+import multiprocessing  # noqa: E402
 import signal  # noqa: E402
 import socket  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
@@ -65,6 +67,21 @@ def direct_once(raw: bytes) -> tuple[float, float]:
     out, result = denoise_cloud(read_ply(raw))
     write_ply(io.BytesIO(), out)
     return time.perf_counter() - t0, result.timings_ms["total"] / 1000
+
+
+def _direct_job(path: str) -> float:
+    return direct_once(Path(path).read_bytes())[0]
+
+
+def parallel_direct(jobs: int) -> float:
+    """Jobs per minute of WORKERS plain processes calling denoise_cloud back to back: the
+    throughput the machine gives right now without the service (same load, same caps)."""
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(WORKERS, mp_context=ctx) as pool:
+        list(pool.map(_direct_job, [str(SCAN)] * WORKERS))  # warm-up, one per process
+        t0 = time.perf_counter()
+        list(pool.map(_direct_job, [str(SCAN)] * jobs))
+        return jobs / (time.perf_counter() - t0) * 60
 
 
 def request_once(client: httpx.Client, raw: bytes) -> tuple[float, float]:
@@ -145,7 +162,9 @@ def main(argv: list[str]) -> int:
                 for _ in range(args.rounds):
                     direct.append(direct_once(raw))
                     served.append(request_once(client, raw))
+            baseline_before = parallel_direct(args.jobs)
             jobs_per_min, loaded = asyncio.run(throughput(url, raw, args.jobs))
+            baseline = (baseline_before + parallel_direct(args.jobs)) / 2
         finally:
             proc.send_signal(signal.SIGTERM)
             proc.wait(60)
@@ -170,10 +189,15 @@ def main(argv: list[str]) -> int:
         inner = f"{statistics.median(pipe):.3f}" if pipe else "—"
         print(f"| {what:<42} | {pct(wall, 50):>6.3f} | {pct(wall, 95):>6.3f} | {inner:>14} | "
               f"{over:>10} |")  # fmt: skip
-    print(
-        f"\nthroughput, {CLIENTS} clients, {args.jobs} jobs: {jobs_per_min:.1f} jobs/min "
-        f"(ideal {WORKERS} workers × direct: {ideal:.1f} jobs/min → {jobs_per_min / ideal:.0%})"
-    )
+    title = f"throughput, {args.jobs} jobs"
+    print(f"\n| {title:<42} | {'jobs/min':>8} | {'vs direct':>9} |")
+    print(f"|{'-' * 44}|{'-' * 10}|{'-' * 11}|")
+    for what, value in [
+        (f"{WORKERS} direct processes, back to back", baseline),
+        (f"service, {WORKERS} workers, {CLIENTS} clients", jobs_per_min),
+        (f"ideal: {WORKERS} × 1 / direct p50 (idle machine)", ideal),
+    ]:
+        print(f"| {what:<42} | {value:>8.1f} | {value / baseline:>9.0%} |")
     results = REPO / "bench/results"
     results.mkdir(parents=True, exist_ok=True)
     (results / "service.json").write_text(
@@ -186,6 +210,7 @@ def main(argv: list[str]) -> int:
                 "loaded_latency_s": loaded,
                 "jobs_per_min": jobs_per_min,
                 "ideal_jobs_per_min": ideal,
+                "direct_parallel_jobs_per_min": baseline,
                 "overhead_median_ratio": ratio - 1,
                 "load_average": load_before,
             },
