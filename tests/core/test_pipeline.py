@@ -380,8 +380,8 @@ def test_duplicated_points_are_handled(rng: np.random.Generator) -> None:
     labels = r.labels.reshape(2, -1)
     np.testing.assert_array_equal(labels[0], labels[1])
     # ... and duplication does not cost surface points (budget as for a clean shape).
-    loss = 1 - r.counts["kept"] / len(points)
-    assert loss <= MAX_SURFACE_LOSS, f"{loss:.2%} of duplicated surface points deleted"
+    lost = len(points) - r.counts["kept"]
+    assert lost <= MAX_SURFACE_LOSS * len(points), f"{lost} of {len(points)} points deleted"
 
 
 @pytest.mark.parametrize(
