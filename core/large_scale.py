@@ -172,10 +172,12 @@ def surface_outliers(
         Floor of σ̂ (cloud units), so a noise-free cloud does not delete every point that is
         off its plane by a rounding error.
     normals : (m, 3) float64 ndarray, optional
-        Stage 2's filtered normals: only neighbours whose normal is within
-        ``normal_tolerance`` (δ units) of the row's own define its plane, so a point next to
-        a crease is judged against its own face, not against a plane across the crease.
+        Stage 2's filtered normals. Next to a crease the neighbours lie on two faces: the
+        point is judged against the plane of the neighbours whose normal is within
+        ``normal_tolerance`` (δ units) of its own and against the plane of the others, the
+        better fit counts, so a point on either face passes.
     normal_tolerance : float
+        See ``normals``.
 
     Returns
     -------

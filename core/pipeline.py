@@ -246,8 +246,12 @@ def denoise(
 
     # 1. Convert and validate.
     arr, finite = _validate(points)
+    # Work in kd-tree order: neighbours then sit close together in memory, which makes the
+    # neighbourhood gathers of a million-point cloud several times faster. Everything goes
+    # back to input order at the end; `source` maps working rows to input rows.
     source = np.flatnonzero(finite)
-    work = arr[finite]
+    source = source[build_tree(arr[source]).indices]
+    work = arr[source]
 
     # 2. Measure; resolve the defaults that depend only on the input.
     scale, radius12 = measure_scale(work, build_tree(work))
@@ -299,15 +303,20 @@ def denoise(
             far = far_all[kept]
         outlier[kept[far]] = True
         kept, work, normals = kept[~far], work[~far], normals[~far]
-        segments = _renumber(segments[~far])
+        segments = segments[~far]
         timings["large_scale"] += _ms(start)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     timings["total"] = _ms(clock)
 
+    # Back to input order.
+    back = np.argsort(source[kept], kind="stable")
+    kept_source = source[kept][back].astype(np.int64)
+    work, normals = work[back], normals[back]
+    segments = _renumber(segments[back])
     labels = np.full(len(arr), Label.INVALID, dtype=np.uint8)
     labels[source] = Label.OUTLIER
-    labels[source[kept]] = Label.KEPT
+    labels[kept_source] = Label.KEPT
     counts = {
         "input": len(arr),
         "kept": len(kept),
@@ -317,7 +326,7 @@ def denoise(
     }
     return Result(
         points=work,
-        source_index=source[kept].astype(np.int64),
+        source_index=kept_source,
         labels=labels,
         segments=segments,
         normals=orient_outward(work, normals),
@@ -335,9 +344,10 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
 
 
 def _renumber(segments: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
-    """Segment ids made consecutive again (0..S−1) after points were removed, order kept."""
-    _, inverse = np.unique(segments, return_inverse=True)
-    return inverse.astype(np.int32)
+    """Segment ids made consecutive (0..S−1), numbered in order of each one's first point."""
+    _, first, inverse = np.unique(segments, return_index=True, return_inverse=True)
+    rank = np.argsort(np.argsort(first))
+    return rank[inverse].astype(np.int32)
 
 
 def _stage_one(
