@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
+import subprocess
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -70,7 +72,7 @@ class Stopwatch:
 def median_spacing(points: Points) -> float:
     """Median distance of each point to its nearest other point."""
     d, _ = cKDTree(points).query(points, k=2)
-    return float(np.median(d[:, 1]))
+    return float(np.median(np.asarray(d)[:, 1]))
 
 
 def nearest_distance(source: Points, target: Points) -> Floats:
@@ -126,8 +128,6 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]
 
 def machine() -> dict[str, Any]:
     """What the numbers were measured on."""
-    import os
-
     return {
         "python": platform.python_version(),
         "platform": platform.platform(),
@@ -136,6 +136,24 @@ def machine() -> dict[str, Any]:
         "load_average": os.getloadavg(),
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+def header() -> str:
+    """One line naming the commit, the machine and its load (timings depend on all three)."""
+    commit = ROOT / "COMMIT"
+    if commit.exists():
+        rev = commit.read_text().strip()
+    else:
+        proc = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        rev = proc.stdout.strip() or "unknown"
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    now = time.strftime("%H:%M UTC", time.gmtime())
+    return f"scanclean {rev} · {os.cpu_count()} CPUs · load average {load} · {now}"
 
 
 def write_json(name: str, payload: dict[str, Any]) -> Path:

@@ -22,7 +22,7 @@ import traceback
 from collections.abc import Sequence
 from typing import Any
 
-from bench.common import machine, table, write_json
+from bench.common import header, machine, table, write_json
 from bench.metrics import evaluate
 from bench.peers import METHODS, get_method
 from bench.shapes import BUNNY_SCANS, Case, bunny_case, synthetic_case
@@ -179,6 +179,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     names = select_cases(args.cases, quick=args.quick)
+    print(header())
     _warm_up(args.methods)
     out_name = "quality-quick" if args.quick and not args.cases else "quality"
     payload: dict[str, Any] = {"machine": machine(), "args": vars(args), "cases": {}}

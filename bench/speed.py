@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import RESULTS, machine, table, write_json
+from bench.common import RESULTS, header, machine, table, write_json
 from bench.peers import METHODS, get_method
 from core.synthetic import make_scan
 
@@ -162,6 +162,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
 
     payload: dict[str, Any] = {"machine": machine(), "args": vars(args), "sizes": {}}
+    print(header())
     if any(m.startswith("scanclean") for m in args.methods):
         # Compile scanclean's numba kernels into the on-disk cache once, untimed.
         run_child("scanclean", input_path(5000), timeout=600)
