@@ -52,6 +52,19 @@ def _fault_hook() -> None:
             time.sleep(3600)
 
 
+def _arithmetic_cause(exc: BaseException) -> ArithmeticError | None:
+    """The ArithmeticError that ``exc`` is or was raised from (compiled kernels wrap a
+    ZeroDivisionError in a SystemError), else ``None``."""
+    seen: BaseException | None = exc
+    for _ in range(10):
+        if seen is None:
+            return None
+        if isinstance(seen, ArithmeticError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def _failed(state: JobState, error: dict[str, Any]) -> JobState:
     return state.model_copy(
         update={"status": JobStatus.FAILED, "finished_at": jobfiles.now(), "error": error}
@@ -126,18 +139,21 @@ def run_job(job_dir: Path) -> str:
         )
     except ScancleanError as exc:
         final = _failed(state, problem_from_core(exc, job_id=state.id))
-    except ArithmeticError as exc:  # overflow / division by zero from extreme parameter values
-        log.warning("numerical error %r", exc, extra={"job_id": state.id})
-        detail = (
-            f"the parameters led to a numerical error ({type(exc).__name__}: {exc}); "
-            "use less extreme values"
-        )
-        errors = [{"field": "(root)", "message": str(exc), "type": "arithmetic"}]
-        final = _failed(state, problem("invalid-params", detail, job_id=state.id, errors=errors))
-    except Exception as exc:  # a bug, not the client's input: keep the worker alive
-        log.exception("job failed unexpectedly", extra={"job_id": state.id})
-        detail = f"Unexpected {type(exc).__name__} in the worker; the job was not processed."
-        final = _failed(state, problem("internal-error", detail, job_id=state.id))
+    except Exception as exc:  # keep the worker alive whatever happens
+        numeric = _arithmetic_cause(exc)
+        if numeric is not None:  # overflow / division by zero from extreme parameter values
+            log.warning("numerical error %r", numeric, extra={"job_id": state.id})
+            detail = (
+                f"the parameters led to a numerical error ({type(numeric).__name__}: "
+                f"{numeric}); use less extreme values"
+            )
+            errors = [{"field": "(root)", "message": str(numeric), "type": "arithmetic"}]
+            error = problem("invalid-params", detail, job_id=state.id, errors=errors)
+        else:  # a bug, not the client's input
+            log.exception("job failed unexpectedly", extra={"job_id": state.id})
+            detail = f"Unexpected {type(exc).__name__} in the worker; the job was not processed."
+            error = problem("internal-error", detail, job_id=state.id)
+        final = _failed(state, error)
     if not job_dir.exists():  # deleted while running (only possible with a foreign executor)
         return JobStatus.CANCELLED.value
     jobfiles.write_state(job_dir, final)

@@ -422,3 +422,21 @@ async def test_job_body_is_json_serialisable_problem_free(done_job: dict[str, An
         "id", "status", "created_at", "started_at", "finished_at", "progress", "input",
         "params", "resolved_params", "stats", "error", "links",
     }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"large_scale": {"radius": 9.079244707973778e307, "tolerance": 5.96e-08}},
+        {"small_scale": {"sigma_spatial": 5e-324, "spatial_bandwidth": 5e-324}},
+        {"small_scale": {"curvature_bandwidth": 2.8e-76, "k": 149, "min_segment_size": 1255}},
+    ],
+)
+async def test_extreme_params_are_a_client_error_not_a_500(
+    client: httpx.AsyncClient, params: dict[str, Any]
+) -> None:
+    """Values the fuzzer found: valid one by one, numerically hopeless together."""
+    r = await client.post("/v1/denoise", files=upload(make_ply(44, seed=9), params))
+    assert r.status_code in (200, 422), r.text
+    if r.status_code == 422:
+        assert r.json()["type"] in ("/problems/invalid-params", "/problems/degenerate-input")

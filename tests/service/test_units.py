@@ -225,3 +225,18 @@ def test_serve_refuses_bad_settings(
     err = capsys.readouterr().err
     assert "SCANCLEAN_WORKERS" in err
     assert "SCANCLEAN_QUEUE_SIZE" in err
+
+
+def test_numerical_errors_of_kernels_are_recognised() -> None:
+    from service.worker import _arithmetic_cause
+
+    try:
+        try:
+            1 / 0  # noqa: B018
+        except ZeroDivisionError as inner:
+            raise SystemError("kernel returned a result with an exception set") from inner
+    except SystemError as outer:
+        found = _arithmetic_cause(outer)
+    assert isinstance(found, ZeroDivisionError)
+    assert _arithmetic_cause(OverflowError("x")) is not None
+    assert _arithmetic_cause(RuntimeError("bug")) is None
