@@ -20,6 +20,7 @@ Degenerate input
 * fewer finite points than a stage needs (stage 2: ``k + 1``; stage 1: ``MIN_POINTS``):
   :class:`~core.errors.DegenerateInputError` naming the requirement;
 * all points coincide (zero spacing): :class:`~core.errors.DegenerateInputError`;
+* an absolute length outside [1e-6 · s̄, 1e6 · extent]: :class:`~core.errors.ParameterError`;
 * a neighbourhood with fewer than 3 distinct points or collinear points: that point is left
   where it is (not an error).
 
@@ -42,7 +43,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from core._types import Indices, Normals, Points
-from core.errors import DegenerateInputError
+from core.errors import DegenerateInputError, ParameterError
 from core.features import local_frames, orient_outward
 from core.large_scale import remove_large_scale_noise, surface_outliers
 from core.mean_shift import cluster_modes, mean_shift
@@ -57,6 +58,8 @@ from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
 MIN_POINTS = 4
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
 _SCALE_K = (16, 32, 64)
+#: Accepted absolute lengths: [low · spacing, high · bounding-box diagonal].
+_LENGTH_RANGE = (1e-6, 1e6)
 #: Smallest automatic k of stage 2.
 _K_MIN = 24
 #: Floor of the residual test's noise level, as a fraction of the spacing.
@@ -255,6 +258,7 @@ def denoise(
 
     # 2. Measure; resolve the defaults that depend only on the input.
     scale, radius12 = measure_scale(work, build_tree(work))
+    _check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
     resolved = resolve_params(params, scale, radius12, len(work))
     timings["scale"] = _ms(clock)
 
@@ -334,6 +338,33 @@ def denoise(
         counts=counts,
         timings_ms=timings,
     )
+
+
+def _check_lengths(params: DenoiseParams, scale: Scale, diagonal: float) -> None:
+    """Absolute lengths given by the caller must fit the cloud.
+
+    Each must lie within [1e-6 · s̄, 1e6 · diagonal]: beyond that no neighbourhood changes,
+    and squares of such lengths overflow or underflow the float range inside the solvers.
+
+    Raises
+    ------
+    ParameterError
+        Naming the field, its value and the accepted range for this cloud.
+    """
+    low, high = _LENGTH_RANGE[0] * scale.spacing, _LENGTH_RANGE[1] * max(diagonal, scale.spacing)
+    given = {
+        "large_scale.radius": params.large_scale.radius,
+        "small_scale.spatial_bandwidth": params.small_scale.spatial_bandwidth,
+        "small_scale.sigma_spatial": params.small_scale.sigma_spatial,
+        "small_scale.sigma_offset": params.small_scale.sigma_offset,
+    }
+    for name, value in given.items():
+        if value is not None and not low <= value <= high:
+            raise ParameterError(
+                f"{value:g} is outside [{low:.3g}, {high:.3g}], the range that makes sense for "
+                f"this cloud (spacing {scale.spacing:.3g}, extent {diagonal:.3g})",
+                field=name,
+            )
 
 
 def _scatter(values: Points, rows: Indices, like: Points) -> Points:

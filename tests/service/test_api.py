@@ -427,14 +427,7 @@ async def test_job_body_is_json_serialisable_problem_free(done_job: dict[str, An
 @pytest.mark.parametrize(
     "params",
     [
-        pytest.param(
-            {"large_scale": {"radius": 9.079244707973778e307, "tolerance": 5.96e-08}},
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="core: a radius near the float limit makes stage 1 emit NaN positions; "
-                "cKDTree then raises ValueError (500). Reported; remove the mark once fixed.",
-            ),
-        ),
+        {"large_scale": {"radius": 9.079244707973778e307, "tolerance": 5.96e-08}},
         {"small_scale": {"sigma_spatial": 5e-324, "spatial_bandwidth": 5e-324}},
         {"small_scale": {"curvature_bandwidth": 2.8e-76, "k": 149, "min_segment_size": 1255}},
     ],
