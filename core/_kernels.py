@@ -1,14 +1,14 @@
-"""Compiled inner loops (numba) for the two iterative solvers.
+"""Compiled inner loops (numba) of the denoiser.
 
-Fuzzy c-means over every point's sphere and the joint-domain mean shift both iterate a few
-dozen times over small neighbourhoods. In numpy each iteration materialises several
-``(n, K, C)`` temporaries, which made stage 1 take ~90 s per million points (measured: 2.8 s
-for 30k points at 50 iterations); these kernels keep one neighbourhood in registers and run
-the points in parallel, with no temporaries (see ``bench/speed.py`` for the figures).
+Fuzzy c-means over every point's sphere, the joint-domain mean shift, the neighbourhood PCA,
+the trilateral filter and the mode links all loop over small neighbourhoods, some of them for
+dozens of iterations. In numpy each step materialises ``(n, k, …)`` temporaries (stage 1 took
+~90 s per million points that way: 2.8 s for 30k points at 50 FCM iterations); these kernels
+keep one neighbourhood in registers and run the points in parallel (``bench/speed.py``).
 
-Each kernel is the literal transcription of the numpy-level description in
-:mod:`core.fuzzy` and :mod:`core.mean_shift`; those modules hold the documentation.
-Kernels are compiled on first use and cached on disk (``cache=True``).
+Each kernel transcribes the numpy-level description in :mod:`core.fuzzy`,
+:mod:`core.mean_shift`, :mod:`core.features` and :mod:`core.trilateral`, which hold the
+documentation. Kernels are compiled on first use and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
@@ -192,56 +192,6 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
 
 
 @njit(parallel=True, cache=True)
-def neighborhood_covariance(points, idx, weights):  # type: ignore[no-untyped-def]
-    """Weighted mean (b,3) and covariance (b,3,3) of points[idx[s]] with weights[s] (Eq. 2).
-
-    Slots with weight 0 are skipped before their index is read, so padded slots may hold any
-    index (e.g. the sentinel n). A row with no weight gets mean and covariance 0.
-    """
-    b, k = idx.shape
-    mean = np.zeros((b, 3))
-    cov = np.zeros((b, 3, 3))
-    for s in prange(b):
-        sw = 0.0
-        mx = my = mz = 0.0
-        for t in range(k):
-            w = weights[s, t]
-            if w == 0.0:
-                continue
-            j = idx[s, t]
-            sw += w
-            mx += w * points[j, 0]
-            my += w * points[j, 1]
-            mz += w * points[j, 2]
-        if sw == 0.0:
-            continue
-        mx /= sw
-        my /= sw
-        mz /= sw
-        cxx = cxy = cxz = cyy = cyz = czz = 0.0
-        for t in range(k):
-            w = weights[s, t]
-            if w == 0.0:
-                continue
-            j = idx[s, t]
-            dx = points[j, 0] - mx
-            dy = points[j, 1] - my
-            dz = points[j, 2] - mz
-            cxx += w * dx * dx
-            cxy += w * dx * dy
-            cxz += w * dx * dz
-            cyy += w * dy * dy
-            cyz += w * dy * dz
-            czz += w * dz * dz
-        mean[s, 0], mean[s, 1], mean[s, 2] = mx, my, mz
-        cov[s, 0, 0], cov[s, 1, 1], cov[s, 2, 2] = cxx / sw, cyy / sw, czz / sw
-        cov[s, 0, 1] = cov[s, 1, 0] = cxy / sw
-        cov[s, 0, 2] = cov[s, 2, 0] = cxz / sw
-        cov[s, 1, 2] = cov[s, 2, 1] = cyz / sw
-    return mean, cov
-
-
-@njit(parallel=True, cache=True)
 def trilateral_shift(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
 ):
@@ -301,3 +251,99 @@ def agreeing_edges(positions, normals, curvature, idx, h_s, h_n, h_k):  # type: 
                 continue
             close[i, t] = True
     return close
+
+
+@njit(cache=True, inline="always")
+def _rotate(a, v, p, q):  # type: ignore[no-untyped-def]
+    """One Jacobi rotation zeroing a[p, q] of the symmetric 3×3 ``a``; accumulates into v."""
+    apq = a[p, q]
+    if apq == 0.0:
+        return
+    theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+    if theta < 0.0:
+        t = -t
+    c = 1.0 / math.sqrt(t * t + 1.0)
+    s = t * c
+    for k in range(3):
+        akp, akq = a[k, p], a[k, q]
+        a[k, p] = c * akp - s * akq
+        a[k, q] = s * akp + c * akq
+    for k in range(3):
+        apk, aqk = a[p, k], a[q, k]
+        a[p, k] = c * apk - s * aqk
+        a[q, k] = s * apk + c * aqk
+    for k in range(3):
+        vkp, vkq = v[k, p], v[k, q]
+        v[k, p] = c * vkp - s * vkq
+        v[k, q] = s * vkp + c * vkq
+
+
+@njit(parallel=True, cache=True)
+def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
+    """Weighted PCA of every neighbourhood: mean (b,3), eigenvalues (b,3) ascending and
+    eigenvectors (b,3,3) as columns, by cyclic Jacobi on the 3×3 covariance (Eq. 2–3).
+
+    Jacobi is exact to rounding for symmetric 3×3 matrices within a few sweeps and needs no
+    LAPACK call per matrix. Slots of weight 0 are skipped before their index is read; a row
+    with no weight gets mean 0, eigenvalues 0 and the identity.
+    """
+    b, k = idx.shape
+    mean = np.zeros((b, 3))
+    evals = np.zeros((b, 3))
+    evecs = np.zeros((b, 3, 3))
+    for s in prange(b):
+        a = np.zeros((3, 3))
+        v = np.eye(3)
+        sw = 0.0
+        mx = my = mz = 0.0
+        for t in range(k):
+            w = weights[s, t]
+            if w == 0.0:
+                continue
+            j = idx[s, t]
+            sw += w
+            mx += w * points[j, 0]
+            my += w * points[j, 1]
+            mz += w * points[j, 2]
+        if sw > 0.0:
+            mx /= sw
+            my /= sw
+            mz /= sw
+            for t in range(k):
+                w = weights[s, t] / sw
+                if w == 0.0:
+                    continue
+                j = idx[s, t]
+                d0 = points[j, 0] - mx
+                d1 = points[j, 1] - my
+                d2 = points[j, 2] - mz
+                a[0, 0] += w * d0 * d0
+                a[0, 1] += w * d0 * d1
+                a[0, 2] += w * d0 * d2
+                a[1, 1] += w * d1 * d1
+                a[1, 2] += w * d1 * d2
+                a[2, 2] += w * d2 * d2
+            a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
+            scale = a[0, 0] + a[1, 1] + a[2, 2]
+            for _ in range(12):
+                off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+                if off <= 1e-32 * scale * scale:
+                    break
+                _rotate(a, v, 0, 1)
+                _rotate(a, v, 0, 2)
+                _rotate(a, v, 1, 2)
+        # Sort ascending (three elements: a fixed network of swaps).
+        order = np.array([0, 1, 2])
+        if a[order[0], order[0]] > a[order[1], order[1]]:
+            order[0], order[1] = order[1], order[0]
+        if a[order[1], order[1]] > a[order[2], order[2]]:
+            order[1], order[2] = order[2], order[1]
+        if a[order[0], order[0]] > a[order[1], order[1]]:
+            order[0], order[1] = order[1], order[0]
+        for c in range(3):
+            evals[s, c] = a[order[c], order[c]]
+            for r in range(3):
+                evecs[s, r, c] = v[r, order[c]]
+        mean[s, 0], mean[s, 1], mean[s, 2] = mx, my, mz
+    return mean, evals, evecs

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core._types import Counts, Floats, Mask, Normals, Points
-from core.features import local_frames, neighborhood_covariance, sign_free_distance
+from core.features import local_frames, neighborhood_pca, sign_free_distance
 from core.fuzzy import fuzzy_c_means, initial_centres
 from core.neighbors import NeighborIndex, chunks, knn
 
@@ -242,7 +242,6 @@ def _plane_offsets(
     than ``least`` neighbours carry weight."""
     few = (w > 0).sum(axis=1) < least
     w = np.where(few[:, None], 1.0, w)
-    mean, cov = neighborhood_covariance(surface, sel, w)
-    _, evecs = np.linalg.eigh(cov)
+    mean, _, evecs = neighborhood_pca(surface, sel, w)
     offset = np.abs(np.einsum("bd,bd->b", evecs[:, :, 0], queries - mean))
     return np.where(few, lonely, offset)

@@ -10,7 +10,7 @@ from hypothesis.extra.numpy import arrays
 
 from core.features import (
     local_frames,
-    neighborhood_covariance,
+    neighborhood_pca,
     orient_outward,
     sign_free_distance,
 )
@@ -122,17 +122,33 @@ def test_masked_slots_do_not_change_the_frame(rng: np.random.Generator) -> None:
     np.testing.assert_allclose(np.abs(np.sum(a.normals * b.normals)), 1.0, atol=1e-12)
 
 
-def test_neighborhood_covariance_matches_numpy(rng: np.random.Generator) -> None:
-    points = rng.normal(size=(40, 3))
-    idx = rng.integers(0, 40, size=(5, 9)).astype(np.int32)
-    w = rng.uniform(0.1, 2.0, size=(5, 9))
+def test_neighborhood_pca_matches_numpy(rng: np.random.Generator) -> None:
+    points = rng.normal(size=(40, 3)) * np.array([1.0, 0.3, 0.01])
+    idx = rng.integers(0, 40, size=(50, 9)).astype(np.int32)
+    w = rng.uniform(0.1, 2.0, size=(50, 9))
     w[:, -1] = 0.0  # a zero-weight slot may hold any index, even one past the end
     idx[:, -1] = 40
-    mean, cov = neighborhood_covariance(points, idx, w)
+    mean, evals, evecs = neighborhood_pca(points, idx, w)
     nb = points[np.minimum(idx, 39)]
-    for b in range(5):
+    for b in range(50):
+        cov = np.cov(nb[b].T, aweights=w[b], bias=True)
+        ref_vals, ref_vecs = np.linalg.eigh(cov)
         np.testing.assert_allclose(mean[b], np.average(nb[b], axis=0, weights=w[b]))
-        np.testing.assert_allclose(cov[b], np.cov(nb[b].T, aweights=w[b], bias=True), atol=1e-12)
+        np.testing.assert_allclose(evals[b], ref_vals, atol=1e-14)
+        # Same eigenvectors up to sign, and they rebuild the covariance.
+        np.testing.assert_allclose(np.abs(np.sum(evecs[b] * ref_vecs, axis=0)), 1.0, atol=1e-9)
+        np.testing.assert_allclose(evecs[b] @ np.diag(evals[b]) @ evecs[b].T, cov, atol=1e-14)
+
+
+def test_neighborhood_pca_of_an_empty_or_single_point_row() -> None:
+    points = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    idx = np.array([[0, 1], [1, 1]], dtype=np.int32)
+    w = np.array([[0.0, 0.0], [1.0, 1.0]])
+    mean, evals, evecs = neighborhood_pca(points, idx, w)
+    np.testing.assert_array_equal(mean[0], 0.0)
+    np.testing.assert_array_equal(evecs[0], np.eye(3))
+    np.testing.assert_allclose(mean[1], points[1])
+    np.testing.assert_allclose(evals[1], 0.0, atol=1e-300)
 
 
 def test_orient_outward_points_normals_away_from_the_centroid(rng: np.random.Generator) -> None:
