@@ -9,7 +9,6 @@ suite's Hypothesis profile.
 from __future__ import annotations
 
 import atexit
-import math
 import shutil
 import tempfile
 from collections import defaultdict
@@ -45,26 +44,10 @@ small_plys = st.builds(
 )
 
 
-#: Magnitudes fuzzed for lengths; beyond them core's arithmetic overflows (known, tracked by
-#: the xfail in test_api.py::test_extreme_params_are_a_client_error_not_a_500).
-_MAX_MAGNITUDE = 1e100
-
-
-def _tame(value: Any) -> Any:
-    """Clamp float magnitudes into [1e-100, 1e100], keeping sign, zero and validity class."""
-    if isinstance(value, dict):
-        return {k: _tame(v) for k, v in value.items()}
-    if isinstance(value, float) and value != 0 and math.isfinite(value):
-        magnitude = min(max(abs(value), 1 / _MAX_MAGNITUDE), _MAX_MAGNITUDE)
-        return math.copysign(magnitude, value)
-    return value
-
-
 @schema.hook
 def flatmap_body(context: Any, body: Any) -> Any:
-    """Replace most generated `scan` parts by a small valid PLY; tame float magnitudes."""
+    """Replace most generated `scan` parts by a small valid PLY."""
     if isinstance(body, dict) and "scan" in body:
-        body = {**body, "params": _tame(body["params"])} if "params" in body else body
         return st.one_of(small_plys, small_plys, small_plys, st.just(body["scan"])).map(
             lambda ply: {**body, "scan": ply}
         )
