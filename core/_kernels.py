@@ -347,3 +347,72 @@ def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
                 evecs[s, r, c] = v[r, order[c]]
         mean[s, 0], mean[s, 1], mean[s, 2] = mx, my, mz
     return mean, evals, evecs
+
+
+@njit(parallel=True, cache=True)
+def fcm_start(nb, mask, axes, clusters):  # type: ignore[no-untyped-def]
+    """Initial centres (b,C,3): extremes along ``axes`` (C ≥ 2), then farthest points;
+    C = 1 starts at the mean (see :func:`core.fuzzy.initial_centres`)."""
+    b, k, _ = nb.shape
+    out = np.zeros((b, clusters, 3))
+    for s in prange(b):
+        cnt = 0.0
+        mx = my = mz = 0.0
+        for i in range(k):
+            if mask[s, i]:
+                cnt += 1.0
+                mx += nb[s, i, 0]
+                my += nb[s, i, 1]
+                mz += nb[s, i, 2]
+        if cnt == 0.0:
+            continue
+        mx, my, mz = mx / cnt, my / cnt, mz / cnt
+        if clusters == 1:
+            out[s, 0, 0], out[s, 0, 1], out[s, 0, 2] = mx, my, mz
+            continue
+        lo, hi = -1, -1
+        tlo, thi = np.inf, -np.inf
+        for i in range(k):
+            if mask[s, i]:
+                t = (nb[s, i, 0] - mx) * axes[s, 0] + (nb[s, i, 1] - my) * axes[s, 1]
+                t += (nb[s, i, 2] - mz) * axes[s, 2]
+                if t < tlo:
+                    tlo, lo = t, i
+                if t > thi:
+                    thi, hi = t, i
+        out[s, 0] = nb[s, lo]
+        out[s, 1] = nb[s, hi]
+        for c in range(2, clusters):
+            far, dfar = lo, -1.0
+            for i in range(k):
+                if not mask[s, i]:
+                    continue
+                near = np.inf
+                for q in range(c):
+                    d = (nb[s, i, 0] - out[s, q, 0]) ** 2 + (nb[s, i, 1] - out[s, q, 1]) ** 2
+                    d += (nb[s, i, 2] - out[s, q, 2]) ** 2
+                    near = min(near, d)
+                if near > dfar:
+                    dfar, far = near, i
+            out[s, c] = nb[s, far]
+    return out
+
+
+@njit(parallel=True, cache=True)
+def offset_std(points, normals, idx):  # type: ignore[no-untyped-def]
+    """(n,) standard deviation over each row of idx of h_ij = normals[i]·(points[j] − points[i])."""
+    n, k = idx.shape
+    out = np.zeros(n)
+    for i in prange(n):
+        s1 = 0.0
+        s2 = 0.0
+        for t in range(k):
+            j = idx[i, t]
+            h = (points[j, 0] - points[i, 0]) * normals[i, 0]
+            h += (points[j, 1] - points[i, 1]) * normals[i, 1]
+            h += (points[j, 2] - points[i, 2]) * normals[i, 2]
+            s1 += h
+            s2 += h * h
+        mean = s1 / k
+        out[i] = math.sqrt(max(s2 / k - mean * mean, 0.0))
+    return out

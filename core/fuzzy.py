@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core._kernels import fcm_sets
+from core._kernels import fcm_sets, fcm_start
 from core._types import Floats, Mask, Points
 
 
@@ -64,25 +64,13 @@ def initial_centres(neighbors: Points, mask: Mask, axes: Points, clusters: int) 
     -------
     (b, C, 3) float64 ndarray
     """
-    rows = np.arange(len(neighbors))
-    w = mask.astype(np.float64)
-    mean: Points = np.einsum("bk,bkd->bd", w, neighbors) / w.sum(axis=1)[:, None]
-    if clusters == 1:
-        return mean[:, None, :]
-    t = np.einsum("bkd,bd->bk", neighbors - mean[:, None, :], axes)
-    lo = np.argmin(np.where(mask, t, np.inf), axis=1)
-    hi = np.argmax(np.where(mask, t, -np.inf), axis=1)
-    chosen = [neighbors[rows, lo], neighbors[rows, hi]]
-    # Farthest point sampling for C >= 3: the point farthest from all chosen centres.
-    nearest = np.minimum(
-        np.linalg.norm(neighbors - chosen[0][:, None], axis=2),
-        np.linalg.norm(neighbors - chosen[1][:, None], axis=2),
+    start: Points = fcm_start(
+        np.ascontiguousarray(neighbors),
+        np.ascontiguousarray(mask),
+        np.ascontiguousarray(axes),
+        int(clusters),
     )
-    for _ in range(2, clusters):
-        far = np.argmax(np.where(mask, nearest, -np.inf), axis=1)
-        chosen.append(neighbors[rows, far])
-        nearest = np.minimum(nearest, np.linalg.norm(neighbors - chosen[-1][:, None], axis=2))
-    return np.stack(chosen, axis=1)
+    return start
 
 
 def fuzzy_c_means(

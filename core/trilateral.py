@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core._kernels import trilateral_shift
+from core._kernels import offset_std, trilateral_shift
 from core._types import Floats, Points
 from core.mean_shift import Kernel, Modes, Segments
-from core.neighbors import NeighborIndex, chunks
+from core.neighbors import NeighborIndex
 
 
 @dataclass(frozen=True)
@@ -50,10 +50,9 @@ def offset_spread(points: Points, normals: Points, idx: NeighborIndex) -> float:
     float
         Cloud units; 0 for a perfect plane.
     """
-    spread = np.empty(len(points))
-    for part in chunks(len(points)):
-        h = np.einsum("bkd,bd->bk", points[idx[part]] - points[part][:, None], normals[part])
-        spread[part] = h.std(axis=1)
+    spread = offset_std(
+        np.ascontiguousarray(points), np.ascontiguousarray(normals), np.ascontiguousarray(idx)
+    )
     return float(np.median(spread)) if len(spread) else 0.0
 
 
