@@ -24,7 +24,7 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from core._kernels import agreeing_edges, mean_shift_modes
@@ -167,9 +167,10 @@ def cluster_modes(
         _LINK * normal_bandwidth,
         _LINK * curvature_bandwidth,
     )
-    r = np.nonzero(close)[0]
-    c = idx[close]
-    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(n, n))
+    # The links row by row are already a CSR matrix: no sorting needed to build it.
+    indptr = np.concatenate([[0], np.cumsum(close.sum(axis=1))])
+    cols = idx[close]
+    graph = csr_matrix((np.ones(len(cols), dtype=np.int8), cols, indptr), shape=(n, n))
     _, components = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int64] = components.astype(np.int64)
     for _ in range(3):
