@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from types import FrameType
 
 from pydantic import ValidationError
 
@@ -46,7 +47,7 @@ def serve_main(argv: list[str]) -> int:
         return 2
     configure_logging(settings.log_level)
     app = create_app(settings)
-    uvicorn.run(
+    config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
@@ -55,4 +56,16 @@ def serve_main(argv: list[str]) -> int:
         timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s)),
         lifespan="on",
     )
+
+    class DrainingServer(uvicorn.Server):
+        """Stops admitting jobs (503 draining) the moment a stop signal arrives, while
+        uvicorn still finishes the requests in flight."""
+
+        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+            store = getattr(app.state, "store", None)
+            if store is not None:
+                store.draining = True
+            super().handle_exit(sig, frame)
+
+    DrainingServer(config).run()
     return 0

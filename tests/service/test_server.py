@@ -279,7 +279,17 @@ def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
         assert client.get("/readyz").json()["workers"] == 1
         job_id = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
         wait_running_pid(srv, client, job_id)
+        srv.proc.send_signal(signal.SIGTERM)
+        for _ in range(10):  # nothing is admitted once the signal arrived
+            try:
+                r = client.post("/v1/jobs", files=files(make_ply(100)))
+            except httpx.TransportError:
+                continue  # listener closed: refused, which is also not admitted
+            assert r.status_code == 503, r.text
+            assert r.json()["type"] == "/problems/draining"
+            time.sleep(0.05)
     assert stop_server(srv) in CLEAN_EXIT
+    assert [p.name for p in (srv.data_dir / "jobs").iterdir()] == [job_id]
     state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
     assert state is not None
     assert state.status.value == "succeeded"
