@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from datetime import UTC, datetime
 from typing import Any
 
@@ -15,6 +16,8 @@ from service.jobfiles import JobState, JobStatus
 from service.jobs import JobStore
 from service.models import InputInfo, Job, Links, Problem, Progress, Stats
 from service.uploads import Upload, receive_upload
+
+log = logging.getLogger("scanclean.service")
 
 #: The documented request body of ``POST /v1/jobs`` and ``POST /v1/denoise`` (the body is
 #: parsed by :mod:`service.uploads`, not by FastAPI, so it is declared here by hand).
@@ -125,8 +128,12 @@ def job_view(store: JobStore, state: JobState) -> Job:
     )
     stats = resolved = None
     if isinstance(stats_raw, dict):
-        stats = Stats.model_validate(stats_raw)
-        resolved = ResolvedParams.model_validate(stats_raw["resolved_params"])
+        try:
+            stats = Stats.model_validate(stats_raw)
+            resolved = ResolvedParams.model_validate(stats_raw.get("resolved_params"))
+        except ValidationError:  # written by another version of the service: leave them out
+            log.warning("unreadable stats.json", extra={"job_id": state.id})
+            stats = resolved = None
     return Job(
         id=state.id,
         status=state.status,
