@@ -66,7 +66,7 @@ def remove_large_scale_noise(
     *,
     radius: float,
     min_neighbors: int | None,
-    min_neighbors_fraction: float = 0.1,
+    min_neighbors_fraction: float = 0.25,
     clusters: int,
     fuzziness: float,
     gamma: float,

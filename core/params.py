@@ -37,7 +37,7 @@ class LargeScaleParams(_Model):
         2.5, gt=0, le=50, description="r as a multiple of the median spacing s̄ (when radius unset)."
     )
     noise_radius_factor: float = Field(
-        2.5,
+        3.0,
         ge=0,
         le=20,
         description="Lower bound of r as a multiple of the estimated noise level σ̂, so the "
@@ -52,7 +52,7 @@ class LargeScaleParams(_Model):
         "median ball count⌋).",
     )
     min_neighbors_fraction: float = Field(
-        0.1,
+        0.25,
         gt=0,
         le=1,
         description="min_neighbors as a fraction of the median neighbour count (when unset).",
