@@ -167,12 +167,14 @@ class SmallScaleParams(_Model):
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
     )
-    passes: int = Field(
-        2,
+    passes: int | None = Field(
+        None,
         ge=1,
         le=5,
         description="Repetitions of stage 2 on its own output (Step 5); the paper runs one. "
-        "Two halve the remaining noise again at ~40 % more stage-2 time (bench/quality.py).",
+        "Unset: 2 when the noise level is at least half the spacing (a second pass halves "
+        "the remaining noise of such clouds), else 1 (on a fine real scan a second pass only "
+        "wears away detail; see bench/quality.py).",
     )
 
 

@@ -60,6 +60,8 @@ MIN_POINTS = 4
 _SCALE_K = (16, 32, 64)
 #: Accepted absolute lengths: [low · spacing, high · bounding-box diagonal].
 _LENGTH_RANGE = (1e-6, 1e6)
+#: Noise level (in spacings) from which stage 2 runs twice by default.
+_TWO_PASSES = 0.5
 #: Smallest automatic k of stage 2.
 _K_MIN = 24
 #: Floor of the residual test's noise level, as a fraction of the spacing.
@@ -190,6 +192,10 @@ def resolve_params(
         growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
         k = int(np.clip(round(_K_MIN * max(1.0, growth)), _K_MIN, ss.k_max))
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
+    if ss.passes is None:
+        ss = ss.model_copy(
+            update={"passes": 2 if scale.noise >= _TWO_PASSES * scale.spacing else 1}
+        )
     return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 
 
@@ -424,6 +430,7 @@ def _stage_two(
     # about the noise level, far less than the neighbourhood radius, so the k nearest barely
     # change while a new query would cost as much as the rest of the pass.
     dist, idx = knn(build_tree(points), points, ss.k)
+    assert ss.passes is not None  # filled by resolve_params
     for p in range(ss.passes):
         step = 1.0 / ss.passes
         frames = local_frames(points, idx)
