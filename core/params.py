@@ -34,7 +34,10 @@ class LargeScaleParams(_Model):
         "to the 12th nearest neighbour.",
     )
     radius_factor: float = Field(
-        2.5, gt=0, le=50, description="r as a multiple of the median spacing s̄ (when radius unset)."
+        2.5,
+        ge=1e-3,
+        le=50,
+        description="r as a multiple of the median spacing s̄ (when radius unset).",
     )
     noise_radius_factor: float = Field(
         3.0,
@@ -59,7 +62,7 @@ class LargeScaleParams(_Model):
     )
     residual_threshold: float | None = Field(
         3.0,
-        gt=0,
+        ge=0.5,
         le=100,
         description="After denoising, also delete points whose offset from the plane through "
         "their neighbours' denoised positions exceeds this multiple of the robust spread σ̂ of "
@@ -93,7 +96,7 @@ class LargeScaleParams(_Model):
     max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(
         1e-3,
-        gt=0,
+        ge=1e-6,
         le=0.1,
         description="FCM stops when no centre moves more than tolerance · r.",
     )
@@ -120,18 +123,18 @@ class SmallScaleParams(_Model):
         "spatial_bandwidth_factor · (distance to the k-th neighbour, median).",
     )
     spatial_bandwidth_factor: float = Field(
-        1.0, gt=0, le=10, description="h_s as a multiple of the median k-neighbour radius."
+        1.0, ge=1e-3, le=10, description="h_s as a multiple of the median k-neighbour radius."
     )
     normal_bandwidth: float = Field(
         0.5,
-        gt=0,
+        ge=1e-3,
         le=2,
         description="Range bandwidth h_n for normals, in units of the sign-free normal "
         "distance sqrt(2 - 2|a·b|) (0 = parallel, sqrt 2 = perpendicular).",
     )
     curvature_bandwidth: float | None = Field(
         None,
-        gt=0,
+        ge=1e-6,
         le=1,
         description="Range bandwidth h_κ for surface variation. Unset: max(2·std κ, 0.02).",
     )
@@ -147,7 +150,7 @@ class SmallScaleParams(_Model):
     )
     tolerance: float = Field(
         1e-3,
-        gt=0,
+        ge=1e-6,
         le=0.5,
         description="Mean shift stops when a mode moves less than tolerance "
         "bandwidths in position, normal and curvature alike.",
@@ -162,7 +165,7 @@ class SmallScaleParams(_Model):
         "median over points of the std of the offsets.",
     )
     sigma_curvature: float | None = Field(
-        None, gt=0, le=1, description="σ3: curvature-difference kernel. Unset: max(std κ, 0.01)."
+        None, ge=1e-6, le=1, description="σ3: curvature-difference kernel. Unset: max(std κ, 0.01)."
     )
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."

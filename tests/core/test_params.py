@@ -52,7 +52,7 @@ def test_unknown_fields_are_rejected_by_name(tree: dict[str, Any], where: str) -
         ("large_scale.max_iterations", 0, "greater than or equal to 1"),
         ("small_scale.k", 2, "greater than or equal to 3"),
         ("small_scale.k", 257, "less than or equal to 256"),
-        ("small_scale.normal_bandwidth", 0.0, "greater than 0"),
+        ("small_scale.normal_bandwidth", 1e-300, "greater than or equal to 0.001"),
         ("small_scale.curvature_bandwidth", 1.5, "less than or equal to 1"),
         ("small_scale.kernel", "box", "'gaussian' or 'epanechnikov'"),
         ("small_scale.passes", 0, "greater than or equal to 1"),
