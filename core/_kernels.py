@@ -416,3 +416,35 @@ def offset_std(points, normals, idx):  # type: ignore[no-untyped-def]
         mean = s1 / k
         out[i] = math.sqrt(max(s2 / k - mean * mean, 0.0))
     return out
+
+
+@njit(cache=True)
+def _find(parent, i):  # type: ignore[no-untyped-def]
+    """Root of i, halving the path on the way."""
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def link_components(close, idx):  # type: ignore[no-untyped-def]
+    """Connected components (union–find) of the graph with an edge i–idx[i,t] where
+    close[i,t]; returns (n,) int64 labels numbered by each component's smallest point."""
+    n, k = idx.shape
+    parent = np.arange(n)
+    for i in range(n):
+        for t in range(k):
+            if close[i, t]:
+                a = _find(parent, i)
+                b = _find(parent, idx[i, t])
+                if a != b:
+                    # The smaller index becomes the root: labels then follow first points.
+                    if a < b:
+                        parent[b] = a
+                    else:
+                        parent[a] = b
+    labels = np.empty(n, np.int64)
+    for i in range(n):
+        labels[i] = _find(parent, i)
+    return labels

@@ -12,7 +12,7 @@ are its k nearest neighbours, computed once; the iterations run in a compiled ke
 (:func:`core._kernels.mean_shift_modes`), each point stopping once its mode settles.
 
 Points whose modes are close in all three parts (within half the range bandwidths) and that are
-k-neighbours of each other form a segment (union–find via connected components); segments
+k-neighbours of each other form a segment (union–find, compiled); segments
 smaller than ``min_size`` are merged into the neighbouring segment whose mode is nearest in
 range.
 """
@@ -24,10 +24,8 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
-from core._kernels import agreeing_edges, mean_shift_modes
+from core._kernels import agreeing_edges, link_components, mean_shift_modes
 from core._types import Floats, Mask, Normals, Points
 from core.features import sign_free_distance
 from core.neighbors import NeighborIndex
@@ -157,7 +155,6 @@ def cluster_modes(
     (n,) int32 ndarray
         Segment ids 0..S−1, numbered in order of each segment's first point.
     """
-    n = len(idx)
     close = agreeing_edges(
         modes.positions,
         modes.normals,
@@ -167,12 +164,7 @@ def cluster_modes(
         _LINK * normal_bandwidth,
         _LINK * curvature_bandwidth,
     )
-    # The links row by row are already a CSR matrix: no sorting needed to build it.
-    indptr = np.concatenate([[0], np.cumsum(close.sum(axis=1))])
-    cols = idx[close]
-    graph = csr_matrix((np.ones(len(cols), dtype=np.int8), cols, indptr), shape=(n, n))
-    _, components = connected_components(graph, directed=False)
-    labels: npt.NDArray[np.int64] = components.astype(np.int64)
+    labels: npt.NDArray[np.int64] = link_components(close, np.ascontiguousarray(idx))
     for _ in range(3):
         small = np.bincount(labels)[labels] < min_size
         if not small.any():
