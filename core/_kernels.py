@@ -279,6 +279,32 @@ def _rotate(a, v, p, q):  # type: ignore[no-untyped-def]
         v[k, q] = s * vkp + c * vkq
 
 
+@njit(cache=True, inline="always")
+def _jacobi(a, v):  # type: ignore[no-untyped-def]
+    """Diagonalise the symmetric 3×3 ``a`` in place by cyclic Jacobi sweeps, v ← v·J."""
+    scale = a[0, 0] + a[1, 1] + a[2, 2]
+    for _ in range(12):
+        off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+        if off <= 1e-32 * scale * scale:
+            break
+        _rotate(a, v, 0, 1)
+        _rotate(a, v, 0, 2)
+        _rotate(a, v, 1, 2)
+
+
+@njit(cache=True, inline="always")
+def _ascending(a):  # type: ignore[no-untyped-def]
+    """Indices of the diagonal of ``a`` in ascending order (a three-element sorting network)."""
+    order = np.array([0, 1, 2])
+    if a[order[0], order[0]] > a[order[1], order[1]]:
+        order[0], order[1] = order[1], order[0]
+    if a[order[1], order[1]] > a[order[2], order[2]]:
+        order[1], order[2] = order[2], order[1]
+    if a[order[0], order[0]] > a[order[1], order[1]]:
+        order[0], order[1] = order[1], order[0]
+    return order
+
+
 @njit(parallel=True, cache=True)
 def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
     """Weighted PCA of every neighbourhood: mean (b,3), eigenvalues (b,3) ascending and
@@ -325,22 +351,8 @@ def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
                 a[1, 2] += w * d1 * d2
                 a[2, 2] += w * d2 * d2
             a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
-            scale = a[0, 0] + a[1, 1] + a[2, 2]
-            for _ in range(12):
-                off = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
-                if off <= 1e-32 * scale * scale:
-                    break
-                _rotate(a, v, 0, 1)
-                _rotate(a, v, 0, 2)
-                _rotate(a, v, 1, 2)
-        # Sort ascending (three elements: a fixed network of swaps).
-        order = np.array([0, 1, 2])
-        if a[order[0], order[0]] > a[order[1], order[1]]:
-            order[0], order[1] = order[1], order[0]
-        if a[order[1], order[1]] > a[order[2], order[2]]:
-            order[1], order[2] = order[2], order[1]
-        if a[order[0], order[0]] > a[order[1], order[1]]:
-            order[0], order[1] = order[1], order[0]
+            _jacobi(a, v)
+        order = _ascending(a)
         for c in range(3):
             evals[s, c] = a[order[c], order[c]]
             for r in range(3):
@@ -448,3 +460,77 @@ def link_components(close, idx):  # type: ignore[no-untyped-def]
     for i in range(n):
         labels[i] = _find(parent, i)
     return labels
+
+
+@njit(cache=True)
+def _plane_offset(query, surface, idx_row, member, count):  # type: ignore[no-untyped-def]
+    """|n·(query − mean)| for the PCA plane of surface[idx_row[t]] over slots with member[t]."""
+    mx = my = mz = 0.0
+    for t in range(len(idx_row)):
+        if member[t]:
+            j = idx_row[t]
+            mx += surface[j, 0]
+            my += surface[j, 1]
+            mz += surface[j, 2]
+    mx, my, mz = mx / count, my / count, mz / count
+    a = np.zeros((3, 3))
+    for t in range(len(idx_row)):
+        if member[t]:
+            j = idx_row[t]
+            d0, d1, d2 = surface[j, 0] - mx, surface[j, 1] - my, surface[j, 2] - mz
+            a[0, 0] += d0 * d0
+            a[0, 1] += d0 * d1
+            a[0, 2] += d0 * d2
+            a[1, 1] += d1 * d1
+            a[1, 2] += d1 * d2
+            a[2, 2] += d2 * d2
+    a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
+    v = np.eye(3)
+    _jacobi(a, v)
+    c = _ascending(a)[0]
+    off = (query[0] - mx) * v[0, c] + (query[1] - my) * v[1, c] + (query[2] - mz) * v[2, c]
+    return abs(off)
+
+
+@njit(parallel=True, cache=True)
+def face_residuals(  # type: ignore[no-untyped-def]
+    original, surface, idx, usable, normals, tolerance, least, lonely
+):
+    """Residual test offsets (see :func:`core.large_scale.surface_outliers`), (m,) float64.
+
+    Neighbours (columns 1..) that are usable split by normal agreement with the row
+    (δ ≤ tolerance) into two faces; each face with at least ``least`` members gives a plane and
+    the smaller offset counts. A row whose own face is too small gets ``lonely`` unless the other
+    face fits. With ``normals`` of shape (0, 3) every usable neighbour is one face (least ≥ 3).
+    """
+    m, k = idx.shape
+    out = np.empty(m)
+    split = normals.shape[0] > 0
+    tol2 = tolerance * tolerance
+    for i in prange(m):
+        same = np.zeros(k, np.bool_)
+        other = np.zeros(k, np.bool_)
+        n_same = 0
+        n_other = 0
+        for t in range(1, k):
+            j = idx[i, t]
+            if not usable[j]:
+                continue
+            agree = True
+            if split:
+                dot = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
+                dot += normals[i, 2] * normals[j, 2]
+                agree = max(2.0 - 2.0 * abs(dot), 0.0) <= tol2
+            if agree:
+                same[t] = True
+                n_same += 1
+            else:
+                other[t] = True
+                n_other += 1
+        best = lonely
+        if n_same >= least:
+            best = _plane_offset(original[i], surface, idx[i], same, n_same)
+        if n_other >= least:
+            best = min(best, _plane_offset(original[i], surface, idx[i], other, n_other))
+        out[i] = best
+    return out

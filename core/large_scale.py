@@ -21,8 +21,9 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
+from core._kernels import face_residuals
 from core._types import Counts, Floats, Mask, Normals, Points
-from core.features import local_frames, neighborhood_pca, sign_free_distance
+from core.features import local_frames
 from core.fuzzy import fuzzy_c_means, initial_centres
 from core.neighbors import NeighborIndex, chunks, knn
 
@@ -212,36 +213,22 @@ def _residuals(
 ) -> tuple[Floats, float]:
     """Offsets from the neighbours' plane (see :func:`surface_outliers`) and their σ̂; a row
     with fewer than three usable neighbours gets ``lonely``."""
-    residual = np.empty(len(original))
-    for part in chunks(len(original), _FCM_CHUNK):
-        sel = idx[part, 1:]
-        w = usable[sel].astype(np.float64)
-        if face is None:
-            residual[part] = _plane_offsets(original[part], surface, sel, w, lonely, 3)
-            continue
-        # Next to a crease the neighbours lie on two faces: judge the point against the
-        # face of its own normal and against the other one, and keep the better fit.
-        normals, tolerance = face
-        same = sign_free_distance(normals[sel], normals[part][:, None]) <= tolerance
+    if face is None:
+        normals, tolerance, least = np.zeros((0, 3)), 0.0, 3
+    else:
         # A face needs a quarter of the neighbourhood: a plane through a handful of points
         # can pass through anything.
-        least = max(3, sel.shape[1] // 4)
-        residual[part] = np.minimum(
-            _plane_offsets(original[part], surface, sel, w * same, lonely, least),
-            _plane_offsets(original[part], surface, sel, w * ~same, np.inf, least),
-        )
+        (normals, tolerance), least = face, max(3, (idx.shape[1] - 1) // 4)
+    residual: Floats = face_residuals(
+        np.ascontiguousarray(original),
+        np.ascontiguousarray(surface),
+        np.ascontiguousarray(idx),
+        np.ascontiguousarray(usable),
+        np.ascontiguousarray(normals),
+        float(tolerance),
+        int(least),
+        float(lonely),
+    )
     finite = residual[usable & np.isfinite(residual)]
     noise = _MAD_TO_SIGMA * float(np.median(finite)) if len(finite) else 0.0
     return residual, max(noise, min_noise)
-
-
-def _plane_offsets(
-    queries: Points, surface: Points, sel: NeighborIndex, w: Floats, lonely: float, least: int
-) -> Floats:
-    """|n·(q − mean)| for the weighted PCA plane of ``surface[sel]``; ``lonely`` where fewer
-    than ``least`` neighbours carry weight."""
-    few = (w > 0).sum(axis=1) < least
-    w = np.where(few[:, None], 1.0, w)
-    mean, _, evecs = neighborhood_pca(surface, sel, w)
-    offset = np.abs(np.einsum("bd,bd->b", evecs[:, :, 0], queries - mean))
-    return np.where(few, lonely, offset)
