@@ -45,10 +45,9 @@ MIN_OUTLIER_RECALL = 0.995
 #: Stated factor by which the RMS distance to the true surface must drop.
 NOISE_REDUCTION = 2.0
 #: Positions of transformed inputs must agree to this many spacings. The solvers stop at a
-#: relative tolerance or an iteration cap (FCM: 10), so a rounding difference can give a point
-#: one iteration more or less (seen: up to 3e-4 spacings); 1e-3 spacings is still far below
-#: the method's own precision (the noise it removes is ~0.1-2 spacings).
-EQUIVARIANCE_TOL = 1e-3
+#: relative tolerance (1e-3 of their window), so a rounding difference can give a point one
+#: iteration more or less (seen: 4e-6 spacings); 1e-4 is far below the method's own precision.
+EQUIVARIANCE_TOL = 1e-4
 
 
 def _rms(x: np.ndarray) -> float:
