@@ -93,13 +93,7 @@ class LargeScaleParams(_Model):
         "move only resamples it, and shifts even a perfect plane); 'free': the point becomes "
         "the centre itself (the paper's literal reading).",
     )
-    max_iterations: int = Field(
-        10,
-        ge=1,
-        le=500,
-        description="FCM iteration cap (30 gives the same result on the "
-        "benchmark shapes, at up to three times the stage-1 time).",
-    )
+    max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(
         1e-3,
         ge=1e-6,
