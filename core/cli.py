@@ -409,8 +409,9 @@ def info_text(source: Path, cloud: PlyCloud) -> str:
 
 
 def _spacing_text(points: Points) -> str:
+    from core.defaults import measure_scale
     from core.neighbors import build_tree
-    from core.pipeline import MIN_POINTS, measure_scale
+    from core.pipeline import MIN_POINTS
 
     if len(points) < MIN_POINTS:
         return f"n/a (fewer than {MIN_POINTS} finite points)"

@@ -3,7 +3,7 @@
 Every length is optional. Left unset (``None``) it is derived from the cloud itself — from the
 median nearest-neighbour spacing ``s̄`` and, for the neighbourhood sizes, from the estimated
 noise level — so a scan in millimetres and the same scan in metres get the same result, scaled.
-:func:`core.pipeline.resolve_params` fills every ``None`` with an absolute value; the resolved
+:func:`core.defaults.resolve_params` fills every ``None`` with an absolute value; the resolved
 tree is what the library reports back (:attr:`core.pipeline.Result.params`).
 
 The paper's literal settings (k = 12 neighbours, ``size`` = 6, hard mapping, one pass) are

@@ -1,4 +1,4 @@
-"""The two-stage denoiser of Ni, Gu & Wang (2014): orchestration, defaults and the result.
+"""The two-stage denoiser of Ni, Gu & Wang (2014): orchestration and the result.
 
 :func:`denoise` takes an ``(n, 3)`` array, :func:`denoise_cloud` a :class:`~core.plyio.PlyCloud`
 (and returns the cloud to write, honouring :class:`~core.params.OutputParams`).
@@ -6,8 +6,8 @@
 Steps
 -----
 1. Convert and validate: NaN/Inf rows are labelled ``invalid`` and set aside.
-2. Measure the cloud (:func:`measure_scale`): median spacing s̄ and noise level σ̂, from which
-   every unset parameter is derived (:func:`resolve_params`).
+2. Measure the cloud (:func:`core.defaults.measure_scale`): median spacing s̄ and noise level
+   σ̂, from which every unset parameter is derived (:func:`core.defaults.resolve_params`).
 3. Stage 1, large-scale noise (:mod:`core.large_scale`): outliers deleted, the rest mapped to
    fuzzy cluster centres.
 4. Stage 2, small-scale noise, ``passes`` times: PCA normals and curvature
@@ -36,41 +36,25 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
 from core._types import Indices, Normals, Points
-from core.errors import DegenerateInputError, ParameterError
+from core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
+from core.errors import DegenerateInputError
 from core.features import local_frames, orient_outward
 from core.large_scale import remove_large_scale_noise, surface_outliers
 from core.mean_shift import cluster_modes, mean_shift
 from core.neighbors import NeighborIndex, build_tree, knn
-from core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
-
-if TYPE_CHECKING:
-    from core.plyio import PlyCloud
-from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
+from core.params import DenoiseParams, ResolvedParams, SmallScaleParams
+from core.plyio import PlyCloud
+from core.trilateral import TrilateralWidths, trilateral_filter
 
 #: Smallest cloud either stage accepts (a spacing and a plane need a few points).
 MIN_POINTS = 4
-#: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
-_SCALE_K = (16, 32, 64)
-#: Accepted absolute lengths: [low · spacing, high · bounding-box diagonal].
-_LENGTH_RANGE = (1e-6, 1e6)
-#: Noise level (in spacings) from which stage 2 runs twice by default.
-_TWO_PASSES = 0.5
-#: Smallest automatic k of stage 2.
-_K_MIN = 24
 #: Floor of the residual test's noise level, as a fraction of the spacing.
 _MIN_NOISE = 0.1
-#: Largest number of points measure_scale queries.
-_SCALE_SAMPLE = 20_000
-#: A neighbourhood counts as thin (a piece of surface, not of the noise band) when its radius
-#: exceeds this many noise widths.
-_THIN = 5.0
 
 Progress = Callable[[str, float], None]
 
@@ -115,88 +99,6 @@ class Result:
     params: ResolvedParams
     counts: dict[str, int] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
-
-
-def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
-    """Median spacing s̄, noise level σ̂ and median 12-neighbour radius of a cloud.
-
-    Parameters
-    ----------
-    points : (n, 3) float64 ndarray
-        Finite points, n ≥ MIN_POINTS; ``tree`` is built over them.
-    tree : cKDTree
-
-    Returns
-    -------
-    scale : Scale
-        ``spacing`` = median distance to the nearest *distinct* point. ``noise`` = median over
-        points of sqrt(λ0) of the PCA of the k nearest neighbours (bias-corrected), taking the
-        smallest k in (16, 32, 64) whose neighbourhood is at least five times wider than it is
-        thick: a neighbourhood inside the noise band would measure the band's width instead.
-    radius12 : float
-        Median distance to the 12th nearest other point.
-
-    Raises
-    ------
-    DegenerateInputError
-        When all points coincide.
-
-    Notes
-    -----
-    Clouds above ``_SCALE_SAMPLE`` points are measured on every ⌈n / _SCALE_SAMPLE⌉-th
-    point (against the whole cloud): medians of 20k samples are stable to well under 1 %.
-    """
-    stride = -(-len(points) // _SCALE_SAMPLE)
-    sample = points[::stride]
-    dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
-    others = dist[:, 1:]
-    nearest = np.where(others > 0, others, np.inf).min(axis=1)
-    if not np.isfinite(nearest).any():
-        raise DegenerateInputError(
-            "all points coincide: the cloud has no extent", n_points=len(points)
-        )
-    spacing = float(np.median(nearest[np.isfinite(nearest)]))
-    noise = 0.0
-    for k in _SCALE_K:
-        if k + 1 > idx.shape[1]:
-            break
-        frames = local_frames(points, idx[:, : k + 1])
-        # E[λ0] of a (k+1)-point plane fit is about σ²·(k−2)/(k+1): undo that shrinkage.
-        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]))) * np.sqrt((k + 1) / (k - 2))
-        if float(np.median(dist[:, k])) >= _THIN * noise:
-            break
-    radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
-    return Scale(spacing=spacing, noise=noise), radius12
-
-
-def resolve_params(
-    params: DenoiseParams, scale: Scale, radius12: float, n_points: int
-) -> ResolvedParams:
-    """Fill every unset length and count of ``params`` from the cloud's scale.
-
-    Lengths that depend on stage 1's output (mean-shift and filter widths) are filled in by
-    :func:`denoise` once known.
-    """
-    ls = params.large_scale
-    if ls.radius is None:
-        # The 12-neighbour radius keeps the median sphere count near 12 or more whatever the
-        # sampling (randomly sampled surfaces have far more gaps than a scanner's raster).
-        radius = max(
-            ls.radius_factor * scale.spacing, ls.noise_radius_factor * scale.noise, radius12
-        )
-        ls = ls.model_copy(update={"radius": radius})
-    ss = params.small_scale
-    if ss.k is None:
-        # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
-        # neighbourhood thinner than the noise band is noise itself.
-        growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
-        k = int(np.clip(round(_K_MIN * max(1.0, growth)), _K_MIN, ss.k_max))
-        ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
-    if ss.passes is None:
-        ss = ss.model_copy(
-            update={"passes": 2 if scale.noise >= _TWO_PASSES * scale.spacing else 1}
-        )
-    return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 
 
 def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
@@ -264,7 +166,7 @@ def denoise(
 
     # 2. Measure; resolve the defaults that depend only on the input.
     scale, radius12 = measure_scale(work, build_tree(work))
-    _check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
+    check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
     resolved = resolve_params(params, scale, radius12, len(work))
     timings["scale"] = _ms(clock)
 
@@ -346,33 +248,6 @@ def denoise(
     )
 
 
-def _check_lengths(params: DenoiseParams, scale: Scale, diagonal: float) -> None:
-    """Absolute lengths given by the caller must fit the cloud.
-
-    Each must lie within [1e-6 · s̄, 1e6 · diagonal]: beyond that no neighbourhood changes,
-    and squares of such lengths overflow or underflow the float range inside the solvers.
-
-    Raises
-    ------
-    ParameterError
-        Naming the field, its value and the accepted range for this cloud.
-    """
-    low, high = _LENGTH_RANGE[0] * scale.spacing, _LENGTH_RANGE[1] * max(diagonal, scale.spacing)
-    given = {
-        "large_scale.radius": params.large_scale.radius,
-        "small_scale.spatial_bandwidth": params.small_scale.spatial_bandwidth,
-        "small_scale.sigma_spatial": params.small_scale.sigma_spatial,
-        "small_scale.sigma_offset": params.small_scale.sigma_offset,
-    }
-    for name, value in given.items():
-        if value is not None and not low <= value <= high:
-            raise ParameterError(
-                f"{value:g} is outside [{low:.3g}, {high:.3g}], the range that makes sense for "
-                f"this cloud (spacing {scale.spacing:.3g}, extent {diagonal:.3g})",
-                field=name,
-            )
-
-
 def _scatter(values: Points, rows: Indices, like: Points) -> Points:
     """``like`` with ``values`` written into ``rows``."""
     out = like.copy()
@@ -435,7 +310,7 @@ def _stage_two(
         step = 1.0 / ss.passes
         frames = local_frames(points, idx)
         if p == 0:
-            ss = _resolve_widths(
+            ss = resolve_widths(
                 ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx
             )
         assert ss.spatial_bandwidth is not None
@@ -481,39 +356,6 @@ def _stage_two(
         normals = modes.normals
         report("small_scale", step * (p + 1))
     return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
-
-
-def _resolve_widths(
-    ss: SmallScaleParams,
-    scale: Scale,
-    points: Points,
-    dist: npt.NDArray[np.float64],
-    normals: Normals,
-    curvature: npt.NDArray[np.float64],
-    idx: npt.NDArray[np.int32],
-) -> SmallScaleParams:
-    """Data-derived mean-shift bandwidths and trilateral widths (DESIGN §2).
-
-    Lengths are floored at the spacing s̄ (> 0 by construction), so clouds made mostly of
-    duplicates still get positive widths.
-    """
-    update: dict[str, float] = {}
-    h_s = ss.spatial_bandwidth
-    if h_s is None:
-        h_s = ss.spatial_bandwidth_factor * max(float(np.median(dist[:, -1])), scale.spacing)
-        update["spatial_bandwidth"] = h_s
-    spread = float(np.std(curvature))
-    if ss.curvature_bandwidth is None:
-        update["curvature_bandwidth"] = max(2.0 * spread, 0.02)
-    if ss.sigma_spatial is None:
-        update["sigma_spatial"] = h_s / 2.0
-    if ss.sigma_offset is None:
-        # Twice the typical offset spread, so inliers of the local surface all count and only
-        # the far side of a crease is cut off; floor for a perfect plane.
-        update["sigma_offset"] = max(2.0 * offset_spread(points, normals, idx), 1e-3 * h_s)
-    if ss.sigma_curvature is None:
-        update["sigma_curvature"] = max(spread, 0.01)
-    return ss.model_copy(update=update)
 
 
 def denoise_cloud(
