@@ -1,0 +1,91 @@
+"""Scale measurement and parameter resolution (core.defaults)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.defaults import check_lengths, measure_scale, resolve_params
+from core.errors import DegenerateInputError, ParameterError
+from core.neighbors import build_tree
+from core.params import DenoiseParams, LargeScaleParams, Scale
+
+
+def _grid(step: float, n: int = 60) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(n) * step, np.arange(n) * step)
+    return np.column_stack([u.ravel(), v.ravel(), np.zeros(n * n)])
+
+
+def test_spacing_of_a_grid_is_its_step() -> None:
+    points = _grid(0.25)
+    scale, radius12 = measure_scale(points, build_tree(points))
+    assert scale.spacing == pytest.approx(0.25)
+    assert scale.noise == pytest.approx(0.0, abs=1e-12)
+    # The 12th neighbour of a square grid point lies at distance 2 steps.
+    assert radius12 == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("sigma_in_spacings", [0.2, 1.0, 2.0])
+def test_noise_along_the_normal_is_measured(
+    rng: np.random.Generator, sigma_in_spacings: float
+) -> None:
+    points = _grid(1.0, 120)
+    sigma = sigma_in_spacings * 1.0
+    points[:, 2] = rng.normal(scale=sigma, size=len(points))
+    scale, _ = measure_scale(points, build_tree(points))
+    # Within 30 %: enough to set neighbourhood sizes and the residual floor.
+    assert scale.noise == pytest.approx(sigma, rel=0.3)
+
+
+def test_all_coincident_points_are_degenerate() -> None:
+    points = np.ones((50, 3))
+    with pytest.raises(DegenerateInputError, match="all points coincide"):
+        measure_scale(points, build_tree(points))
+
+
+def test_resolved_lengths_scale_with_the_cloud(rng: np.random.Generator) -> None:
+    points = _grid(1.0, 80)
+    points[:, 2] = rng.normal(scale=0.5, size=len(points))
+    params = DenoiseParams()
+    resolved = []
+    for factor in (1.0, 1000.0):
+        scaled = points * factor
+        scale, radius12 = measure_scale(scaled, build_tree(scaled))
+        resolved.append(resolve_params(params, scale, radius12, len(scaled)))
+    small, large = resolved
+    assert large.large_scale.radius == pytest.approx(1000 * small.large_scale.radius)
+    assert large.scale.noise == pytest.approx(1000 * small.scale.noise)
+    assert large.small_scale.k == small.small_scale.k
+    assert large.small_scale.passes == small.small_scale.passes
+
+
+def test_given_values_are_kept() -> None:
+    scale = Scale(spacing=1.0, noise=0.1)
+    params = DenoiseParams.model_validate(
+        {"large_scale": {"radius": 7.0}, "small_scale": {"k": 40}}
+    )
+    resolved = resolve_params(params, scale, 2.0, 10_000)
+    assert resolved.large_scale.radius == 7.0
+    assert resolved.small_scale.k == 40
+
+
+def test_low_noise_runs_one_pass_and_high_noise_two() -> None:
+    quiet = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
+    noisy = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=1.0), 2.0, 10_000)
+    assert (quiet.small_scale.passes, noisy.small_scale.passes) == (1, 2)
+    assert quiet.small_scale.k is not None
+    assert noisy.small_scale.k is not None
+    assert noisy.small_scale.k > quiet.small_scale.k
+
+
+@pytest.mark.parametrize("radius", [1e-9, 1e9])
+def test_lengths_that_do_not_fit_the_cloud_are_rejected(radius: float) -> None:
+    params = DenoiseParams(large_scale=LargeScaleParams(radius=radius))
+    with pytest.raises(ParameterError, match="outside") as info:
+        check_lengths(params, Scale(spacing=0.01, noise=0.001), diagonal=10.0)
+    assert info.value.field == "large_scale.radius"
+
+
+def test_lengths_that_fit_pass() -> None:
+    params = DenoiseParams(large_scale=LargeScaleParams(radius=0.05))
+    check_lengths(params, Scale(spacing=0.01, noise=0.001), diagonal=10.0)
