@@ -32,6 +32,15 @@ _FCM_CHUNK = 65_536
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
 SPHERE_CAP = 32
+#: The residual test's local noise level may exceed the cloud-wide one by this factor at most.
+_LOCAL_NOISE = 4.0
+#: Neighbours whose spacing defines a point's local spacing.
+_LOCAL = 8
+#: Neighbours of the flatness test, and the surface variation below which a neighbourhood is
+#: a piece of surface and above which it is not, with a linear ramp between (a volumetric
+#: scatter has about 1/3, a noisy plane well under 0.1).
+_LOCAL_PCA = SPHERE_CAP - 1
+_FLAT = (0.07, 0.13)
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
 
@@ -68,6 +77,7 @@ def remove_large_scale_noise(
     radius: float,
     min_neighbors: int | None,
     min_neighbors_fraction: float = 0.25,
+    local_factor: float = 0.0,
     clusters: int,
     fuzziness: float,
     gamma: float,
@@ -88,6 +98,9 @@ def remove_large_scale_noise(
     min_neighbors : int or None
         The paper's ``size``; None derives max(2, ⌊min_neighbors_fraction · median count⌋).
     min_neighbors_fraction : float
+    local_factor : float
+        When positive, the sphere of a point on a flat neighbourhood is at least this many
+        *local* spacings wide (see the code comment); 0 keeps one radius for all.
     clusters, fuzziness, gamma, max_iterations : see :func:`core.fuzzy.fuzzy_c_means`.
     mapping : {"soft", "hard"}
         "soft": the membership-weighted mean of the centres (weights u^m of ``p``);
@@ -109,7 +122,20 @@ def remove_large_scale_noise(
     sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
     """
     dist, idx = knn(tree, points, SPHERE_CAP)
-    inside = dist <= radius
+    if local_factor > 0:
+        # Where a scan thins out (a stereo or ToF scan far from the sensor) the sphere widens
+        # to local_factor local spacings — the median nearest-neighbour distance of the 8
+        # nearest neighbours — but only where the neighbourhood is a piece of surface (flat
+        # PCA): a sparse cloud of stray points is as thin, yet volumetric, and keeps r.
+        nearest = dist[:, 1]
+        local = np.median(nearest[idx[:, 1 : _LOCAL + 1]], axis=1)
+        # A ramp rather than a cut, so that rounding cannot flip a point's sphere.
+        curvature = local_frames(points, idx[:, : _LOCAL_PCA + 1]).curvature
+        flat = np.clip((_FLAT[1] - curvature) / (_FLAT[1] - _FLAT[0]), 0.0, 1.0)
+        wide = np.maximum(radius, local_factor * local)
+        inside = dist <= (radius + flat * (wide - radius))[:, None]
+    else:
+        inside = dist <= radius
     counts = inside.sum(axis=1).astype(np.int64) - 1
     if min_neighbors is None:
         min_neighbors = max(2, int(min_neighbors_fraction * float(np.median(counts))))
@@ -193,13 +219,18 @@ def surface_outliers(
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
     face = (normals, normal_tolerance) if normals is not None else None
     residual, noise = _residuals(original, surface, idx, ok, min_noise, face)
-    # Second round: only surface-like neighbours (residual within the threshold) define the
+    # The noise level where each point is: real scans are noisier in some parts than in others
+    # (a stereo scan's depth noise grows with the square of the distance), so the cloud-wide
+    # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
+    local = _MAD_TO_SIGMA * np.median(residual[idx[:, 1:]], axis=1)
+    limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
+    # Second round: only surface-like neighbours (residual within the limit) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
     # than three such neighbours has no surface near it.
     residual, _ = _residuals(
-        original, surface, idx, ok & (residual <= threshold * noise), min_noise, face, np.inf
+        original, surface, idx, ok & (residual <= limit), min_noise, face, np.inf
     )
-    return residual > threshold * noise, residual, noise
+    return residual > limit, residual, noise
 
 
 def _residuals(

@@ -39,6 +39,13 @@ class LargeScaleParams(_Model):
         le=50,
         description="r as a multiple of the median spacing s̄ (when radius unset).",
     )
+    adaptive_radius: bool = Field(
+        True,
+        description="Where a point's neighbourhood is flat, widen its sphere to at least "
+        "radius_factor local spacings (the median nearest-neighbour distance of its 8 nearest "
+        "neighbours), so sparsely sampled parts of a scan (far from a stereo or ToF sensor) "
+        "are not taken for outliers. false: one radius r for every point, as in the paper.",
+    )
     noise_radius_factor: float = Field(
         3.0,
         ge=0,
@@ -215,6 +222,7 @@ class DenoiseParams(_Model):
                 min_neighbors=6,
                 mapping="hard",
                 move="free",
+                adaptive_radius=False,
                 noise_radius_factor=0,
                 residual_threshold=None,
             ),

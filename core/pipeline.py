@@ -274,6 +274,7 @@ def _stage_one(
         radius=ls.radius,
         min_neighbors=ls.min_neighbors,
         min_neighbors_fraction=ls.min_neighbors_fraction,
+        local_factor=ls.radius_factor if ls.adaptive_radius else 0.0,
         clusters=ls.clusters,
         fuzziness=ls.fuzziness,
         gamma=ls.gamma,
