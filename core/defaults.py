@@ -24,8 +24,8 @@ from core.trilateral import offset_spread
 _SCALE_K = (16, 32, 64)
 #: Accepted absolute lengths: [low · spacing, high · bounding-box diagonal].
 _LENGTH_RANGE = (1e-6, 1e6)
-#: Noise level (in spacings) from which stage 2 runs twice by default.
-_TWO_PASSES = 0.5
+#: Noise levels (in spacings) from which stage 2 runs twice, and three times, by default.
+_PASSES = (0.5, 2.0)
 #: Smallest automatic k of stage 2.
 _K_MIN = 24
 #: Largest number of points measure_scale queries.
@@ -112,7 +112,7 @@ def resolve_params(
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
     if ss.passes is None:
         ss = ss.model_copy(
-            update={"passes": 2 if scale.noise >= _TWO_PASSES * scale.spacing else 1}
+            update={"passes": 1 + sum(scale.noise >= f * scale.spacing for f in _PASSES)}
         )
     return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 
