@@ -25,7 +25,7 @@ _SCALE_K = (16, 32, 64)
 #: Accepted absolute lengths: [low · spacing, high · bounding-box diagonal].
 _LENGTH_RANGE = (1e-6, 1e6)
 #: Noise levels (in spacings) from which stage 2 runs twice, and three times, by default.
-_PASSES = (0.5, 2.0)
+_PASSES = (0.5, 1.4)
 #: Smallest automatic k of stage 2.
 _K_MIN = 24
 #: Largest number of points measure_scale queries.

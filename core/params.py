@@ -182,7 +182,7 @@ class SmallScaleParams(_Model):
         ge=1,
         le=5,
         description="Repetitions of stage 2 on its own output (Step 5); the paper runs one. "
-        "Unset: 1, 2 from a noise level of half the spacing, 3 from two spacings (each pass "
+        "Unset: 1, 2 from a noise level of half the spacing, 3 from 1.4 spacings (each pass "
         "removes much of the noise left on such clouds, while on a fine real scan a second "
         "pass only wears away detail; see bench/quality.py).",
     )
