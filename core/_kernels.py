@@ -312,9 +312,11 @@ def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
 
     Jacobi is exact to rounding for symmetric 3×3 matrices within a few sweeps and needs no
     LAPACK call per matrix. Slots of weight 0 are skipped before their index is read; a row
-    with no weight gets mean 0, eigenvalues 0 and the identity.
+    with no weight gets mean 0, eigenvalues 0 and the identity. ``weights`` of shape (0, 0)
+    means all ones (no (b, k) array of ones to allocate).
     """
     b, k = idx.shape
+    weighted = weights.shape[0] > 0
     mean = np.zeros((b, 3))
     evals = np.zeros((b, 3))
     evecs = np.zeros((b, 3, 3))
@@ -324,7 +326,7 @@ def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
         sw = 0.0
         mx = my = mz = 0.0
         for t in range(k):
-            w = weights[s, t]
+            w = weights[s, t] if weighted else 1.0
             if w == 0.0:
                 continue
             j = idx[s, t]
@@ -337,7 +339,7 @@ def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
             my /= sw
             mz /= sw
             for t in range(k):
-                w = weights[s, t] / sw
+                w = (weights[s, t] if weighted else 1.0) / sw
                 if w == 0.0:
                     continue
                 j = idx[s, t]

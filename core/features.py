@@ -67,7 +67,7 @@ def neighborhood_pca(
     eigenvectors : (b, 3, 3) float64 ndarray
         Unit eigenvectors as columns, in the order of the eigenvalues.
     """
-    w = np.ones(idx.shape) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    w = np.zeros((0, 0)) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
     mean, evals, evecs = pca_frames(np.ascontiguousarray(points), np.ascontiguousarray(idx), w)
     return mean, evals, evecs
 
