@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 from types import FrameType
 
@@ -67,5 +69,10 @@ def serve_main(argv: list[str]) -> int:
                 store.draining = True
             super().handle_exit(sig, frame)
 
+    # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the
+    # handler installed before it runs; with a no-op one the process then exits with status 0
+    # (not 143), as a supervisor expects of a clean stop. Skipped where that is impossible.
+    with contextlib.suppress(ValueError):  # not the main thread
+        signal.signal(signal.SIGTERM, lambda signum, frame: None)
     DrainingServer(config).run()
     return 0
