@@ -84,8 +84,9 @@ def start_server(tmp: Path, command: list[str] = MODULE, *extra: str, **env: str
     raise AssertionError("server did not become ready:\n" + log.read_text())
 
 
-#: uvicorn shuts down cleanly on SIGTERM, then re-raises the signal (exit status -15).
-CLEAN_EXIT = (0, -signal.SIGTERM)
+#: A graceful stop on SIGTERM exits 0 (service.cli keeps uvicorn's re-raised signal from
+#: turning it into -15).
+CLEAN_EXIT = (0,)
 
 
 def stop_server(server: Server) -> int:
