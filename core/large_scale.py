@@ -10,7 +10,12 @@ surface has plenty of neighbours and survives the count test, yet sits several n
 the surface. Once the cloud is denoised, the pipeline measures each input point's offset from
 the plane through its neighbours' *denoised* positions (which lie on the surface, unlike the
 sphere's own mean, which is pulled towards ``p``) and deletes points whose offset exceeds
-``residual_threshold · σ̂``, σ̂ being the robust spread of those offsets over the cloud.
+``residual_threshold · σ̂``, σ̂ being the robust spread of those offsets around the point
+(between once and four times their spread over the whole cloud: real scans are noisier in some
+parts than in others).
+
+Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
+widens to ``radius_factor`` local spacings (``adaptive_radius``).
 """
 
 from __future__ import annotations
@@ -192,7 +197,9 @@ def surface_outliers(
     idx : (m, k) int32 ndarray
         Neighbours of every row among the rows (itself first; column 0 is skipped).
     threshold : float
-        Multiple of σ̂ beyond which a point is an outlier.
+        Multiple of the local σ̂ beyond which a point is an outlier: σ̂ around a point is
+        1.4826 · the median residual of its neighbours, clipped to [1, 4] times the
+        cloud-wide value.
     usable : (m,) bool ndarray, optional
         Rows that may serve as neighbours (default: all).
     min_noise : float
@@ -211,10 +218,10 @@ def surface_outliers(
     outlier : (m,) bool ndarray
     residual : (m,) float64 ndarray
         Unsigned offset of ``original[i]`` from the plane fitted to its surface-like
-        neighbours' denoised positions (cloud units); inf where fewer than three are
-        surface-like.
+        neighbours' denoised positions (cloud units); inf where too few are surface-like
+        (three, or a quarter of the neighbourhood per face when ``normals`` are given).
     noise : float
-        σ̂ = 1.4826 · median residual (cloud units).
+        Cloud-wide σ̂ = 1.4826 · median residual (cloud units).
     """
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
     face = (normals, normal_tolerance) if normals is not None else None
