@@ -73,7 +73,8 @@ class LargeScaleParams(_Model):
         le=100,
         description="After denoising, also delete points whose offset from the plane through "
         "their neighbours' denoised positions exceeds this multiple of the robust spread σ̂ of "
-        "those offsets (catches outliers near the surface that the count test misses). "
+        "those offsets around the point (1-4 times their cloud-wide spread; catches outliers "
+        "near the surface that the count test misses). "
         "null disables; needs the large-scale stage enabled.",
     )
     clusters: int = Field(2, ge=1, le=4, description="Number C of fuzzy clusters per sphere.")
