@@ -20,7 +20,7 @@ range.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -170,10 +170,14 @@ def cluster_modes(
         if not small.any():
             break
         labels = _merge_small(labels, small, modes, idx, normal_bandwidth, curvature_bandwidth)
-    # Renumber 0..S-1 by first occurrence.
-    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
-    order = np.argsort(np.argsort(first))
-    return order[inverse].astype(np.int32)
+    return renumber(labels)
+
+
+def renumber(segments: npt.NDArray[np.integer[Any]]) -> Segments:
+    """Segment ids made consecutive (0..S−1), numbered in order of each one's first point."""
+    _, first, inverse = np.unique(segments, return_index=True, return_inverse=True)
+    rank = np.argsort(np.argsort(first))
+    return rank[inverse].astype(np.int32)
 
 
 def _merge_small(

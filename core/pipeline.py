@@ -39,13 +39,14 @@ from enum import IntEnum
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree
 
 from core._types import Indices, Normals, Points
 from core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from core.errors import DegenerateInputError
 from core.features import local_frames, orient_outward
 from core.large_scale import remove_large_scale_noise, surface_outliers
-from core.mean_shift import cluster_modes, mean_shift
+from core.mean_shift import cluster_modes, mean_shift, renumber
 from core.neighbors import NeighborIndex, build_tree, knn
 from core.params import DenoiseParams, ResolvedParams, SmallScaleParams
 from core.plyio import PlyCloud
@@ -165,7 +166,8 @@ def denoise(
     work = arr[source]
 
     # 2. Measure; resolve the defaults that depend only on the input.
-    scale, radius12 = measure_scale(work, build_tree(work))
+    tree = build_tree(work)  # serves the measurement and stage 1 (same points)
+    scale, radius12 = measure_scale(work, tree)
     check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
     resolved = resolve_params(params, scale, radius12, len(work))
     timings["scale"] = _ms(clock)
@@ -177,7 +179,7 @@ def denoise(
     stage_one_idx = None
     if resolved.large_scale.enabled:
         report("large_scale", 0.0)
-        work, outlier, stage_one_idx, resolved = _stage_one(work, resolved)
+        work, outlier, stage_one_idx, resolved = _stage_one(work, tree, resolved)
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
@@ -225,7 +227,7 @@ def denoise(
     back = np.argsort(source[kept], kind="stable")
     kept_source = source[kept][back].astype(np.int64)
     work, normals = work[back], normals[back]
-    segments = _renumber(segments[back])
+    segments = renumber(segments[back])
     labels = np.full(len(arr), Label.INVALID, dtype=np.uint8)
     labels[source] = Label.OUTLIER
     labels[kept_source] = Label.KEPT
@@ -255,22 +257,15 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
     return out
 
 
-def _renumber(segments: npt.NDArray[np.int32]) -> npt.NDArray[np.int32]:
-    """Segment ids made consecutive (0..S−1), numbered in order of each one's first point."""
-    _, first, inverse = np.unique(segments, return_index=True, return_inverse=True)
-    rank = np.argsort(np.argsort(first))
-    return rank[inverse].astype(np.int32)
-
-
 def _stage_one(
-    points: Points, resolved: ResolvedParams
+    points: Points, tree: cKDTree, resolved: ResolvedParams
 ) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams]:
     """Run stage 1; fills in ``min_neighbors`` when it was derived."""
     ls = resolved.large_scale
     assert ls.radius is not None  # filled by resolve_params
     result = remove_large_scale_noise(
         points,
-        build_tree(points),
+        tree,
         radius=ls.radius,
         min_neighbors=ls.min_neighbors,
         min_neighbors_fraction=ls.min_neighbors_fraction,
