@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core._types import Floats, Indices, Normals, Points
+from scanclean.core._types import Floats, Indices, Normals, Points
 
 #: Project root (the folder holding ``bench/``) and the shared data next to it.
 ROOT = Path(__file__).resolve().parent.parent

@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 
 from bench.common import MethodOutput, nearest_distance
 from bench.shapes import Case
-from core._types import Floats, Normals, Points
+from scanclean.core._types import Floats, Normals, Points
 
 #: Neighbours of the PCA normal estimate used to score creases.
 PCA_K = 12

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from bench.common import MethodOutput, Stopwatch, median_spacing
-from core._types import Indices, Normals, Points
+from scanclean.core._types import Indices, Normals, Points
 
 Method = Callable[[Points], MethodOutput]
 
@@ -162,7 +162,7 @@ def cgal_jet(points: Points, *, k: int) -> MethodOutput:
 
 def scanclean(points: Points, *, paper: bool = False) -> MethodOutput:
     """``core.denoise`` with the default parameters, or the paper's literal ones."""
-    from core import DenoiseParams, denoise
+    from scanclean.core import DenoiseParams, denoise
 
     params = DenoiseParams.paper() if paper else DenoiseParams()
     result = denoise(points, params)

@@ -3,8 +3,8 @@
 On one 40k-point raw bunny scan (``bun000.ply``), in one run:
 
 * **direct**: ``core.pipeline.denoise_cloud`` in this process (read + denoise + write);
-* **one client**: ``POST /v1/denoise`` against a real server (``python -m service``, 2 worker
-  processes), one request at a time. Direct calls and requests are *interleaved* (direct,
+* **one client**: ``POST /v1/denoise`` against a real server (``python -m scanclean serve``,
+  2 worker processes), one request at a time. Direct calls and requests are *interleaved* (direct,
   request, direct, request ...) so both see the same machine load, and the overhead is the
   median of the paired ratios;
 * **8 clients**: throughput (jobs/min) with 8 concurrent clients, against the ideal of the
@@ -27,7 +27,7 @@ from pathlib import Path
 _HERE = Path(__file__).resolve().parent
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
-from service.worker import WORKER_ENV  # noqa: E402
+from scanclean.service.worker import WORKER_ENV  # noqa: E402
 
 os.environ.update(WORKER_ENV)  # before numpy loads
 
@@ -47,8 +47,8 @@ from concurrent.futures import ProcessPoolExecutor  # noqa: E402
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-from core.pipeline import denoise_cloud  # noqa: E402
-from core.plyio import read_ply, write_ply  # noqa: E402
+from scanclean.core.pipeline import denoise_cloud  # noqa: E402
+from scanclean.core.plyio import read_ply, write_ply  # noqa: E402
 
 REPO = _HERE.parent
 SCAN = REPO.parent / "shared/data/scans/stanford_bunny/raw/bun000.ply"
@@ -95,7 +95,7 @@ def request_once(client: httpx.Client, raw: bytes) -> tuple[float, float]:
 
 
 def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
-    """``python -m service`` on a free loopback port, ready."""
+    """``python -m scanclean serve`` on a free loopback port, ready."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -105,7 +105,7 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
         "SCANCLEAN_QUEUE_SIZE": "32",
         "SCANCLEAN_LOG_LEVEL": "warning",
     }
-    cmd = [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(port)]
+    cmd = [sys.executable, "-m", "scanclean", "serve", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(cmd, env=env, cwd=REPO, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60

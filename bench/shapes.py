@@ -26,9 +26,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from bench.common import SHARED, median_spacing, nearest_distance
-from core._types import Floats, Indices, Mask, Normals, Points
-from core.plyio import ListProperty, read_ply
-from core.synthetic import TORUS_MAJOR, make_scan, surface_distance
+from scanclean.core._types import Floats, Indices, Mask, Normals, Points
+from scanclean.core.plyio import ListProperty, read_ply
+from scanclean.core.synthetic import TORUS_MAJOR, make_scan, surface_distance
 
 FANDISK = SHARED / "reference" / "fandisk.obj"
 BUNNY_RAW = SHARED / "stanford_bunny" / "raw"

@@ -33,7 +33,7 @@ import numpy as np
 
 from bench.common import RESULTS, header, machine, table, write_json
 from bench.peers import METHODS, get_method
-from core.synthetic import make_scan
+from scanclean.core.synthetic import make_scan
 
 CACHE = RESULTS / "cache"
 DEFAULT_METHODS = tuple(m for m in METHODS if m != "noisy")
@@ -89,7 +89,7 @@ def child(method: str, path: Path) -> dict[str, Any]:
 
 
 def _ply_io(points: np.ndarray[Any, Any]) -> dict[str, float]:
-    from core.plyio import PlyCloud, read_ply, write_ply
+    from scanclean.core.plyio import PlyCloud, read_ply, write_ply
 
     cloud = PlyCloud.from_points(points)
     with tempfile.TemporaryDirectory() as tmp:

@@ -6,7 +6,7 @@ derived from the cloud's own point spacing, so the result does not depend on the
 
 Usage::
 
-    import core
+    from scanclean import core
 
     cloud = core.read_ply(core.example_path())           # any PLY: ascii or binary
     out, result = core.denoise_cloud(cloud)              # keeps every property and element
@@ -29,8 +29,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
-    from core.params import (
+    from scanclean.core.errors import (
+        DegenerateInputError,
+        ParameterError,
+        PlyFormatError,
+        ScancleanError,
+    )
+    from scanclean.core.params import (
         DenoiseParams,
         LargeScaleParams,
         OutputParams,
@@ -38,8 +43,8 @@ if TYPE_CHECKING:
         Scale,
         SmallScaleParams,
     )
-    from core.pipeline import Label, Progress, Result, denoise, denoise_cloud
-    from core.plyio import PlyCloud, ply_bytes, read_ply, write_ply
+    from scanclean.core.pipeline import Label, Progress, Result, denoise, denoise_cloud
+    from scanclean.core.plyio import PlyCloud, ply_bytes, read_ply, write_ply
 
 __all__ = [
     "DegenerateInputError",
@@ -66,25 +71,25 @@ __all__ = [
 
 #: Public name -> the module that defines it (imported on first access).
 _LAZY: dict[str, str] = {
-    "DegenerateInputError": "core.errors",
-    "ParameterError": "core.errors",
-    "PlyFormatError": "core.errors",
-    "ScancleanError": "core.errors",
-    "DenoiseParams": "core.params",
-    "LargeScaleParams": "core.params",
-    "OutputParams": "core.params",
-    "ResolvedParams": "core.params",
-    "Scale": "core.params",
-    "SmallScaleParams": "core.params",
-    "Label": "core.pipeline",
-    "Progress": "core.pipeline",
-    "Result": "core.pipeline",
-    "denoise": "core.pipeline",
-    "denoise_cloud": "core.pipeline",
-    "PlyCloud": "core.plyio",
-    "ply_bytes": "core.plyio",
-    "read_ply": "core.plyio",
-    "write_ply": "core.plyio",
+    "DegenerateInputError": "scanclean.core.errors",
+    "ParameterError": "scanclean.core.errors",
+    "PlyFormatError": "scanclean.core.errors",
+    "ScancleanError": "scanclean.core.errors",
+    "DenoiseParams": "scanclean.core.params",
+    "LargeScaleParams": "scanclean.core.params",
+    "OutputParams": "scanclean.core.params",
+    "ResolvedParams": "scanclean.core.params",
+    "Scale": "scanclean.core.params",
+    "SmallScaleParams": "scanclean.core.params",
+    "Label": "scanclean.core.pipeline",
+    "Progress": "scanclean.core.pipeline",
+    "Result": "scanclean.core.pipeline",
+    "denoise": "scanclean.core.pipeline",
+    "denoise_cloud": "scanclean.core.pipeline",
+    "PlyCloud": "scanclean.core.plyio",
+    "ply_bytes": "scanclean.core.plyio",
+    "read_ply": "scanclean.core.plyio",
+    "write_ply": "scanclean.core.plyio",
 }
 
 #: File name of the bundled example scan inside ``core/data``.
@@ -107,7 +112,7 @@ def example_path() -> Path:
     FileNotFoundError
         If the package was installed without its data files.
     """
-    path = Path(str(resources.files("core").joinpath("data", EXAMPLE_FILE)))
+    path = Path(str(resources.files("scanclean.core").joinpath("data", EXAMPLE_FILE)))
     if not path.is_file():
         raise FileNotFoundError(f"the bundled example is missing: {path}")
     return path
@@ -116,7 +121,7 @@ def example_path() -> Path:
 def __getattr__(name: str) -> Any:
     module = _LAZY.get(name)
     if module is None:
-        raise AttributeError(f"module 'core' has no attribute {name!r}")
+        raise AttributeError(f"module 'scanclean.core' has no attribute {name!r}")
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # later look-ups skip this function
     return value

@@ -30,8 +30,8 @@ from typing import Any, Literal, TypeAlias
 import numpy as np
 import numpy.typing as npt
 
-from core._types import Indices
-from core.errors import PlyFormatError
+from scanclean.core._types import Indices
+from scanclean.core.errors import PlyFormatError
 
 Encoding = Literal["ascii", "binary_little_endian", "binary_big_endian"]
 ENCODINGS: tuple[Encoding, ...] = ("ascii", "binary_little_endian", "binary_big_endian")

@@ -13,12 +13,12 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from core._types import Normals, Points
-from core.errors import DegenerateInputError, ParameterError
-from core.features import local_frames
-from core.neighbors import NeighborIndex, knn
-from core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
-from core.trilateral import offset_spread
+from scanclean.core._types import Normals, Points
+from scanclean.core.errors import DegenerateInputError, ParameterError
+from scanclean.core.features import local_frames
+from scanclean.core.neighbors import NeighborIndex, knn
+from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
+from scanclean.core.trilateral import offset_spread
 
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
 _SCALE_K = (16, 32, 64)

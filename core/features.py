@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core._kernels import pca_frames
-from core._types import Floats, Mask, Normals, Points
-from core.neighbors import NeighborIndex, chunks
+from scanclean.core._kernels import pca_frames
+from scanclean.core._types import Floats, Mask, Normals, Points
+from scanclean.core.neighbors import NeighborIndex, chunks
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core._kernels import fcm_sets, fcm_start
-from core._types import Floats, Mask, Points
+from scanclean.core._kernels import fcm_sets, fcm_start
+from scanclean.core._types import Floats, Mask, Points
 
 
 @dataclass(frozen=True)

@@ -26,11 +26,11 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core._kernels import face_residuals
-from core._types import Counts, Floats, Mask, Normals, Points
-from core.features import local_frames
-from core.fuzzy import fuzzy_c_means, initial_centres
-from core.neighbors import NeighborIndex, chunks, knn
+from scanclean.core._kernels import face_residuals
+from scanclean.core._types import Counts, Floats, Mask, Normals, Points
+from scanclean.core.features import local_frames
+from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
+from scanclean.core.neighbors import NeighborIndex, chunks, knn
 
 #: Spheres per FCM batch: bounds the (b, K, 3) gathers to tens of MB.
 _FCM_CHUNK = 65_536

@@ -25,10 +25,10 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from core._kernels import agreeing_edges, link_components, mean_shift_modes
-from core._types import Floats, Mask, Normals, Points
-from core.features import sign_free_distance
-from core.neighbors import NeighborIndex
+from scanclean.core._kernels import agreeing_edges, link_components, mean_shift_modes
+from scanclean.core._types import Floats, Mask, Normals, Points
+from scanclean.core.features import sign_free_distance
+from scanclean.core.neighbors import NeighborIndex
 
 #: ``(n,) int32`` segment id of every point.
 Segments = npt.NDArray[np.int32]

@@ -14,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from core._types import Floats, Points
+from scanclean.core._types import Floats, Points
 
 #: ``(n, k) int32`` neighbour indices; row ``i`` lists the neighbours of point ``i``.
 NeighborIndex = npt.NDArray[np.int32]

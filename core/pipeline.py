@@ -41,16 +41,16 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from core._types import Indices, Normals, Points
-from core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
-from core.errors import DegenerateInputError
-from core.features import local_frames, orient_outward
-from core.large_scale import remove_large_scale_noise, surface_outliers
-from core.mean_shift import cluster_modes, mean_shift, renumber
-from core.neighbors import NeighborIndex, build_tree, knn
-from core.params import DenoiseParams, ResolvedParams, SmallScaleParams
-from core.plyio import PlyCloud
-from core.trilateral import TrilateralWidths, trilateral_filter
+from scanclean.core._types import Indices, Normals, Points
+from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
+from scanclean.core.errors import DegenerateInputError
+from scanclean.core.features import local_frames, orient_outward
+from scanclean.core.large_scale import remove_large_scale_noise, surface_outliers
+from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
+from scanclean.core.neighbors import NeighborIndex, build_tree, knn
+from scanclean.core.params import DenoiseParams, ResolvedParams, SmallScaleParams
+from scanclean.core.plyio import PlyCloud
+from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
 #: Smallest cloud either stage accepts (a spacing and a plane need a few points).
 MIN_POINTS = 4

@@ -29,7 +29,7 @@ from typing import Any, BinaryIO
 import numpy as np
 import numpy.typing as npt
 
-from core._plyparse import (
+from scanclean.core._plyparse import (
     BYTE_ORDER,
     CANONICAL_TYPES,
     ENCODINGS,
@@ -47,8 +47,8 @@ from core._plyparse import (
     row_ramp,
     vertex_problem,
 )
-from core._types import Indices, Points
-from core.errors import PlyFormatError
+from scanclean.core._types import Indices, Points
+from scanclean.core.errors import PlyFormatError
 
 __all__ = [
     "Encoding",

@@ -24,7 +24,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from core._types import Floats, Mask, Normals, Points
+from scanclean.core._types import Floats, Mask, Normals, Points
 
 SurfaceName = Literal["plane", "sphere", "torus", "cube"]
 NoiseDirection = Literal["normal", "isotropic"]

@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core._kernels import offset_std, trilateral_shift
-from core._types import Floats, Points
-from core.mean_shift import Kernel, Modes, Segments
-from core.neighbors import NeighborIndex
+from scanclean.core._kernels import offset_std, trilateral_shift
+from scanclean.core._types import Floats, Points
+from scanclean.core.mean_shift import Kernel, Modes, Segments
+from scanclean.core.neighbors import NeighborIndex
 
 
 @dataclass(frozen=True)

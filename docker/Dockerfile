@@ -58,7 +58,7 @@ RUN --mount=type=bind,from=build,source=/wheels,target=/tmp/wheels \
     /opt/venv/bin/pip install --no-index --no-cache-dir --disable-pip-version-check \
         --find-links /tmp/wheels scanclean; \
     /opt/venv/bin/pip uninstall -y --disable-pip-version-check pip setuptools; \
-    /opt/venv/bin/python -c "import core, service"
+    /opt/venv/bin/python -c "import scanclean.core, scanclean.service"
 
 USER 10001:10001
 # Denoise the bundled example once, as the service user: proves the installed CLI works

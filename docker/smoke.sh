@@ -235,8 +235,8 @@ CTR=$("${B[@]}" from --name "scanclean-smoke-$$" "$IMAGE")
 run=("${B[@]}" run --isolation chroot --network host)
 "${run[@]}" "$CTR" -- test ! -s /host-ca.crt ||
     fail "the build's CA bundle is inside the image (/host-ca.crt is not empty)"
-"${run[@]}" "$CTR" -- python -c 'import core, service' ||
-    fail "the image's python cannot import core and service"
+"${run[@]}" "$CTR" -- python -c 'import scanclean.core, scanclean.service' ||
+    fail "the image's python cannot import scanclean.core and scanclean.service"
 ok "no CA bundle baked in; core and service import in the image"
 
 # ------------------------------------------------------------------ 5. start

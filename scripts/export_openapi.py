@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from service.app import create_app
-from service.settings import Settings
+from scanclean.service.app import create_app
+from scanclean.service.settings import Settings
 
 DEFAULT_PATH = Path(__file__).resolve().parents[1] / "openapi.json"
 

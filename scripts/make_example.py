@@ -17,8 +17,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from core.plyio import PlyCloud, ply_bytes
-from core.synthetic import TORUS_MAJOR, TORUS_MINOR, example_scan
+from scanclean.core.plyio import PlyCloud, ply_bytes
+from scanclean.core.synthetic import TORUS_MAJOR, TORUS_MINOR, example_scan
 
 TARGET = Path(__file__).resolve().parents[1] / "core" / "data" / "example.ply"
 #: The example must stay small enough to ship inside the package.

@@ -1,7 +1,8 @@
 """scanclean's REST service: a thin FastAPI shell over :mod:`core`, with a pool of worker
 processes.
 
-Run it with ``scanclean serve [--host H] [--port P] [--workers N]`` (or ``python -m service``);
+Run it with ``scanclean serve [--host H] [--port P] [--workers N]`` (or
+``python -m scanclean serve``);
 every setting is an environment variable ``SCANCLEAN_<NAME>`` (:class:`service.settings.Settings`):
 ``HOST``, ``PORT``, ``WORKERS``, ``DATA_DIR``, ``MAX_UPLOAD_BYTES``, ``MAX_POINTS``,
 ``QUEUE_SIZE``, ``JOB_TIMEOUT_S``, ``JOB_TTL_S``, ``SHUTDOWN_GRACE_S``, ``MIN_FREE_BYTES``,

@@ -11,15 +11,15 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from service.errors import install_error_handlers
-from service.executor import Executor, ProcessPool
-from service.jobs import JobStore
-from service.metrics import Metrics
-from service.middleware import RequestContextMiddleware
-from service.models import Problem
-from service.routes import denoise, health, jobs, reference
-from service.settings import Settings, settings_from_env
-from service.views import JOB_UPLOAD_SCHEMA
+from scanclean.service.errors import install_error_handlers
+from scanclean.service.executor import Executor, ProcessPool
+from scanclean.service.jobs import JobStore
+from scanclean.service.metrics import Metrics
+from scanclean.service.middleware import RequestContextMiddleware
+from scanclean.service.models import Problem
+from scanclean.service.routes import denoise, health, jobs, reference
+from scanclean.service.settings import Settings, settings_from_env
+from scanclean.service.views import JOB_UPLOAD_SCHEMA
 
 log = logging.getLogger("scanclean.service")
 

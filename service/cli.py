@@ -10,7 +10,7 @@ from types import FrameType
 
 from pydantic import ValidationError
 
-from service.settings import Settings
+from scanclean.service.settings import Settings
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -35,8 +35,8 @@ def serve_main(argv: list[str]) -> int:
     """
     import uvicorn
 
-    from service.app import create_app
-    from service.logs import configure_logging, uvicorn_log_config
+    from scanclean.service.app import create_app
+    from scanclean.service.logs import configure_logging, uvicorn_log_config
 
     args = _parser().parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}

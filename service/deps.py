@@ -9,10 +9,10 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service.errors import ServiceError
-from service.jobs import JobStore
-from service.metrics import Metrics
-from service.settings import Settings
+from scanclean.service.errors import ServiceError
+from scanclean.service.jobs import JobStore
+from scanclean.service.metrics import Metrics
+from scanclean.service.settings import Settings
 
 _bearer = HTTPBearer(
     auto_error=False,

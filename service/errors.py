@@ -20,8 +20,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from core.errors import ScancleanError
-from service.problems import PROBLEM_TYPES, problem, problem_from_core
+from scanclean.core.errors import ScancleanError
+from scanclean.service.problems import PROBLEM_TYPES, problem, problem_from_core
 
 log = logging.getLogger("scanclean.service")
 

@@ -36,7 +36,7 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Literal, Protocol
 
-from service.worker import WORKER_ENV, run_job, worker_loop
+from scanclean.service.worker import WORKER_ENV, run_job, worker_loop
 
 log = logging.getLogger("scanclean.executor")
 

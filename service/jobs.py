@@ -22,16 +22,16 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from core.params import DenoiseParams
-from service import jobfiles
-from service.errors import ServiceError
-from service.executor import Executor, ExecutorClosedError, Outcome, QueueFullError
-from service.jobfiles import JobState, JobStatus
-from service.metrics import Metrics
-from service.plyheader import read_header
-from service.problems import problem
-from service.settings import Settings
-from service.uploads import Upload
+from scanclean.core.params import DenoiseParams
+from scanclean.service import jobfiles
+from scanclean.service.errors import ServiceError
+from scanclean.service.executor import Executor, ExecutorClosedError, Outcome, QueueFullError
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.metrics import Metrics
+from scanclean.service.plyheader import read_header
+from scanclean.service.problems import problem
+from scanclean.service.settings import Settings
+from scanclean.service.uploads import Upload
 
 log = logging.getLogger("scanclean.service")
 

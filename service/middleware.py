@@ -13,8 +13,8 @@ import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.logs import job_id_var, request_id_var
-from service.metrics import Metrics
+from scanclean.service.logs import job_id_var, request_id_var
+from scanclean.service.metrics import Metrics
 
 log = logging.getLogger("scanclean.access")
 _ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")

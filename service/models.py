@@ -6,8 +6,8 @@ from datetime import datetime
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from core.params import DenoiseParams, ResolvedParams
-from service.jobfiles import JobStatus
+from scanclean.core.params import DenoiseParams, ResolvedParams
+from scanclean.service.jobfiles import JobStatus
 
 
 class FieldError(BaseModel):

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.errors import PlyFormatError
+from scanclean.core.errors import PlyFormatError
 
 #: A header longer than this is refused (real headers are a few KiB).
 MAX_HEADER_BYTES = 1024 * 1024

@@ -11,7 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
+from scanclean.core.errors import (
+    DegenerateInputError,
+    ParameterError,
+    PlyFormatError,
+    ScancleanError,
+)
 
 #: Prefix of every problem ``type``.
 TYPE_PREFIX = "/problems/"

@@ -22,8 +22,8 @@ from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
 
-from service.errors import ServiceError
-from service.jobfiles import INPUT
+from scanclean.service.errors import ServiceError
+from scanclean.service.jobfiles import INPUT
 
 #: Form fields of an upload.
 SCAN_FIELD = "scan"

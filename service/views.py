@@ -9,13 +9,13 @@ from typing import Any
 from fastapi import Request
 from pydantic import ValidationError
 
-from core.params import DenoiseParams, ResolvedParams
-from service import jobfiles
-from service.errors import ServiceError, field_errors
-from service.jobfiles import JobState, JobStatus
-from service.jobs import JobStore
-from service.models import InputInfo, Job, Links, Problem, Progress, Stats
-from service.uploads import Upload, receive_upload
+from scanclean.core.params import DenoiseParams, ResolvedParams
+from scanclean.service import jobfiles
+from scanclean.service.errors import ServiceError, field_errors
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.jobs import JobStore
+from scanclean.service.models import InputInfo, Job, Links, Problem, Progress, Stats
+from scanclean.service.uploads import Upload, receive_upload
 
 log = logging.getLogger("scanclean.service")
 

@@ -21,9 +21,9 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from service import jobfiles
-from service.jobfiles import JobState, JobStatus
-from service.problems import problem, problem_from_core
+from scanclean.service import jobfiles
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.problems import problem, problem_from_core
 
 log = logging.getLogger("scanclean.worker")
 
@@ -87,10 +87,10 @@ def run_job(job_dir: Path) -> str:
     """
     import numpy as np
 
-    from core.errors import ScancleanError
-    from core.params import DenoiseParams
-    from core.pipeline import denoise_cloud
-    from core.plyio import read_ply, write_ply
+    from scanclean.core.errors import ScancleanError
+    from scanclean.core.params import DenoiseParams
+    from scanclean.core.pipeline import denoise_cloud
+    from scanclean.core.plyio import read_ply, write_ply
 
     job_dir = Path(job_dir)
     state = jobfiles.read_state(job_dir)
@@ -168,12 +168,12 @@ def worker_loop(conn: Connection) -> None:
     """
     for key, value in WORKER_ENV.items():  # already set by the pool; kept for other launchers
         os.environ.setdefault(key, value)
-    from service.logs import JsonFormatter
+    from scanclean.service.logs import JsonFormatter
 
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
     logging.basicConfig(level=logging.WARNING, handlers=[handler])
-    import core.pipeline  # noqa: F401  (pay the import once, before the first job)
+    import scanclean.core.pipeline  # noqa: F401  (pay the import once, before the first job)
 
     conn.send(("ready", None))
     while True:

@@ -21,10 +21,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
-# pytest's default ("prepend") import mode puts tests/ on sys.path ahead of the checkout, where
-# the folder tests/core (no __init__.py) would be picked up as a namespace package called
-# ``core`` and hide the real one's __init__ (the public API). The checkout goes first.
-# (The same is achieved by ``pythonpath = ["."]`` in pyproject's pytest settings.)
+# The checkout goes first on sys.path, so ``scanclean`` (and its core/service symlinks) is
+# this working tree's even when another copy is installed.
 _ROOT = str(Path(__file__).resolve().parents[1])
 if sys.path[:1] != [_ROOT]:
     sys.path.insert(0, _ROOT)

@@ -8,14 +8,14 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, JSONResponse
 
-from service import jobfiles
-from service.deps import OwnerDep, StoreDep
-from service.errors import ServiceError, problem_response, problem_responses
-from service.jobfiles import JobStatus
-from service.logs import job_id_var
-from service.problems import problem
-from service.routes.jobs import IdempotencyKey
-from service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, receive_job_request
+from scanclean.service import jobfiles
+from scanclean.service.deps import OwnerDep, StoreDep
+from scanclean.service.errors import ServiceError, problem_response, problem_responses
+from scanclean.service.jobfiles import JobStatus
+from scanclean.service.logs import job_id_var
+from scanclean.service.problems import problem
+from scanclean.service.routes.jobs import IdempotencyKey
+from scanclean.service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, receive_job_request
 
 router = APIRouter(tags=["denoise"])
 

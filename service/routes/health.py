@@ -8,8 +8,8 @@ from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from service.deps import MetricsDep, SettingsDep, StoreDep
-from service.models import Health, Readiness
+from scanclean.service.deps import MetricsDep, SettingsDep, StoreDep
+from scanclean.service.models import Health, Readiness
 
 router = APIRouter(tags=["operations"])
 _PROM_TYPE = CONTENT_TYPE_LATEST.split(";")[0]

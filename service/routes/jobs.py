@@ -9,14 +9,19 @@ import numpy as np
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse
 
-from service import jobfiles
-from service.deps import OwnerDep, StoreDep
-from service.errors import ServiceError, problem_responses
-from service.jobfiles import JobState, JobStatus
-from service.jobs import JobStore
-from service.logs import job_id_var
-from service.models import Job, Labels
-from service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, job_view, receive_job_request
+from scanclean.service import jobfiles
+from scanclean.service.deps import OwnerDep, StoreDep
+from scanclean.service.errors import ServiceError, problem_responses
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.jobs import JobStore
+from scanclean.service.logs import job_id_var
+from scanclean.service.models import Job, Labels
+from scanclean.service.views import (
+    BINARY_CONTENT,
+    UPLOAD_REQUEST_BODY,
+    job_view,
+    receive_job_request,
+)
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 

@@ -6,10 +6,10 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from core.params import DenoiseParams
-from service.errors import ServiceError, problem_responses
-from service.models import ProblemTypeInfo
-from service.problems import PROBLEM_TYPES
+from scanclean.core.params import DenoiseParams
+from scanclean.service.errors import ServiceError, problem_responses
+from scanclean.service.models import ProblemTypeInfo
+from scanclean.service.problems import PROBLEM_TYPES
 
 router = APIRouter(tags=["reference"])
 

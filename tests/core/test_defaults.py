@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.defaults import check_lengths, measure_scale, resolve_params
-from core.errors import DegenerateInputError, ParameterError
-from core.neighbors import build_tree
-from core.params import DenoiseParams, LargeScaleParams, Scale
+from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
+from scanclean.core.errors import DegenerateInputError, ParameterError
+from scanclean.core.neighbors import build_tree
+from scanclean.core.params import DenoiseParams, LargeScaleParams, Scale
 
 
 def _grid(step: float, n: int = 60) -> np.ndarray:

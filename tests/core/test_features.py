@@ -8,13 +8,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from core.features import (
+from scanclean.core.features import (
     local_frames,
     neighborhood_pca,
     orient_outward,
     sign_free_distance,
 )
-from core.neighbors import build_tree, knn
+from scanclean.core.neighbors import build_tree, knn
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:

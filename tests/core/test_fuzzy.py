@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.fuzzy import fuzzy_c_means, initial_centres
+from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
 
 
 def _axes(nb: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import core
+from scanclean import core
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def test_every_public_name_resolves_to_its_defining_module() -> None:
-    from core import errors, params, pipeline, plyio
+    from scanclean.core import errors, params, pipeline, plyio
 
     homes = {"errors": errors, "params": params, "pipeline": pipeline, "plyio": plyio}
     for name in core.__all__:
@@ -23,7 +23,7 @@ def test_every_public_name_resolves_to_its_defining_module() -> None:
         assert value is not None
         module = core._LAZY.get(name)
         if module is not None:
-            assert value is getattr(homes[module.split(".")[1]], name)
+            assert value is getattr(homes[module.rsplit(".", 1)[1]], name)
     assert core.denoise is pipeline.denoise
     assert core.read_ply is plyio.read_ply
     assert issubclass(core.PlyFormatError, core.ScancleanError)
@@ -39,8 +39,8 @@ def test_unknown_attributes_raise_attribute_error() -> None:
 
 def test_importing_core_is_light() -> None:
     code = (
-        "import sys, core; "
-        "heavy = [m for m in ('numba', 'scipy', 'pydantic', 'service', 'fastapi') "
+        "import sys, scanclean, scanclean.core; "
+        "heavy = [m for m in ('numba', 'scipy', 'pydantic', 'scanclean.service', 'fastapi') "
         "if m in sys.modules]; print(','.join(heavy))"
     )
     out = subprocess.run(
@@ -50,7 +50,10 @@ def test_importing_core_is_light() -> None:
 
 
 def test_importing_the_cli_does_not_load_the_service() -> None:
-    code = "import sys, core.cli; print('service' in sys.modules, 'fastapi' in sys.modules)"
+    code = (
+        "import sys, scanclean.cli; "
+        "print('scanclean.service' in sys.modules, 'fastapi' in sys.modules)"
+    )
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
     )
@@ -64,7 +67,7 @@ def test_the_example_is_a_small_synthetic_binary_scan() -> None:
     cloud = core.read_ply(path)
     assert cloud.encoding == "binary_little_endian"
     assert any("synthetic" in c for c in cloud.comments)
-    from core.synthetic import example_scan
+    from scanclean.core.synthetic import example_scan
 
     np.testing.assert_array_equal(cloud.points(), example_scan().points)
 
@@ -77,14 +80,14 @@ def test_the_example_is_up_to_date_with_its_script() -> None:
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_python_dash_m_core_runs_the_cli() -> None:
+def test_python_dash_m_scanclean_runs_the_cli() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "core", "--help"], cwd=REPO, capture_output=True, text=True
+        [sys.executable, "-m", "scanclean", "--help"], cwd=REPO, capture_output=True, text=True
     )
     assert out.returncode == 0
     assert out.stdout.startswith("usage: scanclean")
     bad = subprocess.run(
-        [sys.executable, "-m", "core", "info", "/nonexistent.ply"],
+        [sys.executable, "-m", "scanclean", "info", "/nonexistent.ply"],
         cwd=REPO, capture_output=True, text=True,
     )  # fmt: skip
     assert bad.returncode == 1

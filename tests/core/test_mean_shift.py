@@ -7,9 +7,16 @@ from typing import TypedDict
 import numpy as np
 import pytest
 
-from core.features import local_frames
-from core.mean_shift import Kernel, Modes, cluster_modes, mean_shift, range_distance2, range_kernel
-from core.neighbors import build_tree, knn
+from scanclean.core.features import local_frames
+from scanclean.core.mean_shift import (
+    Kernel,
+    Modes,
+    cluster_modes,
+    mean_shift,
+    range_distance2,
+    range_kernel,
+)
+from scanclean.core.neighbors import build_tree, knn
 
 K = 16
 

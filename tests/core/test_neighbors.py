@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from core.neighbors import build_tree, chunks, knn, median_spacing
+from scanclean.core.neighbors import build_tree, chunks, knn, median_spacing
 
 
 def _brute(points: np.ndarray, queries: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from core.params import (
+from scanclean.core.params import (
     DenoiseParams,
     LargeScaleParams,
     OutputParams,

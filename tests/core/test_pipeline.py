@@ -20,13 +20,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from core.errors import DegenerateInputError
-from core.features import local_frames
-from core.neighbors import build_tree, knn
-from core.params import DenoiseParams
-from core.pipeline import Label, Result, denoise, denoise_cloud
-from core.plyio import PlyCloud, read_ply
-from core.synthetic import SurfaceName, SyntheticScan, make_scan
+from scanclean.core.errors import DegenerateInputError
+from scanclean.core.features import local_frames
+from scanclean.core.neighbors import build_tree, knn
+from scanclean.core.params import DenoiseParams
+from scanclean.core.pipeline import Label, Result, denoise, denoise_cloud
+from scanclean.core.plyio import PlyCloud, read_ply
+from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_scan
 
 MUG = (
     Path(__file__).resolve().parents[2].parent

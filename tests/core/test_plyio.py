@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core import _plyparse
-from core.errors import PlyFormatError
-from core.plyio import (
+from scanclean.core import _plyparse
+from scanclean.core.errors import PlyFormatError
+from scanclean.core.plyio import (
     Encoding,
     ListProperty,
     PlyCloud,

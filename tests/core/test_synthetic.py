@@ -7,7 +7,7 @@ from typing import get_args
 import numpy as np
 import pytest
 
-from core.synthetic import (
+from scanclean.core.synthetic import (
     TORUS_MAJOR,
     TORUS_MINOR,
     SurfaceName,

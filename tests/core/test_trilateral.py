@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.features import local_frames
-from core.mean_shift import Modes, cluster_modes, mean_shift
-from core.neighbors import build_tree, knn
-from core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
+from scanclean.core.features import local_frames
+from scanclean.core.mean_shift import Modes, cluster_modes, mean_shift
+from scanclean.core.neighbors import build_tree, knn
+from scanclean.core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
 
 K = 24
 

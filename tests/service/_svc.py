@@ -14,8 +14,8 @@ import httpx
 import numpy as np
 from fastapi import FastAPI
 
-from service.app import create_app
-from service.settings import Settings
+from scanclean.service.app import create_app
+from scanclean.service.settings import Settings
 
 REPO = Path(__file__).resolve().parents[2]
 SCANS = REPO.parent / "shared/data/scans/stanford_bunny/raw"

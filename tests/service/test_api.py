@@ -21,8 +21,8 @@ from _svc import (
 )
 from fastapi import FastAPI
 
-from core.params import DenoiseParams
-from core.plyio import read_ply
+from scanclean.core.params import DenoiseParams
+from scanclean.core.plyio import read_ply
 
 pytestmark = pytest.mark.anyio
 

@@ -11,7 +11,7 @@ import httpx
 import pytest
 from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
 
-from service import jobfiles
+from scanclean.service import jobfiles
 
 pytestmark = pytest.mark.anyio
 

@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
-from service.app import create_app
+from scanclean.service.app import create_app
 
 KEY = "fuzz-key"
 #: Status codes seen per operation.

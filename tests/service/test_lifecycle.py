@@ -10,10 +10,10 @@ from typing import Any
 import pytest
 from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
 
-from service import jobfiles
-from service.app import create_app
-from service.jobfiles import JobState, JobStatus
-from service.jobs import new_job_id
+from scanclean.service import jobfiles
+from scanclean.service.app import create_app
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.jobs import new_job_id
 
 pytestmark = pytest.mark.anyio
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from service.problems import PROBLEM_TYPES
+from scanclean.service.problems import PROBLEM_TYPES
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -9,11 +9,11 @@ import httpx
 import pytest
 from _svc import assert_problem, make_ply, settings_for, upload, wait_finished
 
-from core.plyio import read_ply
-from service.app import create_app
-from service.executor import Executor, FuturesExecutor
-from service.metrics import Metrics
-from service.settings import Settings
+from scanclean.core.plyio import read_ply
+from scanclean.service.app import create_app
+from scanclean.service.executor import Executor, FuturesExecutor
+from scanclean.service.metrics import Metrics
+from scanclean.service.settings import Settings
 
 pytestmark = pytest.mark.anyio
 

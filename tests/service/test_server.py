@@ -1,4 +1,4 @@
-"""Integration: a real server (``python -m service``, uvicorn, 2 worker processes) on a free
+"""Integration: a real server (``python -m scanclean serve``, uvicorn, 2 worker processes) on a free
 loopback port, driven over HTTP with the raw Stanford bunny scans."""
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from _svc import REPO, SCANS, make_ply
 
-from core.plyio import read_ply
-from service import jobfiles
+from scanclean.core.plyio import read_ply
+from scanclean.service import jobfiles
 
 pytestmark = pytest.mark.slow
 
@@ -47,7 +47,7 @@ def free_port() -> int:
 
 
 #: The default command: the service's own entry point (``scanclean serve`` calls the same).
-MODULE = [sys.executable, "-m", "service"]
+MODULE = [sys.executable, "-m", "scanclean", "serve"]
 #: The console script.
 SCRIPT = [str(Path(sys.executable).parent / "scanclean"), "serve"]
 

@@ -10,16 +10,21 @@ from pathlib import Path
 import pytest
 from _svc import make_ply
 
-from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
-from service import jobfiles
-from service.cli import _parser
-from service.errors import ServiceError, problem_responses
-from service.executor import ExecutorClosedError, ProcessPool, QueueFullError
-from service.jobfiles import JobState, JobStatus
-from service.logs import JsonFormatter, job_id_var, request_id_var
-from service.plyheader import read_header
-from service.problems import PROBLEM_TYPES, problem, problem_from_core
-from service.settings import Settings
+from scanclean.core.errors import (
+    DegenerateInputError,
+    ParameterError,
+    PlyFormatError,
+    ScancleanError,
+)
+from scanclean.service import jobfiles
+from scanclean.service.cli import _parser
+from scanclean.service.errors import ServiceError, problem_responses
+from scanclean.service.executor import ExecutorClosedError, ProcessPool, QueueFullError
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.logs import JsonFormatter, job_id_var, request_id_var
+from scanclean.service.plyheader import read_header
+from scanclean.service.problems import PROBLEM_TYPES, problem, problem_from_core
+from scanclean.service.settings import Settings
 
 
 def test_problem_catalogue_is_consistent() -> None:
@@ -204,7 +209,7 @@ def test_pool_bounds_cancels_queued_and_refuses_after_shutdown(tmp_path: Path) -
 def test_pool_protocol_is_satisfied_by_both_executors() -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from service.executor import Executor, FuturesExecutor
+    from scanclean.service.executor import Executor, FuturesExecutor
 
     executors: list[Executor] = [
         ProcessPool(1, 0, 1),
@@ -218,7 +223,7 @@ def test_pool_protocol_is_satisfied_by_both_executors() -> None:
 def test_serve_refuses_bad_settings(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from service.cli import serve_main
+    from scanclean.service.cli import serve_main
 
     monkeypatch.setenv("SCANCLEAN_QUEUE_SIZE", "lots")
     assert serve_main(["--workers", "0"]) == 2
@@ -228,7 +233,7 @@ def test_serve_refuses_bad_settings(
 
 
 def test_numerical_errors_of_kernels_are_recognised() -> None:
-    from service.worker import _arithmetic_cause
+    from scanclean.service.worker import _arithmetic_cause
 
     try:
         try:

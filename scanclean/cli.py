@@ -37,14 +37,19 @@ from typing import IO, TYPE_CHECKING, Any, NoReturn, TextIO, cast, get_args
 import numpy as np
 from pydantic import ValidationError
 
-import core
-from core._types import Points
-from core.errors import DegenerateInputError, ParameterError, PlyFormatError, ScancleanError
-from core.params import DenoiseParams, OutputParams
+from scanclean import core
+from scanclean.core._types import Points
+from scanclean.core.errors import (
+    DegenerateInputError,
+    ParameterError,
+    PlyFormatError,
+    ScancleanError,
+)
+from scanclean.core.params import DenoiseParams, OutputParams
 
 if TYPE_CHECKING:
-    from core.pipeline import Result
-    from core.plyio import PlyCloud
+    from scanclean.core.pipeline import Result
+    from scanclean.core.plyio import PlyCloud
 
 PROG = "scanclean"
 #: Exit statuses (see the module docstring).
@@ -183,7 +188,7 @@ def _version() -> str:
 def _serve(argv: list[str]) -> int:
     """Hand the remaining arguments to ``service.cli.serve_main`` (imported only now)."""
     try:
-        module = importlib.import_module("service.cli")
+        module = importlib.import_module("scanclean.service.cli")
     except ImportError as exc:
         raise CliError(f"the HTTP service is not available: {exc}", EXIT_DATA) from exc
     serve_main = cast(Callable[[list[str]], int | None], module.serve_main)
@@ -386,7 +391,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def info_text(source: Path, cloud: PlyCloud) -> str:
     """The report of ``scanclean info``: header facts, counts, spacing and noise."""
-    from core.plyio import ListProperty
+    from scanclean.core.plyio import ListProperty
 
     size = source.stat().st_size if source.is_file() else 0
     lines = [f"file      {source} ({size:,} bytes)", f"format    {cloud.encoding} 1.0"]
@@ -409,9 +414,9 @@ def info_text(source: Path, cloud: PlyCloud) -> str:
 
 
 def _spacing_text(points: Points) -> str:
-    from core.defaults import measure_scale
-    from core.neighbors import build_tree
-    from core.pipeline import MIN_POINTS
+    from scanclean.core.defaults import measure_scale
+    from scanclean.core.neighbors import build_tree
+    from scanclean.core.pipeline import MIN_POINTS
 
     if len(points) < MIN_POINTS:
         return f"n/a (fewer than {MIN_POINTS} finite points)"

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.cli import ProgressDisplay, main
-from core.plyio import PlyCloud, read_ply, write_ply
-from core.synthetic import make_scan
+from scanclean.cli import ProgressDisplay, main
+from scanclean.core.plyio import PlyCloud, read_ply, write_ply
+from scanclean.core.synthetic import make_scan
 
 
 def _cloud(rng: np.random.Generator, n: int = 3000, *, nan_rows: int = 0) -> PlyCloud:
@@ -335,7 +335,7 @@ def test_unexpected_errors_are_one_line_too(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    import core
+    from scanclean import core
 
     def boom(*args: object, **kwargs: object) -> None:
         raise RuntimeError("kaput")
@@ -363,14 +363,14 @@ def test_help_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_serve_hands_the_rest_of_argv_to_the_service(monkeypatch: pytest.MonkeyPatch) -> None:
     seen: list[list[str]] = []
-    fake = types.ModuleType("service.cli")
+    fake = types.ModuleType("scanclean.service.cli")
 
     def serve_main(argv: list[str]) -> int:
         seen.append(argv)
         return 3
 
     fake.serve_main = serve_main  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "service.cli", fake)
+    monkeypatch.setitem(sys.modules, "scanclean.service.cli", fake)
     assert main(["serve", "--port", "8123", "--help"]) == 3
     assert seen == [["--port", "8123", "--help"]]
 
@@ -378,7 +378,7 @@ def test_serve_hands_the_rest_of_argv_to_the_service(monkeypatch: pytest.MonkeyP
 def test_serve_without_the_service_is_one_line(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setitem(sys.modules, "service.cli", None)  # import raises ImportError
+    monkeypatch.setitem(sys.modules, "scanclean.service.cli", None)  # import raises ImportError
     code, _, err = _run(capsys, "serve")
     assert code == 1
     assert "service is not available" in _one_error_line(err)
