@@ -12,7 +12,8 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from scanclean.service.errors import install_error_handlers
-from scanclean.service.executor import Executor, ProcessPool
+from scanclean.service.executors import Executor
+from scanclean.service.executors.local import ProcessPool
 from scanclean.service.jobs import JobStore
 from scanclean.service.metrics import Metrics
 from scanclean.service.middleware import RequestContextMiddleware

@@ -25,7 +25,7 @@ from typing import Any
 from scanclean.core.params import DenoiseParams
 from scanclean.service import jobfiles
 from scanclean.service.errors import ServiceError
-from scanclean.service.executor import Executor, ExecutorClosedError, Outcome, QueueFullError
+from scanclean.service.executors import Executor, ExecutorClosedError, Outcome, QueueFullError
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.metrics import Metrics
 from scanclean.service.plyheader import read_header

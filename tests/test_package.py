@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -41,13 +42,18 @@ def test_the_package_re_exports_exactly_the_core_api() -> None:
 
 
 def test_the_wheel_installs_only_scanclean(tmp_path: Path) -> None:
-    repo = Path(__file__).resolve().parents[1]
+    # a copy, so the in-tree build leaves no build/ folder in the checkout
+    repo = tmp_path / "src"
+    shutil.copytree(
+        Path(__file__).resolve().parents[1], repo, symlinks=True,
+        ignore=shutil.ignore_patterns(".*", "build", "*.egg-info", "__pycache__", "tests", "bench"),
+    )  # fmt: skip
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q",
-         "-w", str(tmp_path), str(repo)],
+         "-w", str(tmp_path / "dist"), str(repo)],
         check=True, capture_output=True,
     )  # fmt: skip
-    (wheel,) = tmp_path.glob("scanclean-*.whl")
+    (wheel,) = (tmp_path / "dist").glob("scanclean-*.whl")
     with zipfile.ZipFile(wheel) as zf:
         names = zf.namelist()
     tops = {n.split("/")[0] for n in names if ".dist-info/" not in n}

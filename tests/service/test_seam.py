@@ -11,7 +11,8 @@ from _svc import assert_problem, make_ply, settings_for, upload, wait_finished
 
 from scanclean.core.plyio import read_ply
 from scanclean.service.app import create_app
-from scanclean.service.executor import Executor, FuturesExecutor
+from scanclean.service.executors import Executor
+from scanclean.service.executors.futures import FuturesExecutor
 from scanclean.service.metrics import Metrics
 from scanclean.service.settings import Settings
 

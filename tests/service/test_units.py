@@ -19,7 +19,8 @@ from scanclean.core.errors import (
 from scanclean.service import jobfiles
 from scanclean.service.cli import _parser
 from scanclean.service.errors import ServiceError, problem_responses
-from scanclean.service.executor import ExecutorClosedError, ProcessPool, QueueFullError
+from scanclean.service.executors import ExecutorClosedError, QueueFullError
+from scanclean.service.executors.local import ProcessPool
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.logs import JsonFormatter, job_id_var, request_id_var
 from scanclean.service.plyheader import read_header
@@ -209,7 +210,8 @@ def test_pool_bounds_cancels_queued_and_refuses_after_shutdown(tmp_path: Path) -
 def test_pool_protocol_is_satisfied_by_both_executors() -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from scanclean.service.executor import Executor, FuturesExecutor
+    from scanclean.service.executors import Executor
+    from scanclean.service.executors.futures import FuturesExecutor
 
     executors: list[Executor] = [
         ProcessPool(1, 0, 1),

@@ -1,8 +1,4 @@
-"""The executor seam, and the default executor: a small pool of worker processes.
-
-The service talks to any object of the :class:`Executor` protocol (``submit`` returning a
-:class:`concurrent.futures.Future`, ``cancel``, ``shutdown``), so another back end (a Dask
-cluster sharing the data dir) can be plugged in later.
+"""The default executor: a small pool of worker processes, embedded in the service.
 
 Why not :class:`concurrent.futures.ProcessPoolExecutor`: it cannot stop one running task, and
 a worker that dies breaks the whole pool. :class:`ProcessPool` instead owns one process per
@@ -20,7 +16,6 @@ The job's future then resolves with an :class:`Outcome` saying which of these ha
 from __future__ import annotations
 
 import collections
-import concurrent.futures
 import contextlib
 import logging
 import multiprocessing
@@ -34,78 +29,15 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Literal, Protocol
 
-from scanclean.service.worker import WORKER_ENV, run_job, worker_loop
+from scanclean.service.executors import ExecutorClosedError, Outcome, PoolStats, QueueFullError
+from scanclean.service.worker import WORKER_ENV, worker_loop
 
 log = logging.getLogger("scanclean.executor")
-
-OutcomeKind = Literal["completed", "crashed", "timed-out", "cancelled"]
 
 _POLL_S = 0.05
 _READY_TIMEOUT_S = 120.0
 _env_lock = threading.Lock()
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """How a submitted job ended, as far as the executor knows.
-
-    ``completed``: the worker returned ``status`` (the job's own final state is in its folder);
-    ``crashed``: the worker process died (``exit_code`` < 0 is the signal number, negated);
-    ``timed-out`` / ``cancelled``: the executor killed the worker.
-    """
-
-    kind: OutcomeKind
-    status: str | None = None
-    exit_code: int | None = None
-
-
-class QueueFullError(Exception):
-    """The executor holds as many jobs as it may (running + queued)."""
-
-
-class ExecutorClosedError(Exception):
-    """The executor is shutting down and takes no new jobs."""
-
-
-@dataclass(frozen=True)
-class PoolStats:
-    """Counts for health checks and metrics."""
-
-    workers: int
-    alive: int
-    queued: int
-    running: int
-
-
-class Executor(Protocol):
-    """What the service needs from a job executor."""
-
-    def start(self) -> None:
-        """Start the workers (idempotent)."""
-
-    def submit(self, job_id: str, job_dir: Path) -> Future[Outcome]:
-        """Queue ``run_job(job_dir)``.
-
-        Raises
-        ------
-        QueueFullError
-            No room for another job.
-        ExecutorClosedError
-            After :meth:`shutdown` started.
-        """
-
-    def cancel(self, job_id: str) -> bool:
-        """Stop the job, queued or running (its worker process really stops); ``False`` if
-        unknown."""
-
-    def shutdown(self, *, grace_s: float = 0.0) -> None:
-        """Stop admitting; let running jobs finish for up to ``grace_s``; cancel the rest
-        (queued jobs' futures are cancelled); stop the workers."""
-
-    def stats(self) -> PoolStats:
-        """Current counts."""
 
 
 @dataclass
@@ -375,77 +307,3 @@ class ProcessPool:
             elif not slot.process.is_alive():
                 return False
         return True
-
-
-class FuturesExecutor:
-    """The seam's second implementation: any :class:`concurrent.futures.Executor` (a
-    ``ThreadPoolExecutor``, Dask's ``Client(addr).get_executor(pure=False)`` with workers
-    sharing the data dir) running :func:`service.worker.run_job`.
-
-    What such a back end cannot do, and this adapter therefore does not promise: stop a job
-    that has started (``cancel`` only stops queued ones; a deleted job's folder vanishes and the
-    worker gives up when it next writes), a per-job timeout, or telling a crash from an error
-    (a task that raised is reported ``crashed``).
-    """
-
-    def __init__(self, inner: concurrent.futures.Executor, *, workers: int, queue_size: int):
-        self._inner = inner
-        self._workers = workers
-        self._capacity = workers + queue_size
-        self._tasks: dict[str, concurrent.futures.Future[str]] = {}
-        self._lock = threading.Lock()
-        self._closing = False
-
-    def start(self) -> None:
-        """Nothing to start: the back end runs already."""
-
-    def submit(self, job_id: str, job_dir: Path) -> Future[Outcome]:
-        """Queue ``run_job(job_dir)`` on the back end (see :class:`Executor`)."""
-        with self._lock:
-            if self._closing:
-                raise ExecutorClosedError("the executor is shutting down")
-            if len(self._tasks) >= self._capacity:
-                raise QueueFullError(f"{len(self._tasks)} jobs queued or running")
-            inner = self._inner.submit(run_job, Path(job_dir))
-            self._tasks[job_id] = inner
-        outer: Future[Outcome] = Future()
-        outer.set_running_or_notify_cancel()
-
-        def relay(done: concurrent.futures.Future[str]) -> None:
-            with self._lock:
-                self._tasks.pop(job_id, None)
-            if done.cancelled():
-                outer.set_result(Outcome("cancelled"))
-            elif done.exception() is not None:
-                log.error("job %s raised in the executor", job_id, exc_info=done.exception())
-                outer.set_result(Outcome("crashed"))
-            else:
-                outer.set_result(Outcome("completed", status=done.result()))
-
-        inner.add_done_callback(relay)
-        return outer
-
-    def cancel(self, job_id: str) -> bool:
-        """Cancel the job if it has not started; ``True`` if it was known."""
-        with self._lock:
-            inner = self._tasks.get(job_id)
-        if inner is None:
-            return False
-        inner.cancel()
-        return True
-
-    def shutdown(self, *, grace_s: float = 0.0) -> None:
-        """Stop admitting, cancel queued jobs, wait up to ``grace_s`` for running ones."""
-        with self._lock:
-            self._closing = True
-            pending = list(self._tasks.values())
-        for task in pending:
-            task.cancel()
-        concurrent.futures.wait(pending, timeout=grace_s)
-        self._inner.shutdown(wait=False, cancel_futures=True)
-
-    def stats(self) -> PoolStats:
-        """Counts (a running task is one the back end has started)."""
-        with self._lock:
-            running = sum(1 for t in self._tasks.values() if t.running())
-            return PoolStats(self._workers, self._workers, len(self._tasks) - running, running)
