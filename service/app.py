@@ -19,6 +19,7 @@ from scanclean.service.metrics import Metrics
 from scanclean.service.middleware import RequestContextMiddleware
 from scanclean.service.models import Problem
 from scanclean.service.routes import denoise, health, jobs, reference
+from scanclean.service.routes.console import install_console
 from scanclean.service.settings import Settings, settings_from_env
 from scanclean.service.views import JOB_UPLOAD_SCHEMA
 
@@ -101,6 +102,8 @@ def create_app(
     install_error_handlers(app)
     for module in (jobs, denoise, reference, health):
         app.include_router(module.router)
+    if settings.console:
+        install_console(app)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app

@@ -55,6 +55,9 @@ class Settings(BaseSettings):
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         (), description="Comma-separated bearer keys. Empty: the service runs open."
     )
+    console: bool = Field(
+        True, description="Serve the operator console (a browser page over this API) at /."
+    )
     log_level: Literal["debug", "info", "warning", "error"] = Field(
         "info", description="Level of the JSON-lines log."
     )
