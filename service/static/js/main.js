@@ -231,6 +231,7 @@ function showProgress(job) {
   const stage = { queued: "waiting in the queue", starting: "starting", large_scale: "stage 1 (large-scale noise)", small_scale: "stage 2 (small-scale noise)", done: "done" }[p.stage] || p.stage;
   $("job-status").textContent = `Job ${job.id.slice(0, 8)}… ${job.status}: ${stage}${job.status === "running" ? ` ${Math.round(100 * p.fraction)} %` : ""}`;
   $("job-status").dataset.status = job.status;
+  $("job").dataset.jobId = job.id;
   $("job-progress").value = job.status === "succeeded" ? 1 : p.fraction;
 }
 

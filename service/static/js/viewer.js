@@ -13,7 +13,9 @@ export class Viewer {
     // preserveDrawingBuffer: the canvas can be read back (tests, screenshots) after a frame.
     this.renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
-    this.renderer.setClearColor(0x14181d);
+    // Colours are written as given (the same values as the CSS legend), not colour-managed.
+    this.renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
+    this.renderer.setClearColor(new THREE.Color().setRGB(0x14 / 255, 0x18 / 255, 0x1d / 255, THREE.LinearSRGBColorSpace));
     this.camera = new THREE.PerspectiveCamera(45, 1, 1e-3, 1e3);
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.addEventListener("change", () => this.requestRender());
