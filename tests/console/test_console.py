@@ -226,24 +226,26 @@ def test_invalid_parameter_is_shown_next_to_its_field(
 
 
 @pytest.mark.parametrize(
-    ("body", "where"),
+    ("body", "where", "preview"),
     [
         # The header is checked on upload: 422 at once.
-        ("ply\nformat foo 1.0\nend_header\n", "line 2"),
+        ("ply\nformat foo 1.0\nend_header\n", "line 2", "broken.ply"),
         # The body is read by the worker: the job fails, its error is shown.
         (
             "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n"
             "property float z\nend_header\n0 0 0\n1 1 x\n",
             "line 9",
+            "of the 5 points the header declares",
         ),
     ],
     ids=["bad-header", "bad-body"],
 )
 def test_malformed_ply_is_shown_next_to_the_file(
-    page: Page, server: Server, artefacts: Path, body: str, where: str
+    page: Page, server: Server, artefacts: Path, body: str, where: str, preview: str
 ) -> None:
     open_console(page, server)
     pick(page, ply_file("broken.ply", body))
+    expect(page.locator("#scan-info")).to_contain_text(preview)
     page.click("#submit")
     error = page.locator("#scan-error")
     expect(error).to_contain_text(where, timeout=30_000)
@@ -259,7 +261,9 @@ def test_keys_and_limits_apply_to_the_console(
     open_console(page, guarded_server)
     pick(page, ply_file("small.ply", SMALL_PLY))
     page.click("#submit")
-    expect(page.locator("#api-key-error")).to_contain_text("Not authorised")
+    expect(page.locator("#api-key-error")).to_have_text(
+        "Not authorised: send 'Authorization: Bearer <key>' with a valid API key."
+    )
     expect(page.locator("#message")).to_contain_text("API key")
     shoot(page, artefacts, "08-unauthorized")
 

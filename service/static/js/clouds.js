@@ -12,8 +12,11 @@ export const COLOURS = {
   invalid: [1.0, 0.8, 0.0],
 };
 
-/** Names of the vertex properties declared in a PLY header (throws if it is not a PLY). */
-function vertexProperties(buffer) {
+/**
+ * The vertex element of a PLY header: its declared `count` and property `names` (throws if
+ * the buffer is not a PLY).
+ */
+function vertexElement(buffer) {
   const head = new TextDecoder("latin1").decode(
     new Uint8Array(buffer, 0, Math.min(buffer.byteLength, 1 << 16)),
   );
@@ -22,24 +25,29 @@ function vertexProperties(buffer) {
     throw new Error("not a PLY file (no 'ply' line or no 'end_header' in the first 64 KiB)");
   }
   const names = [];
+  let count = 0;
   let inVertex = false;
   for (const line of head.slice(0, end).split(/\r?\n/)) {
     const words = line.trim().split(/\s+/);
-    if (words[0] === "element") inVertex = words[1] === "vertex";
-    else if (words[0] === "property" && inVertex) names.push(words[words.length - 1]);
+    if (words[0] === "element") {
+      inVertex = words[1] === "vertex";
+      if (inVertex) count = Number(words[2]);
+    } else if (words[0] === "property" && inVertex) names.push(words[words.length - 1]);
   }
-  return names;
+  return { count, names };
 }
 
 /**
  * Parse a PLY file.
  *
  * @param {ArrayBuffer} buffer
- * @returns {{count: number, positions: Float32Array|Float64Array, label?: ArrayLike<number>,
- *   source_index?: ArrayLike<number>, segment?: ArrayLike<number>}} positions are (count*3).
+ * @returns {{count: number, declared: number, positions: Float32Array|Float64Array,
+ *   label?: ArrayLike<number>, source_index?: ArrayLike<number>, segment?: ArrayLike<number>}}
+ *   positions are (count*3); `declared` is the header's vertex count (PLYLoader stops
+ *   quietly at a truncated or unreadable body, so `count` can be smaller).
  */
 export function parsePly(buffer) {
-  const present = vertexProperties(buffer);
+  const { count: declared, names: present } = vertexElement(buffer);
   const loader = new PLYLoader();
   // Map only the properties the file has: PLYLoader fills absent ones with undefined.
   loader.setCustomPropertyNameMapping(
@@ -47,7 +55,7 @@ export function parsePly(buffer) {
   );
   const geometry = loader.parse(buffer);
   const positions = geometry.attributes.position.array;
-  const cloud = { count: positions.length / 3, positions };
+  const cloud = { count: positions.length / 3, declared, positions };
   for (const name of EXTRA) if (geometry.attributes[name]) cloud[name] = geometry.attributes[name].array;
   return cloud;
 }

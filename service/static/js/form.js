@@ -22,7 +22,7 @@ function fieldKind(spec) {
 
 function show(value) {
   if (value === null || value === undefined) return "auto";
-  if (typeof value === "number") return Number.isInteger(value) ? String(value) : String(+value.toPrecision(6));
+  if (typeof value === "number" && !Number.isInteger(value)) return String(+value.toPrecision(6));
   return String(value);
 }
 
@@ -149,9 +149,12 @@ export class ParamsForm {
       entry.error.textContent = message;
       entry.input.setAttribute("aria-invalid", "true");
       entry.input.closest("details").open = true;
-      first ??= entry.input;
+      first ??= entry;
     }
-    first?.focus();
+    if (first) {
+      first.input.focus();
+      first.error.scrollIntoView({ block: "nearest" });
+    }
     return unmatched;
   }
 

@@ -53,13 +53,15 @@ function showError(error, context) {
   if (!(error instanceof ApiError)) return message(text);
   const slug = problemSlug(error);
   if (error.status === 401) {
-    $("api-key-error").textContent = describe(error);
+    $("api-key-error").textContent = `Not authorised: ${error.problem.detail}.`;
     $("api-key").setAttribute("aria-invalid", "true");
     return message(text);
   }
   if (slug === "invalid-params") {
     const unmatched = form.showErrors(error.problem.errors || []);
-    return message(unmatched.length ? `Invalid parameters: ${unmatched.join("; ")}` : "Some parameters are invalid: see the messages next to them.");
+    return message(unmatched.length
+      ? `Invalid parameters: ${unmatched.join("; ")}`
+      : "Some parameters are invalid: see the messages next to them.");
   }
   if (SCAN_PROBLEMS.has(slug) || error.problem.errors?.some((e) => e.field === "scan")) {
     $("scan-error").textContent = describe(error);
@@ -151,6 +153,10 @@ function toggle() {
 
 // ---- the scan -------------------------------------------------------------------------
 
+function size(bytes) {
+  return bytes < 1e6 ? `${(bytes / 1e3).toFixed(1)} kB` : `${(bytes / 1e6).toFixed(2)} MB`;
+}
+
 async function pickFile(file) {
   clearErrors();
   state.file = file;
@@ -160,14 +166,18 @@ async function pickFile(file) {
   hideStats();
   form.showResolved(null);
   $("upload-progress").value = 0;
-  $("scan-info").textContent = `${file.name}, ${(file.size / 1e6).toFixed(2)} MB. Reading…`;
+  $("scan-info").textContent = `${file.name}, ${size(file.size)}. Reading…`;
   showCloud("result", null);
   try {
     state.input = parsePly(await file.arrayBuffer());
     state.origin = centreOf(state.input.positions);
     showCloud("input", state.input);
     viewer.frame();
-    $("scan-info").textContent = `${file.name}, ${(file.size / 1e6).toFixed(2)} MB, ${state.input.count.toLocaleString("en-US")} points.`;
+    const { count, declared } = state.input;
+    const read = count === declared
+      ? `${count.toLocaleString("en-US")} points`
+      : `the browser could read only ${count} of the ${declared} points the header declares`;
+    $("scan-info").textContent = `${file.name}, ${size(file.size)}, ${read}.`;
   } catch (error) {
     // The server is the judge of the file: say what the browser could not read, and let it
     // be submitted anyway.
@@ -226,10 +236,23 @@ async function submit(event) {
   }
 }
 
+const STAGES = {
+  queued: "waiting in the queue",
+  starting: "starting",
+  large_scale: "stage 1 (large-scale noise)",
+  small_scale: "stage 2 (small-scale noise)",
+  done: "done",
+};
+
 function showProgress(job) {
   const p = job.progress;
-  const stage = { queued: "waiting in the queue", starting: "starting", large_scale: "stage 1 (large-scale noise)", small_scale: "stage 2 (small-scale noise)", done: "done" }[p.stage] || p.stage;
-  $("job-status").textContent = `Job ${job.id.slice(0, 8)}… ${job.status}: ${stage}${job.status === "running" ? ` ${Math.round(100 * p.fraction)} %` : ""}`;
+  const stage = STAGES[p.stage] || p.stage;
+  const where = {
+    queued: `: ${stage}`,
+    running: `: ${stage} ${Math.round(100 * p.fraction)} %`,
+    failed: ` (in ${stage})`,
+  }[job.status] || "";
+  $("job-status").textContent = `Job ${job.id.slice(0, 8)}… ${job.status}${where}`;
   $("job-status").dataset.status = job.status;
   $("job").dataset.jobId = job.id;
   $("job-progress").value = job.status === "succeeded" ? 1 : p.fraction;
@@ -285,14 +308,19 @@ async function showResult(job) {
   showCloud("result", result);
   recolour();
   viewer.frame();
-  if (!state.input) message("The input of this job was picked in another page: only the cleaned cloud is shown.", "info");
+  if (!state.input) {
+    message("The input of this job was picked in another page: only the cleaned cloud is shown.", "info");
+  }
   showStats(job);
   form.showResolved(job.resolved_params);
   const stem = (job.input.filename || "scan").replace(/\.ply$/i, "");
   state.downloads = {
     result: () => save(new Blob([resultBuffer]), `${stem}.clean.ply`),
     labels: () => save(new Blob([labelsBuffer]), `${stem}.labels.npy`),
-    labelsJson: async () => save(new Blob([JSON.stringify(await get(`/v1/jobs/${job.id}/labels`))], { type: "application/json" }), `${stem}.labels.json`),
+    labelsJson: async () => {
+      const body = JSON.stringify(await get(`/v1/jobs/${job.id}/labels`));
+      save(new Blob([body], { type: "application/json" }), `${stem}.labels.json`);
+    },
   };
 }
 
@@ -327,7 +355,9 @@ async function start() {
   });
   $("download-result").addEventListener("click", () => state.downloads?.result());
   $("download-labels").addEventListener("click", () => state.downloads?.labels());
-  $("download-labels-json").addEventListener("click", () => state.downloads?.labelsJson().catch((e) => showError(e)));
+  $("download-labels-json").addEventListener("click", () => {
+    state.downloads?.labelsJson().catch((e) => showError(e));
+  });
   setMode("side");
   viewer.setPointSize(Number($("point-size").value));
   try {

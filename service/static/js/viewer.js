@@ -15,7 +15,8 @@ export class Viewer {
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
     // Colours are written as given (the same values as the CSS legend), not colour-managed.
     this.renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
-    this.renderer.setClearColor(new THREE.Color().setRGB(0x14 / 255, 0x18 / 255, 0x1d / 255, THREE.LinearSRGBColorSpace));
+    const background = new THREE.Color().setRGB(0x14 / 255, 0x18 / 255, 0x1d / 255, THREE.LinearSRGBColorSpace);
+    this.renderer.setClearColor(background);
     this.camera = new THREE.PerspectiveCamera(45, 1, 1e-3, 1e3);
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.addEventListener("change", () => this.requestRender());
@@ -114,10 +115,11 @@ export class Viewer {
     this.requestRender();
   }
 
-  /** Which sides are on screen in the current mode. */
+  /** Which sides are on screen: the chosen one, or side by side those that have a cloud. */
   visibleSides() {
-    if (this.mode === "side") return SIDES;
-    return [this.mode];
+    if (this.mode !== "side") return [this.mode];
+    const loaded = SIDES.filter((side) => this.points[side]);
+    return loaded.length ? loaded : SIDES;
   }
 
   requestRender() {
