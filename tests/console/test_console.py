@@ -197,6 +197,11 @@ def test_large_scan_is_thinned_and_says_so(page: Page, server: Server) -> None:
     expect(page.locator("#viewer-note")).to_contain_text(
         f"showing {math.ceil(40097 / stride):,} of 40,097 points (1 in {stride}"
     )
+    thinned = pixels(page)
+    page.select_option("#max-points", "100000")  # everything again
+    expect(page.locator("#viewer-note")).to_have_text("Input: all 40,097 points shown.")
+    assert viewer_data(page)["inputDrawn"] == "40097"
+    assert pixels(page)["lit"] > thinned["lit"]
 
 
 def test_invalid_parameter_is_shown_next_to_its_field(

@@ -10,8 +10,8 @@ import { Viewer } from "./viewer.js";
 
 const $ = (id) => document.getElementById(id);
 const POLL_MS = 400;
-/** Points drawn per cloud at most; beyond it the view is thinned (and says so). */
-const MAX_POINTS = Number(new URLSearchParams(location.search).get("max_points")) || 500_000;
+/** Points drawn per cloud at most (the "Draw at most" control; `?max_points=N` sets it). */
+const maxPoints = () => Number($("max-points").value);
 /** Problems about the uploaded file itself: shown next to the file control. */
 const SCAN_PROBLEMS = new Set([
   "malformed-ply", "too-many-points", "upload-too-large", "unsupported-media-type", "degenerate-input",
@@ -20,6 +20,7 @@ const SCAN_PROBLEMS = new Set([
 const state = {
   file: null, // the picked File
   input: null, // its parsed cloud
+  result: null, // the shown job's parsed result
   origin: [0, 0, 0],
   views: { input: null, result: null },
   attrs: { input: null, result: null },
@@ -89,7 +90,7 @@ function decimationNote() {
     const drawn = view.index.length.toLocaleString("en-US");
     const total = view.total.toLocaleString("en-US");
     parts.push(view.stride > 1
-      ? `${name}: showing ${drawn} of ${total} points (1 in ${view.stride}, thinned for display).`
+      ? `${name}: showing ${drawn} of ${total} points (1 in ${view.stride}, thinned for display; see "Draw at most").`
       : `${name}: all ${drawn} points shown.`);
   }
   return parts.join(" ");
@@ -130,7 +131,7 @@ function recolour() {
 }
 
 function showCloud(side, cloud) {
-  const view = cloud ? thin(cloud, MAX_POINTS, state.origin) : null;
+  const view = cloud ? thin(cloud, maxPoints(), state.origin) : null;
   state.views[side] = view;
   if (view) {
     const colours = colour(view, state.attrs[side], $("colour-by").value, state.scale);
@@ -163,6 +164,7 @@ async function pickFile(file) {
   state.attrs = { input: null, result: null };
   state.scale = 0;
   state.job = null;
+  state.result = null;
   hideStats();
   form.showResolved(null);
   $("upload-progress").value = 0;
@@ -283,6 +285,7 @@ async function openJob(id) {
     state.file = null;
     state.input = null;
   }
+  state.result = null;
   showCloud("input", null);
   showCloud("result", null);
   hideStats();
@@ -305,6 +308,7 @@ async function showResult(job) {
   state.attrs = jobAttributes(state.input, result, labels);
   state.scale = displacementScale(state.attrs.input.displacement, state.attrs.result.displacement);
   showCloud("input", state.input);
+  state.result = result;
   showCloud("result", result);
   recolour();
   viewer.frame();
@@ -357,6 +361,12 @@ async function start() {
   $("download-labels").addEventListener("click", () => state.downloads?.labels());
   $("download-labels-json").addEventListener("click", () => {
     state.downloads?.labelsJson().catch((e) => showError(e));
+  });
+  const given = Number(new URLSearchParams(location.search).get("max_points"));
+  if (given > 0) $("max-points").add(new Option(`${given.toLocaleString("en-US")} points`, given, true, true));
+  $("max-points").addEventListener("change", () => {
+    showCloud("input", state.input);
+    showCloud("result", state.result);
   });
   setMode("side");
   viewer.setPointSize(Number($("point-size").value));
