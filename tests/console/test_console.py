@@ -14,14 +14,17 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from conftest import BUNNY, Server
 from playwright.sync_api import Page, expect
 
+from scanclean.core.plyio import read_ply
 from scanclean.service.app import create_app
 from scanclean.service.settings import Settings
 
 pytestmark = pytest.mark.slow
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 #: Reads the canvas back: pixels off the background colour (that of the ``.viewer`` box,
 #: #14181d) ("lit"), removed-red ones, and a hash of them all.
@@ -179,10 +182,24 @@ def test_bunny_job_end_to_end(page: Page, server: Server, artefacts: Path) -> No
     page.select_option("#colour-by", "segment")
     shoot(page, artefacts, "05-side-by-side-segments")
 
+    small = pixels(page)
+    page.fill("#point-size", "5")
+    assert pixels(page)["lit"] > small["lit"]
+
     with page.expect_download() as download:
         page.click("#download-result")
     assert Path(download.value.path()).read_bytes() == result
-    expect(page.locator("#recent")).to_contain_text("bun045.ply")
+
+    # Later, in a new page: the job is listed and opens (the cleaned cloud only: the input
+    # file stayed with the page it was picked in).
+    page.reload()
+    page.wait_for_selector("body[data-ready=true]")
+    page.click("button[aria-label='Open job bun045.ply']")
+    page.wait_for_selector("#viewer[data-state=result]")
+    expect(page.locator("#message")).to_contain_text("only the cleaned cloud is shown")
+    assert viewer_data(page)["resultDrawn"] == str(counts["kept"])
+    assert viewer_data(page)["inputDrawn"] == "0"
+    shoot(page, artefacts, "10-reopened-from-recent-jobs")
 
 
 def test_large_scan_is_thinned_and_says_so(page: Page, server: Server) -> None:
@@ -202,6 +219,39 @@ def test_large_scan_is_thinned_and_says_so(page: Page, server: Server) -> None:
     expect(page.locator("#viewer-note")).to_have_text("Input: all 40,097 points shown.")
     assert viewer_data(page)["inputDrawn"] == "40097"
     assert pixels(page)["lit"] > thinned["lit"]
+
+
+@pytest.mark.parametrize(
+    "name", ["golden_ascii.ply", "aliases_ascii.ply", "double_le.ply", "range_grid_be.ply"]
+)
+def test_preview_reads_every_encoding(page: Page, server: Server, name: str) -> None:
+    """three.js's PLYLoader reads ascii, both binary byte orders, every scalar type, extra
+    properties and other elements: the page draws every finite point the library reads."""
+    path = DATA / name
+    points = read_ply(path).points()
+    open_console(page, server)
+    pick(page, path)
+    page.wait_for_selector("#viewer[data-state=input]")
+    data = viewer_data(page)
+    assert int(data["inputPoints"]) == len(points)
+    assert int(data["inputDrawn"]) == int(np.isfinite(points).all(axis=1).sum())
+
+
+def test_files_can_be_dropped(page: Page, server: Server) -> None:
+    open_console(page, server)
+    drop = page.evaluate_handle(
+        """(text) => {
+            const data = new DataTransfer();
+            data.items.add(new File([text], "dropped.ply"));
+            return data;
+        }""",
+        SMALL_PLY,
+    )
+    page.dispatch_event("#drop-zone", "drop", {"dataTransfer": drop})
+    page.wait_for_selector("#viewer[data-state=input]")
+    expect(page.locator("#scan-info")).to_contain_text("dropped.ply")
+    # The picker shows the dropped file too: that is what Submit sends.
+    assert page.evaluate("document.getElementById('scan-file').files[0].name") == "dropped.ply"
 
 
 def test_invalid_parameter_is_shown_next_to_its_field(
