@@ -1,0 +1,235 @@
+"""Point-cloud file formats: one entry point for PLY, LAS/LAZ, E57, PCD and XYZ/CSV text.
+
+:func:`read_cloud` detects the format from the file's content (its magic bytes; never from the
+extension alone) and returns the library's one in-memory model, a
+:class:`~core.plyio.PlyCloud` — so :func:`core.pipeline.denoise_cloud` and every writer take
+any format. :func:`write_cloud` writes PLY, LAS, LAZ, PCD or XYZ.
+
+======  ========================  =========  ===========================================
+format  detected by               extra      module
+======  ========================  =========  ===========================================
+ply     ``ply`` first line        —          :mod:`core.plyio` (read and write)
+las     ``LASF``                  ``las``    :mod:`core.formats.las` (read and write)
+laz     ``LASF`` + compressed id  ``las``    :mod:`core.formats.las` (read and write)
+e57     ``ASTM-E57``              ``e57``    :mod:`core.formats.e57` (read only)
+pcd     PCD header keywords       (``pcd``)  :mod:`core.formats.pcd` (read and write;
+                                             ``pcd`` only for binary_compressed)
+xyz     text rows of ≥ 3 numbers  —          :mod:`core.formats.xyz` (read and write)
+======  ========================  =========  ===========================================
+
+What a format carries besides its columns is kept in a format record (see
+:mod:`core.formats._common`), so writing back to the same format restores it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import BinaryIO, Literal, get_args
+
+from scanclean.core.formats._common import (
+    CloudFormatError,
+    MissingExtraError,
+    UnknownFormatError,
+    get_record,
+)
+from scanclean.core.plyio import PlyCloud, read_ply, write_ply
+
+__all__ = [
+    "FORMATS",
+    "CloudFormatError",
+    "Format",
+    "MissingExtraError",
+    "UnknownFormatError",
+    "detect_format",
+    "format_of_path",
+    "read_cloud",
+    "source_format",
+    "write_cloud",
+]
+
+Format = Literal["ply", "las", "laz", "e57", "pcd", "xyz"]
+FORMATS: tuple[Format, ...] = get_args(Format)
+#: Formats :func:`write_cloud` writes.
+WRITABLE: tuple[Format, ...] = ("ply", "las", "laz", "pcd", "xyz")
+#: File extensions (lower case) -> format, used for output paths only.
+EXTENSIONS: dict[str, Format] = {
+    ".ply": "ply", ".las": "las", ".laz": "laz", ".e57": "e57", ".pcd": "pcd",
+    ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".pts": "xyz", ".asc": "xyz",
+}  # fmt: skip
+#: Bytes of the file's start that detection looks at.
+HEAD_BYTES = 4096
+
+Source = str | os.PathLike[str] | bytes | BinaryIO
+
+
+def detect_format(head: bytes, *, name: str | None = None) -> Format:
+    """The format of a file from its first bytes (:data:`HEAD_BYTES` are enough).
+
+    Parameters
+    ----------
+    head : bytes
+        The start of the file.
+    name : str, optional
+        The file's name, only to make the error message useful.
+
+    Raises
+    ------
+    UnknownFormatError
+        No format matches; the message shows the first bytes seen.
+    """
+    from scanclean.core.formats.las import is_compressed
+    from scanclean.core.formats.pcd import looks_like_pcd
+    from scanclean.core.formats.xyz import looks_like_xyz
+
+    if head.startswith(b"ply") and head[3:4] in (b"\n", b"\r", b""):
+        return "ply"
+    if head.startswith(b"LASF"):
+        return "laz" if is_compressed(head) else "las"
+    if head.startswith(b"ASTM-E57"):
+        return "e57"
+    if looks_like_pcd(head):
+        return "pcd"
+    if looks_like_xyz(head):
+        return "xyz"
+    where = f" {name!r}" if name else ""
+    seen = repr(head[:24]) if head else "an empty file"
+    raise UnknownFormatError(
+        f"unrecognised point-cloud file{where}: it starts with {seen}; expected PLY ('ply'), "
+        "LAS/LAZ ('LASF'), E57 ('ASTM-E57'), PCD ('# .PCD' / 'VERSION' / 'FIELDS') or "
+        "XYZ/CSV text (rows of at least three numbers)"
+    )
+
+
+def format_of_path(path: str | os.PathLike[str]) -> Format | None:
+    """The format an output path's extension names, or ``None``."""
+    return EXTENSIONS.get(Path(path).suffix.lower())
+
+
+def source_format(cloud: PlyCloud) -> Format:
+    """The format ``cloud`` was read from (from its format record; ``"ply"`` if none)."""
+    las = get_record(cloud, "las")
+    if las is not None:
+        return "laz" if las.get("compressed") else "las"
+    pair: tuple[Format, ...] = ("e57", "pcd")
+    for fmt in pair:
+        if get_record(cloud, fmt) is not None:
+            return fmt
+    return "ply"
+
+
+def read_cloud(source: Source, *, format: Format | None = None) -> PlyCloud:
+    """Read a point cloud of any supported format (a path, its bytes or a binary stream).
+
+    Parameters
+    ----------
+    source : path, bytes or binary file object
+    format : {"ply", "las", "laz", "e57", "pcd", "xyz"}, optional
+        Skip detection (e.g. a service told by the content type).
+
+    Raises
+    ------
+    UnknownFormatError
+        The content matches no format.
+    MissingExtraError
+        The format needs an optional extra that is not installed (named in the message).
+    PlyFormatError, CloudFormatError
+        The file is malformed (the message says where).
+    OSError
+        The path cannot be read.
+    """
+    origin: Path | bytes
+    if isinstance(source, str | os.PathLike):
+        origin = Path(source)
+        with origin.open("rb") as f:
+            head = f.read(HEAD_BYTES)
+    else:
+        raw = source if isinstance(source, bytes | bytearray | memoryview) else source.read()
+        origin = bytes(raw)
+        head = origin[:HEAD_BYTES]
+    name = str(origin) if isinstance(origin, Path) else None
+    fmt = format or detect_format(head, name=name)
+    if fmt == "ply":
+        return read_ply(origin)  # a path stays a path: the PLY reader streams it
+    if fmt == "e57":
+        from scanclean.core.formats.e57 import read_e57
+
+        return read_e57(origin)
+    data = origin.read_bytes() if isinstance(origin, Path) else origin
+    if fmt in ("las", "laz"):
+        from scanclean.core.formats.las import read_las
+
+        return read_las(data)
+    if fmt == "pcd":
+        from scanclean.core.formats.pcd import read_pcd
+
+        return read_pcd(data)
+    if fmt == "xyz":
+        from scanclean.core.formats.xyz import read_xyz
+
+        return read_xyz(data)
+    raise ValueError(f"unknown format {fmt!r}; expected one of {FORMATS}")
+
+
+def write_cloud(
+    target: str | os.PathLike[str] | BinaryIO,
+    cloud: PlyCloud,
+    *,
+    format: Format | None = None,
+    noise_class: int = 7,
+    pcd_data: str | None = None,
+) -> Format:
+    """Write ``cloud`` in ``format``; returns the format written.
+
+    Parameters
+    ----------
+    target : path or binary file object
+    cloud : PlyCloud
+    format : {"ply", "las", "laz", "pcd", "xyz"}, optional
+        Default: the target path's extension (``.ply``, ``.las``, ``.laz``, ``.pcd``,
+        ``.xyz``/``.txt``/``.csv``), else the format the cloud was read from (its format
+        record), else PLY. E57 is read only: an E57 source defaults to PLY.
+    noise_class : int
+        LAS/LAZ: ASPRS classification of points whose ``label`` is not 0 (7 low noise;
+        18 high noise needs point format 6+).
+    pcd_data : {"ascii", "binary", "binary_compressed"}, optional
+        PCD: the data encoding (default: the source's, else binary).
+
+    Raises
+    ------
+    ValueError
+        A format that cannot be written.
+    MissingExtraError, CloudFormatError, PlyFormatError
+        See the format modules.
+    """
+    fmt = format
+    if fmt is None and isinstance(target, str | os.PathLike):
+        fmt = format_of_path(target)
+    if fmt is None:
+        fmt = source_format(cloud)
+    if fmt == "e57" and format is None:
+        fmt = "ply"
+    if fmt not in WRITABLE:
+        raise ValueError(f"cannot write {fmt!r}; writable formats: {', '.join(WRITABLE)}")
+    if fmt == "ply":
+        write_ply(target, cloud)
+        return fmt
+    buffer = io.BytesIO()
+    if fmt in ("las", "laz"):
+        from scanclean.core.formats.las import write_las
+
+        write_las(buffer, cloud, compress=fmt == "laz", noise_class=noise_class)
+    elif fmt == "pcd":
+        from scanclean.core.formats.pcd import write_pcd
+
+        write_pcd(buffer, cloud, data=pcd_data)
+    else:
+        from scanclean.core.formats.xyz import write_xyz
+
+        write_xyz(buffer, cloud)
+    if isinstance(target, str | os.PathLike):
+        Path(target).write_bytes(buffer.getvalue())
+    else:
+        target.write(buffer.getvalue())
+    return fmt

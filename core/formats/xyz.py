@@ -1,0 +1,180 @@
+"""XYZ / CSV-like text: one point per line, ``x y z`` then any further columns.
+
+Reading
+-------
+* Separators: whitespace, or ``,`` / ``;`` (the first data line decides) with optional spaces.
+* Comment lines start with ``#`` or ``//``. Column names come from a header: a first line that
+  is not numeric, or the last comment line before the data when it has one name per column
+  (CloudCompare writes ``//X,Y,Z,R,G,B``). Names are lower-cased; ``r g b`` become
+  ``red green blue``.
+* Without names: ``x y z``, then ``red green blue`` for three more integer columns in 0–255
+  (the common ``x y z r g b``), else ``intensity`` for one more column, else ``field_3 ...``.
+* Every column is read as ``double``; colour columns as ``uchar``.
+
+Writing
+-------
+A ``# x y z ...`` header line, then one line per point, values separated by one space, each in
+the shortest form that reads back exactly. Other elements (faces) are not written.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import warnings
+from typing import IO, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from scanclean.core.formats._common import CloudFormatError, cloud_from_columns, scalar_columns
+from scanclean.core.plyio import PlyCloud
+
+_SPLIT = re.compile(r"[\s,;]+")
+_ALIASES = {"r": "red", "g": "green", "b": "blue", "//x": "x"}
+_COLOURS = ("red", "green", "blue")
+
+
+def _fail(message: str) -> CloudFormatError:
+    return CloudFormatError(message, format="xyz")
+
+
+def _numeric(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def data_line(text: str) -> tuple[int, list[str]] | None:
+    """Index and tokens of the first non-comment, non-blank line of ``text``, or ``None``."""
+    for i, line in enumerate(text.splitlines()):
+        stripped = line.strip()
+        if stripped and not stripped.startswith(("#", "//")):
+            return i, [t for t in _SPLIT.split(stripped) if t]
+    return None
+
+
+def looks_like_xyz(head: bytes) -> bool:
+    """Whether ``head`` is text whose first data line (or the one after a header) holds three
+    or more numbers."""
+    if b"\x00" in head:
+        return False
+    text = head.decode("utf-8", "replace")
+    lines = [ln for ln in text.splitlines()[:-1] or text.splitlines() if ln.strip()]
+    rows = [
+        [t for t in _SPLIT.split(ln.strip()) if t]
+        for ln in lines
+        if not ln.lstrip().startswith(("#", "//"))
+    ]
+    return any(len(row) >= 3 and all(_numeric(t) for t in row) for row in rows[:2])
+
+
+def read_xyz(data: bytes) -> PlyCloud:
+    """Read XYZ/CSV text.
+
+    Raises
+    ------
+    CloudFormatError
+        Not UTF-8 text, no data line, fewer than three columns, a non-numeric value or a
+        line whose number of columns differs (with the line number).
+    """
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise _fail(f"not UTF-8 text (byte {exc.start})") from None
+    first = data_line(text)
+    if first is None:
+        raise _fail("no data line (only blank or comment lines)")
+    lines = text.splitlines()
+    at, tokens = first
+    names: list[str] | None = None
+    if not all(_numeric(t) for t in tokens):
+        names, at = [_name(t) for t in tokens], at + 1
+    else:
+        comment = _last_comment(lines[:at])
+        if comment is not None and len(comment) == len(tokens):
+            names = [_name(t) for t in comment]
+    body = "\n".join(lines[at:])
+    delimiter = "," if "," in body else ";" if ";" in body else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # numpy warns on empty input
+        try:
+            table = np.loadtxt(
+                io.StringIO(body), dtype=np.float64, delimiter=delimiter,
+                comments=("#", "//"), ndmin=2,
+            )  # fmt: skip
+        except ValueError as exc:
+            raise _fail(f"{exc} (counting from line {at + 1})") from None
+    if table.shape[0] == 0:
+        raise _fail("no data line after the header")
+    if table.shape[1] < 3:
+        raise _fail(f"a point needs x y z; the lines have {table.shape[1]} columns")
+    names = names or _default_names(table)
+    if (
+        len(names) != table.shape[1]
+        or len(set(names)) != len(names)
+        or names[:3] != ["x", "y", "z"]
+    ):
+        raise _fail(
+            f"the header {names} must name each of the {table.shape[1]} columns once, x y z first"
+        )
+    columns: dict[str, npt.NDArray[Any]] = {}
+    for j, name in enumerate(names):
+        column = table[:, j]
+        if name in _COLOURS and _bytes(column):
+            columns[name] = column.astype(np.uint8)
+        else:
+            columns[name] = column.copy()
+    return cloud_from_columns(columns)
+
+
+def _last_comment(lines: list[str]) -> list[str] | None:
+    for line in reversed(lines):
+        stripped = line.strip()
+        if stripped.startswith(("#", "//")):
+            rest = stripped.lstrip("#/").strip()
+            return [t for t in _SPLIT.split(rest) if t]
+    return None
+
+
+def _name(token: str) -> str:
+    name = token.strip().strip("\"'").lower()
+    name = _ALIASES.get(name, name)
+    return re.sub(r"\s", "_", name) or "field"
+
+
+def _bytes(column: npt.NDArray[np.float64]) -> bool:
+    return bool(np.all((column >= 0) & (column <= 255) & (column == np.round(column))))
+
+
+def _default_names(table: npt.NDArray[np.float64]) -> list[str]:
+    k = table.shape[1]
+    if k == 6 and all(_bytes(table[:, j]) for j in range(3, 6)):
+        return ["x", "y", "z", *_COLOURS]
+    if k == 4:
+        return ["x", "y", "z", "intensity"]
+    return ["x", "y", "z", *(f"field_{j}" for j in range(3, k))]
+
+
+def write_xyz(target: IO[bytes], cloud: PlyCloud) -> None:
+    """Write ``cloud`` as space-separated text with a ``# names`` header line."""
+    columns = scalar_columns(cloud, format="xyz")
+    target.write(("# " + " ".join(columns) + "\n").encode("utf-8"))
+    target.write(text_rows(list(columns.values())).encode("ascii"))
+
+
+def text_rows(values: list[npt.NDArray[Any]]) -> str:
+    """Rows of ``values`` (``k`` arrays of ``(n,)``), space-separated, ``\\n``-terminated, each
+    value in the shortest decimal form that reads back exactly in its dtype."""
+    if not values or not len(values[0]):
+        return ""
+    strings = [_strings(v) for v in values]
+    return "\n".join(map(" ".join, zip(*strings, strict=True))) + "\n"
+
+
+def _strings(values: npt.NDArray[Any]) -> list[str]:
+    if values.dtype.kind in "iu" or values.dtype == np.float64:
+        return list(map(repr if values.dtype.kind == "f" else str, values.tolist()))
+    return list(map(str, values))  # numpy scalars: shortest repr of the float32 itself
