@@ -12,9 +12,13 @@ The paper's literal settings (k = 12 neighbours, ``size`` = 6, hard mapping, one
 
 from __future__ import annotations
 
+import json
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator
+
+#: Largest ``user_data`` accepted, in bytes of compact JSON.
+USER_DATA_MAX_BYTES = 4096
 
 
 class _Model(BaseModel):
@@ -210,6 +214,24 @@ class DenoiseParams(_Model):
     large_scale: LargeScaleParams = Field(default_factory=LargeScaleParams)
     small_scale: SmallScaleParams = Field(default_factory=SmallScaleParams)
     output: OutputParams = Field(default_factory=OutputParams)
+    user_data: dict[str, JsonValue] | None = Field(
+        None,
+        description="A small JSON object of the caller's (e.g. a station id), echoed unchanged "
+        f"in the resolved parameters and in the output's comments; at most {USER_DATA_MAX_BYTES} "
+        "bytes as compact JSON.",
+        examples=[{"station": "line-3", "operator": 17}],
+    )
+
+    @field_validator("user_data")
+    @classmethod
+    def _bounded(cls, value: dict[str, JsonValue] | None) -> dict[str, JsonValue] | None:
+        if value is not None:
+            size = len(json.dumps(value, separators=(",", ":")).encode("utf-8"))
+            if size > USER_DATA_MAX_BYTES:
+                raise ValueError(
+                    f"user_data is {size} bytes as compact JSON; at most {USER_DATA_MAX_BYTES}"
+                )
+        return value
 
     @classmethod
     def paper(cls) -> DenoiseParams:

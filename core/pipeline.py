@@ -20,6 +20,8 @@ Degenerate input
 * fewer finite points than a stage needs (stage 2: ``k + 1``; stage 1: ``MIN_POINTS``):
   :class:`~core.errors.DegenerateInputError` naming the requirement;
 * all points coincide (zero spacing): :class:`~core.errors.DegenerateInputError`;
+* every point removed (all of them outliers or invalid): not an error; :func:`denoise` returns
+  an empty result (``counts["kept"] == 0``) and warns with :class:`EverythingRemovedWarning`;
 * an absolute length outside [1e-6 · s̄, 1e6 · extent]: :class:`~core.errors.ParameterError`;
 * a neighbourhood with fewer than 3 distinct points or collinear points: that point is left
   where it is (not an error).
@@ -32,9 +34,11 @@ References
 
 from __future__ import annotations
 
+import json
 import time
+import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
@@ -58,6 +62,8 @@ MIN_POINTS = 4
 _MIN_NOISE = 0.1
 
 Progress = Callable[[str, float], None]
+#: Start of the output comment that echoes ``params.user_data``.
+USER_DATA_COMMENT = "scanclean user_data"
 
 
 class Label(IntEnum):
@@ -66,6 +72,22 @@ class Label(IntEnum):
     KEPT = 0
     OUTLIER = 1
     INVALID = 2
+
+
+class Reason(IntEnum):
+    """Which test removed each input point (``NONE`` for kept points)."""
+
+    NONE = 0
+    #: Stage 1: fewer than ``min_neighbors`` neighbours in the sphere (the paper's ``size``).
+    COUNT_TEST = 1
+    #: After stage 2: farther from the denoised surface than ``residual_threshold`` σ̂.
+    RESIDUAL_TEST = 2
+    #: NaN/Inf coordinates, set aside before anything.
+    INVALID = 3
+
+
+class EverythingRemovedWarning(UserWarning):
+    """Every input point was removed: the result holds no point (a defined outcome)."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +102,8 @@ class Result:
         Input index of each kept point.
     labels : (n,) uint8 ndarray
         :class:`Label` of every input point.
+    reasons : (n,) uint8 ndarray
+        :class:`Reason` of every input point: which test removed it (0 for kept points).
     segments : (m,) int32 ndarray
         Segment id of each kept point (0..S−1); all 0 when stage 2 is off.
     normals : (m, 3) float64 ndarray
@@ -87,7 +111,8 @@ class Result:
     params : ResolvedParams
         Every parameter with its absolute value.
     counts : dict[str, int]
-        ``input``, ``kept``, ``outlier``, ``invalid``, ``segments``.
+        ``input``, ``kept``, ``outlier``, ``invalid``, ``segments``, and the outliers split
+        by test: ``count_test`` + ``residual_test`` = ``outlier``.
     timings_ms : dict[str, float]
         Wall time of ``scale``, ``large_scale``, ``small_scale`` and ``total`` (ms).
     """
@@ -95,6 +120,7 @@ class Result:
     points: Points
     source_index: Indices
     labels: npt.NDArray[np.uint8]
+    reasons: npt.NDArray[np.uint8]
     segments: npt.NDArray[np.int32]
     normals: Normals
     params: ResolvedParams
@@ -170,6 +196,7 @@ def denoise(
     scale, radius12 = measure_scale(work, tree)
     check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
     resolved = resolve_params(params, scale, radius12, len(work))
+    resolved = resolved.model_copy(update={"user_data": params.user_data})
     timings["scale"] = _ms(clock)
 
     # 3. Stage 1: count test and FCM mapping.
@@ -183,21 +210,22 @@ def denoise(
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
-    # 4. Stage 2, on the kept points.
+    # 4. Stage 2, on the kept points (none left: everything was removed, see the docstring).
     kept = np.flatnonzero(~outlier)
+    residual = np.zeros(len(original), dtype=bool)
     work = work[kept]
     start = time.perf_counter()
     segments = np.zeros(len(work), dtype=np.int32)
     normals = np.zeros_like(work)
     stage_two_idx = None
-    if resolved.small_scale.enabled:
+    if resolved.small_scale.enabled and len(work):
         work, normals, segments, stage_two_idx, resolved = _stage_two(work, resolved, report)
     timings["small_scale"] = _ms(start) if resolved.small_scale.enabled else 0.0
 
     # 5. Residual test against the denoised surface (part of the large-scale stage).
     start = time.perf_counter()
     threshold = resolved.large_scale.residual_threshold
-    if resolved.large_scale.enabled and threshold is not None:
+    if resolved.large_scale.enabled and threshold is not None and len(kept):
         floor = _MIN_NOISE * scale.spacing
         if stage_two_idx is not None:
             far, _, _ = surface_outliers(
@@ -216,6 +244,7 @@ def denoise(
             )
             far = far_all[kept]
         outlier[kept[far]] = True
+        residual[kept[far]] = True
         kept, work, normals = kept[~far], work[~far], normals[~far]
         segments = segments[~far]
         timings["large_scale"] += _ms(start)
@@ -231,17 +260,32 @@ def denoise(
     labels = np.full(len(arr), Label.INVALID, dtype=np.uint8)
     labels[source] = Label.OUTLIER
     labels[kept_source] = Label.KEPT
+    reasons = np.full(len(arr), Reason.INVALID, dtype=np.uint8)
+    reasons[source] = np.where(residual, Reason.RESIDUAL_TEST, Reason.COUNT_TEST)
+    reasons[kept_source] = Reason.NONE
     counts = {
         "input": len(arr),
         "kept": len(kept),
         "outlier": int(outlier.sum()),
         "invalid": int((~finite).sum()),
         "segments": int(segments.max()) + 1 if len(segments) else 0,
+        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
+        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
     }
+    if not len(kept):
+        warnings.warn(
+            EverythingRemovedWarning(
+                f"every one of the {len(arr)} points was removed ({counts['count_test']} by "
+                f"the count test, {counts['residual_test']} by the residual test, "
+                f"{counts['invalid']} invalid): the result is empty"
+            ),
+            stacklevel=2,
+        )
     return Result(
         points=work,
         source_index=kept_source,
         labels=labels,
+        reasons=reasons,
         segments=segments,
         normals=orient_outward(work, normals),
         params=resolved,
@@ -365,7 +409,9 @@ def denoise_cloud(
     The output keeps every vertex property of the kept points and every other element
     (vertex-index lists re-indexed), and adds ``label`` (uint8), ``source_index`` (int32),
     ``segment`` (int32, when ``output.segments``) and ``nx ny nz`` (float32, when
-    ``output.normals``; not added when the input already has them — they are overwritten).
+    ``output.normals``; not added when the input already has them — they are overwritten)
+    and ``reason`` (uint8, :class:`Reason`). ``params.user_data``, when given, is added as
+    the comment ``scanclean user_data <compact JSON>``.
 
     Parameters
     ----------
@@ -385,7 +431,10 @@ def denoise_cloud(
     if out_params.removed == "drop":
         out = cloud.take_vertices(result.source_index).with_points(result.points)
         rows = result.source_index
-        extra: dict[str, np.ndarray] = {"label": result.labels[rows]}
+        extra: dict[str, np.ndarray] = {
+            "label": result.labels[rows],
+            "reason": result.reasons[rows],
+        }
         segment = result.segments
         normals = result.normals
     else:
@@ -393,7 +442,7 @@ def denoise_cloud(
         positions[result.source_index] = result.points
         out = cloud.with_points(positions)
         rows = np.arange(n)
-        extra = {"label": result.labels}
+        extra = {"label": result.labels, "reason": result.reasons}
         segment = np.full(n, -1, dtype=np.int32)
         segment[result.source_index] = result.segments
         normals = np.zeros((n, 3))
@@ -407,6 +456,9 @@ def denoise_cloud(
     out = out.with_vertex_properties(extra)
     if out_params.encoding != "same":
         out = out.with_encoding(out_params.encoding)
+    if params.user_data is not None:
+        text = json.dumps(params.user_data, separators=(",", ":"), sort_keys=True)
+        out = replace(out, comments=(*out.comments, f"{USER_DATA_COMMENT} {text}"))
     return out, result
 
 

@@ -84,6 +84,12 @@ def read_las(data: bytes) -> PlyCloud:
     except (laspy.errors.LaspyException, ValueError, EOFError) as exc:
         raise CloudFormatError(f"cannot read the file: {exc}", format="las") from None
     header = las.header
+    if len(las.points) != header.point_count:
+        raise CloudFormatError(
+            f"truncated: the header declares {header.point_count} points, the file holds "
+            f"{len(las.points)}",
+            format="las",
+        )
     columns: dict[str, npt.NDArray[Any]] = {
         axis: np.asarray(getattr(las, axis), dtype=np.float64) for axis in "xyz"
     }

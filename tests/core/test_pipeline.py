@@ -24,7 +24,7 @@ from scanclean.core.errors import DegenerateInputError
 from scanclean.core.features import local_frames
 from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.params import DenoiseParams
-from scanclean.core.pipeline import Label, Result, denoise, denoise_cloud
+from scanclean.core.pipeline import Label, Reason, Result, denoise, denoise_cloud
 from scanclean.core.plyio import PlyCloud, read_ply
 from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_scan
 
@@ -103,6 +103,8 @@ def test_result_is_complete_and_consistent(rng: np.random.Generator) -> None:
         "outlier": int(np.sum(r.labels == Label.OUTLIER)),
         "invalid": 2,
         "segments": int(r.segments.max()) + 1,
+        "count_test": int(np.sum(r.reasons == Reason.COUNT_TEST)),
+        "residual_test": int(np.sum(r.reasons == Reason.RESIDUAL_TEST)),
     }
     assert set(np.unique(r.segments).tolist()) == set(range(r.counts["segments"]))
     assert np.all(np.isfinite(r.points))
