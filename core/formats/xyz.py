@@ -62,7 +62,9 @@ def looks_like_xyz(head: bytes) -> bool:
     if b"\x00" in head:
         return False
     text = head.decode("utf-8", "replace")
-    lines = [ln for ln in text.splitlines()[:-1] or text.splitlines() if ln.strip()]
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if len(lines) > 2 and not head.endswith(b"\n"):
+        lines = lines[:-1]  # the head may end inside a line
     rows = [
         [t for t in _SPLIT.split(ln.strip()) if t]
         for ln in lines

@@ -162,7 +162,9 @@ def test_a_ply_cloud_becomes_las_14_with_colour_and_extra_bytes(
     assert np.all(np.abs(np.stack([back.x, back.y, back.z], axis=1) - points) <= step / 2 + 1e-12)
     assert np.all(step <= 1e-6)
     assert np.all(np.asarray(back.blue) == 65535)  # 8-bit colours to the 16-bit range
-    np.testing.assert_array_equal(np.asarray(back["confidence"]), cloud.vertex_property("confidence"))
+    np.testing.assert_array_equal(
+        np.asarray(back["confidence"]), cloud.vertex_property("confidence")
+    )
     again = read_cloud(buffer.getvalue())
     assert again.comments == ("scanner: demo",)  # carried in the scanclean VLR
 
