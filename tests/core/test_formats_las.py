@@ -182,3 +182,39 @@ def test_a_corrupt_las_file_is_a_clear_error(rng: np.random.Generator) -> None:
     cut = len(data) - 3 * 64  # whole records missing: laspy alone would not notice
     with pytest.raises(CloudFormatError, match=rf"declares {N} points, the file holds {N - 3}"):
         read_cloud(data[:cut])
+
+
+def test_a_denoised_las_keeps_its_header_and_marks_the_removed_points(
+    rng: np.random.Generator,
+) -> None:
+    """LAS in, the pipeline with ``output.removed=keep``, LAS out: the whole station path."""
+    from scanclean.core.params import DenoiseParams
+    from scanclean.core.pipeline import Reason, denoise_cloud
+    from scanclean.core.synthetic import make_scan
+
+    scan = make_scan("sphere", 800, noise=0.01, outliers=0.05, rng=rng).points * 10
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales, header.offsets = np.full(3, 1e-4), np.array([1000.0, 2000.0, 0.0])
+    las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(len(scan), header=header))
+    las.x, las.y, las.z = scan[:, 0] + 1000, scan[:, 1] + 2000, scan[:, 2]
+    las.classification = np.full(len(scan), 2)  # ground
+    las.gps_time = np.arange(len(scan), dtype=np.float64)
+    params = DenoiseParams.model_validate({"output": {"removed": "keep"}})
+    out, result = denoise_cloud(read_cloud(_bytes(las)), params)
+    buffer = io.BytesIO()
+    write_cloud(buffer, out)
+    back = laspy.read(io.BytesIO(buffer.getvalue()))
+    removed = result.labels != 0
+    assert removed.any()
+    assert (back.header.point_format.id, back.header.version) == (1, "1.2")
+    np.testing.assert_array_equal(back.header.offsets, header.offsets)
+    np.testing.assert_array_equal(np.asarray(back.classification)[removed], 7)
+    np.testing.assert_array_equal(np.asarray(back.classification)[~removed], 2)
+    np.testing.assert_array_equal(np.asarray(back.gps_time), np.asarray(las.gps_time))
+    np.testing.assert_array_equal(np.asarray(back["reason"]), result.reasons)
+    assert set(np.unique(np.asarray(back["reason"])[removed])) <= {
+        Reason.COUNT_TEST,
+        Reason.RESIDUAL_TEST,
+    }
+    # Removed points are kept unmoved: their integers are the input's.
+    np.testing.assert_array_equal(np.asarray(back.X)[removed], np.asarray(las.X)[removed])
