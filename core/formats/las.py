@@ -232,7 +232,12 @@ def write_las(
         classification = np.array(las.classification)
         classification[columns["label"] != 0] = noise_class
         las.classification = classification
-    las.write(target, do_compress=compress)
+    if record is not None and record["evlrs"]:
+        las.evlrs = laspy.vlrs.vlrlist.VLRList(_vlrs(laspy, record["evlrs"]))
+    try:
+        las.write(target, do_compress=compress)
+    except (laspy.errors.LaspyException, ValueError) as exc:
+        raise CloudFormatError(f"cannot write the file: {exc}", format="las") from None
 
 
 def _header(
@@ -254,10 +259,16 @@ def _header(
         header.creation_date = dt.date.fromisoformat(record["creation_date"])
     header.file_source_id = record["file_source_id"]
     header.uuid = uuid.UUID(record["uuid"])
-    for v in (*record["vlrs"], *record["evlrs"]):
-        data = base64.b64decode(v["data"])
-        header.vlrs.append(laspy.VLR(v["user_id"], v["record_id"], v["description"], data))
+    header.vlrs.extend(_vlrs(laspy, record["vlrs"]))
     return header
+
+
+def _vlrs(laspy: Any, records: list[dict[str, Any]]) -> list[Any]:
+    """laspy VLRs from their records (raw bytes, base64)."""
+    return [
+        laspy.VLR(v["user_id"], v["record_id"], v["description"], base64.b64decode(v["data"]))
+        for v in records
+    ]
 
 
 def _point_format(columns: dict[str, npt.NDArray[Any]]) -> int:

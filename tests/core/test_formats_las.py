@@ -218,3 +218,14 @@ def test_a_denoised_las_keeps_its_header_and_marks_the_removed_points(
     }
     # Removed points are kept unmoved: their integers are the input's.
     np.testing.assert_array_equal(np.asarray(back.X)[removed], np.asarray(las.X)[removed])
+
+
+def test_evlrs_of_las_14_survive(rng: np.random.Generator) -> None:
+    from laspy.vlrs.vlrlist import VLRList
+
+    las = _las(rng, point_format=6, version="1.4")
+    las.evlrs = VLRList([laspy.VLR("big", 9, "an extended record", b"w" * 70_000)])
+    buffer = io.BytesIO()
+    write_cloud(buffer, read_cloud(_bytes(las)), format="las")
+    back = laspy.read(io.BytesIO(buffer.getvalue()))
+    assert [(v.user_id, len(v.record_data_bytes())) for v in back.evlrs] == [("big", 70_000)]
