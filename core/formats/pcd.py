@@ -105,6 +105,7 @@ def read_pcd(data: bytes) -> PlyCloud:
         ],
         "data": encoding,
         "packed_colour": packed,
+        "counts": {f.name: f.count for f in fields if f.count > 1 and f.name != "_"},
     }
     return with_record(cloud_from_columns(columns, comments=comments), "pcd", record)
 
@@ -269,22 +270,7 @@ def write_pcd(target: IO[bytes], cloud: PlyCloud, *, data: str | None = None) ->
     if encoding not in _DATA:
         raise _fail(f"unknown PCD data encoding {encoding!r}; expected one of {', '.join(_DATA)}")
     n = cloud.vertex_count
-    packed = record.get("packed_colour") or {"name": "rgb", "type": "f4"}
-    names = list(_COLOURS[: 3 if packed["name"] == "rgb" else 4])
-    fields: list[tuple[str, npt.NDArray[Any]]] = []
-    colour_done = False
-    for name, values in columns.items():
-        if name in names and all(c in columns and columns[c].dtype == np.uint8 for c in names):
-            if not colour_done:
-                word = np.zeros(n, np.uint32)
-                for k, c in enumerate(names):
-                    word |= columns[c].astype(np.uint32) << np.uint32(
-                        24 if c == "alpha" else 16 - 8 * k
-                    )
-                fields.append((packed["name"], word.view(np.dtype(packed["type"]))))
-                colour_done = True
-            continue
-        fields.append((name, values))
+    fields = _pcd_fields(columns, record, n)
     width, height = record.get("width", n), record.get("height", 1)
     if width * height != n:
         width, height = n, 1
@@ -295,7 +281,7 @@ def write_pcd(target: IO[bytes], cloud: PlyCloud, *, data: str | None = None) ->
         "FIELDS " + " ".join(name for name, _ in fields),
         "SIZE " + " ".join(str(v.dtype.itemsize) for _, v in fields),
         "TYPE " + " ".join({"i": "I", "u": "U", "f": "F"}[v.dtype.kind] for _, v in fields),
-        "COUNT " + " ".join("1" for _ in fields),
+        "COUNT " + " ".join(str(v.shape[1] if v.ndim == 2 else 1) for _, v in fields),
         f"WIDTH {width}",
         f"HEIGHT {height}",
         f"VIEWPOINT {viewpoint}",
@@ -306,6 +292,42 @@ def write_pcd(target: IO[bytes], cloud: PlyCloud, *, data: str | None = None) ->
     target.write(_body(encoding, [v for _, v in fields], n))
 
 
+def _pcd_fields(
+    columns: dict[str, npt.NDArray[Any]], record: dict[str, Any], n: int
+) -> list[tuple[str, npt.NDArray[Any]]]:
+    """The fields to write, ``(name, (n,) or (n, k) values)``: the colour packed into the field
+    it was read from (``rgb`` float for a foreign cloud), ``name_0 .. name_{k-1}`` grouped back
+    into one field of ``COUNT`` k where the source had it, every other column as it is."""
+    packed = record.get("packed_colour") or {"name": "rgb", "type": "f4"}
+    colours = list(_COLOURS[: 3 if packed["name"] == "rgb" else 4])
+    if not all(c in columns and columns[c].dtype == np.uint8 for c in colours):
+        colours = []
+    groups = {
+        f"{name}_0": [f"{name}_{k}" for k in range(count)]
+        for name, count in record.get("counts", {}).items()
+    }
+    fields: list[tuple[str, npt.NDArray[Any]]] = []
+    done: set[str] = set()
+    for name, values in columns.items():
+        if name in done:
+            continue
+        if name in colours:
+            word = np.zeros(n, np.uint32)
+            for k, c in enumerate(colours):
+                shift = 24 if c == "alpha" else 16 - 8 * k
+                word |= columns[c].astype(np.uint32) << np.uint32(shift)
+            fields.append((packed["name"], word.view(np.dtype(packed["type"]))))
+            done |= set(colours)
+            continue
+        parts = groups.get(name, [])
+        if parts and all(p in columns and columns[p].dtype == values.dtype for p in parts):
+            fields.append((name[:-2], np.stack([columns[p] for p in parts], axis=1)))
+            done |= set(parts)
+            continue
+        fields.append((name, values))
+    return fields
+
+
 def _body(encoding: str, values: list[npt.NDArray[Any]], n: int) -> bytes:
     if encoding == "binary_compressed":
         lzf = require("lzf", extra="pcd", format="PCD binary_compressed")
@@ -314,13 +336,19 @@ def _body(encoding: str, values: list[npt.NDArray[Any]], n: int) -> bytes:
         if packed is None:  # incompressible: LZF refuses to expand, so store a larger buffer
             packed = lzf.compress(raw, len(raw) + len(raw) // 16 + 64)
         return struct.pack("<II", len(packed), len(raw)) + packed
-    table = np.empty(
-        n, np.dtype([(f"f{j}", v.dtype.newbyteorder("<")) for j, v in enumerate(values)])
-    )
-    for j, v in enumerate(values):
-        table[f"f{j}"] = v
     if encoding == "binary":
+        table = np.empty(
+            n,
+            np.dtype(
+                [(f"f{j}", v.dtype.newbyteorder("<"), v.shape[1:]) for j, v in enumerate(values)]
+            ),
+        )
+        for j, v in enumerate(values):
+            table[f"f{j}"] = v
         return table.tobytes()
     from scanclean.core.formats.xyz import text_rows
 
-    return text_rows(values).encode("ascii")
+    flat = [
+        v if v.ndim == 1 else v[:, k] for v in values for k in range(max(v.shape[1:], default=1))
+    ]
+    return text_rows(flat).encode("ascii")

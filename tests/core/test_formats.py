@@ -143,7 +143,13 @@ def test_an_ascii_pcd_keeps_types_counts_viewpoint_and_comments() -> None:
     assert b"\n# captured by rig 4\n" in text
     assert b"\nDATA ascii\n" in text
     assert b"\nVIEWPOINT 1.0 2.0 3.0 1.0 0.0 0.0 0.0\n" in text
+    assert b"\nFIELDS x y z intensity label h\n" in text  # h_0 h_1: one field of COUNT 2 again
+    assert b"\nCOUNT 1 1 1 1 1 2\n" in text
     _assert_same_properties(cloud, read_cloud(text))
+    for data in ("binary", "binary_compressed"):
+        write_cloud(buffer := io.BytesIO(), cloud, format="pcd", pcd_data=data)
+        assert b"\nCOUNT 1 1 1 1 1 2\n" in buffer.getvalue()
+        _assert_same_properties(cloud, read_cloud(buffer.getvalue()))
 
 
 @pytest.mark.parametrize(
