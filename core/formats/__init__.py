@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import io
 import os
+import re
+import struct
 from pathlib import Path
 from typing import BinaryIO, Literal, get_args
 
@@ -42,12 +44,14 @@ __all__ = [
     "Format",
     "MissingExtraError",
     "UnknownFormatError",
+    "declared_points",
     "detect_format",
+    "format_of_media_type",
     "format_of_path",
     "read_cloud",
     "source_format",
     "write_cloud",
-]
+]  # also MEDIA_TYPES, SUFFIXES, WRITABLE
 
 Format = Literal["ply", "las", "laz", "e57", "pcd", "xyz"]
 FORMATS: tuple[Format, ...] = get_args(Format)
@@ -57,6 +61,21 @@ WRITABLE: tuple[Format, ...] = ("ply", "las", "laz", "pcd", "xyz")
 EXTENSIONS: dict[str, Format] = {
     ".ply": "ply", ".las": "las", ".laz": "laz", ".e57": "e57", ".pcd": "pcd",
     ".xyz": "xyz", ".txt": "xyz", ".csv": "xyz", ".pts": "xyz", ".asc": "xyz",
+}  # fmt: skip
+#: The extension written for each format (e.g. a service's result file name).
+SUFFIXES: dict[Format, str] = {
+    "ply": ".ply", "las": ".las", "laz": ".laz", "e57": ".e57", "pcd": ".pcd", "xyz": ".xyz",
+}  # fmt: skip
+#: Media types: the registered ones for LAS, LAZ and E57, generic ones for the rest.
+MEDIA_TYPES: dict[Format, str] = {
+    "ply": "application/octet-stream", "las": "application/vnd.las",
+    "laz": "application/vnd.laszip", "e57": "model/e57",
+    "pcd": "application/octet-stream", "xyz": "text/plain",
+}  # fmt: skip
+#: Media types that name a format on input (anything else: detect from the content).
+_MEDIA_INPUT: dict[str, Format] = {
+    "application/vnd.las": "las", "application/vnd.laszip": "laz", "model/e57": "e57",
+    "application/ply": "ply", "model/ply": "ply", "text/csv": "xyz",
 }  # fmt: skip
 #: Bytes of the file's start that detection looks at.
 HEAD_BYTES = 4096
@@ -100,6 +119,41 @@ def detect_format(head: bytes, *, name: str | None = None) -> Format:
         "LAS/LAZ ('LASF'), E57 ('ASTM-E57'), PCD ('# .PCD' / 'VERSION' / 'FIELDS') or "
         "XYZ/CSV text (rows of at least three numbers)"
     )
+
+
+def format_of_media_type(media_type: str | None) -> Format | None:
+    """The format a request's ``Content-Type`` names, or ``None`` (then detect from content).
+
+    Generic types (``application/octet-stream``, ``text/plain``) name none.
+    """
+    if not media_type:
+        return None
+    return _MEDIA_INPUT.get(media_type.split(";")[0].strip().lower())
+
+
+def declared_points(head: bytes, format: Format) -> int | None:
+    """The point count a file's header declares, from its first :data:`HEAD_BYTES`, or ``None``.
+
+    Cheap (no body is read), for refusing an oversized upload before reading it: PLY's
+    ``element vertex N``, LAS/LAZ's point count (the 64-bit one of LAS 1.4, else the legacy
+    32-bit one), PCD's ``POINTS`` (or ``WIDTH`` × ``HEIGHT``). E57 and XYZ declare none here.
+    """
+    if format == "ply":
+        match = re.search(rb"^element\s+vertex\s+(\d+)\s*$", head, re.MULTILINE)
+        return int(match.group(1)) if match else None
+    if format in ("las", "laz") and len(head) >= 111:
+        legacy = int(struct.unpack_from("<I", head, 107)[0])
+        if head[25] >= 4 and len(head) >= 255:  # LAS 1.4: uint64 count at byte 247
+            return max(legacy, int(struct.unpack_from("<Q", head, 247)[0]))
+        return legacy
+    if format == "pcd":
+        text = head.decode("ascii", "replace")
+        points = re.search(r"^POINTS\s+(\d+)\s*$", text, re.MULTILINE)
+        if points:
+            return int(points.group(1))
+        size = [re.search(rf"^{k}\s+(\d+)\s*$", text, re.MULTILINE) for k in ("WIDTH", "HEIGHT")]
+        return int(size[0].group(1)) * int(size[1].group(1)) if size[0] and size[1] else None
+    return None
 
 
 def format_of_path(path: str | os.PathLike[str]) -> Format | None:

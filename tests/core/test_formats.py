@@ -11,10 +11,13 @@ import pye57
 import pytest
 
 from scanclean.core.formats import (
+    HEAD_BYTES,
     CloudFormatError,
     MissingExtraError,
     UnknownFormatError,
+    declared_points,
     detect_format,
+    format_of_media_type,
     read_cloud,
     write_cloud,
 )
@@ -337,3 +340,36 @@ def test_the_output_format_follows_the_extension_then_the_source(tmp_path: Path)
     assert write_cloud(io.BytesIO(), PlyCloud.from_points(np.eye(3))) == "ply"
     with pytest.raises(ValueError, match=r"cannot write 'e57'"):
         write_cloud(io.BytesIO(), cloud, format="e57")
+
+
+# ------------------------------------------------------------------- what a service needs first
+
+
+def test_declared_points_reads_only_the_header(tmp_path: Path) -> None:
+    import laspy
+
+    for version, point_format in (("1.2", 3), ("1.4", 6)):
+        header = laspy.LasHeader(point_format=point_format, version=version)
+        las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(1234, header=header))
+        buffer = io.BytesIO()
+        las.write(buffer)
+        assert declared_points(buffer.getvalue()[:HEAD_BYTES], "las") == 1234
+    assert declared_points(SCENE_PCD.read_bytes()[:HEAD_BYTES], "pcd") == 307_200
+    assert declared_points(SCENE_PLY.read_bytes()[:HEAD_BYTES], "ply") == 307_200
+    assert declared_points(b"1 2 3\n", "xyz") is None
+
+
+@pytest.mark.parametrize(
+    ("media_type", "expected"),
+    [
+        ("application/vnd.las", "las"),
+        ("application/vnd.laszip; charset=binary", "laz"),
+        ("model/e57", "e57"),
+        ("application/octet-stream", None),
+        (None, None),
+    ],
+)
+def test_a_media_type_names_a_format_or_leaves_it_to_detection(
+    media_type: str | None, expected: str | None
+) -> None:
+    assert format_of_media_type(media_type) == expected
