@@ -20,9 +20,9 @@ A cloud without a record (e.g. from a PLY) is written as LAS 1.4 point format 6,
 scale of the smallest power of ten that holds the extent in 32-bit integers. PLY comments and
 foreign ``obj_info`` lines go into a ``scanclean`` VLR and come back on reading.
 
-Removed points kept in the output (``output.removed="keep"``, a ``label`` property ≠ 0) get the
-ASPRS classification ``noise_class`` (7, low noise, by default; 18, high noise, needs point
-format 6 or later); kept points keep theirs.
+Removed points kept in the output (``output.removed="keep"``: the pipeline's ``label`` ≠ 0,
+with its ``reason`` beside it) get the ASPRS classification ``noise_class`` (7, low noise, by
+default; 18, high noise, is defined for point formats 6 and later); kept points keep theirs.
 """
 
 from __future__ import annotations
@@ -54,6 +54,9 @@ LOW_NOISE = 7
 HIGH_NOISE = 18
 #: The VLR that carries PLY comments and foreign obj_info lines.
 _VLR_USER, _VLR_RECORD = "scanclean", 1
+#: The pipeline's pair of output properties that marks removed points (a lone ``label`` of
+#: some other tool's is left alone).
+_MARKS = {"label", "reason"}
 _KIND_CODES = {0: "i", 1: "u", 2: "f"}  # laspy DimensionKind: signed, unsigned, floating
 
 
@@ -184,8 +187,8 @@ def write_las(
     compress : bool
         LAZ (needs ``lazrs``) instead of LAS.
     noise_class : int
-        ASPRS classification given to points whose ``label`` is not 0 (kept); 0–31 for point
-        formats 0–5, 0–255 for 6–10.
+        ASPRS classification given to points whose ``label`` is not 0 (kept), when the cloud
+        has the pipeline's ``label`` and ``reason``; 0–31 for point formats 0–5, 0–255 for 6–10.
 
     Raises
     ------
@@ -217,7 +220,7 @@ def write_las(
     if any(carried.values()):
         text = json.dumps(carried, separators=(",", ":")).encode("utf-8")
         header.vlrs.append(laspy.VLR(_VLR_USER, _VLR_RECORD, "PLY comments, obj_info", text))
-    _check_noise_class(noise_class, header.point_format.id, "label" in columns)
+    _check_noise_class(noise_class, header.point_format.id, _MARKS <= set(columns))
     las = laspy.LasData(
         header, points=laspy.ScaleAwarePointRecord.zeros(len(points), header=header)
     )
@@ -228,7 +231,7 @@ def write_las(
     for e in extras:
         values = [columns[c] for c in e["columns"]]
         _assign(las, e["name"], values[0] if len(values) == 1 else np.stack(values, axis=1))
-    if "label" in columns:
+    if _MARKS <= set(columns):
         classification = np.array(las.classification)
         classification[columns["label"] != 0] = noise_class
         las.classification = classification

@@ -43,6 +43,9 @@ _KEYWORDS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "V
 _CODES = {"I": "i", "U": "u", "F": "f"}
 _DATA = ("ascii", "binary", "binary_compressed")
 _COLOURS = ("red", "green", "blue", "alpha")
+#: LZF expands at most ~88× (a 3-byte back-reference copies 264 bytes): a larger claim is a
+#: corrupt or hostile header, refused before the buffer is allocated.
+_MAX_LZF_RATIO = 100
 _DEFAULT_VIEWPOINT = ["0", "0", "0", "1", "0", "0", "0"]  # origin, identity quaternion
 
 
@@ -207,7 +210,7 @@ def _compressed(body: bytes, fields: list[_Field], n: int) -> dict[int, npt.NDAr
         raise _fail("binary_compressed data is truncated (no size words)")
     packed, size = struct.unpack("<II", body[:8])
     expected = n * sum(f.dtype.itemsize * f.count for f in fields)
-    if size != expected or len(body) < 8 + packed:
+    if size != expected or len(body) < 8 + packed or size > _MAX_LZF_RATIO * packed + 64:
         raise _fail(
             f"binary_compressed sizes do not match: {size} bytes uncompressed for {expected} "
             f"expected, {packed} compressed with {len(body) - 8} present"

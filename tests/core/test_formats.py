@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import struct
 import sys
 from pathlib import Path
 
@@ -373,3 +374,13 @@ def test_a_media_type_names_a_format_or_leaves_it_to_detection(
     media_type: str | None, expected: str | None
 ) -> None:
     assert format_of_media_type(media_type) == expected
+
+
+def test_an_implausible_compressed_size_is_refused_before_allocating() -> None:
+    n = 10**6  # 39 MB claimed from 16 bytes
+    header = ASCII_PCD.split(b"DATA")[0].replace(b"WIDTH 3", f"WIDTH {n}".encode())
+    header = header.replace(b"POINTS 3", f"POINTS {n}".encode())
+    size = n * (8 * 3 + 4 + 1 + 2 + 8)
+    body = struct.pack("<II", 16, size) + bytes(16)
+    with pytest.raises(CloudFormatError, match=r"binary_compressed sizes do not match"):
+        read_cloud(header + b"DATA binary_compressed\n" + body)

@@ -115,7 +115,7 @@ def _labelled(rng: np.random.Generator, point_format: int, version: str) -> PlyC
     labels = np.zeros(N, np.uint8)
     labels[::10] = 1  # outlier
     labels[5] = 2  # invalid
-    return cloud.with_vertex_properties({"label": labels})
+    return cloud.with_vertex_properties({"label": labels, "reason": labels})
 
 
 @pytest.mark.parametrize(("noise_class", "point_format"), [(7, 3), (18, 6)])
@@ -229,3 +229,15 @@ def test_evlrs_of_las_14_survive(rng: np.random.Generator) -> None:
     write_cloud(buffer, read_cloud(_bytes(las)), format="las")
     back = laspy.read(io.BytesIO(buffer.getvalue()))
     assert [(v.user_id, len(v.record_data_bytes())) for v in back.evlrs] == [("big", 70_000)]
+
+
+def test_a_lone_label_of_another_tool_leaves_the_classification_alone(
+    rng: np.random.Generator,
+) -> None:
+    cloud = _labelled(rng, 6, "1.4")
+    foreign = read_cloud(_bytes(_las(rng, point_format=6, version="1.4")))
+    foreign = foreign.with_vertex_properties({"label": cloud.vertex_property("label")})
+    buffer = io.BytesIO()
+    write_cloud(buffer, foreign, format="las")
+    back = laspy.read(io.BytesIO(buffer.getvalue()))
+    np.testing.assert_array_equal(back.classification, foreign.vertex_property("classification"))
