@@ -220,7 +220,7 @@ def write_las(
     if any(carried.values()):
         text = json.dumps(carried, separators=(",", ":")).encode("utf-8")
         header.vlrs.append(laspy.VLR(_VLR_USER, _VLR_RECORD, "PLY comments, obj_info", text))
-    _check_noise_class(noise_class, header.point_format.id, _MARKS <= set(columns))
+    _check_noise_class(noise_class, header.point_format.id, set(columns) >= _MARKS)
     las = laspy.LasData(
         header, points=laspy.ScaleAwarePointRecord.zeros(len(points), header=header)
     )
@@ -231,7 +231,7 @@ def write_las(
     for e in extras:
         values = [columns[c] for c in e["columns"]]
         _assign(las, e["name"], values[0] if len(values) == 1 else np.stack(values, axis=1))
-    if _MARKS <= set(columns):
+    if set(columns) >= _MARKS:
         classification = np.array(las.classification)
         classification[columns["label"] != 0] = noise_class
         las.classification = classification
