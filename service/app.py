@@ -21,6 +21,7 @@ from scanclean.service.models import Problem
 from scanclean.service.routes import denoise, health, jobs, reference
 from scanclean.service.settings import Settings, settings_from_env
 from scanclean.service.views import JOB_UPLOAD_SCHEMA
+from scanclean.service.worker import MEMORY_ENV
 
 log = logging.getLogger("scanclean.service")
 
@@ -43,7 +44,10 @@ def default_executor(settings: Settings, metrics: Metrics) -> Executor:
         settings.workers,
         settings.queue_size,
         settings.job_timeout_s,
-        env={"SCANCLEAN_TEST_FAULT": settings.test_fault},
+        env={
+            "SCANCLEAN_TEST_FAULT": settings.test_fault,
+            MEMORY_ENV: str(settings.worker_memory_bytes),
+        },
         on_restart=lambda reason: metrics.pool_restarts.labels(reason).inc(),
     )
 
@@ -83,7 +87,7 @@ def create_app(
         try:
             yield
         finally:
-            store.draining = True
+            store.begin_drain()
             sweeper.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await sweeper
@@ -107,10 +111,17 @@ def create_app(
 
 
 async def _sweep_forever(store: JobStore) -> None:
+    """Expire jobs every so often until cancelled; a failed sweep is logged and the next one
+    runs as planned (a background task must not die of one bad folder)."""
     interval = max(1.0, min(60.0, store.settings.job_ttl_s / 4))
     while True:
         await asyncio.sleep(interval)
-        removed = await asyncio.to_thread(store.sweep)
+        try:
+            removed = await asyncio.to_thread(store.sweep)
+        except Exception:
+            store.metrics.background_errors.labels("sweeper").inc()
+            log.exception("sweep failed; retrying at the next interval")
+            continue
         if removed:
             log.info("expired jobs removed", extra={"count": removed})
 

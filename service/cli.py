@@ -12,6 +12,9 @@ from pydantic import ValidationError
 
 from scanclean.service.settings import Settings
 
+#: Seconds uvicorn waits for responses beyond the grace period before it cuts connections.
+_ANSWER_MARGIN_S = 5
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -36,6 +39,7 @@ def serve_main(argv: list[str]) -> int:
     import uvicorn
 
     from scanclean.service.app import create_app
+    from scanclean.service.connections import connection_cap, limited_protocol
     from scanclean.service.logs import configure_logging, uvicorn_log_config
 
     args = _parser().parse_args(argv)
@@ -49,24 +53,35 @@ def serve_main(argv: list[str]) -> int:
         return 2
     configure_logging(settings.log_level)
     app = create_app(settings)
+    max_connections = connection_cap(settings.max_connections, settings.workers)
     config = uvicorn.Config(
         app,
         host=settings.host,
         port=settings.port,
         log_config=uvicorn_log_config(settings.log_level),
         access_log=False,
-        timeout_graceful_shutdown=max(1, int(settings.shutdown_grace_s)),
+        http=limited_protocol(
+            max_connections=max_connections,
+            header_timeout_s=settings.header_timeout_s,
+            metrics=app.state.metrics,
+        ),
+        timeout_keep_alive=max(1, round(settings.keep_alive_timeout_s)),
+        # The store's drain ends within the grace period (running jobs are then stopped and
+        # re-queued, waiting clients answered); uvicorn only needs a margin on top to send
+        # those answers.
+        timeout_graceful_shutdown=int(settings.shutdown_grace_s) + _ANSWER_MARGIN_S,
         lifespan="on",
     )
 
     class DrainingServer(uvicorn.Server):
-        """Stops admitting jobs (503 draining) the moment a stop signal arrives, while
-        uvicorn still finishes the requests in flight."""
+        """Starts the drain the moment a stop signal arrives (new jobs get 503 draining,
+        running ones get the grace period), while uvicorn still finishes the requests in
+        flight."""
 
         def handle_exit(self, sig: int, frame: FrameType | None) -> None:
             store = getattr(app.state, "store", None)
             if store is not None:
-                store.draining = True
+                store.begin_drain()
             super().handle_exit(sig, frame)
 
     # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the

@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from scanclean.core.errors import ScancleanError
-from scanclean.service.problems import PROBLEM_TYPES, problem, problem_from_core
+from scanclean.service.problems import PROBLEM_TYPES, clip, problem, problem_from_core
 
 log = logging.getLogger("scanclean.service")
 
@@ -84,8 +84,8 @@ def field_errors(errors: Sequence[Any], *, drop_prefix: int = 0) -> list[dict[st
         loc = [str(p) for p in err.get("loc", ())][drop_prefix:]
         out.append(
             {
-                "field": ".".join(loc) or "(root)",
-                "message": str(err.get("msg", "")),
+                "field": clip(".".join(loc) or "(root)"),
+                "message": clip(str(err.get("msg", ""))),
                 "type": str(err.get("type", "")),
             }
         )

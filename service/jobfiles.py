@@ -16,23 +16,30 @@ file               content                                 written by
 
 Every write goes to a temporary file in the same folder and is moved into place with
 :func:`os.replace`, so a reader (another process, or the service after a crash) sees either the
-old or the new content, never half of one. The service writes ``state.json`` only while no
-worker owns the job (before submission, after the worker finished or was killed); the worker
-writes it only while it runs the job.
+old or the new content, never half of one. Changes of ``state.json`` after admission go through
+:func:`commit_state`, which holds a lock on the folder and never replaces a final state: a
+worker that outlived its server cannot turn a ``failed`` job back into ``succeeded``.
+
+A ``state.json`` that exists but cannot be parsed (empty, truncated, foreign) raises
+:class:`DamagedStateError`; the store quarantines such folders (:func:`quarantine`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import json
 import os
+import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from enum import StrEnum
 from pathlib import Path
 from typing import IO, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 STATE = "state.json"
 INPUT = "input.ply"
@@ -41,6 +48,19 @@ PROGRESS = "progress.json"
 STATS = "stats.json"
 RESULT = "result.ply"
 LABELS = "labels.npy"
+#: Files the worker writes, deleted to make room when the disk is full.
+OUTPUTS = (RESULT, LABELS, STATS)
+#: ``errno`` values meaning "the disk (or quota) is full".
+DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+class DamagedStateError(Exception):
+    """``state.json`` exists but is not a readable :class:`JobState`."""
+
+    def __init__(self, job_dir: Path, reason: str) -> None:
+        super().__init__(f"{job_dir / STATE}: {reason}")
+        self.job_dir = job_dir
+        self.reason = reason
 
 
 class JobStatus(StrEnum):
@@ -101,24 +121,114 @@ def atomic_write_json(path: Path, obj: Any) -> None:
 
 
 def read_json(path: Path) -> Any:
-    """Read a JSON file; ``None`` when it does not exist (yet)."""
+    """Read a JSON file; ``None`` when it does not exist (yet) or is not valid JSON (a file
+    written by a foreign tool, or damaged)."""
     try:
         return json.loads(path.read_bytes())
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError, ValueError):
         return None
 
 
 def read_state(job_dir: Path) -> JobState | None:
-    """The job's state, or ``None`` when the folder or its state file is gone."""
+    """The job's state, or ``None`` when the folder or its state file is gone.
+
+    Raises
+    ------
+    DamagedStateError
+        The file exists but is empty, truncated or not a job state.
+    """
     try:
-        return JobState.model_validate_json((job_dir / STATE).read_bytes())
-    except FileNotFoundError:
+        raw = (job_dir / STATE).read_bytes()
+    except (FileNotFoundError, NotADirectoryError):
         return None
+    except OSError as exc:  # EIO, EISDIR...: as unreadable as a bad file
+        raise DamagedStateError(job_dir, os.strerror(exc.errno or 0)) from None
+    try:
+        return JobState.model_validate_json(raw)
+    except ValidationError as exc:
+        reason = (
+            "empty file" if not raw.strip() else f"not a job state ({exc.error_count()} errors)"
+        )
+        raise DamagedStateError(job_dir, reason) from None
 
 
 def write_state(job_dir: Path, state: JobState) -> None:
-    """Replace the job's ``state.json``."""
+    """Replace the job's ``state.json`` (unconditionally: use :func:`commit_state` once the
+    job was admitted)."""
     atomic_write_bytes(job_dir / STATE, state.model_dump_json().encode())
+
+
+@contextlib.contextmanager
+def _locked(job_dir: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on the folder itself (no lock file: it works on a full disk)."""
+    fd = os.open(job_dir, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def commit_state(job_dir: Path, state: JobState) -> JobState:
+    """Replace ``state.json`` with ``state`` unless the job already reached a final state;
+    return the state now on disk.
+
+    When the disk is full the job's outputs are deleted to make room and the write is tried
+    once more (a few hundred bytes fit where a result did not).
+
+    Raises
+    ------
+    FileNotFoundError
+        The folder is gone (the job was deleted).
+    DamagedStateError
+        The current state cannot be read.
+    OSError
+        The write failed even after freeing the outputs.
+    """
+    with _locked(job_dir):
+        current = read_state(job_dir)
+        if current is not None and current.status.finished:
+            return current
+        try:
+            write_state(job_dir, state)
+        except OSError as exc:
+            if exc.errno not in DISK_FULL:
+                raise
+            remove_outputs(job_dir)
+            write_state(job_dir, state)
+        return state
+
+
+def remove_outputs(job_dir: Path) -> None:
+    """Delete the worker's outputs and temporary files (to free space)."""
+    for path in job_dir.iterdir():
+        if path.name in OUTPUTS or path.name.startswith("."):
+            path.unlink(missing_ok=True)
+
+
+def quarantine(job_dir: Path, quarantine_dir: Path) -> Path | None:
+    """Move a damaged job folder out of the way (kept for inspection); its new path, or
+    ``None`` when it could not be moved (then it is deleted)."""
+    quarantine_dir.mkdir(parents=True, exist_ok=True)
+    target = quarantine_dir / f"{job_dir.name}.{int(time.time())}"
+    try:
+        os.rename(job_dir, target)
+        return target
+    except OSError:
+        shutil.rmtree(job_dir, ignore_errors=True)
+        return None
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` (or what it was raised from) is an out-of-space ``OSError``."""
+    seen: BaseException | None = exc
+    for _ in range(10):
+        if seen is None:
+            return False
+        if isinstance(seen, OSError) and seen.errno in DISK_FULL:
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
 
 
 def now() -> float:

@@ -1,16 +1,22 @@
-"""The job store: job folders on disk, their state machine, and the hand-off to the executor.
+"""The job store: admission, the hand-off to the executor, queries, cancellation, expiry.
 
-State lives in the folder (see :mod:`service.jobfiles`); the store keeps in memory only what
-is rebuilt at start-up (the Idempotency-Key index) and the futures of jobs this process
-submitted. At start-up (:meth:`JobStore.open`) jobs left ``running`` by a previous process are
-marked failed (``server-restarted``), jobs left ``queued`` are submitted again, and folders
-without a state file (a crash mid-admission) are removed.
+State lives in the job folders (:mod:`service.jobfiles`, the storage); the transitions follow
+:mod:`service.transitions` (the state machine). The store keeps in memory only what is rebuilt
+at start-up (the Idempotency-Key index), the futures of jobs this process submitted, the slots
+reserved by uploads in progress, and final states it could not write yet (full disk; written by
+the sweeper once there is room).
+
+Start-up (:meth:`JobStore.open`): jobs left ``running`` by a process that died are marked failed
+(``server-restarted``), ``queued`` ones (including those a clean shutdown re-queued) are
+submitted again, folders without a state file (a crash mid-admission) are removed, and folders
+whose state file is damaged are quarantined. Nothing here lets one bad folder stop the service.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import hashlib
 import logging
 import math
@@ -19,41 +25,32 @@ import re
 import secrets
 import shutil
 import threading
+import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 from scanclean.core.params import DenoiseParams
-from scanclean.service import jobfiles
+from scanclean.service import jobfiles, transitions
+from scanclean.service.budget import estimate_job_bytes, estimate_output_bytes
 from scanclean.service.errors import ServiceError
 from scanclean.service.executors import Executor, ExecutorClosedError, Outcome, QueueFullError
-from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.jobfiles import DamagedStateError, JobState, JobStatus
 from scanclean.service.metrics import Metrics
 from scanclean.service.plyheader import read_header
-from scanclean.service.problems import problem
 from scanclean.service.settings import Settings
 from scanclean.service.uploads import Upload
 
 log = logging.getLogger("scanclean.service")
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]{22}$")
-_OUTCOME_DETAIL = {
-    "crashed": "The worker process running this job died{code} before finishing it. Other "
-    "jobs are unaffected; submitting the job again may succeed.",
-    "timed-out": "The job ran longer than the limit of {timeout:g} s and was stopped.",
-}
+#: Free space kept per byte of a declared upload before its body is read: the upload itself,
+#: and a result about as large plus the added properties.
+_DISK_PER_UPLOAD_BYTE = 2.5
 
 
 def new_job_id() -> str:
     """An unguessable id (128 random bits, URL-safe)."""
     return secrets.token_urlsafe(16)
-
-
-def _exit_description(code: int | None) -> str:
-    if code is None:
-        return ""
-    if code < 0:
-        return f" (killed by signal {-code})"
-    return f" (exit code {code})"
 
 
 class JobStore:
@@ -74,14 +71,25 @@ class JobStore:
         self.executor = executor
         self.metrics = metrics
         self.jobs_dir = settings.jobs_dir
-        self.draining = False
+        self.capacity = settings.workers + settings.queue_size
         self._futures: dict[str, concurrent.futures.Future[Outcome]] = {}
         self._idempotency: dict[tuple[str, str], str] = {}
         self._deleting: set[str] = set()
+        self._damaged: set[str] = set()
+        self._unwritten: dict[str, JobState] = {}
+        self._reserved = 0
         self._lock = threading.Lock()
+        self._draining = threading.Event()
+        self._drain_thread: threading.Thread | None = None
         self._avg_job_s = 5.0
+        self._next_retry = 0.0
 
     # -- life cycle -------------------------------------------------------------------------
+
+    @property
+    def draining(self) -> bool:
+        """Whether the service is shutting down (admits nothing)."""
+        return self._draining.is_set()
 
     def open(self) -> None:
         """Create the folders, drop half-received uploads, recover jobs of a previous run."""
@@ -89,41 +97,142 @@ class JobStore:
         shutil.rmtree(self.settings.tmp_dir, ignore_errors=True)
         self.settings.tmp_dir.mkdir(parents=True, exist_ok=True)
         for job_dir in sorted(self.jobs_dir.iterdir()):
-            state = jobfiles.read_state(job_dir)
-            if state is None:
-                shutil.rmtree(job_dir, ignore_errors=True)
-            elif state.status is JobStatus.RUNNING:
-                self._fail(job_dir, state, "server-restarted",
-                           "The service restarted while this job was running.")  # fmt: skip
-            elif state.status is JobStatus.QUEUED:
-                self._remember(state)
-                try:
-                    self._submit(state.id)
-                except (QueueFullError, ExecutorClosedError):
-                    detail = "The service restarted and could not queue this job again."
-                    self._fail(job_dir, state, "server-restarted", detail)
-            else:
-                self._remember(state)
+            try:
+                self._recover(job_dir)
+            except DamagedStateError as exc:
+                self._quarantine(exc)
+            except Exception:  # one folder must not stop the start-up
+                log.exception("could not recover job folder", extra={"job_id": job_dir.name})
         self.sweep()
 
+    def _recover(self, job_dir: Path) -> None:
+        state = jobfiles.read_state(job_dir)
+        if state is None:
+            shutil.rmtree(job_dir, ignore_errors=True)
+            return
+        new = transitions.at_start_up(state)
+        if new is not None:
+            state = jobfiles.commit_state(job_dir, new)
+            log.warning("job interrupted by an abrupt stop", extra={"job_id": state.id})
+        self._remember(state)
+        if state.status is JobStatus.QUEUED:
+            try:
+                self._submit(state.id)
+            except (QueueFullError, ExecutorClosedError):
+                detail = "The service restarted with more queued jobs than its queue holds."
+                jobfiles.commit_state(
+                    job_dir, transitions.failed(state, "server-restarted", detail)
+                )
+
+    def begin_drain(self) -> None:
+        """Stop admitting now and start stopping the executor: running jobs get the grace
+        period, then they are stopped and queued again (thread-safe, idempotent; called from
+        the signal handler so the grace period starts with the signal)."""
+        with self._lock:
+            self._draining.set()
+            if self._drain_thread is not None:
+                return
+            self._drain_thread = threading.Thread(
+                target=self.executor.shutdown,
+                kwargs={"grace_s": self.settings.shutdown_grace_s},
+                name="drain",
+                daemon=True,
+            )
+        log.info("draining", extra={"grace_s": self.settings.shutdown_grace_s})
+        self._drain_thread.start()
+
     def close(self) -> None:
-        """Drain: refuse new jobs, give running ones the grace period, cancel the rest."""
-        self.draining = True
-        self.executor.shutdown(grace_s=self.settings.shutdown_grace_s)
+        """Drain (see :meth:`begin_drain`) and wait until the executor stopped."""
+        self.begin_drain()
+        assert self._drain_thread is not None
+        self._drain_thread.join()
+        self.flush_unwritten()
 
     def sweep(self) -> int:
-        """Delete the folders of jobs finished more than the TTL ago; return how many."""
+        """Delete the folders of jobs finished more than the TTL ago; return how many.
+
+        Also retries final states that could not be written. A damaged folder is quarantined;
+        no single folder stops the sweep.
+        """
+        self.flush_unwritten()
         removed = 0
         cutoff = jobfiles.now() - self.settings.job_ttl_s
         for job_dir in list(self.jobs_dir.iterdir()):
-            state = jobfiles.read_state(job_dir)
-            if state is not None and self._expired(state, cutoff):
-                shutil.rmtree(job_dir, ignore_errors=True)
-                self._forget_key(state)
-                removed += 1
+            try:
+                state = jobfiles.read_state(job_dir)
+                if state is not None and self._expired(state, cutoff):
+                    shutil.rmtree(job_dir, ignore_errors=True)
+                    self._forget_key(state)
+                    removed += 1
+            except DamagedStateError as exc:
+                self._quarantine(exc)
+            except Exception:
+                log.exception("sweep failed on a job folder", extra={"job_id": job_dir.name})
         return removed
 
+    def _quarantine(self, exc: DamagedStateError) -> None:
+        job_id = exc.job_dir.name
+        with self._lock:
+            self._damaged.add(job_id)
+            future = self._futures.get(job_id)
+        if future is not None and not future.done():
+            self.executor.cancel(job_id)
+        moved = jobfiles.quarantine(exc.job_dir, self.settings.quarantine_dir)
+        self.metrics.jobs_quarantined.inc()
+        log.error(
+            "damaged job folder quarantined",
+            extra={"job_id": job_id, "reason": exc.reason, "moved_to": str(moved)},
+        )
+
     # -- admission --------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def reserve(self, declared_bytes: int | None) -> Iterator[None]:
+        """Hold a queue slot for an upload about to be read; refuse *before* the body is read
+        when there is none, or when the disk cannot take it.
+
+        Raises
+        ------
+        ServiceError
+            ``draining``, ``overloaded`` (with ``Retry-After``), ``insufficient-storage``.
+        """
+        if self.draining:
+            raise self._draining_error()
+        self.check_disk(int((declared_bytes or 0) * _DISK_PER_UPLOAD_BYTE))
+        with self._lock:
+            in_use = len(self._futures) + self._reserved
+            full = in_use >= self.capacity
+            if not full:
+                self._reserved += 1
+        if full:
+            self.metrics.jobs_rejected.labels("queue-full").inc()
+            raise self._overloaded_error()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._reserved -= 1
+
+    def check_disk(self, needed: int) -> None:
+        """Refuse when the data disk would keep less than ``min_free_bytes`` after ``needed``.
+
+        Raises
+        ------
+        ServiceError
+            ``insufficient-storage``.
+        """
+        free = shutil.disk_usage(self.jobs_dir).free
+        floor = self.settings.min_free_bytes
+        if free < floor + needed:
+            self.metrics.jobs_rejected.labels("disk-full").inc()
+            raise ServiceError(
+                "insufficient-storage",
+                f"the data disk has {free} bytes free; this upload and its outputs need about "
+                f"{needed} and the service keeps {floor} free",
+                free_bytes=free,
+                needed_bytes=needed,
+                headers={"Retry-After": "60"},
+            )
 
     def admit(
         self,
@@ -135,17 +244,27 @@ class JobStore:
     ) -> tuple[JobState, bool]:
         """Turn a complete upload into a queued job; return it and whether it was a replay.
 
-        Consumes ``upload``: its folder becomes the job folder or is deleted.
+        Consumes ``upload``: its folder becomes the job folder or is deleted. Blocking (file
+        reads, renames): call it from a thread.
 
         Raises
         ------
         core.errors.PlyFormatError
             The upload is not a PLY file (header check).
         ServiceError
-            ``draining``, ``too-many-points``, ``idempotency-key-reused``, ``overloaded``.
+            ``draining``, ``too-many-points``, ``over-memory-budget``,
+            ``insufficient-storage``, ``idempotency-key-reused``, ``overloaded``.
         """
         try:
             return self._admit(upload, owner, params, idempotency_key)
+        except OSError as exc:
+            if not jobfiles.is_disk_full(exc):
+                raise
+            self.metrics.jobs_rejected.labels("disk-full").inc()
+            raise ServiceError(
+                "insufficient-storage", "the data disk is full; nothing was kept",
+                headers={"Retry-After": "60"},
+            ) from None  # fmt: skip
         finally:
             upload.discard()  # no-op once the folder was moved into jobs/
 
@@ -155,14 +274,17 @@ class JobStore:
         if self.draining:
             raise self._draining_error()
         header = read_header(upload.scan_path)
-        if header.vertex_count > self.settings.max_points:
+        points = header.vertex_count
+        if points > self.settings.max_points:
+            self.metrics.jobs_rejected.labels("too-many-points").inc()
             raise ServiceError(
                 "too-many-points",
-                f"the file declares {header.vertex_count} vertices; the limit is "
-                f"{self.settings.max_points}",
-                points=header.vertex_count,
+                f"the file declares {points} vertices; the limit is {self.settings.max_points}",
+                points=points,
                 limit=self.settings.max_points,
             )
+        self._check_memory(points, params, header.format, upload.scan_bytes)
+        self.check_disk(estimate_output_bytes(upload.scan_bytes, points))
         params_json = params.model_dump_json()
         fingerprint = hashlib.sha256((upload.scan_sha256 + "\n" + params_json).encode()).hexdigest()
         if key is not None:
@@ -176,7 +298,7 @@ class JobStore:
             created_at=jobfiles.now(),
             filename=upload.filename,
             input_bytes=upload.scan_bytes,
-            input_points=header.vertex_count,
+            input_points=points,
             idempotency_key=key,
             fingerprint=fingerprint,
         )
@@ -189,17 +311,26 @@ class JobStore:
         except QueueFullError:
             shutil.rmtree(job_dir, ignore_errors=True)
             self.metrics.jobs_rejected.labels("queue-full").inc()
-            raise ServiceError(
-                "overloaded",
-                "the job queue is full; retry later",
-                headers={"Retry-After": str(self.retry_after_s())},
-            ) from None
+            raise self._overloaded_error() from None
         except ExecutorClosedError:
             shutil.rmtree(job_dir, ignore_errors=True)
             raise self._draining_error() from None
         self._remember(state)
         self.metrics.jobs_submitted.inc()
         return state, False
+
+    def _check_memory(self, points: int, params: DenoiseParams, fmt: str, size: int) -> None:
+        budget = self.settings.worker_memory_bytes
+        need = estimate_job_bytes(points, params, encoding=fmt, input_bytes=size)
+        if budget and need > budget:
+            self.metrics.jobs_rejected.labels("memory-budget").inc()
+            raise ServiceError(
+                "over-memory-budget",
+                f"{points} points with these params need about {need / 2**20:.0f} MiB; a "
+                f"worker's budget is {budget / 2**20:.0f} MiB",
+                estimated_bytes=need,
+                budget_bytes=budget,
+            )
 
     def _replay(self, owner: str, key: str, fingerprint: str) -> JobState | None:
         with self._lock:
@@ -237,48 +368,103 @@ class JobStore:
         return ServiceError(
             "draining",
             "the service is shutting down and admits no new jobs",
-            headers={"Retry-After": "30"},
+            headers={"Retry-After": str(max(1, math.ceil(self.settings.shutdown_grace_s)))},
+        )
+
+    def _overloaded_error(self) -> ServiceError:
+        return ServiceError(
+            "overloaded",
+            "the job queue is full; retry after Retry-After seconds",
+            headers={"Retry-After": str(self.retry_after_s())},
         )
 
     def retry_after_s(self) -> int:
-        """Seconds until a queue slot is likely free (for ``Retry-After``)."""
-        stats = self.executor.stats()
-        waiting = (stats.queued + stats.running) / max(stats.workers, 1)
-        return max(1, min(120, math.ceil(self._avg_job_s * max(waiting, 1) / 2)))
+        """Seconds until a slot is likely free, for ``Retry-After``.
+
+        A slot frees every ``average job time / workers`` seconds. Refused clients get
+        successive slots (the n-th refusal in a burst is sent n slots ahead), so they come
+        back spread out instead of all at once.
+        """
+        per_slot = self._avg_job_s / max(self.settings.workers, 1)
+        now = time.monotonic()
+        with self._lock:
+            at = max(now + per_slot, self._next_retry)
+            self._next_retry = at + per_slot
+        return max(1, min(600, math.ceil(at - now)))
 
     # -- completion (runs in an executor thread) --------------------------------------------
 
     def _finished(self, job_id: str, future: concurrent.futures.Future[Outcome]) -> None:
+        """Record how a job ended. Runs as a future callback, where an exception would be
+        swallowed: log everything, and keep a final state that cannot be written in memory."""
+        try:
+            self._record(job_id, future)
+        except Exception:
+            log.exception("could not record a job's outcome", extra={"job_id": job_id})
+        finally:
+            with self._lock:
+                self._futures.pop(job_id, None)
+
+    def _record(self, job_id: str, future: concurrent.futures.Future[Outcome]) -> None:
         with self._lock:
-            self._futures.pop(job_id, None)
             deleting = job_id in self._deleting
         if future.cancelled():  # still queued at shutdown: stays queued on disk for next start
             return
         outcome = future.result()
         job_dir = self.job_dir(job_id)
-        state = jobfiles.read_state(job_dir)
+        try:
+            state = jobfiles.read_state(job_dir)
+        except DamagedStateError as exc:
+            self._quarantine(exc)
+            return
         if deleting or state is None:
             self.metrics.jobs_finished.labels("cancelled").inc()
             return
-        label = outcome.kind.replace("-", "_")
-        if outcome.kind == "completed":
-            label = state.status.value
-            if state.status is JobStatus.SUCCEEDED:
-                self._observe_success(job_dir, state)
-        elif state.status.finished:  # the worker finished just before it was stopped
-            label = state.status.value
-        elif outcome.kind == "cancelled":
-            reason = "the service shut down" if self.draining else "a request"
-            self._finish(job_dir, state, JobStatus.CANCELLED, "cancelled",
-                         f"The job was cancelled by {reason} before it finished.")  # fmt: skip
-        elif outcome.kind == "crashed":
-            detail = _OUTCOME_DETAIL["crashed"].format(code=_exit_description(outcome.exit_code))
-            self._fail(job_dir, state, "worker-crashed", detail, exit_code=outcome.exit_code)
-        else:
-            detail = _OUTCOME_DETAIL["timed-out"].format(timeout=self.settings.job_timeout_s)
-            self._fail(job_dir, state, "timed-out", detail)
+        new = transitions.after_outcome(
+            state, outcome, draining=self.draining, timeout_s=self.settings.job_timeout_s
+        )
+        if new is not None:
+            state = self._commit(job_dir, new)
+        if new is not None and new.status is JobStatus.QUEUED:
+            log.info("job stopped by the shutdown, queued again", extra={"job_id": job_id})
+            return
+        if outcome.kind == "completed" and state.status is JobStatus.SUCCEEDED:
+            self._observe_success(job_dir, state)
+        label = state.status.value
+        if outcome.kind in ("crashed", "timed-out") and new is not None:
+            label = outcome.kind.replace("-", "_")
         self.metrics.jobs_finished.labels(label).inc()
-        log.info("job finished", extra={"job_id": job_id, "outcome": label})
+        error_type = (state.error or {}).get("type")
+        log.info("job finished", extra={"job_id": job_id, "outcome": label, "error": error_type})
+
+    def _commit(self, job_dir: Path, new: JobState) -> JobState:
+        """Write a transition; on a full disk keep it in memory (answered by :meth:`get`,
+        written by :meth:`flush_unwritten`)."""
+        try:
+            return jobfiles.commit_state(job_dir, new)
+        except FileNotFoundError:
+            return new
+        except OSError as exc:
+            log.error("could not write a job state: %s", exc, extra={"job_id": new.id})
+            with self._lock:
+                self._unwritten[new.id] = new
+            return new
+
+    def flush_unwritten(self) -> None:
+        """Write the final states kept in memory, now that there may be room."""
+        with self._lock:
+            pending = list(self._unwritten.values())
+        for state in pending:
+            try:
+                jobfiles.commit_state(self.job_dir(state.id), state)
+            except FileNotFoundError:
+                pass
+            except OSError:
+                continue
+            except DamagedStateError as exc:
+                self._quarantine(exc)
+            with self._lock:
+                self._unwritten.pop(state.id, None)
 
     def _observe_success(self, job_dir: Path, state: JobState) -> None:
         stats = jobfiles.read_json(job_dir / jobfiles.STATS) or {}
@@ -286,28 +472,10 @@ class JobStore:
         for stage in ("large_scale", "small_scale"):
             if stage in timings:
                 self.metrics.stage_seconds.labels(stage).observe(float(timings[stage]) / 1000)
-        if "total" in timings:
-            self._avg_job_s = 0.8 * self._avg_job_s + 0.2 * float(timings["total"]) / 1000
+        if state.started_at is not None and state.finished_at is not None:
+            wall = max(0.0, state.finished_at - state.started_at)
+            self._avg_job_s = 0.7 * self._avg_job_s + 0.3 * wall
         self.metrics.points.inc(state.input_points)
-
-    def _fail(self, job_dir: Path, state: JobState, slug: str, detail: str, **extra: Any) -> None:
-        self._finish(job_dir, state, JobStatus.FAILED, slug, detail, **extra)
-
-    def _finish(
-        self,
-        job_dir: Path,
-        state: JobState,
-        status: JobStatus,
-        slug: str,
-        detail: str,
-        **extra: Any,
-    ) -> None:
-        error = problem(slug, detail, job_id=state.id, **extra)
-        final = state.model_copy(
-            update={"status": status, "finished_at": jobfiles.now(), "error": error}
-        )
-        if job_dir.exists():
-            jobfiles.write_state(job_dir, final)
 
     # -- queries ----------------------------------------------------------------------------
 
@@ -321,13 +489,34 @@ class JobStore:
         Raises
         ------
         ServiceError
-            ``unknown-job``: malformed id, no such job, expired, or another key's job.
+            ``unknown-job``: malformed id, no such job, expired, or another key's job;
+            ``job-damaged``: its state file was unreadable (the folder is now quarantined).
         """
-        state = jobfiles.read_state(self.job_dir(job_id)) if _ID_RE.match(job_id) else None
+        state = None
+        if _ID_RE.match(job_id):
+            with self._lock:
+                state = self._unwritten.get(job_id)
+                damaged = job_id in self._damaged
+            if damaged:
+                raise self._damaged_error(job_id)
+            try:
+                state = state or jobfiles.read_state(self.job_dir(job_id))
+            except DamagedStateError as exc:
+                self._quarantine(exc)
+                raise self._damaged_error(job_id) from None
         cutoff = jobfiles.now() - self.settings.job_ttl_s
         if state is None or state.owner != owner or self._expired(state, cutoff):
             raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id)
         return state
+
+    @staticmethod
+    def _damaged_error(job_id: str) -> ServiceError:
+        return ServiceError(
+            "job-damaged",
+            f"the files of job {job_id} were damaged on the server and moved to quarantine; "
+            "submit the scan again",
+            job_id=job_id,
+        )
 
     @staticmethod
     def _expired(state: JobState, cutoff: float) -> bool:
@@ -336,8 +525,9 @@ class JobStore:
         )
 
     async def wait(self, job_id: str) -> JobState | None:
-        """Wait until the job submitted by this process finishes; its final state, or ``None``
-        when it was dropped (cancelled while queued at shutdown, or deleted)."""
+        """Wait until the job submitted by this process finishes, or a shutdown stops it; its
+        state then (``queued`` when the shutdown re-queued it), or ``None`` when it was
+        deleted."""
         with self._lock:
             future = self._futures.get(job_id)
         if future is not None:
@@ -346,7 +536,13 @@ class JobStore:
             except asyncio.CancelledError:
                 if not future.cancelled():  # our own task is being cancelled
                     raise
-        return jobfiles.read_state(self.job_dir(job_id))
+        with self._lock:
+            unwritten = self._unwritten.get(job_id)
+        try:
+            return unwritten or await asyncio.to_thread(jobfiles.read_state, self.job_dir(job_id))
+        except DamagedStateError as exc:
+            self._quarantine(exc)
+            raise self._damaged_error(job_id) from None
 
     async def delete(self, owner: str, job_id: str) -> None:
         """Cancel the job if it is queued or running (its worker process is killed), then
@@ -355,7 +551,7 @@ class JobStore:
         Raises
         ------
         ServiceError
-            ``unknown-job``.
+            ``unknown-job``, ``job-damaged``.
         """
         state = self.get(owner, job_id)
         with self._lock:
@@ -374,6 +570,8 @@ class JobStore:
                         raise
             await asyncio.to_thread(shutil.rmtree, self.job_dir(job_id), True)
             self._forget_key(state)
+            with self._lock:
+                self._unwritten.pop(job_id, None)
         finally:
             with self._lock:
                 self._deleting.discard(job_id)

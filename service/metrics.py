@@ -8,6 +8,19 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 
 _STAGE_BUCKETS = (0.01, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600)
 _HTTP_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60)
+#: Methods counted under their own name; any other (made-up) method counts as "other", so a
+#: client cannot grow the number of series.
+HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
+def method_label(method: str) -> str:
+    """The ``method`` label of a request: its method if standard, else ``"other"``."""
+    return method if method in HTTP_METHODS else "other"
+
+
+def status_label(status: int) -> str:
+    """The ``status`` label: the code when it is a valid HTTP status, else ``"other"``."""
+    return str(status) if 100 <= status <= 599 else "other"
 
 
 class Metrics:
@@ -54,6 +67,24 @@ class Metrics:
         self.points = Counter(
             "scanclean_points_processed", "Input points of succeeded jobs.", registry=r
         )
+        self.jobs_quarantined = Counter(
+            "scanclean_jobs_quarantined",
+            "Job folders moved to quarantine because their state file was unreadable.",
+            registry=r,
+        )
+        self.background_errors = Counter(
+            "scanclean_background_errors",
+            "Errors caught in background tasks (which carry on), by task.",
+            ["task"],
+            registry=r,
+        )
+        self.connections_closed = Counter(
+            "scanclean_connections_closed",
+            "Client connections closed by the server's limits, by reason (header-timeout, "
+            "body-timeout, idle-evicted, over-limit).",
+            ["reason"],
+            registry=r,
+        )
         self.pool_restarts = Counter(
             "scanclean_pool_restarts",
             "Worker processes replaced, by reason (crashed, timed-out, cancelled).",
@@ -65,6 +96,11 @@ class Metrics:
             self.jobs_finished.labels(outcome)
         for reason in ("crashed", "timed-out", "cancelled"):
             self.pool_restarts.labels(reason)
+        for reason in ("queue-full", "disk-full", "memory-budget", "too-many-points"):
+            self.jobs_rejected.labels(reason)
+        self.background_errors.labels("sweeper")
+        for reason in ("header-timeout", "body-timeout", "idle-evicted", "over-limit"):
+            self.connections_closed.labels(reason)
 
     def bind_pool(self, queued: Callable[[], float], running: Callable[[], float]) -> None:
         """Read the queue depth and running count from the pool at scrape time."""

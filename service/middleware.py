@@ -14,7 +14,7 @@ import time
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from scanclean.service.logs import job_id_var, request_id_var
-from scanclean.service.metrics import Metrics
+from scanclean.service.metrics import Metrics, method_label, status_label
 
 log = logging.getLogger("scanclean.access")
 _ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
@@ -55,12 +55,12 @@ class RequestContextMiddleware:
             route = scope.get("route")
             template = getattr(route, "path", None) or "(unmatched)"
             method = str(scope.get("method", ""))
-            self.metrics.requests.labels(method, template, str(status)).inc()
+            self.metrics.requests.labels(method_label(method), template, status_label(status)).inc()
             self.metrics.request_seconds.labels(template).observe(elapsed)
             log.info(
                 "request",
                 extra={
-                    "method": method,
+                    "method": method[:16],
                     "path": scope.get("path"),
                     "status": status,
                     "duration_ms": round(elapsed * 1000, 2),

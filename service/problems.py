@@ -20,6 +20,9 @@ from scanclean.core.errors import (
 
 #: Prefix of every problem ``type``.
 TYPE_PREFIX = "/problems/"
+#: Longest ``detail`` (and string member) kept: a message quoting a 20 MB token must not make
+#: a 20 MB state file and answer. Longer text is cut to a prefix ending in "…".
+MAX_DETAIL_CHARS = 400
 
 
 @dataclass(frozen=True)
@@ -70,12 +73,29 @@ _TYPES = [
                 "The job failed or was cancelled, so it has no result; see its `error`."),
     ProblemType("upload-too-large", "Upload too large", 413,
                 "The request body exceeds the service's byte cap (max_upload_bytes)."),
+    ProblemType("request-timeout", "Request timed out", 408,
+                "The client sent nothing for longer than the body timeout; nothing was kept."),
     ProblemType("too-many-points", "Too many points", 413,
                 "The PLY header declares more vertices than the service accepts (max_points)."),
     ProblemType("overloaded", "Service overloaded", 503,
                 "The job queue is full; retry after the number of seconds in Retry-After."),
     ProblemType("draining", "Service shutting down", 503,
-                "The service is shutting down and admits no new jobs; retry elsewhere or later."),
+                "The service is shutting down and admits no new jobs (retry after "
+                "Retry-After, elsewhere or later); a job it stopped stays queued and runs "
+                "after the next start."),
+    ProblemType("insufficient-storage", "Not enough disk space", 507,
+                "The data disk has less free space than the upload and its outputs need (or "
+                "filled up while the job wrote them). Nothing was kept; retry later."),
+    ProblemType("over-memory-budget", "Job needs too much memory", 413,
+                "The memory this scan and these params need, estimated from the PLY header, "
+                "exceeds a worker's budget (worker_memory_bytes). Send fewer points, a "
+                "smaller small_scale.k or fewer passes."),
+    ProblemType("out-of-memory", "Job ran out of memory", 507,
+                "The job needed more memory than the worker's hard limit and was stopped; "
+                "other jobs are unaffected."),
+    ProblemType("job-damaged", "Job files damaged", 410,
+                "The job's state file on the server was unreadable; the folder was moved to "
+                "quarantine for the operator. Submit the scan again."),
     ProblemType("worker-crashed", "Worker process crashed", 502,
                 "The worker process running the job died (crash, out-of-memory kill). The job "
                 "failed; other jobs are unaffected. Retrying may succeed."),
@@ -113,14 +133,19 @@ def problem(
         "type": kind.uri,
         "title": kind.title,
         "status": kind.status,
-        "detail": detail,
+        "detail": clip(detail),
     }
     if instance is not None:
-        doc["instance"] = instance
+        doc["instance"] = clip(instance)
     if job_id is not None:
         doc["job_id"] = job_id
-    doc.update({k: v for k, v in extra.items() if v is not None})
+    doc.update({k: clip(v) if isinstance(v, str) else v for k, v in extra.items() if v is not None})
     return doc
+
+
+def clip(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
+    """``text``, or its first ``limit - 1`` characters and "…" when longer."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def problem_from_core(exc: ScancleanError, *, job_id: str | None = None) -> dict[str, Any]:
@@ -149,6 +174,12 @@ def problem_from_core(exc: ScancleanError, *, job_id: str | None = None) -> dict
             "invalid-params",
             str(exc),
             job_id=job_id,
-            errors=[{"field": exc.field, "message": exc.message, "type": "parameter_error"}],
+            errors=[
+                {
+                    "field": clip(exc.field or "(root)"),
+                    "message": clip(exc.message),
+                    "type": "parameter_error",
+                }
+            ],
         )
     return problem("degenerate-input", str(exc) or type(exc).__name__, job_id=job_id)

@@ -47,10 +47,41 @@ class Settings(BaseSettings):
         24 * 3600.0, gt=0, description="Finished jobs are deleted this long after they end."
     )
     shutdown_grace_s: float = Field(
-        30.0, ge=0, description="On shutdown, running jobs get this long before being cancelled."
+        30.0,
+        ge=0,
+        description="On shutdown, running jobs get this long to finish; those that do not are "
+        "stopped and queued again for the next start. The process exits within this plus "
+        "about 5 s.",
     )
     min_free_bytes: int = Field(
-        256 * 1024 * 1024, ge=0, description="/readyz fails when the data disk has less free."
+        256 * 1024 * 1024,
+        ge=0,
+        description="Free space kept on the data disk: /readyz fails and uploads are refused "
+        "(507) below it, or when an upload and its outputs would take the disk below it.",
+    )
+    worker_memory_bytes: int = Field(
+        1536 * 1024 * 1024,
+        ge=0,
+        description="Memory budget of one worker's job (bytes; 0 = unlimited). Jobs whose "
+        "estimate exceeds it are refused (413 over-memory-budget); each worker's address "
+        "space is capped at its start-up size plus this, so an overrun fails the job "
+        "(out-of-memory). Size the container at workers x (this + 300 MiB) + 300 MiB.",
+    )
+    max_connections: int = Field(
+        256,
+        ge=8,
+        description="Open client connections at most (capped below the open-file limit); "
+        "beyond it the oldest idle connection is closed, else the new one is.",
+    )
+    keep_alive_timeout_s: float = Field(
+        5.0, gt=0, description="An idle keep-alive connection is closed after this long."
+    )
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="A connection that has not sent a whole request head (the "
+        "request line and headers) this long after it opened or went idle is closed.",
+    )  # fmt: skip
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="A request body that sends nothing for this long is cut off."
     )
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         (), description="Comma-separated bearer keys. Empty: the service runs open."
@@ -80,6 +111,11 @@ class Settings(BaseSettings):
     def jobs_dir(self) -> Path:
         """Folder holding one sub-folder per job."""
         return self.data_dir / "jobs"
+
+    @property
+    def quarantine_dir(self) -> Path:
+        """Folder where damaged job folders are moved for inspection."""
+        return self.data_dir / "quarantine"
 
     @property
     def tmp_dir(self) -> Path:

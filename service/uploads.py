@@ -4,16 +4,21 @@ The body is read chunk by chunk from ``request.stream()`` and fed to python-mult
 streaming parser; the ``scan`` part goes to ``input.ply`` in a fresh folder under
 ``DATA_DIR/tmp/`` and never sits in memory whole. The cap is checked against
 ``Content-Length`` before reading and against the bytes received while reading (chunked
-bodies). On any failure — too large, malformed, client gone — the folder is removed, so a
-half-received upload leaves nothing behind. The caller moves a complete folder into
-``DATA_DIR/jobs/`` with one rename.
+bodies). On any failure — too large, malformed, client gone or silent for longer than the
+body timeout, disk full — the folder is removed, so a half-received upload leaves nothing
+behind. The caller moves a complete folder into ``DATA_DIR/jobs/`` with one rename.
+
+Parsing, hashing and writing run in a worker thread, a megabyte at a time, so a few large
+uploads never stall the event loop (``/healthz`` stays fast).
 """
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import secrets
 import shutil
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -23,13 +28,15 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
 
 from scanclean.service.errors import ServiceError
-from scanclean.service.jobfiles import INPUT
+from scanclean.service.jobfiles import INPUT, is_disk_full
 
 #: Form fields of an upload.
 SCAN_FIELD = "scan"
 PARAMS_FIELD = "params"
 #: Cap on the ``params`` part (JSON text).
 MAX_PARAMS_BYTES = 64 * 1024
+#: Bytes handed to the parser thread at a time.
+_BATCH_BYTES = 1024 * 1024
 
 
 @dataclass
@@ -167,21 +174,53 @@ def multipart_boundary(request: Request) -> bytes:
     return boundary
 
 
-async def receive_upload(request: Request, *, tmp_root: Path, max_bytes: int) -> Upload:
+async def _batches(request: Request, max_bytes: int, idle_timeout_s: float) -> AsyncIterator[bytes]:
+    """The body in batches of about :data:`_BATCH_BYTES`, enforcing the cap and the idle
+    timeout between chunks."""
+    stream = request.stream().__aiter__()
+    received = 0
+    batch = bytearray()
+    while True:
+        try:
+            chunk = await asyncio.wait_for(anext(stream), idle_timeout_s)
+        except StopAsyncIteration:
+            break
+        except TimeoutError:
+            raise ServiceError(
+                "request-timeout",
+                f"the request body sent nothing for {idle_timeout_s:g} s; the upload was dropped",
+            ) from None
+        received += len(chunk)
+        if received > max_bytes:
+            raise _too_large(max_bytes)
+        batch += chunk
+        if len(batch) >= _BATCH_BYTES:
+            yield bytes(batch)
+            batch.clear()
+    if batch:
+        yield bytes(batch)
+
+
+async def receive_upload(
+    request: Request, *, tmp_root: Path, max_bytes: int, idle_timeout_s: float = 30.0
+) -> Upload:
     """Stream the multipart body of ``request`` into a new folder under ``tmp_root``.
 
     Raises
     ------
     ServiceError
-        ``unsupported-media-type``, ``upload-too-large`` (declared or received), or
-        ``invalid-request`` (malformed multipart, missing ``scan``, unknown field, client
-        disconnected). The folder is removed in every case.
+        ``unsupported-media-type``, ``upload-too-large`` (declared or received),
+        ``request-timeout`` (no body bytes for ``idle_timeout_s``), ``insufficient-storage``
+        (the disk filled up), or ``invalid-request`` (malformed multipart, missing ``scan``,
+        unknown field, client disconnected). The folder is removed in every case.
     """
     check_content_length(request, max_bytes)
     boundary = multipart_boundary(request)
-    tmp_root.mkdir(parents=True, exist_ok=True)
     folder = tmp_root / secrets.token_urlsafe(12)
-    folder.mkdir()
+    try:
+        await asyncio.to_thread(folder.mkdir, parents=True)
+    except OSError as exc:
+        raise _disk_error(exc) from None
     upload = Upload(folder)
     state = _PartState(upload)
     try:
@@ -197,16 +236,14 @@ async def receive_upload(request: Request, *, tmp_root: Path, max_bytes: int) ->
                 "on_end": state.on_end,
             },
         )
-        received = 0
         try:
-            async for chunk in request.stream():
-                received += len(chunk)
-                if received > max_bytes:
-                    raise _too_large(max_bytes)
-                parser.write(chunk)
-            parser.finalize()
+            async for batch in _batches(request, max_bytes, idle_timeout_s):
+                await asyncio.to_thread(parser.write, batch)
+            await asyncio.to_thread(parser.finalize)
         except FormParserError as exc:
             raise ServiceError("invalid-request", f"malformed multipart body: {exc}") from None
+        except OSError as exc:
+            raise _disk_error(exc) from None
         except ClientDisconnect:
             raise ServiceError(
                 "invalid-request", "the client disconnected before the upload ended"
@@ -223,7 +260,18 @@ async def receive_upload(request: Request, *, tmp_root: Path, max_bytes: int) ->
         return upload
     except BaseException:
         state.close()
-        upload.discard()
+        await asyncio.to_thread(upload.discard)
         raise
     finally:
         state.close()
+
+
+def _disk_error(exc: OSError) -> Exception:
+    """A full disk as a problem; any other OSError unchanged."""
+    if not is_disk_full(exc):
+        return exc
+    return ServiceError(
+        "insufficient-storage",
+        "the data disk filled up while receiving the upload; nothing was kept",
+        headers={"Retry-After": "60"},
+    )

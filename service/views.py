@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import time
 from datetime import UTC, datetime
 from typing import Any
 
@@ -15,7 +17,7 @@ from scanclean.service.errors import ServiceError, field_errors
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import JobStore
 from scanclean.service.models import InputInfo, Job, Links, Problem, Progress, Stats
-from scanclean.service.uploads import Upload, receive_upload
+from scanclean.service.uploads import check_content_length, receive_upload
 
 log = logging.getLogger("scanclean.service")
 
@@ -78,21 +80,37 @@ def parse_params(raw: bytes | None) -> DenoiseParams:
         raise ServiceError("invalid-params", f"invalid params: {fields}", errors=errors) from None
 
 
-async def receive_job_request(request: Request, store: JobStore) -> tuple[Upload, DenoiseParams]:
-    """Stream the upload to disk and validate its params (removing the upload on error)."""
-    if store.draining:
-        raise ServiceError(
-            "draining", "the service is shutting down and admits no new jobs",
-            headers={"Retry-After": "30"},
-        )  # fmt: skip
-    upload = await receive_upload(
-        request, tmp_root=store.settings.tmp_dir, max_bytes=store.settings.max_upload_bytes
-    )
-    try:
-        return upload, parse_params(upload.params_raw)
-    except BaseException:
-        upload.discard()
-        raise
+async def admit_job_request(
+    request: Request, store: JobStore, *, owner: str, idempotency_key: str | None
+) -> tuple[JobState, bool, float]:
+    """Admit the job a request uploads: the job, whether it was a replay, and the upload's
+    duration (ms).
+
+    Back-pressure comes first: a request is refused (draining, queue full, disk full, body
+    too large) *before* its body is read, so a refused client sends no more than its headers
+    (a client sending ``Expect: 100-continue`` not even those). The upload then streams to
+    disk, and the header and budget checks and the hand-off run off the event loop.
+    """
+    check_content_length(request, store.settings.max_upload_bytes)
+    declared = request.headers.get("content-length")
+    with store.reserve(int(declared) if declared and declared.isdigit() else None):
+        t0 = time.perf_counter()
+        upload = await receive_upload(
+            request,
+            tmp_root=store.settings.tmp_dir,
+            max_bytes=store.settings.max_upload_bytes,
+            idle_timeout_s=store.settings.body_timeout_s,
+        )
+        upload_ms = (time.perf_counter() - t0) * 1000
+        try:
+            params = parse_params(upload.params_raw)
+        except BaseException:
+            upload.discard()
+            raise
+        state, replayed = await asyncio.to_thread(
+            store.admit, upload, owner=owner, params=params, idempotency_key=idempotency_key
+        )
+    return state, replayed, upload_ms
 
 
 def _ts(value: float | None) -> datetime | None:

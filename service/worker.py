@@ -6,6 +6,13 @@ runs :func:`core.pipeline.denoise_cloud` with a progress callback that rewrites
 ``state.json`` (see :mod:`service.jobfiles`). A library error becomes a failed job whose
 ``error`` is the matching problem document; nothing escapes as a traceback.
 
+Limits of a pool worker (:func:`worker_loop`): it dies with the service (a watchdog thread waits
+on the parent's sentinel, so an orphan never goes on computing and writing), and its address
+space is capped at its size after start-up plus ``SCANCLEAN_WORKER_MEMORY_BYTES``
+(``RLIMIT_AS``), so a job that needs more fails with ``out-of-memory`` instead of waking the
+kernel's OOM killer. A full disk fails the job with ``insufficient-storage`` after deleting its
+partial outputs.
+
 ``SCANCLEAN_TEST_FAULT`` (test only) injects faults: ``crash-worker`` makes the process
 ``os._exit`` at the first progress report, ``hang-worker`` makes it sleep there forever.
 """
@@ -13,9 +20,12 @@ runs :func:`core.pipeline.denoise_cloud` with a progress callback that rewrites
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import multiprocessing.connection
 import os
 import resource
 import sys
+import threading
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -24,6 +34,9 @@ from typing import Any
 from scanclean.service import jobfiles
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.problems import problem, problem_from_core
+
+#: Environment variable carrying a worker's memory budget in bytes (0 or unset: no limit).
+MEMORY_ENV = "SCANCLEAN_WORKER_MEMORY_BYTES"
 
 log = logging.getLogger("scanclean.worker")
 
@@ -71,6 +84,68 @@ def _failed(state: JobState, error: dict[str, Any]) -> JobState:
     )
 
 
+def _unexpected_error(exc: BaseException, state: JobState) -> dict[str, Any]:
+    """The problem document for an exception that is not a library error."""
+    if isinstance(exc, MemoryError):
+        budget = int(os.environ.get(MEMORY_ENV) or 0)
+        log.warning("job ran out of memory", extra={"job_id": state.id})
+        limit = f" of {budget / 2**20:.0f} MiB" if budget else ""
+        return problem(
+            "out-of-memory",
+            f"the job needed more memory than the worker's budget{limit}; send a smaller "
+            "scan, smaller neighbourhoods (small_scale.k) or fewer passes",
+            job_id=state.id,
+        )
+    if jobfiles.is_disk_full(exc):
+        log.warning("disk full while writing outputs", extra={"job_id": state.id})
+        return problem(
+            "insufficient-storage",
+            "the data disk filled up while the job wrote its outputs; they were deleted. "
+            "Submit it again once there is free space.",
+            job_id=state.id,
+        )
+    numeric = _arithmetic_cause(exc)
+    if numeric is not None:  # overflow / division by zero from extreme parameter values
+        log.warning("numerical error %r", numeric, extra={"job_id": state.id})
+        detail = (
+            f"the parameters led to a numerical error ({type(numeric).__name__}: "
+            f"{numeric}); use less extreme values"
+        )
+        errors = [{"field": "(root)", "message": str(numeric), "type": "arithmetic"}]
+        return problem("invalid-params", detail, job_id=state.id, errors=errors)
+    log.exception("job failed unexpectedly", extra={"job_id": state.id})
+    detail = f"Unexpected {type(exc).__name__} in the worker; the job was not processed."
+    return problem("internal-error", detail, job_id=state.id)
+
+
+def _process(job_dir: Path, state: JobState, progress: Any) -> None:
+    """Read, denoise, write the outputs (everything but ``state.json``)."""
+    import numpy as np
+
+    from scanclean.core.params import DenoiseParams
+    from scanclean.core.pipeline import denoise_cloud
+    from scanclean.core.plyio import read_ply, write_ply
+
+    params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
+    cloud = read_ply(job_dir / jobfiles.INPUT)
+    out, result = denoise_cloud(cloud, params, progress=progress)
+    jobfiles.atomic_write_with(
+        job_dir / jobfiles.LABELS, lambda f: np.save(f, np.asarray(result.labels, np.uint8))
+    )
+    tmp_result = job_dir / ".result.tmp.ply"
+    write_ply(tmp_result, out)
+    os.replace(tmp_result, job_dir / jobfiles.RESULT)
+    stats: dict[str, Any] = {
+        "counts": {k: int(v) for k, v in result.counts.items()},
+        "timings_ms": {k: float(v) for k, v in result.timings_ms.items()},
+        "peak_rss_bytes": _peak_rss_bytes(),
+        "output_points": int(out.vertex_count),
+        "resolved_params": result.params.model_dump(mode="json"),
+    }
+    jobfiles.atomic_write_json(job_dir / jobfiles.STATS, stats)
+    jobfiles.atomic_write_json(job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0})
+
+
 def run_job(job_dir: Path) -> str:
     """Run the job in ``job_dir`` to completion; return its final status.
 
@@ -85,25 +160,36 @@ def run_job(job_dir: Path) -> str:
         ``"succeeded"`` or ``"failed"`` (also written to ``state.json``); ``"cancelled"`` when
         the folder vanished (the job was deleted) before the worker picked it up.
     """
-    import numpy as np
+    return run_job_reporting(job_dir)[0]
 
+
+def run_job_reporting(job_dir: Path) -> tuple[str, dict[str, Any] | None]:
+    """:func:`run_job`, also returning the problem document of a failed job when it could
+    not be written to ``state.json`` (so the service can record it)."""
     from scanclean.core.errors import ScancleanError
-    from scanclean.core.params import DenoiseParams
-    from scanclean.core.pipeline import denoise_cloud
-    from scanclean.core.plyio import read_ply, write_ply
 
     job_dir = Path(job_dir)
-    state = jobfiles.read_state(job_dir)
+    try:
+        state = jobfiles.read_state(job_dir)
+    except jobfiles.DamagedStateError as exc:
+        return JobStatus.FAILED.value, problem("job-damaged", str(exc))
     if state is None:
-        return JobStatus.CANCELLED.value
-    state = state.model_copy(
+        return JobStatus.CANCELLED.value, None
+    if state.status.finished:  # e.g. failed by a restarted service before this ran
+        return state.status.value, None
+    running = state.model_copy(
         update={
             "status": JobStatus.RUNNING,
             "started_at": jobfiles.now(),
             "worker_pid": os.getpid(),
         }
     )
-    jobfiles.write_state(job_dir, state)
+    try:
+        state = jobfiles.commit_state(job_dir, running)
+    except FileNotFoundError:
+        return JobStatus.CANCELLED.value, None
+    if state.status.finished:
+        return state.status.value, None
     faulted = False
 
     def progress(stage: str, fraction: float) -> None:
@@ -116,56 +202,64 @@ def run_job(job_dir: Path) -> str:
             _fault_hook()
 
     try:
-        params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
-        cloud = read_ply(job_dir / jobfiles.INPUT)
-        out, result = denoise_cloud(cloud, params, progress=progress)
-        jobfiles.atomic_write_with(
-            job_dir / jobfiles.LABELS, lambda f: np.save(f, np.asarray(result.labels, np.uint8))
-        )
-        tmp_result = job_dir / ".result.tmp.ply"
-        write_ply(tmp_result, out)
-        os.replace(tmp_result, job_dir / jobfiles.RESULT)
-        stats: dict[str, Any] = {
-            "counts": {k: int(v) for k, v in result.counts.items()},
-            "timings_ms": {k: float(v) for k, v in result.timings_ms.items()},
-            "peak_rss_bytes": _peak_rss_bytes(),
-            "output_points": int(out.vertex_count),
-            "resolved_params": result.params.model_dump(mode="json"),
-        }
-        jobfiles.atomic_write_json(job_dir / jobfiles.STATS, stats)
-        jobfiles.atomic_write_json(job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0})
+        _process(job_dir, state, progress)
         final = state.model_copy(
             update={"status": JobStatus.SUCCEEDED, "finished_at": jobfiles.now()}
         )
     except ScancleanError as exc:
         final = _failed(state, problem_from_core(exc, job_id=state.id))
-    except Exception as exc:  # keep the worker alive whatever happens
-        numeric = _arithmetic_cause(exc)
-        if numeric is not None:  # overflow / division by zero from extreme parameter values
-            log.warning("numerical error %r", numeric, extra={"job_id": state.id})
-            detail = (
-                f"the parameters led to a numerical error ({type(numeric).__name__}: "
-                f"{numeric}); use less extreme values"
-            )
-            errors = [{"field": "(root)", "message": str(numeric), "type": "arithmetic"}]
-            error = problem("invalid-params", detail, job_id=state.id, errors=errors)
-        else:  # a bug, not the client's input
-            log.exception("job failed unexpectedly", extra={"job_id": state.id})
-            detail = f"Unexpected {type(exc).__name__} in the worker; the job was not processed."
-            error = problem("internal-error", detail, job_id=state.id)
-        final = _failed(state, error)
-    if not job_dir.exists():  # deleted while running (only possible with a foreign executor)
-        return JobStatus.CANCELLED.value
-    jobfiles.write_state(job_dir, final)
-    return final.status.value
+    except Exception as exc:  # (MemoryError included) keep the worker alive whatever happens
+        if jobfiles.is_disk_full(exc) and job_dir.exists():
+            jobfiles.remove_outputs(job_dir)
+        final = _failed(state, _unexpected_error(exc, state))
+    try:
+        written = jobfiles.commit_state(job_dir, final)
+    except FileNotFoundError:  # deleted while running (only possible with a foreign executor)
+        return JobStatus.CANCELLED.value, None
+    except OSError as exc:  # even a few hundred bytes did not fit
+        log.error("could not record the final state: %s", exc, extra={"job_id": state.id})
+        lost = final.error if final.status is JobStatus.FAILED else None
+        return JobStatus.FAILED.value, lost or _unexpected_error(exc, state)
+    return written.status.value, None
+
+
+def _apply_memory_limit() -> None:
+    """Cap the address space at its current size plus the budget (``RLIMIT_AS``)."""
+    budget = int(os.environ.get(MEMORY_ENV) or 0)
+    if budget <= 0:
+        return
+    with open("/proc/self/statm") as f:
+        size = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    limit = size + budget
+    _soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
+
+
+def _die_with_parent() -> None:
+    """Kill this process as soon as the process that started it exits (for any reason, even
+    SIGKILL): an orphan must not go on running and writing job state."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+    sentinel = parent.sentinel
+
+    def watch() -> None:
+        multiprocessing.connection.wait([sentinel])
+        os._exit(75)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
 def worker_loop(conn: Connection) -> None:
     """Body of a pool worker process: run the jobs sent over ``conn`` one at a time.
 
     Protocol: the pool sends ``(job_id, job_dir)`` or ``None`` (stop); the worker answers
-    ``("ready", None)`` once after start-up and ``(job_id, status)`` after each job.
+    ``("ready", None)`` once after start-up and ``(job_id, status, error)`` after each job
+    (``error`` is ``None`` unless the final state could not be written).
     """
+    _die_with_parent()
     for key, value in WORKER_ENV.items():  # already set by the pool; kept for other launchers
         os.environ.setdefault(key, value)
     from scanclean.service.logs import JsonFormatter
@@ -175,6 +269,7 @@ def worker_loop(conn: Connection) -> None:
     logging.basicConfig(level=logging.WARNING, handlers=[handler])
     import scanclean.core.pipeline  # noqa: F401  (pay the import once, before the first job)
 
+    _apply_memory_limit()
     conn.send(("ready", None))
     while True:
         try:
@@ -184,4 +279,5 @@ def worker_loop(conn: Connection) -> None:
         if msg is None:
             return
         job_id, job_dir = msg
-        conn.send((job_id, run_job(Path(job_dir))))
+        status, error = run_job_reporting(Path(job_dir))
+        conn.send((job_id, status, error))

@@ -17,7 +17,7 @@ from __future__ import annotations
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 OutcomeKind = Literal["completed", "crashed", "timed-out", "cancelled"]
 
@@ -26,7 +26,8 @@ OutcomeKind = Literal["completed", "crashed", "timed-out", "cancelled"]
 class Outcome:
     """How a submitted job ended, as far as the executor knows.
 
-    ``completed``: the worker returned ``status`` (the job's own final state is in its folder);
+    ``completed``: the worker returned ``status`` (the job's own final state is in its folder;
+    when the worker could not write it, ``error`` is the problem it meant to record);
     ``crashed``: the worker process died (``exit_code`` < 0 is the signal number, negated);
     ``timed-out`` / ``cancelled``: the executor killed the worker.
     """
@@ -34,6 +35,7 @@ class Outcome:
     kind: OutcomeKind
     status: str | None = None
     exit_code: int | None = None
+    error: dict[str, Any] | None = None
 
 
 class QueueFullError(Exception):

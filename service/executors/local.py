@@ -271,12 +271,12 @@ class ProcessPool:
             )
             if slot.conn in ready:
                 try:
-                    job_id, status = slot.conn.recv()
-                except (EOFError, OSError):
+                    job_id, status, error = slot.conn.recv()
+                except (EOFError, OSError, ValueError):
                     pass
                 else:
                     if job_id == task.job_id:
-                        return Outcome("completed", status=status)
+                        return Outcome("completed", status=status, error=error)
                     continue
             if not slot.process.is_alive():
                 code = slot.process.exitcode

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -15,7 +14,7 @@ from scanclean.service.jobfiles import JobStatus
 from scanclean.service.logs import job_id_var
 from scanclean.service.problems import problem
 from scanclean.service.routes.jobs import IdempotencyKey
-from scanclean.service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, receive_job_request
+from scanclean.service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, admit_job_request
 
 router = APIRouter(tags=["denoise"])
 
@@ -48,8 +47,9 @@ _HEADERS: dict[str, Any] = {
         **problem_responses(
             "unauthorized", "invalid-request", "invalid-params", "malformed-ply",
             "degenerate-input", "idempotency-key-reused", "unsupported-media-type",
-            "upload-too-large", "too-many-points", "overloaded", "draining", "cancelled",
-            "worker-crashed", "timed-out",
+            "upload-too-large", "too-many-points", "over-memory-budget", "overloaded",
+            "draining", "insufficient-storage", "out-of-memory", "cancelled",
+            "worker-crashed", "timed-out", "request-timeout", "job-damaged",
         ),
     },
 )  # fmt: skip
@@ -64,13 +64,20 @@ async def denoise(
     Errors of the job itself (malformed body, degenerate cloud, crash, timeout) come back as
     the job's problem document, with its status.
     """
-    t0 = time.perf_counter()
-    upload, params = await receive_job_request(request, store)
-    upload_ms = (time.perf_counter() - t0) * 1000
-    state, _ = store.admit(upload, owner=owner, params=params, idempotency_key=idempotency_key)
+    state, _, upload_ms = await admit_job_request(
+        request, store, owner=owner, idempotency_key=idempotency_key
+    )
     job_id = state.id
     job_id_var.set(job_id)
     final = await store.wait(job_id)
+    if final is not None and final.status is JobStatus.QUEUED:  # stopped by a shutdown
+        raise ServiceError(
+            "draining",
+            f"the service is shutting down; job {job_id} stays queued and runs after the next "
+            f"start (GET /v1/jobs/{job_id})",
+            job_id=job_id,
+            headers={"Retry-After": str(max(1, int(store.settings.shutdown_grace_s)))},
+        )
     if final is None or not final.status.finished:
         raise ServiceError(
             "cancelled", f"job {job_id} was cancelled before it finished", job_id=job_id

@@ -19,15 +19,15 @@ from scanclean.service.models import Job, Labels
 from scanclean.service.views import (
     BINARY_CONTENT,
     UPLOAD_REQUEST_BODY,
+    admit_job_request,
     job_view,
-    receive_job_request,
 )
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 NPY_MEDIA_TYPE = "application/x-npy"
 _AUTH = ("unauthorized",)
-_LOOKUP = (*_AUTH, "unknown-job", "invalid-request")
+_LOOKUP = (*_AUTH, "unknown-job", "job-damaged", "invalid-request")
 LABEL_LEGEND = {"kept": 0, "outlier": 1, "invalid": 2}
 
 IdempotencyKey = Annotated[
@@ -80,7 +80,8 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
         **problem_responses(
             *_AUTH, "invalid-request", "invalid-params", "malformed-ply",
             "idempotency-key-reused", "unsupported-media-type", "upload-too-large",
-            "too-many-points", "overloaded", "draining",
+            "too-many-points", "over-memory-budget", "overloaded", "draining",
+            "insufficient-storage", "request-timeout",
         ),
     },
 )  # fmt: skip
@@ -93,13 +94,13 @@ async def create_job(
 ) -> Job:
     """Upload a PLY scan (multipart `scan`) with optional `params` (JSON) and queue a job.
 
-    The upload streams to disk with a byte cap; the PLY header is checked (format, vertex
-    count) before the job is queued. The rest of the file is read by the worker: a malformed
+    Back-pressure (queue full, disk full, draining) answers before the body is read. The upload
+    streams to disk with a byte cap; the PLY header is checked (format, vertex count, memory
+    estimate) before the job is queued. The rest of the file is read by the worker: a malformed
     body makes the job fail with a `malformed-ply` error.
     """
-    upload, params = await receive_job_request(request, store)
-    state, replayed = store.admit(
-        upload, owner=owner, params=params, idempotency_key=idempotency_key
+    state, replayed, _ = await admit_job_request(
+        request, store, owner=owner, idempotency_key=idempotency_key
     )
     job_id_var.set(state.id)
     response.headers["Location"] = f"/v1/jobs/{state.id}"

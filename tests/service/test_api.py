@@ -192,7 +192,9 @@ async def test_malformed_header_is_refused_at_upload(
 async def test_header_without_vertex_element(client: httpx.AsyncClient) -> None:
     ply = b"ply\nformat ascii 1.0\nelement face 0\nend_header\n"
     body = assert_problem(await client.post("/v1/jobs", files=upload(ply)), 422, "malformed-ply")
-    assert body["element"] == "vertex"
+    # the core's header parser (shared with the worker) names the line it reached
+    assert "no 'vertex' element" in body["detail"]
+    assert body["line"] == 4
 
 
 async def test_malformed_body_fails_the_job_with_location(client: httpx.AsyncClient) -> None:
@@ -220,7 +222,10 @@ async def test_degenerate_cloud_fails_the_job(client: httpx.AsyncClient) -> None
 
 
 async def test_too_many_points_by_header(client: httpx.AsyncClient, data_dir: Path) -> None:
-    ply = b"ply\nformat ascii 1.0\nelement vertex 20001\nproperty float x\nend_header\n"
+    ply = (
+        b"ply\nformat ascii 1.0\nelement vertex 20001\n"
+        b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     before = job_folders(data_dir)
     body = assert_problem(await client.post("/v1/jobs", files=upload(ply)), 413, "too-many-points")
     assert body["points"] == 20001

@@ -58,7 +58,7 @@ async def test_finished_jobs_expire_after_ttl(tmp_path: Path) -> None:
 
 async def test_draining_refuses_new_jobs_and_is_not_ready(tmp_path: Path) -> None:
     async with running_app(settings_for(tmp_path)) as (app, client):
-        app.state.store.draining = True
+        app.state.store.begin_drain()
         r = await client.post("/v1/jobs", files=upload(make_ply()))
         assert_problem(r, 503, "draining")
         assert r.headers["retry-after"]
@@ -69,7 +69,7 @@ async def test_draining_refuses_new_jobs_and_is_not_ready(tmp_path: Path) -> Non
         assert list((tmp_path / "jobs").iterdir()) == []
 
 
-async def test_shutdown_cancels_running_jobs_after_grace_and_keeps_queued(tmp_path: Path) -> None:
+async def test_shutdown_requeues_running_jobs_after_grace_and_keeps_queued(tmp_path: Path) -> None:
     settings = settings_for(tmp_path, test_fault="hang-worker", shutdown_grace_s=0.5)
     async with running_app(settings) as (_app, client):
         running = (await client.post("/v1/jobs", files=upload(make_ply(seed=1)))).json()["id"]
@@ -80,15 +80,16 @@ async def test_shutdown_cancels_running_jobs_after_grace_and_keeps_queued(tmp_pa
             await asyncio.sleep(0.05)
         t0 = time.monotonic()
     assert time.monotonic() - t0 < 10
-    cancelled = jobfiles.read_state(tmp_path / "jobs" / running)
-    assert cancelled is not None
-    assert cancelled.status is JobStatus.CANCELLED
-    assert cancelled.error is not None
-    assert cancelled.error["type"] == "/problems/cancelled"
-    assert "shut down" in cancelled.error["detail"]
+    stopped = jobfiles.read_state(tmp_path / "jobs" / running)
+    assert stopped is not None
+    assert stopped.status is JobStatus.QUEUED  # stopped by the shutdown: runs at the next start
+    assert (stopped.error, stopped.started_at, stopped.worker_pid) == (None, None, None)
     kept = jobfiles.read_state(tmp_path / "jobs" / queued)
     assert kept is not None
     assert kept.status is JobStatus.QUEUED
+    async with running_app(settings_for(tmp_path)) as (_app, client):  # nothing was lost
+        for job_id in (running, queued):
+            assert (await wait_finished(client, job_id))["status"] == "succeeded"
 
 
 async def test_half_received_upload_leaves_nothing(tmp_path: Path) -> None:

@@ -87,12 +87,12 @@ def test_header_of_each_encoding(tmp_path: Path, encoding: str) -> None:
 @pytest.mark.parametrize(
     ("data", "match"),
     [
-        (b"", "must start with 'ply'"),
-        (b"PLY\n", "must start with 'ply'"),
+        (b"", "first line must be 'ply'"),
+        (b"PLY\n", "first line must be 'ply'"),
         (b"ply\nformat ascii 1.0\nelement vertex 3\n", "no 'end_header'"),
         (b"ply\nelement vertex 3\nend_header\n", "no 'format' line"),
-        (b"ply\nformat ascii 2\nend_header\n", "bad format line"),
-        (b"ply\nformat ascii 1.0\nelement vertex -1\nend_header\n", "bad element line"),
+        (b"ply\nformat ascii 2\nend_header\n", "unsupported PLY version"),
+        (b"ply\nformat ascii 1.0\nelement vertex -1\nend_header\n", "non-negative integer"),
         (b"ply\nformat ascii 1.0\nbogus\nend_header\n", "unknown header keyword"),
         (b"ply\nformat ascii 1.0\nelement face 1\nend_header\n", "no 'vertex' element"),
     ],
