@@ -14,7 +14,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 #: Values of ``SCANCLEAN_TEST_FAULT``. Test-only fault injection, never set it in production.
-TestFault = Literal["", "crash-worker", "hang-worker"]
+TestFault = Literal["", "crash-worker", "hang-worker", "exhaust-memory"]
 
 
 class Settings(BaseSettings):
@@ -92,7 +92,8 @@ class Settings(BaseSettings):
     test_fault: TestFault = Field(
         "",
         description="TEST ONLY. 'crash-worker': the worker os._exit()s mid-job; "
-        "'hang-worker': the worker sleeps forever mid-job.",
+        "'hang-worker': the worker sleeps forever mid-job; 'exhaust-memory': the worker "
+        "allocates memory without bound mid-job.",
     )
 
     @field_validator("api_keys", mode="before")

@@ -14,11 +14,13 @@ kernel's OOM killer. A full disk fails the job with ``insufficient-storage`` aft
 partial outputs.
 
 ``SCANCLEAN_TEST_FAULT`` (test only) injects faults: ``crash-worker`` makes the process
-``os._exit`` at the first progress report, ``hang-worker`` makes it sleep there forever.
+``os._exit`` at the first progress report, ``hang-worker`` makes it sleep there forever,
+``exhaust-memory`` makes it allocate until it hits its memory limit.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -63,6 +65,12 @@ def _fault_hook() -> None:
     if fault == "hang-worker":
         while True:
             time.sleep(3600)
+    if fault == "exhaust-memory":  # what an estimate that is far too low would lead to
+        if int(os.environ.get(MEMORY_ENV) or 0) <= 0:  # never eat an unlimited machine
+            raise MemoryError("test fault without a memory limit")
+        hoard = []
+        while True:
+            hoard.append(bytearray(64 * 2**20))
 
 
 def _arithmetic_cause(exc: BaseException) -> ArithmeticError | None:
@@ -188,15 +196,18 @@ def run_job_reporting(job_dir: Path) -> tuple[str, dict[str, Any] | None]:
         state = jobfiles.commit_state(job_dir, running)
     except FileNotFoundError:
         return JobStatus.CANCELLED.value, None
+    except OSError as exc:  # not even the state fits: the service records the failure
+        return JobStatus.FAILED.value, _unexpected_error(exc, state)
     if state.status.finished:
         return state.status.value, None
     faulted = False
 
     def progress(stage: str, fraction: float) -> None:
         nonlocal faulted
-        jobfiles.atomic_write_json(
-            job_dir / jobfiles.PROGRESS, {"stage": stage, "fraction": float(fraction)}
-        )
+        with contextlib.suppress(OSError):  # progress is best effort (the disk may be full)
+            jobfiles.atomic_write_json(
+                job_dir / jobfiles.PROGRESS, {"stage": stage, "fraction": float(fraction)}
+            )
         if not faulted:
             faulted = True
             _fault_hook()

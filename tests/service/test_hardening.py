@@ -1,0 +1,312 @@
+"""Regression tests of issue 7 (service hardening), each against a real ``scanclean serve``:
+full disk, damaged state files, memory limits, orphaned workers and clean shutdown.
+
+The hostile-input defects (header bypass, long details, metric labels, non-finite params,
+extreme coordinates, downloads racing DELETE, connection limits) are in
+``test_hostile.py``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from _svc import SCANS, make_ply
+from test_server import files, pid_alive, poll, start_server, stop_server
+
+from scanclean.service import jobfiles
+from scanclean.service.jobfiles import JobState, JobStatus
+from scanclean.service.jobs import new_job_id
+
+pytestmark = pytest.mark.slow
+
+BUNNY = SCANS / "bun045.ply"
+
+
+def problem_of(r: httpx.Response, status: int, slug: str) -> dict[str, Any]:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    body: dict[str, Any] = r.json()
+    assert body["type"] == f"/problems/{slug}"
+    return body
+
+
+def wait_for(predicate: Any, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.05)
+
+
+def wait_status(client: httpx.Client, job_id: str, status: str, timeout: float = 60) -> None:
+    wait_for(
+        lambda: client.get(f"/v1/jobs/{job_id}").json()["status"] == status,
+        timeout,
+        f"job {job_id} never {status}",
+    )
+
+
+# -- 1. full disk ------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` mounted at ``path`` (root only), unmounted afterwards."""
+    path.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+        capture_output=True,
+        check=False,
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def fill(path: Path, leave: int = 0) -> None:
+    """Write zeros into ``path`` until at most ``leave`` bytes stay free."""
+    with path.open("wb") as f:
+        while True:
+            free = os.statvfs(path.parent).f_bavail * os.statvfs(path.parent).f_frsize
+            if free <= leave:
+                return
+            try:
+                f.write(b"\0" * min(1 << 20, max(4096, free - leave)))
+                f.flush()
+            except OSError:
+                return
+
+
+def test_full_disk_refuses_early_and_never_leaves_a_job_running(tmp_path: Path) -> None:
+    raw = BUNNY.read_bytes()
+    with small_tmpfs(tmp_path / "data", "12m") as data:
+        srv = start_server(
+            tmp_path,
+            SCANCLEAN_WORKERS="1",
+            SCANCLEAN_MIN_FREE_BYTES="0",
+            SCANCLEAN_JOB_TTL_S="6",
+        )
+        assert srv.data_dir == data
+        try:
+            with srv.client() as client:
+                # outputs cannot fit: the worker's writes hit ENOSPC
+                job_id = client.post("/v1/jobs", files=files(raw)).json()["id"]
+                filler = data / "filler"
+                fill(filler)
+                job = poll(client, job_id)
+                assert job["status"] == "failed", job
+                assert job["error"]["type"] == "/problems/insufficient-storage"
+                assert not (data / "jobs" / job_id / jobfiles.RESULT).exists()
+                # disk full: refused before the body is read, with a problem (no 500, no reset)
+                r = client.post("/v1/jobs", files=files(raw))
+                body = problem_of(r, 507, "insufficient-storage")
+                assert body["needed_bytes"] > body["free_bytes"]
+                assert client.get("/healthz").status_code == 200
+                # once space is back the final state reaches the disk and the job expires
+                filler.unlink()
+                wait_for(
+                    lambda: not (data / "jobs" / job_id).exists(), 20, "failed job never expired"
+                )
+                text = client.get("/metrics").text
+                assert 'scanclean_jobs_rejected_total{reason="disk-full"} 1.0' in text
+            assert stop_server(srv) == 0
+        finally:
+            if srv.proc.poll() is None:
+                srv.proc.kill()
+                srv.proc.wait()
+
+
+def test_free_space_below_threshold_refuses_uploads(tmp_path: Path) -> None:
+    with small_tmpfs(tmp_path / "data", "4m"):
+        srv = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MIN_FREE_BYTES="0")
+        try:
+            with srv.client() as client:
+                fill(srv.data_dir / "filler", leave=256 * 1024)
+                assert client.get("/readyz").status_code == 200
+                r = client.post("/v1/jobs", files=files(make_ply(20_000)))  # ~1 MB + outputs
+                problem_of(r, 507, "insufficient-storage")
+                assert list((srv.data_dir / "jobs").iterdir()) == []
+                assert list((srv.data_dir / "tmp").iterdir()) == []
+        finally:
+            srv.proc.kill()
+            srv.proc.wait()
+
+
+# -- 2. damaged state files --------------------------------------------------------------------
+
+
+def plant(data_dir: Path, state: bytes | JobState) -> str:
+    job_id = state.id if isinstance(state, JobState) else new_job_id()
+    job_dir = data_dir / "jobs" / job_id
+    job_dir.mkdir(parents=True)
+    (job_dir / jobfiles.INPUT).write_bytes(make_ply(200))
+    (job_dir / jobfiles.PARAMS).write_text("{}")
+    raw = state.model_dump_json().encode() if isinstance(state, JobState) else state
+    (job_dir / jobfiles.STATE).write_bytes(raw)
+    return job_id
+
+
+def expired_job(job_id: str | None = None) -> JobState:
+    old = time.time() - 3600
+    return JobState(
+        id=job_id or new_job_id(),
+        owner="",
+        status=JobStatus.SUCCEEDED,
+        created_at=old,
+        finished_at=old,
+    )
+
+
+def test_damaged_state_files_are_quarantined_and_the_service_carries_on(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    empty = plant(data, b"")
+    garbage = plant(data, b'{"id": 3')
+    srv = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_JOB_TTL_S="4")
+    with srv.client() as client:
+        quarantined = sorted(p.name.split(".")[0] for p in (data / "quarantine").iterdir())
+        assert quarantined == sorted([empty, garbage])
+        problem_of(client.get(f"/v1/jobs/{empty}"), 410, "job-damaged")
+        # at run time: a job whose state file gets damaged answers a problem
+        job_id = client.post("/v1/jobs", files=files(make_ply(300))).json()["id"]
+        assert poll(client, job_id)["status"] == "succeeded"
+        (data / "jobs" / job_id / jobfiles.STATE).write_bytes(b"\0\0\0")
+        problem_of(client.get(f"/v1/jobs/{job_id}"), 410, "job-damaged")
+        # the sweeper lives on: a damaged and an expired folder planted now are both handled
+        late_damaged = plant(data, b"{")
+        late_expired = plant(data, expired_job())
+        wait_for(
+            lambda: (
+                not (data / "jobs" / late_expired).exists()
+                and not (data / "jobs" / late_damaged).exists()
+            ),
+            15,
+            "sweeper stopped",
+        )
+        assert '"damaged job folder quarantined"' in srv.log.read_text()
+        text = client.get("/metrics").text
+        assert "scanclean_jobs_quarantined_total 4.0" in text
+        # and a running job still drains on SIGTERM
+        running = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
+        wait_status(client, running, "running")
+    assert stop_server(srv) == 0
+    state = jobfiles.read_state(data / "jobs" / running)
+    assert state is not None
+    assert state.status is JobStatus.SUCCEEDED
+    assert '"service stopped"' in srv.log.read_text()
+
+
+# -- 3. memory ---------------------------------------------------------------------------------
+
+
+def test_memory_budget_refuses_big_jobs_and_caps_workers(tmp_path: Path) -> None:
+    srv = start_server(
+        tmp_path,
+        SCANCLEAN_WORKERS="1",
+        SCANCLEAN_WORKER_MEMORY_BYTES=str(120 * 2**20),
+        SCANCLEAN_TEST_FAULT="exhaust-memory",
+    )
+    try:
+        with srv.client() as client:
+            # refused from its header + params before it runs: 40k points, k = 256
+            params = {"small_scale": {"k": 256}}
+            r = client.post(
+                "/v1/jobs",
+                files={**files(BUNNY.read_bytes()), "params": (None, json.dumps(params))},
+            )
+            body = problem_of(r, 413, "over-memory-budget")
+            assert body["estimated_bytes"] > body["budget_bytes"] == 120 * 2**20
+            assert "MiB" in body["detail"]
+            # a job that overruns its estimate fails as out-of-memory; the worker survives
+            job_id = client.post("/v1/jobs", files=files(make_ply(300))).json()["id"]
+            job = poll(client, job_id)
+            assert job["status"] == "failed"
+            assert job["error"]["type"] == "/problems/out-of-memory", job["error"]
+            assert "120 MiB" in job["error"]["detail"]
+            text = client.get("/metrics").text
+            assert 'scanclean_pool_restarts_total{reason="crashed"} 0.0' in text
+            assert client.get("/readyz").json()["workers_alive"] == 1
+    finally:
+        srv.proc.kill()
+        srv.proc.wait()
+
+
+# -- 5. orphaned workers -----------------------------------------------------------------------
+
+
+def test_workers_die_with_a_killed_server_and_final_states_stay(tmp_path: Path) -> None:
+    srv = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_TEST_FAULT="hang-worker")
+    with srv.client() as client:
+        job_id = client.post("/v1/jobs", files=files(make_ply(300))).json()["id"]
+        wait_status(client, job_id, "running")
+    state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
+    assert state is not None
+    assert state.worker_pid is not None
+    srv.proc.send_signal(signal.SIGKILL)
+    srv.proc.wait()
+    wait_for(lambda: not pid_alive(state.worker_pid or 0), 5, "orphaned worker still alive")
+    again = start_server(tmp_path, SCANCLEAN_WORKERS="1")
+    with again.client() as client:
+        failed = client.get(f"/v1/jobs/{job_id}").json()
+        assert failed["status"] == "failed"
+        assert failed["error"]["type"] == "/problems/server-restarted"
+    assert stop_server(again) == 0
+    # a final state is never replaced, whoever tries
+    job_dir = srv.data_dir / "jobs" / job_id
+    late = state.model_copy(update={"status": JobStatus.SUCCEEDED})
+    assert jobfiles.commit_state(job_dir, late).status is JobStatus.FAILED
+    final = jobfiles.read_state(job_dir)
+    assert final is not None
+    assert final.status is JobStatus.FAILED
+
+
+# -- 6. clean shutdown -------------------------------------------------------------------------
+
+
+def test_sigterm_answers_waiting_clients_and_requeues_within_grace(tmp_path: Path) -> None:
+    grace = 2.0
+    srv = start_server(
+        tmp_path,
+        SCANCLEAN_WORKERS="1",
+        SCANCLEAN_SHUTDOWN_GRACE_S=str(grace),
+        SCANCLEAN_TEST_FAULT="hang-worker",
+    )
+    answers: list[httpx.Response] = []
+
+    def one_shot() -> None:
+        with srv.client() as c:
+            answers.append(c.post("/v1/denoise", files=files(make_ply(300))))
+
+    waiting = threading.Thread(target=one_shot)
+    waiting.start()
+    wait_for(lambda: any((srv.data_dir / "jobs").iterdir()), 20, "no job admitted")
+    job_id = next((srv.data_dir / "jobs").iterdir()).name
+    with srv.client() as client:
+        wait_status(client, job_id, "running")
+    t0 = time.monotonic()
+    assert stop_server(srv) == 0
+    took = time.monotonic() - t0
+    waiting.join(10)
+    assert took < grace + 5, f"exit took {took:.1f} s"
+    body = problem_of(answers[0], 503, "draining")
+    assert body["job_id"] == job_id
+    assert answers[0].headers["retry-after"]
+    state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
+    assert state is not None
+    assert state.status is JobStatus.QUEUED
+    again = start_server(tmp_path, SCANCLEAN_WORKERS="1")
+    with again.client() as client:
+        assert poll(client, job_id)["status"] == "succeeded"
+    assert stop_server(again) == 0
