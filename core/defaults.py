@@ -28,11 +28,33 @@ _LENGTH_RANGE = (1e-6, 1e6)
 _PASSES = (0.5, 1.4)
 #: Smallest automatic k of stage 2.
 _K_MIN = 24
+#: Extents (cloud units) within which float64 squared distances between neighbours neither
+#: underflow nor overflow (their limits are near 1e±154; a margin for dense clouds).
+_EXTENT_RANGE = (1e-140, 1e140)
 #: Largest number of points measure_scale queries.
 _SCALE_SAMPLE = 20_000
 #: A neighbourhood counts as thin (a piece of surface, not of the noise band) when its radius
 #: exceeds this many noise widths.
 _THIN = 5.0
+
+
+def _no_spacing(points: Points) -> DegenerateInputError:
+    """Why no nearest-neighbour distance is positive and finite: the points coincide, or the
+    cloud's scale is beyond float64 (squared distances under- or overflow, near 1e±154)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    if np.array_equal(lo, hi):
+        return DegenerateInputError(
+            "all points coincide: the cloud has no extent", n_points=len(points)
+        )
+    with np.errstate(over="ignore"):
+        extent = float(np.max(hi - lo))
+    return DegenerateInputError(
+        f"the point spacing cannot be measured: the cloud spans {extent:.3g} units, and at "
+        "this scale squared distances between neighbours "
+        f"{'overflow' if extent > 1 else 'underflow'} float64; rescale the coordinates "
+        "(e.g. to millimetres or metres)",
+        n_points=len(points),
+    )
 
 
 def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
@@ -57,7 +79,8 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
     Raises
     ------
     DegenerateInputError
-        When all points coincide.
+        When all points coincide, or when their scale is beyond float64 (no positive, finite
+        neighbour distance).
 
     Notes
     -----
@@ -66,13 +89,19 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
     """
     stride = -(-len(points) // _SCALE_SAMPLE)
     sample = points[::stride]
+    # Refuse a scale beyond float64 before the neighbour query: there squared distances
+    # under- or overflow, the tree cannot prune and the query takes seconds for nothing. The
+    # central 98 % of the sample decides, so one stray point at 1e308 does not.
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo, hi = np.percentile(sample, [1, 99], axis=0)
+        core_extent = float(np.max(hi - lo))
+    if core_extent > 0 and not _EXTENT_RANGE[0] <= core_extent <= _EXTENT_RANGE[1]:
+        raise _no_spacing(points)
     dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
     others = dist[:, 1:]
     nearest = np.where(others > 0, others, np.inf).min(axis=1)
     if not np.isfinite(nearest).any():
-        raise DegenerateInputError(
-            "all points coincide: the cloud has no extent", n_points=len(points)
-        )
+        raise _no_spacing(points)
     spacing = float(np.median(nearest[np.isfinite(nearest)]))
     noise = 0.0
     for k in _SCALE_K:

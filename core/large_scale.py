@@ -127,6 +127,14 @@ def remove_large_scale_noise(
     sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
     """
     dist, idx = knn(tree, points, SPHERE_CAP)
+    # Distances to a point near the float64 limit (1e308) overflow to inf, and the tree reports
+    # such neighbours as missing (index n). Point those slots at the point itself (their
+    # distance stays inf, so they are never inside a sphere); a point with no finite
+    # neighbour at all is as far from the cloud as a point can be: an outlier.
+    missing = idx >= len(points)
+    unreachable = missing[:, 1] if idx.shape[1] > 1 else np.zeros(len(points), np.bool_)
+    if missing.any():
+        idx = np.where(missing, np.arange(len(points), dtype=idx.dtype)[:, None], idx)
     if local_factor > 0:
         # Where a scan thins out (a stereo or ToF scan far from the sensor) the sphere widens
         # to local_factor local spacings — the median nearest-neighbour distance of the 8
@@ -144,7 +152,7 @@ def remove_large_scale_noise(
     counts = inside.sum(axis=1).astype(np.int64) - 1
     if min_neighbors is None:
         min_neighbors = max(2, int(min_neighbors_fraction * float(np.median(counts))))
-    outlier = counts < min_neighbors
+    outlier = (counts < min_neighbors) | unreachable
     kept = np.flatnonzero(~outlier)
     mapped = points.copy()
     for part in chunks(len(kept), _FCM_CHUNK):

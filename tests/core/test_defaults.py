@@ -89,3 +89,16 @@ def test_lengths_that_do_not_fit_the_cloud_are_rejected(radius: float) -> None:
 def test_lengths_that_fit_pass() -> None:
     params = DenoiseParams(large_scale=LargeScaleParams(radius=0.05))
     check_lengths(params, Scale(spacing=0.01, noise=0.001), diagonal=10.0)
+
+
+@pytest.mark.parametrize(("factor", "word"), [(1e200, "overflow"), (1e-200, "underflow")])
+def test_a_scale_beyond_float64_is_named_not_called_coincident(factor: float, word: str) -> None:
+    points = _grid(0.25) * factor  # distinct points whose squared distances leave float64
+    with pytest.raises(DegenerateInputError, match=f"spacing cannot be measured.*{word}"):
+        measure_scale(points, build_tree(points))
+
+
+def test_coincident_points_are_still_called_coincident() -> None:
+    points = np.ones((50, 3))
+    with pytest.raises(DegenerateInputError, match="all points coincide"):
+        measure_scale(points, build_tree(points))

@@ -196,3 +196,10 @@ def test_every_section_forbids_extras_and_has_a_docstring(model: type[BaseModel]
     assert model.__doc__
     with pytest.raises(ValidationError, match="Extra inputs are not permitted"):
         model.model_validate({"nonsense": 1})
+
+
+@pytest.mark.parametrize("text", ["Infinity", "-Infinity", "NaN", "1e400"])
+def test_non_finite_numbers_are_refused_naming_the_field(text: str) -> None:
+    with pytest.raises(ValidationError, match="large_scale.radius") as info:
+        DenoiseParams.model_validate_json('{"large_scale": {"radius": %s}}' % text)
+    assert info.value.errors()[0]["type"] == "finite_number"
