@@ -200,6 +200,6 @@ def test_every_section_forbids_extras_and_has_a_docstring(model: type[BaseModel]
 
 @pytest.mark.parametrize("text", ["Infinity", "-Infinity", "NaN", "1e400"])
 def test_non_finite_numbers_are_refused_naming_the_field(text: str) -> None:
-    with pytest.raises(ValidationError, match="large_scale.radius") as info:
-        DenoiseParams.model_validate_json('{"large_scale": {"radius": %s}}' % text)
+    with pytest.raises(ValidationError, match=r"large_scale\.radius") as info:
+        DenoiseParams.model_validate_json(f'{{"large_scale": {{"radius": {text}}}}}')
     assert info.value.errors()[0]["type"] == "finite_number"
