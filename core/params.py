@@ -22,7 +22,7 @@ USER_DATA_MAX_BYTES = 4096
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class LargeScaleParams(_Model):
