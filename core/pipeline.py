@@ -136,7 +136,9 @@ def denoise(
     points : (n, 3) array_like of float
         Coordinates in any unit; rows with NaN/Inf are labelled ``invalid``.
     params : DenoiseParams, optional
-        Defaults derived from the cloud's own spacing when omitted.
+        Defaults derived from the cloud's own spacing when omitted. A
+        :class:`~core.params.ResolvedParams` is used as it is, scale included, without
+        measuring (every tile of :mod:`core.tiling` runs with the whole cloud's parameters).
     progress : callable(stage, fraction), optional
         Called with ``stage`` in {"large_scale", "small_scale"} and a fraction in [0, 1].
 
@@ -165,11 +167,16 @@ def denoise(
     source = source[build_tree(arr[source]).indices]
     work = arr[source]
 
-    # 2. Measure; resolve the defaults that depend only on the input.
+    # 2. Measure; resolve the defaults that depend only on the input. A tile of a tiled run
+    # (core.tiling) comes with parameters resolved on the whole cloud, and keeps them.
     tree = build_tree(work)  # serves the measurement and stage 1 (same points)
-    scale, radius12 = measure_scale(work, tree)
-    check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
-    resolved = resolve_params(params, scale, radius12, len(work))
+    if isinstance(params, ResolvedParams):
+        resolved = params
+    else:
+        scale, radius12 = measure_scale(work, tree)
+        check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
+        resolved = resolve_params(params, scale, radius12, len(work))
+    scale = resolved.scale
     timings["scale"] = _ms(clock)
 
     # 3. Stage 1: count test and FCM mapping.
@@ -248,6 +255,37 @@ def denoise(
         counts=counts,
         timings_ms=timings,
     )
+
+
+def resolve_stage_params(points: Points, resolved: ResolvedParams) -> ResolvedParams:
+    """Fill the parameters :func:`denoise` derives from stage 1's output, measured on ``points``.
+
+    These are ``large_scale.min_neighbors`` (from the median sphere count) and the stage-2
+    widths of :func:`core.defaults.resolve_widths` (from the first pass's neighbourhoods);
+    :mod:`core.tiling` measures them once, on a sample of the cloud, for every tile.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+        Finite points, n ≥ MIN_POINTS.
+    resolved : ResolvedParams
+        Scale and input-derived parameters already filled (:func:`core.defaults.resolve_params`).
+
+    Returns
+    -------
+    ResolvedParams
+        ``resolved`` with those fields filled (stages that are off are left as they are).
+    """
+    if resolved.large_scale.enabled:
+        mapped, outlier, _, resolved = _stage_one(points, build_tree(points), resolved)
+        points = mapped[~outlier]
+    ss = resolved.small_scale
+    assert ss.k is not None  # filled by resolve_params
+    if ss.enabled and len(points) > ss.k:
+        dist, idx = knn(build_tree(points), points, ss.k)
+        frames = local_frames(points, idx)
+        ss = resolve_widths(ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx)
+    return resolved.model_copy(update={"small_scale": ss})
 
 
 def _scatter(values: Points, rows: Indices, like: Points) -> Points:

@@ -1,0 +1,105 @@
+"""core.tiling: the plan partitions the cloud, halos cover the dependence, and a tiled run
+agrees with the untiled one (issue 8 §2: labels equal on ≥ 99.9 % of points, positions within
+0.01 s̄ on ≥ 99.9 %), segments crossing borders are merged, and the memory estimate grows.
+
+The agreement test uses 40k points in tiles of 8k (the issue asks for ~200k; that takes about
+a minute on two shared cores, so the same criterion is checked on a smaller cloud; the 1M row
+is ``python -m bench.tiling``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanclean.core.params import DenoiseParams
+from scanclean.core.pipeline import Label, denoise
+from scanclean.core.synthetic import make_scan
+from scanclean.core.tiling import (
+    agreement,
+    denoise_tiled,
+    estimate_peak_bytes,
+    plan_tiles,
+    run_tiles,
+    tile_points_for_budget,
+)
+
+
+def test_tiled_run_agrees_with_untiled(rng: np.random.Generator) -> None:
+    scan = make_scan("torus", 40_000, noise=0.0005, outliers=0.01, rng=rng)
+    plan = plan_tiles(scan.points, tile_points=8_000)
+    assert len(plan.tiles) >= 5
+    tiled = run_tiles(scan.points, plan)
+    untiled = denoise(scan.points)
+    found = agreement(scan.points, plan, untiled, tiled)
+    assert found.labels >= 0.999, found
+    assert found.positions >= 0.999, found
+    # Segments crossing tile borders are merged: as many as untiled (the torus is one or a
+    # few smooth pieces, and no tile border may cut one into two).
+    assert found.segments[1] == found.segments[0], found
+    assert tiled.params == plan.params
+    assert tiled.counts["kept"] + tiled.counts["outlier"] == len(scan.points)
+
+
+def test_plan_partitions_the_finite_rows_and_halos_cover_the_margin(
+    rng: np.random.Generator,
+) -> None:
+    points = rng.uniform(0, 1, size=(12_000, 3))
+    points[:, 2] *= 0.01  # a thin slab: a surface-like cloud
+    points[[5, 77]] = np.nan
+    plan = plan_tiles(points, DenoiseParams(small_scale={"k": 12}), tile_points=2_000)
+    owned = np.concatenate([t.owned for t in plan.tiles])
+    assert np.array_equal(np.sort(owned), np.setdiff1d(np.arange(12_000), [5, 77]))
+    assert all(len(t.owned) <= 2_000 for t in plan.tiles)
+    for tile in plan.tiles:
+        assert not np.intersect1d(tile.owned, tile.halo).size
+        # Every finite point within the halo width of an owned point is in the tile.
+        mine = np.union1d(tile.owned, tile.halo)
+        others = np.setdiff1d(owned, mine)
+        gap = np.min(
+            np.linalg.norm(points[others][:, None] - points[tile.owned][None, ::7], axis=2)
+        )
+        assert gap > plan.halo
+
+
+def test_segments_are_global_across_tiles(rng: np.random.Generator) -> None:
+    # A gently noisy plane is one segment untiled; cut into tiles, the union-find over the
+    # halo correspondences must give one segment again.
+    xy = rng.uniform(0, 1, size=(20_000, 2))
+    points = np.column_stack([xy, 0.0005 * rng.standard_normal(20_000)])
+    result = denoise_tiled(points, tile_points=3_000)
+    assert result.counts["tiles"] >= 6
+    assert np.unique(result.segments).size == denoise(points).counts["segments"]
+
+
+def test_invalid_rows_are_labelled_and_everything_else_owned(rng: np.random.Generator) -> None:
+    points = make_scan("sphere", 6_000, noise=0.002, rng=rng).points
+    points[[0, 10, 20]] = [np.inf, 0, 0]
+    result = denoise_tiled(points, tile_points=2_000)
+    assert np.all(result.labels[[0, 10, 20]] == Label.INVALID)
+    assert result.counts["invalid"] == 3
+    assert np.all(np.diff(result.source_index) > 0)
+    assert np.all(np.isfinite(result.points))
+    assert np.allclose(np.linalg.norm(result.normals, axis=1), 1.0)
+
+
+def test_memory_estimate_and_budget() -> None:
+    small, big = estimate_peak_bytes(10**6), estimate_peak_bytes(10**7)
+    assert big > 5 * small
+    assert estimate_peak_bytes(10**6, DenoiseParams(small_scale={"k": 64})) > estimate_peak_bytes(
+        10**6, DenoiseParams(small_scale={"k": 24})
+    )
+    assert tile_points_for_budget(10**5, 2**32) is None
+    tile = tile_points_for_budget(10**7, 3 * 2**30)
+    assert tile is not None
+    assert 10**5 < tile < 10**7
+    assert estimate_peak_bytes(2 * tile) <= 3 * 2**30
+    with pytest.raises(ValueError, match="too small"):
+        tile_points_for_budget(10**8, 2**30)
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        plan_tiles(np.zeros((10, 2)), tile_points=1000)
+    with pytest.raises(ValueError, match="at least 1000"):
+        plan_tiles(np.zeros((10, 3)), tile_points=10)
