@@ -48,7 +48,7 @@ from scanclean.core.features import local_frames, orient_outward
 from scanclean.core.large_scale import remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
-from scanclean.core.params import DenoiseParams, ResolvedParams, SmallScaleParams
+from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
 from scanclean.core.plyio import PlyCloud
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
@@ -418,7 +418,12 @@ def denoise_cloud(
     """
     params = params or DenoiseParams()
     result = denoise(cloud.points(), params, progress=progress)
-    out_params = params.output
+    return cloud_output(cloud, result, params.output), result
+
+
+def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> PlyCloud:
+    """The cloud to write for ``result`` (see :func:`denoise_cloud`), from :func:`denoise` or a
+    tiled run (:func:`core.tiling.denoise_tiled`) of ``cloud.points()``."""
     n = cloud.vertex_count
     if out_params.removed == "drop":
         out = cloud.take_vertices(result.source_index).with_points(result.points)
@@ -445,7 +450,7 @@ def denoise_cloud(
     out = out.with_vertex_properties(extra)
     if out_params.encoding != "same":
         out = out.with_encoding(out_params.encoding)
-    return out, result
+    return out
 
 
 def _ms(start: float) -> float:

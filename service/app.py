@@ -38,7 +38,17 @@ ExecutorFactory = Callable[[Settings, Metrics], Executor]
 
 
 def default_executor(settings: Settings, metrics: Metrics) -> Executor:
-    """The local process pool, sized by the settings."""
+    """The Dask back end when ``dask_scheduler`` is set, else the local process pool."""
+    if settings.dask_scheduler:
+        from scanclean.service.executors.dask import DaskExecutor  # the optional 'dask' extra
+
+        return DaskExecutor(
+            settings.dask_scheduler,
+            queue_size=settings.queue_size,
+            job_timeout_s=settings.job_timeout_s,
+            memory_budget_bytes=settings.memory_budget_bytes,
+            metrics=metrics,
+        )
     return ProcessPool(
         settings.workers,
         settings.queue_size,

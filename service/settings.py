@@ -58,6 +58,18 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = Field(
         "info", description="Level of the JSON-lines log."
     )
+    dask_scheduler: str = Field(
+        "",
+        description="Address of a dask.distributed scheduler (tcp://host:port): jobs run on "
+        "that cluster instead of the local worker pool (needs the 'dask' extra). Empty: the "
+        "local pool.",
+    )
+    memory_budget_bytes: int = Field(
+        3 * 1024**3,
+        ge=256 * 1024**2,
+        description="Memory a job may use on one Dask worker: a scan estimated above it is "
+        "processed in tiles (core.tiling). Used by the Dask back end.",
+    )
     test_fault: TestFault = Field(
         "",
         description="TEST ONLY. 'crash-worker': the worker os._exit()s mid-job; "

@@ -1,0 +1,373 @@
+"""The Dask back end: jobs run on an existing ``dask.distributed`` cluster (DESIGN §6).
+
+Selected by ``SCANCLEAN_DASK_SCHEDULER=tcp://host:port``. Nothing is shared on disk: the
+service reads the job's ``input.ply`` and ``params.json`` and ships their bytes to the
+cluster; one task (:func:`run_shipped_job`) parses, denoises and writes the result PLY in
+memory and returns the bytes, which the service writes into the job folder. A scan whose
+estimated memory exceeds the budget (:func:`core.tiling.tile_points_for_budget`) is tiled
+inside that task: its tiles fan out over the cluster as separate tasks
+(:func:`dask_tile_map`, the job task seceding from its worker thread while it waits) and are
+stitched back (:mod:`core.tiling`).
+
+Where this back end differs from the local pool (README, "Dask")
+-----------------------------------------------------------------
+* Cancel: a running Dask task cannot be interrupted. The job is marked cancelled at once,
+  the task is released (``Client.cancel``) and whatever it returns is discarded.
+* Timeout: the same wall-clock limit from submission; past it the job fails ``timed-out``
+  and its task is released as on cancel.
+* A lost Dask worker: the scheduler re-runs its tasks elsewhere (up to Dask's
+  ``allowed-failures``); beyond that the job fails ``worker-crashed`` naming Dask's reason.
+* Progress: reported as running until done (the workers have no path to ``progress.json``).
+* Readiness: ``workers_alive`` is the number of Dask workers the scheduler knows, 0 when the
+  scheduler cannot be reached (``/readyz`` then answers 503); jobs submitted meanwhile get 503.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import io
+import json
+import logging
+import resource
+import tempfile
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from prometheus_client import Counter, Gauge
+
+from scanclean.service import jobfiles
+from scanclean.service.executors import ExecutorClosedError, Outcome, PoolStats, QueueFullError
+from scanclean.service.jobfiles import JobStatus
+from scanclean.service.metrics import Metrics
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+    from scanclean.core.tiling import TileMap, TileResult
+
+log = logging.getLogger("scanclean.executor")
+
+#: How often the supervisor looks at a job (cancel, timeout) and the monitor at the cluster.
+_POLL_S = 0.2
+_MONITOR_S = 1.0
+#: Seconds to wait for the scheduler when connecting or asking it something.
+_CONNECT_TIMEOUT_S = 3.0
+
+
+def run_shipped_job(
+    ply: bytes, params_json: bytes, job_id: str, budget_bytes: int
+) -> dict[str, Any]:
+    """The job task: denoise one scan given as bytes; return the job folder's files as bytes.
+
+    Runs on a Dask worker. Library errors become ``{"status": "failed", "error": problem}``
+    (the same problem documents as the local pool's worker); anything else raises, and the
+    service reports the job ``worker-crashed`` with the exception's text.
+
+    Returns
+    -------
+    dict
+        ``status`` ("succeeded" / "failed"), ``error`` (problem or None), ``files`` (name →
+        bytes: ``result.ply``, ``labels.npy``, ``stats.json``).
+    """
+    import numpy as np
+
+    from scanclean.core.errors import ScancleanError
+    from scanclean.core.params import DenoiseParams
+    from scanclean.core.pipeline import cloud_output, denoise
+    from scanclean.core.plyio import read_ply, write_ply
+    from scanclean.core.tiling import denoise_tiled, tile_points_for_budget
+    from scanclean.service.problems import problem_from_core
+
+    try:
+        params = DenoiseParams.model_validate_json(params_json)
+        with tempfile.TemporaryDirectory(prefix="scanclean-") as tmp:
+            source, target = Path(tmp, jobfiles.INPUT), Path(tmp, jobfiles.RESULT)
+            source.write_bytes(ply)
+            cloud = read_ply(source)
+            points = cloud.points()
+            tile_points = tile_points_for_budget(len(points), budget_bytes, params)
+            if tile_points is None:
+                result = denoise(points, params)
+            else:
+                result = denoise_tiled(
+                    points, params, tile_points=tile_points, map_tiles=dask_tile_map()
+                )
+            out = cloud_output(cloud, result, params.output)
+            write_ply(target, out)
+            result_bytes = target.read_bytes()
+    except ScancleanError as exc:
+        return {"status": "failed", "error": problem_from_core(exc, job_id=job_id), "files": {}}
+    labels = io.BytesIO()
+    np.save(labels, np.asarray(result.labels, np.uint8))
+    stats = {
+        "counts": {k: int(v) for k, v in result.counts.items()},
+        "timings_ms": {k: float(v) for k, v in result.timings_ms.items()},
+        "output_points": int(out.vertex_count),
+        # The Dask worker process's peak so far (it may have run other tasks before).
+        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "resolved_params": result.params.model_dump(mode="json"),
+        "backend": "dask",
+    }
+    files = {
+        jobfiles.RESULT: result_bytes,
+        jobfiles.LABELS: labels.getvalue(),
+        jobfiles.STATS: json.dumps(stats).encode(),
+    }
+    return {"status": "succeeded", "error": None, "files": files}
+
+
+def dask_tile_map(client: Client | None = None) -> TileMap:
+    """A ``map_tiles`` for :func:`core.tiling.run_tiles` that runs each tile as a Dask task.
+
+    Tiles are scattered to the workers (never through the scheduler), mapped with
+    :func:`core.tiling.process_tile` and gathered in order. Without ``client`` it must be
+    called inside a Dask task: it then uses :func:`distributed.worker_client`, which secedes
+    the task from its worker thread while the tiles run, so a one-thread worker can run them.
+    """
+    import distributed
+
+    def run(
+        client: Client, fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]
+    ) -> list[TileResult]:
+        data = client.scatter(list(tiles))
+        futures = client.map(fn, data, *[list(r) for r in rest], pure=False)
+        return list(client.gather(futures))
+
+    def map_tiles(fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]) -> Iterator[TileResult]:
+        if client is not None:
+            return iter(run(client, fn, tiles, *rest))
+        with distributed.worker_client() as inner:
+            return iter(run(inner, fn, tiles, *rest))
+
+    return map_tiles
+
+
+@dataclass
+class _Job:
+    job_id: str
+    job_dir: Path
+    future: Future[Outcome] = field(default_factory=Future)
+    cancel_requested: bool = False
+
+
+class DaskExecutor:
+    """The executor seam on a ``dask.distributed`` cluster (see the module docstring).
+
+    Parameters
+    ----------
+    address : str
+        The scheduler, e.g. ``tcp://10.0.0.5:8786``.
+    queue_size : int
+        Jobs that may wait beyond one per Dask worker thread.
+    job_timeout_s : float
+        Wall-clock limit of a job, from submission.
+    memory_budget_bytes : int
+        Per-task memory budget: a job estimated above it is tiled.
+    metrics : Metrics, optional
+        Registers the back end's own metrics (``scanclean_backend_info``,
+        ``scanclean_dask_workers``, ``scanclean_dask_jobs``) in its registry.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        *,
+        queue_size: int,
+        job_timeout_s: float,
+        memory_budget_bytes: int,
+        metrics: Metrics | None = None,
+    ) -> None:
+        self.address = address
+        self._queue_size = queue_size
+        self._timeout_s = job_timeout_s
+        self._budget = memory_budget_bytes
+        self._client: Client | None = None
+        self._jobs: dict[str, _Job] = {}
+        self._lock = threading.Lock()
+        self._closing = False
+        self._stop = threading.Event()
+        self._workers = 0
+        self._threads = 0
+        self._monitor: threading.Thread | None = None
+        self._outcomes: Counter | None = None
+        if metrics is not None:
+            info = Gauge(
+                "scanclean_backend_info", "The executor back end in use.", ["backend", "address"],
+                registry=metrics.registry,
+            )  # fmt: skip
+            info.labels("dask", address).set(1)
+            Gauge(
+                "scanclean_dask_workers", "Dask workers the scheduler knows (0: unreachable).",
+                registry=metrics.registry,
+            ).set_function(lambda: float(self._workers))  # fmt: skip
+            self._outcomes = Counter(
+                "scanclean_dask_jobs", "Jobs that ended on the Dask back end, by outcome.",
+                ["outcome"], registry=metrics.registry,
+            )  # fmt: skip
+
+    # -- the seam -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Connect to the scheduler (a failure is logged: the monitor keeps retrying)."""
+        if self._monitor is not None:
+            return
+        self._connect()
+        self._monitor = threading.Thread(target=self._watch, name="dask-monitor", daemon=True)
+        self._monitor.start()
+
+    def submit(self, job_id: str, job_dir: Path) -> Future[Outcome]:
+        """Ship the job to the cluster (see :class:`~service.executors.Executor`).
+
+        Raises
+        ------
+        QueueFullError
+            No room, or the scheduler is unreachable (the service answers 503).
+        ExecutorClosedError
+            After :meth:`shutdown` started.
+        """
+        with self._lock:
+            if self._closing:
+                raise ExecutorClosedError("the executor is shutting down")
+            if self._client is None or self._workers == 0:
+                raise QueueFullError(f"the Dask cluster at {self.address} is unreachable")
+            if len(self._jobs) >= self._queue_size + max(self._threads, 1):
+                raise QueueFullError(f"{len(self._jobs)} jobs queued or running on Dask")
+            job = _Job(job_id, Path(job_dir))
+            self._jobs[job_id] = job
+        job.future.set_running_or_notify_cancel()
+        threading.Thread(target=self._supervise, args=(job,), name=f"dask-{job_id}").start()
+        return job.future
+
+    def cancel(self, job_id: str) -> bool:
+        """Mark the job cancelled; its task is released and its result discarded."""
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is None:
+                return False
+            job.cancel_requested = True
+            return True
+
+    def shutdown(self, *, grace_s: float = 0.0) -> None:
+        """Stop admitting; wait up to ``grace_s`` for running jobs; cancel the rest."""
+        with self._lock:
+            self._closing = True
+            jobs = list(self._jobs.values())
+        concurrent.futures.wait([j.future for j in jobs], timeout=grace_s)
+        for job in jobs:
+            job.cancel_requested = True
+        concurrent.futures.wait([j.future for j in jobs], timeout=_CONNECT_TIMEOUT_S)
+        self._stop.set()
+        if self._client is not None:
+            self._client.close(timeout=_CONNECT_TIMEOUT_S)
+
+    def stats(self) -> PoolStats:
+        """Counts from the last look at the cluster (never blocks on the scheduler)."""
+        with self._lock:
+            active = len(self._jobs)
+        running = min(active, self._threads)
+        return PoolStats(self._threads, self._workers, active - running, running)
+
+    # -- inside ---------------------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        from distributed import Client
+
+        try:
+            self._client = Client(self.address, timeout=_CONNECT_TIMEOUT_S, set_as_default=False)
+            self._look()
+        except (OSError, TimeoutError) as exc:
+            log.error("Dask scheduler %s unreachable: %s", self.address, exc)
+
+    def _look(self) -> None:
+        assert self._client is not None
+        info = self._client.scheduler_info(n_workers=-1)
+        workers = info.get("workers", {}).values()
+        self._workers = len(workers)
+        self._threads = sum(int(w.get("nthreads", 1)) for w in workers)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(_MONITOR_S):
+            if self._client is None:
+                self._connect()
+                continue
+            try:
+                self._look()
+            except Exception as exc:  # scheduler gone, restarting, network
+                if self._workers:
+                    log.error("lost the Dask scheduler %s: %s", self.address, exc)
+                self._workers = 0
+
+    def _supervise(self, job: _Job) -> None:
+        try:
+            outcome = self._run(job)
+        except Exception as exc:  # the service must hear of every job
+            log.exception("job %s failed on Dask", job.job_id)
+            outcome = Outcome("crashed")
+            _log_crash(job.job_dir, f"{type(exc).__name__}: {exc}")
+        with self._lock:
+            self._jobs.pop(job.job_id, None)
+        if self._outcomes is not None:
+            self._outcomes.labels(outcome.status or outcome.kind).inc()
+        job.future.set_result(outcome)
+
+    def _run(self, job: _Job) -> Outcome:
+        state = jobfiles.read_state(job.job_dir)
+        if state is None:
+            return Outcome("cancelled")
+        ply = (job.job_dir / jobfiles.INPUT).read_bytes()
+        params = (job.job_dir / jobfiles.PARAMS).read_bytes()
+        assert self._client is not None
+        client = self._client
+        start = time.monotonic()
+        jobfiles.write_state(
+            job.job_dir,
+            state.model_copy(update={"status": JobStatus.RUNNING, "started_at": jobfiles.now()}),
+        )
+        [data] = client.scatter([ply])
+        task = client.submit(
+            run_shipped_job, data, params, job.job_id, self._budget,
+            key=f"scanclean-job-{job.job_id}", pure=False,
+        )  # fmt: skip
+        try:
+            while not task.done():
+                if job.cancel_requested:
+                    return Outcome("cancelled")
+                if time.monotonic() - start > self._timeout_s:
+                    return Outcome("timed-out")
+                time.sleep(_POLL_S)
+            if task.status != "finished":
+                _log_crash(job.job_dir, f"{task.exception()!r}")
+                return Outcome("crashed")
+            answer: dict[str, Any] = task.result()
+        finally:
+            client.cancel([task, data])
+        if job.cancel_requested or not job.job_dir.exists():
+            return Outcome("cancelled")
+        for name, content in answer["files"].items():
+            jobfiles.atomic_write_bytes(job.job_dir / name, content)
+        jobfiles.atomic_write_json(
+            job.job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0}
+        )
+        final = jobfiles.read_state(job.job_dir)
+        if final is None:
+            return Outcome("cancelled")
+        final = final.model_copy(
+            update={
+                "status": JobStatus(answer["status"]),
+                "finished_at": jobfiles.now(),
+                "error": answer["error"],
+            }
+        )
+        jobfiles.write_state(job.job_dir, final)
+        return Outcome("completed", status=answer["status"])
+
+
+def _log_crash(job_dir: Path, reason: str) -> None:
+    """Log Dask's reason for a crashed job (the job store writes the failed state from the
+    outcome, with its own detail)."""
+    log.error("job %s crashed on Dask: %s", job_dir.name, reason)

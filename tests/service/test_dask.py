@@ -1,0 +1,130 @@
+"""The Dask back end on a real loopback cluster (``LocalCluster(processes=True)``): jobs run
+and match the local library, a big scan is tiled over the workers, cancel and timeout end a
+job, an unreachable scheduler makes /readyz fail, and the tile map equals a serial run."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
+
+from scanclean.core.pipeline import denoise
+from scanclean.core.plyio import read_ply
+from scanclean.core.synthetic import make_scan
+from scanclean.core.tiling import plan_tiles, run_tiles
+from scanclean.service import jobfiles
+
+distributed = pytest.importorskip("distributed")
+from scanclean.service.executors.dask import dask_tile_map  # noqa: E402
+
+pytestmark = pytest.mark.anyio
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[str]:
+    """Two one-thread worker processes on loopback; yields the scheduler address."""
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+        dashboard_address=None,
+    ) as local:  # fmt: skip
+        yield local.scheduler_address
+
+
+def big_ply(n: int, seed: int) -> bytes:
+    return make_ply(n, seed=seed, outliers=n // 100, encoding="binary_little_endian")
+
+
+async def test_jobs_run_on_the_cluster_and_match_the_library(cluster: str, tmp_path: Path) -> None:
+    settings = settings_for(tmp_path, dask_scheduler=cluster)
+    async with running_app(settings) as (_, client):
+        ready = (await client.get("/readyz")).json()
+        assert ready["ready"] is True
+        assert ready["workers_alive"] == 2
+        ply = make_ply(800, seed=3)
+        job = (await client.post("/v1/jobs", files=upload(ply))).json()
+        done = await wait_finished(client, job["id"])
+        assert done["status"] == "succeeded", done
+        assert done["stats"]["counts"]["kept"] > 700
+        result = read_ply((await client.get(f"/v1/jobs/{job['id']}/result")).content)
+        local = denoise(read_ply(ply).points())
+        assert result.vertex_count == local.counts["kept"]
+        assert np.allclose(result.points(), local.points, atol=1e-6)
+        bad = (await client.post("/v1/jobs", files=upload(ply[:-300]))).json()
+        failed = await wait_finished(client, bad["id"])
+        assert failed["error"]["type"] == "/problems/malformed-ply"
+        text = (await client.get("/metrics")).text
+        assert 'scanclean_backend_info{address="' + cluster + '",backend="dask"} 1.0' in text
+        assert 'scanclean_dask_jobs_total{outcome="succeeded"} 1.0' in text
+        assert "scanclean_dask_workers 2.0" in text
+
+
+async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path) -> None:
+    # 340 MiB is below the estimate for 40k points, so the job runs in tiles of ~15k.
+    ply = big_ply(40_000, seed=4)
+    settings = settings_for(
+        tmp_path, dask_scheduler=cluster, memory_budget_bytes=340 * 2**20, max_upload_bytes=10**7,
+        max_points=10**5,
+    )  # fmt: skip
+    async with running_app(settings) as (_, client):
+        job = (await client.post("/v1/jobs", files=upload(ply))).json()
+        done = await wait_finished(client, job["id"], timeout=120)
+        assert done["status"] == "succeeded", done
+        assert done["stats"]["counts"]["kept"] > 0
+        stats = jobfiles.read_json(settings.jobs_dir / job["id"] / jobfiles.STATS)
+        assert stats["counts"]["tiles"] >= 2
+        untiled = denoise(read_ply(ply).points())
+        labels = await client.get(
+            f"/v1/jobs/{job['id']}/labels", headers={"Accept": "application/json"}
+        )
+        assert np.mean(np.asarray(labels.json()["labels"]) == untiled.labels) >= 0.999
+
+
+async def test_cancel_and_timeout(cluster: str, tmp_path: Path) -> None:
+    ply = big_ply(30_000, seed=5)
+    settings = settings_for(
+        tmp_path, dask_scheduler=cluster, job_timeout_s=0.5, max_upload_bytes=10**7,
+        max_points=10**5,
+    )  # fmt: skip
+    async with running_app(settings) as (app, client):
+        slow = (await client.post("/v1/jobs", files=upload(ply))).json()
+        failed = await wait_finished(client, slow["id"])
+        assert failed["status"] == "failed"
+        assert failed["error"]["type"] == "/problems/timed-out"
+        doomed = (await client.post("/v1/jobs", files=upload(ply))).json()
+        assert (await client.delete(f"/v1/jobs/{doomed['id']}")).status_code in (202, 204)
+        executor = app.state.store.executor
+        for _ in range(50):  # the supervisor notices within a poll and releases the task
+            if executor.stats().queued + executor.stats().running == 0:
+                break
+            await asyncio.sleep(0.1)
+        assert executor.stats().running == 0
+        assert_problem(await client.get(f"/v1/jobs/{doomed['id']}"), 404, "unknown-job")
+
+
+async def test_an_unreachable_scheduler_is_not_ready(tmp_path: Path) -> None:
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    async with running_app(settings_for(tmp_path, dask_scheduler=address)) as (_, client):
+        ready = await client.get("/readyz")
+        assert ready.status_code == 503
+        assert ready.json()["workers_alive"] == 0
+        refused = await client.post("/v1/jobs", files=upload(make_ply()))
+        assert refused.status_code == 503, refused.text
+
+
+def test_tiles_on_the_cluster_equal_a_serial_run(cluster: str, rng: np.random.Generator) -> None:
+    points = make_scan("sphere", 5_000, noise=0.002, outliers=0.01, rng=rng).points
+    plan = plan_tiles(points, tile_points=1_500)
+    with distributed.Client(cluster, set_as_default=False) as client:
+        remote = run_tiles(points, plan, dask_tile_map(client))
+    serial = run_tiles(points, plan)
+    assert remote.counts == serial.counts
+    assert np.array_equal(remote.labels, serial.labels)
+    assert np.array_equal(remote.points, serial.points)
+    assert np.array_equal(remote.segments, serial.segments)
