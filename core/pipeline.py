@@ -52,7 +52,7 @@ from scanclean.core.features import local_frames, orient_outward
 from scanclean.core.large_scale import remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
-from scanclean.core.params import DenoiseParams, ResolvedParams, SmallScaleParams
+from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
 from scanclean.core.plyio import PlyCloud
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
@@ -162,7 +162,9 @@ def denoise(
     points : (n, 3) array_like of float
         Coordinates in any unit; rows with NaN/Inf are labelled ``invalid``.
     params : DenoiseParams, optional
-        Defaults derived from the cloud's own spacing when omitted.
+        Defaults derived from the cloud's own spacing when omitted. A
+        :class:`~core.params.ResolvedParams` is used as it is, scale included, without
+        measuring (every tile of :mod:`core.tiling` runs with the whole cloud's parameters).
     progress : callable(stage, fraction), optional
         Called with ``stage`` in {"large_scale", "small_scale"} and a fraction in [0, 1].
 
@@ -191,12 +193,17 @@ def denoise(
     source = source[build_tree(arr[source]).indices]
     work = arr[source]
 
-    # 2. Measure; resolve the defaults that depend only on the input.
+    # 2. Measure; resolve the defaults that depend only on the input. A tile of a tiled run
+    # (core.tiling) comes with parameters resolved on the whole cloud, and keeps them.
     tree = build_tree(work)  # serves the measurement and stage 1 (same points)
-    scale, radius12 = measure_scale(work, tree)
-    check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
-    resolved = resolve_params(params, scale, radius12, len(work))
-    resolved = resolved.model_copy(update={"user_data": params.user_data})
+    if isinstance(params, ResolvedParams):
+        resolved = params
+    else:
+        scale, radius12 = measure_scale(work, tree)
+        check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
+        resolved = resolve_params(params, scale, radius12, len(work))
+        resolved = resolved.model_copy(update={"user_data": params.user_data})
+    scale = resolved.scale
     timings["scale"] = _ms(clock)
 
     # 3. Stage 1: count test and FCM mapping.
@@ -292,6 +299,37 @@ def denoise(
         counts=counts,
         timings_ms=timings,
     )
+
+
+def resolve_stage_params(points: Points, resolved: ResolvedParams) -> ResolvedParams:
+    """Fill the parameters :func:`denoise` derives from stage 1's output, measured on ``points``.
+
+    These are ``large_scale.min_neighbors`` (from the median sphere count) and the stage-2
+    widths of :func:`core.defaults.resolve_widths` (from the first pass's neighbourhoods);
+    :mod:`core.tiling` measures them once, on a sample of the cloud, for every tile.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+        Finite points, n ≥ MIN_POINTS.
+    resolved : ResolvedParams
+        Scale and input-derived parameters already filled (:func:`core.defaults.resolve_params`).
+
+    Returns
+    -------
+    ResolvedParams
+        ``resolved`` with those fields filled (stages that are off are left as they are).
+    """
+    if resolved.large_scale.enabled:
+        mapped, outlier, _, resolved = _stage_one(points, build_tree(points), resolved)
+        points = mapped[~outlier]
+    ss = resolved.small_scale
+    assert ss.k is not None  # filled by resolve_params
+    if ss.enabled and len(points) > ss.k:
+        dist, idx = knn(build_tree(points), points, ss.k)
+        frames = local_frames(points, idx)
+        ss = resolve_widths(ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx)
+    return resolved.model_copy(update={"small_scale": ss})
 
 
 def _scatter(values: Points, rows: Indices, like: Points) -> Points:
@@ -426,7 +464,12 @@ def denoise_cloud(
     """
     params = params or DenoiseParams()
     result = denoise(cloud.points(), params, progress=progress)
-    out_params = params.output
+    return cloud_output(cloud, result, params.output), result
+
+
+def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> PlyCloud:
+    """The cloud to write for ``result`` (see :func:`denoise_cloud`), from :func:`denoise` or a
+    tiled run (:func:`core.tiling.denoise_tiled`) of ``cloud.points()``."""
     n = cloud.vertex_count
     if out_params.removed == "drop":
         out = cloud.take_vertices(result.source_index).with_points(result.points)
@@ -456,10 +499,11 @@ def denoise_cloud(
     out = out.with_vertex_properties(extra)
     if out_params.encoding != "same":
         out = out.with_encoding(out_params.encoding)
-    if params.user_data is not None:
-        text = json.dumps(params.user_data, separators=(",", ":"), sort_keys=True)
+    user_data = result.params.user_data
+    if user_data is not None:
+        text = json.dumps(user_data, separators=(",", ":"), sort_keys=True)
         out = replace(out, comments=(*out.comments, f"{USER_DATA_COMMENT} {text}"))
-    return out, result
+    return out
 
 
 def _ms(start: float) -> float:
