@@ -13,10 +13,39 @@ documentation. Kernels are compiled on first use and cached on disk (``cache=Tru
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
+import os
+import sys
+from pathlib import Path
 
+import numba
 import numpy as np
 from numba import njit, prange
+
+
+def _choose_threading_layer() -> None:
+    """Make the compiled kernels safe for programs that fork after calling them.
+
+    numba's default picks GNU OpenMP where it can, and a process that used GNU OpenMP and
+    then forks (``multiprocessing.Pool``, ``ProcessPoolExecutor`` with Python 3.11's default
+    ``fork`` start method) aborts the child or hangs. ``forksafe`` makes numba choose TBB (fork-
+    and thread-safe) when it can load it, else its own ``workqueue`` (fork-safe; one parallel
+    kernel at a time per process). On Linux the ``tbb`` wheel from PyPI puts ``libtbb.so.12``
+    in ``<prefix>/lib``, where the loader does not look outside conda, so it is loaded here by
+    path. ``NUMBA_THREADING_LAYER`` set by the user wins.
+    """
+    if os.environ.get("NUMBA_THREADING_LAYER"):
+        return
+    numba.config.THREADING_LAYER = "forksafe"  # type: ignore[attr-defined]
+    candidate = Path(sys.prefix) / "lib" / "libtbb.so.12"
+    if sys.platform == "linux" and candidate.is_file():
+        with contextlib.suppress(OSError):  # unloadable: numba falls back to workqueue
+            ctypes.CDLL(str(candidate), mode=ctypes.RTLD_GLOBAL)
+
+
+_choose_threading_layer()
 
 
 @njit(parallel=True, cache=True)

@@ -1,24 +1,32 @@
-"""The ``scanclean`` command line: ``denoise``, ``info`` and ``serve``.
+"""The ``scanclean`` command line: ``denoise``, ``info``, ``submit`` and ``serve``.
 
 Commands
 --------
-``scanclean denoise IN.ply -o OUT.ply [--params P.json] [flags]``
+``scanclean denoise IN.ply -o OUT.ply [--params P.json] [flags] [--json]``
     Read, denoise, write. Parameters come from, in increasing priority: the defaults (or the
     paper's literal settings with ``--paper``), the JSON file, then the flags. Everything is
-    validated by :class:`core.params.DenoiseParams`, so errors name the field. Progress goes
-    to stderr (a one-line bar on a terminal, plain lines otherwise, nothing with ``--quiet``);
-    a one-screen summary goes to stdout.
+    validated by :class:`core.params.DenoiseParams`, so errors name the field. ``-`` reads
+    standard input / writes standard output. Progress goes to stderr (a one-line bar with an
+    ETA on a terminal, plain lines otherwise, nothing with ``--quiet``); the summary (a screen
+    of text, or one JSON document with ``--json``) goes to stdout, or to stderr when the cloud
+    itself goes to stdout.
 ``scanclean denoise --example -o OUT.ply``
     The same on the bundled example scan (:func:`core.example_path`).
-``scanclean info IN.ply`` (or ``--example``)
+``scanclean info IN.ply [--json]`` (or ``--example``, or ``-``)
     Header facts, finite / non-finite counts, median spacing and noise estimate.
+``scanclean submit SCAN.ply... --server URL [-o OUT] [--labels L.npy] [--params P.json]``
+    Send scans to a ``scanclean serve`` and fetch the results (:mod:`scanclean._submit`).
 ``scanclean serve ...``
     The HTTP service (``service.cli.serve_main``, imported only when asked for).
 
+Outputs (:mod:`scanclean._files`): a regular file is replaced atomically with the umask's
+permissions, a symlink is written through, a FIFO or a device is written directly.
+
 Exit status: 0 success; 1 the data or the file system failed (malformed PLY, degenerate cloud,
-unreadable input, unwritable output); 2 the command line or the parameters are wrong; 130
-interrupted. Every error is one line ``scanclean: error: ...`` on stderr, never a traceback
-(set ``SCANCLEAN_DEBUG=1`` to get one for an unexpected error).
+unreadable input, unwritable output); 2 the command line or the parameters are wrong; 3 to 6
+for ``submit`` (see :mod:`scanclean._submit`); 130 interrupted. Every error is one line
+``scanclean: error: ...`` on stderr, never a traceback (set ``SCANCLEAN_DEBUG=1`` to get one for
+an unexpected error).
 """
 
 from __future__ import annotations
@@ -28,16 +36,18 @@ import importlib
 import json
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, NoReturn, TextIO, cast, get_args
+from typing import TYPE_CHECKING, Any, NoReturn, TextIO, cast, get_args
 
 import numpy as np
 from pydantic import ValidationError
 
 from scanclean import core
+from scanclean._files import check_writable, is_stdio, read_input, write_output
+from scanclean._progress import PROG, ProgressDisplay
 from scanclean.core._types import Points
 from scanclean.core.errors import (
     DegenerateInputError,
@@ -51,22 +61,68 @@ if TYPE_CHECKING:
     from scanclean.core.pipeline import Result
     from scanclean.core.plyio import PlyCloud
 
-PROG = "scanclean"
+__all__ = ["EXIT_DATA", "EXIT_OK", "EXIT_USAGE", "CliError", "ProgressDisplay", "main"]
+
 #: Exit statuses (see the module docstring).
 EXIT_OK, EXIT_DATA, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 ENCODINGS: tuple[str, ...] = get_args(OutputParams.model_fields["encoding"].annotation)
 
-#: Flag destination -> (dotted parameter path, flag spelling); flags override the JSON file.
-_FLAG_FIELDS: dict[str, tuple[str, str]] = {
-    "radius": ("large_scale.radius", "--radius"),
-    "min_neighbors": ("large_scale.min_neighbors", "--min-neighbors"),
-    "k": ("small_scale.k", "--k"),
-    "passes": ("small_scale.passes", "--passes"),
-    "no_large_scale": ("large_scale.enabled", "--no-large-scale"),
-    "no_small_scale": ("small_scale.enabled", "--no-small-scale"),
-    "keep_removed": ("output.removed", "--keep-removed"),
-    "encoding": ("output.encoding", "--encoding"),
-}
+
+@dataclass(frozen=True)
+class ParamFlag:
+    """A command-line flag that sets one :class:`DenoiseParams` field (overrides ``--params``).
+
+    Attributes
+    ----------
+    flag : str
+        The spelling, e.g. ``--k``.
+    path : str
+        Dotted field path, e.g. ``small_scale.k``.
+    help : str
+    type : callable, optional
+        Converts the argument (flags with a value).
+    const : object, optional
+        The field value a switch (a flag without a value) sets.
+    choices : tuple of str, optional
+    """
+
+    flag: str
+    path: str
+    help: str
+    type: Callable[[str], Any] | None = None
+    const: Any = None
+    choices: tuple[str, ...] | None = None
+
+    @property
+    def dest(self) -> str:
+        """The argparse destination."""
+        return self.flag.lstrip("-").replace("-", "_")
+
+    def add_to(self, parser: argparse.ArgumentParser) -> None:
+        """Declare the flag on ``parser``."""
+        if self.type is None:
+            parser.add_argument(
+                self.flag, dest=self.dest, action="store_const", const=self.const, help=self.help
+            )
+        else:
+            parser.add_argument(
+                self.flag, dest=self.dest, type=self.type, choices=self.choices, help=self.help
+            )
+
+
+#: The parameter flags of ``denoise`` and ``submit``; a new one is one more entry here.
+PARAM_FLAGS: tuple[ParamFlag, ...] = (
+    ParamFlag("--radius", "large_scale.radius", "stage-1 sphere radius (absolute)", float),
+    ParamFlag("--min-neighbors", "large_scale.min_neighbors", "stage-1 count threshold "
+              "(paper: size)", int),
+    ParamFlag("--k", "small_scale.k", "stage-2 neighbours (paper: 12)", int),
+    ParamFlag("--passes", "small_scale.passes", "stage-2 repetitions (1-5)", int),
+    ParamFlag("--no-large-scale", "large_scale.enabled", "skip stage 1", const=False),
+    ParamFlag("--no-small-scale", "small_scale.enabled", "skip stage 2", const=False),
+    ParamFlag("--keep-removed", "output.removed", "write removed points too", const="keep"),
+    ParamFlag("--encoding", "output.encoding", "output encoding (default: same)", str,
+              choices=ENCODINGS),
+)  # fmt: skip
 
 
 class CliError(Exception):
@@ -98,14 +154,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        Exit status: 0 ok, 1 data or I/O error, 2 usage or parameter error, 130 interrupted.
+        Exit status (see the module docstring).
     """
     args_list = list(sys.argv[1:] if argv is None else argv)
     try:
         if args_list[:1] == ["serve"]:
             return _serve(args_list[1:])
         try:
-            args = _build_parser().parse_args(args_list)
+            args = build_parser().parse_args(args_list)
         except SystemExit as exc:  # --help / --version printed and asked to exit
             return exc.code if isinstance(exc.code, int) else EXIT_OK
         command = cast(Callable[[argparse.Namespace], int], args.command)
@@ -133,7 +189,8 @@ def _fail(message: str, status: int) -> int:
     return status
 
 
-def _build_parser() -> _Parser:
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of every command but ``serve`` (which the service parses itself)."""
     parser = _Parser(
         prog=PROG,
         description="Denoise 3D point clouds (Ni, Gu & Wang 2014): outlier removal with fuzzy "
@@ -144,28 +201,32 @@ def _build_parser() -> _Parser:
 
     den = sub.add_parser("denoise", help="denoise a PLY file", description=_DENOISE_HELP)
     den.set_defaults(command=_cmd_denoise)
-    den.add_argument("input", nargs="?", type=Path, metavar="IN.ply", help="input PLY file")
-    den.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.ply")
+    den.add_argument("input", nargs="?", metavar="IN.ply", help="input PLY file ('-': stdin)")
+    den.add_argument("-o", "--output", required=True, metavar="OUT.ply", help="'-': stdout")
     den.add_argument("--example", action="store_true", help="use the bundled example scan")
-    den.add_argument("--params", type=Path, metavar="P.json", help="parameters (JSON object)")
-    den.add_argument("--paper", action="store_true", help="start from the paper's settings")
-    den.add_argument("--radius", type=float, help="stage-1 sphere radius (absolute)")
-    den.add_argument("--min-neighbors", type=int, help="stage-1 count threshold (paper: size)")
-    den.add_argument("--k", type=int, help="stage-2 neighbours (paper: 12)")
-    den.add_argument("--passes", type=int, help="stage-2 repetitions (1-5)")
-    den.add_argument("--no-large-scale", action="store_true", help="skip stage 1")
-    den.add_argument("--no-small-scale", action="store_true", help="skip stage 2")
-    den.add_argument("--keep-removed", action="store_true", help="write removed points too")
-    den.add_argument("--encoding", choices=ENCODINGS, help="output encoding (default: same)")
+    add_params_arguments(den)
+    den.add_argument("--json", action="store_true", help="the summary as one JSON document")
     den.add_argument("-q", "--quiet", action="store_true", help="no progress, no summary")
 
     info = sub.add_parser("info", help="describe a PLY file", description=_INFO_HELP)
     info.set_defaults(command=_cmd_info)
-    info.add_argument("input", nargs="?", type=Path, metavar="IN.ply", help="input PLY file")
+    info.add_argument("input", nargs="?", metavar="IN.ply", help="input PLY file ('-': stdin)")
     info.add_argument("--example", action="store_true", help="describe the bundled example")
+    info.add_argument("--json", action="store_true", help="the report as one JSON document")
 
+    from scanclean import _submit  # the station client; httpx is imported only when it runs
+
+    _submit.add_parser(sub)
     sub.add_parser("serve", help="run the HTTP service (see 'scanclean serve --help')")
     return parser
+
+
+def add_params_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--params``, ``--paper`` and :data:`PARAM_FLAGS` (read back by :func:`build_params`)."""
+    parser.add_argument("--params", type=Path, metavar="P.json", help="parameters (JSON object)")
+    parser.add_argument("--paper", action="store_true", help="start from the paper's settings")
+    for flag in PARAM_FLAGS:
+        flag.add_to(parser)
 
 
 _DENOISE_HELP = (
@@ -201,16 +262,18 @@ def _serve(argv: list[str]) -> int:
 def _cmd_denoise(args: argparse.Namespace) -> int:
     source = _source(args)
     params = build_params(args)
-    target: Path = args.output
-    # Fail before the work, not after it, when OUT.ply cannot be written.
-    if target.is_dir() or not target.parent.is_dir():
-        problem = "is a directory" if target.is_dir() else "its folder does not exist"
-        raise CliError(f"cannot write {target}: {problem}", EXIT_DATA)
+    target = str(args.output)
+    try:  # fail before the work, not after it, when OUT.ply cannot be written
+        check_writable(target)
+    except OSError as exc:
+        raise CliError(f"cannot write {target}: {exc.strerror}", EXIT_DATA) from exc
+    # With the cloud on stdout, everything else goes to stderr.
+    report: TextIO = sys.stderr if is_stdio(target) else sys.stdout
     display = ProgressDisplay(sys.stderr, enabled=not args.quiet)
 
     # 1. Read.
     clock = time.perf_counter()
-    cloud = _read(source)
+    cloud, _ = _read(source)
     read_ms = _ms(clock)
 
     # 2. Denoise (``out`` carries the output encoding asked for).
@@ -221,13 +284,19 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     finally:
         display.close()
 
-    # 3. Write, atomically: a failed run never leaves a half-written OUT.ply.
+    # 3. Write (atomically for a regular file: a failed run never leaves half a file).
     clock = time.perf_counter()
-    _write_atomic(target, core.ply_bytes(out))
+    try:
+        write_output(target, core.ply_bytes(out))
+    except OSError as exc:
+        raise CliError(f"cannot write {target}: {exc.strerror or exc}", EXIT_DATA) from exc
     write_ms = _ms(clock)
 
-    if not args.quiet:
-        print(denoise_summary(source, target, out, result, read_ms, write_ms))
+    run = DenoiseRun(source, target, out, result, read_ms, write_ms)
+    if args.json:
+        print(json.dumps(denoise_document(run), indent=2), file=report)
+    elif not args.quiet:
+        print(denoise_summary(run), file=report)
     return EXIT_OK
 
 
@@ -241,28 +310,24 @@ def build_params(args: argparse.Namespace) -> DenoiseParams:
     pydantic.ValidationError
         A value is out of bounds or a field is unknown; the message names the field.
     """
+    return DenoiseParams.model_validate(params_tree(args))
+
+
+def params_tree(args: argparse.Namespace) -> dict[str, Any]:
+    """The parameters asked for on the command line, as a JSON object (not yet validated)."""
     tree: dict[str, Any] = (
         DenoiseParams.paper().model_dump(exclude_unset=True) if args.paper else {}
     )
     if args.params is not None:
         _merge(tree, _load_json(args.params))
     flags: dict[str, Any] = {}
-    values = {
-        "radius": args.radius,
-        "min_neighbors": args.min_neighbors,
-        "k": args.k,
-        "passes": args.passes,
-        "no_large_scale": False if args.no_large_scale else None,
-        "no_small_scale": False if args.no_small_scale else None,
-        "keep_removed": "keep" if args.keep_removed else None,
-        "encoding": args.encoding,
-    }
-    for dest, value in values.items():
+    for flag in PARAM_FLAGS:
+        value = getattr(args, flag.dest)
         if value is not None:
-            section, name = _FLAG_FIELDS[dest][0].split(".")
+            section, name = flag.path.split(".")
             flags.setdefault(section, {})[name] = value
     _merge(tree, flags)
-    return DenoiseParams.model_validate(tree)
+    return tree
 
 
 def _load_json(path: Path) -> dict[str, Any]:
@@ -298,7 +363,7 @@ def _kind(value: object) -> str:
 
 
 def _validation_text(exc: ValidationError) -> str:
-    by_path = dict(_FLAG_FIELDS.values())
+    by_path = {flag.path: flag.flag for flag in PARAM_FLAGS}
     parts = []
     for err in exc.errors(include_url=False):
         path = ".".join(str(p) for p in err["loc"]) or "(root)"
@@ -308,34 +373,31 @@ def _validation_text(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file next to ``path``, then rename it into place."""
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise CliError(f"cannot write {path}: {exc.strerror or exc}", EXIT_DATA) from exc
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise CliError(f"cannot write {path}: {exc.strerror or exc}", EXIT_DATA) from exc
-        raise
+@dataclass(frozen=True)
+class DenoiseRun:
+    """One ``scanclean denoise``: what was read and written, the result and the I/O times."""
+
+    source: str
+    target: str
+    out: PlyCloud
+    result: Result
+    read_ms: float
+    write_ms: float
+
+    def timings_ms(self) -> dict[str, float]:
+        """Read, each stage, the whole denoise, write (ms)."""
+        t = self.result.timings_ms
+        stages = {name: round(t.get(name, 0.0), 3) for name in _STAGES}
+        total = round(t.get("total", 0.0), 3)
+        return {"read": round(self.read_ms, 3), **stages, "denoise": total,
+                "write": round(self.write_ms, 3)}  # fmt: skip
 
 
-def denoise_summary(
-    source: Path,
-    target: Path,
-    out: PlyCloud,
-    result: Result,
-    read_ms: float,
-    write_ms: float,
-) -> str:
+def denoise_summary(run: DenoiseRun) -> str:
     """The one-screen report printed after ``scanclean denoise``."""
-    c, p = result.counts, result.params
-    ls, ss, t = p.large_scale, p.small_scale, result.timings_ms
+    source, target, out = run.source, run.target, run.out
+    c, p = run.result.counts, run.result.params
+    ls, ss = p.large_scale, p.small_scale
     n = max(c["input"], 1)
     lines = [
         f"{PROG} denoise: {source} -> {target}",
@@ -360,16 +422,31 @@ def denoise_summary(
         )
     else:
         lines.append("stage 2   off")
-    stages = "   ".join(f"{name} {t.get(name, 0.0):.0f}" for name in _STAGES)
-    lines.append(
-        f"time ms   read {read_ms:.0f}   {stages}   denoise {t.get('total', 0.0):.0f}   "
-        f"write {write_ms:.0f}"
-    )
+    timings = "   ".join(f"{name} {ms:.0f}" for name, ms in run.timings_ms().items())
+    lines.append(f"time ms   {timings}")
     lines.append(
         f"output    {out.vertex_count:,} vertices, {out.encoding}, "
         f"properties {' '.join(out.vertex_property_names)}"
     )
     return "\n".join(lines)
+
+
+def denoise_document(run: DenoiseRun) -> dict[str, Any]:
+    """What ``scanclean denoise --json`` prints: the summary as one JSON object."""
+    result, out = run.result, run.out
+    return {
+        "input": run.source,
+        "output": run.target,
+        "counts": {k: int(v) for k, v in result.counts.items()},
+        "scale": {"spacing": result.params.scale.spacing, "noise": result.params.scale.noise},
+        "params": result.params.model_dump(mode="json"),
+        "timings_ms": run.timings_ms(),
+        "written": {
+            "vertices": out.vertex_count,
+            "encoding": out.encoding,
+            "properties": list(out.vertex_property_names),
+        },
+    }
 
 
 _STAGES = ("scale", "large_scale", "small_scale")
@@ -384,71 +461,105 @@ def _g(value: float | None) -> str:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     source = _source(args)
-    cloud = _read(source)
-    print(info_text(source, cloud))
+    cloud, size = _read(source)
+    doc = info_document(source, size, cloud)
+    print(json.dumps(doc, indent=2) if args.json else info_text(doc))
     return EXIT_OK
 
 
-def info_text(source: Path, cloud: PlyCloud) -> str:
-    """The report of ``scanclean info``: header facts, counts, spacing and noise."""
+def info_document(source: str, size: int, cloud: PlyCloud) -> dict[str, Any]:
+    """What ``scanclean info`` reports: header facts, counts, spacing and noise."""
     from scanclean.core.plyio import ListProperty
 
-    size = source.stat().st_size if source.is_file() else 0
-    lines = [f"file      {source} ({size:,} bytes)", f"format    {cloud.encoding} 1.0"]
-    for element in cloud.elements:
-        props = ", ".join(
-            f"list {p.count_type_name} {p.type_name} {p.name}"
-            if isinstance(p, ListProperty)
-            else f"{p.type_name} {p.name}"
-            for p in element.properties
-        )
-        lines.append(f"element   {element.name} {element.count:,}: {props or '(no properties)'}")
-    lines += [f"comment   {text}" for text in cloud.comments]
-    lines += [f"obj_info  {text}" for text in cloud.obj_info]
+    elements = [
+        {
+            "name": element.name,
+            "count": element.count,
+            "properties": [
+                {"name": p.name, "type": f"list {p.count_type_name} {p.type_name}"}
+                if isinstance(p, ListProperty)
+                else {"name": p.name, "type": p.type_name}
+                for p in element.properties
+            ],
+        }
+        for element in cloud.elements
+    ]
     points = cloud.points()
     finite = np.isfinite(points).all(axis=1)
     n_finite = int(finite.sum())
-    lines.append(f"points    {n_finite:,} finite   {len(points) - n_finite:,} NaN/Inf")
-    lines.append(f"spacing   {_spacing_text(points[finite])}")
+    return {
+        "file": source,
+        "bytes": size,
+        "format": cloud.encoding,
+        "elements": elements,
+        "comments": list(cloud.comments),
+        "obj_info": list(cloud.obj_info),
+        "points": {"finite": n_finite, "non_finite": len(points) - n_finite},
+        "scale": _scale(points[finite]),
+    }
+
+
+def info_text(doc: dict[str, Any]) -> str:
+    """The text form of :func:`info_document`."""
+    lines = [f"file      {doc['file']} ({doc['bytes']:,} bytes)", f"format    {doc['format']} 1.0"]
+    for element in doc["elements"]:
+        props = ", ".join(f"{p['type']} {p['name']}" for p in element["properties"])
+        lines.append(
+            f"element   {element['name']} {element['count']:,}: {props or '(no properties)'}"
+        )
+    lines += [f"comment   {text}" for text in doc["comments"]]
+    lines += [f"obj_info  {text}" for text in doc["obj_info"]]
+    pts, scale = doc["points"], doc["scale"]
+    lines.append(f"points    {pts['finite']:,} finite   {pts['non_finite']:,} NaN/Inf")
+    if "spacing" in scale:
+        lines.append(
+            f"spacing   median nearest-neighbour distance {scale['spacing']:.6g}   "
+            f"noise estimate {scale['noise']:.4g}"
+        )
+    else:
+        lines.append(f"spacing   n/a ({scale['unavailable']})")
     return "\n".join(lines)
 
 
-def _spacing_text(points: Points) -> str:
+def _scale(points: Points) -> dict[str, Any]:
     from scanclean.core.defaults import measure_scale
     from scanclean.core.neighbors import build_tree
     from scanclean.core.pipeline import MIN_POINTS
 
     if len(points) < MIN_POINTS:
-        return f"n/a (fewer than {MIN_POINTS} finite points)"
+        return {"unavailable": f"fewer than {MIN_POINTS} finite points"}
     try:
         scale, _ = measure_scale(points, build_tree(points))
     except ScancleanError as exc:
-        return f"n/a ({exc})"
-    return (
-        f"median nearest-neighbour distance {scale.spacing:.6g}   noise estimate {scale.noise:.4g}"
-    )
+        return {"unavailable": str(exc)}
+    return {"spacing": scale.spacing, "noise": scale.noise}
 
 
 # ---------------------------------------------------------------------------------- helpers
 
 
-def _source(args: argparse.Namespace) -> Path:
+def _source(args: argparse.Namespace) -> str:
     if args.example and args.input is not None:
         raise CliError("give either IN.ply or --example, not both", EXIT_USAGE)
     if args.example:
-        return core.example_path()
+        return str(core.example_path())
     if args.input is None:
         raise CliError("missing IN.ply (or --example)", EXIT_USAGE)
-    return cast(Path, args.input)
+    return str(args.input)
 
 
-def _read(path: Path) -> PlyCloud:
+def _read(source: str) -> tuple[PlyCloud, int]:
+    """The cloud in ``source`` (``-``: stdin) and its size in bytes."""
+    if Path(source).is_dir():
+        raise CliError(f"{source}: is a directory, not a PLY file", EXIT_DATA)
     try:
-        return core.read_ply(path)
+        if is_stdio(source):
+            data = read_input(source)
+            return core.read_ply(data), len(data)
+        return core.read_ply(source), Path(source).stat().st_size
     except PlyFormatError as exc:
-        raise CliError(f"{path}: {exc}", EXIT_DATA) from exc
-    except IsADirectoryError as exc:
-        raise CliError(f"{path}: is a directory, not a PLY file", EXIT_DATA) from exc
+        name = "standard input" if is_stdio(source) else source
+        raise CliError(f"{name}: {exc}", EXIT_DATA) from exc
 
 
 def _os_text(exc: BaseException) -> str:
@@ -460,50 +571,3 @@ def _os_text(exc: BaseException) -> str:
 
 def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1000.0
-
-
-class ProgressDisplay:
-    """Progress on a text stream, fed by :func:`core.denoise`'s ``progress(stage, fraction)``.
-
-    On a terminal: one line redrawn with ``\\r`` (a bar, the stage, the elapsed time) and
-    cleared by :meth:`close`. Elsewhere (a log file, a pipe): one plain line per new stage and
-    when a stage completes. Disabled: nothing at all.
-    """
-
-    WIDTH = 24
-
-    def __init__(self, stream: TextIO | IO[str], *, enabled: bool = True) -> None:
-        self._stream = stream
-        self._enabled = enabled
-        isatty = getattr(stream, "isatty", None)
-        self._tty = bool(isatty and isatty())
-        self._start = time.perf_counter()
-        self._last: tuple[str, int] | None = None
-        self._drawn = False
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        if not self._enabled:
-            return
-        percent = round(100 * min(max(fraction, 0.0), 1.0))
-        key = (stage, percent)
-        if key == self._last:
-            return
-        elapsed = time.perf_counter() - self._start
-        if self._tty:
-            filled = self.WIDTH * percent // 100
-            bar = "#" * filled + "-" * (self.WIDTH - filled)
-            self._stream.write(
-                f"\r{PROG}: [{bar}] {percent:3d}% {stage:<12} {elapsed:6.1f} s\x1b[K"
-            )
-            self._drawn = True
-        elif self._last is None or self._last[0] != stage or percent == 100:
-            self._stream.write(f"{PROG}: {stage} {percent}% ({elapsed:.1f} s)\n")
-        self._stream.flush()
-        self._last = key
-
-    def close(self) -> None:
-        """Clear the terminal line (so the summary starts clean)."""
-        if self._enabled and self._tty and self._drawn:
-            self._stream.write("\r\x1b[K")
-            self._stream.flush()
-            self._drawn = False

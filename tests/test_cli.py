@@ -1,12 +1,17 @@
-"""core.cli: ``scanclean denoise / info / serve`` run in-process on temporary files."""
+"""scanclean.cli: ``scanclean denoise / info / serve`` run in-process on temporary files (and in
+a real process where stdin and stdout matter)."""
 
 from __future__ import annotations
 
 import dataclasses
 import io
 import json
+import os
 import re
+import stat
+import subprocess
 import sys
+import threading
 import types
 from collections.abc import Callable
 from pathlib import Path
@@ -17,6 +22,8 @@ import pytest
 from scanclean.cli import ProgressDisplay, main
 from scanclean.core.plyio import PlyCloud, read_ply, write_ply
 from scanclean.core.synthetic import make_scan
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _cloud(rng: np.random.Generator, n: int = 3000, *, nan_rows: int = 0) -> PlyCloud:
@@ -429,3 +436,191 @@ def test_progress_writes_plain_lines_elsewhere_and_nothing_when_disabled() -> No
     off("large_scale", 0.5)
     off.close()
     assert quiet.getvalue() == ""
+
+
+# ------------------------------------------------------------------------- output files
+
+
+def test_a_new_output_honours_the_umask(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    old = os.umask(0o027)
+    try:
+        code, _, err = _run(capsys, "denoise", str(scan_file), "-o", str(tmp_path / "o.ply"), "-q")
+    finally:
+        os.umask(old)
+    assert code == 0, err
+    assert stat.S_IMODE((tmp_path / "o.ply").stat().st_mode) == 0o640  # 0666 & ~0027
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temp left
+
+
+def test_a_replaced_output_keeps_its_mode(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "o.ply"
+    target.write_bytes(b"old")
+    target.chmod(0o604)
+    code, _, err = _run(capsys, "denoise", str(scan_file), "-o", str(target), "-q")
+    assert code == 0, err
+    assert stat.S_IMODE(target.stat().st_mode) == 0o604
+    assert read_ply(target).vertex_count > 0
+
+
+def test_an_output_symlink_is_written_through(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "real").mkdir()
+    real = tmp_path / "real" / "clean.ply"
+    real.write_bytes(b"old")
+    link = tmp_path / "link.ply"
+    link.symlink_to(real)
+    dangling = tmp_path / "dangling.ply"
+    dangling.symlink_to(tmp_path / "real" / "new.ply")
+    for target in (link, dangling):
+        code, _, err = _run(capsys, "denoise", str(scan_file), "-o", str(target), "-q")
+        assert code == 0, err
+        assert target.is_symlink()  # the link stays a link ...
+    assert read_ply(real).vertex_count > 0  # ... and its target got the cloud
+    assert read_ply(tmp_path / "real" / "new.ply").vertex_count > 0
+
+
+def test_a_fifo_output_is_written_into_not_replaced(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fifo = tmp_path / "out.fifo"
+    os.mkfifo(fifo)
+    received: list[bytes] = []
+    reader = threading.Thread(target=lambda: received.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    code, _, err = _run(capsys, "denoise", str(scan_file), "-o", str(fifo), "-q")
+    reader.join(30)
+    assert code == 0, err
+    assert stat.S_ISFIFO(fifo.stat().st_mode)  # still a FIFO, not a regular file
+    assert read_ply(received[0]).vertex_count > 0
+
+
+def test_dev_null_stays_a_device(scan_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    before = os.stat("/dev/null")
+    code, _, err = _run(capsys, "denoise", str(scan_file), "-o", "/dev/null", "-q")
+    assert code == 0, err
+    after = os.stat("/dev/null")
+    assert stat.S_ISCHR(after.st_mode)
+    assert (after.st_ino, after.st_rdev) == (before.st_ino, before.st_rdev)
+
+
+def test_an_unwritable_folder_is_one_line_and_leaves_nothing(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if os.geteuid() == 0:
+        pytest.skip("root may write anywhere")
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o500)
+    try:
+        code, _, err = _run(capsys, "denoise", str(scan_file), "-o", str(folder / "o.ply"))
+    finally:
+        folder.chmod(0o700)
+    assert code == 1
+    assert "cannot write" in _one_error_line(err)
+    assert list(folder.iterdir()) == []
+
+
+# ---------------------------------------------------------------------- stdin and stdout
+
+
+def _run_process(*argv: str, stdin: bytes = b"") -> subprocess.CompletedProcess[bytes]:
+    """``python -m scanclean ...`` in a real process, with real stdin/stdout pipes."""
+    env = os.environ | {
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "scanclean", *argv], input=stdin, capture_output=True, env=env,
+        timeout=300, check=False,
+    )  # fmt: skip
+
+
+def test_denoise_reads_stdin_and_writes_stdout(scan_file: Path) -> None:
+    run = _run_process("denoise", "-", "-o", "-", stdin=scan_file.read_bytes())
+    assert run.returncode == 0, run.stderr.decode()
+    cloud = read_ply(run.stdout)  # stdout is exactly the cloud ...
+    assert cloud.vertex_count > 0
+    assert cloud.vertex_property_names[:4] == ("x", "y", "z", "intensity")
+    err = run.stderr.decode()
+    assert "scanclean denoise: - -> -" in err  # ... the summary went to stderr
+    assert "large_scale 100%" in err
+
+
+def test_denoise_json_to_stderr_when_the_cloud_is_on_stdout(scan_file: Path) -> None:
+    run = _run_process("denoise", str(scan_file), "-o", "-", "--json", "-q")
+    assert run.returncode == 0, run.stderr.decode()
+    assert read_ply(run.stdout).vertex_count == json.loads(run.stderr)["counts"]["kept"]
+
+
+def test_info_reads_stdin(scan_file: Path) -> None:
+    run = _run_process("info", "-", "--json", stdin=scan_file.read_bytes())
+    assert run.returncode == 0, run.stderr.decode()
+    doc = json.loads(run.stdout)
+    assert doc["file"] == "-"
+    assert doc["bytes"] == scan_file.stat().st_size
+    assert doc["elements"][0]["count"] == read_ply(scan_file).vertex_count
+
+
+def test_malformed_stdin_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    run = _run_process("info", "-", stdin=b"hello\n")
+    assert run.returncode == 1
+    lines = run.stderr.decode().strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith("scanclean: error: standard input: ")
+
+
+# ----------------------------------------------------------------------------------- json
+
+
+def test_denoise_json_is_one_document_with_counts_params_timings_and_scale(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    target = tmp_path / "o.ply"
+    code, out, err = _run(
+        capsys, "denoise", str(scan_file), "-o", str(target), "--json", "--k", "20"
+    )
+    assert code == 0, err
+    doc = json.loads(out)  # the whole of stdout is one JSON document
+    assert doc["input"] == str(scan_file)
+    assert doc["output"] == str(target)
+    counts = doc["counts"]
+    assert counts["input"] == read_ply(scan_file).vertex_count
+    assert counts["kept"] == read_ply(target).vertex_count == doc["written"]["vertices"]
+    assert counts["kept"] + counts["outlier"] + counts["invalid"] == counts["input"]
+    assert doc["params"]["small_scale"]["k"] == 20
+    assert doc["params"]["large_scale"]["radius"] > 0  # resolved: absolute lengths
+    assert doc["scale"]["spacing"] == doc["params"]["scale"]["spacing"] > 0
+    assert set(doc["timings_ms"]) == {
+        "read",
+        "scale",
+        "large_scale",
+        "small_scale",
+        "denoise",
+        "write",
+    }
+    assert all(v >= 0 for v in doc["timings_ms"].values())
+    assert "label" in doc["written"]["properties"]
+
+
+def test_info_json(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = tmp_path / "in.ply"
+    write_ply(source, _cloud(rng, 2000, nan_rows=7), encoding="ascii")
+    code, out, err = _run(capsys, "info", str(source), "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["format"] == "ascii"
+    assert doc["bytes"] == source.stat().st_size
+    assert doc["points"] == {"finite": 2093, "non_finite": 7}
+    assert doc["elements"][0]["properties"][3] == {"name": "intensity", "type": "float"}
+    assert doc["comments"] == ["test scan"]
+    assert 0.01 < doc["scale"]["spacing"] < 0.1
+    tiny = tmp_path / "tiny.ply"
+    write_ply(tiny, PlyCloud.from_points(np.zeros((2, 3))))
+    code, out, _ = _run(capsys, "info", str(tiny), "--json")
+    assert "fewer than" in json.loads(out)["scale"]["unavailable"]
