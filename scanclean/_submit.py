@@ -1,0 +1,227 @@
+"""``scanclean submit``: send scans to a ``scanclean serve`` and fetch the results.
+
+``scanclean submit SCAN.ply --server URL [--api-key K] [-o CLEAN.ply] [--labels L.npy]``
+    One scan: upload, wait (progress on stderr), write the cleaned PLY (default
+    ``SCAN.clean.ply`` beside the scan) and, with ``--labels``, one label per input point as
+    ``.npy``.
+``scanclean submit A.ply B.ply 'scans/*.ply' folder/ --server URL [-o DIR] [--labels DIR]``
+    Many scans (files, quoted globs, folders of ``*.ply``), at most ``--jobs`` in flight;
+    ``-o`` and ``--labels`` then name folders.
+
+One line per finished scan on stdout; progress on stderr.
+
+Parameters: ``--params P.json``, ``--paper`` and the same flags as ``denoise``. The key can also
+come from ``SCANCLEAN_API_KEY``. Retries, back-off and idempotency: :mod:`scanclean.client`.
+
+Exit status: 0 every scan done; 1 a scan or a local file is bad (``malformed-ply``,
+``degenerate-input``, ``too-many-points``, ``upload-too-large``, unreadable input, unwritable
+output); 2 usage or parameters (``invalid-params``); 3 the API key was refused
+(``unauthorized``); 4 the service stayed unavailable (overloaded, draining, unreachable) past
+``--max-wait``; 5 the job failed on the service (worker crash, timeout, internal error). With
+several scans the status is the largest of theirs, and every scan is attempted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import glob
+import io
+import os
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from scanclean._files import check_writable, write_output
+from scanclean._progress import PROG, ProgressDisplay
+
+if TYPE_CHECKING:
+    from scanclean.client import JobDocument, Outcome, RemoteError
+
+EXIT_DATA, EXIT_USAGE, EXIT_AUTH, EXIT_UNAVAILABLE, EXIT_JOB_FAILED = 1, 2, 3, 4, 5
+#: Problem types -> exit status (anything else: EXIT_JOB_FAILED).
+_STATUS_OF_KIND = {
+    "malformed-ply": EXIT_DATA,
+    "degenerate-input": EXIT_DATA,
+    "too-many-points": EXIT_DATA,
+    "upload-too-large": EXIT_DATA,
+    "unsupported-media-type": EXIT_DATA,
+    "invalid-params": EXIT_USAGE,
+    "invalid-request": EXIT_USAGE,
+    "idempotency-key-reused": EXIT_USAGE,
+    "unauthorized": EXIT_AUTH,
+    "unavailable": EXIT_UNAVAILABLE,
+    "overloaded": EXIT_UNAVAILABLE,
+    "draining": EXIT_UNAVAILABLE,
+}
+
+
+def exit_status(problem: RemoteError) -> int:
+    """The exit status of ``scanclean submit`` for a problem (see the module docstring)."""
+    return _STATUS_OF_KIND.get(problem.kind, EXIT_JOB_FAILED)
+
+
+_HELP = (
+    "Upload scans to a scanclean service, wait for their jobs (honouring 503 Retry-After, "
+    "riding out restarts) and write the cleaned PLYs and, with --labels, the labels (.npy). "
+    "Several scans: -o and --labels name folders, --jobs bound the scans in flight."
+)
+
+
+def add_parser(sub: Any) -> None:
+    """Declare ``submit`` on the ``scanclean`` sub-command parsers ``sub``."""
+    from scanclean.cli import add_params_arguments
+
+    p = sub.add_parser("submit", help="denoise scans on a scanclean service", description=_HELP)
+    p.set_defaults(command=run)
+    p.add_argument("scans", nargs="+", metavar="SCAN", help="PLY files, globs or folders")
+    p.add_argument("--server", required=True, metavar="URL", help="e.g. http://host:8000")
+    p.add_argument("--api-key", metavar="KEY", help="bearer key (default: $SCANCLEAN_API_KEY)")
+    p.add_argument("-o", "--output", metavar="OUT", help="cleaned PLY (a folder for many scans)")
+    p.add_argument("--labels", metavar="L.npy", help="labels as .npy (a folder for many scans)")
+    add_params_arguments(p)
+    p.add_argument("--jobs", type=int, default=4, metavar="N", help="scans in flight (4)")
+    p.add_argument(
+        "--max-wait",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="seconds to keep retrying an unavailable service, per request (300)",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress")
+
+
+@dataclass(frozen=True)
+class _Task:
+    scan: Path
+    output: Path
+    labels: Path | None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``scanclean submit`` (parsed ``args``); the exit status."""
+    from scanclean.cli import EXIT_OK, CliError, build_params
+
+    params = build_params(args).model_dump_json(exclude_unset=True)
+    if args.jobs < 1:
+        raise CliError("--jobs must be at least 1", EXIT_USAGE)
+    tasks = _tasks(expand_scans(args.scans), args.output, args.labels)
+    for task in tasks:
+        for path in (task.output, task.labels):
+            if path is not None:
+                try:
+                    check_writable(path)
+                except OSError as exc:
+                    raise CliError(f"cannot write {path}: {exc.strerror}", EXIT_DATA) from exc
+    api_key = args.api_key or os.environ.get("SCANCLEAN_API_KEY") or None
+    statuses = asyncio.run(_submit_all(tasks, args, api_key, params))
+    return max(statuses, default=EXIT_OK)
+
+
+def expand_scans(patterns: Iterable[str]) -> list[Path]:
+    """Files named, matched by a glob, or ``*.ply`` in a folder, in order, each once."""
+    from scanclean.cli import CliError
+
+    found: dict[Path, None] = {}
+    for pattern in patterns:
+        path = Path(pattern)
+        if path.is_dir():
+            matches = sorted(path.glob("*.ply"))
+        elif glob.has_magic(pattern):
+            matches = sorted(Path(m) for m in glob.glob(pattern, recursive=True))
+        else:
+            matches = [path]
+        if not matches:
+            raise CliError(f"{pattern}: no PLY file there", EXIT_DATA)
+        found.update(dict.fromkeys(matches))
+    return list(found)
+
+
+def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_Task]:
+    from scanclean.cli import CliError
+
+    if len(scans) == 1 and not (output and Path(output).is_dir()):
+        scan = scans[0]
+        out = Path(output) if output else scan.with_name(f"{scan.stem}.clean.ply")
+        return [_Task(scan, out, Path(labels) if labels else None)]
+    for name, folder in (("-o", output), ("--labels", labels)):
+        if folder is not None and not Path(folder).is_dir():
+            raise CliError(f"with several scans {name} must be an existing folder", EXIT_USAGE)
+    stems = [scan.stem for scan in scans]
+    if len(set(stems)) < len(stems):
+        raise CliError("two scans have the same name; their outputs would clash", EXIT_USAGE)
+    return [
+        _Task(
+            scan,
+            (Path(output) if output else scan.parent) / f"{scan.stem}.clean.ply",
+            Path(labels) / f"{scan.stem}.labels.npy" if labels else None,
+        )
+        for scan in scans
+    ]
+
+
+async def _submit_all(
+    tasks: list[_Task], args: argparse.Namespace, api_key: str | None, params: str
+) -> list[int]:
+    from scanclean.client import AsyncClient, RetryPolicy
+
+    policy = RetryPolicy(max_wait_s=args.max_wait)
+    gate = asyncio.Semaphore(args.jobs)
+    async with AsyncClient(args.server, api_key, policy=policy, max_connections=args.jobs) as c:
+        many = len(tasks) > 1
+
+        async def one(task: _Task) -> int:
+            async with gate:
+                return await _submit_one(c, task, params, args.quiet, many)
+
+        return list(await asyncio.gather(*(one(task) for task in tasks)))
+
+
+async def _submit_one(client: Any, task: _Task, params: str, quiet: bool, many: bool) -> int:
+    from scanclean.client import RemoteError
+
+    # Several scans at once share stderr: plain lines, each naming its scan.
+    display = ProgressDisplay(
+        sys.stderr, enabled=not quiet, label=task.scan.name if many else "", redraw=not many
+    )
+
+    def on_job(job: JobDocument) -> None:
+        progress = job.get("progress") or {}
+        display(str(progress.get("stage", job["status"])), float(progress.get("fraction", 0)))
+
+    try:
+        scan = await asyncio.to_thread(task.scan.read_bytes)
+        outcome: Outcome = await client.denoise(
+            scan, filename=task.scan.name, params=params, labels=task.labels is not None,
+            on_job=on_job,
+        )  # fmt: skip
+    except OSError as exc:
+        return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)
+    except RemoteError as exc:
+        return _report(task, str(exc), exit_status(exc))
+    finally:
+        display.close()
+    try:
+        write_output(task.output, outcome.result)
+        if task.labels is not None and outcome.labels is not None:
+            buffer = io.BytesIO()
+            np.save(buffer, outcome.labels)
+            write_output(task.labels, buffer.getvalue())
+    except OSError as exc:
+        return _report(task, f"cannot write: {exc.strerror or exc}", EXIT_DATA)
+    counts = (outcome.job.get("stats") or {}).get("counts", {})
+    print(
+        f"{task.scan} -> {task.output}: {counts.get('kept', 0):,} of {counts.get('input', 0):,} "
+        f"points kept (job {outcome.job['id']})",
+        flush=True,
+    )
+    return 0
+
+
+def _report(task: _Task, message: str, status: int) -> int:
+    print(f"{PROG}: error: {task.scan}: {' '.join(message.split())}", file=sys.stderr)
+    return status

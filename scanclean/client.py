@@ -1,0 +1,561 @@
+"""Station client of the scanclean service (``httpx``): :class:`Client` and :class:`AsyncClient`.
+
+A scanning station uploads a scan, waits for the job and downloads the cleaned cloud and the
+labels, over a network and a service that may be busy, restarting or briefly unreachable::
+
+    from scanclean.client import Client
+
+    with Client("http://scanclean:8000", api_key="...") as client:
+        outcome = client.denoise("scan.ply", params={"small_scale": {"k": 32}})
+    Path("clean.ply").write_bytes(outcome.result)
+
+What the client does for you
+----------------------------
+* ``503`` (queue full, draining) and ``502``/``504``: waits ``Retry-After`` seconds (never
+  less, plus up to ``jitter`` more so that stations do not return in lock-step) and retries;
+  connection failures and timeouts back off exponentially with full jitter. Time spent
+  waiting is bounded per call by :attr:`RetryPolicy.max_wait_s`.
+* One ``Idempotency-Key`` per scan, reused by every retry of its upload, so a retry after a
+  lost response returns the job that was created instead of creating a second one.
+* Polls ``GET /v1/jobs/{id}`` with a growing interval and reports the job's progress.
+* Retries a download that breaks off (and one whose length does not match).
+* A job that failed because the service restarted or its worker crashed is submitted again
+  (:attr:`RetryPolicy.resubmits` times, with a new key).
+* Every other problem document raises :class:`RemoteError`, one line naming its type.
+
+The request logic is written once, as generators that yield the requests to send and the
+pauses to make (:class:`_Flows`); :class:`Client` and :class:`AsyncClient` only carry them out.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import os
+import random
+import time
+import uuid
+from collections.abc import Callable, Generator, Mapping
+from dataclasses import dataclass, field
+from email.utils import parsedate_to_datetime
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self, TypeVar
+
+import httpx
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel
+
+__all__ = ["AsyncClient", "Client", "Outcome", "RemoteError", "RetryPolicy"]
+
+#: A job document (``GET /v1/jobs/{id}``) as JSON.
+JobDocument = dict[str, Any]
+#: Called with every job document seen while waiting (status, progress, ...).
+OnJob = Callable[[JobDocument], None]
+#: A scan: its bytes, or the path of a file.
+Scan = bytes | str | os.PathLike[str]
+#: Parameters: a JSON object, its text, or a :class:`~scanclean.core.params.DenoiseParams`.
+Params = Mapping[str, Any] | str | BaseModel | None
+
+FINISHED = frozenset({"succeeded", "failed", "cancelled"})
+#: Failures after which the same scan may well succeed when submitted again.
+RESUBMITTABLE = frozenset({"/problems/server-restarted", "/problems/worker-crashed"})
+#: Statuses that mean "not now": retried after Retry-After or a back-off.
+_TRANSIENT = frozenset({502, 503, 504})
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """How long and how often to retry.
+
+    Attributes
+    ----------
+    max_wait_s : float
+        Most seconds one call (an upload, one poll, a download) spends waiting before it
+        gives up with a ``RemoteError`` of kind ``unavailable``.
+    backoff_s : float
+        First back-off after a connection failure; doubles up to ``max_backoff_s``.
+    max_backoff_s : float
+    poll_s : float
+        First interval between polls of a running job; grows by half up to ``max_poll_s``.
+    max_poll_s : float
+    jitter : float
+        A ``Retry-After`` of t seconds is honoured as a wait drawn from [t, t · (1 + jitter)].
+    resubmits : int
+        Times a scan is submitted again after a failure in :data:`RESUBMITTABLE`.
+    """
+
+    max_wait_s: float = 300.0
+    backoff_s: float = 0.5
+    max_backoff_s: float = 10.0
+    poll_s: float = 0.25
+    max_poll_s: float = 5.0
+    jitter: float = 0.5
+    resubmits: int = 1
+
+
+class RemoteError(Exception):
+    """The service refused or failed a request (or could not be reached in time).
+
+    Attributes
+    ----------
+    kind : str
+        The problem type's slug (``unauthorized``, ``malformed-ply``, ``overloaded``, ...),
+        or ``unavailable`` (no answer in time), ``unexpected-response`` (not a problem
+        document), ``job-failed`` (with the job's own problem in ``problem``).
+    status : int or None
+        HTTP status, when there was an answer.
+    problem : dict or None
+        The problem document (RFC 9457).
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        message: str,
+        *,
+        status: int | None = None,
+        problem: Mapping[str, Any] | None = None,
+    ) -> None:
+        super().__init__(" ".join(message.split()))
+        self.kind = kind
+        self.status = status
+        self.problem = dict(problem) if problem is not None else None
+
+    @classmethod
+    def from_response(cls, response: httpx.Response) -> RemoteError:
+        """The error a (non-success) response stands for."""
+        try:
+            doc = response.json()
+        except ValueError:
+            doc = None
+        if isinstance(doc, dict) and isinstance(doc.get("type"), str):
+            return cls.from_problem(doc, status=response.status_code)
+        text = response.text[:200] or response.reason_phrase
+        return cls(
+            "unexpected-response",
+            f"HTTP {response.status_code} from {response.request.url}: {text}",
+            status=response.status_code,
+        )
+
+    @classmethod
+    def from_problem(cls, doc: Mapping[str, Any], *, status: int | None = None) -> Self:
+        """The error of a problem document (its ``detail``, else its ``title``)."""
+        kind = str(doc.get("type", "")).rsplit("/", 1)[-1] or "unknown"
+        detail = doc.get("detail") or doc.get("title") or kind
+        return cls(kind, f"{kind}: {detail}", status=status or doc.get("status"), problem=doc)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A finished job and what was downloaded.
+
+    Attributes
+    ----------
+    job : dict
+        The final job document (``stats``, ``resolved_params``, timestamps, ...).
+    result : bytes
+        The cleaned PLY file.
+    labels : (n,) uint8 ndarray or None
+        One label per input point (0 kept, 1 outlier, 2 invalid), when asked for.
+    submissions : int
+        Jobs created for this scan (2 when it had to be submitted again).
+    """
+
+    job: JobDocument
+    result: bytes
+    labels: npt.NDArray[np.uint8] | None
+    submissions: int = 1
+
+
+@dataclass(frozen=True)
+class _Pause:
+    seconds: float
+
+
+#: What a flow yields: a request to send, or a pause.
+_Step = httpx.Request | _Pause
+#: A flow: yields steps, receives the response to each request (None after a pause) or has
+#: the transport error thrown into it, returns its result.
+_Flow = Generator[_Step, httpx.Response | None, T]
+
+
+@dataclass
+class _Flows:
+    """The client's request logic, free of I/O (see the module docstring)."""
+
+    base_url: str
+    api_key: str | None
+    policy: RetryPolicy
+    rng: random.Random = field(default_factory=random.Random)
+
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {}
+
+    def url(self, path: str) -> str:
+        return self.base_url.rstrip("/") + path
+
+    # -- building blocks --------------------------------------------------------------------
+
+    def exchange(self, build: Callable[[], httpx.Request]) -> _Flow[httpx.Response]:
+        """Send the request ``build`` makes until the answer is not transient; return it.
+
+        Connection failures and 502/503/504 are retried (``Retry-After`` honoured) while the
+        time waited stays within ``policy.max_wait_s``; any other answer is returned as is.
+        """
+        waited, backoff = 0.0, self.policy.backoff_s
+        while True:
+            request = build()
+            try:
+                response = yield request
+            except httpx.TransportError as exc:
+                reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                delay = self.rng.uniform(0.0, backoff)  # full jitter
+                backoff = min(2 * backoff, self.policy.max_backoff_s)
+            else:
+                assert response is not None
+                if response.status_code not in _TRANSIENT:
+                    return response
+                reason = str(RemoteError.from_response(response))
+                after = _retry_after(response)
+                if after is None:
+                    delay = self.rng.uniform(0.0, backoff)
+                    backoff = min(2 * backoff, self.policy.max_backoff_s)
+                else:
+                    delay = after * self.rng.uniform(1.0, 1.0 + self.policy.jitter)
+            if waited + delay > self.policy.max_wait_s:
+                raise RemoteError(
+                    "unavailable",
+                    f"{request.method} {request.url} gave up after waiting {waited:.0f} s "
+                    f"(limit {self.policy.max_wait_s:g} s); last: {reason}",
+                )
+            yield _Pause(delay)
+            waited += delay
+
+    def fetch(self, path: str, accept: str | None = None) -> _Flow[httpx.Response]:
+        """GET ``path``; a success, else :class:`RemoteError`. A body shorter or longer
+        than its ``Content-Length`` counts as a broken download and is fetched again."""
+        headers = self.headers() | ({"Accept": accept} if accept else {})
+        while True:
+            response = yield from self.exchange(
+                lambda: httpx.Request("GET", self.url(path), headers=headers)
+            )
+            if not response.is_success:
+                raise RemoteError.from_response(response)
+            declared = response.headers.get("content-length")
+            if declared is None or int(declared) == len(response.content):
+                return response
+
+    # -- operations -------------------------------------------------------------------------
+
+    def submit(
+        self, scan: bytes, filename: str, params: str | None, key: str
+    ) -> _Flow[JobDocument]:
+        """``POST /v1/jobs`` with ``Idempotency-Key: key`` on every attempt; the job."""
+
+        def build() -> httpx.Request:
+            files: dict[str, Any] = {"scan": (filename, scan, "application/octet-stream")}
+            if params is not None:
+                files["params"] = (None, params, "application/json")
+            headers = self.headers() | {"Idempotency-Key": key}
+            return httpx.Request("POST", self.url("/v1/jobs"), headers=headers, files=files)
+
+        response = yield from self.exchange(build)
+        if response.status_code != 202:
+            raise RemoteError.from_response(response)
+        job: JobDocument = response.json()
+        return job
+
+    def wait(self, job_id: str, on_job: OnJob | None) -> _Flow[JobDocument]:
+        """Poll the job until it is finished; its last document."""
+        interval = self.policy.poll_s
+        while True:
+            job: JobDocument = (yield from self.fetch(f"/v1/jobs/{job_id}")).json()
+            if on_job is not None:
+                on_job(job)
+            if job.get("status") in FINISHED:
+                return job
+            yield _Pause(interval)
+            interval = min(1.5 * interval, self.policy.max_poll_s)
+
+    def labels(self, job_id: str) -> _Flow[npt.NDArray[np.uint8]]:
+        response = yield from self.fetch(f"/v1/jobs/{job_id}/labels?format=npy")
+        labels: npt.NDArray[np.uint8] = np.load(io.BytesIO(response.content), allow_pickle=False)
+        return labels
+
+    def denoise(
+        self,
+        scan: bytes,
+        filename: str,
+        params: str | None,
+        *,
+        with_labels: bool,
+        on_job: OnJob | None,
+    ) -> _Flow[Outcome]:
+        """Submit, wait, download; submit again after a restart or a worker crash."""
+        key = uuid.uuid4().hex
+        for attempt in range(self.policy.resubmits + 1):
+            submitted = yield from self.submit(scan, filename, params, f"{key}-{attempt}")
+            job = yield from self.wait(submitted["id"], on_job)
+            if job["status"] == "succeeded":
+                result = (yield from self.fetch(f"/v1/jobs/{job['id']}/result")).content
+                labels = (yield from self.labels(job["id"])) if with_labels else None
+                return Outcome(job, result, labels, attempt + 1)
+            error = job.get("error") or {}
+            if error.get("type") not in RESUBMITTABLE or attempt == self.policy.resubmits:
+                break
+        raise _job_failed(job)
+
+
+def _job_failed(job: JobDocument) -> RemoteError:
+    error = job.get("error") or {}
+    problem = RemoteError.from_problem(error) if error else None
+    why = str(problem) if problem else "no error given"
+    return RemoteError(
+        problem.kind if problem else "job-failed",
+        f"job {job.get('id')} {job.get('status')}: {why}",
+        status=problem.status if problem else None,
+        problem=error or None,
+    )
+
+
+def _retry_after(response: httpx.Response) -> float | None:
+    """``Retry-After`` in seconds (delta-seconds or an HTTP date), None when absent."""
+    value = response.headers.get("retry-after")
+    if value is None:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        return max(0.0, parsedate_to_datetime(value).timestamp() - time.time())
+    except (TypeError, ValueError):
+        return None
+
+
+def _scan_bytes(scan: Scan, filename: str | None) -> tuple[bytes, str]:
+    if isinstance(scan, bytes):
+        return scan, filename or "scan.ply"
+    path = Path(scan)
+    return path.read_bytes(), filename or path.name
+
+
+def _params_text(params: Params) -> str | None:
+    if params is None or isinstance(params, str):
+        return params
+    if isinstance(params, BaseModel):
+        return params.model_dump_json(exclude_unset=True)
+    return json.dumps(dict(params))
+
+
+class _Base:
+    """What :class:`Client` and :class:`AsyncClient` share: the flows of their methods."""
+
+    def __init__(
+        self, server: str, api_key: str | None, policy: RetryPolicy | None, seed: int | None
+    ) -> None:
+        self._flows = _Flows(server, api_key, policy or RetryPolicy(), random.Random(seed))
+
+    def _submit_flow(
+        self, scan: Scan, params: Params, filename: str | None, key: str | None
+    ) -> _Flow[JobDocument]:
+        data, name = _scan_bytes(scan, filename)
+        return self._flows.submit(data, name, _params_text(params), key or uuid.uuid4().hex)
+
+    def _denoise_flow(
+        self, scan: Scan, params: Params, filename: str | None, labels: bool, on_job: OnJob | None
+    ) -> _Flow[Outcome]:
+        data, name = _scan_bytes(scan, filename)
+        return self._flows.denoise(
+            data, name, _params_text(params), with_labels=labels, on_job=on_job
+        )
+
+
+class Client(_Base):
+    """Blocking client (one ``httpx.Client``; safe to share between threads).
+
+    Parameters
+    ----------
+    server : str
+        Base URL, e.g. ``http://scanclean:8000``.
+    api_key : str, optional
+        Bearer key, when the service has ``SCANCLEAN_API_KEYS``.
+    policy : RetryPolicy, optional
+    timeout : float
+        Seconds per request (connect, read, write).
+    transport : httpx.BaseTransport, optional
+        For tests and proxies.
+    seed : int, optional
+        Seeds the jitter (reproducible waits).
+    """
+
+    def __init__(
+        self,
+        server: str,
+        api_key: str | None = None,
+        *,
+        policy: RetryPolicy | None = None,
+        timeout: float = 60.0,
+        transport: httpx.BaseTransport | None = None,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(server, api_key, policy, seed)
+        self._http = httpx.Client(timeout=timeout, transport=transport)
+
+    def _run(self, flow: _Flow[T]) -> T:
+        try:
+            step = next(flow)
+            while True:
+                if isinstance(step, _Pause):
+                    time.sleep(step.seconds)
+                    step = flow.send(None)
+                    continue
+                try:
+                    response = self._http.send(step)
+                except httpx.TransportError as exc:
+                    step = flow.throw(exc)
+                else:
+                    step = flow.send(response)
+        except StopIteration as stop:
+            return stop.value  # type: ignore[no-any-return]
+
+    def submit(
+        self,
+        scan: Scan,
+        *,
+        params: Params = None,
+        filename: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> JobDocument:
+        """Upload a scan; the queued job. Retries reuse ``idempotency_key`` (a new one by
+        default)."""
+        return self._run(self._submit_flow(scan, params, filename, idempotency_key))
+
+    def get_job(self, job_id: str) -> JobDocument:
+        """The job's current document."""
+        job: JobDocument = self._run(self._flows.fetch(f"/v1/jobs/{job_id}")).json()
+        return job
+
+    def wait(self, job_id: str, *, on_job: OnJob | None = None) -> JobDocument:
+        """Poll until the job is finished; its final document."""
+        return self._run(self._flows.wait(job_id, on_job))
+
+    def result(self, job_id: str) -> bytes:
+        """The cleaned PLY of a succeeded job."""
+        return self._run(self._flows.fetch(f"/v1/jobs/{job_id}/result")).content
+
+    def labels(self, job_id: str) -> npt.NDArray[np.uint8]:
+        """One label per input point of a succeeded job."""
+        return self._run(self._flows.labels(job_id))
+
+    def delete(self, job_id: str) -> None:
+        """Cancel and delete a job."""
+        flows = self._flows
+        url = flows.url(f"/v1/jobs/{job_id}")
+        response = self._run(
+            flows.exchange(lambda: httpx.Request("DELETE", url, headers=flows.headers()))
+        )
+        if response.status_code != 204:
+            raise RemoteError.from_response(response)
+
+    def denoise(
+        self,
+        scan: Scan,
+        *,
+        params: Params = None,
+        filename: str | None = None,
+        labels: bool = True,
+        on_job: OnJob | None = None,
+    ) -> Outcome:
+        """Submit, wait and download (see the module docstring)."""
+        return self._run(self._denoise_flow(scan, params, filename, labels, on_job))
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class AsyncClient(_Base):
+    """The same as :class:`Client` for asyncio (one ``httpx.AsyncClient``)."""
+
+    def __init__(
+        self,
+        server: str,
+        api_key: str | None = None,
+        *,
+        policy: RetryPolicy | None = None,
+        timeout: float = 60.0,
+        transport: httpx.AsyncBaseTransport | None = None,
+        seed: int | None = None,
+        max_connections: int = 16,
+    ) -> None:
+        super().__init__(server, api_key, policy, seed)
+        limits = httpx.Limits(max_connections=max_connections)
+        self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=limits)
+
+    async def _run(self, flow: _Flow[T]) -> T:
+        try:
+            step = next(flow)
+            while True:
+                if isinstance(step, _Pause):
+                    await asyncio.sleep(step.seconds)
+                    step = flow.send(None)
+                    continue
+                try:
+                    response = await self._http.send(step)
+                except httpx.TransportError as exc:
+                    step = flow.throw(exc)
+                else:
+                    step = flow.send(response)
+        except StopIteration as stop:
+            return stop.value  # type: ignore[no-any-return]
+
+    async def submit(
+        self,
+        scan: Scan,
+        *,
+        params: Params = None,
+        filename: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> JobDocument:
+        """See :meth:`Client.submit`."""
+        return await self._run(self._submit_flow(scan, params, filename, idempotency_key))
+
+    async def wait(self, job_id: str, *, on_job: OnJob | None = None) -> JobDocument:
+        """See :meth:`Client.wait`."""
+        return await self._run(self._flows.wait(job_id, on_job))
+
+    async def denoise(
+        self,
+        scan: Scan,
+        *,
+        params: Params = None,
+        filename: str | None = None,
+        labels: bool = True,
+        on_job: OnJob | None = None,
+    ) -> Outcome:
+        """See :meth:`Client.denoise`."""
+        return await self._run(self._denoise_flow(scan, params, filename, labels, on_job))
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.aclose()
