@@ -230,7 +230,8 @@ class _Flows:
             if waited + delay > self.policy.max_wait_s:
                 raise RemoteError(
                     "unavailable",
-                    f"{request.method} {request.url} gave up after waiting {waited:.0f} s "
+                    f"unavailable: {request.method} {request.url} gave up after waiting "
+                    f"{waited:.0f} s "
                     f"(limit {self.policy.max_wait_s:g} s); last: {reason}",
                 )
             yield _Pause(delay)

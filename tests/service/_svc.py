@@ -1,17 +1,26 @@
-"""Helpers of the service tests: generated PLY files, apps with a running lifespan, polling."""
+"""Helpers of the service tests: generated PLY files, apps with a running lifespan, polling,
+and real ``scanclean serve`` processes that are stopped whatever happens (:func:`live_server`).
+"""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import os
+import signal
+import socket
+import subprocess
+import sys
 import time
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Iterator
+from contextlib import asynccontextmanager, contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
+import pytest
 from fastapi import FastAPI
 
 from scanclean.service.app import create_app
@@ -19,6 +28,106 @@ from scanclean.service.settings import Settings
 
 REPO = Path(__file__).resolve().parents[2]
 SCANS = REPO.parent / "shared/data/scans/stanford_bunny/raw"
+
+
+def shared_scan(name: str) -> Path:
+    """A raw Stanford scan from ``../shared``; skips the test, saying why, when it is missing."""
+    path = SCANS / name
+    if not path.is_file():
+        pytest.skip(f"needs the shared Stanford scans: {path} is missing")
+    return path
+
+
+def free_port() -> int:
+    """A TCP port nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+#: Every server process started by :class:`LiveServer` and not yet reaped (see
+#: :func:`stop_leftover_servers`).
+_RUNNING: set[subprocess.Popen[bytes]] = set()
+
+
+@dataclass
+class LiveServer:
+    """A ``python -m scanclean serve`` on a loopback port; :meth:`restart` keeps port and data."""
+
+    data_dir: Path
+    log: Path
+    env: dict[str, str] = field(default_factory=dict)
+    port: int = field(default_factory=free_port)
+    proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, ready_timeout: float = 60) -> None:
+        environ = os.environ | {"SCANCLEAN_DATA_DIR": str(self.data_dir)} | self.env
+        with self.log.open("ab") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "scanclean", "serve", "--host", "127.0.0.1",
+                 "--port", str(self.port)],
+                env=environ, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+        _RUNNING.add(self.proc)
+        deadline = time.monotonic() + ready_timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError("server exited:\n" + self.log.read_text()[-3000:])
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise AssertionError("server did not become ready:\n" + self.log.read_text()[-3000:])
+
+    def stop(self, timeout: float = 60) -> int | None:
+        """SIGTERM, then SIGKILL after ``timeout``; the exit status (None if never started)."""
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return None
+        try:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                return proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                return proc.wait(10)
+        finally:
+            _RUNNING.discard(proc)
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
+
+
+@contextmanager
+def live_server(tmp: Path, **env: str) -> Iterator[LiveServer]:
+    """A started :class:`LiveServer` (``SCANCLEAN_*`` settings in ``env``), stopped on exit
+    whatever happened in the block."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    server = LiveServer(tmp / "data", tmp / "server.log", env)
+    try:
+        server.start()
+        yield server
+    finally:
+        server.stop()
+
+
+def stop_leftover_servers() -> None:
+    """Kill every :class:`LiveServer` process still running (the session's last resort)."""
+    for proc in list(_RUNNING):
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        _RUNNING.discard(proc)
 
 
 def make_ply(n: int = 400, *, seed: int = 0, outliers: int = 10, encoding: str = "ascii") -> bytes:

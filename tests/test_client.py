@@ -1,0 +1,274 @@
+"""scanclean.client and ``scanclean submit`` against a real ``scanclean serve`` on loopback."""
+
+from __future__ import annotations
+
+import io
+import json
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "service"))
+from _svc import LiveServer, free_port, live_server, make_ply
+
+from scanclean.cli import main
+from scanclean.client import Client, RemoteError, RetryPolicy
+from scanclean.core.plyio import read_ply
+from scanclean.service import jobfiles
+
+pytestmark = pytest.mark.slow
+
+KEY = "station-key"
+#: Quick polls, short waits: the tests' jobs take about a second.
+FAST = RetryPolicy(max_wait_s=60, backoff_s=0.1, poll_s=0.05, max_poll_s=0.5)
+
+
+@pytest.fixture(scope="module")
+def busy_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    """One worker and no queue: every job beyond the running one gets 503 + Retry-After."""
+    tmp = tmp_path_factory.mktemp("busy")
+    env = {"SCANCLEAN_WORKERS": "1", "SCANCLEAN_QUEUE_SIZE": "0", "SCANCLEAN_API_KEYS": KEY}
+    with live_server(tmp, **env) as server:
+        yield server
+
+
+def _jobs(server: LiveServer) -> list[Path]:
+    return sorted((server.data_dir / "jobs").iterdir())
+
+
+def _scans(folder: Path, sizes: list[int]) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, n in enumerate(sizes):
+        path = folder / f"scan{i}.ply"
+        path.write_bytes(make_ply(n, seed=i, outliers=10))
+        paths.append(path)
+    return paths
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _requests(server: LiveServer, status: int) -> int:
+    """Requests to POST /v1/jobs answered with ``status``, from the server's JSON log."""
+    count = 0
+    for line in server.log.read_text().splitlines():
+        try:
+            doc = json.loads(line)
+        except ValueError:
+            continue
+        if doc.get("msg") == "request" and doc.get("path") == "/v1/jobs":
+            count += doc.get("status") == status and doc.get("method") == "POST"
+    return count
+
+
+# ------------------------------------------------------------------------------- overload
+
+
+def test_overload_is_retried_and_every_scan_is_done_exactly_once(
+    busy_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sizes = [400, 500, 600, 700, 800]
+    scans = _scans(tmp_path / "in", sizes)
+    out, labels = tmp_path / "out", tmp_path / "labels"
+    out.mkdir()
+    labels.mkdir()
+    before = set(_jobs(busy_server))
+    refused_before = _requests(busy_server, 503)
+    code, stdout, err = _run(
+        capsys, "submit", str(tmp_path / "in" / "*.ply"), "--server", busy_server.url,
+        "--api-key", KEY, "-o", str(out), "--labels", str(labels), "--jobs", "5",
+    )  # fmt: skip
+    assert code == 0, err
+    assert _requests(busy_server, 503) > refused_before  # the queue of 0 did refuse uploads
+    created = set(_jobs(busy_server)) - before
+    assert len(created) == len(scans)  # one job per scan: no retry created a second one
+    assert len(stdout.splitlines()) == len(scans)
+    for scan, n in zip(scans, sizes, strict=True):
+        cloud = read_ply(out / f"{scan.stem}.clean.ply")
+        assert cloud.vertex_property_names[:4] == ("x", "y", "z", "intensity")
+        label = np.load(labels / f"{scan.stem}.labels.npy")
+        assert label.shape == (n + 10,)  # this scan's labels, not another's
+        assert int((label == 0).sum()) == cloud.vertex_count
+        assert f"{scan} -> " in stdout
+
+
+def test_a_lost_response_is_retried_with_the_same_idempotency_key(
+    busy_server: LiveServer,
+) -> None:
+    """The first upload reaches the server, its answer is lost: the retry must get the same
+    job back (Idempotent-Replayed), not a second one."""
+    seen: list[tuple[str | None, str | None]] = []
+
+    class LosesFirstAnswer(httpx.HTTPTransport):
+        def handle_request(self, request: httpx.Request) -> httpx.Response:
+            response = super().handle_request(request)
+            if request.method == "POST":
+                response.read()
+                seen.append(
+                    (request.headers.get("idempotency-key"),
+                     response.headers.get("idempotent-replayed"))
+                )  # fmt: skip
+                if len(seen) == 1:
+                    raise httpx.ReadError("connection reset (injected)", request=request)
+            return response
+
+    before = set(_jobs(busy_server))
+    with Client(busy_server.url, KEY, policy=FAST, transport=LosesFirstAnswer(), seed=1) as c:
+        outcome = c.denoise(make_ply(500, seed=9), labels=False)
+    assert len(seen) == 2
+    (key1, replayed1), (key2, replayed2) = seen
+    assert key1 == key2 is not None
+    assert (replayed1, replayed2) == (None, "true")
+    assert len(set(_jobs(busy_server)) - before) == 1
+    assert outcome.submissions == 1
+    assert read_ply(outcome.result).vertex_count == outcome.job["stats"]["counts"]["kept"]
+
+
+# --------------------------------------------------------------------------- bad requests
+
+
+def test_a_wrong_key_is_exit_3_and_one_line(
+    busy_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (scan,) = _scans(tmp_path, [300])
+    code, out, err = _run(
+        capsys, "submit", str(scan), "--server", busy_server.url, "--api-key", "wrong", "-q"
+    )
+    assert code == 3
+    assert out == ""
+    (line,) = err.splitlines()
+    assert line.startswith(f"scanclean: error: {scan}: unauthorized: ")
+    assert not scan.with_name("scan0.clean.ply").exists()
+
+
+@pytest.mark.parametrize(
+    ("content", "where"),
+    [
+        (b"hello, not a ply\n", "at upload"),  # refused by the header check: 422
+        (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+         b"property float z\nend_header\n0 0 0\n1 1\n", "in the worker"),  # the job fails
+    ],
+)  # fmt: skip
+def test_a_malformed_scan_is_exit_1_naming_the_problem(
+    content: bytes,
+    where: str,
+    busy_server: LiveServer,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    scan = tmp_path / "bad.ply"
+    scan.write_bytes(content)
+    code, _, err = _run(
+        capsys, "submit", str(scan), "--server", busy_server.url, "--api-key", KEY, "-q"
+    )
+    assert code == 1, (where, err)
+    (line,) = err.splitlines()
+    assert "malformed-ply: " in line, where
+
+
+def test_invalid_params_are_exit_2(
+    busy_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (scan,) = _scans(tmp_path, [300])
+    code, _, err = _run(capsys, "submit", str(scan), "--server", busy_server.url, "--k", "2")
+    assert code == 2
+    assert "small_scale.k [--k]" in err  # checked locally, before any upload
+
+
+def test_an_unreachable_server_gives_up_within_max_wait(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (scan,) = _scans(tmp_path, [300])
+    url = f"http://127.0.0.1:{free_port()}"
+    start = time.monotonic()
+    code, _, err = _run(capsys, "submit", str(scan), "--server", url, "--max-wait", "1.5", "-q")
+    assert code == 4
+    assert time.monotonic() - start < 10
+    assert f"unavailable: POST {url}/v1/jobs gave up after waiting" in err
+
+
+# ------------------------------------------------------------------------------- restart
+
+
+def test_a_server_restart_mid_poll_loses_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """SIGTERM while the first job runs: it finishes within the grace period, the queued
+    ones wait on disk, a new server on the same port and data runs them, and the client rides
+    out the refused connections in between."""
+    sizes = [3000, 600, 700]
+    scans = _scans(tmp_path / "in", sizes)
+    out = tmp_path / "out"
+    out.mkdir()
+    env = {
+        "SCANCLEAN_WORKERS": "1",
+        "SCANCLEAN_QUEUE_SIZE": "8",
+        "SCANCLEAN_SHUTDOWN_GRACE_S": "30",
+    }
+    with live_server(tmp_path / "srv", **env) as server:
+        result: dict[str, Any] = {}
+
+        def submit() -> None:
+            result["code"] = main(
+                ["submit", *map(str, scans), "--server", server.url, "-o", str(out), "-q"]
+            )
+
+        client = threading.Thread(target=submit, daemon=True)
+        client.start()
+        _wait_for(lambda: _statuses(server).count("running") == 1, "a running job")
+        server.restart()
+        client.join(120)
+        assert not client.is_alive(), "the client did not finish after the restart"
+        assert result["code"] == 0, capsys.readouterr().err
+        statuses = _statuses(server)
+    assert statuses == ["succeeded"] * len(scans)  # three jobs, none twice, none lost
+    for scan in scans:
+        assert read_ply(out / f"{scan.stem}.clean.ply").vertex_count > 0
+    assert server.log.read_text().count('"service stopped"') >= 2
+
+
+def _statuses(server: LiveServer) -> list[str]:
+    states = [jobfiles.read_state(d) for d in (server.data_dir / "jobs").iterdir()]
+    return [s.status.value for s in states if s is not None]
+
+
+def _wait_for(condition: Any, what: str, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"no {what} after {timeout} s"
+        time.sleep(0.02)
+
+
+# ------------------------------------------------------------------------ library client
+
+
+def test_the_sync_client_step_by_step(busy_server: LiveServer) -> None:
+    with Client(busy_server.url, KEY, policy=FAST) as c:
+        job = c.submit(make_ply(400, seed=5), params={"small_scale": {"k": 20}}, filename="a.ply")
+        assert job["status"] in ("queued", "running")
+        seen: list[str] = []
+        final = c.wait(job["id"], on_job=lambda j: seen.append(j["progress"]["stage"]))
+        assert final["status"] == "succeeded"
+        assert seen[-1] == "done"
+        assert final["resolved_params"]["small_scale"]["k"] == 20
+        labels = c.labels(job["id"])
+        assert labels.dtype == np.uint8
+        assert labels.shape == (410,)
+        cloud = read_ply(io.BytesIO(c.result(job["id"])))
+        assert cloud.vertex_count == int((labels == 0).sum())
+        c.delete(job["id"])
+        with pytest.raises(RemoteError) as info:
+            c.get_job(job["id"])
+        assert info.value.kind == "unknown-job"
+        assert info.value.status == 404
