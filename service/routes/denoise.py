@@ -35,6 +35,7 @@ _HEADERS: dict[str, Any] = {
 
 @router.post(
     "/v1/denoise",
+    operation_id="denoiseScan",
     summary="Denoise a scan in one call",
     response_class=FileResponse,
     response_model=None,

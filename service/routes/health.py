@@ -15,7 +15,7 @@ router = APIRouter(tags=["operations"])
 _PROM_TYPE = CONTENT_TYPE_LATEST.split(";")[0]
 
 
-@router.get("/healthz", summary="Liveness")
+@router.get("/healthz", operation_id="getHealth", summary="Liveness")
 async def healthz() -> Health:
     """200 whenever the process serves requests."""
     return Health(status="ok")
@@ -23,6 +23,7 @@ async def healthz() -> Health:
 
 @router.get(
     "/readyz",
+    operation_id="getReadiness",
     summary="Readiness",
     response_model=Readiness,
     responses={503: {"model": Readiness, "description": "Not ready (see the fields)."}},
@@ -48,6 +49,7 @@ async def readyz(store: StoreDep, settings: SettingsDep) -> JSONResponse:
 
 @router.get(
     "/metrics",
+    operation_id="getMetrics",
     summary="Prometheus metrics",
     response_class=Response,
     responses={200: {"content": {_PROM_TYPE: {"schema": {"type": "string"}}}}},

@@ -64,6 +64,7 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
 
 @router.post(
     "",
+    operation_id="submitJob",
     status_code=202,
     summary="Submit a scan for denoising",
     response_description="The job, queued. `Location` is its URL.",
@@ -108,7 +109,12 @@ async def create_job(
     return job_view(store, state)
 
 
-@router.get("/{job_id}", summary="Job status", responses=problem_responses(*_LOOKUP))
+@router.get(
+    "/{job_id}",
+    operation_id="getJob",
+    summary="Job status",
+    responses=problem_responses(*_LOOKUP),
+)
 async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
     """Status, progress, timestamps, parameters, statistics and error of a job."""
     return job_view(store, store.get(owner, job_id))
@@ -116,6 +122,7 @@ async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
 
 @router.get(
     "/{job_id}/result",
+    operation_id="getJobResult",
     summary="The cleaned PLY",
     response_class=FileResponse,
     responses={
@@ -140,6 +147,7 @@ async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> FileRespo
 
 @router.get(
     "/{job_id}/labels",
+    operation_id="getJobLabels",
     summary="Label per input point",
     response_model=Labels,
     responses={
@@ -180,6 +188,7 @@ async def get_labels(
 
 @router.delete(
     "/{job_id}",
+    operation_id="deleteJob",
     status_code=204,
     summary="Cancel and delete a job",
     responses=problem_responses(*_LOOKUP),

@@ -14,7 +14,9 @@ from scanclean.service.problems import PROBLEM_TYPES
 router = APIRouter(tags=["reference"])
 
 
-@router.get("/v1/params/schema", summary="JSON schema of the params field")
+@router.get(
+    "/v1/params/schema", operation_id="getParamsSchema", summary="JSON schema of the params field"
+)
 async def params_schema() -> dict[str, Any]:
     """The JSON schema of `params` (every field with its description, default and bounds)."""
     return DenoiseParams.model_json_schema()
@@ -22,6 +24,7 @@ async def params_schema() -> dict[str, Any]:
 
 @router.get(
     "/problems/{slug}",
+    operation_id="getProblemType",
     summary="Describe a problem type",
     responses=problem_responses("not-found", "invalid-request"),
 )
