@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import importlib
 import io
 import json
+import os
+import re
+import subprocess
 import sys
 import threading
 import time
@@ -24,6 +28,8 @@ from scanclean.core.plyio import read_ply
 from scanclean.service import jobfiles
 
 pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
 
 KEY = "station-key"
 #: Quick polls, short waits: the tests' jobs take about a second.
@@ -272,3 +278,61 @@ def test_the_sync_client_step_by_step(busy_server: LiveServer) -> None:
             c.get_job(job["id"])
         assert info.value.kind == "unknown-job"
         assert info.value.status == 404
+
+
+# ------------------------------------------------------------------- generated client
+
+
+def test_operation_ids_are_readable() -> None:
+    doc = json.loads((REPO / "openapi.json").read_text())
+    ids = {
+        op["operationId"]
+        for path in doc["paths"].values()
+        for method, op in path.items()
+        if method in ("get", "post", "put", "delete", "patch")
+    }
+    assert {"submitJob", "getJob", "getJobResult", "getJobLabels", "deleteJob"} <= ids
+    assert all(re.fullmatch(r"[a-z]+(?:[A-Z][a-z]+)*", i) for i in ids), ids
+
+
+def test_a_client_generated_from_openapi_json_runs_a_job(
+    busy_server: LiveServer, tmp_path: Path
+) -> None:
+    """openapi-python-client turns the committed openapi.json into a working client."""
+    pytest.importorskip("openapi_python_client", reason="openapi-python-client (dev extra)")
+    bin_dir = Path(sys.executable).parent
+    env = os.environ | {"PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}"}
+    run = subprocess.run(
+        [str(bin_dir / "openapi-python-client"), "generate", "--path", str(REPO / "openapi.json"),
+         "--meta", "none", "--output-path", str(tmp_path / "scanclean_client")],
+        capture_output=True, text=True, env=env, timeout=120, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stdout + run.stderr
+    sys.path.insert(0, str(tmp_path))
+    try:
+        generated = importlib.import_module("scanclean_client")
+        jobs = importlib.import_module("scanclean_client.api.jobs")
+        models = importlib.import_module("scanclean_client.models")
+        types_ = importlib.import_module("scanclean_client.types")
+        for name in ("submit_job", "get_job", "get_job_result"):
+            importlib.import_module(f"scanclean_client.api.jobs.{name}")
+        with generated.AuthenticatedClient(base_url=busy_server.url, token=KEY) as client:
+            upload = models.JobUpload(
+                scan=types_.File(payload=io.BytesIO(make_ply(500, seed=21)), file_name="g.ply")
+            )
+            job = jobs.submit_job.sync(client=client, body=upload, idempotency_key="generated-1")
+            assert isinstance(job, models.Job), job
+            deadline = time.monotonic() + 60
+            while (state := jobs.get_job.sync(job.id, client=client)).status.value not in (
+                "succeeded", "failed"
+            ):  # fmt: skip
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+            assert state.status.value == "succeeded"
+            result = jobs.get_job_result.sync_detailed(job.id, client=client)
+            assert result.status_code == 200
+            assert read_ply(result.content).vertex_count == state.stats.counts.kept
+    finally:
+        sys.path.remove(str(tmp_path))
+        for name in [m for m in sys.modules if m.split(".")[0] == "scanclean_client"]:
+            del sys.modules[name]
