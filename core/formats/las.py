@@ -284,15 +284,21 @@ def _point_format(columns: dict[str, npt.NDArray[Any]]) -> int:
 def _scale_offset(
     points: npt.NDArray[np.float64],
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Offset (the box centre) and per-axis scale: the smallest power of ten that holds the
-    half extent in a 32-bit integer with room to spare (a 100 m scan gets 1e-7 m)."""
+    """Offset (the box centre) and per-axis scale for a cloud without a LAS record.
+
+    The scale is the smallest power of ten that holds the half extent in a 32-bit integer with
+    room to spare (a 100 m scan gets 1e-7 m), but no finer than a few units in the last place
+    of the coordinates' doubles (finer steps would only quantise rounding noise).
+    """
     if len(points) == 0:
         return np.zeros(3), np.full(3, 1e-3)
     low, high = points.min(axis=0), points.max(axis=0)
-    centre = (low + high) / 2
-    half = np.maximum((high - low) / 2, 1e-9)
-    scales = 10.0 ** np.ceil(np.log10(half / 2.0e9))
-    return np.round(centre / scales) * scales, scales
+    centre = low / 2 + high / 2  # halves first: no overflow near the float64 limit
+    half = high / 2 - low / 2
+    magnitude = np.maximum(np.abs(low), np.abs(high))
+    needed = np.maximum(half / 2.0e9, magnitude * 2.0**-50)
+    needed = np.where(needed > 0, needed, 1e-3)  # every point at the origin
+    return centre, 10.0 ** np.ceil(np.log10(needed))
 
 
 def _extras(
