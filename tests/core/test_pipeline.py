@@ -409,6 +409,7 @@ def test_duplicated_points_are_handled(rng: np.random.Generator) -> None:
     ],
     ids=["three-coincident-plus-one", "mostly-coincident"],
 )
+@pytest.mark.filterwarnings("ignore::scanclean.core.pipeline.EverythingRemovedWarning")
 def test_mostly_coincident_clouds_give_a_result_or_a_degenerate_input_error(
     points: np.ndarray,
 ) -> None:
@@ -429,6 +430,7 @@ _small_clouds = arrays(
 )
 
 
+@pytest.mark.filterwarnings("ignore::scanclean.core.pipeline.EverythingRemovedWarning")
 @given(points=_small_clouds)
 def test_any_small_cloud_gives_a_result_or_a_degenerate_input_error(points: np.ndarray) -> None:
     try:
@@ -524,8 +526,8 @@ def test_denoise_cloud_keeps_properties_and_adds_labels(rng: np.random.Generator
     out, r = denoise_cloud(_cloud(scan))
     assert out.vertex_count == r.counts["kept"]
     assert out.vertex_property_names == (
-        "x", "y", "z", "intensity", "confidence", "label", "source_index", "segment",
-        "nx", "ny", "nz",
+        "x", "y", "z", "intensity", "confidence", "label", "reason", "source_index",
+        "segment", "nx", "ny", "nz",
     )  # fmt: skip
     assert out.encoding == "binary_big_endian"
     np.testing.assert_array_equal(out.vertex_property("intensity"), r.source_index)
