@@ -48,6 +48,7 @@ __all__ = [
     "detect_format",
     "format_of_media_type",
     "format_of_path",
+    "output_format",
     "read_cloud",
     "source_format",
     "write_cloud",
@@ -226,6 +227,26 @@ def read_cloud(source: Source, *, format: Format | None = None) -> PlyCloud:
     raise ValueError(f"unknown format {fmt!r}; expected one of {FORMATS}")
 
 
+def output_format(
+    cloud: PlyCloud, requested: Format | None = None, *, path: str | os.PathLike[str] | None = None
+) -> Format:
+    """The format :func:`write_cloud` writes: ``requested``, else ``path``'s extension, else the
+    format ``cloud`` was read from (E57, read only, gives PLY), else PLY.
+
+    Raises
+    ------
+    ValueError
+        ``requested`` cannot be written (E57) or is no format.
+    """
+    fmt = requested or (format_of_path(path) if path is not None else None)
+    if fmt is None:
+        fmt = source_format(cloud)
+        fmt = "ply" if fmt == "e57" else fmt
+    if fmt not in WRITABLE:
+        raise ValueError(f"cannot write {fmt!r}; writable formats: {', '.join(WRITABLE)}")
+    return fmt
+
+
 def write_cloud(
     target: str | os.PathLike[str] | BinaryIO,
     cloud: PlyCloud,
@@ -241,9 +262,9 @@ def write_cloud(
     target : path or binary file object
     cloud : PlyCloud
     format : {"ply", "las", "laz", "pcd", "xyz"}, optional
-        Default: the target path's extension (``.ply``, ``.las``, ``.laz``, ``.pcd``,
-        ``.xyz``/``.txt``/``.csv``), else the format the cloud was read from (its format
-        record), else PLY. E57 is read only: an E57 source defaults to PLY.
+        Default (:func:`output_format`): the target path's extension (``.ply``, ``.las``,
+        ``.laz``, ``.pcd``, ``.xyz``/``.txt``/``.csv``), else the format the cloud was read
+        from (its format record), else PLY. E57 is read only: an E57 source defaults to PLY.
     noise_class : int
         LAS/LAZ: ASPRS classification of points whose ``label`` is not 0 (7 low noise;
         18 high noise needs point format 6+).
@@ -257,15 +278,8 @@ def write_cloud(
     MissingExtraError, CloudFormatError, PlyFormatError
         See the format modules.
     """
-    fmt = format
-    if fmt is None and isinstance(target, str | os.PathLike):
-        fmt = format_of_path(target)
-    if fmt is None:
-        fmt = source_format(cloud)
-    if fmt == "e57" and format is None:
-        fmt = "ply"
-    if fmt not in WRITABLE:
-        raise ValueError(f"cannot write {fmt!r}; writable formats: {', '.join(WRITABLE)}")
+    path = target if isinstance(target, str | os.PathLike) else None
+    fmt = output_format(cloud, format, path=path)
     if fmt == "ply":
         write_ply(target, cloud)
         return fmt

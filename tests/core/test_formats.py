@@ -19,6 +19,7 @@ from scanclean.core.formats import (
     declared_points,
     detect_format,
     format_of_media_type,
+    output_format,
     read_cloud,
     write_cloud,
 )
@@ -341,6 +342,9 @@ def test_the_output_format_follows_the_extension_then_the_source(tmp_path: Path)
     assert write_cloud(io.BytesIO(), PlyCloud.from_points(np.eye(3))) == "ply"
     with pytest.raises(ValueError, match=r"cannot write 'e57'"):
         write_cloud(io.BytesIO(), cloud, format="e57")
+    # A service writing to a fixed file name asks output_format for the source's format.
+    assert output_format(cloud, path="result.bin") == "pcd"
+    assert output_format(cloud, "laz", path="result.ply") == "laz"
 
 
 # ------------------------------------------------------------------- what a service needs first
