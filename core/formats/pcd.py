@@ -15,8 +15,9 @@ and keeps ``WIDTH`` × ``HEIGHT`` when the point count still matches (else ``WID
 ``HEIGHT`` = 1: an unorganized cloud).
 
 Ambiguities and the reading chosen: binary data are little-endian (PCL writes the host order,
-which is little-endian on every platform PCL supports); ``POINTS`` wins over ``WIDTH`` × ``HEIGHT``
-when they disagree only if it is the smaller (a truncated body is an error).
+which is little-endian on every platform PCL supports); ``POINTS`` is the point count, and
+``WIDTH`` × ``HEIGHT`` only stands in when ``POINTS`` is absent (v0.5 headers); a body with
+fewer or more values than that count is an error.
 """
 
 from __future__ import annotations

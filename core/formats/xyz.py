@@ -2,7 +2,8 @@
 
 Reading
 -------
-* Separators: whitespace, or ``,`` / ``;`` (the first data line decides) with optional spaces.
+* Separators: ``,`` if the data holds one, else ``;`` if it holds one, else whitespace;
+  spaces around ``,`` / ``;`` are allowed.
 * Comment lines start with ``#`` or ``//``. Column names come from a header: a first line that
   is not numeric, or the last comment line before the data when it has one name per column
   (CloudCompare writes ``//X,Y,Z,R,G,B``). Names are lower-cased; ``r g b`` become
