@@ -16,8 +16,9 @@ and keeps ``WIDTH`` × ``HEIGHT`` when the point count still matches (else ``WID
 
 Ambiguities and the reading chosen: binary data are little-endian (PCL writes the host order,
 which is little-endian on every platform PCL supports); ``POINTS`` is the point count, and
-``WIDTH`` × ``HEIGHT`` only stands in when ``POINTS`` is absent (v0.5 headers); a body with
-fewer or more values than that count is an error.
+``WIDTH`` × ``HEIGHT`` only stands in when ``POINTS`` is absent (v0.5 headers); an ASCII body
+must hold exactly that many values, a binary one at least that many bytes (trailing bytes,
+e.g. a final newline, are ignored).
 """
 
 from __future__ import annotations
