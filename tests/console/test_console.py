@@ -169,6 +169,8 @@ def test_bunny_job_end_to_end(page: Page, server: Server, artefacts: Path) -> No
     assert page.input_value("#view-mode") == "result"
     after = pixels(page)
     shoot(page, artefacts, "04-cleaned-only")
+    assert page.text_content("#caption-left") == "Cleaned"
+    assert page.text_content("#caption-right") == ""
     assert before["hash"] != after["hash"]
     # The removed points are drawn in their own red in the input, and gone from the result.
     assert before["red"] > 0

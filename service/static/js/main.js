@@ -137,15 +137,23 @@ function showCloud(side, cloud) {
     const colours = colour(view, state.attrs[side], $("colour-by").value, state.scale);
     viewer.setCloud(side, view, colours, removedMask(view, state.attrs[side]));
   } else viewer.setCloud(side, null);
-  $("caption-left").textContent = state.views.input ? "Input" : "";
-  $("caption-right").textContent = state.views.result ? "Cleaned" : "";
+  captions();
   $("viewer-note").textContent = decimationNote() || "Pick a scan to see it here.";
   viewer.element.dataset.decimated = String(Object.values(state.views).some((v) => v && v.stride > 1));
+}
+
+/** Name each half of the view after the cloud it shows. */
+function captions() {
+  const names = { input: "Input", result: "Cleaned" };
+  const [left, right] = viewer.visibleSides().filter((side) => state.views[side]);
+  $("caption-left").textContent = names[left] || "";
+  $("caption-right").textContent = names[right] || "";
 }
 
 function setMode(mode) {
   $("view-mode").value = mode;
   viewer.setMode(mode);
+  captions();
 }
 
 function toggle() {
@@ -304,6 +312,8 @@ async function showResult(job) {
   state.job = job;
   const result = parsePly(resultBuffer);
   const labels = parseNpyUint8(labelsBuffer);
+  // A preview the browser read only in part cannot be matched with the labels: leave it out.
+  if (state.input && state.input.count !== labels.length) state.input = null;
   if (!state.input) state.origin = centreOf(result.positions);
   state.attrs = jobAttributes(state.input, result, labels);
   state.scale = displacementScale(state.attrs.input.displacement, state.attrs.result.displacement);
@@ -314,6 +324,7 @@ async function showResult(job) {
   viewer.frame();
   if (!state.input) {
     message("The input of this job was picked in another page: only the cleaned cloud is shown.", "info");
+    if ($("view-mode").value === "input") setMode("result");
   }
   showStats(job);
   form.showResolved(job.resolved_params);
@@ -350,7 +361,7 @@ async function start() {
   wireUpload();
   $("job-form").addEventListener("submit", submit);
   $("reset-params").addEventListener("click", () => form.reset());
-  $("view-mode").addEventListener("change", (e) => viewer.setMode(e.target.value));
+  $("view-mode").addEventListener("change", (e) => setMode(e.target.value));
   $("toggle").addEventListener("click", toggle);
   $("colour-by").addEventListener("change", recolour);
   $("point-size").addEventListener("input", (e) => viewer.setPointSize(Number(e.target.value)));
