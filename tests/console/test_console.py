@@ -263,6 +263,22 @@ def test_invalid_parameter_is_shown_next_to_its_field(
     pick(page, BUNNY)
     page.click("text=Stage 2: small-scale noise")
     page.fill("#p-small_scale-k", "2")
+    # The whole 2 MB scan is uploaded before the params are judged: at 2 MB/s the progress
+    # bar has time to show the upload moving.
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    cdp.send(
+        "Network.emulateNetworkConditions",
+        {"offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": 2e6},
+    )
+    page.evaluate(
+        """() => {
+            window.uploadSteps = [];
+            new MutationObserver(() => uploadSteps.push(document.getElementById(
+                "upload-progress").value)).observe(document.getElementById("upload-progress"),
+                {attributes: true});
+        }"""
+    )
     page.click("#submit")
     with server.client() as client:
         api = client.post(
@@ -275,6 +291,8 @@ def test_invalid_parameter_is_shown_next_to_its_field(
     (expected,) = api["errors"]
     assert expected["field"] == "small_scale.k"
     expect(page.locator("#p-small_scale-k-error")).to_have_text(expected["message"])
+    steps = page.evaluate("uploadSteps")
+    assert any(0 < step < 1 for step in steps), steps
     expect(page.locator("#p-small_scale-k")).to_have_attribute("aria-invalid", "true")
     expect(page.locator("#p-small_scale-k")).to_be_focused()
     expect(page.locator("#p-large_scale-radius-error")).to_be_empty()
@@ -380,7 +398,10 @@ def test_accessibility_smoke(page: Page, server: Server) -> None:
     assert "submit" in order
     assert order.index("scan-file") < order.index("submit")
 
-    page.focus("#scan-file")
+    page.focus("#submit")
+    page.keyboard.press("Enter")  # nothing picked yet: said next to the file control
+    expect(page.locator("#scan-error")).to_have_text("Choose a PLY file first.")
+    expect(page.locator("#scan-file")).to_be_focused()
     with page.expect_file_chooser() as chooser:
         page.keyboard.press("Space")
     chooser.value.set_files(BUNNY)

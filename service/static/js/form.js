@@ -103,8 +103,9 @@ export class ParamsForm {
     if (input.type === "checkbox") return input.checked;
     if (input.tagName === "SELECT") return input.value;
     const text = input.value.trim();
-    // An unparsable number (the browser reports "") is sent as typed, so the API names it.
-    if (text === "") return input.validity.badInput ? input.value : nullable ? null : undefined;
+    // An unparsable entry (the browser reports badInput and an empty value) is sent as "",
+    // so the API names the field instead of the default being used silently.
+    if (text === "") return input.validity.badInput ? "" : nullable ? null : undefined;
     return Number(text);
   }
 

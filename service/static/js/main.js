@@ -168,6 +168,7 @@ function size(bytes) {
 
 async function pickFile(file) {
   clearErrors();
+  state.poll++; // stop following the job shown: this file replaces it
   state.file = file;
   state.attrs = { input: null, result: null };
   state.scale = 0;
@@ -232,18 +233,19 @@ async function submit(event) {
   }
   $("submit").disabled = true;
   $("job-status").textContent = "Uploading…";
+  let job;
   try {
-    const job = await submitJob(state.file, form.params(), (f) => { $("upload-progress").value = f; });
-    $("upload-progress").value = 1;
-    state.inputs.set(job.id, { file: state.file, input: state.input, origin: state.origin });
-    recent.remember(job);
-    await follow(job.id);
+    job = await submitJob(state.file, form.params(), (f) => { $("upload-progress").value = f; });
   } catch (error) {
     $("job-status").textContent = "Not submitted.";
-    showError(error);
+    return showError(error);
   } finally {
     $("submit").disabled = false;
   }
+  $("upload-progress").value = 1;
+  state.inputs.set(job.id, { file: state.file, input: state.input, origin: state.origin });
+  recent.remember(job);
+  await follow(job.id).catch((error) => showError(error, `Job ${job.id.slice(0, 8)}…`));
 }
 
 const STAGES = {
