@@ -7,21 +7,19 @@ compares it with what the API itself answers. Screenshots of the main states are
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
-from conftest import BUNNY, Server
+from _browser import BUNNY, Server
+
+pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
 from playwright.sync_api import Page, expect
 
 from scanclean.core.plyio import read_ply
-from scanclean.service.app import create_app
-from scanclean.service.settings import Settings
 
 pytestmark = pytest.mark.slow
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -80,37 +78,6 @@ def pick(page: Page, path: Path | dict[str, Any]) -> None:
 
 def ply_file(name: str, text: str) -> dict[str, Any]:
     return {"name": name, "mimeType": "application/octet-stream", "buffer": text.encode()}
-
-
-# ---- the page as HTTP ------------------------------------------------------------------
-
-
-def test_page_and_vendored_three_are_served(server: Server) -> None:
-    with server.client() as client:
-        page = client.get("/")
-        assert page.status_code == 200
-        assert page.headers["content-type"].startswith("text/html")
-        csp = page.headers["content-security-policy"]
-        assert "default-src 'self'" in csp
-        assert "'sha256-" in csp  # the import map, by hash; no other inline script
-        core = client.get("/static/vendor/three/three.core.js")
-        assert core.status_code == 200
-        assert "const REVISION = '187';" in core.text
-        assert "The MIT License" in client.get("/static/vendor/three/LICENSE").text
-        assert "/" not in client.get("/openapi.json").json()["paths"]
-
-
-def test_console_can_be_turned_off(tmp_path: Path) -> None:
-    async def fetch(app: Any, path: str) -> httpx.Response:
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://t") as client:
-            return await client.get(path)
-
-    app = create_app(Settings(data_dir=tmp_path, console=False))
-    for path in ("/", "/static/js/main.js"):
-        r = asyncio.run(fetch(app, path))
-        assert r.status_code == 404, path
-        assert r.headers["content-type"].startswith("application/problem+json")
 
 
 # ---- in the browser ----------------------------------------------------------------------

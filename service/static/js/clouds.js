@@ -108,23 +108,21 @@ export function jobAttributes(input, result, labels) {
   const res = { label: result.label, segment: result.segment, displacement: null };
   const inp = { label: labels, segment: null, displacement: null };
   const src = result.source_index;
-  if (!src) return { input: inp, result: res };
+  if (!src || !input) return { input: inp, result: res };
   res.displacement = new Float32Array(result.count);
-  if (input) {
-    inp.displacement = new Float32Array(input.count).fill(Number.NaN);
-    if (result.segment) inp.segment = new Int32Array(input.count).fill(-1);
-    for (let j = 0; j < result.count; j++) {
-      const i = src[j];
-      let d2 = 0;
-      for (let a = 0; a < 3; a++) {
-        const d = result.positions[3 * j + a] - input.positions[3 * i + a];
-        d2 += d * d;
-      }
-      res.displacement[j] = Math.sqrt(d2);
-      if (!result.label || result.label[j] === 0) {
-        inp.displacement[i] = res.displacement[j];
-        if (inp.segment) inp.segment[i] = result.segment[j];
-      }
+  inp.displacement = new Float32Array(input.count).fill(Number.NaN);
+  if (result.segment) inp.segment = new Int32Array(input.count).fill(-1);
+  for (let j = 0; j < result.count; j++) {
+    const i = src[j];
+    let d2 = 0;
+    for (let a = 0; a < 3; a++) {
+      const d = result.positions[3 * j + a] - input.positions[3 * i + a];
+      d2 += d * d;
+    }
+    res.displacement[j] = Math.sqrt(d2);
+    if (!result.label || result.label[j] === 0) {
+      inp.displacement[i] = res.displacement[j];
+      if (inp.segment) inp.segment[i] = result.segment[j];
     }
   }
   return { input: inp, result: res };

@@ -38,6 +38,8 @@ export class ParamsForm {
       details.open = group === "large_scale";
       const summary = document.createElement("summary");
       summary.textContent = GROUP_TITLES[group] || group;
+      summary.id = `group-${group}`;
+      details.setAttribute("aria-labelledby", summary.id); // names the group ("Enabled" twice)
       const intro = document.createElement("p");
       intro.className = "help";
       intro.textContent = groupSchema.description || "";

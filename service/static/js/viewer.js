@@ -19,6 +19,7 @@ export class Viewer {
     this.renderer.setClearColor(background);
     this.camera = new THREE.PerspectiveCamera(45, 1, 1e-3, 1e3);
     this.controls = new OrbitControls(this.camera, canvas);
+    this.controls.listenToKeyEvents(canvas); // arrow keys pan when the canvas has focus
     this.controls.addEventListener("change", () => this.requestRender());
     this.material = new THREE.PointsMaterial({ size: 2, vertexColors: true, sizeAttenuation: false });
     // Removed points are drawn a second time, larger and over everything: a few hundred red
