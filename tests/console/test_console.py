@@ -17,7 +17,7 @@ import pytest
 from _browser import BUNNY, Server
 
 pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-from playwright.sync_api import Page, expect
+from playwright.sync_api import FileChooser, Page, expect
 
 from scanclean.core.plyio import read_ply
 
@@ -349,6 +349,10 @@ def test_unknown_job_and_busy_service_messages(page: Page, server: Server) -> No
 def test_accessibility_smoke(page: Page, server: Server) -> None:
     """Every control has an accessible name; the upload and the submit button are reachable
     and usable from the keyboard."""
+    # Intercept file dialogs from the start (Playwright turns interception on
+    # asynchronously; enabling it only around the key press races with the press).
+    choosers: list[FileChooser] = []
+    page.on("filechooser", choosers.append)
     open_console(page, server)
     unnamed = page.evaluate(
         """() => [...document.querySelectorAll("input, select, button, canvas")]
@@ -369,9 +373,13 @@ def test_accessibility_smoke(page: Page, server: Server) -> None:
     page.keyboard.press("Enter")  # nothing picked yet: said next to the file control
     expect(page.locator("#scan-error")).to_have_text("Choose a PLY file first.")
     expect(page.locator("#scan-file")).to_be_focused()
-    with page.expect_file_chooser() as chooser:
-        page.keyboard.press("Space")
-    chooser.value.set_files(BUNNY)
+    page.keyboard.press("Space")
+    for _ in range(100):
+        if choosers:
+            break
+        page.wait_for_timeout(100)
+    assert choosers, "Space on the focused file control opened no file dialog"
+    choosers[0].set_files(BUNNY)
     page.wait_for_selector("#viewer[data-state=input]")
     page.focus("#reset-params")
     page.keyboard.press("Shift+Tab")

@@ -10,6 +10,8 @@ import { Viewer } from "./viewer.js";
 
 const $ = (id) => document.getElementById(id);
 const POLL_MS = 400;
+/** Parsed inputs kept for reopening their jobs in this page (a 1M-point scan is ~30 MB). */
+const KEEP_INPUTS = 4;
 /** Points drawn per cloud at most (the "Draw at most" control; `?max_points=N` sets it). */
 const maxPoints = () => Number($("max-points").value);
 /** Problems about the uploaded file itself: shown next to the file control. */
@@ -26,7 +28,7 @@ const state = {
   attrs: { input: null, result: null },
   scale: 0,
   job: null, // the job shown
-  inputs: new Map(), // job id -> { file, input } picked in this page
+  inputs: new Map(), // job id -> { file, input, origin } of the last jobs submitted here
   downloads: null,
   poll: 0, // generation counter: a newer poll stops older ones
 };
@@ -175,7 +177,7 @@ async function pickFile(file) {
   state.job = null;
   state.result = null;
   hideStats();
-  form.showResolved(null);
+  form?.showResolved(null);
   $("upload-progress").value = 0;
   $("scan-info").textContent = `${file.name}, ${size(file.size)}. Reading…`;
   showCloud("result", null);
@@ -244,6 +246,7 @@ async function submit(event) {
   }
   $("upload-progress").value = 1;
   state.inputs.set(job.id, { file: state.file, input: state.input, origin: state.origin });
+  if (state.inputs.size > KEEP_INPUTS) state.inputs.delete(state.inputs.keys().next().value);
   recent.remember(job);
   await follow(job.id).catch((error) => showError(error, `Job ${job.id.slice(0, 8)}…`));
 }
