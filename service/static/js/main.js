@@ -91,6 +91,10 @@ function decimationNote() {
     const name = side === "input" ? "Input" : "Cleaned";
     const drawn = view.index.length.toLocaleString("en-US");
     const total = view.total.toLocaleString("en-US");
+    if (!view.index.length) {
+      parts.push(`${name}: no drawable points.`);
+      continue;
+    }
     parts.push(view.stride > 1
       ? `${name}: showing ${drawn} of ${total} points (1 in ${view.stride}, thinned for display; see "Draw at most").`
       : `${name}: all ${drawn} points shown.`);
