@@ -7,21 +7,19 @@ compares it with what the API itself answers. Screenshots of the main states are
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
-from conftest import BUNNY, Server
-from playwright.sync_api import Page, expect
+from _browser import BUNNY, Server
+
+pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+from playwright.sync_api import FileChooser, Page, expect
 
 from scanclean.core.plyio import read_ply
-from scanclean.service.app import create_app
-from scanclean.service.settings import Settings
 
 pytestmark = pytest.mark.slow
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -82,37 +80,6 @@ def ply_file(name: str, text: str) -> dict[str, Any]:
     return {"name": name, "mimeType": "application/octet-stream", "buffer": text.encode()}
 
 
-# ---- the page as HTTP ------------------------------------------------------------------
-
-
-def test_page_and_vendored_three_are_served(server: Server) -> None:
-    with server.client() as client:
-        page = client.get("/")
-        assert page.status_code == 200
-        assert page.headers["content-type"].startswith("text/html")
-        csp = page.headers["content-security-policy"]
-        assert "default-src 'self'" in csp
-        assert "'sha256-" in csp  # the import map, by hash; no other inline script
-        core = client.get("/static/vendor/three/three.core.js")
-        assert core.status_code == 200
-        assert "const REVISION = '187';" in core.text
-        assert "The MIT License" in client.get("/static/vendor/three/LICENSE").text
-        assert "/" not in client.get("/openapi.json").json()["paths"]
-
-
-def test_console_can_be_turned_off(tmp_path: Path) -> None:
-    async def fetch(app: Any, path: str) -> httpx.Response:
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://t") as client:
-            return await client.get(path)
-
-    app = create_app(Settings(data_dir=tmp_path, console=False))
-    for path in ("/", "/static/js/main.js"):
-        r = asyncio.run(fetch(app, path))
-        assert r.status_code == 404, path
-        assert r.headers["content-type"].startswith("application/problem+json")
-
-
 # ---- in the browser ----------------------------------------------------------------------
 
 
@@ -169,6 +136,8 @@ def test_bunny_job_end_to_end(page: Page, server: Server, artefacts: Path) -> No
     assert page.input_value("#view-mode") == "result"
     after = pixels(page)
     shoot(page, artefacts, "04-cleaned-only")
+    assert page.text_content("#caption-left") == "Cleaned"
+    assert page.text_content("#caption-right") == ""
     assert before["hash"] != after["hash"]
     # The removed points are drawn in their own red in the input, and gone from the result.
     assert before["red"] > 0
@@ -261,6 +230,22 @@ def test_invalid_parameter_is_shown_next_to_its_field(
     pick(page, BUNNY)
     page.click("text=Stage 2: small-scale noise")
     page.fill("#p-small_scale-k", "2")
+    # The whole 2 MB scan is uploaded before the params are judged: at 2 MB/s the progress
+    # bar has time to show the upload moving.
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    cdp.send(
+        "Network.emulateNetworkConditions",
+        {"offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": 2e6},
+    )
+    page.evaluate(
+        """() => {
+            window.uploadSteps = [];
+            new MutationObserver(() => uploadSteps.push(document.getElementById(
+                "upload-progress").value)).observe(document.getElementById("upload-progress"),
+                {attributes: true});
+        }"""
+    )
     page.click("#submit")
     with server.client() as client:
         api = client.post(
@@ -273,6 +258,8 @@ def test_invalid_parameter_is_shown_next_to_its_field(
     (expected,) = api["errors"]
     assert expected["field"] == "small_scale.k"
     expect(page.locator("#p-small_scale-k-error")).to_have_text(expected["message"])
+    steps = page.evaluate("uploadSteps")
+    assert any(0 < step < 1 for step in steps), steps
     expect(page.locator("#p-small_scale-k")).to_have_attribute("aria-invalid", "true")
     expect(page.locator("#p-small_scale-k")).to_be_focused()
     expect(page.locator("#p-large_scale-radius-error")).to_be_empty()
@@ -362,6 +349,10 @@ def test_unknown_job_and_busy_service_messages(page: Page, server: Server) -> No
 def test_accessibility_smoke(page: Page, server: Server) -> None:
     """Every control has an accessible name; the upload and the submit button are reachable
     and usable from the keyboard."""
+    # Intercept file dialogs from the start (Playwright turns interception on
+    # asynchronously; enabling it only around the key press races with the press).
+    choosers: list[FileChooser] = []
+    page.on("filechooser", choosers.append)
     open_console(page, server)
     unnamed = page.evaluate(
         """() => [...document.querySelectorAll("input, select, button, canvas")]
@@ -378,10 +369,17 @@ def test_accessibility_smoke(page: Page, server: Server) -> None:
     assert "submit" in order
     assert order.index("scan-file") < order.index("submit")
 
-    page.focus("#scan-file")
-    with page.expect_file_chooser() as chooser:
-        page.keyboard.press("Space")
-    chooser.value.set_files(BUNNY)
+    page.focus("#submit")
+    page.keyboard.press("Enter")  # nothing picked yet: said next to the file control
+    expect(page.locator("#scan-error")).to_have_text("Choose a PLY file first.")
+    expect(page.locator("#scan-file")).to_be_focused()
+    page.keyboard.press("Space")
+    for _ in range(100):
+        if choosers:
+            break
+        page.wait_for_timeout(100)
+    assert choosers, "Space on the focused file control opened no file dialog"
+    choosers[0].set_files(BUNNY)
     page.wait_for_selector("#viewer[data-state=input]")
     page.focus("#reset-params")
     page.keyboard.press("Shift+Tab")

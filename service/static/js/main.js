@@ -10,6 +10,8 @@ import { Viewer } from "./viewer.js";
 
 const $ = (id) => document.getElementById(id);
 const POLL_MS = 400;
+/** Parsed inputs kept for reopening their jobs in this page (a 1M-point scan is ~30 MB). */
+const KEEP_INPUTS = 4;
 /** Points drawn per cloud at most (the "Draw at most" control; `?max_points=N` sets it). */
 const maxPoints = () => Number($("max-points").value);
 /** Problems about the uploaded file itself: shown next to the file control. */
@@ -26,7 +28,7 @@ const state = {
   attrs: { input: null, result: null },
   scale: 0,
   job: null, // the job shown
-  inputs: new Map(), // job id -> { file, input } picked in this page
+  inputs: new Map(), // job id -> { file, input, origin } of the last jobs submitted here
   downloads: null,
   poll: 0, // generation counter: a newer poll stops older ones
 };
@@ -89,6 +91,10 @@ function decimationNote() {
     const name = side === "input" ? "Input" : "Cleaned";
     const drawn = view.index.length.toLocaleString("en-US");
     const total = view.total.toLocaleString("en-US");
+    if (!view.index.length) {
+      parts.push(`${name}: no drawable points.`);
+      continue;
+    }
     parts.push(view.stride > 1
       ? `${name}: showing ${drawn} of ${total} points (1 in ${view.stride}, thinned for display; see "Draw at most").`
       : `${name}: all ${drawn} points shown.`);
@@ -137,15 +143,23 @@ function showCloud(side, cloud) {
     const colours = colour(view, state.attrs[side], $("colour-by").value, state.scale);
     viewer.setCloud(side, view, colours, removedMask(view, state.attrs[side]));
   } else viewer.setCloud(side, null);
-  $("caption-left").textContent = state.views.input ? "Input" : "";
-  $("caption-right").textContent = state.views.result ? "Cleaned" : "";
+  captions();
   $("viewer-note").textContent = decimationNote() || "Pick a scan to see it here.";
   viewer.element.dataset.decimated = String(Object.values(state.views).some((v) => v && v.stride > 1));
+}
+
+/** Name each half of the view after the cloud it shows. */
+function captions() {
+  const names = { input: "Input", result: "Cleaned" };
+  const [left, right] = viewer.visibleSides().filter((side) => state.views[side]);
+  $("caption-left").textContent = names[left] || "";
+  $("caption-right").textContent = names[right] || "";
 }
 
 function setMode(mode) {
   $("view-mode").value = mode;
   viewer.setMode(mode);
+  captions();
 }
 
 function toggle() {
@@ -160,13 +174,14 @@ function size(bytes) {
 
 async function pickFile(file) {
   clearErrors();
+  state.poll++; // stop following the job shown: this file replaces it
   state.file = file;
   state.attrs = { input: null, result: null };
   state.scale = 0;
   state.job = null;
   state.result = null;
   hideStats();
-  form.showResolved(null);
+  form?.showResolved(null);
   $("upload-progress").value = 0;
   $("scan-info").textContent = `${file.name}, ${size(file.size)}. Reading…`;
   showCloud("result", null);
@@ -224,18 +239,20 @@ async function submit(event) {
   }
   $("submit").disabled = true;
   $("job-status").textContent = "Uploading…";
+  let job;
   try {
-    const job = await submitJob(state.file, form.params(), (f) => { $("upload-progress").value = f; });
-    $("upload-progress").value = 1;
-    state.inputs.set(job.id, { file: state.file, input: state.input, origin: state.origin });
-    recent.remember(job);
-    await follow(job.id);
+    job = await submitJob(state.file, form.params(), (f) => { $("upload-progress").value = f; });
   } catch (error) {
     $("job-status").textContent = "Not submitted.";
-    showError(error);
+    return showError(error);
   } finally {
     $("submit").disabled = false;
   }
+  $("upload-progress").value = 1;
+  state.inputs.set(job.id, { file: state.file, input: state.input, origin: state.origin });
+  if (state.inputs.size > KEEP_INPUTS) state.inputs.delete(state.inputs.keys().next().value);
+  recent.remember(job);
+  await follow(job.id).catch((error) => showError(error, `Job ${job.id.slice(0, 8)}…`));
 }
 
 const STAGES = {
@@ -304,6 +321,8 @@ async function showResult(job) {
   state.job = job;
   const result = parsePly(resultBuffer);
   const labels = parseNpyUint8(labelsBuffer);
+  // A preview the browser read only in part cannot be matched with the labels: leave it out.
+  if (state.input && state.input.count !== labels.length) state.input = null;
   if (!state.input) state.origin = centreOf(result.positions);
   state.attrs = jobAttributes(state.input, result, labels);
   state.scale = displacementScale(state.attrs.input.displacement, state.attrs.result.displacement);
@@ -314,6 +333,7 @@ async function showResult(job) {
   viewer.frame();
   if (!state.input) {
     message("The input of this job was picked in another page: only the cleaned cloud is shown.", "info");
+    if ($("view-mode").value === "input") setMode("result");
   }
   showStats(job);
   form.showResolved(job.resolved_params);
@@ -350,7 +370,7 @@ async function start() {
   wireUpload();
   $("job-form").addEventListener("submit", submit);
   $("reset-params").addEventListener("click", () => form.reset());
-  $("view-mode").addEventListener("change", (e) => viewer.setMode(e.target.value));
+  $("view-mode").addEventListener("change", (e) => setMode(e.target.value));
   $("toggle").addEventListener("click", toggle);
   $("colour-by").addEventListener("change", recolour);
   $("point-size").addEventListener("input", (e) => viewer.setPointSize(Number(e.target.value)));
