@@ -1,6 +1,8 @@
-"""PLY wire format, reading side: the type table, the in-memory elements, header and body decoding.
+"""PLY wire format, reading side: the type table, the in-memory elements and the header.
 
-The public face is :mod:`core.plyio`; this module turns bytes into :class:`PlyElement` objects.
+The public face is :mod:`core.plyio`. This module parses headers and defines
+:class:`PlyElement`; the bodies are decoded by :mod:`core._plyascii` (a stream of bounded chunks)
+and :mod:`core._plybinary` (structured views of a memory-mapped file).
 
 List properties are held as two flat arrays, ``counts`` (one ``int64`` per row) and ``values``
 (all entries of all rows, concatenated in row order, in the declared value dtype). Row ``i``'s
@@ -14,7 +16,12 @@ Ambiguities of the format and the reading chosen here:
 * **ASCII numbers** are parsed as float64 (Python's correctly rounded ``float``), then converted to
   the declared type: integers must be integral and in range, ``float`` values must not overflow
   float32 (an out-of-range token is an error, never a silent ``inf`` or wrap-around).
-* **Trailing data** after the last element (ASCII tokens or binary bytes) is an error.
+* **Trailing data** after the last element is an error: ASCII tokens, or binary bytes other
+  than whitespace (a final newline after a binary body is accepted, as plyfile and Open3D do).
+* **Row counts** must fit the file: each row of an element with properties takes at least its
+  fixed-size bytes (binary) or two characters (ASCII), and an element without properties may not
+  declare more rows than the file has bytes. An absurd count is a format error before anything
+  is allocated.
 * **Header**: ``comment`` / ``obj_info`` text is kept verbatim after the keyword and one space;
   ``format`` may appear anywhere before ``end_header`` but only once; only version ``1.0``;
   blank header lines are ignored; element and property names must be unique.
@@ -23,7 +30,8 @@ Ambiguities of the format and the reading chosen here:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import mmap
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeAlias
 
@@ -31,7 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from scanclean.core._types import Indices
-from scanclean.core.errors import PlyFormatError
+from scanclean.core.errors import PlyFormatError, shorten
 
 Encoding = Literal["ascii", "binary_little_endian", "binary_big_endian"]
 ENCODINGS: tuple[Encoding, ...] = ("ascii", "binary_little_endian", "binary_big_endian")
@@ -49,8 +57,35 @@ CANONICAL_TYPES: dict[str, str] = {
     "i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort",
     "i4": "int", "u4": "uint", "f4": "float", "f8": "double",
 }  # fmt: skip
-_WHITESPACE = np.zeros(256, dtype=np.bool_)
-_WHITESPACE[list(b" \t\n\r\x0b\x0c")] = True  # exactly the bytes ``bytes.split()`` splits on
+WHITESPACE = np.zeros(256, dtype=np.bool_)
+WHITESPACE[list(b" \t\n\r\x0b\x0c")] = True  # exactly the bytes ``bytes.split()`` splits on
+
+#: Spellings of the vertex triples scanclean reads, preferred first (x y z are required).
+POSITION_NAMES = (("x", "y", "z"), ("X", "Y", "Z"))
+NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"), ("NX", "NY", "NZ"))
+COLOR_NAMES = (
+    ("red", "green", "blue"),
+    ("diffuse_red", "diffuse_green", "diffuse_blue"),
+    ("r", "g", "b"),
+)
+
+#: A whole file in memory or mapped: anything ``np.frombuffer``, ``len``, slicing and ``rfind``
+#: work on.
+Buffer: TypeAlias = bytes | mmap.mmap
+#: Bytes decoded per step of a body (bounds the decoders' temporary memory).
+CHUNK_BYTES = 1 << 21
+_PAGE = mmap.PAGESIZE
+
+
+def release(data: Buffer, start: int, end: int) -> None:
+    """Drop the pages of ``data[start:end]`` from this process if ``data`` is a mapped file.
+
+    Pages of a read-only file mapping count in the process's RSS once touched; after a chunk
+    has been decoded they are not needed again (the page cache keeps them for the system).
+    """
+    if isinstance(data, mmap.mmap) and end > start:
+        first = start - start % _PAGE
+        data.madvise(mmap.MADV_DONTNEED, first, end - first)
 
 
 def dtype_of(type_name: str) -> np.dtype[Any]:
@@ -205,13 +240,23 @@ def _freeze(obj: object, field: str) -> None:
     object.__setattr__(obj, field, view)
 
 
+def find_names(
+    names: Collection[str], spellings: Sequence[tuple[str, str, str]]
+) -> tuple[str, str, str] | None:
+    """The first spelling of a triple (e.g. :data:`NORMAL_NAMES`) all of whose names are in
+    ``names``, or ``None``."""
+    return next((s for s in spellings if all(name in names for name in s)), None)
+
+
 def vertex_problem(props: Sequence[tuple[str, bool]]) -> tuple[str, str] | None:
     """Why a vertex element with these ``(name, is_list)`` properties is unusable, or ``None``.
 
-    Returns ``(message, property name)``.
+    It needs scalar coordinates under one of the :data:`POSITION_NAMES` spellings. Returns
+    ``(message, property name)``.
     """
     kinds = dict(props)
-    for axis in ("x", "y", "z"):
+    spelling = find_names(kinds, POSITION_NAMES) or POSITION_NAMES[0]
+    for axis in spelling:
         if axis not in kinds:
             return f"the vertex element has no '{axis}' property", axis
         if kinds[axis]:
@@ -257,12 +302,40 @@ class Header:
 def parse_header(data: bytes) -> Header:
     """Parse the header at the start of ``data`` and check the vertex element.
 
+    ``data`` may be the whole file or any prefix of it that holds the whole header.
+
     Raises
     ------
     PlyFormatError
         Bad magic, bad or missing ``format``, unknown type, malformed ``element`` / ``property``
         line, unknown keyword, missing ``end_header``, no vertex element or no scalar x/y/z.
     """
+    header = _parse_header(data, partial=False)
+    assert header is not None  # only a partial parse stops short
+    return header
+
+
+def read_header(data: Buffer) -> Header:
+    """:func:`parse_header` of a whole file (bytes or mapped) without copying more than its
+    header: prefixes of 64 KiB, 256 KiB ... are tried until one holds the ``end_header`` line.
+
+    Raises
+    ------
+    PlyFormatError
+        As :func:`parse_header`.
+    """
+    size = 1 << 16
+    while size < len(data):
+        cut = data.rfind(b"\n", 0, size) + 1
+        header = _parse_header(bytes(data[:cut]), partial=True) if cut else None
+        if header is not None:
+            return header
+        size *= 4
+    return parse_header(bytes(data[:]))
+
+
+def _parse_header(data: bytes, *, partial: bool) -> Header | None:
+    """The header; with ``partial``, ``None`` when ``data`` ends before ``end_header``."""
     if not (data.startswith((b"ply\n", b"ply\r\n")) or data.rstrip(b"\r") == b"ply"):
         raise PlyFormatError("not a PLY file: the first line must be 'ply'", line=1)
     encoding: Encoding | None = None
@@ -273,6 +346,8 @@ def parse_header(data: bytes) -> Header:
     while True:
         end = data.find(b"\n", pos)
         if end < 0:
+            if partial:
+                return None
             if pos >= len(data):
                 raise PlyFormatError("the header has no 'end_header' line", line=lineno)
             end = len(data)
@@ -301,9 +376,11 @@ def parse_header(data: bytes) -> Header:
         elif keyword == "end_header":
             break
         elif keyword and b"end_header" not in data:
+            if partial:
+                return None
             raise PlyFormatError("the header has no 'end_header' line", line=lineno)
         elif keyword:
-            raise PlyFormatError(f"unknown header keyword '{keyword}'", line=lineno)
+            raise PlyFormatError(f"unknown header keyword '{shorten(keyword)}'", line=lineno)
     if encoding is None:
         raise PlyFormatError("the header has no 'format' line", line=lineno)
     specs = tuple(ElementSpec(n, c, tuple(p), ln) for n, c, p, ln in elements)
@@ -318,9 +395,13 @@ def _parse_format(words: list[str], lineno: int) -> Encoding:
         )
     if words[1] not in ENCODINGS:
         known = ", ".join(ENCODINGS)
-        raise PlyFormatError(f"unknown format '{words[1]}' (expected {known})", line=lineno)
+        raise PlyFormatError(
+            f"unknown format '{shorten(words[1])}' (expected {known})", line=lineno
+        )
     if words[2] != "1.0":
-        raise PlyFormatError(f"unsupported PLY version '{words[2]}' (only 1.0)", line=lineno)
+        raise PlyFormatError(
+            f"unsupported PLY version '{shorten(words[2])}' (only 1.0)", line=lineno
+        )
     encoding: Encoding = words[1]
     return encoding
 
@@ -334,14 +415,16 @@ def _parse_element(
         )
     if not (words[2].isascii() and words[2].isdigit()):
         raise PlyFormatError(
-            f"element count must be a non-negative integer, got '{words[2]}'",
+            f"element count must be a non-negative integer, got '{shorten(words[2])}'",
             line=lineno,
             element=words[1],
         )
     if not valid_name(words[1]):
-        raise PlyFormatError(f"bad element name '{words[1]}'", line=lineno)
+        raise PlyFormatError(f"bad element name '{shorten(words[1])}'", line=lineno)
     if words[1] in seen:
-        raise PlyFormatError(f"duplicate element '{words[1]}'", line=lineno, element=words[1])
+        raise PlyFormatError(
+            f"duplicate element '{shorten(words[1])}'", line=lineno, element=words[1]
+        )
     return words[1], int(words[2]), [], lineno
 
 
@@ -361,11 +444,13 @@ def _parse_property(
         )
     name = words[-1]
     if not valid_name(name):
-        raise PlyFormatError(f"bad property name '{name}'", line=lineno, element=element[0])
+        raise PlyFormatError(
+            f"bad property name '{shorten(name)}'", line=lineno, element=element[0]
+        )
     for t in types:
         if t not in PLY_TYPES:
             raise PlyFormatError(
-                f"unknown property type '{t}'", line=lineno, element=element[0], prop=name
+                f"unknown property type '{shorten(t)}'", line=lineno, element=element[0], prop=name
             )
     if count_type is not None and dtype_of(count_type).kind == "f":
         raise PlyFormatError(
@@ -376,7 +461,7 @@ def _parse_property(
         )
     if any(p.name == name for p in element[2]):
         raise PlyFormatError(
-            f"duplicate property '{name}'", line=lineno, element=element[0], prop=name
+            f"duplicate property '{shorten(name)}'", line=lineno, element=element[0], prop=name
         )
     return PropSpec(name, words[-2], count_type, lineno)
 
@@ -391,399 +476,33 @@ def _check_vertex_spec(specs: tuple[ElementSpec, ...], lineno: int) -> None:
         raise PlyFormatError(problem[0], element="vertex", prop=problem[1], line=line)
 
 
-# ---------------------------------------------------------------------------------- ASCII body
+def check_counts(header: Header, size: int) -> None:
+    """Refuse row counts that the file of ``size`` bytes cannot hold, before any allocation.
 
-
-def decode_ascii(data: bytes, header: Header) -> tuple[PlyElement, ...]:
-    """Decode an ASCII body: tokenise once, split into lines, then each element vectorised.
+    An element without properties takes no bytes, so any count would fit: more rows than the
+    file has bytes is refused as absurd. In ASCII a row takes at least two characters (a value
+    and a line end). Binary rows are checked exactly by the decoder, which names the row, the
+    property and the offset where the data ends.
 
     Raises
     ------
     PlyFormatError
-        Non-numeric token, a line with the wrong number of values, a bad list count, a value out
-        of its type's range, too few lines for the declared rows, or lines left over.
+        Naming the element, its declared count and what the file can hold.
     """
-    body = data[header.body_offset :]
-    tokens = body.split()
-    starts, lengths, lines = _ascii_rows(body, len(tokens), header.n_lines)
-    values = _ascii_numbers(tokens, body, header, starts, lines)
-    out, row = [], 0
+    body = size - header.body_offset
+    need = 0
     for spec in header.elements:
-        n = spec.count if spec.props else 0
-        if row + n > starts.size:
-            last = int(lines[-1]) if lines.size else header.n_lines
+        if not spec.props and spec.count > size:
             raise PlyFormatError(
-                f"truncated body: element '{spec.name}' declares {spec.count} rows, "
-                f"the file has {starts.size - row}",
-                element=spec.name, row=starts.size - row, line=last + 1,
+                f"element '{shorten(spec.name)}' declares {spec.count} rows of no properties, "
+                f"more than the file's {size} bytes",
+                element=spec.name, line=spec.line,
             )  # fmt: skip
-        rows = slice(row, row + n)
-        out.append(_ascii_element(spec, values, starts[rows], lengths[rows], lines[rows]))
-        row += n
-    if row < starts.size:
-        raise PlyFormatError("extra data after the last element", line=int(lines[row]))
-    return tuple(out)
-
-
-def _ascii_rows(body: bytes, n_tokens: int, n_header: int) -> tuple[Indices, Indices, Indices]:
-    """First token, token count and 1-based file line of every non-blank body line."""
-    chars = np.frombuffer(body, np.uint8)
-    space = _WHITESPACE[chars]
-    first = ~space
-    first[1:] &= space[:-1]
-    token_pos = np.flatnonzero(first)
-    if token_pos.size != n_tokens:  # pragma: no cover - the whitespace table matches split()
-        raise PlyFormatError("cannot tokenise the ASCII body", line=n_header + 1)
-    token_line = np.searchsorted(np.flatnonzero(chars == 10), token_pos, side="right")
-    starts = np.flatnonzero(np.diff(token_line, prepend=-1)).astype(np.int64)
-    lengths = np.diff(np.append(starts, n_tokens)).astype(np.int64)
-    return starts, lengths, token_line[starts].astype(np.int64) + n_header + 1
-
-
-def _ascii_numbers(
-    tokens: list[bytes], body: bytes, header: Header, starts: Indices, lines: Indices
-) -> npt.NDArray[np.float64]:
-    """All tokens as float64; a non-numeric one is reported with its line, element and row."""
-    try:
-        if b"_" in body:  # Python's float() accepts '1_000'; PLY does not
-            raise ValueError
-        return np.fromiter(map(float, tokens), np.float64, count=len(tokens))
-    except ValueError:
-        bad = next(i for i, t in enumerate(tokens) if b"_" in t or not _is_number(t))
-    line_idx = int(np.searchsorted(starts, bad, side="right")) - 1
-    element, row, left = None, None, line_idx
-    for spec in header.elements:
-        n = spec.count if spec.props else 0
-        if left < n:
-            element, row = spec.name, left
-            break
-        left -= n
-    token = tokens[bad].decode("utf-8", "replace")
-    raise PlyFormatError(
-        f"non-numeric value '{token}'", line=int(lines[line_idx]), element=element, row=row
-    )
-
-
-def _is_number(token: bytes) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
-
-
-def _ascii_element(
-    spec: ElementSpec,
-    values: npt.NDArray[np.float64],
-    starts: Indices,
-    lengths: Indices,
-    lines: Indices,
-) -> PlyElement:
-    """One element from its lines (``starts``/``lengths`` index ``values``), walked per property."""
-
-    def fail(message: str, row: int, prop: str | None = None) -> PlyFormatError:
-        return PlyFormatError(message, element=spec.name, row=row, prop=prop, line=int(lines[row]))
-
-    if not spec.props:
-        return PlyElement(spec.name, spec.count, ())
-    ends = starts + lengths
-    ptr = starts.copy()
-    props: list[Property] = []
-    for p in spec.props:
-        short = np.flatnonzero(ptr >= ends)
-        if short.size:
-            r = int(short[0])
-            raise fail(f"too few values on the line ({lengths[r]}): no '{p.name}'", r, p.name)
-        head = values[ptr]
-        if p.count_type is None:
-            column, bad, message = _convert(head, p.type_name)
-            if bad >= 0:
-                raise fail(message, bad, p.name)
-            props.append(ScalarProperty(p.name, p.type_name, column))
-            ptr = ptr + 1
-            continue
-        negative = np.flatnonzero(head < 0)
-        if negative.size:
-            r = int(negative[0])
-            raise fail(f"negative list count {head[r]:g}", r, p.name)
-        raw_counts, bad, message = _convert(head, p.count_type)
-        if bad >= 0:
-            raise fail(f"bad list count: {message}", bad, p.name)
-        counts = raw_counts.astype(np.int64)
-        past = np.flatnonzero(ptr + 1 + counts > ends)
-        if past.size:
-            r = int(past[0])
-            raise fail(
-                f"list count {counts[r]} runs past the end of the line ({lengths[r]} values)",
-                r,
-                p.name,
-            )
-        entries, bad, message = _convert(
-            values[np.repeat(ptr + 1, counts) + row_ramp(counts)], p.type_name
-        )
-        if bad >= 0:
-            raise fail(message, int(np.searchsorted(np.cumsum(counts), bad, side="right")), p.name)
-        props.append(ListProperty(p.name, p.count_type, p.type_name, counts, entries))
-        ptr = ptr + 1 + counts
-    extra = np.flatnonzero(ptr != ends)
-    if extra.size:
-        r = int(extra[0])
-        raise fail(
-            f"too many values on the line ({lengths[r]}; the row has {ptr[r] - starts[r]})", r
-        )
-    return PlyElement(spec.name, spec.count, tuple(props))
-
-
-def _convert(values: npt.NDArray[np.float64], type_name: str) -> tuple[npt.NDArray[Any], int, str]:
-    """ASCII values (float64) in the declared type; also the first bad index (or -1) and why."""
-    dt = dtype_of(type_name)
-    if dt.kind == "f":
-        with np.errstate(over="ignore"):
-            out = values.astype(dt)
-        bad = np.flatnonzero(np.isinf(out) & np.isfinite(values))
-        if bad.size:
-            return out, int(bad[0]), f"value {values[bad[0]]:g} out of range for {type_name}"
-        return out, -1, ""
-    info = np.iinfo(dt)
-    ok = (values >= info.min) & (values <= info.max) & (values == np.floor(values))
-    if ok.all():
-        return values.astype(dt), -1, ""
-    i = int(np.flatnonzero(~ok)[0])
-    v = float(values[i])
-    if v == np.floor(v):
-        return values, i, f"value {v:.0f} out of range for {type_name} [{info.min}, {info.max}]"
-    return values, i, f"value {v!r} is not an integer ({type_name})"
-
-
-# --------------------------------------------------------------------------------- binary body
-
-
-def decode_binary(data: bytes, header: Header) -> tuple[PlyElement, ...]:
-    """Decode a binary body: fixed-size elements with one ``np.frombuffer``, lists vectorised.
-
-    Raises
-    ------
-    PlyFormatError
-        Too few bytes (with the element, row, property and byte offset), a negative list count,
-        a list count running past the data, or bytes left after the last element.
-    """
-    order = BYTE_ORDER[header.encoding]
-    pos, out = header.body_offset, []
-    for spec in header.elements:
-        if all(p.count_type is None for p in spec.props):
-            element, pos = _binary_scalars(data, pos, spec, order)
-        else:
-            element, pos = _binary_lists(data, pos, spec, order)
-        out.append(element)
-    if pos != len(data):
-        raise PlyFormatError(
-            f"{len(data) - pos} bytes of extra data after the last element", offset=pos
-        )
-    return tuple(out)
-
-
-def _binary_scalars(data: bytes, pos: int, spec: ElementSpec, order: str) -> tuple[PlyElement, int]:
-    if not spec.props:
-        return PlyElement(spec.name, spec.count, ()), pos
-    dt = np.dtype([(p.name, order + PLY_TYPES[p.type_name]) for p in spec.props])
-    available = len(data) - pos
-    if available < spec.count * dt.itemsize:
-        row, rest = divmod(available, dt.itemsize)
-        ends = np.cumsum([dt[p.name].itemsize for p in spec.props])
-        prop = spec.props[int(np.searchsorted(ends, rest, side="right"))].name
-        raise _truncated(spec, row, prop, pos + row * dt.itemsize)
-    table = np.frombuffer(data, dt, count=spec.count, offset=pos)
-    props = tuple(
-        ScalarProperty(p.name, p.type_name, table[p.name].astype(dtype_of(p.type_name)))
-        for p in spec.props
-    )
-    return PlyElement(spec.name, spec.count, props), pos + spec.count * dt.itemsize
-
-
-def _truncated(spec: ElementSpec, row: int, prop: str, offset: int) -> PlyFormatError:
-    return PlyFormatError(
-        f"truncated body: element '{spec.name}' is incomplete",
-        element=spec.name, row=row, prop=prop, offset=offset,
-    )  # fmt: skip
-
-
-def _binary_lists(data: bytes, pos: int, spec: ElementSpec, order: str) -> tuple[PlyElement, int]:
-    """An element with list properties: the fixed-count fast path, else a pointer-doubling walk."""
-    fixed = _binary_fixed_counts(data, pos, spec, order)
-    if fixed is not None:
-        return fixed
-    steps = _binary_row_starts(data, pos, spec, order)
-    n_ok = steps.size - 1
-    buf = np.frombuffer(data, np.uint8)
-    ptr = steps[:n_ok] + pos
-    props: list[Property] = []
-    for p in spec.props:
-        if p.count_type is None:
-            props.append(ScalarProperty(p.name, p.type_name, _gather(buf, ptr, order, p.type_name)))
-            ptr = ptr + dtype_of(p.type_name).itemsize
-            continue
-        counts = _gather(buf, ptr, order, p.count_type).astype(np.int64)
-        negative = np.flatnonzero(counts < 0)
-        if negative.size:
-            r = int(negative[0])
-            raise _negative(spec, r, p.name, int(counts[r]), int(ptr[r]))
-        size = dtype_of(p.type_name).itemsize
-        first = ptr + dtype_of(p.count_type).itemsize
-        entries = _gather(
-            buf, np.repeat(first, counts) + row_ramp(counts) * size, order, p.type_name
-        )
-        props.append(ListProperty(p.name, p.count_type, p.type_name, counts, entries))
-        ptr = first + counts * size
-    if n_ok < spec.count:
-        raise _binary_row_error(data, pos + int(steps[n_ok]), spec, order, n_ok)
-    return PlyElement(spec.name, spec.count, tuple(props)), pos + int(steps[-1])
-
-
-def _negative(spec: ElementSpec, row: int, prop: str, count: int, offset: int) -> PlyFormatError:
-    return PlyFormatError(
-        f"negative list count {count}", element=spec.name, row=row, prop=prop, offset=offset
-    )
-
-
-def _binary_fixed_counts(
-    data: bytes, pos: int, spec: ElementSpec, order: str
-) -> tuple[PlyElement, int] | None:
-    """Read the element as fixed-size rows if every row's counts equal row 0's, else ``None``."""
-    fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
-    first: dict[int, int] = {}
-    q = pos
-    for j, p in enumerate(spec.props):
-        if p.count_type is None:
-            fields.append((f"s{j}", order + PLY_TYPES[p.type_name]))
-            q += dtype_of(p.type_name).itemsize
-            continue
-        code = order + PLY_TYPES[p.count_type]
-        if q + np.dtype(code).itemsize > len(data):
-            return None
-        first[j] = int(np.frombuffer(data, code, 1, q)[0])
-        if first[j] < 0:
-            return None
-        fields += [(f"c{j}", code), (f"v{j}", order + PLY_TYPES[p.type_name], (first[j],))]
-        q += np.dtype(code).itemsize + first[j] * dtype_of(p.type_name).itemsize
-        if q > len(data):
-            return None
-    dt = np.dtype(fields)
-    if spec.count * dt.itemsize > len(data) - pos:
-        return None
-    table = np.frombuffer(data, dt, count=spec.count, offset=pos)
-    if not all(bool(np.all(table[f"c{j}"] == c)) for j, c in first.items()):
-        return None
-    props: list[Property] = []
-    for j, p in enumerate(spec.props):
-        if p.count_type is None:
-            column = table[f"s{j}"].astype(dtype_of(p.type_name))
-            props.append(ScalarProperty(p.name, p.type_name, column))
-        else:
-            counts = np.full(spec.count, first[j], np.int64)
-            entries = table[f"v{j}"].reshape(-1).astype(dtype_of(p.type_name))
-            props.append(ListProperty(p.name, p.count_type, p.type_name, counts, entries))
-    return PlyElement(spec.name, spec.count, tuple(props)), pos + spec.count * dt.itemsize
-
-
-def _binary_row_starts(data: bytes, pos: int, spec: ElementSpec, order: str) -> Indices:
-    """Byte offsets (relative to ``pos``) of the rows that fit in the data, then their end.
-
-    Returns ``(k + 1,) int64`` with ``k <= spec.count``; ``k < spec.count`` means row ``k``
-    (starting at the last offset) runs past the data. The data is walked in windows of
-    :data:`_WINDOW` bytes (wider if one row needs it); see :func:`_walk`.
-    """
-    size, window = len(data) - pos, _WINDOW
-    found, at, rows = [np.zeros(1, np.int64)], 0, 0
-    while rows < spec.count:
-        width = min(window, size - at)
-        steps = _walk(_row_ends(data, pos + at, width, spec, order), spec.count - rows)
-        if steps.size == 1:  # not even one row fits in this window
-            if at + width == size:
-                break
-            window *= 2
-            continue
-        found.append(steps[1:] + at)
-        rows += steps.size - 1
-        at += int(steps[-1])
-    return np.concatenate(found)
-
-
-_WINDOW = 1 << 21
-
-
-def _row_ends(data: bytes, start: int, width: int, spec: ElementSpec, order: str) -> Indices:
-    """``(width + 2,)``: where a row beginning at each byte of the window would end.
-
-    Offsets are relative to ``start``; ``width + 1`` stands for "past the window".
-    """
-    beyond = width + 1
-    ends = np.arange(width + 2, dtype=np.int64)
-    for p in spec.props:
-        if p.count_type is None:
-            ends = ends + dtype_of(p.type_name).itemsize
-        else:
-            code = order + PLY_TYPES[p.count_type]
-            size = np.dtype(code).itemsize
-            readable = ends <= width - size
-            at = np.ndarray(
-                (max(width - size + 1, 0),), code, buffer=data, offset=start, strides=(1,)
-            )
-            counts = np.zeros(ends.size, np.int64)
-            counts[readable] = np.maximum(at[ends[readable]], 0)
-            step = ends + size + counts * dtype_of(p.type_name).itemsize
-            ends = np.where(readable, step, beyond)
-        np.minimum(ends, beyond, out=ends)
-    return ends
-
-
-def _walk(ends: Indices, limit: int) -> Indices:
-    """Row starts ``0, ends[0], ends[ends[0]], ...`` (at most ``limit + 1``) inside the window.
-
-    Pointer doubling: with ``jump = ends`` composed with itself ``2^k`` times, the starts of
-    rows ``2^k .. 2^(k+1) - 1`` are ``jump[starts of rows 0 .. 2^k - 1]``; so ``log2(limit)``
-    vectorised steps instead of a Python loop over rows. Stops at the first row past the window.
-    """
-    beyond = ends.size - 1
-    steps, jump = np.zeros(1, np.int64), ends
-    while steps.size < limit + 1:
-        more = jump[steps]
-        steps = np.concatenate([steps, more])
-        if more[-1] >= beyond:
-            break
-        jump = jump[jump]
-    return steps[: min(limit + 1, int(np.searchsorted(steps, beyond)))]
-
-
-def _gather(
-    buf: npt.NDArray[np.uint8], starts: Indices, order: str, type_name: str
-) -> npt.NDArray[Any]:
-    """Values of ``type_name`` stored at byte offsets ``starts`` of ``buf``, native order."""
-    dt = np.dtype(order + PLY_TYPES[type_name])
-    raw: npt.NDArray[Any] = buf[starts[:, None] + np.arange(dt.itemsize)].view(dt)
-    return raw.reshape(-1).astype(dtype_of(type_name))
-
-
-def _binary_row_error(
-    data: bytes, q: int, spec: ElementSpec, order: str, row: int
-) -> PlyFormatError:
-    """Why row ``row`` (starting at byte ``q``) does not fit in the data: walk it in Python."""
-    for p in spec.props:
-        if p.count_type is None:
-            if q + dtype_of(p.type_name).itemsize > len(data):
-                return _truncated(spec, row, p.name, q)
-            q += dtype_of(p.type_name).itemsize
-            continue
-        code = order + PLY_TYPES[p.count_type]
-        if q + np.dtype(code).itemsize > len(data):
-            return _truncated(spec, row, p.name, q)
-        count = int(np.frombuffer(data, code, 1, q)[0])
-        if count < 0:
-            return _negative(spec, row, p.name, count, q)
-        end = q + np.dtype(code).itemsize + count * dtype_of(p.type_name).itemsize
-        if end > len(data):
-            return PlyFormatError(
-                f"list count {count} runs past the end of the data",
-                element=spec.name, row=row, prop=p.name, offset=q,
-            )  # fmt: skip
-        q = end
-    return _truncated(spec, row, spec.props[-1].name, q)  # pragma: no cover - walk disagrees
+        if spec.props and header.encoding == "ascii":
+            need += 2 * spec.count
+            if need > body + 1:  # the last line may lack its line end
+                raise PlyFormatError(
+                    f"element '{shorten(spec.name)}' declares {spec.count} rows; the "
+                    f"{body}-byte body cannot hold them (a row takes at least 2 bytes)",
+                    element=spec.name, line=spec.line,
+                )  # fmt: skip

@@ -13,6 +13,19 @@ One small hierarchy, so callers (the CLI, the HTTP service) map whole families a
 
 from __future__ import annotations
 
+#: Longest excerpt of user input (a token, a name) quoted in an error message.
+QUOTE_LIMIT = 40
+
+
+def shorten(text: str, limit: int = QUOTE_LIMIT) -> str:
+    """``text``, or its first ``limit`` characters and ``…`` when longer.
+
+    Error messages quote the offending input so a user can find it, but a quote must never
+    grow with the input: one 20 MB junk token must not make a 20 MB message (it ends up in job
+    state files and HTTP answers).
+    """
+    return text if len(text) <= limit else text[:limit] + "…"
+
 
 class ScancleanError(Exception):
     """Base class of every error the library raises on purpose."""
@@ -60,9 +73,9 @@ class PlyFormatError(ScancleanError, ValueError):
             f"{name} {value}" if name != "element" else f"element '{value}'"
             for name, value in (
                 ("line", self.line),
-                ("element", self.element),
+                ("element", None if self.element is None else shorten(self.element)),
                 ("row", self.row),
-                ("property", self.prop),
+                ("property", None if self.prop is None else shorten(self.prop)),
                 ("byte offset", self.offset),
             )
             if value is not None

@@ -20,8 +20,12 @@ Notes
 
 from __future__ import annotations
 
+import io
+import mmap
 import os
-from collections.abc import Mapping, Sequence
+import re
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -29,40 +33,47 @@ from typing import Any, BinaryIO
 import numpy as np
 import numpy.typing as npt
 
+from scanclean.core._plyascii import decode_ascii
+from scanclean.core._plybinary import decode_binary
 from scanclean.core._plyparse import (
-    BYTE_ORDER,
     CANONICAL_TYPES,
-    ENCODINGS,
+    COLOR_NAMES,
+    NORMAL_NAMES,
     PLY_TYPES,
+    POSITION_NAMES,
+    Buffer,
     Encoding,
     ListProperty,
     PlyElement,
     Property,
     ScalarProperty,
+    check_counts,
     check_name,
-    decode_ascii,
-    decode_binary,
-    dtype_of,
-    parse_header,
-    row_ramp,
+    find_names,
+    read_header,
     vertex_problem,
 )
+from scanclean.core._plywrite import PlyWriter, check_encoding, check_list_counts
 from scanclean.core._types import Indices, Points
-from scanclean.core.errors import PlyFormatError
 
 __all__ = [
     "Encoding",
     "ListProperty",
     "PlyCloud",
     "PlyElement",
+    "PlyWriter",
     "ScalarProperty",
     "ply_bytes",
     "read_ply",
     "write_ply",
 ]
 
-#: List properties that hold vertex indices and are re-indexed by :meth:`PlyCloud.take_vertices`.
+#: List properties that hold vertex indices and are re-indexed by :meth:`PlyCloud.take_vertices`
+#: (``face``'s ``vertex_indices`` in the PLY spec; ``vertex_index`` in many writers).
 INDEX_LISTS = ("vertex_indices", "vertex_index")
+#: Scalar properties that hold one vertex index each: the spec's ``edge`` (``vertex1
+#: vertex2``, any ``vertex<digits>``), and one-vertex rows (``vertex_index`` as a scalar).
+INDEX_SCALARS = re.compile(r"vertex\d+|vertex_index|vertex_indices")
 #: Elements whose rows are a raster and are never dropped by :meth:`PlyCloud.take_vertices`.
 RASTER_ELEMENTS = ("range_grid",)
 
@@ -92,7 +103,7 @@ class PlyCloud:
     elements: tuple[PlyElement, ...]
 
     def __post_init__(self) -> None:
-        _check_encoding(self.encoding)
+        check_encoding(self.encoding)
         for text in (*self.comments, *self.obj_info):
             if "\n" in text or "\r" in text:
                 raise ValueError(f"header text {text!r} must not contain a line break")
@@ -126,10 +137,45 @@ class PlyCloud:
                 return e
         raise KeyError(f"no element {name!r}; the file has {[e.name for e in self.elements]}")
 
+    @property
+    def position_names(self) -> tuple[str, str, str]:
+        """The coordinate properties: ``("x", "y", "z")`` or a synonym (``X Y Z``)."""
+        names = find_names(self.vertex_property_names, POSITION_NAMES)
+        assert names is not None  # checked at construction
+        return names
+
+    @property
+    def normal_names(self) -> tuple[str, str, str] | None:
+        """The normal properties (``nx ny nz``, ``normal_x ...``, ``NX ...``), if scalar."""
+        return self._scalar_triple(NORMAL_NAMES)
+
+    @property
+    def color_names(self) -> tuple[str, str, str] | None:
+        """The colour properties (``red green blue``, ``diffuse_red ...``, ``r g b``)."""
+        return self._scalar_triple(COLOR_NAMES)
+
     def points(self) -> Points:
-        """``(n, 3) float64`` copy of the x, y, z values."""
-        v = self._vertex
-        return np.stack([_scalar(v, axis).values for axis in "xyz"], axis=1).astype(np.float64)
+        """``(n, 3) float64`` copy of the coordinates (see :attr:`position_names`)."""
+        return self._stack(self.position_names).astype(np.float64)
+
+    def normals(self) -> Points | None:
+        """``(n, 3) float64`` copy of the input's normals (:attr:`normal_names`), or ``None``."""
+        names = self.normal_names
+        return None if names is None else self._stack(names).astype(np.float64)
+
+    def colors(self) -> npt.NDArray[Any] | None:
+        """``(n, 3)`` copy of the colours (:attr:`color_names`) in their dtype, or ``None``."""
+        names = self.color_names
+        return None if names is None else self._stack(names)
+
+    def _stack(self, names: tuple[str, str, str]) -> npt.NDArray[Any]:
+        return np.stack([_scalar(self._vertex, name).values for name in names], axis=1)
+
+    def _scalar_triple(
+        self, spellings: Sequence[tuple[str, str, str]]
+    ) -> tuple[str, str, str] | None:
+        scalars = [p.name for p in self._vertex.properties if isinstance(p, ScalarProperty)]
+        return find_names(scalars, spellings)
 
     def vertex_property(self, name: str) -> npt.NDArray[Any]:
         """``(n,)`` copy of scalar vertex property ``name`` in its declared dtype.
@@ -144,12 +190,17 @@ class PlyCloud:
     def take_vertices(self, indices: Indices) -> PlyCloud:
         """Keep the vertices ``indices`` (``(m,)`` distinct ints in ``[0, n)``), in that order.
 
-        Every list property called ``vertex_indices`` or ``vertex_index`` (integer typed) of
-        another element is renumbered to the new vertex order; its entries that pointed at a
-        vertex not kept (or at no vertex at all) are dropped. A row that lost an entry and now
-        has fewer than 3 is dropped with all its properties (a face needs 3 corners), except in
-        ``range_grid``, whose rows are the scanner's raster and are never dropped (a cell just
-        becomes empty). Other elements are kept unchanged.
+        Every other element's integer properties that refer to vertices are renumbered to the
+        new vertex order:
+
+        * lists called :data:`INDEX_LISTS` (faces, range grids): entries that pointed at a
+          vertex not kept (or at no vertex at all) are dropped, and a row that lost an entry and
+          now has fewer than 3 is dropped with all its properties (a face needs 3 corners);
+        * scalars matching :data:`INDEX_SCALARS` (the spec's ``edge`` with ``vertex1
+          vertex2``): a row whose vertex is gone (or was never valid) is dropped.
+
+        ``range_grid`` rows are the scanner's raster and are never dropped (a cell just becomes
+        empty; a scalar reference becomes -1). Elements without such properties are unchanged.
 
         Raises
         ------
@@ -173,7 +224,7 @@ class PlyCloud:
         return replace(self, elements=elements)
 
     def with_points(self, points: Points) -> PlyCloud:
-        """A copy with x, y, z replaced by ``points`` (``(n, 3)``), each kept in its dtype.
+        """A copy with the coordinates replaced by ``points`` (``(n, 3)``), each kept in its dtype.
 
         float32 coordinates stay float32 (values rounded), float64 stay float64; integer-typed
         coordinates become ``double`` rather than lose the new values.
@@ -187,7 +238,7 @@ class PlyCloud:
         if pts.shape != (self.vertex_count, 3):
             raise ValueError(f"points must have shape ({self.vertex_count}, 3), got {pts.shape}")
         new: dict[str, npt.NDArray[Any]] = {}
-        for j, axis in enumerate("xyz"):
+        for j, axis in enumerate(self.position_names):
             dt = _scalar(self._vertex, axis).values.dtype
             new[axis] = pts[:, j].astype(dt if dt.kind == "f" else np.float64)
         return self.with_vertex_properties(new)
@@ -224,7 +275,7 @@ class PlyCloud:
 
     def with_encoding(self, encoding: Encoding) -> PlyCloud:
         """A copy that :func:`write_ply` writes in ``encoding`` by default."""
-        return replace(self, encoding=_check_encoding(encoding))
+        return replace(self, encoding=check_encoding(encoding))
 
     @classmethod
     def from_points(
@@ -245,6 +296,12 @@ class PlyCloud:
 def read_ply(source: str | os.PathLike[str] | bytes | BinaryIO) -> PlyCloud:
     """Read a PLY file (a path, its bytes, or a binary stream).
 
+    A path is memory-mapped, not read whole: binary rows are copied from the mapping chunk by
+    chunk and ASCII text is parsed in bounded chunks, and each chunk's pages are released once
+    decoded, so reading costs about the decoded arrays (≤ the file size for binary) plus a few
+    MiB. The file must not be truncated while it is read (a mapped read past its new end is a
+    ``SIGBUS``); replacing it (``os.replace``) is safe.
+
     Raises
     ------
     PlyFormatError
@@ -253,13 +310,30 @@ def read_ply(source: str | os.PathLike[str] | bytes | BinaryIO) -> PlyCloud:
     OSError
         The path cannot be read.
     """
-    if isinstance(source, bytes | bytearray | memoryview):
-        data = bytes(source)
-    elif isinstance(source, str | os.PathLike):
-        data = Path(source).read_bytes()
-    else:
-        data = source.read()
-    header = parse_header(data)
+    if isinstance(source, str | os.PathLike):
+        with _mapped(Path(source)) as data:
+            return _decode(data)
+    if isinstance(source, bytes):
+        return _decode(source)
+    if isinstance(source, bytearray | memoryview):
+        return _decode(bytes(source))
+    return _decode(source.read())
+
+
+@contextmanager
+def _mapped(path: Path) -> Iterator[Buffer]:
+    """The file at ``path`` as a read-only mapping (``b""`` when empty: nothing to map)."""
+    with path.open("rb") as f:
+        if os.fstat(f.fileno()).st_size == 0:
+            yield b""
+            return
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            yield data
+
+
+def _decode(data: Buffer) -> PlyCloud:
+    header = read_header(data)
+    check_counts(header, len(data))
     decode = decode_ascii if header.encoding == "ascii" else decode_binary
     return PlyCloud(header.encoding, header.comments, header.obj_info, decode(data, header))
 
@@ -269,18 +343,24 @@ def write_ply(
 ) -> None:
     """Write ``cloud`` to a path or binary stream in ``encoding`` (default ``cloud.encoding``).
 
+    The rows are encoded and written in chunks (:class:`PlyWriter`), never as one big buffer.
+
     Raises
     ------
     ValueError
-        Unknown encoding. ``PlyFormatError`` if a list is longer than its count type allows.
+        Unknown encoding. ``PlyFormatError`` if a list is longer than its count type allows
+        (checked before anything is written).
     OSError
         The path cannot be written.
     """
-    data = ply_bytes(cloud, encoding=encoding)
-    if isinstance(target, str | os.PathLike):
-        Path(target).write_bytes(data)
-    else:
-        target.write(data)
+    for e in cloud.elements:
+        for p in e.properties:
+            if isinstance(p, ListProperty):
+                check_list_counts(e, p)
+    with PlyWriter(target, cloud, encoding=encoding) as writer:
+        for e in cloud.elements:
+            if e.count and e.properties:
+                writer.write(e)
 
 
 def ply_bytes(cloud: PlyCloud, *, encoding: Encoding | None = None) -> bytes:
@@ -291,32 +371,12 @@ def ply_bytes(cloud: PlyCloud, *, encoding: Encoding | None = None) -> bytes:
     ValueError
         Unknown encoding. ``PlyFormatError`` if a list is longer than its count type allows.
     """
-    enc = cloud.encoding if encoding is None else _check_encoding(encoding)
-    lines = ["ply", f"format {enc} 1.0"]
-    lines += [f"comment {c}" if c else "comment" for c in cloud.comments]
-    lines += [f"obj_info {c}" if c else "obj_info" for c in cloud.obj_info]
-    for e in cloud.elements:
-        lines.append(f"element {e.name} {e.count}")
-        for p in e.properties:
-            if isinstance(p, ListProperty):
-                _check_counts(e, p)
-                lines.append(f"property list {p.count_type_name} {p.type_name} {p.name}")
-            else:
-                lines.append(f"property {p.type_name} {p.name}")
-    head = ("\n".join(lines) + "\nend_header\n").encode("utf-8")
-    if enc == "ascii":
-        return head + "".join(_ascii_text(e) for e in cloud.elements).encode("ascii")
-    return head + b"".join(_binary_bytes(e, BYTE_ORDER[enc]) for e in cloud.elements)
+    buffer = io.BytesIO()
+    write_ply(buffer, cloud, encoding=encoding)
+    return buffer.getvalue()
 
 
 # ------------------------------------------------------------------------------------- helpers
-
-
-def _check_encoding(encoding: str) -> Encoding:
-    for known in ENCODINGS:
-        if encoding == known:
-            return known
-    raise ValueError(f"unknown PLY encoding {encoding!r}; expected one of {ENCODINGS}")
 
 
 def _scalar(element: PlyElement, name: str) -> ScalarProperty:
@@ -352,120 +412,50 @@ def _new_scalar(
 
 
 def _reindex(element: PlyElement, new_of_old: Indices) -> PlyElement:
-    """Renumber the vertex-index lists of ``element``; drop rows per :meth:`take_vertices`."""
+    """Renumber the vertex references of ``element``; drop rows per :meth:`take_vertices`."""
+    refs = [p for p in element.properties if _refers_to_vertices(p)]
+    if not refs:  # nothing to do, and nothing allocated (the element may have huge counts)
+        return element
+    raster = element.name in RASTER_ELEMENTS
     drop = np.zeros(element.count, np.bool_)
-    props: list[Property] = []
-    for p in element.properties:
-        if not (
-            isinstance(p, ListProperty) and p.name in INDEX_LISTS and p.values.dtype.kind in "iu"
-        ):
-            props.append(p)
+    replaced: dict[str, Property] = {}
+    for p in refs:
+        new = _renumber(p.values, new_of_old)
+        if isinstance(p, ScalarProperty):
+            drop |= new < 0
+            values = np.where(new < 0, -1, new) if raster else new
+            replaced[p.name] = ScalarProperty(p.name, p.type_name, _narrow(values, p.values))
             continue
-        old = p.values.astype(np.int64)
-        valid = (old >= 0) & (old < new_of_old.size)
-        new = np.full(old.size, -1, np.int64)
-        new[valid] = new_of_old[old[valid]]
         keep = new >= 0
         rows = np.repeat(np.arange(element.count), p.counts)
         counts = np.bincount(rows[keep], minlength=element.count).astype(np.int64)
         drop |= (counts < p.counts) & (counts < 3)
-        values = new[keep].astype(p.values.dtype)
-        props.append(ListProperty(p.name, p.count_type_name, p.type_name, counts, values))
-    result = PlyElement(element.name, element.count, tuple(props))
-    if element.name in RASTER_ELEMENTS or not drop.any():
+        values = _narrow(new[keep], p.values)
+        replaced[p.name] = ListProperty(p.name, p.count_type_name, p.type_name, counts, values)
+    props = tuple(replaced.get(p.name, p) for p in element.properties)
+    result = PlyElement(element.name, element.count, props)
+    if raster or not drop.any():
         return result
     return result.take(np.flatnonzero(~drop))
 
 
-def _check_counts(element: PlyElement, prop: ListProperty) -> None:
-    limit = np.iinfo(dtype_of(prop.count_type_name)).max
-    over = np.flatnonzero(prop.counts > limit)
-    if over.size:
-        raise PlyFormatError(
-            f"a list of {prop.counts[over[0]]} entries does not fit count type "
-            f"{prop.count_type_name}",
-            element=element.name,
-            row=int(over[0]),
-            prop=prop.name,
-        )
+def _refers_to_vertices(prop: Property) -> bool:
+    if prop.values.dtype.kind not in "iu":
+        return False
+    if isinstance(prop, ListProperty):
+        return prop.name in INDEX_LISTS
+    return INDEX_SCALARS.fullmatch(prop.name) is not None
 
 
-def _ascii_text(element: PlyElement) -> str:
-    """The element's rows as text lines (vectorised: strings placed by computed positions)."""
-    if not element.count or not element.properties:
-        return ""
-    widths = [
-        p.counts + 1 if isinstance(p, ListProperty) else np.ones(element.count, np.int64)
-        for p in element.properties
-    ]
-    row_len = np.sum(widths, axis=0)
-    row_start = np.cumsum(row_len) - row_len
-    tokens = np.empty(int(row_len.sum()), dtype=object)
-    at = row_start.copy()
-    for p, width in zip(element.properties, widths, strict=True):
-        if isinstance(p, ListProperty):
-            tokens[at] = _format(p.counts)
-            tokens[np.repeat(at + 1, p.counts) + row_ramp(p.counts)] = _format(p.values)
-        else:
-            tokens[at] = _format(p.values)
-        at += width
-    separators = np.full(tokens.size, " ", dtype=object)
-    separators[row_start + row_len - 1] = "\n"
-    text = np.empty(2 * tokens.size, dtype=object)
-    text[0::2], text[1::2] = tokens, separators
-    return "".join(text.tolist())
+def _renumber(old: npt.NDArray[Any], new_of_old: Indices) -> Indices:
+    """New index of each old one; -1 where the vertex is gone or never existed."""
+    old = old.astype(np.int64)
+    valid = (old >= 0) & (old < new_of_old.size)
+    new = np.full(old.size, -1, np.int64)
+    new[valid] = new_of_old[old[valid]]
+    return new
 
 
-def _format(values: npt.NDArray[Any]) -> npt.NDArray[Any]:
-    """Decimal strings (object array) that read back exactly; see the module notes."""
-    if values.dtype.kind in "iu":
-        strings = list(map(str, values.tolist()))
-    elif values.dtype == np.float64:
-        strings = list(map(repr, values.tolist()))
-    else:
-        with np.printoptions(legacy=False):
-            strings = list(map(str, values))
-        back = np.fromiter(map(float, strings), np.float64, count=len(strings)).astype(np.float32)
-        for i in np.flatnonzero((back != values) & ~np.isnan(values)).tolist():
-            strings[i] = f"{float(values[i]):.9g}"
-    out = np.empty(len(strings), dtype=object)
-    out[:] = strings
-    return out
-
-
-def _binary_bytes(element: PlyElement, order: str) -> bytes:
-    """The element's rows packed in byte order ``order`` (``"<"`` or ``">"``)."""
-    if all(isinstance(p, ScalarProperty) for p in element.properties):
-        dt = np.dtype(
-            [(f"s{j}", order + PLY_TYPES[p.type_name]) for j, p in enumerate(element.properties)]
-        )
-        table = np.empty(element.count, dt)
-        for j, p in enumerate(element.properties):
-            table[f"s{j}"] = p.values
-        return table.tobytes()
-    sizes = [
-        dtype_of(p.count_type_name).itemsize + p.counts * dtype_of(p.type_name).itemsize
-        if isinstance(p, ListProperty)
-        else np.full(element.count, dtype_of(p.type_name).itemsize, np.int64)
-        for p in element.properties
-    ]
-    row_size = np.sum(sizes, axis=0)
-    buf = np.empty(int(row_size.sum()), np.uint8)
-    at = np.cumsum(row_size) - row_size
-    for p, size in zip(element.properties, sizes, strict=True):
-        if isinstance(p, ListProperty):
-            width = dtype_of(p.count_type_name).itemsize
-            _scatter(buf, at, p.counts.astype(order + PLY_TYPES[p.count_type_name]))
-            item = dtype_of(p.type_name).itemsize
-            starts = np.repeat(at + width, p.counts) + row_ramp(p.counts) * item
-            _scatter(buf, starts, p.values.astype(order + PLY_TYPES[p.type_name]))
-        else:
-            _scatter(buf, at, p.values.astype(order + PLY_TYPES[p.type_name]))
-        at += size
-    return buf.tobytes()
-
-
-def _scatter(buf: npt.NDArray[np.uint8], starts: Indices, values: npt.NDArray[Any]) -> None:
-    """Store ``values[i]``'s bytes at ``buf[starts[i]:]``."""
-    raw = values.reshape(-1, 1).view(np.uint8)
-    buf[starts[:, None] + np.arange(values.dtype.itemsize)] = raw
+def _narrow(values: Indices, like: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """``values`` in the dtype of ``like`` (-1 in an unsigned raster cell wraps, as written)."""
+    return values.astype(like.dtype)

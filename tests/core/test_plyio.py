@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scanclean.core import _plyparse
+from scanclean.core import _plybinary, _plyparse
 from scanclean.core.errors import PlyFormatError
 from scanclean.core.plyio import (
     Encoding,
@@ -217,7 +217,7 @@ def test_binary_lists_walked_in_small_windows(monkeypatch: pytest.MonkeyPatch) -
     cloud = read_ply(DATA / "golden_ascii.ply")
     data = ply_bytes(cloud, encoding="binary_big_endian")
     for window in (1, 7, 16):
-        monkeypatch.setattr(_plyparse, "_WINDOW", window)
+        monkeypatch.setattr(_plybinary, "_WINDOW", window)
         assert_same_cloud(read_ply(data), cloud)
 
 
