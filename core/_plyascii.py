@@ -82,7 +82,7 @@ def decode_ascii(data: Buffer, header: Header) -> tuple[PlyElement, ...]:
     for b in builders:
         if not b.full:
             raise PlyFormatError(
-                f"truncated body: element '{b.spec.name}' declares {b.spec.count} rows, "
+                f"truncated body: element '{shorten(b.spec.name)}' declares {b.spec.count} rows, "
                 f"the file has {b.filled}",
                 element=b.spec.name, row=b.filled, line=last_line + 1,
             )  # fmt: skip
@@ -213,7 +213,8 @@ class _ElementBuilder:
             short = np.flatnonzero(ptr >= ends)
             if short.size:
                 r = int(short[0])
-                raise fail(f"too few values on the line ({lengths[r]}): no '{p.name}'", r, p.name)
+                missing = f"no '{shorten(p.name)}'"
+                raise fail(f"too few values on the line ({lengths[r]}): {missing}", r, p.name)
             head = values[ptr]
             if p.count_type is None:
                 column, bad, message = convert(head, p.type_name)

@@ -29,7 +29,7 @@ from scanclean.core._plyparse import (
     row_ramp,
 )
 from scanclean.core._types import Indices
-from scanclean.core.errors import PlyFormatError
+from scanclean.core.errors import PlyFormatError, shorten
 
 
 def decode_binary(data: Buffer, header: Header) -> tuple[PlyElement, ...]:
@@ -113,7 +113,7 @@ def _binary_scalars(
 
 def _truncated(spec: ElementSpec, row: int, prop: str, offset: int) -> PlyFormatError:
     return PlyFormatError(
-        f"truncated body: element '{spec.name}' is incomplete",
+        f"truncated body: element '{shorten(spec.name)}' is incomplete",
         element=spec.name, row=row, prop=prop, offset=offset,
     )  # fmt: skip
 
