@@ -20,10 +20,12 @@ Notes
 
 from __future__ import annotations
 
+import contextlib
 import io
 import mmap
 import os
 import re
+import stat
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -322,13 +324,20 @@ def read_ply(source: str | os.PathLike[str] | bytes | BinaryIO) -> PlyCloud:
 
 @contextmanager
 def _mapped(path: Path) -> Iterator[Buffer]:
-    """The file at ``path`` as a read-only mapping (``b""`` when empty: nothing to map)."""
+    """The file at ``path`` as a read-only mapping; a pipe or device (or an empty file, which
+    cannot be mapped) is read whole instead."""
     with path.open("rb") as f:
-        if os.fstat(f.fileno()).st_size == 0:
-            yield b""
+        info = os.fstat(f.fileno())
+        if not stat.S_ISREG(info.st_mode) or info.st_size == 0:
+            yield f.read()
             return
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        try:
             yield data
+        finally:
+            # A traceback may still hold a view of the mapping: then it goes with the view.
+            with contextlib.suppress(BufferError):
+                data.close()
 
 
 def _decode(data: Buffer) -> PlyCloud:

@@ -4,6 +4,8 @@ writer, absurd counts, short error quotes and trailing bytes (memory itself: ben
 from __future__ import annotations
 
 import io
+import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +26,14 @@ from scanclean.core.plyio import (
     read_ply,
     write_ply,
 )
-from tests.core.test_plyio import DATA, ENCODINGS, GOLDEN, assert_same_cloud, clouds
+from tests.core.test_plyio import (
+    DATA,
+    ENCODINGS,
+    GOLDEN,
+    MALFORMED,
+    assert_same_cloud,
+    clouds,
+)
 
 XYZ = "property float x\nproperty float y\nproperty float z\n"
 
@@ -120,6 +129,32 @@ def test_ascii_refuses_what_python_float_refuses(token: str) -> None:
     with pytest.raises(PlyFormatError, match="non-numeric value") as info:
         read_ply(_ascii("element vertex 1\n" + XYZ, f"0 {token} 0\n"))
     assert (info.value.line, info.value.row) == (8, 0)
+
+
+@pytest.mark.parametrize(("data", "match", "fields"), MALFORMED)
+def test_malformed_files_read_from_a_path_raise_the_same_error(
+    data: bytes, match: str, fields: dict[str, object], tmp_path: Path
+) -> None:
+    """The mapping is closed (or left to the traceback) without masking the format error."""
+    path = tmp_path / "bad.ply"
+    path.write_bytes(data)
+    with pytest.raises(PlyFormatError, match=match) as info:
+        read_ply(path)
+    for name, value in fields.items():
+        assert getattr(info.value, name) == value
+
+
+def test_a_pipe_is_read_whole(tmp_path: Path) -> None:
+    fifo = tmp_path / "scan.fifo"
+    os.mkfifo(fifo)
+    data = ply_bytes(read_ply(DATA / "double_le.ply"))
+    writer = threading.Thread(target=fifo.write_bytes, args=(data,))
+    writer.start()
+    try:
+        cloud = read_ply(fifo)
+    finally:
+        writer.join(timeout=10)
+    assert_same_cloud(cloud, read_ply(data))
 
 
 # ------------------------------------------------------------------------------- the header

@@ -1,0 +1,228 @@
+"""Tests of what PLY properties mean to scanclean: vertex references of other elements
+(faces, edges), property-name synonyms, and the properties denoise_cloud adds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from scanclean.core.errors import ParameterError, PlyFormatError
+from scanclean.core.params import DenoiseParams
+from scanclean.core.pipeline import Label, denoise_cloud
+from scanclean.core.plyio import PlyCloud, PlyElement, ScalarProperty, ply_bytes, read_ply
+from scanclean.core.synthetic import make_scan
+
+EDGES = b"""ply
+format ascii 1.0
+element vertex 5
+property float x
+property float y
+property float z
+element edge 6
+property int vertex1
+property int vertex2
+property uchar red
+element face 1
+property list uchar int vertex_indices
+end_header
+0 0 0
+1 0 0
+1 1 0
+0 1 0
+0 0 1
+0 1 10
+1 2 11
+2 3 12
+3 0 13
+0 4 14
+4 7 15
+3 0 1 2
+"""
+
+
+def _edges(cloud: PlyCloud) -> list[tuple[int, int, int]]:
+    e = cloud.element("edge")
+    columns = [p.values.tolist() for p in e.properties]
+    return list(zip(*columns, strict=True))
+
+
+# ------------------------------------------------------------------------- vertex references
+
+
+def test_edges_are_renumbered_and_lose_rows_whose_vertex_is_gone() -> None:
+    cloud = read_ply(EDGES)
+    kept = cloud.take_vertices(np.array([4, 2, 3, 0]))  # vertex 1 deleted
+    # (0 1) and (1 2) lose vertex 1; (4 7) never had a vertex 7; the rest are renumbered.
+    assert _edges(kept) == [(1, 2, 12), (2, 3, 13), (3, 0, 14)]
+    for encoding in ("ascii", "binary_little_endian", "binary_big_endian"):
+        again = read_ply(ply_bytes(kept, encoding=encoding))  # type: ignore[arg-type]
+        assert _edges(again) == _edges(kept)
+        assert again.element("edge").property("vertex1").type_name == "int"  # type: ignore[union-attr]
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 8),
+    ends=st.lists(st.tuples(st.integers(-1, 9), st.integers(-1, 9)), max_size=10),
+    data=st.data(),
+)
+def test_scalar_vertex_references_follow_the_row_rule(
+    n: int, ends: list[tuple[int, int]], data: st.DataObject
+) -> None:
+    """An edge survives iff both its vertices are kept; then it names their new indices."""
+    xyz = tuple(ScalarProperty(a, "float", np.zeros(n, np.float32)) for a in "xyz")
+    pairs = np.array(ends, np.int32).reshape(-1, 2)
+    edge = PlyElement(
+        "edge",
+        len(pairs),
+        (ScalarProperty("vertex1", "int", pairs[:, 0].copy()),
+         ScalarProperty("vertex2", "int", pairs[:, 1].copy())),
+    )  # fmt: skip
+    cloud = PlyCloud("ascii", (), (), (PlyElement("vertex", n, xyz), edge))
+    keep = data.draw(st.permutations(range(n)).flatmap(lambda p: st.just(p[: len(p) // 2 + 1])))
+    new = {old: i for i, old in enumerate(keep)}
+    expected = [(new[a], new[b]) for a, b in ends if a in new and b in new]
+    assert [e[:2] for e in _edges(cloud.take_vertices(np.array(keep)))] == expected
+
+
+def test_faces_and_edges_in_one_file() -> None:
+    kept = read_ply(EDGES).take_vertices(np.array([0, 2, 1]))  # vertices 3, 4 deleted
+    assert _edges(kept) == [(0, 2, 10), (2, 1, 11)]
+    faces = kept.element("face").property("vertex_indices")
+    assert faces is not None
+    assert faces.values.tolist() == [0, 2, 1]
+
+
+# ------------------------------------------------------------------------------- synonyms
+
+
+def _renamed(data: bytes, old: bytes, new: bytes) -> bytes:
+    head, body = data.split(b"end_header\n")
+    return head.replace(old, new) + b"end_header\n" + body
+
+
+def test_upper_case_coordinates_are_read() -> None:
+    data = _renamed(
+        EDGES,
+        b"float x\nproperty float y\nproperty float z",
+        b"float X\nproperty float Y\nproperty float Z",
+    )
+    cloud = read_ply(data)
+    assert cloud.position_names == ("X", "Y", "Z")
+    np.testing.assert_array_equal(cloud.points(), read_ply(EDGES).points())
+    moved = cloud.with_points(cloud.points() + 1)
+    assert moved.vertex_property_names == ("X", "Y", "Z")
+    np.testing.assert_array_equal(moved.vertex_property("Z"), [1, 1, 1, 1, 2])
+
+
+def test_a_cloud_without_coordinates_is_still_refused() -> None:
+    with pytest.raises(PlyFormatError, match="no 'z' property"):
+        read_ply(_renamed(EDGES, b"float z", b"float Z"))  # x y Z mixes two spellings
+
+
+@pytest.mark.parametrize(
+    ("spelling", "role"),
+    [
+        (("nx", "ny", "nz"), "normal"),
+        (("normal_x", "normal_y", "normal_z"), "normal"),
+        (("NX", "NY", "NZ"), "normal"),
+        (("red", "green", "blue"), "color"),
+        (("diffuse_red", "diffuse_green", "diffuse_blue"), "color"),
+    ],
+)
+def test_normal_and_colour_synonyms(spelling: tuple[str, str, str], role: str) -> None:
+    base = PlyCloud.from_points(np.eye(3))
+    values = {name: np.arange(3, dtype=np.uint8) + j for j, name in enumerate(spelling)}
+    cloud = base.with_vertex_properties(values)
+    if role == "normal":
+        assert cloud.normal_names == spelling
+        assert cloud.color_names is None
+        got = cloud.normals()
+    else:
+        assert cloud.color_names == spelling
+        assert cloud.normal_names is None
+        got = cloud.colors()
+    assert got is not None
+    np.testing.assert_array_equal(got, np.stack(list(values.values()), axis=1))
+    assert base.normals() is None
+
+
+# --------------------------------------------------------------------- added properties
+
+
+@pytest.fixture(scope="module")
+def scan() -> np.ndarray:
+    rng = np.random.default_rng(7)
+    return make_scan("sphere", 1500, noise=0.005, outliers=0.05, rng=rng).points
+
+
+def _input(points: np.ndarray, **props: np.ndarray) -> PlyCloud:
+    return PlyCloud.from_points(points).with_vertex_properties(props)
+
+
+def test_added_properties_default_to_cloudcompare_scalar_fields(scan: np.ndarray) -> None:
+    out, r = denoise_cloud(_input(scan))
+    assert out.vertex_property_names == (
+        "x", "y", "z", "scalar_label", "scalar_source_index", "scalar_segment", "nx", "ny", "nz",
+    )  # fmt: skip
+    assert r.output_names == {
+        "label": ("scalar_label",), "source_index": ("scalar_source_index",),
+        "segment": ("scalar_segment",), "normals": ("nx", "ny", "nz"),
+    }  # fmt: skip
+    np.testing.assert_array_equal(out.vertex_property("scalar_source_index"), r.source_index)
+
+
+def test_input_properties_of_the_same_name_are_kept_and_ours_renamed(scan: np.ndarray) -> None:
+    n = len(scan)
+    mine = {
+        "scalar_label": np.full(n, 9, np.uint8),
+        "scalar_label_1": np.full(n, 8, np.uint8),
+        "scalar_segment": np.arange(n, dtype=np.int32),
+        "nx": np.full(n, 0.5, np.float32),  # nx alone is not a normal triple
+    }
+    out, r = denoise_cloud(_input(scan, **mine))
+    assert r.output_names["label"] == ("scalar_label_2",)
+    assert r.output_names["segment"] == ("scalar_segment_1",)
+    assert r.output_names["normals"] == ("nx_1", "ny_1", "nz_1")
+    kept = r.source_index
+    for name, values in mine.items():  # the input's own values, untouched
+        np.testing.assert_array_equal(out.vertex_property(name), values[kept])
+    np.testing.assert_array_equal(out.vertex_property("scalar_label_2"), r.labels[kept])
+
+
+def test_a_clash_can_be_an_error(scan: np.ndarray) -> None:
+    params = DenoiseParams.model_validate({"output": {"label_name": "label", "on_clash": "error"}})
+    cloud = _input(scan, label=np.zeros(len(scan), np.uint8))
+    with pytest.raises(ParameterError, match="already has a vertex property 'label'") as info:
+        denoise_cloud(cloud, params)
+    assert info.value.field == "output.label_name"
+    same = DenoiseParams.model_validate({"output": {"segment_name": "scalar_label"}})
+    with pytest.raises(ParameterError, match="distinct names"):
+        denoise_cloud(_input(scan), same)
+
+
+def test_normals_go_into_the_inputs_own_normal_properties(scan: np.ndarray) -> None:
+    n = len(scan)
+    own = {f"normal_{a}": np.zeros(n) for a in "xyz"}  # double, named normal_x ...
+    params = DenoiseParams.model_validate({"output": {"removed": "keep"}})
+    out, r = denoise_cloud(_input(scan, **own), params)
+    names = out.vertex_property_names
+    assert "nx" not in names
+    assert r.output_names["normals"] == ("normal_x", "normal_y", "normal_z")
+    normals = out.normals()
+    assert normals is not None
+    assert out.vertex_property("normal_x").dtype == np.float64
+    kept = r.labels == Label.KEPT
+    np.testing.assert_allclose(np.linalg.norm(normals[kept], axis=1), 1.0, rtol=1e-6)
+    np.testing.assert_array_equal(normals[~kept], 0.0)
+
+
+def test_custom_names(scan: np.ndarray) -> None:
+    params = DenoiseParams.model_validate(
+        {"output": {"label_name": "cls", "normal_names": ["n0", "n1", "n2"], "segments": False}}
+    )
+    out, r = denoise_cloud(_input(scan), params)
+    assert out.vertex_property_names[3:] == ("cls", "scalar_source_index", "n0", "n1", "n2")
+    assert "segment" not in r.output_names
