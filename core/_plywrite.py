@@ -65,11 +65,12 @@ class PlyWriter:
     then incomplete: write to a temporary name and rename, as the CLI does). Example, a tiled
     run writing its vertices tile by tile and then the faces::
 
-        layout = cloud.take_vertices(np.zeros(0, np.int64))   # structure, no vertex rows
-        with PlyWriter(path, layout, counts={"vertex": n_kept}) as writer:
+        layout = out_of_first_tile.take_vertices(np.zeros(0, np.int64))  # no rows
+        counts = {"vertex": n_kept, "face": faces.count}
+        with PlyWriter(path, layout, counts=counts) as writer:
             for tile in tiles:
-                writer.write(tile.element("vertex"))          # the layout's properties
-            writer.write(faces)                               # re-indexed by the caller
+                writer.write(tile.element("vertex"))  # the layout's properties, in order
+            writer.write(faces)                       # re-indexed by the caller
 
     Raises
     ------

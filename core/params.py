@@ -12,9 +12,12 @@ The paper's literal settings (k = 12 neighbours, ``size`` = 6, hard mapping, one
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+#: A PLY property name: one token of printable ASCII.
+PlyName = Annotated[str, Field(pattern=r"^[!-~]+$", max_length=64)]
 
 
 class _Model(BaseModel):
@@ -197,8 +200,35 @@ class OutputParams(_Model):
         description="'drop' deletes outliers and invalid points; 'keep' returns every input "
         "point (removed ones unmoved) with `label` marking them.",
     )
-    normals: bool = Field(True, description="Add nx, ny, nz (consistently oriented).")
-    segments: bool = Field(True, description="Add the `segment` id of each kept point.")
+    normals: bool = Field(
+        True,
+        description="Write the normals (consistently oriented): into the input's own normal "
+        "properties when it has them (nx…, normal_x…, NX…), else as `normal_names`.",
+    )
+    segments: bool = Field(True, description="Add the segment id of each kept point.")
+    label_name: PlyName = Field(
+        "scalar_label",
+        description="Vertex property for the label (0 kept, 1 outlier, 2 invalid). The "
+        "`scalar_` prefix makes CloudCompare import it as a scalar field.",
+    )
+    segment_name: PlyName = Field(
+        "scalar_segment", description="Vertex property for the segment id."
+    )
+    source_index_name: PlyName = Field(
+        "scalar_source_index",
+        description="Vertex property for each output point's index in the input.",
+    )
+    normal_names: tuple[PlyName, PlyName, PlyName] | None = Field(
+        None,
+        description="Vertex properties for the normals. Unset: the input's own normal "
+        "properties if it has them (updated, since the points moved), else nx, ny, nz.",
+    )
+    on_clash: Literal["rename", "error"] = Field(
+        "rename",
+        description="When an added property's name is already an input property: 'rename' "
+        "writes it as <name>_1 (_2 …; the names written are reported), 'error' refuses the "
+        "job. Input properties are never overwritten.",
+    )
     encoding: Literal["same", "ascii", "binary_little_endian", "binary_big_endian"] = Field(
         "same", description="PLY encoding of the output; 'same' = the input's."
     )

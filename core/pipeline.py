@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
@@ -43,12 +43,12 @@ from scipy.spatial import cKDTree
 
 from scanclean.core._types import Indices, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
-from scanclean.core.errors import DegenerateInputError
+from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, orient_outward
 from scanclean.core.large_scale import remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
-from scanclean.core.params import DenoiseParams, ResolvedParams, SmallScaleParams
+from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
 from scanclean.core.plyio import PlyCloud
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
@@ -90,6 +90,10 @@ class Result:
         ``input``, ``kept``, ``outlier``, ``invalid``, ``segments``.
     timings_ms : dict[str, float]
         Wall time of ``scale``, ``large_scale``, ``small_scale`` and ``total`` (ms).
+    output_names : dict[str, tuple[str, ...]]
+        From :func:`denoise_cloud`: the vertex properties written per role (``label``,
+        ``source_index``, ``segment``, ``normals``), after any renaming to avoid the input's
+        own properties; empty from :func:`denoise`.
     """
 
     points: Points
@@ -100,6 +104,7 @@ class Result:
     params: ResolvedParams
     counts: dict[str, int] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    output_names: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
@@ -363,9 +368,12 @@ def denoise_cloud(
     """Denoise a PLY cloud and build the cloud to write back (see :class:`OutputParams`).
 
     The output keeps every vertex property of the kept points and every other element
-    (vertex-index lists re-indexed), and adds ``label`` (uint8), ``source_index`` (int32),
-    ``segment`` (int32, when ``output.segments``) and ``nx ny nz`` (float32, when
-    ``output.normals``; not added when the input already has them — they are overwritten).
+    (vertex references re-indexed), and adds the label (uint8), the source index (int32), the
+    segment (int32, when ``output.segments``) and the normals (when ``output.normals``), named
+    by ``output.*_name``. Normals go into the input's own normal properties when it has them
+    (in their dtype; the points moved, so the old normals no longer describe the surface), else
+    into new float32 ones. No other input property is ever overwritten: a name already taken is
+    renamed (``output.on_clash``) and ``result.output_names`` says what was written.
 
     Parameters
     ----------
@@ -377,15 +385,22 @@ def denoise_cloud(
     -------
     out : PlyCloud
     result : Result
+
+    Raises
+    ------
+    ParameterError
+        ``output.on_clash`` is "error" and an added property's name is an input property, or
+        two added properties share a name.
     """
     params = params or DenoiseParams()
-    result = denoise(cloud.points(), params, progress=progress)
     out_params = params.output
+    names = _output_names(cloud, out_params)
+    result = denoise(cloud.points(), params, progress=progress)
     n = cloud.vertex_count
     if out_params.removed == "drop":
         out = cloud.take_vertices(result.source_index).with_points(result.points)
         rows = result.source_index
-        extra: dict[str, np.ndarray] = {"label": result.labels[rows]}
+        labels = result.labels[rows]
         segment = result.segments
         normals = result.normals
     else:
@@ -393,21 +408,78 @@ def denoise_cloud(
         positions[result.source_index] = result.points
         out = cloud.with_points(positions)
         rows = np.arange(n)
-        extra = {"label": result.labels}
+        labels = result.labels
         segment = np.full(n, -1, dtype=np.int32)
         segment[result.source_index] = result.segments
         normals = np.zeros((n, 3))
         normals[result.source_index] = result.normals
-    extra["source_index"] = rows.astype(np.int32)
+    extra: dict[str, np.ndarray] = {
+        names["label"][0]: labels,
+        names["source_index"][0]: rows.astype(np.int32),
+    }
     if out_params.segments:
-        extra["segment"] = segment.astype(np.int32)
+        extra[names["segment"][0]] = segment.astype(np.int32)
     if out_params.normals:
-        for axis, name in enumerate(("nx", "ny", "nz")):
-            extra[name] = normals[:, axis].astype(np.float32)
+        vertex = cloud.element("vertex")
+        for axis, name in enumerate(names["normals"]):
+            prop = vertex.property(name)  # the input's own normals keep a float dtype
+            dtype = prop.values.dtype if prop is not None else np.dtype(np.float32)
+            extra[name] = normals[:, axis].astype(dtype if dtype.kind == "f" else np.float32)
     out = out.with_vertex_properties(extra)
     if out_params.encoding != "same":
         out = out.with_encoding(out_params.encoding)
-    return out, result
+    return out, replace(result, output_names=names)
+
+
+def _output_names(cloud: PlyCloud, output: OutputParams) -> dict[str, tuple[str, ...]]:
+    """The vertex properties :func:`denoise_cloud` adds, by role, none of them the input's.
+
+    A requested name that the input already has becomes ``<name>_1`` (``_2`` ...; the three
+    normals share a suffix) or, with ``on_clash="error"``, a :class:`ParameterError`. The input's
+    own normals (any spelling) are the exception: they are updated, not clashed with.
+    """
+    own_normals = cloud.normal_names
+    wanted: dict[str, tuple[str, ...]] = {
+        "label": (output.label_name,),
+        "source_index": (output.source_index_name,),
+    }
+    if output.segments:
+        wanted["segment"] = (output.segment_name,)
+    update_normals = (
+        output.normals
+        and own_normals is not None
+        and output.normal_names
+        in (
+            None,
+            own_normals,
+        )
+    )
+    if output.normals and not update_normals:
+        wanted["normals"] = output.normal_names or ("nx", "ny", "nz")
+    requested = [name for names in wanted.values() for name in names]
+    if len(set(requested)) != len(requested):
+        raise ParameterError(f"the added properties need distinct names, got {requested}",
+                             field="output")  # fmt: skip
+    taken = set(cloud.vertex_property_names)
+    resolved: dict[str, tuple[str, ...]] = {}
+    for role, names in wanted.items():
+        clash = [name for name in names if name in taken]
+        if clash and output.on_clash == "error":
+            param = "normal_names" if role == "normals" else f"{role}_name"
+            raise ParameterError(
+                f"the input already has a vertex property '{clash[0]}'; choose another name "
+                "or set output.on_clash to 'rename'",
+                field=f"output.{param}",
+            )
+        suffix = 0
+        while any(name in taken for name in names):
+            suffix += 1
+            names = tuple(f"{name}_{suffix}" for name in wanted[role])
+        taken.update(names)
+        resolved[role] = names
+    if update_normals and own_normals is not None:
+        resolved["normals"] = own_normals
+    return resolved
 
 
 def _ms(start: float) -> float:

@@ -253,8 +253,8 @@ def check(url: str, scan: Path | None, params: str | None, timeout: float) -> di
 
         if n_out == n_in and n_kept != n_in:
             # every point returned (output.removed="keep"): the PLY's label marks removals
-            require("label" in properties, "all points returned but no label property")
-            ply_labels = np.asarray(cleaned["vertex"]["label"])
+            require("scalar_label" in properties, "all points returned but no label property")
+            ply_labels = np.asarray(cleaned["vertex"]["scalar_label"])
             require(
                 np.array_equal(ply_labels, labels),
                 "label property of the returned PLY differs from the labels endpoint",
@@ -264,11 +264,11 @@ def check(url: str, scan: Path | None, params: str | None, timeout: float) -> di
                 n_out == n_kept,
                 f"cleaned PLY has {n_out} vertices but the labels endpoint keeps {n_kept}",
             )
-            if "label" in properties:
-                ply_labels = np.asarray(cleaned["vertex"]["label"])
+            if "scalar_label" in properties:
+                ply_labels = np.asarray(cleaned["vertex"]["scalar_label"])
                 require(bool(np.all(ply_labels == KEPT)), "a dropped point is in the cleaned PLY")
-        if "source_index" in properties:
-            source = np.asarray(cleaned["vertex"]["source_index"]).astype(np.int64)
+        if "scalar_source_index" in properties:
+            source = np.asarray(cleaned["vertex"]["scalar_source_index"]).astype(np.int64)
             require(bool(np.all((source >= 0) & (source < n_in))), "source_index out of range")
             require(np.unique(source).size == source.size, "source_index has duplicates")
             if n_out != n_in:

@@ -65,13 +65,13 @@ def test_denoise_writes_the_cleaned_file_and_a_summary(
     labels_in = read_ply(scan_file).vertex_count
     # Every input property survives; the added ones follow.
     assert cloud.vertex_property_names[:4] == ("x", "y", "z", "intensity")
-    assert {"label", "source_index", "segment", "nx", "ny", "nz"} <= set(
+    assert {"scalar_label", "scalar_source_index", "scalar_segment", "nx", "ny", "nz"} <= set(
         cloud.vertex_property_names
     )
     assert cloud.encoding == "binary_little_endian"
     assert cloud.comments == ("test scan",)
     assert cloud.obj_info == ("scanner unit-test",)
-    assert np.all(cloud.vertex_property("label") == 0)
+    assert np.all(cloud.vertex_property("scalar_label") == 0)
     assert np.all(np.isfinite(cloud.points()))
     # The summary: counts per label, segments, scale, per-stage and I/O times.
     kept = cloud.vertex_count
@@ -163,10 +163,10 @@ def test_keep_removed_and_encoding(
     assert target.read_bytes().startswith(b"ply\nformat ascii 1.0\n")
     cloud = read_ply(target)
     assert cloud.vertex_count == read_ply(scan_file).vertex_count
-    labels = cloud.vertex_property("label")
+    labels = cloud.vertex_property("scalar_label")
     assert set(np.unique(labels).tolist()) == {0, 1}
     np.testing.assert_array_equal(
-        cloud.vertex_property("source_index"), np.arange(cloud.vertex_count)
+        cloud.vertex_property("scalar_source_index"), np.arange(cloud.vertex_count)
     )
 
 

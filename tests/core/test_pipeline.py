@@ -522,13 +522,13 @@ def test_denoise_cloud_keeps_properties_and_adds_labels(rng: np.random.Generator
     out, r = denoise_cloud(_cloud(scan))
     assert out.vertex_count == r.counts["kept"]
     assert out.vertex_property_names == (
-        "x", "y", "z", "intensity", "confidence", "label", "source_index", "segment",
-        "nx", "ny", "nz",
+        "x", "y", "z", "intensity", "confidence", "scalar_label", "scalar_source_index",
+        "scalar_segment", "nx", "ny", "nz",
     )  # fmt: skip
     assert out.encoding == "binary_big_endian"
     np.testing.assert_array_equal(out.vertex_property("intensity"), r.source_index)
-    np.testing.assert_array_equal(out.vertex_property("source_index"), r.source_index)
-    np.testing.assert_array_equal(out.vertex_property("segment"), r.segments)
+    np.testing.assert_array_equal(out.vertex_property("scalar_source_index"), r.source_index)
+    np.testing.assert_array_equal(out.vertex_property("scalar_segment"), r.segments)
     np.testing.assert_array_equal(out.points(), r.points)  # double stays double
 
 
@@ -541,8 +541,8 @@ def test_denoise_cloud_output_options(rng: np.random.Generator) -> None:
     assert out.encoding == "ascii"
     names = out.vertex_property_names
     assert "nx" not in names
-    assert "segment" not in names
-    np.testing.assert_array_equal(out.vertex_property("label"), r.labels)
+    assert "scalar_segment" not in names
+    np.testing.assert_array_equal(out.vertex_property("scalar_label"), r.labels)
     removed = r.labels != Label.KEPT
     np.testing.assert_array_equal(out.points()[removed], scan.points[removed])
 

@@ -101,11 +101,11 @@ async def test_result_keeps_properties_and_matches_labels(
     assert cloud.vertex_count == done_job["stats"]["counts"]["kept"]
     names = cloud.vertex_property_names
     assert names[:4] == ("x", "y", "z", "intensity")
-    assert {"label", "source_index", "segment", "nx"} <= set(names)
-    source_index = cloud.vertex_property("source_index")
+    assert {"scalar_label", "scalar_source_index", "scalar_segment", "nx"} <= set(names)
+    source_index = cloud.vertex_property("scalar_source_index")
     # intensity was the input index: kept points keep their own property values
     np.testing.assert_array_equal(cloud.vertex_property("intensity").astype(int), source_index)
-    assert set(cloud.vertex_property("label").tolist()) == {0}
+    assert set(cloud.vertex_property("scalar_label").tolist()) == {0}
     labels = (await client.get(f"/v1/jobs/{job_id}/labels")).json()
     assert labels["count"] == 410
     assert labels["legend"] == {"kept": 0, "outlier": 1, "invalid": 2}

@@ -160,7 +160,7 @@ def test_bunny_scan_end_to_end(server: Server) -> None:
         assert result.encoding == source.encoding
         assert set(source.vertex_property_names) <= set(result.vertex_property_names)
         assert [e.name for e in result.elements] == [e.name for e in source.elements]
-        idx = result.vertex_property("source_index")
+        idx = result.vertex_property("scalar_source_index")
         for name in source.vertex_property_names:
             if name not in "xyz":  # every other vertex property is carried over unchanged
                 np.testing.assert_array_equal(
