@@ -24,7 +24,6 @@ import contextlib
 import io
 import mmap
 import os
-import re
 import stat
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -55,10 +54,14 @@ from scanclean.core._plyparse import (
     read_header,
     vertex_problem,
 )
+from scanclean.core._plyrefs import INDEX_LISTS, INDEX_SCALARS, RASTER_ELEMENTS, reindex
 from scanclean.core._plywrite import PlyWriter, check_encoding, check_list_counts
 from scanclean.core._types import Indices, Points
 
 __all__ = [
+    "INDEX_LISTS",
+    "INDEX_SCALARS",
+    "RASTER_ELEMENTS",
     "Encoding",
     "ListProperty",
     "PlyCloud",
@@ -69,15 +72,6 @@ __all__ = [
     "read_ply",
     "write_ply",
 ]
-
-#: List properties that hold vertex indices and are re-indexed by :meth:`PlyCloud.take_vertices`
-#: (``face``'s ``vertex_indices`` in the PLY spec; ``vertex_index`` in many writers).
-INDEX_LISTS = ("vertex_indices", "vertex_index")
-#: Scalar properties that hold one vertex index each: the spec's ``edge`` (``vertex1
-#: vertex2``, any ``vertex<digits>``), and one-vertex rows (``vertex_index`` as a scalar).
-INDEX_SCALARS = re.compile(r"vertex\d+|vertex_index|vertex_indices")
-#: Elements whose rows are a raster and are never dropped by :meth:`PlyCloud.take_vertices`.
-RASTER_ELEMENTS = ("range_grid",)
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,11 +187,13 @@ class PlyCloud:
         """Keep the vertices ``indices`` (``(m,)`` distinct ints in ``[0, n)``), in that order.
 
         Every other element's integer properties that refer to vertices are renumbered to the
-        new vertex order:
+        new vertex order (:mod:`core._plyrefs`):
 
         * lists called :data:`INDEX_LISTS` (faces, range grids): entries that pointed at a
           vertex not kept (or at no vertex at all) are dropped, and a row that lost an entry and
           now has fewer than 3 is dropped with all its properties (a face needs 3 corners);
+        * ``tristrips`` lists: strips are cut at deleted vertices, keeping every surviving
+          triangle with its winding;
         * scalars matching :data:`INDEX_SCALARS` (the spec's ``edge`` with ``vertex1
           vertex2``): a row whose vertex is gone (or was never valid) is dropped.
 
@@ -221,7 +217,7 @@ class PlyCloud:
         if np.count_nonzero(new_of_old >= 0) != idx.size:
             raise ValueError("vertex indices must not repeat")
         elements = tuple(
-            e.take(idx) if e.name == "vertex" else _reindex(e, new_of_old) for e in self.elements
+            e.take(idx) if e.name == "vertex" else reindex(e, new_of_old) for e in self.elements
         )
         return replace(self, elements=elements)
 
@@ -418,53 +414,3 @@ def _new_scalar(
     if old is not None and PLY_TYPES[old.type_name] == code and isinstance(old, ScalarProperty):
         type_name = old.type_name
     return ScalarProperty(name, type_name, values.astype(values.dtype.newbyteorder("=")))
-
-
-def _reindex(element: PlyElement, new_of_old: Indices) -> PlyElement:
-    """Renumber the vertex references of ``element``; drop rows per :meth:`take_vertices`."""
-    refs = [p for p in element.properties if _refers_to_vertices(p)]
-    if not refs:  # nothing to do, and nothing allocated (the element may have huge counts)
-        return element
-    raster = element.name in RASTER_ELEMENTS
-    drop = np.zeros(element.count, np.bool_)
-    replaced: dict[str, Property] = {}
-    for p in refs:
-        new = _renumber(p.values, new_of_old)
-        if isinstance(p, ScalarProperty):
-            drop |= new < 0
-            values = np.where(new < 0, -1, new) if raster else new
-            replaced[p.name] = ScalarProperty(p.name, p.type_name, _narrow(values, p.values))
-            continue
-        keep = new >= 0
-        rows = np.repeat(np.arange(element.count), p.counts)
-        counts = np.bincount(rows[keep], minlength=element.count).astype(np.int64)
-        drop |= (counts < p.counts) & (counts < 3)
-        values = _narrow(new[keep], p.values)
-        replaced[p.name] = ListProperty(p.name, p.count_type_name, p.type_name, counts, values)
-    props = tuple(replaced.get(p.name, p) for p in element.properties)
-    result = PlyElement(element.name, element.count, props)
-    if raster or not drop.any():
-        return result
-    return result.take(np.flatnonzero(~drop))
-
-
-def _refers_to_vertices(prop: Property) -> bool:
-    if prop.values.dtype.kind not in "iu":
-        return False
-    if isinstance(prop, ListProperty):
-        return prop.name in INDEX_LISTS
-    return INDEX_SCALARS.fullmatch(prop.name) is not None
-
-
-def _renumber(old: npt.NDArray[Any], new_of_old: Indices) -> Indices:
-    """New index of each old one; -1 where the vertex is gone or never existed."""
-    old = old.astype(np.int64)
-    valid = (old >= 0) & (old < new_of_old.size)
-    new = np.full(old.size, -1, np.int64)
-    new[valid] = new_of_old[old[valid]]
-    return new
-
-
-def _narrow(values: Indices, like: npt.NDArray[Any]) -> npt.NDArray[Any]:
-    """``values`` in the dtype of ``like`` (-1 in an unsigned raster cell wraps, as written)."""
-    return values.astype(like.dtype)

@@ -11,7 +11,14 @@ from hypothesis import strategies as st
 from scanclean.core.errors import ParameterError, PlyFormatError
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, denoise_cloud
-from scanclean.core.plyio import PlyCloud, PlyElement, ScalarProperty, ply_bytes, read_ply
+from scanclean.core.plyio import (
+    ListProperty,
+    PlyCloud,
+    PlyElement,
+    ScalarProperty,
+    ply_bytes,
+    read_ply,
+)
 from scanclean.core.synthetic import make_scan
 
 EDGES = b"""ply
@@ -226,3 +233,74 @@ def test_custom_names(scan: np.ndarray) -> None:
     out, r = denoise_cloud(_input(scan), params)
     assert out.vertex_property_names[3:] == ("cls", "scalar_source_index", "n0", "n1", "n2")
     assert "segment" not in r.output_names
+
+
+# ------------------------------------------------------------------------- triangle strips
+
+
+def _strip_triangles(rows: list[list[int]]) -> set[tuple[int, int, int]]:
+    """Every non-degenerate triangle of the strips, in its winding (rotated to start low)."""
+    out = set()
+    for row in rows:
+        strip: list[int] = []
+        for v in [*row, -1]:
+            if v >= 0:
+                strip.append(v)
+                continue
+            for t in range(len(strip) - 2):
+                a, b, c = strip[t : t + 3]
+                if len({a, b, c}) == 3:
+                    tri = (a, b, c) if t % 2 == 0 else (b, a, c)
+                    k = tri.index(min(tri))
+                    out.add(tri[k:] + tri[:k])  # type: ignore[arg-type]
+            strip = []
+    return out
+
+
+def _strips_cloud(n: int, rows: list[list[int]]) -> PlyCloud:
+    xyz = tuple(ScalarProperty(a, "float", np.zeros(n, np.float32)) for a in "xyz")
+    flat = np.array([v for r in rows for v in r], np.int32)
+    strips = ListProperty("vertex_indices", "int", "int", np.array([len(r) for r in rows]), flat)
+    return PlyCloud("ascii", (), (), (PlyElement("vertex", n, xyz),
+                                      PlyElement("tristrips", len(rows), (strips,))))  # fmt: skip
+
+
+@settings(derandomize=True, max_examples=80, deadline=None)
+@given(
+    n=st.integers(3, 9),
+    rows=st.lists(st.lists(st.integers(-1, 8), max_size=14), min_size=1, max_size=3),
+    data=st.data(),
+)
+def test_strips_keep_exactly_the_surviving_triangles_with_their_winding(
+    n: int, rows: list[list[int]], data: st.DataObject
+) -> None:
+    rows = [[v if v < n else -1 for v in r] for r in rows]
+    cloud = _strips_cloud(n, rows)
+    keep = data.draw(st.permutations(range(n)).flatmap(lambda p: st.just(p[: len(p) // 2 + 2])))
+    kept = cloud.take_vertices(np.array(keep))
+    new = {old: i for i, old in enumerate(keep)}
+    expected = {
+        tuple(new[v] for v in tri) for tri in _strip_triangles(rows) if all(v in new for v in tri)
+    }
+    expected = {t[t.index(min(t)) :] + t[: t.index(min(t))] for t in expected}  # type: ignore[misc]
+    after = lists_of(kept, "tristrips")
+    assert _strip_triangles(after) == expected
+    # a row left without a strip is dropped; rows that were empty stay
+    assert sum(1 for r in after if not r) == sum(1 for r in rows if not r)
+
+
+def lists_of(cloud: PlyCloud, element: str) -> list[list[int]]:
+    p = cloud.element(element).property("vertex_indices")
+    assert isinstance(p, ListProperty)
+    return [p.values[a:b].tolist() for a, b in zip(p.offsets[:-1], p.offsets[1:], strict=True)]
+
+
+def test_a_strip_resumes_after_a_deleted_vertex_with_its_winding() -> None:
+    cloud = _strips_cloud(7, [[0, 1, 2, 3, 4, 5, 6]])
+    kept = cloud.take_vertices(np.array([0, 1, 3, 4, 5, 6]))  # vertex 2 deleted
+    # 0 1 alone hold no triangle; 3 4 5 6 resumes at odd position 3: its first vertex repeats
+    assert lists_of(kept, "tristrips") == [[2, 2, 3, 4, 5]]
+    two = cloud.take_vertices(np.array([0, 1, 2, 3, 5, 6, 4]))  # none deleted: unchanged order
+    assert _strip_triangles(lists_of(two, "tristrips")) == {
+        tuple(int(v) for v in t) for t in _strip_triangles([[0, 1, 2, 3, 6, 4, 5]])
+    }
