@@ -214,6 +214,15 @@ def test_absurd_counts_are_format_errors(data: bytes, match: str) -> None:
         read_ply(data)
 
 
+def test_the_count_bound_admits_the_tightest_ascii_body() -> None:
+    """Rows of one character each, the last line without its newline: exactly at the bound."""
+    header = "element vertex 0\n" + XYZ + "element tag 3\nproperty uchar t\n"
+    cloud = read_ply(_ascii(header, "1\n2\n3"))
+    assert cloud.element("tag").property("t").values.tolist() == [1, 2, 3]  # type: ignore[union-attr]
+    with pytest.raises(PlyFormatError, match="body cannot hold them"):
+        read_ply(_ascii(header.replace("tag 3", "tag 4"), "1\n2\n3"))
+
+
 def test_a_large_empty_element_costs_nothing_to_reindex() -> None:
     data = _ascii("element vertex 2\n" + XYZ + "element nothing 30\n", "0 0 0\n1 1 1\n")
     kept = read_ply(data).take_vertices(np.array([1]))
