@@ -47,7 +47,7 @@ from scipy.spatial import cKDTree
 
 from scanclean.core._types import Indices, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
-from scanclean.core.errors import DegenerateInputError
+from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, orient_outward
 from scanclean.core.large_scale import remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
@@ -115,6 +115,10 @@ class Result:
         by test: ``count_test`` + ``residual_test`` = ``outlier``.
     timings_ms : dict[str, float]
         Wall time of ``scale``, ``large_scale``, ``small_scale`` and ``total`` (ms).
+    output_names : dict[str, tuple[str, ...]]
+        From :func:`denoise_cloud`: the vertex properties written per role (``label``,
+        ``source_index``, ``segment``, ``normals``), after any renaming to avoid the input's
+        own properties; empty from :func:`denoise`.
     """
 
     points: Points
@@ -126,6 +130,7 @@ class Result:
     params: ResolvedParams
     counts: dict[str, int] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    output_names: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
@@ -445,11 +450,14 @@ def denoise_cloud(
     """Denoise a PLY cloud and build the cloud to write back (see :class:`OutputParams`).
 
     The output keeps every vertex property of the kept points and every other element
-    (vertex-index lists re-indexed), and adds ``label`` (uint8), ``source_index`` (int32),
-    ``segment`` (int32, when ``output.segments``) and ``nx ny nz`` (float32, when
-    ``output.normals``; not added when the input already has them — they are overwritten)
-    and ``reason`` (uint8, :class:`Reason`). ``params.user_data``, when given, is added as
-    the comment ``scanclean user_data <compact JSON>``.
+    (vertex references re-indexed), and adds the label (uint8), the source index (int32), the
+    segment (int32, when ``output.segments``) and the normals (when ``output.normals``), named
+    by ``output.*_name``. Normals go into the input's own normal properties when it has them
+    (in their dtype; the points moved, so the old normals no longer describe the surface), else
+    into new float32 ones. No other input property is ever overwritten: a name already taken is
+    renamed (``output.on_clash``) and ``result.output_names`` says what was written. The
+    reason (uint8, :class:`Reason`) goes beside the label; ``params.user_data``, when given,
+    is added as the comment ``scanclean user_data <compact JSON>``.
 
     Parameters
     ----------
@@ -461,23 +469,30 @@ def denoise_cloud(
     -------
     out : PlyCloud
     result : Result
+
+    Raises
+    ------
+    ParameterError
+        ``output.on_clash`` is "error" and an added property's name is an input property, or
+        two added properties share a name.
     """
     params = params or DenoiseParams()
+    _output_names(cloud, params.output)  # a name clash fails before the work, not after
     result = denoise(cloud.points(), params, progress=progress)
-    return cloud_output(cloud, result, params.output), result
+    out = cloud_output(cloud, result, params.output)
+    return out, replace(result, output_names=_output_names(cloud, params.output))
 
 
 def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> PlyCloud:
     """The cloud to write for ``result`` (see :func:`denoise_cloud`), from :func:`denoise` or a
     tiled run (:func:`core.tiling.denoise_tiled`) of ``cloud.points()``."""
+    names = _output_names(cloud, out_params)
     n = cloud.vertex_count
     if out_params.removed == "drop":
         out = cloud.take_vertices(result.source_index).with_points(result.points)
         rows = result.source_index
-        extra: dict[str, np.ndarray] = {
-            "label": result.labels[rows],
-            "reason": result.reasons[rows],
-        }
+        labels = result.labels[rows]
+        reasons = result.reasons[rows]
         segment = result.segments
         normals = result.normals
     else:
@@ -485,17 +500,25 @@ def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> P
         positions[result.source_index] = result.points
         out = cloud.with_points(positions)
         rows = np.arange(n)
-        extra = {"label": result.labels, "reason": result.reasons}
+        labels = result.labels
+        reasons = result.reasons
         segment = np.full(n, -1, dtype=np.int32)
         segment[result.source_index] = result.segments
         normals = np.zeros((n, 3))
         normals[result.source_index] = result.normals
-    extra["source_index"] = rows.astype(np.int32)
+    extra: dict[str, np.ndarray] = {
+        names["label"][0]: labels,
+        names["reason"][0]: reasons,
+        names["source_index"][0]: rows.astype(np.int32),
+    }
     if out_params.segments:
-        extra["segment"] = segment.astype(np.int32)
+        extra[names["segment"][0]] = segment.astype(np.int32)
     if out_params.normals:
-        for axis, name in enumerate(("nx", "ny", "nz")):
-            extra[name] = normals[:, axis].astype(np.float32)
+        vertex = cloud.element("vertex")
+        for axis, name in enumerate(names["normals"]):
+            prop = vertex.property(name)  # the input's own normals keep a float dtype
+            dtype = prop.values.dtype if prop is not None else np.dtype(np.float32)
+            extra[name] = normals[:, axis].astype(dtype if dtype.kind == "f" else np.float32)
     out = out.with_vertex_properties(extra)
     if out_params.encoding != "same":
         out = out.with_encoding(out_params.encoding)
@@ -504,6 +527,58 @@ def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> P
         text = json.dumps(user_data, separators=(",", ":"), sort_keys=True)
         out = replace(out, comments=(*out.comments, f"{USER_DATA_COMMENT} {text}"))
     return out
+
+
+def _output_names(cloud: PlyCloud, output: OutputParams) -> dict[str, tuple[str, ...]]:
+    """The vertex properties :func:`denoise_cloud` adds, by role, none of them the input's.
+
+    A requested name that the input already has becomes ``<name>_1`` (``_2`` ...; the three
+    normals share a suffix) or, with ``on_clash="error"``, a :class:`ParameterError`. The input's
+    own normals (any spelling) are the exception: they are updated, not clashed with.
+    """
+    own_normals = cloud.normal_names
+    wanted: dict[str, tuple[str, ...]] = {
+        "label": (output.label_name,),
+        "reason": (output.reason_name,),
+        "source_index": (output.source_index_name,),
+    }
+    if output.segments:
+        wanted["segment"] = (output.segment_name,)
+    update_normals = (
+        output.normals
+        and own_normals is not None
+        and output.normal_names
+        in (
+            None,
+            own_normals,
+        )
+    )
+    if output.normals and not update_normals:
+        wanted["normals"] = output.normal_names or ("nx", "ny", "nz")
+    requested = [name for names in wanted.values() for name in names]
+    if len(set(requested)) != len(requested):
+        raise ParameterError(f"the added properties need distinct names, got {requested}",
+                             field="output")  # fmt: skip
+    taken = set(cloud.vertex_property_names)
+    resolved: dict[str, tuple[str, ...]] = {}
+    for role, names in wanted.items():
+        clash = [name for name in names if name in taken]
+        if clash and output.on_clash == "error":
+            param = "normal_names" if role == "normals" else f"{role}_name"
+            raise ParameterError(
+                f"the input already has a vertex property '{clash[0]}'; choose another name "
+                "or set output.on_clash to 'rename'",
+                field=f"output.{param}",
+            )
+        suffix = 0
+        while any(name in taken for name in names):
+            suffix += 1
+            names = tuple(f"{name}_{suffix}" for name in wanted[role])
+        taken.update(names)
+        resolved[role] = names
+    if update_normals and own_normals is not None:
+        resolved["normals"] = own_normals
+    return resolved
 
 
 def _ms(start: float) -> float:

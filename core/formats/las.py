@@ -46,6 +46,7 @@ from scanclean.core.formats._common import (
     scalar_columns,
     with_record,
 )
+from scanclean.core.params import OutputParams
 from scanclean.core.plyio import PlyCloud
 
 #: ASPRS classification of removed points by default: 7 "low point (noise)".
@@ -54,9 +55,9 @@ LOW_NOISE = 7
 HIGH_NOISE = 18
 #: The VLR that carries PLY comments and foreign obj_info lines.
 _VLR_USER, _VLR_RECORD = "scanclean", 1
-#: The pipeline's pair of output properties that marks removed points (a lone ``label`` of
-#: some other tool's is left alone).
-_MARKS = {"label", "reason"}
+#: The pipeline's pair of output properties (their default names) that marks removed points
+#: (a lone label of some other tool's is left alone).
+_LABEL, _REASON = OutputParams().label_name, OutputParams().reason_name
 _KIND_CODES = {0: "i", 1: "u", 2: "f"}  # laspy DimensionKind: signed, unsigned, floating
 
 
@@ -220,7 +221,7 @@ def write_las(
     if any(carried.values()):
         text = json.dumps(carried, separators=(",", ":")).encode("utf-8")
         header.vlrs.append(laspy.VLR(_VLR_USER, _VLR_RECORD, "PLY comments, obj_info", text))
-    _check_noise_class(noise_class, header.point_format.id, set(columns) >= _MARKS)
+    _check_noise_class(noise_class, header.point_format.id, {_LABEL, _REASON} <= set(columns))
     las = laspy.LasData(
         header, points=laspy.ScaleAwarePointRecord.zeros(len(points), header=header)
     )
@@ -231,9 +232,9 @@ def write_las(
     for e in extras:
         values = [columns[c] for c in e["columns"]]
         _assign(las, e["name"], values[0] if len(values) == 1 else np.stack(values, axis=1))
-    if set(columns) >= _MARKS:
+    if {_LABEL, _REASON} <= set(columns):
         classification = np.array(las.classification)
-        classification[columns["label"] != 0] = noise_class
+        classification[columns[_LABEL] != 0] = noise_class
         las.classification = classification
     if record is not None and record["evlrs"]:
         las.evlrs = laspy.vlrs.vlrlist.VLRList(_vlrs(laspy, record["evlrs"]))

@@ -115,7 +115,7 @@ def _labelled(rng: np.random.Generator, point_format: int, version: str) -> PlyC
     labels = np.zeros(N, np.uint8)
     labels[::10] = 1  # outlier
     labels[5] = 2  # invalid
-    return cloud.with_vertex_properties({"label": labels, "reason": labels})
+    return cloud.with_vertex_properties({"scalar_label": labels, "scalar_reason": labels})
 
 
 @pytest.mark.parametrize(("noise_class", "point_format"), [(7, 3), (18, 6)])
@@ -126,13 +126,13 @@ def test_removed_points_get_the_noise_class_and_kept_ones_keep_theirs(
     buffer = io.BytesIO()
     write_cloud(buffer, cloud, format="las", noise_class=noise_class)
     back = laspy.read(io.BytesIO(buffer.getvalue()))
-    removed = cloud.vertex_property("label") != 0
+    removed = cloud.vertex_property("scalar_label") != 0
     classification = np.asarray(back.classification)
     assert np.all(classification[removed] == noise_class)
     np.testing.assert_array_equal(
         classification[~removed], cloud.vertex_property("classification")[~removed]
     )
-    np.testing.assert_array_equal(np.asarray(back["label"]), cloud.vertex_property("label"))
+    np.testing.assert_array_equal(np.asarray(back["scalar_label"]), cloud.vertex_property("scalar_label"))
 
 
 def test_a_noise_class_beyond_the_point_format_is_refused(rng: np.random.Generator) -> None:
@@ -211,8 +211,8 @@ def test_a_denoised_las_keeps_its_header_and_marks_the_removed_points(
     np.testing.assert_array_equal(np.asarray(back.classification)[removed], 7)
     np.testing.assert_array_equal(np.asarray(back.classification)[~removed], 2)
     np.testing.assert_array_equal(np.asarray(back.gps_time), np.asarray(las.gps_time))
-    np.testing.assert_array_equal(np.asarray(back["reason"]), result.reasons)
-    assert set(np.unique(np.asarray(back["reason"])[removed])) <= {
+    np.testing.assert_array_equal(np.asarray(back["scalar_reason"]), result.reasons)
+    assert set(np.unique(np.asarray(back["scalar_reason"])[removed])) <= {
         Reason.COUNT_TEST,
         Reason.RESIDUAL_TEST,
     }
@@ -236,7 +236,7 @@ def test_a_lone_label_of_another_tool_leaves_the_classification_alone(
 ) -> None:
     cloud = _labelled(rng, 6, "1.4")
     foreign = read_cloud(_bytes(_las(rng, point_format=6, version="1.4")))
-    foreign = foreign.with_vertex_properties({"label": cloud.vertex_property("label")})
+    foreign = foreign.with_vertex_properties({"scalar_label": cloud.vertex_property("scalar_label")})
     buffer = io.BytesIO()
     write_cloud(buffer, foreign, format="las")
     back = laspy.read(io.BytesIO(buffer.getvalue()))

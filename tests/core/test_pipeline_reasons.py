@@ -57,9 +57,9 @@ def test_the_output_carries_reason_for_kept_and_removed_points(
     cloud = PlyCloud.from_points(_scan(rng))
     params = DenoiseParams.model_validate({"output": {"removed": "keep"}})
     out, r = denoise_cloud(cloud, params)
-    np.testing.assert_array_equal(out.vertex_property("reason"), r.reasons)
+    np.testing.assert_array_equal(out.vertex_property("scalar_reason"), r.reasons)
     dropped, _ = denoise_cloud(cloud)
-    np.testing.assert_array_equal(dropped.vertex_property("reason"), 0)
+    np.testing.assert_array_equal(dropped.vertex_property("scalar_reason"), 0)
 
 
 def test_user_data_is_echoed_in_the_params_and_the_comments(rng: np.random.Generator) -> None:
