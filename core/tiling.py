@@ -80,11 +80,13 @@ _PILOT_BLOCKS = 4
 #: Hops of stage 2 per pass, and of the residual test (module docstring).
 _PASS_HOPS = 3
 _RESIDUAL_HOPS = 3
-#: Peak bytes of an untiled job: _BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), measured with
-#: bench/tiling.py --memory (peak RSS of the whole process, numba and numpy loaded).
-_BASE_BYTES = 300 * 2**20
-_PER_POINT_BYTES = 600
-_PER_NEIGHBOUR_BYTES = 16
+#: Peak bytes of an untiled job: _BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), fitted to the
+#: peak RSS of whole processes (numpy, scipy, numba loaded; a torus with 1 % outliers) by
+#: ``python -m bench.tiling --memory``: 100k points at k 24: 405 MB; 400k at k 24: 640 MB,
+#: at k 64: 979 MB.
+_BASE_BYTES = 330 * 2**20
+_PER_POINT_BYTES = 280
+_PER_NEIGHBOUR_BYTES = 22
 #: Bytes per point the driver of a tiled run holds for the whole cloud (input, owner, results).
 _DRIVER_BYTES = 120
 
@@ -177,11 +179,11 @@ def estimate_peak_bytes(n_points: int, params: DenoiseParams | None = None) -> i
     A linear model of the process's peak RSS fitted by ``python -m bench.tiling --memory``:
     the kd-trees, the ``(n, k)`` neighbour graphs and their batched gathers dominate, so the
     cost per point grows with k (the automatic k is at most ``k_max``, which is used when k
-    is unset: the estimate is an upper bound).
+    is unset: the estimate is then an upper bound). Measured: about 280 + 22 · k bytes per
+    point over a base of 330 MiB (1.7 KB per point at k 64).
     """
     params = params or DenoiseParams()
     k = params.small_scale.k or params.small_scale.k_max
-    k = max(k, SPHERE_CAP)
     return int(_BASE_BYTES + n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k))
 
 

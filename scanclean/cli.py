@@ -24,6 +24,7 @@ interrupted. Every error is one line ``scanclean: error: ...`` on stderr, never 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -158,6 +159,15 @@ def _build_parser() -> _Parser:
     den.add_argument("--keep-removed", action="store_true", help="write removed points too")
     den.add_argument("--encoding", choices=ENCODINGS, help="output encoding (default: same)")
     den.add_argument("-q", "--quiet", action="store_true", help="no progress, no summary")
+    # Big scans (core.tiling; README "Big scans").
+    den.add_argument("--tile-points", type=int, metavar="N", help="process in tiles of ≤ N points")
+    den.add_argument(
+        "--memory-budget",
+        type=_size,
+        metavar="SIZE",
+        help="tile when the estimated peak exceeds SIZE (bytes, or 512M, 3G)",
+    )
+    den.add_argument("--dask", metavar="ADDR", help="run the tiles on a Dask scheduler (tcp://…)")
 
     info = sub.add_parser("info", help="describe a PLY file", description=_INFO_HELP)
     info.set_defaults(command=_cmd_info)
@@ -215,7 +225,7 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
 
     # 2. Denoise (``out`` carries the output encoding asked for).
     try:
-        out, result = core.denoise_cloud(cloud, params, progress=display)
+        out, result = _denoise_big(cloud, params, args, display)
     except DegenerateInputError as exc:
         raise CliError(f"{source}: {exc}", EXIT_DATA) from exc
     finally:
@@ -229,6 +239,53 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(denoise_summary(source, target, out, result, read_ms, write_ms))
     return EXIT_OK
+
+
+def _denoise_big(
+    cloud: PlyCloud, params: DenoiseParams, args: argparse.Namespace, display: ProgressDisplay
+) -> tuple[PlyCloud, Result]:
+    """``denoise_cloud``, or in tiles when ``--tile-points`` is given, the estimated peak
+    exceeds ``--memory-budget``, or ``--dask`` is given (then at least one tile per Dask worker
+    thread), the tiles run here one after the other or on the cluster."""
+    from scanclean.core.pipeline import cloud_output
+    from scanclean.core.tiling import TileMap, denoise_tiled, tile_points_for_budget
+
+    n = cloud.vertex_count
+    tile: int | None = args.tile_points
+    try:
+        if tile is None and args.memory_budget is not None:
+            tile = tile_points_for_budget(n, args.memory_budget, params)
+        if args.dask is None and tile is None:
+            return core.denoise_cloud(cloud, params, progress=display)
+        with contextlib.ExitStack() as stack:
+            map_tiles: TileMap = map
+            if args.dask is not None:
+                try:
+                    import distributed  # noqa: F401  (the optional extra)
+
+                    from scanclean.service.executors.dask import connect, dask_tile_map
+                except ImportError as exc:
+                    raise CliError(
+                        "--dask needs: pip install 'scanclean[dask]'", EXIT_USAGE
+                    ) from exc
+                client = stack.enter_context(connect(args.dask))
+                tile = tile or max(-(-n // max(sum(client.nthreads().values()), 1)), 1000)
+                map_tiles = dask_tile_map(client)
+            assert tile is not None
+            result = denoise_tiled(cloud.points(), params, tile_points=tile, map_tiles=map_tiles)
+    except (ValueError, OSError) as exc:  # a bad size or budget; an unreachable scheduler
+        raise CliError(str(exc), EXIT_USAGE) from exc
+    return cloud_output(cloud, result, params.output), result
+
+
+def _size(text: str) -> int:
+    """``--memory-budget``: bytes, or a number with K, M, G or T (binary multiples)."""
+    units = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+    scale = units.get(text[-1:].upper(), 1)
+    try:
+        return int(float(text[:-1] if scale > 1 else text) * scale)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r} (e.g. 3G)") from None
 
 
 def build_params(args: argparse.Namespace) -> DenoiseParams:

@@ -57,6 +57,8 @@ _POLL_S = 0.2
 _MONITOR_S = 1.0
 #: Seconds to wait for the scheduler when connecting or asking it something.
 _CONNECT_TIMEOUT_S = 3.0
+#: Task graphs carry scans and tiles (tens of MB); Dask's warning about large graphs is moot.
+_LARGE = "4GiB"
 
 
 def run_shipped_job(
@@ -129,13 +131,17 @@ def dask_tile_map(client: Client | None = None) -> TileMap:
     called inside a Dask task: it then uses :func:`distributed.worker_client`, which secedes
     the task from its worker thread while the tiles run, so a one-thread worker can run them.
     """
+    import dask
     import distributed
 
     def run(
         client: Client, fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]
     ) -> list[TileResult]:
-        data = client.scatter(list(tiles))
-        futures = client.map(fn, data, *[list(r) for r in rest], pure=False)
+        # The tiles travel inside their tasks (through the scheduler), not scattered: scattered
+        # data lives only on the worker that got it and is lost with it, while a task keeps
+        # its arguments and is re-run elsewhere when its worker dies.
+        with dask.config.set({"distributed.admin.large-graph-warning-threshold": _LARGE}):
+            futures = client.map(fn, list(tiles), *[list(r) for r in rest], pure=False)
         return list(client.gather(futures))
 
     def map_tiles(fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]) -> Iterator[TileResult]:
@@ -145,6 +151,22 @@ def dask_tile_map(client: Client | None = None) -> TileMap:
             return iter(run(inner, fn, tiles, *rest))
 
     return map_tiles
+
+
+def connect(address: str, timeout_s: float = 5.0) -> Client:
+    """A client of the scheduler at ``address`` (not made the default client).
+
+    Raises
+    ------
+    OSError
+        The scheduler cannot be reached within ``timeout_s``.
+    """
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=timeout_s, set_as_default=False)
+    except (OSError, TimeoutError) as exc:  # distributed raises OSError("Timed out ...")
+        raise OSError(f"the Dask scheduler at {address} is unreachable ({exc})") from exc
 
 
 @dataclass
@@ -275,12 +297,10 @@ class DaskExecutor:
     # -- inside ---------------------------------------------------------------------------------
 
     def _connect(self) -> None:
-        from distributed import Client
-
         try:
-            self._client = Client(self.address, timeout=_CONNECT_TIMEOUT_S, set_as_default=False)
+            self._client = connect(self.address, _CONNECT_TIMEOUT_S)
             self._look()
-        except (OSError, TimeoutError) as exc:
+        except OSError as exc:
             log.error("Dask scheduler %s unreachable: %s", self.address, exc)
 
     def _look(self) -> None:
@@ -316,6 +336,8 @@ class DaskExecutor:
         job.future.set_result(outcome)
 
     def _run(self, job: _Job) -> Outcome:
+        import dask
+
         state = jobfiles.read_state(job.job_dir)
         if state is None:
             return Outcome("cancelled")
@@ -328,11 +350,12 @@ class DaskExecutor:
             job.job_dir,
             state.model_copy(update={"status": JobStatus.RUNNING, "started_at": jobfiles.now()}),
         )
-        [data] = client.scatter([ply])
-        task = client.submit(
-            run_shipped_job, data, params, job.job_id, self._budget,
-            key=f"scanclean-job-{job.job_id}", pure=False,
-        )  # fmt: skip
+        # The upload travels inside the task (see dask_tile_map: a task survives its worker).
+        with dask.config.set({"distributed.admin.large-graph-warning-threshold": _LARGE}):
+            task = client.submit(
+                run_shipped_job, ply, params, job.job_id, self._budget,
+                key=f"scanclean-job-{job.job_id}", pure=False,
+            )  # fmt: skip
         try:
             while not task.done():
                 if job.cancel_requested:
@@ -341,11 +364,12 @@ class DaskExecutor:
                     return Outcome("timed-out")
                 time.sleep(_POLL_S)
             if task.status != "finished":
-                _log_crash(job.job_dir, f"{task.exception()!r}")
+                reason = task.exception() if task.status == "error" else task.status
+                _log_crash(job.job_dir, repr(reason))
                 return Outcome("crashed")
             answer: dict[str, Any] = task.result()
         finally:
-            client.cancel([task, data])
+            client.cancel([task])
         if job.cancel_requested or not job.job_dir.exists():
             return Outcome("cancelled")
         for name, content in answer["files"].items():

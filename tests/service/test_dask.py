@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
 
+from scanclean.cli import main
 from scanclean.core.pipeline import denoise
 from scanclean.core.plyio import read_ply
 from scanclean.core.synthetic import make_scan
@@ -64,10 +65,10 @@ async def test_jobs_run_on_the_cluster_and_match_the_library(cluster: str, tmp_p
 
 
 async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path) -> None:
-    # 340 MiB is below the estimate for 40k points, so the job runs in tiles of ~15k.
+    # 380 MiB is below the estimate for 40k points (413 MB), so the job runs in tiles of ~14k.
     ply = big_ply(40_000, seed=4)
     settings = settings_for(
-        tmp_path, dask_scheduler=cluster, memory_budget_bytes=340 * 2**20, max_upload_bytes=10**7,
+        tmp_path, dask_scheduler=cluster, memory_budget_bytes=380 * 2**20, max_upload_bytes=10**7,
         max_points=10**5,
     )  # fmt: skip
     async with running_app(settings) as (_, client):
@@ -128,3 +129,18 @@ def test_tiles_on_the_cluster_equal_a_serial_run(cluster: str, rng: np.random.Ge
     assert np.array_equal(remote.labels, serial.labels)
     assert np.array_equal(remote.points, serial.points)
     assert np.array_equal(remote.segments, serial.segments)
+
+
+def test_cli_runs_the_tiles_of_one_file_on_the_cluster(
+    cluster: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = tmp_path / "big.ply"
+    source.write_bytes(big_ply(6_000, seed=6))
+    args = ["denoise", str(source), "-q", "--tile-points", "2000"]
+    assert main([*args, "-o", str(tmp_path / "dask.ply"), "--dask", cluster]) == 0
+    assert main([*args, "-o", str(tmp_path / "here.ply")]) == 0
+    remote, local = read_ply(tmp_path / "dask.ply"), read_ply(tmp_path / "here.ply")
+    assert np.array_equal(remote.points(), local.points())
+    refused = main([*args, "-o", str(tmp_path / "x.ply"), "--dask", "tcp://127.0.0.1:9"])
+    assert refused == 2
+    assert "unreachable" in capsys.readouterr().err
