@@ -503,27 +503,26 @@ class Agreement:
 
 
 def agreement(
-    points: Points, plan: TilePlan, untiled: Result, tiled: Result, *, tolerance: float = 0.01
+    border: Floats, untiled: Result, tiled: Result, *, tolerance: float = 0.01
 ) -> Agreement:
     """Compare a tiled run with the untiled one (issue targets: ≥ 99.9 % equal labels and
     ≥ 99.9 % of positions within ``tolerance`` · s̄).
 
     Parameters
     ----------
-    points : (n, 3) float64 ndarray
-        The input cloud.
-    plan : TilePlan
+    border : (n,) float64 ndarray
+        Distance of every input point to the nearest tile border (:func:`border_distance`).
     untiled, tiled : Result
     tolerance : float
         In spacings s̄.
     """
     spacing = untiled.params.scale.spacing
     both = np.intersect1d(untiled.source_index, tiled.source_index)
-    moved = np.full((len(points), 3), np.nan)
+    moved = np.full((len(border), 3), np.nan)
     moved[untiled.source_index] = untiled.points
     moved[tiled.source_index] -= tiled.points
     offset = np.linalg.norm(moved[both], axis=1) / spacing
-    border = _border_distance(points, plan) / spacing
+    border = border / spacing
     differ = np.flatnonzero(untiled.labels != tiled.labels)
     worst = int(np.argmax(offset)) if len(offset) else 0
     return Agreement(
@@ -536,7 +535,7 @@ def agreement(
     )
 
 
-def _border_distance(points: Points, plan: TilePlan) -> Floats:
+def border_distance(points: Points, plan: TilePlan) -> Floats:
     """Distance of every owned point to the nearest face of its tile's box that has a
     neighbouring tile (the cloud's own bounding box is no border); inf for invalid rows."""
     out = np.full(len(points), np.inf)
@@ -592,6 +591,7 @@ __all__ = [
     "TilePlan",
     "TileResult",
     "agreement",
+    "border_distance",
     "denoise_tiled",
     "estimate_peak_bytes",
     "halo_width",

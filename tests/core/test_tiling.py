@@ -17,6 +17,7 @@ from scanclean.core.pipeline import Label, denoise
 from scanclean.core.synthetic import make_scan
 from scanclean.core.tiling import (
     agreement,
+    border_distance,
     denoise_tiled,
     estimate_peak_bytes,
     plan_tiles,
@@ -31,7 +32,7 @@ def test_tiled_run_agrees_with_untiled(rng: np.random.Generator) -> None:
     assert len(plan.tiles) >= 5
     tiled = run_tiles(scan.points, plan)
     untiled = denoise(scan.points)
-    found = agreement(scan.points, plan, untiled, tiled)
+    found = agreement(border_distance(scan.points, plan), untiled, tiled)
     assert found.labels >= 0.999, found
     assert found.positions >= 0.999, found
     # Segments crossing tile borders are merged: as many as untiled (the torus is one or a
