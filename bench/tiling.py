@@ -37,7 +37,7 @@ from scanclean.core.synthetic import make_scan
 NOISE, OUTLIERS = 0.0005, 0.01
 
 
-def _scan(n: int) -> np.ndarray[Any, Any]:
+def torus_scan(n: int) -> np.ndarray[Any, Any]:
     return make_scan(
         "torus", n, noise=NOISE, outliers=OUTLIERS, rng=np.random.default_rng(0)
     ).points
@@ -53,7 +53,7 @@ def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
     from scanclean.core.pipeline import denoise
     from scanclean.core.tiling import border_distance, plan_tiles, run_tiles
 
-    points = _scan(n)
+    points = torus_scan(n)
     params = DenoiseParams(small_scale={"k": k}) if k else DenoiseParams()
     start = time.perf_counter()
     border = None
@@ -110,7 +110,7 @@ def agree(n: int, tile_points: int) -> str:
 
 def write_scan(path: Path, n: int) -> int:
     """A binary little-endian float32 PLY of the generated torus (n + 1 % outliers)."""
-    points = _scan(n).astype("<f4")
+    points = torus_scan(n).astype("<f4")
     head = (f"ply\nformat binary_little_endian 1.0\ncomment bench.tiling torus\n"
             f"element vertex {len(points)}\nproperty float x\nproperty float y\n"
             "property float z\nend_header\n")  # fmt: skip

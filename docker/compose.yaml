@@ -72,5 +72,84 @@ services:
         max-size: 10m
         max-file: "3"
 
+
+  # ---- profile "dask": the service on a Dask cluster (README, "Dask deployment") -----------
+  # `docker compose -f docker/compose.yaml --profile dask up -d --build` adds a scheduler,
+  # two workers and a second service (port 8001) whose jobs run on them. No volume is shared:
+  # scans and results travel through Dask. The image is scanclean's plus the 'dask' extra.
+  dask-scheduler:
+    profiles: [dask]
+    image: scanclean-dask:latest
+    build:
+      context: ..
+      dockerfile_inline: |
+        FROM scanclean:latest
+        USER root
+        RUN python -m ensurepip && python -m pip install --no-cache-dir 'dask[distributed]>=2024.1' \
+            && python -m pip uninstall -y pip
+        USER 10001
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    restart: unless-stopped
+    cap_drop: [ALL]
+    security_opt: [no-new-privileges:true]
+
+  dask-worker-1: &dask-worker
+    profiles: [dask]
+    image: scanclean-dask:latest
+    depends_on: [dask-scheduler]
+    # one thread per worker process: the kernels are single-threaded per job (BLAS pinned)
+    command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1",
+              "--memory-limit", "${SCANCLEAN_DASK_WORKER_MEMORY:-4GiB}", "--no-dashboard"]
+    environment:
+      OMP_NUM_THREADS: 1
+      OPENBLAS_NUM_THREADS: 1
+      MKL_NUM_THREADS: 1
+      NUMBA_NUM_THREADS: 1
+    deploy:
+      resources:
+        limits:
+          cpus: "1"
+          memory: ${SCANCLEAN_DASK_WORKER_MEMORY_LIMIT:-5g}
+    restart: unless-stopped
+    cap_drop: [ALL]
+    security_opt: [no-new-privileges:true]
+
+  dask-worker-2: *dask-worker
+
+  scanclean-dask:
+    profiles: [dask]
+    image: scanclean-dask:latest
+    depends_on: [dask-scheduler]
+    ports:
+      - "${SCANCLEAN_DASK_PUBLISH:-8001}:8000"
+    volumes:
+      - /data  # its own (anonymous) volume: the Dask workers never see it
+    environment:
+      SCANCLEAN_HOST: 0.0.0.0
+      SCANCLEAN_PORT: 8000
+      SCANCLEAN_DATA_DIR: /data
+      SCANCLEAN_DASK_SCHEDULER: tcp://dask-scheduler:8786
+      # a job estimated above this on one Dask worker is processed in tiles over the cluster
+      SCANCLEAN_MEMORY_BUDGET_BYTES: ${SCANCLEAN_MEMORY_BUDGET_BYTES:-3221225472}
+      SCANCLEAN_MAX_POINTS: ${SCANCLEAN_DASK_MAX_POINTS:-50000000}
+      SCANCLEAN_MAX_UPLOAD_BYTES: ${SCANCLEAN_DASK_MAX_UPLOAD_BYTES:-1073741824}
+      SCANCLEAN_JOB_TIMEOUT_S: ${SCANCLEAN_JOB_TIMEOUT_S:-600}
+      SCANCLEAN_API_KEYS: ${SCANCLEAN_API_KEYS:-}
+      SCANCLEAN_LOG_LEVEL: ${SCANCLEAN_LOG_LEVEL:-info}
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
+      interval: 30s
+      timeout: 5s
+      start_period: 20s
+      retries: 3
+    stop_grace_period: 45s
+    restart: unless-stopped
+    cap_drop: [ALL]
+    security_opt: [no-new-privileges:true]
+
 volumes:
   scanclean-data:
