@@ -41,11 +41,11 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from scanclean.core._types import Indices, Normals, Points
+from scanclean.core._types import Counts, Indices, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from scanclean.core.errors import DegenerateInputError
 from scanclean.core.features import local_frames, orient_outward
-from scanclean.core.large_scale import remove_large_scale_noise, surface_outliers
+from scanclean.core.large_scale import SPHERE_CAP, remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
 from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
@@ -186,7 +186,7 @@ def denoise(
     stage_one_idx = None
     if resolved.large_scale.enabled:
         report("large_scale", 0.0)
-        work, outlier, stage_one_idx, resolved = _stage_one(work, tree, resolved)
+        work, outlier, stage_one_idx, resolved, _ = _stage_one(work, tree, resolved)
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
@@ -257,7 +257,9 @@ def denoise(
     )
 
 
-def resolve_stage_params(points: Points, resolved: ResolvedParams) -> ResolvedParams:
+def resolve_stage_params(
+    points: Points, resolved: ResolvedParams, judged: npt.NDArray[np.bool_] | None = None
+) -> ResolvedParams:
     """Fill the parameters :func:`denoise` derives from stage 1's output, measured on ``points``.
 
     These are ``large_scale.min_neighbors`` (from the median sphere count) and the stage-2
@@ -270,19 +272,38 @@ def resolve_stage_params(points: Points, resolved: ResolvedParams) -> ResolvedPa
         Finite points, n ≥ MIN_POINTS.
     resolved : ResolvedParams
         Scale and input-derived parameters already filled (:func:`core.defaults.resolve_params`).
+    judged : (n,) bool ndarray, optional
+        Rows whose statistics count (default all): a sample's blocks without the margin
+        around them, whose neighbourhoods are cut short.
 
     Returns
     -------
     ResolvedParams
         ``resolved`` with those fields filled (stages that are off are left as they are).
     """
-    if resolved.large_scale.enabled:
-        mapped, outlier, _, resolved = _stage_one(points, build_tree(points), resolved)
-        points = mapped[~outlier]
+    judged = np.ones(len(points), dtype=bool) if judged is None else judged
+    ls = resolved.large_scale
+    if ls.enabled:
+        tree = build_tree(points)
+        if ls.min_neighbors is None:
+            # The sphere counts alone: with a threshold above their cap every point is an
+            # outlier, so the stage skips its fuzzy c-means. Same rule as the stage's own.
+            counting = ls.model_copy(update={"min_neighbors": SPHERE_CAP})
+            counts = _stage_one(
+                points, tree, resolved.model_copy(update={"large_scale": counting})
+            )[4]
+            size = max(2, int(ls.min_neighbors_fraction * float(np.median(counts[judged]))))
+            ls = ls.model_copy(update={"min_neighbors": size})
+            resolved = resolved.model_copy(update={"large_scale": ls})
+        mapped, outlier, _, resolved, _ = _stage_one(points, tree, resolved)
+        points, judged = mapped[~outlier], judged[~outlier]
     ss = resolved.small_scale
     assert ss.k is not None  # filled by resolve_params
     if ss.enabled and len(points) > ss.k:
-        dist, idx = knn(build_tree(points), points, ss.k)
+        # Judged rows first, so the statistics run over them (their neighbours over all).
+        order = np.concatenate([np.flatnonzero(judged), np.flatnonzero(~judged)])
+        points = points[order]
+        dist, idx = knn(build_tree(points), points[: int(judged.sum())], ss.k)
         frames = local_frames(points, idx)
         ss = resolve_widths(ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx)
     return resolved.model_copy(update={"small_scale": ss})
@@ -297,8 +318,8 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
 
 def _stage_one(
     points: Points, tree: cKDTree, resolved: ResolvedParams
-) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams]:
-    """Run stage 1; fills in ``min_neighbors`` when it was derived."""
+) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams, Counts]:
+    """Run stage 1; fills in ``min_neighbors`` when it was derived; also the sphere counts."""
     ls = resolved.large_scale
     assert ls.radius is not None  # filled by resolve_params
     result = remove_large_scale_noise(
@@ -318,7 +339,7 @@ def _stage_one(
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
     resolved = resolved.model_copy(update={"large_scale": ls})
-    return result.points, result.outlier, result.neighbors, resolved
+    return result.points, result.outlier, result.neighbors, resolved, result.neighbor_count
 
 
 def _stage_two(

@@ -6,7 +6,9 @@ segmentation's connected components. A tiled run therefore
 1. measures the whole cloud once (:func:`plan_tiles`): the scale (s̄, σ̂) on a bounded sample of
    queries against the whole cloud, then the data-derived parameters (``min_neighbors``, the
    stage-2 widths) on a bounded *pilot* of a few spatially compact blocks spread over the
-   cloud, so every tile runs with the same :class:`~core.params.ResolvedParams`;
+   cloud (processed with their halos, their statistics taken over the blocks alone), so every
+   tile runs with the same :class:`~core.params.ResolvedParams`. A cloud no larger than the
+   pilot is its own pilot: its parameters are exactly the untiled run's;
 2. splits the finite points into tiles of at most ``tile_points`` by a kd-split (the widest
    axis at the median, recursively) and gives each tile the points within ``halo`` of its
    bounding box;
@@ -282,7 +284,8 @@ def plan_tiles(
     blocks = _kd_split(work, np.arange(len(work)), pilot_size)
     chosen = np.linspace(0, len(blocks) - 1, min(_PILOT_BLOCKS, len(blocks))).round()
     pilot = np.unique(np.concatenate([_within(work, work[blocks[int(i)]], halo) for i in chosen]))
-    resolved = resolve_stage_params(work[pilot], resolved)
+    inner = np.isin(pilot, np.concatenate([blocks[int(i)] for i in chosen]))
+    resolved = resolve_stage_params(work[pilot], resolved, inner)
     timings = {"scale": _ms(clock)}
 
     # 3. Tiles: a kd-split of the finite rows, each with its halo.
@@ -365,7 +368,9 @@ def stitch(plan: TilePlan, results: Sequence[TileResult]) -> Result:
     """
     start = time.perf_counter()
     labels = np.full(plan.n_points, Label.INVALID, dtype=np.uint8)
-    offsets = np.cumsum([0] + [int(r.segments.max(initial=-1)) + 1 for r in results])
+    # Node ids of each tile's local segments (a segment may appear only among its halo links).
+    sizes = [max(r.segments.max(initial=-1), r.link_segments.max(initial=-1)) + 1 for r in results]
+    offsets = np.cumsum([0, *(int(size) for size in sizes)])
     segment_of = np.full(plan.n_points, -1, dtype=np.int64)  # global node of each kept row
     for tile, res, offset in zip(plan.tiles, results, offsets, strict=False):
         labels[tile.owned] = res.labels

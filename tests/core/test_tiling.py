@@ -104,3 +104,28 @@ def test_bad_arguments() -> None:
         plan_tiles(np.zeros((10, 2)), tile_points=1000)
     with pytest.raises(ValueError, match="at least 1000"):
         plan_tiles(np.zeros((10, 3)), tile_points=10)
+
+
+def test_stitch_links_segments_seen_only_in_a_halo() -> None:
+    # Two tiles of two points each. Tile 0 sees tile 1's first point in its halo as a segment
+    # of its own (id 1) that none of its owned points has; tile 1 links its halo copy of tile
+    # 0's point 1 to its own segment 0. Point 1 and point 2 are one segment: all four points
+    # join, through node ids beyond tile 0's owned segments.
+    from scanclean.core.params import ResolvedParams, Scale
+    from scanclean.core.tiling import Tile, TilePlan, TileResult, stitch
+
+    def result(segments: list[int], link_rows: list[int], links: list[int]) -> TileResult:
+        return TileResult(
+            labels=np.zeros(2, np.uint8), kept=np.arange(2), points=np.zeros((2, 3)),
+            normals=np.tile([0.0, 0.0, 1.0], (2, 1)), segments=np.array(segments, np.int32),
+            link_rows=np.array(link_rows, np.int64), link_segments=np.array(links, np.int32),
+            timings_ms={},
+        )  # fmt: skip
+
+    params = ResolvedParams(scale=Scale(spacing=1.0, noise=0.1))
+    tiles = (Tile(np.array([0, 1]), np.array([2])), Tile(np.array([2, 3]), np.array([1])))
+    plan = TilePlan(tiles, params, halo=1.0, link_depth=1.0, n_points=4)
+    joined = stitch(plan, [result([0, 0], [0], [1]), result([0, 0], [0], [0])])
+    assert joined.counts["segments"] == 1
+    apart = stitch(plan, [result([0, 1], [], []), result([0, 0], [], [])])
+    assert apart.counts["segments"] == 3
