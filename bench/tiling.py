@@ -47,11 +47,11 @@ def _peak_rss() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
+def child(mode: str, n: int, tile_points: int, k: int, out: Path, pilot: int = 0) -> None:
     """One run in this process; pickles ``{result, seconds, peak_rss, border}`` to ``out``."""
     from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import denoise
-    from scanclean.core.tiling import border_distance, plan_tiles, run_tiles
+    from scanclean.core.tiling import PILOT_POINTS, border_distance, plan_tiles, run_tiles
 
     points = torus_scan(n)
     params = DenoiseParams(small_scale={"k": k}) if k else DenoiseParams()
@@ -60,7 +60,9 @@ def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
     if mode == "untiled":
         result = denoise(points, params)
     else:
-        plan = plan_tiles(points, params, tile_points=tile_points)
+        plan = plan_tiles(
+            points, params, tile_points=tile_points, pilot_points=pilot or PILOT_POINTS
+        )
         result = run_tiles(points, plan)
         border = border_distance(points, plan)
     seconds = time.perf_counter() - start
@@ -71,25 +73,29 @@ def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
 def _run_child(*args: str) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp, "r.pkl")
-        cmd = [sys.executable, "-m", "bench.tiling", "child", *args, str(out)]
+        flags = [a for a in args if a.startswith("--")]
+        positional = [a for a in args if not a.startswith("--")]
+        cmd = [sys.executable, "-m", "bench.tiling", "child", *positional, str(out), *flags]
         subprocess.run(cmd, check=True)
         record: dict[str, Any] = pickle.loads(out.read_bytes())
         return record
 
 
-def agree(n: int, tile_points: int) -> str:
+def agree(n: int, tile_points: int, pilot: int = 0) -> str:
     """Untiled vs tiled at ``n`` points: time, memory, agreement."""
     from scanclean.core.tiling import agreement
 
     untiled = _run_child("untiled", str(n), "0", "0")
-    tiled = _run_child("tiled", str(n), str(tile_points), "0")
+    tiled = _run_child("tiled", str(n), str(tile_points), "0", f"--pilot={pilot}")
     found = agreement(tiled["border"], untiled["result"], tiled["result"])
     rows = []
-    for name, rec in (("untiled", untiled), (f"tiles of {tile_points:,}", tiled)):
+    pilot_text = f", pilot {pilot:,}" if pilot else ""
+    for name, rec in (("untiled", untiled), (f"tiles of {tile_points:,}{pilot_text}", tiled)):
         res = rec["result"]
         rows.append({
-            "run": name, "points": n, "tiles": res.counts.get("tiles", 1),
-            "us_per_point": 1e6 * rec["seconds"] / n, "peak_mb": rec["peak_rss"] / 2**20,
+            "run": name, "points": res.counts["input"], "tiles": res.counts.get("tiles", 1),
+            "us_per_point": 1e6 * rec["seconds"] / res.counts["input"],
+            "peak_mb": rec["peak_rss"] / 2**20,
             "kept": res.counts["kept"], "segments": res.counts["segments"],
         })  # fmt: skip
     cols = [("run", "run", "s"), ("points", "points", ",d"), ("tiles", "tiles", "d"),
@@ -163,6 +169,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = sub.add_parser("agree")
     a.add_argument("--points", type=int, default=1_000_000)
     a.add_argument("--tile-points", type=int, default=250_000)
+    a.add_argument("--pilot-points", type=int, default=0, help="0: core.tiling's default")
     b = sub.add_parser("big")
     b.add_argument("--points", type=int, default=10_000_000)
     b.add_argument("--budget", default="3G")
@@ -172,13 +179,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     c = sub.add_parser("child")
     for name in ("mode", "n", "tile_points", "k", "out"):
         c.add_argument(name)
+    c.add_argument("--pilot", type=int, default=0)
     args = parser.parse_args(argv)
     if args.command == "child":
-        child(args.mode, int(args.n), int(args.tile_points), int(args.k), Path(args.out))
+        child(
+            args.mode, int(args.n), int(args.tile_points), int(args.k), Path(args.out), args.pilot
+        )
         return
     print(header())
     if args.command == "agree":
-        print(agree(args.points, args.tile_points))
+        print(agree(args.points, args.tile_points, args.pilot_points))
     elif args.command == "big":
         print(big(args.points, args.budget))
     else:
