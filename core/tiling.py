@@ -6,7 +6,9 @@ segmentation's connected components. A tiled run therefore
 1. measures the whole cloud once (:func:`plan_tiles`): the scale (s̄, σ̂) on a bounded sample of
    queries against the whole cloud, then the data-derived parameters (``min_neighbors``, the
    stage-2 widths) on a bounded *pilot* of a few spatially compact blocks spread over the
-   cloud, so every tile runs with the same :class:`~core.params.ResolvedParams`;
+   cloud (processed with their halos, their statistics taken over the blocks alone), so every
+   tile runs with the same :class:`~core.params.ResolvedParams`. A cloud no larger than the
+   pilot is its own pilot: its parameters are exactly the untiled run's;
 2. splits the finite points into tiles of at most ``tile_points`` by a kd-split (the widest
    axis at the median, recursively) and gives each tile the points within ``halo`` of its
    bounding box;
@@ -87,11 +89,13 @@ _PILOT_BLOCKS = 4
 #: Hops of stage 2 per pass, and of the residual test (module docstring).
 _PASS_HOPS = 3
 _RESIDUAL_HOPS = 3
-#: Peak bytes of an untiled job: _BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), measured with
-#: bench/tiling.py --memory (peak RSS of the whole process, numba and numpy loaded).
-_BASE_BYTES = 300 * 2**20
-_PER_POINT_BYTES = 600
-_PER_NEIGHBOUR_BYTES = 16
+#: Peak bytes of an untiled job: _BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), fitted to the
+#: peak RSS of whole processes (numpy, scipy, numba loaded; a torus with 1 % outliers) by
+#: ``python -m bench.tiling --memory``: 100k points at k 24: 405 MB; 400k at k 24: 640 MB,
+#: at k 64: 979 MB.
+_BASE_BYTES = 330 * 2**20
+_PER_POINT_BYTES = 280
+_PER_NEIGHBOUR_BYTES = 22
 #: Bytes per point the driver of a tiled run holds for the whole cloud (input, owner, results).
 _DRIVER_BYTES = 120
 
@@ -187,11 +191,11 @@ def estimate_peak_bytes(n_points: int, params: DenoiseParams | None = None) -> i
     A linear model of the process's peak RSS fitted by ``python -m bench.tiling --memory``:
     the kd-trees, the ``(n, k)`` neighbour graphs and their batched gathers dominate, so the
     cost per point grows with k (the automatic k is at most ``k_max``, which is used when k
-    is unset: the estimate is an upper bound).
+    is unset: the estimate is then an upper bound). Measured: about 280 + 22 · k bytes per
+    point over a base of 330 MiB (1.7 KB per point at k 64).
     """
     params = params or DenoiseParams()
     k = params.small_scale.k or params.small_scale.k_max
-    k = max(k, SPHERE_CAP)
     return int(_BASE_BYTES + n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k))
 
 
@@ -290,7 +294,8 @@ def plan_tiles(
     blocks = _kd_split(work, np.arange(len(work)), pilot_size)
     chosen = np.linspace(0, len(blocks) - 1, min(_PILOT_BLOCKS, len(blocks))).round()
     pilot = np.unique(np.concatenate([_within(work, work[blocks[int(i)]], halo) for i in chosen]))
-    resolved = resolve_stage_params(work[pilot], resolved)
+    inner = np.isin(pilot, np.concatenate([blocks[int(i)] for i in chosen]))
+    resolved = resolve_stage_params(work[pilot], resolved, inner)
     timings = {"scale": _ms(clock)}
 
     # 3. Tiles: a kd-split of the finite rows, each with its halo.
@@ -375,7 +380,9 @@ def stitch(plan: TilePlan, results: Sequence[TileResult]) -> Result:
     start = time.perf_counter()
     labels = np.full(plan.n_points, Label.INVALID, dtype=np.uint8)
     reasons = np.full(plan.n_points, Reason.INVALID, dtype=np.uint8)
-    offsets = np.cumsum([0] + [int(r.segments.max(initial=-1)) + 1 for r in results])
+    # Node ids of each tile's local segments (a segment may appear only among its halo links).
+    sizes = [max(r.segments.max(initial=-1), r.link_segments.max(initial=-1)) + 1 for r in results]
+    offsets = np.cumsum([0, *(int(size) for size in sizes)])
     segment_of = np.full(plan.n_points, -1, dtype=np.int64)  # global node of each kept row
     for tile, res, offset in zip(plan.tiles, results, offsets, strict=False):
         labels[tile.owned] = res.labels
@@ -517,27 +524,26 @@ class Agreement:
 
 
 def agreement(
-    points: Points, plan: TilePlan, untiled: Result, tiled: Result, *, tolerance: float = 0.01
+    border: Floats, untiled: Result, tiled: Result, *, tolerance: float = 0.01
 ) -> Agreement:
     """Compare a tiled run with the untiled one (issue targets: ≥ 99.9 % equal labels and
     ≥ 99.9 % of positions within ``tolerance`` · s̄).
 
     Parameters
     ----------
-    points : (n, 3) float64 ndarray
-        The input cloud.
-    plan : TilePlan
+    border : (n,) float64 ndarray
+        Distance of every input point to the nearest tile border (:func:`border_distance`).
     untiled, tiled : Result
     tolerance : float
         In spacings s̄.
     """
     spacing = untiled.params.scale.spacing
     both = np.intersect1d(untiled.source_index, tiled.source_index)
-    moved = np.full((len(points), 3), np.nan)
+    moved = np.full((len(border), 3), np.nan)
     moved[untiled.source_index] = untiled.points
     moved[tiled.source_index] -= tiled.points
     offset = np.linalg.norm(moved[both], axis=1) / spacing
-    border = _border_distance(points, plan) / spacing
+    border = border / spacing
     differ = np.flatnonzero(untiled.labels != tiled.labels)
     worst = int(np.argmax(offset)) if len(offset) else 0
     return Agreement(
@@ -550,7 +556,7 @@ def agreement(
     )
 
 
-def _border_distance(points: Points, plan: TilePlan) -> Floats:
+def border_distance(points: Points, plan: TilePlan) -> Floats:
     """Distance of every owned point to the nearest face of its tile's box that has a
     neighbouring tile (the cloud's own bounding box is no border); inf for invalid rows."""
     out = np.full(len(points), np.inf)
@@ -606,6 +612,7 @@ __all__ = [
     "TilePlan",
     "TileResult",
     "agreement",
+    "border_distance",
     "denoise_tiled",
     "estimate_peak_bytes",
     "halo_width",

@@ -132,7 +132,9 @@ def test_removed_points_get_the_noise_class_and_kept_ones_keep_theirs(
     np.testing.assert_array_equal(
         classification[~removed], cloud.vertex_property("classification")[~removed]
     )
-    np.testing.assert_array_equal(np.asarray(back["scalar_label"]), cloud.vertex_property("scalar_label"))
+    np.testing.assert_array_equal(
+        np.asarray(back["scalar_label"]), cloud.vertex_property("scalar_label")
+    )
 
 
 def test_a_noise_class_beyond_the_point_format_is_refused(rng: np.random.Generator) -> None:
@@ -236,7 +238,8 @@ def test_a_lone_label_of_another_tool_leaves_the_classification_alone(
 ) -> None:
     cloud = _labelled(rng, 6, "1.4")
     foreign = read_cloud(_bytes(_las(rng, point_format=6, version="1.4")))
-    foreign = foreign.with_vertex_properties({"scalar_label": cloud.vertex_property("scalar_label")})
+    labels = cloud.vertex_property("scalar_label")
+    foreign = foreign.with_vertex_properties({"scalar_label": labels})
     buffer = io.BytesIO()
     write_cloud(buffer, foreign, format="las")
     back = laspy.read(io.BytesIO(buffer.getvalue()))
