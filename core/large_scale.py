@@ -20,6 +20,7 @@ widens to ``radius_factor`` local spacings (``adaptive_radius``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -90,6 +91,7 @@ def remove_large_scale_noise(
     move: Literal["normal", "free"] = "normal",
     max_iterations: int,
     tolerance: float,
+    progress: Callable[[float], None] | None = None,
 ) -> LargeScaleResult:
     """Stage 1 of the denoiser (Sec. 3.1).
 
@@ -115,6 +117,9 @@ def remove_large_scale_noise(
         to its target); "free": ``p`` becomes the target.
     tolerance : float
         FCM convergence, relative to ``radius``.
+    progress : callable(fraction), optional
+        Called with the completed fraction of the stage (after the neighbour query, then
+        after each FCM batch).
 
     Returns
     -------
@@ -126,7 +131,9 @@ def remove_large_scale_noise(
     the part of it within ``radius``, so counts saturate at ``SPHERE_CAP − 1`` (far above any
     sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
     """
+    report = progress or (lambda fraction: None)
     dist, idx = knn(tree, points, SPHERE_CAP)
+    report(0.1)
     if local_factor > 0:
         # Where a scan thins out (a stereo or ToF scan far from the sensor) the sphere widens
         # to local_factor local spacings — the median nearest-neighbour distance of the 8
@@ -147,6 +154,7 @@ def remove_large_scale_noise(
     outlier = counts < min_neighbors
     kept = np.flatnonzero(~outlier)
     mapped = points.copy()
+    report(0.2)
     for part in chunks(len(kept), _FCM_CHUNK):
         rows = kept[part]
         mask, sel = inside[rows], idx[rows]
@@ -173,6 +181,8 @@ def remove_large_scale_noise(
             along = np.where(frames.valid, along, 0.0)
             target = points[rows] + along[:, None] * frames.normals
         mapped[rows] = target
+        report(0.2 + 0.8 * (part.stop / max(len(kept), 1)))
+    report(1.0)
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors)
 
 
@@ -185,6 +195,7 @@ def surface_outliers(
     min_noise: float = 0.0,
     normals: Normals | None = None,
     normal_tolerance: float = 0.25,
+    progress: Callable[[float], None] | None = None,
 ) -> tuple[Mask, Floats, float]:
     """Points that lie too far off the denoised surface (the residual test).
 
@@ -212,6 +223,8 @@ def surface_outliers(
         better fit counts, so a point on either face passes.
     normal_tolerance : float
         See ``normals``.
+    progress : callable(fraction), optional
+        Called with 0.5 after the first of the two rounds and 1.0 at the end.
 
     Returns
     -------
@@ -231,12 +244,16 @@ def surface_outliers(
     # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
     local = _MAD_TO_SIGMA * np.median(residual[idx[:, 1:]], axis=1)
     limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
+    if progress is not None:
+        progress(0.5)
     # Second round: only surface-like neighbours (residual within the limit) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
     # than three such neighbours has no surface near it.
     residual, _ = _residuals(
         original, surface, idx, ok & (residual <= limit), min_noise, face, np.inf
     )
+    if progress is not None:
+        progress(1.0)
     return residual > limit, residual, noise
 
 

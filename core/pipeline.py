@@ -32,6 +32,7 @@ References
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -138,7 +139,11 @@ def denoise(
     params : DenoiseParams, optional
         Defaults derived from the cloud's own spacing when omitted.
     progress : callable(stage, fraction), optional
-        Called with ``stage`` in {"large_scale", "small_scale"} and a fraction in [0, 1].
+        Called with ``stage`` in {"scale", "large_scale", "small_scale", "residual"} (in that
+        order; disabled stages are skipped) and the completed fraction of that stage, in
+        [0, 1] and non-decreasing within a stage: "large_scale" advances with the FCM batches,
+        "small_scale" with each pass and its parts (normals, mean shift, segmentation,
+        filter), "residual" with the residual test's two rounds.
 
     Returns
     -------
@@ -166,8 +171,11 @@ def denoise(
     work = arr[source]
 
     # 2. Measure; resolve the defaults that depend only on the input.
+    report("scale", 0.0)
     tree = build_tree(work)  # serves the measurement and stage 1 (same points)
+    report("scale", 0.3)
     scale, radius12 = measure_scale(work, tree)
+    report("scale", 1.0)
     check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
     resolved = resolve_params(params, scale, radius12, len(work))
     timings["scale"] = _ms(clock)
@@ -179,7 +187,9 @@ def denoise(
     stage_one_idx = None
     if resolved.large_scale.enabled:
         report("large_scale", 0.0)
-        work, outlier, stage_one_idx, resolved = _stage_one(work, tree, resolved)
+        work, outlier, stage_one_idx, resolved = _stage_one(
+            work, tree, resolved, functools.partial(report, "large_scale")
+        )
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
@@ -198,7 +208,9 @@ def denoise(
     start = time.perf_counter()
     threshold = resolved.large_scale.residual_threshold
     if resolved.large_scale.enabled and threshold is not None:
+        report("residual", 0.0)
         floor = _MIN_NOISE * scale.spacing
+        rounds = functools.partial(report, "residual")
         if stage_two_idx is not None:
             far, _, _ = surface_outliers(
                 original[kept],
@@ -208,11 +220,18 @@ def denoise(
                 min_noise=floor,
                 normals=normals,
                 normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
+                progress=rounds,
             )
         else:
             assert stage_one_idx is not None
             far_all, _, _ = surface_outliers(
-                original, _scatter(work, kept, original), stage_one_idx, threshold, ~outlier, floor
+                original,
+                _scatter(work, kept, original),
+                stage_one_idx,
+                threshold,
+                ~outlier,
+                floor,
+                progress=rounds,
             )
             far = far_all[kept]
         outlier[kept[far]] = True
@@ -258,7 +277,7 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
 
 
 def _stage_one(
-    points: Points, tree: cKDTree, resolved: ResolvedParams
+    points: Points, tree: cKDTree, resolved: ResolvedParams, progress: Callable[[float], None]
 ) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams]:
     """Run stage 1; fills in ``min_neighbors`` when it was derived."""
     ls = resolved.large_scale
@@ -277,6 +296,7 @@ def _stage_one(
         move=ls.move,
         max_iterations=ls.max_iterations,
         tolerance=ls.tolerance,
+        progress=progress,
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
     resolved = resolved.model_copy(update={"large_scale": ls})
@@ -300,10 +320,14 @@ def _stage_two(
     # One neighbour graph serves every pass: each pass moves points along their normals by
     # about the noise level, far less than the neighbourhood radius, so the k nearest barely
     # change while a new query would cost as much as the rest of the pass.
+    report("small_scale", 0.0)
     dist, idx = knn(build_tree(points), points, ss.k)
     assert ss.passes is not None  # filled by resolve_params
+    # Each pass is a 1/passes share of the stage: neighbours (first pass) and normals, mean
+    # shift, segmentation and the filter at roughly their share of the time.
+    step = 1.0 / ss.passes
     for p in range(ss.passes):
-        step = 1.0 / ss.passes
+        report("small_scale", step * (p + 0.05))
         frames = local_frames(points, idx)
         if p == 0:
             ss = resolve_widths(
@@ -311,7 +335,7 @@ def _stage_two(
             )
         assert ss.spatial_bandwidth is not None
         assert ss.curvature_bandwidth is not None
-        report("small_scale", step * (p + 0.2))
+        report("small_scale", step * (p + 0.15))
         modes = mean_shift(
             points,
             frames.normals,
@@ -337,6 +361,7 @@ def _stage_two(
         assert ss.sigma_offset is not None
         assert ss.sigma_curvature is not None
         widths = TrilateralWidths(ss.sigma_spatial, ss.sigma_offset, ss.sigma_curvature)
+        report("small_scale", step * (p + 0.75))
         filtered, _ = trilateral_filter(
             points,
             modes,

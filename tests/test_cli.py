@@ -91,9 +91,9 @@ def test_denoise_writes_the_cleaned_file_and_a_summary(
     for stage in ("read", "scale", "large_scale", "small_scale", "denoise", "write"):
         assert f"{stage} " in out
     assert len(out.splitlines()) <= 24  # one screen
-    # Progress went to stderr (plain lines: the capture is not a terminal).
-    assert "large_scale 100%" in err
-    assert "small_scale 100%" in err
+    # Progress went to stderr (plain lines: the capture is not a terminal), every stage.
+    for stage in ("scale", "large_scale", "small_scale", "residual"):
+        assert f"scanclean: {stage} 100%" in err
 
 
 def test_quiet_prints_nothing(
@@ -624,3 +624,21 @@ def test_info_json(
     write_ply(tiny, PlyCloud.from_points(np.zeros((2, 3))))
     code, out, _ = _run(capsys, "info", str(tiny), "--json")
     assert "fewer than" in json.loads(out)["scale"]["unavailable"]
+
+
+def test_progress_shows_an_eta_within_a_stage(monkeypatch: pytest.MonkeyPatch) -> None:
+    from scanclean import _progress
+
+    clock = iter([0.0, 0.0, 10.0, 20.0, 25.0])
+    monkeypatch.setattr(_progress.time, "perf_counter", lambda: next(clock))
+    stream = _Tty()
+    show = ProgressDisplay(stream)  # started at t = 0
+    show("large_scale", 0.0)  # t = 0: nothing to extrapolate from
+    show("large_scale", 0.25)  # t = 10: a quarter in 10 s, 30 s to go
+    show("small_scale", 0.5)  # t = 20: a new stage restarts the estimate
+    show("small_scale", 0.75)  # t = 25: 5 s into the stage at 75 %: 1.7 s to go
+    draws = stream.getvalue().split("\r")[1:]
+    assert "eta" not in draws[0]
+    assert "eta    30 s" in draws[1]
+    assert "eta" not in draws[2]
+    assert "eta     2 s" in draws[3]

@@ -55,7 +55,7 @@ async def test_hung_job_times_out_and_queue_refuses_overflow(tmp_path: Path) -> 
         ] == "starting":  # running, before the first progress report
             assert time.monotonic() < deadline
             await asyncio.sleep(0.05)
-        assert running["progress"]["stage"] in ("large_scale", "small_scale")
+        assert running["progress"]["stage"] in ("scale", "large_scale", "small_scale")
         assert 0 <= running["progress"]["fraction"] <= 1
         assert running["started_at"] is not None
 
