@@ -41,7 +41,7 @@ services:
       SCANCLEAN_API_KEYS: ${SCANCLEAN_API_KEYS:-}
       # on SIGTERM: stop admitting, give running jobs this long (< stop_grace_period)
       SCANCLEAN_SHUTDOWN_GRACE_S: ${SCANCLEAN_SHUTDOWN_GRACE_S:-30}
-      # debug | info | warning | error (JSON-lines log on stdout)
+      # debug | info | warning | error (JSON-lines log on stderr)
       SCANCLEAN_LOG_LEVEL: ${SCANCLEAN_LOG_LEVEL:-info}
     deploy:
       resources:

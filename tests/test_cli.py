@@ -642,3 +642,26 @@ def test_progress_shows_an_eta_within_a_stage(monkeypatch: pytest.MonkeyPatch) -
     assert "eta    30 s" in draws[1]
     assert "eta" not in draws[2]
     assert "eta     2 s" in draws[3]
+
+
+# --------------------------------------------------------------------------------- README
+
+
+def readme_blocks(section: str, language: str = "python") -> list[str]:
+    """The ``language`` code blocks of the README section whose heading is ``section``."""
+    text = (REPO / "README.md").read_text()
+    start = text.index(f"\n{section}\n")
+    end = text.find("\n## ", start + len(section) + 2)
+    body = text[start : end if end > 0 else len(text)]
+    return re.findall(rf"```{language}\n(.*?)```", body, flags=re.S)
+
+
+def test_the_readme_library_example_runs_as_written(tmp_path: Path) -> None:
+    (block,) = readme_blocks("## Library")
+    env = os.environ | {"PYTHONPATH": str(REPO)}
+    run = subprocess.run(
+        [sys.executable, "-c", block], cwd=tmp_path, env=env, capture_output=True, text=True,
+        timeout=300, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "'input': 21000" in run.stdout

@@ -45,6 +45,13 @@ def busy_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         yield server
 
 
+@pytest.fixture(scope="module")
+def open_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    """A service without API keys (as the README's examples assume)."""
+    with live_server(tmp_path_factory.mktemp("open"), SCANCLEAN_WORKERS="1") as server:
+        yield server
+
+
 def _jobs(server: LiveServer) -> list[Path]:
     return sorted((server.data_dir / "jobs").iterdir())
 
@@ -336,3 +343,23 @@ def test_a_client_generated_from_openapi_json_runs_a_job(
         sys.path.remove(str(tmp_path))
         for name in [m for m in sys.modules if m.split(".")[0] == "scanclean_client"]:
             del sys.modules[name]
+
+
+# --------------------------------------------------------------------------------- README
+
+
+@pytest.mark.parametrize("which", ["httpx by hand", "station client"])
+def test_the_readme_http_examples_run(which: str, open_server: LiveServer, tmp_path: Path) -> None:
+    from test_cli import readme_blocks
+
+    blocks = readme_blocks("### Submitting a scan over HTTP")
+    assert len(blocks) == 2
+    code = blocks[0 if which == "httpx by hand" else 1]
+    (tmp_path / "scan.ply").write_bytes(make_ply(600, seed=31))
+    env = os.environ | {"PYTHONPATH": str(REPO)}
+    run = subprocess.run(
+        [sys.executable, "-c", code.replace("http://localhost:8000", open_server.url)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert read_ply(tmp_path / "clean.ply").vertex_count > 500
