@@ -148,6 +148,28 @@ def test_a_lost_response_is_retried_with_the_same_idempotency_key(
     assert read_ply(outcome.result).vertex_count == outcome.job["stats"]["counts"]["kept"]
 
 
+def test_broken_downloads_are_fetched_again(busy_server: LiveServer) -> None:
+    """The result breaks off mid-body once and the labels once: both are fetched again."""
+    broken: list[str] = []
+
+    class BreaksEachDownloadOnce(httpx.HTTPTransport):
+        def handle_request(self, request: httpx.Request) -> httpx.Response:
+            response = super().handle_request(request)
+            path = request.url.path
+            if path.endswith(("/result", "/labels")) and path not in broken:
+                broken.append(path)
+                response.close()
+                raise httpx.RemoteProtocolError("peer closed mid-body (injected)")
+            return response
+
+    with Client(busy_server.url, KEY, policy=FAST, transport=BreaksEachDownloadOnce()) as c:
+        outcome = c.denoise(make_ply(450, seed=11))
+    assert len(broken) == 2
+    assert outcome.labels is not None
+    assert outcome.labels.shape == (460,)
+    assert read_ply(outcome.result).vertex_count == int((outcome.labels == 0).sum())
+
+
 # --------------------------------------------------------------------------- bad requests
 
 
