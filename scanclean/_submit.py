@@ -36,11 +36,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from scanclean._files import check_writable, write_output
+from scanclean._files import check_writable, is_stdio, write_output
 from scanclean._progress import PROG, ProgressDisplay
 
 if TYPE_CHECKING:
-    from scanclean.client import JobDocument, Outcome, RemoteError
+    from scanclean.client import AsyncClient, JobDocument, Outcome, RemoteError
 
 EXIT_DATA, EXIT_USAGE, EXIT_AUTH, EXIT_UNAVAILABLE, EXIT_JOB_FAILED = 1, 2, 3, 4, 5
 #: Problem types -> exit status (anything else: EXIT_JOB_FAILED).
@@ -181,7 +181,9 @@ async def _submit_all(
         return list(await asyncio.gather(*(one(task) for task in tasks)))
 
 
-async def _submit_one(client: Any, task: _Task, params: str, quiet: bool, many: bool) -> int:
+async def _submit_one(
+    client: AsyncClient, task: _Task, params: str, quiet: bool, many: bool
+) -> int:
     from scanclean.client import RemoteError
 
     # Several scans at once share stderr: plain lines, each naming its scan.
@@ -217,6 +219,7 @@ async def _submit_one(client: Any, task: _Task, params: str, quiet: bool, many: 
     print(
         f"{task.scan} -> {task.output}: {counts.get('kept', 0):,} of {counts.get('input', 0):,} "
         f"points kept (job {outcome.job['id']})",
+        file=sys.stderr if is_stdio(task.output) else sys.stdout,  # '-o -': the cloud is there
         flush=True,
     )
     return 0

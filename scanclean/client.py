@@ -64,6 +64,9 @@ FINISHED = frozenset({"succeeded", "failed", "cancelled"})
 RESUBMITTABLE = frozenset({"/problems/server-restarted", "/problems/worker-crashed"})
 #: Statuses that mean "not now": retried after Retry-After or a back-off.
 _TRANSIENT = frozenset({502, 503, 504})
+#: Downloads tried before a body that keeps disagreeing with its Content-Length is an error
+#: (a body cut short by a dropped connection is a transport error, retried in ``exchange``).
+_DOWNLOAD_ATTEMPTS = 5
 
 T = TypeVar("T")
 
@@ -241,15 +244,21 @@ class _Flows:
         """GET ``path``; a success, else :class:`RemoteError`. A body shorter or longer
         than its ``Content-Length`` counts as a broken download and is fetched again."""
         headers = self.headers() | ({"Accept": accept} if accept else {})
-        while True:
+        for _ in range(_DOWNLOAD_ATTEMPTS):
             response = yield from self.exchange(
                 lambda: httpx.Request("GET", self.url(path), headers=headers)
             )
             if not response.is_success:
                 raise RemoteError.from_response(response)
             declared = response.headers.get("content-length")
-            if declared is None or int(declared) == len(response.content):
+            # Bytes as sent (before any Content-Encoding is undone), as Content-Length counts.
+            if declared is None or int(declared) == response.num_bytes_downloaded:
                 return response
+        raise RemoteError(
+            "unavailable",
+            f"unavailable: GET {self.url(path)}: {_DOWNLOAD_ATTEMPTS} downloads in a row came "
+            "back with a length other than their Content-Length",
+        )
 
     # -- operations -------------------------------------------------------------------------
 
