@@ -498,7 +498,8 @@ class Client(_Base):
 
 
 class AsyncClient(_Base):
-    """The same as :class:`Client` for asyncio (one ``httpx.AsyncClient``)."""
+    """:meth:`Client.submit`, :meth:`Client.wait` and :meth:`Client.denoise` for asyncio (one
+    ``httpx.AsyncClient``; ``max_connections`` bounds the requests in flight)."""
 
     def __init__(
         self,
