@@ -36,13 +36,12 @@ def _choose_threading_layer() -> None:
     in ``<prefix>/lib``, where the loader does not look outside conda, so it is loaded here by
     path. ``NUMBA_THREADING_LAYER`` set by the user wins.
     """
-    if os.environ.get("NUMBA_THREADING_LAYER"):
-        return
-    numba.config.THREADING_LAYER = "forksafe"  # type: ignore[attr-defined]
     candidate = Path(sys.prefix) / "lib" / "libtbb.so.12"
     if sys.platform == "linux" and candidate.is_file():
         with contextlib.suppress(OSError):  # unloadable: numba falls back to workqueue
             ctypes.CDLL(str(candidate), mode=ctypes.RTLD_GLOBAL)
+    if not os.environ.get("NUMBA_THREADING_LAYER"):
+        numba.config.THREADING_LAYER = "forksafe"  # type: ignore[attr-defined]
 
 
 _choose_threading_layer()
