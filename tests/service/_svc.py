@@ -20,7 +20,6 @@ from typing import Any
 
 import httpx
 import numpy as np
-import pytest
 from fastapi import FastAPI
 
 from scanclean.service.app import create_app
@@ -28,14 +27,6 @@ from scanclean.service.settings import Settings
 
 REPO = Path(__file__).resolve().parents[2]
 SCANS = REPO.parent / "shared/data/scans/stanford_bunny/raw"
-
-
-def shared_scan(name: str) -> Path:
-    """A raw Stanford scan from ``../shared``; skips the test, saying why, when it is missing."""
-    path = SCANS / name
-    if not path.is_file():
-        pytest.skip(f"needs the shared Stanford scans: {path} is missing")
-    return path
 
 
 def free_port() -> int:
