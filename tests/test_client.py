@@ -45,6 +45,13 @@ def busy_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer
         yield server
 
 
+@pytest.fixture(scope="module")
+def open_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    """A service without API keys (as the README's examples assume)."""
+    with live_server(tmp_path_factory.mktemp("open"), SCANCLEAN_WORKERS="1") as server:
+        yield server
+
+
 def _jobs(server: LiveServer) -> list[Path]:
     return sorted((server.data_dir / "jobs").iterdir())
 
@@ -139,6 +146,28 @@ def test_a_lost_response_is_retried_with_the_same_idempotency_key(
     assert len(set(_jobs(busy_server)) - before) == 1
     assert outcome.submissions == 1
     assert read_ply(outcome.result).vertex_count == outcome.job["stats"]["counts"]["kept"]
+
+
+def test_broken_downloads_are_fetched_again(busy_server: LiveServer) -> None:
+    """The result breaks off mid-body once and the labels once: both are fetched again."""
+    broken: list[str] = []
+
+    class BreaksEachDownloadOnce(httpx.HTTPTransport):
+        def handle_request(self, request: httpx.Request) -> httpx.Response:
+            response = super().handle_request(request)
+            path = request.url.path
+            if path.endswith(("/result", "/labels")) and path not in broken:
+                broken.append(path)
+                response.close()
+                raise httpx.RemoteProtocolError("peer closed mid-body (injected)")
+            return response
+
+    with Client(busy_server.url, KEY, policy=FAST, transport=BreaksEachDownloadOnce()) as c:
+        outcome = c.denoise(make_ply(450, seed=11))
+    assert len(broken) == 2
+    assert outcome.labels is not None
+    assert outcome.labels.shape == (460,)
+    assert read_ply(outcome.result).vertex_count == int((outcome.labels == 0).sum())
 
 
 # --------------------------------------------------------------------------- bad requests
@@ -336,3 +365,23 @@ def test_a_client_generated_from_openapi_json_runs_a_job(
         sys.path.remove(str(tmp_path))
         for name in [m for m in sys.modules if m.split(".")[0] == "scanclean_client"]:
             del sys.modules[name]
+
+
+# --------------------------------------------------------------------------------- README
+
+
+@pytest.mark.parametrize("which", ["httpx by hand", "station client"])
+def test_the_readme_http_examples_run(which: str, open_server: LiveServer, tmp_path: Path) -> None:
+    from test_cli import readme_blocks
+
+    blocks = readme_blocks("### Submitting a scan over HTTP")
+    assert len(blocks) == 2
+    code = blocks[0 if which == "httpx by hand" else 1]
+    (tmp_path / "scan.ply").write_bytes(make_ply(600, seed=31))
+    env = os.environ | {"PYTHONPATH": str(REPO)}
+    run = subprocess.run(
+        [sys.executable, "-c", code.replace("http://localhost:8000", open_server.url)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert read_ply(tmp_path / "clean.ply").vertex_count > 500
