@@ -39,7 +39,7 @@ def serve_main(argv: list[str]) -> int:
     import uvicorn
 
     from scanclean.service.app import create_app
-    from scanclean.service.connections import connection_cap, limited_protocol
+    from scanclean.service.connections import LISTEN_BACKLOG, connection_cap, limited_protocol
     from scanclean.service.logs import configure_logging, uvicorn_log_config
 
     args = _parser().parse_args(argv)
@@ -66,6 +66,7 @@ def serve_main(argv: list[str]) -> int:
             metrics=app.state.metrics,
         ),
         timeout_keep_alive=max(1, round(settings.keep_alive_timeout_s)),
+        backlog=LISTEN_BACKLOG,
         # The store's drain ends within the grace period (running jobs are then stopped and
         # re-queued, waiting clients answered); uvicorn only needs a margin on top to send
         # those answers.

@@ -33,14 +33,19 @@ log = logging.getLogger("scanclean.service")
 
 #: File descriptors kept for everything but client sockets (job files, worker pipes, logs).
 _RESERVED_FDS = 64
+#: Listen backlog. asyncio accepts up to this many sockets in one burst before any of them
+#: reaches the protocol (where the cap applies), so the cap leaves that many descriptors free.
+LISTEN_BACKLOG = 64
 
 
 def connection_cap(configured: int, workers: int) -> int:
-    """``configured``, lowered to fit under the open-file limit (``RLIMIT_NOFILE``)."""
+    """``configured``, lowered to fit under the open-file limit (``RLIMIT_NOFILE``) with room
+    for one accept burst, the worker pipes and the job files."""
     soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft == resource.RLIM_INFINITY:
         return configured
-    return max(8, min(configured, soft - _RESERVED_FDS - 4 * workers))
+    room = soft - _RESERVED_FDS - LISTEN_BACKLOG - 4 * workers
+    return max(8, min(configured, room))
 
 
 def _over_limit_response() -> bytes:

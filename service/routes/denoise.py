@@ -5,10 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
 from scanclean.service import jobfiles
 from scanclean.service.deps import OwnerDep, StoreDep
+from scanclean.service.downloads import open_download
 from scanclean.service.errors import ServiceError, problem_response, problem_responses
 from scanclean.service.jobfiles import JobStatus
 from scanclean.service.logs import job_id_var
@@ -58,7 +59,7 @@ async def denoise(
     store: StoreDep,
     owner: OwnerDep,
     idempotency_key: IdempotencyKey = None,
-) -> FileResponse | JSONResponse:
+) -> StreamingResponse | JSONResponse:
     """Same inputs as `POST /v1/jobs`; waits for the job and answers with the cleaned PLY.
 
     Errors of the job itself (malformed body, degenerate cloud, crash, timeout) come back as
@@ -97,14 +98,16 @@ async def denoise(
     timings.update({k: float(v) for k, v in stats.get("timings_ms", {}).items()})
     counts = stats.get("counts", {})
     stem = (final.filename or "scan").removesuffix(".ply") or "scan"
-    return FileResponse(
-        job_dir / jobfiles.RESULT,
-        media_type="application/octet-stream",
-        filename=f"{stem}.clean.ply",
-        headers={
-            **links,
-            "Server-Timing": ", ".join(f"{k};dur={v:.1f}" for k, v in timings.items()),
-            "Scanclean-Counts": ";".join(f"{k}={int(v)}" for k, v in counts.items()),
-            "Content-Location": f"/v1/jobs/{job_id}/result",
-        },
-    )
+    headers = {
+        **links,
+        "Server-Timing": ", ".join(f"{k};dur={v:.1f}" for k, v in timings.items()),
+        "Scanclean-Counts": ";".join(f"{k}={int(v)}" for k, v in counts.items()),
+        "Content-Location": f"/v1/jobs/{job_id}/result",
+    }
+    try:
+        return await open_download(job_dir / jobfiles.RESULT, filename=f"{stem}.clean.ply",
+                                   headers=headers)  # fmt: skip
+    except FileNotFoundError:  # deleted by a DELETE racing this answer
+        raise ServiceError(
+            "cancelled", f"job {job_id} was deleted before its result was sent", job_id=job_id
+        ) from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import shutil
 
 from fastapi import APIRouter, Response
@@ -31,7 +32,7 @@ async def readyz(store: StoreDep, settings: SettingsDep) -> JSONResponse:
     """Ready when at least one worker process is alive, the data disk has headroom and the
     service is not draining; 503 with the same body otherwise."""
     stats = store.executor.stats()
-    free = shutil.disk_usage(settings.data_dir).free
+    free = (await asyncio.to_thread(shutil.disk_usage, settings.data_dir)).free
     ready = stats.alive > 0 and free >= settings.min_free_bytes and not store.draining
     body = Readiness(
         ready=ready,
@@ -55,4 +56,5 @@ async def readyz(store: StoreDep, settings: SettingsDep) -> JSONResponse:
 async def metrics(metrics: MetricsDep) -> Response:
     """Requests, jobs by outcome, queue depth, running jobs, stage durations, points
     processed, pool restarts."""
-    return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
+    # rendering takes a while with many series: off the event loop, so /healthz stays fast
+    return Response(await asyncio.to_thread(metrics.render), media_type=CONTENT_TYPE_LATEST)

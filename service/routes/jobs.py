@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
 from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Header, Query, Request, Response
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, StreamingResponse
 
 from scanclean.service import jobfiles
 from scanclean.service.deps import OwnerDep, StoreDep
+from scanclean.service.downloads import open_download
 from scanclean.service.errors import ServiceError, problem_responses
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import JobStore
@@ -128,15 +130,16 @@ async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
         **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
     },
 )  # fmt: skip
-async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> FileResponse:
+async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> StreamingResponse:
     """The result of a succeeded job (409 `result-not-ready` before, `job-failed` if failed)."""
     state = _finished_job(store, owner, job_id)
     stem = (state.filename or "scan").removesuffix(".ply") or "scan"
-    return FileResponse(
-        store.job_dir(job_id) / jobfiles.RESULT,
-        media_type="application/octet-stream",
-        filename=f"{stem}.clean.ply",
-    )
+    try:
+        return await open_download(
+            store.job_dir(job_id) / jobfiles.RESULT, filename=f"{stem}.clean.ply"
+        )
+    except FileNotFoundError:  # deleted between the lookup and the open
+        raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
 
 
 @router.get(
@@ -170,9 +173,13 @@ async def get_labels(
     wants_npy = format == "npy" or (
         format is None and NPY_MEDIA_TYPE in request.headers.get("accept", "")
     )
+    try:
+        raw = await asyncio.to_thread(path.read_bytes)
+    except FileNotFoundError:  # deleted between the lookup and the read
+        raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
     if wants_npy:
-        return Response(path.read_bytes(), media_type=NPY_MEDIA_TYPE)
-    labels = np.load(io.BytesIO(path.read_bytes()), allow_pickle=False)
+        return Response(raw, media_type=NPY_MEDIA_TYPE)
+    labels = np.load(io.BytesIO(raw), allow_pickle=False)
     body = Labels(
         job_id=job_id, count=int(labels.size), legend=LABEL_LEGEND, labels=labels.tolist()
     )

@@ -1,0 +1,298 @@
+"""Regression tests of issue 7's hostile inputs, against a real ``scanclean serve``: a header
+hiding its vertex count, a 2 MB junk token, made-up HTTP methods, non-finite params, extreme
+coordinates, downloads racing DELETE, early back-pressure, idle and slow connections."""
+
+from __future__ import annotations
+
+import socket
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from _svc import make_ply
+from test_server import Server, files, poll, start_server, stop_server
+
+from scanclean.core.plyio import read_ply
+from scanclean.service import jobfiles
+from scanclean.service.problems import MAX_DETAIL_CHARS
+
+pytestmark = pytest.mark.slow
+
+MAX_POINTS = 5000
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    srv = start_server(
+        tmp_path_factory.mktemp("hostile"),
+        SCANCLEAN_WORKERS="1",
+        SCANCLEAN_QUEUE_SIZE="16",
+        SCANCLEAN_MAX_POINTS=str(MAX_POINTS),
+    )
+    yield srv
+    assert stop_server(srv) == 0, srv.log.read_text()[-3000:]
+
+
+def xyz_ply(points: np.ndarray, comments: str = "") -> bytes:
+    """An ASCII PLY of ``points`` with x, y, z only, every digit kept."""
+    header = (
+        f"ply\nformat ascii 1.0\n{comments}element vertex {len(points)}\n"
+        "property double x\nproperty double y\nproperty double z\nend_header\n"
+    )
+    rows = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in points.tolist())
+    return (header + rows).encode()
+
+
+def sphere(n: int = 2000) -> np.ndarray:
+    return read_ply(make_ply(n, outliers=0)).points()
+
+
+def problem_of(r: httpx.Response, status: int, slug: str) -> dict[str, Any]:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    body: dict[str, Any] = r.json()
+    assert body["type"] == f"/problems/{slug}"
+    return body
+
+
+# -- 4. one header parser ----------------------------------------------------------------------
+
+
+def test_a_comment_cannot_hide_the_vertex_count(server: Server) -> None:
+    ply = xyz_ply(sphere(MAX_POINTS + 1), comments="comment x\x0belement vertex 3\n")
+    # the comment line comes after the real element line in a valid header
+    head, body = ply.split(b"end_header\n", 1)
+    lines = head.split(b"\n")
+    lines.insert(-1, lines.pop(2))  # move the comment just before end_header
+    hidden = b"\n".join(lines) + b"end_header\n" + body
+    with server.client() as client:
+        r = client.post("/v1/jobs", files=files(hidden))
+        refused = problem_of(r, 413, "too-many-points")
+        assert refused["points"] == MAX_POINTS + 1
+
+
+def test_end_header_inside_a_comment_is_accepted(server: Server) -> None:
+    ply = xyz_ply(sphere(600), comments="comment the end_header line follows\n")
+    with server.client() as client:
+        r = client.post("/v1/jobs", files=files(ply))
+        assert r.status_code == 202, r.text
+        assert r.json()["input"]["points"] == 600
+        assert poll(client, r.json()["id"])["status"] == "succeeded"
+
+
+# -- 8. bounded details ------------------------------------------------------------------------
+
+
+def test_a_huge_junk_token_makes_a_short_detail(server: Server) -> None:
+    points = sphere(300)
+    ply = xyz_ply(points)
+    head, body = ply.split(b"end_header\n", 1)
+    junk = head + b"end_header\n" + b"7" * 2_000_000 + b"x 0 0\n" + body.split(b"\n", 1)[1]
+    with server.client() as client:
+        job_id = client.post("/v1/jobs", files=files(junk)).json()["id"]
+        job = poll(client, job_id)
+        assert job["status"] == "failed"
+        assert job["error"]["type"] == "/problems/malformed-ply"
+        assert len(job["error"]["detail"]) <= MAX_DETAIL_CHARS
+        r = client.get(f"/v1/jobs/{job_id}")
+        assert len(r.content) < 20_000
+    assert (server.data_dir / "jobs" / job_id / jobfiles.STATE).stat().st_size < 20_000
+
+
+# -- 7. bounded metric labels ------------------------------------------------------------------
+
+
+def test_made_up_methods_do_not_grow_the_metrics(server: Server) -> None:
+    with server.client() as client:
+        for i in range(300):
+            client.request(f"X{i}", "/healthz")
+        series = [
+            line
+            for line in client.get("/metrics").text.splitlines()
+            if line.startswith("scanclean_http_requests_total{")
+        ]
+    methods = {line.split('method="')[1].split('"')[0] for line in series}
+    assert methods <= {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "other"}
+    assert any('method="other"' in line and " 300.0" in line for line in series)
+
+
+# -- 12. non-finite params ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", ["Infinity", "1e400", "NaN"])
+def test_non_finite_params_are_refused_naming_the_field(server: Server, value: str) -> None:
+    params = f'{{"small_scale": {{"normal_bandwidth": {value}}}}}'
+    with server.client() as client:
+        r = client.post("/v1/jobs", files={**files(make_ply(300)), "params": (None, params)})
+    body = problem_of(r, 422, "invalid-params")
+    assert [e["field"] for e in body["errors"]] == ["small_scale.normal_bandwidth"]
+    assert "finite" in body["errors"][0]["message"]
+
+
+# -- 10 and 13. extreme coordinates ------------------------------------------------------------
+
+
+def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server) -> None:
+    points = np.vstack([sphere(), [[1e308, -1e308, 1e308]]])
+    with server.client() as client:
+        job = poll(client, client.post("/v1/jobs", files=files(xyz_ply(points))).json()["id"])
+        assert job["status"] == "succeeded", job["error"]
+        labels = client.get(f"/v1/jobs/{job['id']}/labels").json()["labels"]
+    assert labels[-1] == 1
+
+
+@pytest.mark.parametrize(("factor", "word"), [(1e200, "overflow"), (1e-200, "underflow")])
+def test_a_cloud_scaled_beyond_float64_is_told_so(server: Server, factor: float, word: str) -> None:
+    with server.client() as client:
+        r = client.post("/v1/jobs", files=files(xyz_ply(sphere() * factor)))
+        job = poll(client, r.json()["id"], timeout=20)
+    assert job["error"]["type"] == "/problems/degenerate-input"
+    assert "coincide" not in job["error"]["detail"]
+    assert word in job["error"]["detail"]
+
+
+# -- 14. downloads racing DELETE ---------------------------------------------------------------
+
+
+def test_a_download_is_whole_or_a_404_when_deleted_meanwhile(server: Server) -> None:
+    with server.client() as client:
+        job_id = client.post("/v1/jobs", files=files(make_ply(4000))).json()["id"]
+        assert poll(client, job_id)["status"] == "succeeded"
+    outcomes: list[tuple[int, bool]] = []
+
+    def fetch() -> None:
+        with server.client() as c:
+            for _ in range(8):
+                try:
+                    r = c.get(f"/v1/jobs/{job_id}/result")
+                except httpx.RemoteProtocolError:  # a body cut short
+                    outcomes.append((0, False))
+                    continue
+                whole = r.status_code != 200 or len(r.content) == int(r.headers["content-length"])
+                outcomes.append((r.status_code, whole))
+
+    threads = [threading.Thread(target=fetch) for _ in range(6)]
+    for t in threads:
+        t.start()
+    time.sleep(0.3)
+    with server.client() as client:
+        assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
+    for t in threads:
+        t.join(60)
+    assert len(outcomes) == 48
+    assert all(whole and status in (200, 404) for status, whole in outcomes), outcomes
+    assert {status for status, _ in outcomes} >= {404}
+
+
+# -- 11. early back-pressure -------------------------------------------------------------------
+
+
+def read_answer(s: socket.socket) -> bytes:
+    """One HTTP response (head and a content-length body) from ``s``."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = s.recv(65536)
+        if not chunk:
+            return data
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    if head.startswith(b"HTTP/1.1 100"):
+        return head + b"\r\n\r\n"
+    length = int(head.lower().split(b"content-length: ")[1].split(b"\r\n")[0])
+    while len(body) < length:
+        body += s.recv(65536)
+    return head + b"\r\n\r\n" + body
+
+
+def raw_post(url: str, path: str, length: int) -> tuple[bytes, int]:
+    """Send a POST head with ``Expect: 100-continue``; send the body only if invited. The
+    server's answer head and the body bytes sent."""
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(
+            f"POST {path} HTTP/1.1\r\nhost: {host}\r\ncontent-type: multipart/form-data; "
+            f"boundary=b\r\ncontent-length: {length}\r\nexpect: 100-continue\r\n\r\n".encode()
+        )
+        answer = read_answer(s)
+        sent = 0
+        if answer.startswith(b"HTTP/1.1 100"):
+            s.sendall(b"x" * length)
+            sent = length
+            answer = read_answer(s)
+        return answer, sent
+
+
+def test_a_full_queue_refuses_before_the_body_and_spreads_retries(tmp_path: Path) -> None:
+    srv = start_server(
+        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_QUEUE_SIZE="0",
+        SCANCLEAN_TEST_FAULT="hang-worker",
+    )  # fmt: skip
+    try:
+        with srv.client() as client:
+            assert client.post("/v1/jobs", files=files(make_ply(300))).status_code == 202
+        retries = []
+        for _ in range(3):
+            answer, sent = raw_post(srv.url, "/v1/jobs", 5_000_000)
+            assert answer.startswith(b"HTTP/1.1 503"), answer[:200]
+            assert b"/problems/overloaded" in answer
+            assert sent == 0  # refused on its head: the 5 MB body never left the client
+            head = answer.split(b"\r\n\r\n")[0].decode().lower()
+            retries.append(int(head.split("retry-after: ")[1].split("\r\n")[0]))
+        assert retries == sorted(retries)
+        assert retries[-1] > retries[0]  # successive refusals are sent to successive slots
+    finally:
+        srv.proc.kill()
+        srv.proc.wait()
+
+
+# -- 9. connection limits ----------------------------------------------------------------------
+
+
+def test_idle_and_half_sent_connections_cannot_lock_out_health(tmp_path: Path) -> None:
+    # a low open-file limit, as in the report: the connection cap adapts below it
+    limited = ["bash", "-c", 'ulimit -n 160 && exec "$0" "$@"', sys.executable]
+    srv = start_server(
+        tmp_path, [*limited, "-m", "scanclean", "serve"],
+        SCANCLEAN_WORKERS="1", SCANCLEAN_HEADER_TIMEOUT_S="1", SCANCLEAN_BODY_TIMEOUT_S="1",
+    )  # fmt: skip
+    host, port = srv.url.removeprefix("http://").split(":")
+    idle = []
+    try:
+        for _ in range(200):  # more than the file limit allows
+            idle.append(socket.create_connection((host, int(port)), timeout=5))
+        half = socket.create_connection((host, int(port)), timeout=5)
+        idle.append(half)
+        half.sendall(b"GET /healthz HTTP/1.1\r\nhost: x\r\n")  # never ends its head
+        t0 = time.monotonic()
+        assert httpx.get(srv.url + "/healthz", timeout=5).status_code == 200
+        assert time.monotonic() - t0 < 2
+        assert half.recv(10) == b""  # closed by the head deadline
+        slow = socket.create_connection((host, int(port)), timeout=5)
+        idle.append(slow)
+        slow.sendall(
+            b"POST /v1/jobs HTTP/1.1\r\nhost: x\r\ncontent-type: multipart/form-data; "
+            b"boundary=b\r\ncontent-length: 1000\r\n\r\n--b\r\n"
+        )
+        answer = read_answer(slow)
+        assert answer.startswith(b"HTTP/1.1 408"), answer[:200]
+        assert b"/problems/request-timeout" in answer
+        text = httpx.get(srv.url + "/metrics", timeout=5).text
+        closed = {
+            line.split('reason="')[1].split('"')[0]: float(line.split()[-1])
+            for line in text.splitlines()
+            if line.startswith("scanclean_connections_closed_total{")
+        }
+        assert closed["header-timeout"] >= 1
+        assert closed["idle-evicted"] + closed["over-limit"] >= 1
+        assert "socket.accept() out of system resource" not in srv.log.read_text()
+    finally:
+        for s in idle:
+            s.close()
+        srv.proc.kill()
+        srv.proc.wait()
