@@ -1,4 +1,7 @@
-"""Service overhead benchmark: ``python bench/service.py [--rounds N] [--jobs N]``.
+"""Service benchmarks: ``python bench/service.py [--rounds N] [--jobs N]`` (overhead),
+``--faults`` (issue 7's fault table), ``--load`` (100 clients, early refusal),
+``--calibrate-memory`` (the memory model of ``service.budget``). ``--pythonpath DIR`` runs
+the server of ``--faults`` / ``--load`` from another checkout (e.g. ``/work/main``, "before").
 
 On one 40k-point raw bunny scan (``bun000.ply``), in one run:
 
@@ -140,12 +143,73 @@ async def throughput(url: str, raw: bytes, jobs: int) -> tuple[float, list[float
     return jobs / elapsed * 60, latencies
 
 
+def faults_main(pythonpath: str) -> int:
+    """Print issue 7's fault table for the server at ``pythonpath``."""
+    from bench.service_faults import fault_table
+
+    rows = fault_table(pythonpath)
+    print(f"\nfault table, server from {pythonpath}\n")
+    print("| case | outcome | s |\n|---|---|---:|")
+    for name, text, seconds in rows:
+        print(f"| {name} | {text} | {seconds:.1f} |")
+    _save("service_faults", pythonpath, [list(r) for r in rows])
+    return 0
+
+
+def load_main(pythonpath: str, clients: int) -> int:
+    """Print the early-refusal load test for the server at ``pythonpath``."""
+    from bench.service_faults import load_test
+
+    s = load_test(pythonpath, clients)
+    retry = s["retry_after"]
+    print(f"\n{clients} clients, one job each, 2 workers + 16 queued; server from {pythonpath}\n")
+    print("| admitted | refused | refused body MB | per admitted job MB | Retry-After values "
+          "| distinct | s |")  # fmt: skip
+    print("|---:|---:|---:|---:|---|---:|---:|")
+    per_job = s["refused_bytes"] / max(s["admitted"], 1) / 1e6
+    spread = f"{min(retry):g}–{max(retry):g}" if retry else "—"
+    print(f"| {s['admitted']} | {s['refused']} | {s['refused_bytes'] / 1e6:.1f} | {per_job:.2f} "
+          f"| {spread} | {len(set(retry))} | {s['seconds']:.0f} |")  # fmt: skip
+    _save("service_load", pythonpath, s)
+    return 0
+
+
+def calibrate_main() -> int:
+    """Print measured peak memory next to ``service.budget``'s estimate."""
+    from bench.service_faults import calibrate_memory
+
+    print("| points | params | measured MiB | estimated MiB | estimate / measured |")
+    print("|---:|---|---:|---:|---:|")
+    for n, params, measured, estimate in calibrate_memory():
+        print(f"| {n} | `{params}` | {measured / 2**20:.0f} | {estimate / 2**20:.0f} | "
+              f"{estimate / measured:.2f} |")  # fmt: skip
+    return 0
+
+
+def _save(name: str, pythonpath: str, data: object) -> None:
+    results = REPO / "bench/results"
+    results.mkdir(parents=True, exist_ok=True)
+    tag = "after" if Path(pythonpath).resolve() == REPO else Path(pythonpath).name
+    (results / f"{name}-{tag}.json").write_text(json.dumps(data, indent=2))
+
+
 def main(argv: list[str]) -> int:
     """Run the benchmark and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=10, help="interleaved direct/request pairs")
     ap.add_argument("--jobs", type=int, default=16, help="requests of the 8-client run")
+    ap.add_argument("--faults", action="store_true", help="issue 7's fault table")
+    ap.add_argument("--load", action="store_true", help="100-client early-refusal load test")
+    ap.add_argument("--clients", type=int, default=100, help="clients of --load")
+    ap.add_argument("--calibrate-memory", action="store_true", help="service.budget's model")
+    ap.add_argument("--pythonpath", default=str(REPO), help="checkout the server runs from")
     args = ap.parse_args(argv)
+    if args.faults:
+        return faults_main(args.pythonpath)
+    if args.load:
+        return load_main(args.pythonpath, args.clients)
+    if args.calibrate_memory:
+        return calibrate_main()
     raw = SCAN.read_bytes()
     points = read_ply(raw).vertex_count
     load_before = os.getloadavg()[0]

@@ -4,6 +4,14 @@
 # changes in a `.env` file next to this one (or exported in the shell), e.g.
 #   SCANCLEAN_API_KEYS=key-for-station-1,key-for-station-2
 #   SCANCLEAN_MEMORY=8g
+#
+# Memory: each worker's job is estimated before it runs and refused above
+# SCANCLEAN_WORKER_MEMORY_BYTES (413 over-memory-budget); each worker is also capped there
+# (RLIMIT_AS above its start-up size: an overrun fails the job as out-of-memory, never the
+# container). Size the container at workers x (budget + 300 MiB) + 300 MiB:
+#   2 x (2.5 GiB + 0.3) + 0.3 = 5.9 GiB  ->  memory: 6g (the defaults below)
+# and keep SCANCLEAN_MAX_POINTS at what one budget takes with default params (about
+# 2,250 bytes per point: 1,000,000 points ~ 2.2 GiB). More workers: raise memory with them.
 name: scanclean
 
 services:
@@ -29,17 +37,27 @@ services:
       SCANCLEAN_QUEUE_SIZE: ${SCANCLEAN_QUEUE_SIZE:-16}
       # request bodies larger than this get 413
       SCANCLEAN_MAX_UPLOAD_BYTES: ${SCANCLEAN_MAX_UPLOAD_BYTES:-268435456}
-      # scans declaring more vertices than this are refused
-      SCANCLEAN_MAX_POINTS: ${SCANCLEAN_MAX_POINTS:-5000000}
+      # scans declaring more vertices than this are refused (fits one worker's budget)
+      SCANCLEAN_MAX_POINTS: ${SCANCLEAN_MAX_POINTS:-1000000}
+      # memory budget of one worker's job, bytes (see the sizing rule at the top)
+      SCANCLEAN_WORKER_MEMORY_BYTES: ${SCANCLEAN_WORKER_MEMORY_BYTES:-2684354560}
       # a job running longer than this is killed and fails
       SCANCLEAN_JOB_TIMEOUT_S: ${SCANCLEAN_JOB_TIMEOUT_S:-600}
       # finished jobs and their files are deleted this long after they end
       SCANCLEAN_JOB_TTL_S: ${SCANCLEAN_JOB_TTL_S:-86400}
-      # /readyz fails (503) when the data volume has less free space than this
+      # /readyz fails (503) and uploads are refused (507) below this much free space
       SCANCLEAN_MIN_FREE_BYTES: ${SCANCLEAN_MIN_FREE_BYTES:-268435456}
+      # open client connections at most (lowered below the open-file limit); idle ones are
+      # evicted first. A request head must arrive within HEADER_TIMEOUT_S, a body may pause
+      # at most BODY_TIMEOUT_S, an idle keep-alive connection lives KEEP_ALIVE_TIMEOUT_S
+      SCANCLEAN_MAX_CONNECTIONS: ${SCANCLEAN_MAX_CONNECTIONS:-256}
+      SCANCLEAN_HEADER_TIMEOUT_S: ${SCANCLEAN_HEADER_TIMEOUT_S:-10}
+      SCANCLEAN_BODY_TIMEOUT_S: ${SCANCLEAN_BODY_TIMEOUT_S:-30}
+      SCANCLEAN_KEEP_ALIVE_TIMEOUT_S: ${SCANCLEAN_KEEP_ALIVE_TIMEOUT_S:-5}
       # comma-separated bearer keys (Authorization: Bearer KEY); empty = open service
       SCANCLEAN_API_KEYS: ${SCANCLEAN_API_KEYS:-}
-      # on SIGTERM: stop admitting, give running jobs this long (< stop_grace_period)
+      # on SIGTERM: stop admitting, give running jobs this long, then stop and re-queue them;
+      # the process exits within this + 5 s (< stop_grace_period)
       SCANCLEAN_SHUTDOWN_GRACE_S: ${SCANCLEAN_SHUTDOWN_GRACE_S:-30}
       # debug | info | warning | error (JSON-lines log on stdout)
       SCANCLEAN_LOG_LEVEL: ${SCANCLEAN_LOG_LEVEL:-info}
@@ -47,7 +65,7 @@ services:
       resources:
         limits:
           cpus: "${SCANCLEAN_CPUS:-2}"
-          memory: ${SCANCLEAN_MEMORY:-4g}
+          memory: ${SCANCLEAN_MEMORY:-6g}
     healthcheck:
       test:
         - CMD
@@ -58,7 +76,7 @@ services:
       timeout: 5s
       start_period: 20s
       retries: 3
-    # SIGTERM first; SIGKILL only after this (longer than SCANCLEAN_SHUTDOWN_GRACE_S)
+    # SIGTERM first; SIGKILL only after this (> SCANCLEAN_SHUTDOWN_GRACE_S + 5 s)
     stop_signal: SIGTERM
     stop_grace_period: 45s
     restart: unless-stopped

@@ -35,7 +35,10 @@ class Settings(BaseSettings):
         256 * 1024 * 1024, ge=1024, description="Cap on a whole request body, in bytes."
     )
     max_points: int = Field(
-        5_000_000, ge=1, description="Cap on the vertex count declared in the PLY header."
+        1_000_000,
+        ge=1,
+        description="Cap on the vertex count declared in the PLY header (the default is what "
+        "the default worker_memory_bytes takes with default params).",
     )
     queue_size: int = Field(
         16, ge=0, description="Jobs that may wait for a worker; beyond it new jobs get 503."
@@ -60,7 +63,7 @@ class Settings(BaseSettings):
         "(507) below it, or when an upload and its outputs would take the disk below it.",
     )
     worker_memory_bytes: int = Field(
-        1536 * 1024 * 1024,
+        2560 * 1024 * 1024,
         ge=0,
         description="Memory budget of one worker's job (bytes; 0 = unlimited). Jobs whose "
         "estimate exceeds it are refused (413 over-memory-budget); each worker's address "
