@@ -164,12 +164,12 @@ def load_main(pythonpath: str, clients: int) -> int:
     retry = s["retry_after"]
     print(f"\n{clients} clients, one job each, 2 workers + 16 queued; server from {pythonpath}\n")
     print("| admitted | refused | refused body MB | per admitted job MB | Retry-After values "
-          "| distinct | s |")  # fmt: skip
-    print("|---:|---:|---:|---:|---|---:|---:|")
+          "| distinct | errors | s |")  # fmt: skip
+    print("|---:|---:|---:|---:|---|---:|---:|---:|")
     per_job = s["refused_bytes"] / max(s["admitted"], 1) / 1e6
     spread = f"{min(retry):g}–{max(retry):g}" if retry else "—"
     print(f"| {s['admitted']} | {s['refused']} | {s['refused_bytes'] / 1e6:.1f} | {per_job:.2f} "
-          f"| {spread} | {len(set(retry))} | {s['seconds']:.0f} |")  # fmt: skip
+          f"| {spread} | {len(set(retry))} | {s['errors']} | {s['seconds']:.0f} |")  # fmt: skip
     _save("service_load", pythonpath, s)
     return 0
 

@@ -464,8 +464,8 @@ async def _expect_post(url: str, body: bytes, boundary: str) -> tuple[int, int, 
             writer.write(body)
             sent = len(body)
             with contextlib.suppress(ConnectionError):
-                await writer.drain()
-            head = await reader.readuntil(b"\r\n\r\n")
+                await asyncio.wait_for(writer.drain(), 60)
+            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 60)
         status = int(head.split()[1])
         retry = 1.0
         for line in head.decode("latin-1").split("\r\n"):
@@ -488,11 +488,18 @@ async def _load(url: str, clients: int, ply: bytes, max_wait: float) -> dict[str
         + ply
         + f"\r\n--{boundary}--\r\n".encode()
     )
-    stats = {"admitted": 0, "refused": 0, "refused_bytes": 0, "retry_after": []}
+    stats: dict[str, Any] = {
+        "admitted": 0, "refused": 0, "refused_bytes": 0, "retry_after": [], "errors": 0,
+    }  # fmt: skip
 
     async def client() -> None:
         while True:
-            status, sent, retry = await _expect_post(url, body, boundary)
+            try:
+                status, sent, retry = await _expect_post(url, body, boundary)
+            except (OSError, TimeoutError, asyncio.IncompleteReadError):
+                stats["errors"] += 1
+                await asyncio.sleep(1)
+                continue
             if status == 202:
                 stats["admitted"] += 1
                 return

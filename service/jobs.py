@@ -19,19 +19,16 @@ import concurrent.futures
 import contextlib
 import hashlib
 import logging
-import math
 import os
 import re
 import secrets
 import shutil
 import threading
-import time
-from collections.abc import Iterator
 from pathlib import Path
 
 from scanclean.core.params import DenoiseParams
 from scanclean.service import jobfiles, transitions
-from scanclean.service.budget import estimate_job_bytes, estimate_output_bytes
+from scanclean.service.admission import Admission
 from scanclean.service.errors import ServiceError
 from scanclean.service.executors import Executor, ExecutorClosedError, Outcome, QueueFullError
 from scanclean.service.jobfiles import DamagedStateError, JobState, JobStatus
@@ -43,9 +40,6 @@ from scanclean.service.uploads import Upload
 log = logging.getLogger("scanclean.service")
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]{22}$")
-#: Free space kept per byte of a declared upload before its body is read: the upload itself,
-#: and a result about as large plus the added properties.
-_DISK_PER_UPLOAD_BYTE = 2.5
 
 
 def new_job_id() -> str:
@@ -71,18 +65,15 @@ class JobStore:
         self.executor = executor
         self.metrics = metrics
         self.jobs_dir = settings.jobs_dir
-        self.capacity = settings.workers + settings.queue_size
         self._futures: dict[str, concurrent.futures.Future[Outcome]] = {}
         self._idempotency: dict[tuple[str, str], str] = {}
         self._deleting: set[str] = set()
         self._damaged: set[str] = set()
         self._unwritten: dict[str, JobState] = {}
-        self._reserved = 0
         self._lock = threading.Lock()
         self._draining = threading.Event()
         self._drain_thread: threading.Thread | None = None
-        self._avg_job_s = 5.0
-        self._next_retry = 0.0
+        self.admission = Admission(settings, metrics, self.jobs_dir, lambda: len(self._futures))
 
     # -- life cycle -------------------------------------------------------------------------
 
@@ -186,53 +177,17 @@ class JobStore:
 
     # -- admission --------------------------------------------------------------------------
 
-    @contextlib.contextmanager
-    def reserve(self, declared_bytes: int | None) -> Iterator[None]:
-        """Hold a queue slot for an upload about to be read; refuse *before* the body is read
-        when there is none, or when the disk cannot take it.
+    def reserve(self, declared_bytes: int | None) -> contextlib.AbstractContextManager[None]:
+        """Hold a slot for an upload about to be read (see :meth:`Admission.reserve`).
 
         Raises
         ------
         ServiceError
-            ``draining``, ``overloaded`` (with ``Retry-After``), ``insufficient-storage``.
+            ``draining``, ``overloaded``, ``insufficient-storage``.
         """
         if self.draining:
-            raise self._draining_error()
-        self.check_disk(int((declared_bytes or 0) * _DISK_PER_UPLOAD_BYTE))
-        with self._lock:
-            in_use = len(self._futures) + self._reserved
-            full = in_use >= self.capacity
-            if not full:
-                self._reserved += 1
-        if full:
-            self.metrics.jobs_rejected.labels("queue-full").inc()
-            raise self._overloaded_error()
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._reserved -= 1
-
-    def check_disk(self, needed: int) -> None:
-        """Refuse when the data disk would keep less than ``min_free_bytes`` after ``needed``.
-
-        Raises
-        ------
-        ServiceError
-            ``insufficient-storage``.
-        """
-        free = shutil.disk_usage(self.jobs_dir).free
-        floor = self.settings.min_free_bytes
-        if free < floor + needed:
-            self.metrics.jobs_rejected.labels("disk-full").inc()
-            raise ServiceError(
-                "insufficient-storage",
-                f"the data disk has {free} bytes free; this upload and its outputs need about "
-                f"{needed} and the service keeps {floor} free",
-                free_bytes=free,
-                needed_bytes=needed,
-                headers={"Retry-After": "60"},
-            )
+            raise self.admission.draining()
+        return self.admission.reserve(declared_bytes)
 
     def admit(
         self,
@@ -272,19 +227,10 @@ class JobStore:
         self, upload: Upload, owner: str, params: DenoiseParams, key: str | None
     ) -> tuple[JobState, bool]:
         if self.draining:
-            raise self._draining_error()
+            raise self.admission.draining()
         header = read_header(upload.scan_path)
         points = header.vertex_count
-        if points > self.settings.max_points:
-            self.metrics.jobs_rejected.labels("too-many-points").inc()
-            raise ServiceError(
-                "too-many-points",
-                f"the file declares {points} vertices; the limit is {self.settings.max_points}",
-                points=points,
-                limit=self.settings.max_points,
-            )
-        self._check_memory(points, params, header.format, upload.scan_bytes)
-        self.check_disk(estimate_output_bytes(upload.scan_bytes, points))
+        self.admission.check_job(header, params, upload.scan_bytes)
         params_json = params.model_dump_json()
         fingerprint = hashlib.sha256((upload.scan_sha256 + "\n" + params_json).encode()).hexdigest()
         if key is not None:
@@ -310,27 +256,13 @@ class JobStore:
             self._submit(job_id)
         except QueueFullError:
             shutil.rmtree(job_dir, ignore_errors=True)
-            self.metrics.jobs_rejected.labels("queue-full").inc()
-            raise self._overloaded_error() from None
+            raise self.admission.overloaded() from None
         except ExecutorClosedError:
             shutil.rmtree(job_dir, ignore_errors=True)
-            raise self._draining_error() from None
+            raise self.admission.draining() from None
         self._remember(state)
         self.metrics.jobs_submitted.inc()
         return state, False
-
-    def _check_memory(self, points: int, params: DenoiseParams, fmt: str, size: int) -> None:
-        budget = self.settings.worker_memory_bytes
-        need = estimate_job_bytes(points, params, encoding=fmt, input_bytes=size)
-        if budget and need > budget:
-            self.metrics.jobs_rejected.labels("memory-budget").inc()
-            raise ServiceError(
-                "over-memory-budget",
-                f"{points} points with these params need about {need / 2**20:.0f} MiB; a "
-                f"worker's budget is {budget / 2**20:.0f} MiB",
-                estimated_bytes=need,
-                budget_bytes=budget,
-            )
 
     def _replay(self, owner: str, key: str, fingerprint: str) -> JobState | None:
         with self._lock:
@@ -363,34 +295,6 @@ class JobStore:
         with self._lock:
             self._futures[job_id] = future
         future.add_done_callback(lambda f: self._finished(job_id, f))
-
-    def _draining_error(self) -> ServiceError:
-        return ServiceError(
-            "draining",
-            "the service is shutting down and admits no new jobs",
-            headers={"Retry-After": str(max(1, math.ceil(self.settings.shutdown_grace_s)))},
-        )
-
-    def _overloaded_error(self) -> ServiceError:
-        return ServiceError(
-            "overloaded",
-            "the job queue is full; retry after Retry-After seconds",
-            headers={"Retry-After": str(self.retry_after_s())},
-        )
-
-    def retry_after_s(self) -> int:
-        """Seconds until a slot is likely free, for ``Retry-After``.
-
-        A slot frees every ``average job time / workers`` seconds. Refused clients get
-        successive slots (the n-th refusal in a burst is sent n slots ahead), so they come
-        back spread out instead of all at once.
-        """
-        per_slot = self._avg_job_s / max(self.settings.workers, 1)
-        now = time.monotonic()
-        with self._lock:
-            at = max(now + per_slot, self._next_retry)
-            self._next_retry = at + per_slot
-        return max(1, min(600, math.ceil(at - now)))
 
     # -- completion (runs in an executor thread) --------------------------------------------
 
@@ -473,8 +377,7 @@ class JobStore:
             if stage in timings:
                 self.metrics.stage_seconds.labels(stage).observe(float(timings[stage]) / 1000)
         if state.started_at is not None and state.finished_at is not None:
-            wall = max(0.0, state.finished_at - state.started_at)
-            self._avg_job_s = 0.7 * self._avg_job_s + 0.3 * wall
+            self.admission.observe_job_seconds(state.finished_at - state.started_at)
         self.metrics.points.inc(state.input_points)
 
     # -- queries ----------------------------------------------------------------------------

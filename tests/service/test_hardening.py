@@ -199,7 +199,7 @@ def test_damaged_state_files_are_quarantined_and_the_service_carries_on(tmp_path
         text = client.get("/metrics").text
         assert "scanclean_jobs_quarantined_total 4.0" in text
         # and a running job still drains on SIGTERM
-        running = client.post("/v1/jobs", files=files(BUNNY.read_bytes())).json()["id"]
+        running = client.post("/v1/jobs", files=files(make_ply(6000))).json()["id"]
         wait_status(client, running, "running")
     assert stop_server(srv) == 0
     state = jobfiles.read_state(data / "jobs" / running)
