@@ -170,6 +170,7 @@ def load_main(pythonpath: str, clients: int) -> int:
     spread = f"{min(retry):g}–{max(retry):g}" if retry else "—"
     print(f"| {s['admitted']} | {s['refused']} | {s['refused_bytes'] / 1e6:.1f} | {per_job:.2f} "
           f"| {spread} | {len(set(retry))} | {s['errors']} | {s['seconds']:.0f} |")  # fmt: skip
+    print(f"\nanswers by status: {s['statuses']}")
     _save("service_load", pythonpath, s)
     return 0
 

@@ -72,7 +72,8 @@ def start(
     with log.open("wb") as out:
         proc = subprocess.Popen(
             [*cmd, "--host", "127.0.0.1", "--port", str(port)],
-            env=environ, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+            # cwd = the checkout: ``python -m`` puts the cwd first on sys.path
+            env=environ, cwd=pythonpath, stdout=out, stderr=subprocess.STDOUT,
         )  # fmt: skip
     srv = Server(f"http://127.0.0.1:{port}", data, proc, log)
     deadline = time.monotonic() + 60
@@ -488,9 +489,8 @@ async def _load(url: str, clients: int, ply: bytes, max_wait: float) -> dict[str
         + ply
         + f"\r\n--{boundary}--\r\n".encode()
     )
-    stats: dict[str, Any] = {
-        "admitted": 0, "refused": 0, "refused_bytes": 0, "retry_after": [], "errors": 0,
-    }  # fmt: skip
+    stats: dict[str, Any] = {"admitted": 0, "refused": 0, "refused_bytes": 0, "errors": 0}
+    stats |= {"retry_after": [], "statuses": {}}
 
     async def client() -> None:
         while True:
@@ -500,6 +500,7 @@ async def _load(url: str, clients: int, ply: bytes, max_wait: float) -> dict[str
                 stats["errors"] += 1
                 await asyncio.sleep(1)
                 continue
+            stats["statuses"][status] = stats["statuses"].get(status, 0) + 1
             if status == 202:
                 stats["admitted"] += 1
                 return
