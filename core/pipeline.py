@@ -385,7 +385,10 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
 
 
 def _stage_one(
-    points: Points, tree: cKDTree, resolved: ResolvedParams, progress: Callable[[float], None]
+    points: Points,
+    tree: cKDTree,
+    resolved: ResolvedParams,
+    progress: Callable[[float], None] | None = None,
 ) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams, Counts]:
     """Run stage 1; fills in ``min_neighbors`` when it was derived; also the sphere counts."""
     ls = resolved.large_scale
