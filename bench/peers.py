@@ -119,19 +119,29 @@ def _cgal_arrays(ps: Any, idx: Any) -> tuple[Points, Indices, Normals | None]:
 
 
 def cgal_bilateral(
-    points: Points, *, k: int, sharpness: float = 25.0, iterations: int = 3
+    points: Points,
+    *,
+    k: int,
+    sharpness: float = 25.0,
+    iterations: int = 3,
+    remove_outliers: bool = True,
 ) -> MethodOutput:
-    """CGAL ``remove_outliers`` → ``jet_estimate_normals`` → ``bilateral_smooth_point_set``."""
+    """CGAL ``remove_outliers`` → ``jet_estimate_normals`` → ``bilateral_smooth_point_set``.
+
+    ``remove_outliers=False`` skips the first step (its honest setting on data without
+    outliers: the step can only delete surface there).
+    """
     from CGAL import CGAL_Point_set_processing_3 as psp
 
     _import_cgal()
     sw = Stopwatch()
     with sw.section("convert"):
         ps, idx = _cgal_set(points)
-    with sw.section("outliers"):
-        spacing = psp.compute_average_spacing(ps, 6)
-        psp.remove_outliers(ps, 24, 0.0, 100.0, 2.0 * spacing)
-        ps.collect_garbage()
+    if remove_outliers:
+        with sw.section("outliers"):
+            spacing = psp.compute_average_spacing(ps, 6)
+            psp.remove_outliers(ps, 24, 0.0, 100.0, 2.0 * spacing)
+            ps.collect_garbage()
     with sw.section("normals"):
         psp.jet_estimate_normals(ps, k)
     with sw.section("smooth"):
@@ -142,8 +152,8 @@ def cgal_bilateral(
     return MethodOutput(pts, kept, normals, sw.timings())
 
 
-def cgal_jet(points: Points, *, k: int) -> MethodOutput:
-    """CGAL ``jet_smooth_point_set`` (degree-2 jets); no point is removed."""
+def cgal_jet(points: Points, *, k: int, iterations: int = 1) -> MethodOutput:
+    """CGAL ``jet_smooth_point_set`` (degree-2 jets), ``iterations`` times; no point is removed."""
     from CGAL import CGAL_Point_set_processing_3 as psp
 
     _import_cgal()
@@ -151,7 +161,8 @@ def cgal_jet(points: Points, *, k: int) -> MethodOutput:
     with sw.section("convert"):
         ps, idx = _cgal_set(points)
     with sw.section("smooth"):
-        psp.jet_smooth_point_set(ps, k)
+        for _ in range(iterations):
+            psp.jet_smooth_point_set(ps, k)
     with sw.section("convert"):
         pts, kept, _ = _cgal_arrays(ps, idx)
     return MethodOutput(pts, kept, None, sw.timings())

@@ -275,11 +275,17 @@ class Mesh:
 
 
 def read_obj(path: Path) -> Mesh:
-    """Vertices and triangles of a Wavefront OBJ (``v`` and ``f`` lines; ``a/b/c`` indices)."""
+    """Vertices and triangles of a Wavefront OBJ (``v`` and ``f`` lines; ``a/b/c`` indices).
+
+    Polygons with more than three corners are split into fans around their first corner.
+    """
     text = path.read_text()
     v = re.findall(r"^v\s+(\S+)\s+(\S+)\s+(\S+)", text, flags=re.MULTILINE)
-    f = re.findall(r"^f\s+(\d+)\S*\s+(\d+)\S*\s+(\d+)\S*\s*$", text, flags=re.MULTILINE)
-    return Mesh(np.array(v, dtype=np.float64), np.array(f, dtype=np.int64) - 1)
+    faces: list[tuple[int, int, int]] = []
+    for line in re.findall(r"^f\s+(.*)$", text, flags=re.MULTILINE):
+        corners = [int(c.split("/")[0]) - 1 for c in line.split()]
+        faces += [(corners[0], b, c) for b, c in itertools.pairwise(corners[1:])]
+    return Mesh(np.array(v, dtype=np.float64), np.array(faces, dtype=np.int64).reshape(-1, 3))
 
 
 def read_ply_mesh(path: Path) -> Mesh:
