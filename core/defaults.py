@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from scanclean.core._types import Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
-from scanclean.core.features import local_frames
+from scanclean.core.features import local_frames, own_side
 from scanclean.core.neighbors import NeighborIndex, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 from scanclean.core.trilateral import offset_spread
@@ -78,9 +78,18 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
     for k in _SCALE_K:
         if k + 1 > idx.shape[1]:
             break
-        frames = local_frames(points, idx[:, : k + 1])
-        # E[λ0] of a (k+1)-point plane fit is about σ²·(k−2)/(k+1): undo that shrinkage.
-        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]))) * np.sqrt((k + 1) / (k - 2))
+        nb = idx[:, : k + 1]
+        # A facing sheet (the far side of a thin wall) inside the neighbourhood would add the
+        # wall's thickness to λ0: fit the plane to the point's own side only. A neighbourhood
+        # that holds both sides can tilt its plane, so the sides are told apart twice, the
+        # second time along the normal of the first own-side fit.
+        own = own_side(points, nb, local_frames(points, nb).normals)
+        own = own_side(points, nb, local_frames(points, nb, own).normals)
+        frames = local_frames(points, nb, own)
+        # E[λ0] of a c-point plane fit is about σ²·(c−3)/c: undo that shrinkage.
+        count = own.sum(axis=1)
+        shrink = np.sqrt(count / np.maximum(count - 3, 1))
+        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]) * shrink))
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))

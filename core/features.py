@@ -19,6 +19,11 @@ from scanclean.core._kernels import pca_frames
 from scanclean.core._types import Floats, Mask, Normals, Points
 from scanclean.core.neighbors import NeighborIndex, chunks
 
+#: Nearest neighbours whose offsets define a point's own sheet (see :func:`own_side`).
+_OWN_SIDE = 8
+#: MAD → σ for a Gaussian.
+_MAD_TO_SIGMA = 1.4826
+
 
 @dataclass(frozen=True)
 class LocalFrames:
@@ -108,6 +113,49 @@ def local_frames(points: Points, idx: NeighborIndex, mask: Mask | None = None) -
     valid = (np.asarray(count) >= 3) & (eigenvalues[:, 1] > 1e-12 * scale) & (total > 0)
     curvature = np.where(valid, eigenvalues[:, 0] / scale, 0.0)
     return LocalFrames(normals, axes, eigenvalues, curvature, valid)
+
+
+def own_side(
+    points: Points,
+    idx: NeighborIndex,
+    normals: Normals,
+    width: float = 4.0,
+) -> Mask:
+    """Which neighbours lie on the query's own sheet of surface, not on a facing one.
+
+    Near a thin wall the neighbourhood of a point on one side also holds points of the other
+    side, a gap away along the normal. The offsets ``h_j = n·(p_j − p_0)`` of the
+    ``_OWN_SIDE`` nearest neighbours (which the facing side reaches last) give the location
+    ``m`` of the point's own sheet (their median) and, pooled over all queries, the spread
+    ``s`` of a sheet (1.4826 · the median of ``|h_j − m|``: one robust number from many
+    samples, where eight per point would be too few). A neighbour with ``|h_j − m| > width · s``
+    is on another sheet.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+    idx : (q, k) int32 ndarray
+        Neighbourhoods, nearest first, the query point itself in column 0.
+    normals : (q, 3) float64 ndarray
+        PCA normal of each query's neighbourhood (any sign).
+    width : float
+        Half-width of the own sheet, in spreads.
+
+    Returns
+    -------
+    (q, k) bool ndarray
+        True for neighbours on the query's own side (column 0 always).
+    """
+    h = np.empty(idx.shape)
+    for part in chunks(idx.shape[0]):
+        rows = idx[part]
+        h[part] = np.einsum("qkd,qd->qk", points[rows] - points[rows[:, :1]], normals[part])
+    near = h[:, 1 : _OWN_SIDE + 1]  # the query's own offset is 0 by construction: left out
+    centre = np.median(near, axis=1, keepdims=True)
+    spread = _MAD_TO_SIGMA * float(np.median(np.abs(near - centre)))
+    own: Mask = np.abs(h - centre) <= width * spread
+    own[:, 0] = True
+    return own
 
 
 def sign_free_distance(a: Normals, b: Normals) -> Floats:

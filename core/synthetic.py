@@ -338,3 +338,38 @@ def example_scan(rng_seed: int = 0) -> SyntheticScan:
     return make_scan(
         "torus", 20_000, noise=0.01, outliers=0.05, rng=np.random.default_rng(rng_seed)
     )
+
+
+def make_wall(
+    n_points: int, *, gap: float, noise: float, rng: np.random.Generator
+) -> tuple[Points, Points, Floats]:
+    """A thin wall: two parallel unit squares ``gap`` apart, each with half of the points.
+
+    The squares are ``[-1, 1]² × {0}`` and ``[-1, 1]² × {gap}``, sampled uniformly (area
+    ``4`` each, so the grid spacing is ``s = sqrt(8 / n_points)``), with isotropic Gaussian
+    noise of absolute standard deviation ``noise``.
+
+    Parameters
+    ----------
+    n_points : int
+        Points in all (even).
+    gap : float
+        Distance between the two sheets (absolute; e.g. ``3 * sqrt(8 / n_points)`` for a wall
+        three spacings thick).
+    noise : float
+        Absolute σ per axis.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    points : (n, 3) float64 ndarray
+        Noisy points; the first half on the sheet ``z = 0``.
+    clean : (n, 3) float64 ndarray
+        The noise-free sample behind each point.
+    sheet_z : (n,) float64 ndarray
+        Height of each point's own sheet (0 or ``gap``).
+    """
+    half = n_points // 2
+    sheet_z = np.repeat([0.0, float(gap)], [half, n_points - half])
+    clean = np.column_stack([rng.uniform(-1.0, 1.0, size=(n_points, 2)), sheet_z])
+    return clean + noise * rng.standard_normal(clean.shape), clean, sheet_z

@@ -9,6 +9,7 @@ from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.neighbors import build_tree
 from scanclean.core.params import DenoiseParams, LargeScaleParams, Scale
+from scanclean.core.synthetic import make_wall
 
 
 def _grid(step: float, n: int = 60) -> np.ndarray:
@@ -89,3 +90,18 @@ def test_lengths_that_do_not_fit_the_cloud_are_rejected(radius: float) -> None:
 def test_lengths_that_fit_pass() -> None:
     params = DenoiseParams(large_scale=LargeScaleParams(radius=0.05))
     check_lengths(params, Scale(spacing=0.01, noise=0.001), diagonal=10.0)
+
+
+@pytest.mark.parametrize("gap_in_spacings", [3, 5, 10])
+@pytest.mark.parametrize("sigma_in_spacings", [0.25, 0.5])
+def test_a_facing_sheet_does_not_inflate_the_noise_level(
+    rng: np.random.Generator, gap_in_spacings: int, sigma_in_spacings: float
+) -> None:
+    # A thin wall: the far side lies inside the larger measuring neighbourhoods. Before the
+    # own-side fit, σ̂ came out 1.8–5× σ on walls three spacings thick.
+    n = 20_000
+    spacing = np.sqrt(8.0 / n)
+    sigma = sigma_in_spacings * spacing
+    points, _, _ = make_wall(n, gap=gap_in_spacings * spacing, noise=sigma, rng=rng)
+    scale, _ = measure_scale(points, build_tree(points))
+    assert 0.8 <= scale.noise / sigma <= 1.25

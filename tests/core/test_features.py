@@ -12,9 +12,11 @@ from scanclean.core.features import (
     local_frames,
     neighborhood_pca,
     orient_outward,
+    own_side,
     sign_free_distance,
 )
 from scanclean.core.neighbors import build_tree, knn
+from scanclean.core.synthetic import make_wall
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
@@ -188,3 +190,19 @@ def test_sign_free_distance_values_and_broadcasting() -> None:
     grid = sign_free_distance(e[:, None, :], e[None, :, :])
     assert grid.shape == (3, 3)
     np.testing.assert_allclose(grid, np.sqrt(2) * (1 - np.eye(3)), atol=1e-12)
+
+
+def test_own_side_leaves_out_the_facing_sheet_and_only_it(rng: np.random.Generator) -> None:
+    # A wall three grid spacings thick, σ = a quarter spacing; 64-neighbourhoods reach across.
+    n = 8000
+    spacing = np.sqrt(8.0 / n)
+    points, _, sheet_z = make_wall(n, gap=3 * spacing, noise=0.25 * spacing, rng=rng)
+    _, idx = knn(build_tree(points), points, 65)
+    own = own_side(points, idx, local_frames(points, idx[:, :17]).normals)
+    same = sheet_z[idx] == sheet_z[:, None]
+    assert own[:, 0].all()
+    # Nearly every neighbour on the other sheet is left out, few on the own one
+    # (away from the rims, where a one-sided neighbourhood tilts the plane).
+    inner = (np.abs(points[:, :2]) < 0.8).all(axis=1)
+    assert own[inner][~same[inner]].mean() <= 0.01
+    assert own[inner][same[inner]].mean() >= 0.95

@@ -26,7 +26,7 @@ from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, Result, denoise, denoise_cloud
 from scanclean.core.plyio import PlyCloud, read_ply
-from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_scan
+from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_scan, make_wall
 
 MUG = (
     Path(__file__).resolve().parents[2].parent
@@ -281,6 +281,39 @@ def test_more_passes_lower_the_noise(rng: np.random.Generator) -> None:
         for p in (1, 3)
     ]
     assert rms[1] < rms[0], f"RMS with 1 pass {rms[0]:.4g}, with 3 passes {rms[1]:.4g}"
+
+
+# ------------------------------------------------------------------------------ thin walls
+
+
+@pytest.mark.parametrize("gap_in_spacings", [3, 5])
+def test_the_two_sides_of_a_thin_wall_stay_apart(
+    rng: np.random.Generator, gap_in_spacings: int
+) -> None:
+    # Two noisy sheets a few grid spacings apart (σ = half a spacing). Before the noise level
+    # ignored the facing sheet, the wall three spacings thick collapsed onto its mid-plane
+    # (98 % of the points past a quarter of the gap). Each side must come out closer to its
+    # own sheet than the input was, and no more points may sit beyond the mid-plane than the
+    # noise put there (0.13 % at three spacings).
+    n = 12_000
+    spacing = np.sqrt(8.0 / n)
+    gap = gap_in_spacings * spacing
+    points, clean, sheet_z = make_wall(n, gap=gap, noise=0.5 * spacing, rng=rng)
+    r = denoise(points)
+    own = sheet_z[r.source_index]
+    # Away from the squares' rims (a boundary, not a wall, and the residual test's known
+    # weak spot: see MAX_CUBE_SURFACE_LOSS).
+    inner = (np.abs(clean[:, :2]) < 0.9).all(axis=1)
+    kept_inner = inner[r.source_index]
+    before = np.abs(points[inner, 2] - sheet_z[inner])
+    after = np.abs(r.points[kept_inner, 2] - own[kept_inner])
+    past_middle = float(np.mean(after > 0.5 * gap))
+    assert past_middle <= 0.005, f"{past_middle:.2%} of the points crossed the mid-plane"
+    assert after.mean() * NOISE_REDUCTION <= before.mean(), (
+        f"mean offset {before.mean():.4g} -> {after.mean():.4g}"
+    )
+    loss = 1.0 - kept_inner.sum() / inner.sum()
+    assert loss <= MAX_SURFACE_LOSS, f"{loss:.2%} of the wall deleted"
 
 
 # -------------------------------------------------------------------------------- creases
