@@ -7,7 +7,8 @@ Usage::
 Cases are ``<shape>-n<noise %>-o<outliers %>`` for shape in sphere, torus, cube, fandisk, noise
 0.5/1/2 % of the bounding-box diagonal and outliers 0/10/30 % of the surface points, and
 ``bunny-<scan>`` / ``bunny-<scan>-o10`` for the six raw bunny scans (without / with 10 %
-injected outliers). ``--cases`` takes full names or a family (``cube``, ``bunny``).
+injected outliers), and ``wall-g3/5/10``: a thin wall (two noisy sheets 3, 5, 10 grid
+spacings apart, σ = half a spacing). ``--cases`` takes full names or a family (``cube``, ``bunny``).
 ``--quick`` runs a small subset. One table per case, one row per method (see
 :mod:`bench.metrics` for the definitions), then a summary against the issue's targets; JSON
 in ``bench/results/quality[-quick].json``.
@@ -25,9 +26,11 @@ from typing import Any
 from bench.common import header, machine, table, write_json
 from bench.metrics import evaluate
 from bench.peers import METHODS, get_method
-from bench.shapes import BUNNY_SCANS, Case, bunny_case, synthetic_case
+from bench.shapes import BUNNY_SCANS, Case, bunny_case, synthetic_case, wall_case
 
 SHAPES = ("sphere", "torus", "cube", "fandisk")
+#: Thin walls: two noisy sheets this many grid spacings apart (σ = half a spacing).
+WALL_GAPS = (3, 5, 10)
 NOISES = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 10.0, 30.0)
 QUICK = (
@@ -36,6 +39,7 @@ QUICK = (
     "cube-n1-o10",
     "cube-n2-o0",
     "fandisk-n1-o10",
+    "wall-g3",
     "bunny-bun000",
     "bunny-bun000-o10",
 )
@@ -46,6 +50,7 @@ PEERS = tuple(m for m in METHODS if m not in ("noisy",) and not m.startswith("sc
 def all_cases() -> list[str]:
     """Every case name, in run order."""
     names = [f"{s}-n{n:g}-o{o:g}" for s in SHAPES for n in NOISES for o in OUTLIERS]
+    names += [f"wall-g{g}" for g in WALL_GAPS]
     return names + [f"bunny-{scan}{sfx}" for scan in BUNNY_SCANS for sfx in ("", "-o10")]
 
 
@@ -74,6 +79,8 @@ def build_case(name: str, n_points: int, seed: int) -> Case:
     if name.startswith("bunny-"):
         scan, _, outliers = name.removeprefix("bunny-").partition("-o")
         return bunny_case(scan, outliers=float(outliers or 0) / 100, seed=seed)
+    if name.startswith("wall-g"):
+        return wall_case(float(name.removeprefix("wall-g")), n_points, seed=seed)
     shape, noise, outliers = re.fullmatch(r"(\w+)-n([\d.]+)-o([\d.]+)", name).groups()  # type: ignore[union-attr]
     return synthetic_case(
         shape, n_points, noise=float(noise) / 100, outliers=float(outliers) / 100, seed=seed

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from bench.common import SHARED, median_spacing, nearest_distance
 from scanclean.core._types import Floats, Indices, Mask, Normals, Points
 from scanclean.core.plyio import ListProperty, read_ply
-from scanclean.core.synthetic import TORUS_MAJOR, make_scan, surface_distance
+from scanclean.core.synthetic import TORUS_MAJOR, make_scan, make_wall, surface_distance
 
 FANDISK = SHARED / "reference" / "fandisk.obj"
 BUNNY_RAW = SHARED / "stanford_bunny" / "raw"
@@ -358,6 +358,22 @@ class AnalyticTruth:
 
 
 @dataclass(frozen=True)
+class WallTruth:
+    """Truth of :func:`core.synthetic.make_wall`: two unit squares ``gap`` apart along z."""
+
+    gap: float
+
+    def nearest(self, query: Points) -> tuple[Floats, Normals]:
+        q = np.asarray(query, dtype=np.float64)
+        far = q - np.array([0.0, 0.0, self.gap])
+        dist = np.minimum(surface_distance("plane", q), surface_distance("plane", far))
+        return dist, np.tile([0.0, 0.0, 1.0], (len(q), 1))
+
+    def crease_distance(self, query: Points) -> Floats | None:
+        return None
+
+
+@dataclass(frozen=True)
 class MeshTruth:
     """Truth of a triangle mesh; creases are its edges sharper than ``crease_angle`` degrees."""
 
@@ -520,6 +536,26 @@ def synthetic_case(
         scan.diagonal,
         AnalyticTruth(shape),
         reference,
+    )
+
+
+def wall_case(gap_spacings: float, n_points: int, *, seed: int = 0) -> Case:
+    """A thin wall ``gap_spacings`` grid spacings thick (``s = sqrt(8 / n)``), σ = s / 2.
+
+    Case ``wall-g<gap>``: two noisy unit squares (:func:`core.synthetic.make_wall`), no
+    outliers; the bench's length unit is the bounding-box diagonal as for the other shapes.
+    """
+    rng = np.random.default_rng(seed)
+    spacing = float(np.sqrt(8.0 / n_points))
+    gap = gap_spacings * spacing
+    points, _, _ = make_wall(n_points, gap=gap, noise=0.5 * spacing, rng=rng)
+    reference, _, _ = make_wall(
+        max(4 * n_points, 100_000), gap=gap, noise=0.0, rng=np.random.default_rng(seed + 1)
+    )
+    diagonal = float(np.sqrt(8.0 + gap**2))
+    mask = np.zeros(len(points), dtype=bool)
+    return Case(
+        f"wall-g{gap_spacings:g}", points, mask, 0.5 * spacing, diagonal, WallTruth(gap), reference
     )
 
 
