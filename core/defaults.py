@@ -33,6 +33,9 @@ _SCALE_SAMPLE = 20_000
 #: A neighbourhood counts as thin (a piece of surface, not of the noise band) when its radius
 #: exceeds this many noise widths.
 _THIN = 5.0
+#: Share of a neighbourhood off the point's own side from which it counts as holding a facing
+#: sheet (see measure_scale).
+_FACING = 0.15
 
 
 def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
@@ -80,11 +83,15 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
             break
         nb = idx[:, : k + 1]
         # A facing sheet (the far side of a thin wall) inside the neighbourhood would add the
-        # wall's thickness to λ0: fit the plane to the point's own side only. A neighbourhood
-        # that holds both sides can tilt its plane, so the sides are told apart twice, the
-        # second time along the normal of the first own-side fit.
+        # wall's thickness to λ0: where 15 % of the neighbourhood or more lies off the
+        # point's own side, the plane is fitted to that side only. (A neighbourhood that holds
+        # both sides can tilt its plane, so the sides are told apart twice, the second time
+        # along the normal of the first own-side fit.) Elsewhere the plain fit stays: its
+        # noise level is the one every default was tuned on.
         own = own_side(points, nb, local_frames(points, nb).normals)
         own = own_side(points, nb, local_frames(points, nb, own).normals)
+        walled = own.sum(axis=1) < (1.0 - _FACING) * (k + 1)
+        own[~walled] = True
         frames = local_frames(points, nb, own)
         # E[λ0] of a c-point plane fit is about σ²·(c−3)/c: undo that shrinkage.
         count = own.sum(axis=1)
