@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from scanclean.core._types import Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
-from scanclean.core.features import local_frames
+from scanclean.core.features import local_frames, own_side
 from scanclean.core.neighbors import NeighborIndex, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 from scanclean.core.trilateral import offset_spread
@@ -36,6 +36,9 @@ _SCALE_SAMPLE = 20_000
 #: A neighbourhood counts as thin (a piece of surface, not of the noise band) when its radius
 #: exceeds this many noise widths.
 _THIN = 5.0
+#: Share of a neighbourhood off the point's own side from which it counts as holding a facing
+#: sheet (see measure_scale).
+_FACING = 0.15
 
 
 def _no_spacing(points: Points) -> DegenerateInputError:
@@ -107,9 +110,22 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
     for k in _SCALE_K:
         if k + 1 > idx.shape[1]:
             break
-        frames = local_frames(points, idx[:, : k + 1])
-        # E[λ0] of a (k+1)-point plane fit is about σ²·(k−2)/(k+1): undo that shrinkage.
-        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]))) * np.sqrt((k + 1) / (k - 2))
+        nb = idx[:, : k + 1]
+        # A facing sheet (the far side of a thin wall) inside the neighbourhood would add the
+        # wall's thickness to λ0: where 15 % of the neighbourhood or more lies off the
+        # point's own side, the plane is fitted to that side only. (A neighbourhood that holds
+        # both sides can tilt its plane, so the sides are told apart twice, the second time
+        # along the normal of the first own-side fit.) Elsewhere the plain fit stays: its
+        # noise level is the one every default was tuned on.
+        own = own_side(points, nb, local_frames(points, nb).normals)
+        own = own_side(points, nb, local_frames(points, nb, own).normals)
+        walled = own.sum(axis=1) < (1.0 - _FACING) * (k + 1)
+        own[~walled] = True
+        frames = local_frames(points, nb, own)
+        # E[λ0] of a c-point plane fit is about σ²·(c−3)/c: undo that shrinkage.
+        count = own.sum(axis=1)
+        shrink = np.sqrt(count / np.maximum(count - 3, 1))
+        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]) * shrink))
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
@@ -136,7 +152,8 @@ def resolve_params(
     if ss.k is None:
         # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
         # neighbourhood thinner than the noise band is noise itself.
-        growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
+        # (the 12-neighbour radius is never below the spacing, even where points coincide)
+        growth = (3.0 * scale.noise / max(radius12, scale.spacing)) ** 2
         k = int(np.clip(round(_K_MIN * max(1.0, growth)), _K_MIN, ss.k_max))
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
     if ss.passes is None:
