@@ -46,6 +46,7 @@ settings.register_profile(
     deadline=None,
     max_examples=40,
     suppress_health_check=[HealthCheck.too_slow],
+    print_blob=True,  # a failure prints @reproduce_failure(...) to replay it alone
 )
 settings.register_profile("explore", deadline=None, max_examples=500)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "scanclean"))
