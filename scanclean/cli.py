@@ -17,7 +17,9 @@ Commands
 ``scanclean submit SCAN.ply... --server URL [-o OUT] [--labels L.npy] [--params P.json]``
     Send scans to a ``scanclean serve`` and fetch the results (:mod:`scanclean._submit`).
 ``scanclean serve ...``
-    The HTTP service (``service.cli.serve_main``, imported only when asked for).
+    The HTTP service (``service.cli.serve_main``, imported only when asked for). With
+    ``--example`` it also cleans the bundled example through its own API once it answers and
+    prints the console's address and a ``curl`` to try (:mod:`scanclean._showcase`).
 
 Outputs (:mod:`scanclean._files`): a regular file is replaced atomically with the umask's
 permissions, a symlink is written through, a FIFO or a device is written directly.
@@ -263,6 +265,10 @@ def _serve(argv: list[str]) -> int:
     except ImportError as exc:
         raise CliError(f"the HTTP service is not available: {exc}", EXIT_DATA) from exc
     serve_main = cast(Callable[[list[str]], int | None], module.serve_main)
+    if "--example" in argv:
+        from scanclean._showcase import serve_with_example
+
+        return serve_with_example([a for a in argv if a != "--example"], serve_main)
     return serve_main(argv) or EXIT_OK
 
 

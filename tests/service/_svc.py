@@ -51,6 +51,7 @@ class LiveServer:
     env: dict[str, str] = field(default_factory=dict)
     port: int = field(default_factory=free_port)
     proc: subprocess.Popen[bytes] | None = None
+    args: tuple[str, ...] = ()  # more ``scanclean serve`` arguments
 
     @property
     def url(self) -> str:
@@ -61,7 +62,7 @@ class LiveServer:
         with self.log.open("ab") as out:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "scanclean", "serve", "--host", "127.0.0.1",
-                 "--port", str(self.port)],
+                 "--port", str(self.port), *self.args],
                 env=environ, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
             )  # fmt: skip
         _RUNNING.add(self.proc)
