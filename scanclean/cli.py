@@ -36,10 +36,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import io
 import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,16 +60,35 @@ from scanclean.core.errors import (
     PlyFormatError,
     ScancleanError,
 )
+from scanclean.core.formats import (
+    WRITABLE,
+    CloudFormatError,
+    MissingExtraError,
+    output_format,
+    read_cloud,
+    write_cloud,
+)
+from scanclean.core.formats.las import HIGH_NOISE, LOW_NOISE
 from scanclean.core.params import DenoiseParams, OutputParams
 
 if TYPE_CHECKING:
     from scanclean.core.pipeline import Result
     from scanclean.core.plyio import PlyCloud
 
-__all__ = ["EXIT_DATA", "EXIT_OK", "EXIT_USAGE", "CliError", "ProgressDisplay", "main"]
+__all__ = [
+    "EXIT_DATA",
+    "EXIT_EMPTY",
+    "EXIT_OK",
+    "EXIT_USAGE",
+    "CliError",
+    "ProgressDisplay",
+    "main",
+]
 
 #: Exit statuses (see the module docstring).
 EXIT_OK, EXIT_DATA, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: ``denoise`` removed every point: nothing worth writing (the output file is not written).
+EXIT_EMPTY = 3
 ENCODINGS: tuple[str, ...] = get_args(OutputParams.model_fields["encoding"].annotation)
 
 
@@ -204,8 +225,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     den = sub.add_parser("denoise", help="denoise a PLY file", description=_DENOISE_HELP)
     den.set_defaults(command=_cmd_denoise)
-    den.add_argument("input", nargs="?", metavar="IN.ply", help="input PLY file ('-': stdin)")
-    den.add_argument("-o", "--output", required=True, metavar="OUT.ply", help="'-': stdout")
+    den.add_argument(
+        "input", nargs="?", metavar="IN", help="input scan: PLY, LAS/LAZ, E57, PCD or XYZ, "
+        "detected by content ('-': stdin)"
+    )  # fmt: skip
+    den.add_argument(
+        "-o", "--output", required=True, metavar="OUT",
+        help="output file ('-': stdout); its extension picks the format unless --format",
+    )  # fmt: skip
+    den.add_argument(
+        "--format", choices=WRITABLE, help="output format (default: OUT's extension, else "
+        "the input's format; E57 input gives PLY)"
+    )  # fmt: skip
+    den.add_argument(
+        "--noise-class", type=int, default=LOW_NOISE, metavar="N",
+        help=f"LAS/LAZ output: ASPRS class of removed points kept with --keep-removed "
+        f"(default {LOW_NOISE} low noise; {HIGH_NOISE} high noise)",
+    )  # fmt: skip
     den.add_argument("--example", action="store_true", help="use the bundled example scan")
     add_params_arguments(den)
     den.add_argument("--json", action="store_true", help="the summary as one JSON document")
@@ -222,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="describe a PLY file", description=_INFO_HELP)
     info.set_defaults(command=_cmd_info)
-    info.add_argument("input", nargs="?", metavar="IN.ply", help="input PLY file ('-': stdin)")
+    info.add_argument("input", nargs="?", metavar="IN", help="input scan ('-': stdin)")
     info.add_argument("--example", action="store_true", help="describe the bundled example")
     info.add_argument("--json", action="store_true", help="the report as one JSON document")
 
@@ -292,18 +328,39 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     cloud, _ = _read(source)
     read_ms = _ms(clock)
 
-    # 2. Denoise (``out`` carries the output encoding asked for).
     try:
-        out, result = _denoise_big(cloud, params, args, display)
+        fmt = output_format(cloud, args.format, path=None if is_stdio(target) else target)
+    except ValueError as exc:
+        raise CliError(str(exc), EXIT_USAGE) from exc
+
+    # 2. Denoise (``out`` carries the output encoding asked for).
+    from scanclean.core.pipeline import EverythingRemovedWarning
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", EverythingRemovedWarning)  # said below, once
+            out, result = _denoise_big(cloud, params, args, display)
     except DegenerateInputError as exc:
         raise CliError(f"{source}: {exc}", EXIT_DATA) from exc
     finally:
         display.close()
+    if result.counts["kept"] == 0 and params.output.removed == "drop":
+        c = result.counts
+        raise CliError(
+            f"{source}: every point was removed ({c.get('count_test', 0)} by the count test, "
+            f"{c.get('residual_test', 0)} by the residual test, {c['invalid']} invalid); "
+            f"{target} was not written",
+            EXIT_EMPTY,
+        )
 
     # 3. Write (atomically for a regular file: a failed run never leaves half a file).
     clock = time.perf_counter()
     try:
-        write_output(target, core.ply_bytes(out))
+        buffer = io.BytesIO()
+        write_cloud(buffer, out, format=fmt, noise_class=args.noise_class)
+        write_output(target, buffer.getvalue())
+    except (CloudFormatError, MissingExtraError) as exc:
+        raise CliError(f"cannot write {target}: {exc}", EXIT_DATA) from exc
     except OSError as exc:
         raise CliError(f"cannot write {target}: {exc.strerror or exc}", EXIT_DATA) from exc
     write_ms = _ms(clock)
@@ -348,6 +405,8 @@ def _denoise_big(
                 map_tiles = dask_tile_map(client)
             assert tile is not None
             result = denoise_tiled(cloud.points(), params, tile_points=tile, map_tiles=map_tiles)
+    except ScancleanError:
+        raise  # the data's fault (degenerate cloud ...): reported by the caller
     except (ValueError, OSError) as exc:  # a bad size or budget; an unreachable scheduler
         raise CliError(str(exc), EXIT_USAGE) from exc
     return cloud_output(cloud, result, params.output), result
@@ -612,15 +671,16 @@ def _source(args: argparse.Namespace) -> str:
 
 
 def _read(source: str) -> tuple[PlyCloud, int]:
-    """The cloud in ``source`` (``-``: stdin) and its size in bytes."""
+    """The cloud in ``source`` (``-``: stdin; any format :func:`read_cloud` detects) and its
+    size in bytes."""
     if Path(source).is_dir():
-        raise CliError(f"{source}: is a directory, not a PLY file", EXIT_DATA)
+        raise CliError(f"{source}: is a directory, not a scan file", EXIT_DATA)
     try:
         if is_stdio(source):
             data = read_input(source)
-            return core.read_ply(data), len(data)
-        return core.read_ply(source), Path(source).stat().st_size
-    except PlyFormatError as exc:
+            return read_cloud(data), len(data)
+        return read_cloud(source), Path(source).stat().st_size
+    except (PlyFormatError, CloudFormatError, MissingExtraError) as exc:
         name = "standard input" if is_stdio(source) else source
         raise CliError(f"{name}: {exc}", EXIT_DATA) from exc
 

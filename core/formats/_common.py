@@ -49,6 +49,10 @@ class UnknownFormatError(CloudFormatError):
 
     def __init__(self, message: str) -> None:
         super().__init__(message, format="unknown")
+        self.args = (message,)  # no "UNKNOWN: " prefix: the message says it all
+
+    def __str__(self) -> str:
+        return self.message
 
 
 class MissingExtraError(ScancleanError, ImportError):

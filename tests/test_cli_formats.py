@@ -1,0 +1,79 @@
+"""``scanclean denoise`` on other formats: detection by content, output by extension or
+``--format``, the LAS noise class, unknown content, and "everything removed" (exit 3)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from scanclean.cli import EXIT_DATA, EXIT_EMPTY, EXIT_OK, main
+from scanclean.core.formats import read_cloud
+from scanclean.core.plyio import PlyCloud, write_ply
+from scanclean.core.synthetic import make_scan
+
+
+def _las(path: Path, rng: np.random.Generator) -> np.ndarray:
+    points = make_scan("sphere", 3000, noise=0.01, outliers=0.05, rng=rng).points * 10
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales, header.offsets = np.full(3, 1e-4), np.array([500.0, 0.0, 0.0])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points[:, 0] + 500, points[:, 1], points[:, 2]
+    las.classification = np.full(len(points), 2, dtype=np.uint8)
+    las.write(str(path))
+    return points
+
+
+def test_las_in_laz_out_marks_the_removed_points_with_the_noise_class(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a LAS file named .dat: the content decides, not the extension
+    _las(source := tmp_path / "scan.dat", rng)
+    target = tmp_path / "clean.laz"
+    code = main(["denoise", str(source), "-o", str(target), "--keep-removed", "-q",
+                 "--noise-class", "18", "--json"])  # fmt: skip
+    assert code == EXIT_OK, capsys.readouterr().err
+    back = laspy.read(str(target))
+    assert back.header.are_points_compressed
+    classes = np.asarray(back.classification)
+    assert set(np.unique(classes)) == {2, 18}
+    assert back.header.point_format.id == 1  # the input's point format is kept
+    np.testing.assert_allclose(back.header.offsets, [500.0, 0.0, 0.0])
+
+
+def test_format_flag_overrides_the_extension(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _las(source := tmp_path / "scan.las", rng)
+    target = tmp_path / "clean.out"
+    assert main(["denoise", str(source), "-o", str(target), "--format", "pcd", "-q"]) == EXIT_OK
+    assert target.read_bytes().startswith(b"# .PCD")
+    assert read_cloud(target).vertex_count > 2500
+
+
+def test_unknown_content_is_one_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (source := tmp_path / "scan.ply").write_bytes(b"\x00\x01\x02 not a scan")
+    assert main(["denoise", str(source), "-o", str(tmp_path / "o.ply")]) == EXIT_DATA
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("scanclean: error: ")
+    assert "unrecognised point-cloud file" in err
+    assert "expected PLY" in err
+    assert not (tmp_path / "o.ply").exists()
+
+
+def test_everything_removed_exits_3_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a sparse cloud whose every point is alone inside its sphere
+    source = tmp_path / "sparse.ply"
+    write_ply(source, PlyCloud.from_points(np.random.default_rng(0).uniform(size=(40, 3))))
+    code = main(["denoise", str(source), "-o", str(tmp_path / "o.ply"), "-q",
+                 "--min-neighbors", "200"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == EXIT_EMPTY, err
+    assert "every point was removed" in err
+    assert not (tmp_path / "o.ply").exists()
