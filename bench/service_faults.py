@@ -467,6 +467,8 @@ async def _expect_post(url: str, body: bytes, boundary: str) -> tuple[int, int, 
             with contextlib.suppress(ConnectionError):
                 await asyncio.wait_for(writer.drain(), 60)
             head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 60)
+            while head.startswith(b"HTTP/1.1 100"):  # a late invitation: the answer follows
+                head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 60)
         status = int(head.split()[1])
         retry = 1.0
         for line in head.decode("latin-1").split("\r\n"):

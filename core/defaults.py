@@ -108,8 +108,12 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
         if k + 1 > idx.shape[1]:
             break
         frames = local_frames(points, idx[:, : k + 1])
+        # A neighbourhood reaching a point near the float64 limit overflows (inf or NaN): it
+        # measures nothing, so the median is taken over the others.
+        lam0 = frames.eigenvalues[:, 0]
+        lam0 = lam0[np.isfinite(lam0)] if not np.isfinite(lam0).all() else lam0
         # E[λ0] of a (k+1)-point plane fit is about σ²·(k−2)/(k+1): undo that shrinkage.
-        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]))) * np.sqrt((k + 1) / (k - 2))
+        noise = float(np.median(np.sqrt(lam0))) * np.sqrt((k + 1) / (k - 2)) if lam0.size else 0.0
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))

@@ -152,14 +152,15 @@ class Admission:
 
         A slot frees every ``average job time / workers`` seconds. Refused clients get
         successive slots (the n-th refusal in a burst is sent n slots ahead), so they come
-        back spread out instead of all at once.
+        back spread out instead of all at once; never further ahead than the time the whole
+        queue takes to drain (clients that give up must not push the others out for ever).
         """
         per_slot = self._avg_job_s / max(self.settings.workers, 1)
         now = time.monotonic()
         with self._lock:
-            at = max(now + per_slot, self._next_retry)
+            at = min(max(now + per_slot, self._next_retry), now + per_slot * self.capacity)
             self._next_retry = at + per_slot
-        return max(1, min(600, math.ceil(at - now)))
+        return max(1, math.ceil(at - now))
 
     def observe_job_seconds(self, seconds: float) -> None:
         """Feed the wall time of a finished job into the estimate (moving average)."""

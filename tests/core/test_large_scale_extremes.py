@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanclean.core.pipeline import denoise
+from scanclean.core.pipeline import denoise, denoise_cloud
+from scanclean.core.plyio import read_ply
 from scanclean.core.synthetic import make_scan
 
 
@@ -19,3 +20,21 @@ def test_a_point_at_the_float64_limit_is_an_outlier(rng: np.random.Generator) ->
     result = denoise(points)
     assert result.labels[-1] == 1  # outlier
     assert int((result.labels[:-1] == 0).sum()) > 1400
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+def test_a_point_at_the_float64_limit_does_not_spoil_the_noise_level() -> None:
+    # float64 unit sphere read back from a PLY: the far point's PCA is NaN here (not inf),
+    # and a NaN in the median made the measured noise level NaN.
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(2000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v += rng.normal(scale=0.005, size=v.shape)
+    rows = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in [*v.tolist(), [1e308, -1e308, 1e308]])
+    header = "ply\nformat ascii 1.0\nelement vertex 2001\n"
+    header += "property double x\nproperty double y\nproperty double z\nend_header\n"
+    out, result = denoise_cloud(read_ply((header + rows).encode()))
+    assert result.labels[-1] == 1
+    assert np.isfinite(result.params.scale.noise)
+    assert out.vertex_count == int((result.labels == 0).sum())

@@ -138,8 +138,15 @@ def test_non_finite_params_are_refused_naming_the_field(server: Server, value: s
 # -- 10 and 13. extreme coordinates ------------------------------------------------------------
 
 
-def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server) -> None:
-    points = np.vstack([sphere(), [[1e308, -1e308, 1e308]]])
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server, dtype: str) -> None:
+    if dtype == "float32":  # make_ply's sphere, stored as float32
+        cloud = sphere()
+    else:  # the same shape in full float64: there the far point's PCA is NaN, not inf
+        rng = np.random.default_rng(0)
+        v = rng.normal(size=(2000, 3))
+        cloud = v / np.linalg.norm(v, axis=1, keepdims=True) + rng.normal(scale=0.005, size=v.shape)
+    points = np.vstack([cloud, [[1e308, -1e308, 1e308]]])
     with server.client() as client:
         job = poll(client, client.post("/v1/jobs", files=files(xyz_ply(points))).json()["id"])
         assert job["status"] == "succeeded", job["error"]
