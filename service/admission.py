@@ -28,6 +28,8 @@ from scanclean.service.settings import Settings
 #: Free space kept per byte of a declared upload before its body is read: the upload itself,
 #: and a result about as large plus the added properties.
 DISK_PER_UPLOAD_BYTE = 2.5
+#: Refused clients are spread over at least this many slots (or the queue's length).
+_MIN_HORIZON_SLOTS = 8
 
 
 class Admission:
@@ -158,7 +160,8 @@ class Admission:
         per_slot = self._avg_job_s / max(self.settings.workers, 1)
         now = time.monotonic()
         with self._lock:
-            at = min(max(now + per_slot, self._next_retry), now + per_slot * self.capacity)
+            horizon = now + per_slot * max(self.capacity, _MIN_HORIZON_SLOTS)
+            at = min(max(now + per_slot, self._next_retry), horizon)
             self._next_retry = at + per_slot
         return max(1, math.ceil(at - now))
 
