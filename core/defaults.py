@@ -140,7 +140,8 @@ def resolve_params(
     if ss.k is None:
         # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
         # neighbourhood thinner than the noise band is noise itself.
-        growth = (3.0 * scale.noise / max(radius12, 1e-300)) ** 2
+        # (capped: with many duplicates radius12 is 0 and the ratio would overflow)
+        growth = min(3.0 * scale.noise / max(radius12, 1e-300), 1e6) ** 2
         k = int(np.clip(round(_K_MIN * max(1.0, growth)), _K_MIN, ss.k_max))
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
     if ss.passes is None:

@@ -34,7 +34,7 @@ log = logging.getLogger("scanclean.service")
 #: File descriptors kept for everything but client sockets (job files, worker pipes, logs).
 _RESERVED_FDS = 64
 #: Listen backlog. asyncio accepts up to this many sockets in one burst before any of them
-#: reaches the protocol (where the cap applies), so the cap leaves that many descriptors free.
+#: reaches the protocol (where the cap applies), so the cap leaves room for such bursts.
 LISTEN_BACKLOG = 64
 
 
@@ -44,7 +44,8 @@ def connection_cap(configured: int, workers: int) -> int:
     soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft == resource.RLIM_INFINITY:
         return configured
-    room = soft - _RESERVED_FDS - LISTEN_BACKLOG - 4 * workers
+    # two bursts: under load the loop may accept again before the last burst's protocols ran
+    room = soft - _RESERVED_FDS - 2 * LISTEN_BACKLOG - 4 * workers
     return max(8, min(configured, room))
 
 
