@@ -262,8 +262,8 @@ def test_a_full_queue_refuses_before_the_body_and_spreads_retries(tmp_path: Path
 
 
 def test_idle_and_half_sent_connections_cannot_lock_out_health(tmp_path: Path) -> None:
-    # a low open-file limit, as in the report: the connection cap adapts below it
-    limited = ["bash", "-c", 'ulimit -n 160 && exec "$0" "$@"', sys.executable]
+    # the open-file limit of the report: the connection cap adapts below it
+    limited = ["bash", "-c", 'ulimit -n 256 && exec "$0" "$@"', sys.executable]
     srv = start_server(
         tmp_path, [*limited, "-m", "scanclean", "serve"],
         SCANCLEAN_WORKERS="1", SCANCLEAN_HEADER_TIMEOUT_S="1", SCANCLEAN_BODY_TIMEOUT_S="1",
@@ -271,7 +271,7 @@ def test_idle_and_half_sent_connections_cannot_lock_out_health(tmp_path: Path) -
     host, port = srv.url.removeprefix("http://").split(":")
     idle = []
     try:
-        for _ in range(200):  # more than the file limit allows
+        for _ in range(300):  # more than the file limit allows
             idle.append(socket.create_connection((host, int(port)), timeout=5))
         half = socket.create_connection((host, int(port)), timeout=5)
         idle.append(half)
