@@ -1,7 +1,9 @@
 """Service benchmarks: ``python bench/service.py [--rounds N] [--jobs N]`` (overhead),
 ``--faults`` (issue 7's fault table), ``--load`` (100 clients, early refusal),
-``--calibrate-memory`` (the memory model of ``service.budget``). ``--pythonpath DIR`` runs
-the server of ``--faults`` / ``--load`` from another checkout (e.g. ``/work/main``, "before").
+``--calibrate-memory`` (the memory model of ``service.budget``), ``--health DIR...``
+(``/healthz`` latency during big uploads, servers from each checkout in turn).
+``--pythonpath DIR`` runs the server of ``--faults`` / ``--load`` from another checkout (e.g. an
+export of the commit before the hardening: "before").
 
 On one 40k-point raw bunny scan (``bun000.ply``), in one run:
 
@@ -175,6 +177,22 @@ def load_main(pythonpath: str, clients: int) -> int:
     return 0
 
 
+def health_main(pythonpaths: list[str], rounds: int = 2) -> int:
+    """Print /healthz latency during 4 x 48 MB uploads, servers of ``pythonpaths`` taking
+    turns (so they see the same machine load)."""
+    from bench.service_faults import health_during_uploads
+
+    print(
+        "| server | round | p50 ms | p95 ms | worst ms | probes |\n|---|---:|---:|---:|---:|---:|"
+    )
+    for r in range(rounds):
+        for pp in pythonpaths:
+            lat = sorted(health_during_uploads(pp))
+            print(f"| {pp} | {r + 1} | {pct(lat, 50) * 1000:.0f} | {pct(lat, 95) * 1000:.0f} | "
+                  f"{lat[-1] * 1000:.0f} | {len(lat)} |")  # fmt: skip
+    return 0
+
+
 def calibrate_main() -> int:
     """Print measured peak memory next to ``service.budget``'s estimate."""
     from bench.service_faults import calibrate_memory
@@ -203,6 +221,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--load", action="store_true", help="100-client early-refusal load test")
     ap.add_argument("--clients", type=int, default=100, help="clients of --load")
     ap.add_argument("--calibrate-memory", action="store_true", help="service.budget's model")
+    ap.add_argument(
+        "--health", nargs="+", metavar="DIR", help="/healthz during uploads, per checkout"
+    )
     ap.add_argument("--pythonpath", default=str(REPO), help="checkout the server runs from")
     args = ap.parse_args(argv)
     if args.faults:
@@ -211,6 +232,8 @@ def main(argv: list[str]) -> int:
         return load_main(args.pythonpath, args.clients)
     if args.calibrate_memory:
         return calibrate_main()
+    if args.health:
+        return health_main(args.health)
     raw = SCAN.read_bytes()
     points = read_ply(raw).vertex_count
     load_before = os.getloadavg()[0]

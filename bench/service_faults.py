@@ -578,3 +578,41 @@ def calibrate_memory() -> list[tuple[int, str, int, int]]:
         estimate = estimate_job_bytes(got["points"], DenoiseParams.model_validate_json(params))
         rows.append((got["points"], params, got["delta"], estimate))
     return rows
+
+
+# -- /healthz under uploads, interleaved before/after ------------------------------------------
+
+
+def health_during_uploads(pythonpath: str, uploads: int = 4, size: int = 48_000_000) -> list[float]:
+    """``/healthz`` latencies (s) while ``uploads`` bodies of ``size`` bytes stream in (all
+    refused after the upload by the vertex cap, so only receiving them costs anything)."""
+    big = b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000\n" + (
+        b"property float x\nproperty float y\nproperty float z\nend_header\n"
+    ) + bytes(size)  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="scanclean-health-") as tmp:
+        srv = start(
+            Path(tmp), pythonpath, SCANCLEAN_MAX_POINTS="1000", SCANCLEAN_LOG_LEVEL="warning"
+        )
+        try:
+
+            def up() -> None:
+                with (
+                    httpx.Client(base_url=srv.url, timeout=120) as u,
+                    contextlib.suppress(Exception),
+                ):
+                    u.post("/v1/jobs", files=files(big))
+
+            threads = [threading.Thread(target=up) for _ in range(uploads)]
+            for t in threads:
+                t.start()
+            latencies = []
+            with httpx.Client(base_url=srv.url, timeout=30) as c:
+                while any(t.is_alive() for t in threads):
+                    t0 = time.monotonic()
+                    c.get("/healthz")
+                    latencies.append(time.monotonic() - t0)
+                    time.sleep(0.02)
+            return latencies
+        finally:
+            srv.proc.kill()
+            srv.proc.wait()
