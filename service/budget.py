@@ -22,7 +22,9 @@ points      params                        peak MiB    bytes per point
 
 So memory grows with ``n · k`` (the neighbour tables of stage 2), not with the number of
 passes (each pass frees the previous one's tables) nor with the sphere radius (stage 1 works
-in chunks). The model below is fitted above these points (it over-estimates by 5-35 %).
+in chunks). The model below lies above every one of these points: estimate / measured is
+1.48, 1.43, 1.14, 1.51 and 1.41 (an automatic k is costed at ``k_max``; the cloud's own k is
+only known once its noise is measured).
 """
 
 from __future__ import annotations
