@@ -125,7 +125,11 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
         # E[λ0] of a c-point plane fit is about σ²·(c−3)/c: undo that shrinkage.
         count = own.sum(axis=1)
         shrink = np.sqrt(count / np.maximum(count - 3, 1))
-        noise = float(np.median(np.sqrt(frames.eigenvalues[:, 0]) * shrink))
+        per_point = np.sqrt(frames.eigenvalues[:, 0]) * shrink
+        # A neighbourhood reaching a point near the float64 limit overflows (inf or NaN): it
+        # measures nothing, so the median is taken over the others.
+        finite = per_point[np.isfinite(per_point)]
+        noise = float(np.median(finite)) if finite.size else 0.0
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))

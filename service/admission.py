@@ -28,6 +28,8 @@ from scanclean.service.settings import Settings
 #: Free space kept per byte of a declared upload before its body is read: the upload itself,
 #: and a result about as large plus the added properties.
 DISK_PER_UPLOAD_BYTE = 2.5
+#: Refused clients are spread over at least this many slots (or the queue's length).
+_MIN_HORIZON_SLOTS = 8
 
 
 class Admission:
@@ -152,14 +154,16 @@ class Admission:
 
         A slot frees every ``average job time / workers`` seconds. Refused clients get
         successive slots (the n-th refusal in a burst is sent n slots ahead), so they come
-        back spread out instead of all at once.
+        back spread out instead of all at once; never further ahead than the time the whole
+        queue takes to drain (clients that give up must not push the others out for ever).
         """
         per_slot = self._avg_job_s / max(self.settings.workers, 1)
         now = time.monotonic()
         with self._lock:
-            at = max(now + per_slot, self._next_retry)
+            horizon = now + per_slot * max(self.capacity, _MIN_HORIZON_SLOTS)
+            at = min(max(now + per_slot, self._next_retry), horizon)
             self._next_retry = at + per_slot
-        return max(1, min(600, math.ceil(at - now)))
+        return max(1, math.ceil(at - now))
 
     def observe_job_seconds(self, seconds: float) -> None:
         """Feed the wall time of a finished job into the estimate (moving average)."""

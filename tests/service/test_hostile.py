@@ -138,8 +138,15 @@ def test_non_finite_params_are_refused_naming_the_field(server: Server, value: s
 # -- 10 and 13. extreme coordinates ------------------------------------------------------------
 
 
-def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server) -> None:
-    points = np.vstack([sphere(), [[1e308, -1e308, 1e308]]])
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server, dtype: str) -> None:
+    if dtype == "float32":  # make_ply's sphere, stored as float32
+        cloud = sphere()
+    else:  # the same shape in full float64: there the far point's PCA is NaN, not inf
+        rng = np.random.default_rng(0)
+        v = rng.normal(size=(2000, 3))
+        cloud = v / np.linalg.norm(v, axis=1, keepdims=True) + rng.normal(scale=0.005, size=v.shape)
+    points = np.vstack([cloud, [[1e308, -1e308, 1e308]]])
     with server.client() as client:
         job = poll(client, client.post("/v1/jobs", files=files(xyz_ply(points))).json()["id"])
         assert job["status"] == "succeeded", job["error"]
@@ -255,8 +262,8 @@ def test_a_full_queue_refuses_before_the_body_and_spreads_retries(tmp_path: Path
 
 
 def test_idle_and_half_sent_connections_cannot_lock_out_health(tmp_path: Path) -> None:
-    # a low open-file limit, as in the report: the connection cap adapts below it
-    limited = ["bash", "-c", 'ulimit -n 160 && exec "$0" "$@"', sys.executable]
+    # the open-file limit of the report: the connection cap adapts below it
+    limited = ["bash", "-c", 'ulimit -n 256 && exec "$0" "$@"', sys.executable]
     srv = start_server(
         tmp_path, [*limited, "-m", "scanclean", "serve"],
         SCANCLEAN_WORKERS="1", SCANCLEAN_HEADER_TIMEOUT_S="1", SCANCLEAN_BODY_TIMEOUT_S="1",
@@ -264,7 +271,7 @@ def test_idle_and_half_sent_connections_cannot_lock_out_health(tmp_path: Path) -
     host, port = srv.url.removeprefix("http://").split(":")
     idle = []
     try:
-        for _ in range(200):  # more than the file limit allows
+        for _ in range(300):  # more than the file limit allows
             idle.append(socket.create_connection((host, int(port)), timeout=5))
         half = socket.create_connection((host, int(port)), timeout=5)
         idle.append(half)
