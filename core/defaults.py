@@ -101,6 +101,11 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
     if core_extent > 0 and not _EXTENT_RANGE[0] <= core_extent <= _EXTENT_RANGE[1]:
         raise _no_spacing(points)
     dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
+    # Distances to a point near the float64 limit overflow, and the tree reports such
+    # neighbours as missing (index n): they stand for the query itself (column 0), at inf.
+    missing = idx >= len(points)
+    if missing.any():
+        idx = np.where(missing, idx[:, :1], idx)
     others = dist[:, 1:]
     nearest = np.where(others > 0, others, np.inf).min(axis=1)
     if not np.isfinite(nearest).any():
