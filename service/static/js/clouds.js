@@ -4,7 +4,13 @@
 import { PLYLoader } from "three/addons/loaders/PLYLoader.js";
 
 /** Vertex properties of the result the viewer uses (when present). */
-const EXTRA = ["label", "source_index", "segment"];
+// The properties scanclean adds to a result, by role: today's names first (output.*_name
+// defaults, `scalar_` so CloudCompare reads them as scalar fields), then the older ones.
+const EXTRA = {
+  label: ["scalar_label", "label"],
+  source_index: ["scalar_source_index", "source_index"],
+  segment: ["scalar_segment", "segment"],
+};
 
 export const COLOURS = {
   kept: [0.62, 0.70, 0.78],
@@ -50,13 +56,16 @@ export function parsePly(buffer) {
   const { count: declared, names: present } = vertexElement(buffer);
   const loader = new PLYLoader();
   // Map only the properties the file has: PLYLoader fills absent ones with undefined.
-  loader.setCustomPropertyNameMapping(
-    Object.fromEntries(EXTRA.filter((n) => present.includes(n)).map((n) => [n, [n]])),
-  );
+  const mapping = {};
+  for (const [role, names] of Object.entries(EXTRA)) {
+    const name = names.find((n) => present.includes(n));
+    if (name) mapping[role] = [name];
+  }
+  loader.setCustomPropertyNameMapping(mapping);
   const geometry = loader.parse(buffer);
   const positions = geometry.attributes.position.array;
   const cloud = { count: positions.length / 3, declared, positions };
-  for (const name of EXTRA) if (geometry.attributes[name]) cloud[name] = geometry.attributes[name].array;
+  for (const role of Object.keys(mapping)) cloud[role] = geometry.attributes[role].array;
   return cloud;
 }
 

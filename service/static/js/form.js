@@ -33,6 +33,8 @@ export class ParamsForm {
     container.replaceChildren();
     for (const [group, ref] of Object.entries(schema.properties)) {
       const groupSchema = resolveRef(schema, ref);
+      // Only objects of fields become groups (``user_data`` is free JSON: API only).
+      if (!groupSchema || !groupSchema.properties) continue;
       const details = document.createElement("details");
       details.className = "group";
       details.open = group === "large_scale";
@@ -45,7 +47,8 @@ export class ParamsForm {
       intro.textContent = groupSchema.description || "";
       details.append(summary, intro);
       for (const [name, spec] of Object.entries(groupSchema.properties)) {
-        details.append(this.#field(`${group}.${name}`, spec));
+        const field = this.#field(`${group}.${name}`, spec);
+        if (field) details.append(field);
       }
       container.append(details);
     }
@@ -54,6 +57,9 @@ export class ParamsForm {
   #field(path, spec) {
     const id = `p-${path.replace(".", "-")}`;
     const { type, nullable } = fieldKind(spec);
+    // Lists and objects (e.g. the three normal property names) have no control: the API
+    // takes them, the form leaves them at their defaults.
+    if (!type || type.type === "array" || type.type === "object") return null;
     const row = document.createElement("div");
     row.className = "field";
     const label = document.createElement("label");
@@ -66,6 +72,10 @@ export class ParamsForm {
     } else if (type.enum) {
       input = document.createElement("select");
       for (const option of type.enum) input.add(new Option(option, option));
+    } else if (type.type === "string") {
+      input = document.createElement("input");
+      input.type = "text";
+      if (type.pattern) input.pattern = type.pattern;
     } else {
       input = document.createElement("input");
       input.type = "number";
@@ -105,6 +115,7 @@ export class ParamsForm {
     if (input.type === "checkbox") return input.checked;
     if (input.tagName === "SELECT") return input.value;
     const text = input.value.trim();
+    if (input.type === "text") return text === "" ? undefined : text;
     // An unparsable entry (the browser reports badInput and an empty value) is sent as "",
     // so the API names the field instead of the default being used silently.
     if (text === "") return input.validity.badInput ? "" : nullable ? null : undefined;
