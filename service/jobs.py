@@ -264,6 +264,14 @@ class JobStore:
         self.metrics.jobs_submitted.inc()
         return state, False
 
+    def has_idempotency_key(self, owner: str, key: str | None) -> bool:
+        """Whether a job was admitted under ``key`` for ``owner`` (a retry of that request
+        replays the job: it needs no slot, so back-pressure must not refuse it)."""
+        if key is None:
+            return False
+        with self._lock:
+            return (owner, key) in self._idempotency
+
     def _replay(self, owner: str, key: str, fingerprint: str) -> JobState | None:
         with self._lock:
             job_id = self._idempotency.get((owner, key))

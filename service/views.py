@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from datetime import UTC, datetime
@@ -93,7 +94,13 @@ async def admit_job_request(
     """
     check_content_length(request, store.settings.max_upload_bytes)
     declared = request.headers.get("content-length")
-    with store.reserve(int(declared) if declared and declared.isdigit() else None):
+    # A retry of an admitted request (its answer was lost) replays that job: no slot needed.
+    slot = (
+        contextlib.nullcontext()
+        if store.has_idempotency_key(owner, idempotency_key)
+        else store.reserve(int(declared) if declared and declared.isdigit() else None)
+    )
+    with slot:
         t0 = time.perf_counter()
         upload = await receive_upload(
             request,

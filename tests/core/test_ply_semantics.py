@@ -172,10 +172,12 @@ def _input(points: np.ndarray, **props: np.ndarray) -> PlyCloud:
 def test_added_properties_default_to_cloudcompare_scalar_fields(scan: np.ndarray) -> None:
     out, r = denoise_cloud(_input(scan))
     assert out.vertex_property_names == (
-        "x", "y", "z", "scalar_label", "scalar_source_index", "scalar_segment", "nx", "ny", "nz",
+        "x", "y", "z", "scalar_label", "scalar_reason", "scalar_source_index", "scalar_segment",
+        "nx", "ny", "nz",
     )  # fmt: skip
     assert r.output_names == {
-        "label": ("scalar_label",), "source_index": ("scalar_source_index",),
+        "label": ("scalar_label",), "reason": ("scalar_reason",),
+        "source_index": ("scalar_source_index",),
         "segment": ("scalar_segment",), "normals": ("nx", "ny", "nz"),
     }  # fmt: skip
     np.testing.assert_array_equal(out.vertex_property("scalar_source_index"), r.source_index)
@@ -231,7 +233,9 @@ def test_custom_names(scan: np.ndarray) -> None:
         {"output": {"label_name": "cls", "normal_names": ["n0", "n1", "n2"], "segments": False}}
     )
     out, r = denoise_cloud(_input(scan), params)
-    assert out.vertex_property_names[3:] == ("cls", "scalar_source_index", "n0", "n1", "n2")
+    assert out.vertex_property_names[3:] == (
+        "cls", "scalar_reason", "scalar_source_index", "n0", "n1", "n2",
+    )  # fmt: skip
     assert "segment" not in r.output_names
 
 

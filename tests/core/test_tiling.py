@@ -116,7 +116,8 @@ def test_stitch_links_segments_seen_only_in_a_halo() -> None:
 
     def result(segments: list[int], link_rows: list[int], links: list[int]) -> TileResult:
         return TileResult(
-            labels=np.zeros(2, np.uint8), kept=np.arange(2), points=np.zeros((2, 3)),
+            labels=np.zeros(2, np.uint8), reasons=np.zeros(2, np.uint8), kept=np.arange(2),
+            points=np.zeros((2, 3)),
             normals=np.tile([0.0, 0.0, 1.0], (2, 1)), segments=np.array(segments, np.int32),
             link_rows=np.array(link_rows, np.int64), link_segments=np.array(links, np.int32),
             timings_ms={},

@@ -174,8 +174,10 @@ def test_a_download_is_whole_or_a_404_when_deleted_meanwhile(server: Server) -> 
     outcomes: list[tuple[int, bool]] = []
 
     def fetch() -> None:
+        # Download until the DELETE has landed (a 404), so the race happens however fast the
+        # machine is; bounded in count.
         with server.client() as c:
-            for _ in range(8):
+            for _ in range(400):
                 try:
                     r = c.get(f"/v1/jobs/{job_id}/result")
                 except httpx.RemoteProtocolError:  # a body cut short
@@ -183,6 +185,8 @@ def test_a_download_is_whole_or_a_404_when_deleted_meanwhile(server: Server) -> 
                     continue
                 whole = r.status_code != 200 or len(r.content) == int(r.headers["content-length"])
                 outcomes.append((r.status_code, whole))
+                if r.status_code == 404:
+                    return
 
     threads = [threading.Thread(target=fetch) for _ in range(6)]
     for t in threads:
@@ -192,9 +196,9 @@ def test_a_download_is_whole_or_a_404_when_deleted_meanwhile(server: Server) -> 
         assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
     for t in threads:
         t.join(60)
-    assert len(outcomes) == 48
     assert all(whole and status in (200, 404) for status, whole in outcomes), outcomes
-    assert {status for status, _ in outcomes} >= {404}
+    assert sum(status == 404 for status, _ in outcomes) == len(threads)  # each saw the DELETE
+    assert any(status == 200 for status, _ in outcomes)  # and downloads ran before it
 
 
 # -- 11. early back-pressure -------------------------------------------------------------------
