@@ -160,7 +160,9 @@ def _build_parser() -> _Parser:
     den.add_argument("--encoding", choices=ENCODINGS, help="output encoding (default: same)")
     den.add_argument("-q", "--quiet", action="store_true", help="no progress, no summary")
     # Big scans (core.tiling; README "Big scans").
-    den.add_argument("--tile-points", type=int, metavar="N", help="process in tiles of ≤ N points")
+    den.add_argument(
+        "--tile-points", type=_tile_points, metavar="N", help="process in tiles of ≤ N points"
+    )
     den.add_argument(
         "--memory-budget",
         type=_size,
@@ -252,30 +254,42 @@ def _denoise_big(
 
     n = cloud.vertex_count
     tile: int | None = args.tile_points
-    try:
-        if tile is None and args.memory_budget is not None:
+    if tile is None and args.memory_budget is not None:
+        try:
             tile = tile_points_for_budget(n, args.memory_budget, params)
-        if args.dask is None and tile is None:
-            return core.denoise_cloud(cloud, params, progress=display)
-        with contextlib.ExitStack() as stack:
-            map_tiles: TileMap = map
-            if args.dask is not None:
-                try:
-                    import distributed  # noqa: F401  (the optional extra)
+        except ValueError as exc:  # a budget below what holding the cloud takes
+            raise CliError(str(exc), EXIT_USAGE) from exc
+    if args.dask is None and tile is None:
+        return core.denoise_cloud(cloud, params, progress=display)
+    with contextlib.ExitStack() as stack:
+        map_tiles: TileMap = map
+        if args.dask is not None:
+            try:
+                import distributed  # noqa: F401  (the optional extra)
 
-                    from scanclean.service.executors.dask import connect, dask_tile_map
-                except ImportError as exc:
-                    raise CliError(
-                        "--dask needs: pip install 'scanclean[dask]'", EXIT_USAGE
-                    ) from exc
+                from scanclean.service.executors.dask import connect, dask_tile_map
+            except ImportError as exc:
+                raise CliError("--dask needs: pip install 'scanclean[dask]'", EXIT_USAGE) from exc
+            try:
                 client = stack.enter_context(connect(args.dask))
-                tile = tile or max(-(-n // max(sum(client.nthreads().values()), 1)), 1000)
-                map_tiles = dask_tile_map(client)
-            assert tile is not None
-            result = denoise_tiled(cloud.points(), params, tile_points=tile, map_tiles=map_tiles)
-    except (ValueError, OSError) as exc:  # a bad size or budget; an unreachable scheduler
-        raise CliError(str(exc), EXIT_USAGE) from exc
+            except OSError as exc:
+                raise CliError(str(exc), EXIT_USAGE) from exc
+            tile = tile or max(-(-n // max(sum(client.nthreads().values()), 1)), 1000)
+            map_tiles = dask_tile_map(client)
+        assert tile is not None
+        result = denoise_tiled(cloud.points(), params, tile_points=tile, map_tiles=map_tiles)
     return cloud_output(cloud, result, params.output), result
+
+
+def _tile_points(text: str) -> int:
+    """``--tile-points``: an integer of at least 1000."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1000:
+        raise argparse.ArgumentTypeError(f"must be at least 1000, got {value}")
+    return value
 
 
 def _size(text: str) -> int:
