@@ -79,7 +79,9 @@ def test_modes_of_a_plane_stay_on_the_plane(rng: np.random.Generator, kernel: Ke
     assert float(np.median(reach)) < 0.5 * bw["spatial_bandwidth"]
 
 
-def test_a_perfect_plane_is_one_segment(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("draw", range(6))
+def test_a_perfect_plane_is_one_segment(rng: np.random.Generator, draw: int) -> None:
+    # Several draws per run: a plane used to fragment on about half of all seeds.
     flat = np.column_stack([rng.uniform(-1, 1, size=(3000, 2)), np.zeros(3000)])
     modes, idx, bw = _shift(flat)
     segments = cluster_modes(modes, idx, **bw)
