@@ -11,8 +11,8 @@ sign, so they are sign-aligned to the current mode before averaging). The candid
 are its k nearest neighbours, computed once; the iterations run in a compiled kernel
 (:func:`core._kernels.mean_shift_modes`), each point stopping once its mode settles.
 
-Points whose modes are close in all three parts (within two spatial windows and half the range
-bandwidths) and that are k-neighbours of each other form a segment (union–find, compiled); segments
+Points whose modes are close in all three parts (within two spatial windows and 0.35 of the
+range bandwidths) and that are k-neighbours of each other form a segment (union–find, compiled); segments
 smaller than ``min_size`` are merged into the neighbouring segment whose mode is nearest in
 range.
 """
@@ -35,8 +35,10 @@ Segments = npt.NDArray[np.int32]
 
 Kernel = Literal["gaussian", "epanechnikov"]
 
-#: Fraction of the range bandwidths within which two neighbouring modes are linked.
-_LINK = 0.5
+#: Fraction of the range bandwidths within which two neighbouring modes are linked. Joining is
+#: transitive: at half the bandwidths a chain of links crossed a 90° crease in about 1 of 20
+#: draws; at 0.35 in none of 20 (each face stays one segment).
+_LINK = 0.35
 _LINK_SPATIAL = 3.0
 
 
@@ -143,8 +145,8 @@ def cluster_modes(
     idx : (n, k) int32 ndarray
         k-nearest-neighbour graph (itself first).
     spatial_bandwidth, normal_bandwidth, curvature_bandwidth : float
-        Two modes agree when their positions are within 2 h_s, their normals within h_n / 2
-        (δ units) and their curvatures within h_κ / 2. Joining is transitive, so a link must
+        Two modes agree when their positions are within 2 h_s, their normals within 0.35 h_n
+        (δ units) and their curvatures within 0.35 h_κ. Joining is transitive, so a link must
         be tighter than the bandwidth itself: with the full h_n, chains of points across a
         crease (whose PCA normals turn gradually) join both faces.
     min_size : int
