@@ -12,9 +12,9 @@ are its k nearest neighbours, computed once; the iterations run in a compiled ke
 (:func:`core._kernels.mean_shift_modes`), each point stopping once its mode settles.
 
 Points whose modes are close in all three parts (within two spatial windows and 0.35 of the
-range bandwidths) and that are k-neighbours of each other form a segment (union–find, compiled); segments
-smaller than ``min_size`` are merged into the neighbouring segment whose mode is nearest in
-range.
+range bandwidths) and that are k-neighbours of each other form a segment (union–find,
+compiled); segments smaller than ``min_size`` are merged into the neighbouring segment whose
+mode is nearest in range.
 """
 
 from __future__ import annotations
