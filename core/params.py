@@ -25,7 +25,8 @@ PlyName = Annotated[str, Field(pattern=r"^[!-~]+$", max_length=64)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    # strict: a JSON `true` or "1.5" is not a number (lax mode read them as 1.0 and 1.5)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class LargeScaleParams(_Model):
@@ -229,6 +230,7 @@ class OutputParams(_Model):
     )
     normal_names: tuple[PlyName, PlyName, PlyName] | None = Field(
         None,
+        strict=False,  # a JSON array or a Python list of three names
         description="Vertex properties for the normals. Unset: the input's own normal "
         "properties if it has them (updated, since the points moved), else nx, ny, nz.",
     )

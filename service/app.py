@@ -160,5 +160,14 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         for name, sub in problem_schema.pop("$defs", {}).items():
             components.setdefault(name, sub)
         components["Problem"] = problem_schema
+        # A request example, and security a generated client can use with or without a key:
+        # the key is required only when the server runs with SCANCLEAN_API_KEYS.
+        components["JobUpload"]["properties"]["params"]["examples"] = [
+            {"small_scale": {"k": 32}, "output": {"removed": "keep"}}
+        ]
+        for operations in schema["paths"].values():
+            for operation in operations.values():
+                if operation.get("security") and {} not in operation["security"]:
+                    operation["security"].append({})
         app.openapi_schema = schema
     return app.openapi_schema

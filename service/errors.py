@@ -175,7 +175,34 @@ def problem_responses(*slugs: str) -> dict[int | str, dict[str, Any]]:
     return {
         status: {
             "description": "Problem: " + ", ".join(f"`{s}`" for s in group),
-            "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            "content": {
+                PROBLEM_MEDIA_TYPE: {
+                    "schema": {"$ref": "#/components/schemas/Problem"},
+                    "examples": {slug: {"value": _example(slug)} for slug in group},
+                }
+            },
+            **({"headers": _RETRY_AFTER} if status in _RETRYABLE else {}),
         }
         for status, group in sorted(by_status.items())
+    }
+
+
+#: Statuses whose problems carry ``Retry-After`` (queue full, draining; result not ready).
+_RETRYABLE = (409, 503)
+_RETRY_AFTER = {
+    "Retry-After": {
+        "description": "Seconds to wait before trying again (from the backlog and the "
+        "measured job time); a client retries with the same Idempotency-Key.",
+        "schema": {"type": "integer", "minimum": 0},
+    }
+}
+
+
+def _example(slug: str) -> dict[str, Any]:
+    kind = PROBLEM_TYPES[slug]
+    return {
+        "type": f"/problems/{slug}",
+        "title": kind.title,
+        "status": kind.status,
+        "detail": kind.description,
     }

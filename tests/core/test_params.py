@@ -203,3 +203,21 @@ def test_non_finite_numbers_are_refused_naming_the_field(text: str) -> None:
     with pytest.raises(ValidationError, match=r"large_scale\.radius") as info:
         DenoiseParams.model_validate_json(f'{{"large_scale": {{"radius": {text}}}}}')
     assert info.value.errors()[0]["type"] == "finite_number"
+
+
+@pytest.mark.parametrize(
+    "doc",
+    [
+        '{"large_scale": {"radius": true}}',  # lax mode read true as 1.0
+        '{"large_scale": {"radius": "1.5"}}',  # and a numeric string as a number
+        '{"small_scale": {"k": 12.5}}',
+    ],
+)
+def test_json_values_of_the_wrong_type_are_refused(doc: str) -> None:
+    with pytest.raises(ValidationError):
+        DenoiseParams.model_validate_json(doc)
+
+
+def test_normal_names_accept_a_json_array() -> None:
+    names = DenoiseParams.model_validate_json('{"output": {"normal_names": ["a", "b", "c"]}}')
+    assert names.output.normal_names == ("a", "b", "c")
