@@ -165,9 +165,11 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         components["JobUpload"]["properties"]["params"]["examples"] = [
             {"small_scale": {"k": 32}, "output": {"removed": "keep"}}
         ]
+        # (Declared once for the document, not per operation, so generators such as
+        # openapi-python-client build one plain client that takes the header when needed.)
         for operations in schema["paths"].values():
             for operation in operations.values():
-                if operation.get("security") and {} not in operation["security"]:
-                    operation["security"].append({})
+                operation.pop("security", None)
+        schema["security"] = [{"HTTPBearer": []}, {}]
         app.openapi_schema = schema
     return app.openapi_schema

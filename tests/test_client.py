@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import io
 import json
 import os
@@ -345,7 +346,12 @@ def test_a_client_generated_from_openapi_json_runs_a_job(
         types_ = importlib.import_module("scanclean_client.types")
         for name in ("submit_job", "get_job", "get_job_result"):
             importlib.import_module(f"scanclean_client.api.jobs.{name}")
-        with generated.AuthenticatedClient(base_url=busy_server.url, token=KEY) as client:
+        # security is optional in the document: the generated plain Client serves an open
+        # server as it is and a server with keys with the header
+        accepted = str(inspect.signature(jobs.submit_job.sync).parameters["client"].annotation)
+        assert re.search(r"(?<!Authenticated)Client", accepted), accepted
+        auth = {"Authorization": f"Bearer {KEY}"}
+        with generated.Client(base_url=busy_server.url, headers=auth) as client:
             upload = models.JobUpload(
                 scan=types_.File(payload=io.BytesIO(make_ply(500, seed=21)), file_name="g.ply")
             )
