@@ -241,6 +241,19 @@ class OutputParams(_Model):
     encoding: Literal["same", "ascii", "binary_little_endian", "binary_big_endian"] = Field(
         "same", description="PLY encoding of the output; 'same' = the input's."
     )
+    format: Literal["same", "ply", "las", "laz", "pcd", "xyz"] = Field(
+        "same",
+        description="File format of the output; 'same' = the input's (an E57 input, read "
+        "only, gives PLY).",
+    )
+    las_noise_class: int = Field(
+        7,
+        ge=0,
+        le=255,
+        description="LAS/LAZ output: ASPRS classification of the removed points kept "
+        "(removed='keep'); 7 low noise, 18 high noise (point formats 6+). Kept points keep "
+        "their own.",
+    )
 
 
 class DenoiseParams(_Model):
