@@ -2,10 +2,11 @@
 
 In order: not draining, a free slot (workers + queue, counting uploads still being received),
 room on the data disk for the declared upload — all *before* the body is read — then, once the
-header is on disk, the vertex cap, the memory budget (:mod:`service.budget`) and room for the
-outputs. Refusals are problems with the reason counted in
-``scanclean_jobs_rejected_total{reason}``; ``overloaded`` carries a ``Retry-After`` computed
-from the backlog and the measured job time.
+header is on disk, the point cap, the memory budget (:mod:`service.budget`) and room for the
+outputs. Formats whose header declares no count (E57, XYZ) are costed at
+:data:`BYTES_PER_UNDECLARED_POINT` and capped by the worker once it has read them. Refusals
+are problems with the reason counted in ``scanclean_jobs_rejected_total{reason}``;
+``overloaded`` carries a ``Retry-After`` computed from the backlog and the measured job time.
 """
 
 from __future__ import annotations
@@ -22,12 +23,15 @@ from scanclean.core.params import DenoiseParams
 from scanclean.service.budget import estimate_job_bytes, estimate_output_bytes
 from scanclean.service.errors import ServiceError
 from scanclean.service.metrics import Metrics
-from scanclean.service.plyheader import PlyHeader
+from scanclean.service.plyheader import ScanHeader
 from scanclean.service.settings import Settings
 
 #: Free space kept per byte of a declared upload before its body is read: the upload itself,
 #: and a result about as large plus the added properties.
 DISK_PER_UPLOAD_BYTE = 2.5
+#: Fewest bytes per point of a file that declares no count, for the budget checks: an XYZ row
+#: ``x y z`` of short numbers and an E57 point of three float32 take about 12 bytes.
+BYTES_PER_UNDECLARED_POINT = 12
 #: Refused clients are spread over at least this many slots (or the queue's length).
 _MIN_HORIZON_SLOTS = 8
 
@@ -102,25 +106,28 @@ class Admission:
                 headers={"Retry-After": "60"},
             )
 
-    def check_job(self, header: PlyHeader, params: DenoiseParams, input_bytes: int) -> None:
-        """The checks that need the header: vertex cap, memory budget, room for outputs.
+    def check_job(self, header: ScanHeader, params: DenoiseParams, input_bytes: int) -> None:
+        """The checks that need the header: point cap, memory budget, room for outputs.
 
         Raises
         ------
         ServiceError
             ``too-many-points``, ``over-memory-budget``, ``insufficient-storage``.
         """
-        points = header.vertex_count
-        if points > self.settings.max_points:
+        if header.points is not None and header.points > self.settings.max_points:
             self.metrics.jobs_rejected.labels("too-many-points").inc()
             raise ServiceError(
                 "too-many-points",
-                f"the file declares {points} vertices; the limit is {self.settings.max_points}",
-                points=points,
+                f"the {header.format.upper()} file declares {header.points} points; the limit "
+                f"is {self.settings.max_points}",
+                points=header.points,
                 limit=self.settings.max_points,
             )
+        points = header.points
+        if points is None:
+            points = input_bytes // BYTES_PER_UNDECLARED_POINT
         budget = self.settings.worker_memory_bytes
-        need = estimate_job_bytes(points, params, encoding=header.format, input_bytes=input_bytes)
+        need = estimate_job_bytes(points, params, encoding=header.encoding, input_bytes=input_bytes)
         if budget and need > budget:
             self.metrics.jobs_rejected.labels("memory-budget").inc()
             raise ServiceError(

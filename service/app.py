@@ -22,7 +22,7 @@ from scanclean.service.routes import denoise, health, jobs, reference
 from scanclean.service.routes.console import install_console
 from scanclean.service.settings import Settings, settings_from_env
 from scanclean.service.views import JOB_UPLOAD_SCHEMA
-from scanclean.service.worker import MEMORY_ENV
+from scanclean.service.worker import MAX_POINTS_ENV, MEMORY_ENV
 
 log = logging.getLogger("scanclean.service")
 
@@ -58,6 +58,7 @@ def default_executor(settings: Settings, metrics: Metrics) -> Executor:
         env={
             "SCANCLEAN_TEST_FAULT": settings.test_fault,
             MEMORY_ENV: str(settings.worker_memory_bytes),
+            MAX_POINTS_ENV: str(settings.max_points),
         },
         on_restart=lambda reason: metrics.pool_restarts.labels(reason).inc(),
     )

@@ -6,12 +6,13 @@ Layout of ``DATA_DIR/jobs/<id>/``:
 file               content                                 written by
 =================  ======================================  =================
 ``state.json``     :class:`JobState` (status, timestamps)  service, worker
-``input.ply``      the upload, byte for byte               service
+``input.ply``      the upload, byte for byte (any format)  service
 ``params.json``    the validated request parameters        service
 ``progress.json``  ``{"stage": ..., "fraction": ...}``     worker
 ``stats.json``     counts, timings, resolved params, RSS   worker
-``result.ply``     the cleaned cloud                       worker
+``result.ply``     the cleaned cloud (``output_format``)   worker
 ``labels.npy``     ``(n,) uint8`` label per input point    worker
+``reasons.npy``    ``(n,) uint8`` reason per input point   worker
 =================  ======================================  =================
 
 Every write goes to a temporary file in the same folder and is moved into place with
@@ -41,6 +42,8 @@ from typing import IO, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from scanclean.core.formats import Format
+
 STATE = "state.json"
 INPUT = "input.ply"
 PARAMS = "params.json"
@@ -48,8 +51,9 @@ PROGRESS = "progress.json"
 STATS = "stats.json"
 RESULT = "result.ply"
 LABELS = "labels.npy"
+REASONS = "reasons.npy"
 #: Files the worker writes, deleted to make room when the disk is full.
-OUTPUTS = (RESULT, LABELS, STATS)
+OUTPUTS = (RESULT, LABELS, REASONS, STATS)
 #: ``errno`` values meaning "the disk (or quota) is full".
 DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
 
@@ -92,6 +96,10 @@ class JobState(BaseModel):
     filename: str | None = None
     input_bytes: int = 0
     input_points: int = 0
+    format: Format = "ply"
+    """The upload's format (detected at admission)."""
+    output_format: Format | None = None
+    """The format of ``result.ply`` (set by the worker)."""
     idempotency_key: str | None = None
     fingerprint: str | None = None
     worker_pid: int | None = None

@@ -33,7 +33,7 @@ from scanclean.service.errors import ServiceError
 from scanclean.service.executors import Executor, ExecutorClosedError, Outcome, QueueFullError
 from scanclean.service.jobfiles import DamagedStateError, JobState, JobStatus
 from scanclean.service.metrics import Metrics
-from scanclean.service.plyheader import read_header
+from scanclean.service.plyheader import inspect_scan
 from scanclean.service.settings import Settings
 from scanclean.service.uploads import Upload
 
@@ -205,7 +205,9 @@ class JobStore:
         Raises
         ------
         core.errors.PlyFormatError
-            The upload is not a PLY file (header check).
+            A PLY upload whose header is malformed.
+        core.formats.UnknownFormatError, core.formats.MissingExtraError
+            The upload is of no known format, or of one whose extra is not installed.
         ServiceError
             ``draining``, ``too-many-points``, ``over-memory-budget``,
             ``insufficient-storage``, ``idempotency-key-reused``, ``overloaded``.
@@ -228,8 +230,7 @@ class JobStore:
     ) -> tuple[JobState, bool]:
         if self.draining:
             raise self.admission.draining()
-        header = read_header(upload.scan_path)
-        points = header.vertex_count
+        header = inspect_scan(upload.scan_path, upload.content_type)
         self.admission.check_job(header, params, upload.scan_bytes)
         params_json = params.model_dump_json()
         fingerprint = hashlib.sha256((upload.scan_sha256 + "\n" + params_json).encode()).hexdigest()
@@ -244,7 +245,8 @@ class JobStore:
             created_at=jobfiles.now(),
             filename=upload.filename,
             input_bytes=upload.scan_bytes,
-            input_points=points,
+            input_points=header.points or 0,  # E57 and XYZ declare none: set by the worker
+            format=header.format,
             idempotency_key=key,
             fingerprint=fingerprint,
         )

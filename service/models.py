@@ -57,12 +57,16 @@ class Progress(BaseModel):
 
 
 class Counts(BaseModel):
-    """Points per label, and segments."""
+    """Points per label and per removal reason, and segments."""
 
     input: int = Field(description="Input vertices.")
     kept: int = Field(description="Points kept (label 0).")
-    outlier: int = Field(description="Points deleted by stage 1 (label 1).")
+    outlier: int = Field(description="Points removed (label 1): count_test + residual_test.")
     invalid: int = Field(description="Points with NaN/Inf coordinates (label 2).")
+    count_test: int = Field(0, description="Outliers removed by stage 1's count test (reason 1).")
+    residual_test: int = Field(
+        0, description="Outliers removed by the residual test after stage 2 (reason 2)."
+    )
     segments: int = Field(description="Segments found by stage 2.")
 
 
@@ -80,7 +84,8 @@ class Stats(BaseModel):
 
     counts: Counts
     timings_ms: Timings
-    output_points: int = Field(description="Vertices in result.ply.")
+    output_points: int = Field(description="Points in the result.")
+    output_format: str = Field("ply", description="Format of the result: ply, las, laz, pcd, xyz.")
     peak_rss_bytes: int = Field(
         description="Peak resident memory of the worker process (since it started; a worker "
         "runs one job at a time, so this bounds the job's own peak)."
@@ -92,14 +97,21 @@ class InputInfo(BaseModel):
 
     filename: str | None = Field(description="Filename the client gave the `scan` part.")
     bytes: int = Field(description="Size of the upload.")
-    points: int = Field(description="Vertex count declared in the PLY header.")
+    format: str = Field(
+        description="Its format, detected from the content (or the part's "
+        "content type): ply, las, laz, e57, pcd, xyz."
+    )
+    points: int = Field(
+        description="Points its header declares (E57 and XYZ declare none: 0 "
+        "until the job ran, then the points read)."
+    )
 
 
 class Links(BaseModel):
     """Related resources."""
 
     self: str = Field(description="This job.")
-    result: str = Field(description="The cleaned PLY (once succeeded).")
+    result: str = Field(description="The cleaned cloud (once succeeded).")
     labels: str = Field(description="Label per input point (once succeeded).")
 
 
@@ -123,12 +135,18 @@ class Job(BaseModel):
 
 
 class Labels(BaseModel):
-    """One label per input point, in input order."""
+    """One label and one removal reason per input point, in input order."""
 
     job_id: str = Field(description="The job.")
     count: int = Field(description="Number of labels (= input vertices).")
     legend: dict[str, int] = Field(description="Label names and their values.")
     labels: list[int] = Field(description="0 = kept, 1 = outlier, 2 = invalid.")
+    reason_legend: dict[str, int] = Field(description="Reason names and their values.")
+    reasons: list[int] | None = Field(
+        description="Which test removed each point: 0 = none (kept), 1 = count test (stage "
+        "1), 2 = residual test (after stage 2), 3 = invalid coordinates. Null for a job run "
+        "by a service version that did not record them."
+    )
 
 
 class Health(BaseModel):

@@ -17,6 +17,7 @@ from scanclean.core.errors import (
     PlyFormatError,
     ScancleanError,
 )
+from scanclean.core.formats import CloudFormatError, MissingExtraError, UnknownFormatError
 
 #: Prefix of every problem ``type``.
 TYPE_PREFIX = "/problems/"
@@ -44,6 +45,19 @@ _TYPES = [
     ProblemType("malformed-ply", "Malformed PLY file", 422,
                 "The scan is not a PLY file the service can read; detail names the line, "
                 "element or property."),
+    ProblemType("malformed-scan", "Malformed scan file", 422,
+                "The scan is a LAS, LAZ, E57, PCD or XYZ file the service cannot read; "
+                "`format` names the format, detail what is wrong."),
+    ProblemType("unsupported-format", "Unsupported scan format", 415,
+                "The scan is of no format the service reads (PLY, LAS, LAZ, E57, PCD, XYZ); "
+                "detail shows the first bytes seen."),
+    ProblemType("format-not-installed", "Format support not installed", 415,
+                "The scan's format needs an optional extra the service was installed "
+                "without; `extra` names it (pip install 'scanclean[<extra>]')."),
+    ProblemType("everything-removed", "Every point was removed", 422,
+                "The job ran, but every point was removed and output.removed is 'drop', so "
+                "there is no result; `counts` gives the points removed by each test. Check "
+                "the scan's units and the params, or use output.removed='keep' to see them."),
     ProblemType("degenerate-input", "Cloud cannot be denoised", 422,
                 "The file is valid but the cloud cannot be processed as asked (no finite "
                 "point, fewer points than a stage needs)."),
@@ -160,6 +174,14 @@ def problem_from_core(exc: ScancleanError, *, job_id: str | None = None) -> dict
             row=exc.row,
             property=exc.prop,
             offset=exc.offset,
+        )
+    if isinstance(exc, UnknownFormatError):  # before CloudFormatError, its base
+        return problem("unsupported-format", str(exc), job_id=job_id)
+    if isinstance(exc, CloudFormatError):
+        return problem("malformed-scan", str(exc), job_id=job_id, format=exc.format)
+    if isinstance(exc, MissingExtraError):
+        return problem(
+            "format-not-installed", str(exc), job_id=job_id, format=exc.format, extra=exc.extra
         )
     if isinstance(exc, DegenerateInputError):
         return problem(

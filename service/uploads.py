@@ -45,13 +45,14 @@ class Upload:
 
     folder: Path
     filename: str | None = None
+    content_type: str | None = None  # of the scan part, when the client gave one
     scan_bytes: int = 0
     params_raw: bytes | None = None
     scan_sha256: str = ""
 
     @property
     def scan_path(self) -> Path:
-        """The uploaded PLY."""
+        """The uploaded scan (any supported format)."""
         return self.folder / INPUT
 
     def discard(self) -> None:
@@ -97,6 +98,7 @@ class _PartState:
             raw = options.get(b"filename")
             if raw is not None:
                 self.upload.filename = Path(raw.decode("utf-8", errors="replace")).name[:255]
+            self.upload.content_type = self.headers.get("content-type")
             self.file = self.upload.scan_path.open("wb")
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:

@@ -11,6 +11,7 @@ from typing import Any
 from fastapi import Request
 from pydantic import ValidationError
 
+from scanclean.core.formats import EXTENSIONS, MEDIA_TYPES, SUFFIXES, WRITABLE
 from scanclean.core.params import DenoiseParams, ResolvedParams
 from scanclean.service import jobfiles
 from scanclean.service.errors import ServiceError, field_errors
@@ -35,9 +36,9 @@ UPLOAD_REQUEST_BODY: dict[str, Any] = {
     }
 }
 
-#: A binary response body.
+#: A result body: one media type per format written (:data:`core.formats.MEDIA_TYPES`).
 BINARY_CONTENT: dict[str, Any] = {
-    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+    MEDIA_TYPES[fmt]: {"schema": {"type": "string", "format": "binary"}} for fmt in WRITABLE
 }
 
 #: Component schema of that body.
@@ -50,8 +51,10 @@ JOB_UPLOAD_SCHEMA: dict[str, Any] = {
         "scan": {
             "type": "string",
             "format": "binary",
-            "description": "The PLY file (ascii, binary_little_endian or binary_big_endian). "
-            "At most max_upload_bytes for the whole body and max_points vertices.",
+            "description": "The scan: PLY (ascii or binary), LAS, LAZ, E57, PCD or XYZ/CSV "
+            "text, detected from its content (a part content type application/vnd.las, "
+            "application/vnd.laszip, model/e57, model/ply or text/csv names it instead). At "
+            "most max_upload_bytes for the whole body and max_points points.",
         },
         "params": {
             "$ref": "#/components/schemas/DenoiseParams",
@@ -113,6 +116,17 @@ async def admit_job_request(
     return state, replayed, upload_ms
 
 
+def result_file(state: JobState) -> tuple[str, str]:
+    """The download name and media type of a job's result: ``<input stem>.clean<suffix>``,
+    the suffix and type of the format written (``scan.las`` → ``scan.clean.las``)."""
+    fmt = state.output_format or "ply"
+    name = state.filename or "scan"
+    stem, dot, suffix = name.rpartition(".")
+    if dot and stem and f".{suffix.lower()}" in EXTENSIONS:
+        name = stem
+    return f"{name}.clean{SUFFIXES[fmt]}", MEDIA_TYPES[fmt]
+
+
 def _ts(value: float | None) -> datetime | None:
     return None if value is None else datetime.fromtimestamp(value, tz=UTC)
 
@@ -160,7 +174,10 @@ def job_view(store: JobStore, state: JobState) -> Job:
         finished_at=_ts(state.finished_at),
         progress=_progress(store, state),
         input=InputInfo(
-            filename=state.filename, bytes=state.input_bytes, points=state.input_points
+            filename=state.filename,
+            bytes=state.input_bytes,
+            format=state.format,
+            points=state.input_points,
         ),
         params=DenoiseParams.model_validate(raw_params or {}),
         resolved_params=resolved,

@@ -1,10 +1,13 @@
 """What runs inside a worker process: :func:`run_job` on one job folder.
 
-The worker gets a path, never bytes: it reads ``input.ply`` and ``params.json`` from the folder,
-runs :func:`core.pipeline.denoise_cloud` with a progress callback that rewrites
-``progress.json``, and writes ``result.ply``, ``labels.npy``, ``stats.json`` and the final
-``state.json`` (see :mod:`service.jobfiles`). A library error becomes a failed job whose
-``error`` is the matching problem document; nothing escapes as a traceback.
+The worker gets a path, never bytes: it reads ``input.ply`` (in the format admission detected,
+:func:`core.formats.read_cloud`) and ``params.json`` from the folder, runs
+:func:`core.pipeline.denoise_cloud` with a progress callback that rewrites ``progress.json``,
+and writes ``result.ply`` (in ``output.format``: by default the input's), ``labels.npy``,
+``reasons.npy``, ``stats.json`` and the final ``state.json`` (see :mod:`service.jobfiles`).
+Every point removed with ``output.removed=drop`` fails the job with ``everything-removed``. A
+library error becomes a failed job whose ``error`` is the matching problem document; nothing
+escapes as a traceback.
 
 Limits of a pool worker (:func:`worker_loop`): it dies with the service (a watchdog thread waits
 on the parent's sentinel, so an orphan never goes on computing and writing), and its address
@@ -39,6 +42,9 @@ from scanclean.service.problems import problem, problem_from_core
 
 #: Environment variable carrying a worker's memory budget in bytes (0 or unset: no limit).
 MEMORY_ENV = "SCANCLEAN_WORKER_MEMORY_BYTES"
+#: Environment variable carrying the service's point cap (0 or unset: none), checked once the
+#: cloud is read: E57 and XYZ headers declare no count for admission to check.
+MAX_POINTS_ENV = "SCANCLEAN_WORKER_MAX_POINTS"
 
 log = logging.getLogger("scanclean.worker")
 
@@ -126,32 +132,80 @@ def _unexpected_error(exc: BaseException, state: JobState) -> dict[str, Any]:
     return problem("internal-error", detail, job_id=state.id)
 
 
-def _process(job_dir: Path, state: JobState, progress: Any) -> None:
-    """Read, denoise, write the outputs (everything but ``state.json``)."""
+def _everything_removed(counts: dict[str, int], job_id: str) -> dict[str, Any]:
+    """The ``everything-removed`` problem, with the counts by reason."""
+    detail = (
+        f"every one of the {counts['input']} points was removed ({counts.get('count_test', 0)} "
+        f"by the count test, {counts.get('residual_test', 0)} by the residual test, "
+        f"{counts['invalid']} invalid); nothing was written. Check the scan's units and the "
+        "params, or send output.removed='keep' to get them labelled"
+    )
+    return problem("everything-removed", detail, job_id=job_id, counts=counts)
+
+
+def _too_many_points(points: int, limit: int, job_id: str) -> dict[str, Any]:
+    detail = f"the file holds {points} points; the limit is {limit}"
+    return problem("too-many-points", detail, job_id=job_id, points=points, limit=limit)
+
+
+class JobRefusedError(Exception):
+    """The worker refuses a job that read correctly (too many points, every point removed);
+    ``document`` is its problem."""
+
+    def __init__(self, document: dict[str, Any]) -> None:
+        super().__init__(document["detail"])
+        self.document = document
+
+
+def _process(job_dir: Path, state: JobState, progress: Any) -> dict[str, Any]:
+    """Read, denoise, write the outputs (everything but ``state.json``); return the updates
+    of the job state (``output_format``, ``input_points``).
+
+    Raises
+    ------
+    JobRefusedError
+        No point is left and removed points are dropped (``everything-removed``; nothing is
+        written), or more points than ``SCANCLEAN_WORKER_MAX_POINTS`` (``too-many-points``:
+        the formats that declare no count are only counted here).
+    """
+    import warnings
+
     import numpy as np
 
+    from scanclean.core.formats import WRITABLE, output_format, read_cloud, write_cloud
     from scanclean.core.params import DenoiseParams
-    from scanclean.core.pipeline import denoise_cloud
-    from scanclean.core.plyio import read_ply, write_ply
+    from scanclean.core.pipeline import EverythingRemovedWarning, denoise_cloud
 
     params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
-    cloud = read_ply(job_dir / jobfiles.INPUT)
-    out, result = denoise_cloud(cloud, params, progress=progress)
-    jobfiles.atomic_write_with(
-        job_dir / jobfiles.LABELS, lambda f: np.save(f, np.asarray(result.labels, np.uint8))
-    )
-    tmp_result = job_dir / ".result.tmp.ply"
-    write_ply(tmp_result, out)
+    cloud = read_cloud(job_dir / jobfiles.INPUT, format=state.format)
+    limit = int(os.environ.get(MAX_POINTS_ENV) or 0)
+    if limit and cloud.vertex_count > limit:
+        raise JobRefusedError(_too_many_points(cloud.vertex_count, limit, state.id))
+    same = state.format if state.format in WRITABLE else None  # E57, read only: PLY
+    fmt = output_format(cloud, same if params.output.format == "same" else params.output.format)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EverythingRemovedWarning)  # answered as a problem
+        out, result = denoise_cloud(cloud, params, progress=progress)
+    counts = {k: int(v) for k, v in result.counts.items()}
+    if counts["kept"] == 0 and params.output.removed == "drop":
+        raise JobRefusedError(_everything_removed(counts, state.id))
+    labels, reasons = np.asarray(result.labels, np.uint8), np.asarray(result.reasons, np.uint8)
+    jobfiles.atomic_write_with(job_dir / jobfiles.LABELS, lambda f: np.save(f, labels))
+    jobfiles.atomic_write_with(job_dir / jobfiles.REASONS, lambda f: np.save(f, reasons))
+    tmp_result = job_dir / ".result.tmp"
+    write_cloud(tmp_result, out, format=fmt, noise_class=params.output.las_noise_class)
     os.replace(tmp_result, job_dir / jobfiles.RESULT)
     stats: dict[str, Any] = {
-        "counts": {k: int(v) for k, v in result.counts.items()},
+        "counts": counts,
         "timings_ms": {k: float(v) for k, v in result.timings_ms.items()},
         "peak_rss_bytes": _peak_rss_bytes(),
         "output_points": int(out.vertex_count),
+        "output_format": fmt,
         "resolved_params": result.params.model_dump(mode="json"),
     }
     jobfiles.atomic_write_json(job_dir / jobfiles.STATS, stats)
     jobfiles.atomic_write_json(job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0})
+    return {"output_format": fmt, "input_points": counts["input"]}
 
 
 def run_job(job_dir: Path) -> str:
@@ -213,10 +267,12 @@ def run_job_reporting(job_dir: Path) -> tuple[str, dict[str, Any] | None]:
             _fault_hook()
 
     try:
-        _process(job_dir, state, progress)
+        done = _process(job_dir, state, progress)
         final = state.model_copy(
-            update={"status": JobStatus.SUCCEEDED, "finished_at": jobfiles.now()}
+            update={"status": JobStatus.SUCCEEDED, "finished_at": jobfiles.now(), **done}
         )
+    except JobRefusedError as exc:
+        final = _failed(state, exc.document)
     except ScancleanError as exc:
         final = _failed(state, problem_from_core(exc, job_id=state.id))
     except Exception as exc:  # (MemoryError included) keep the worker alive whatever happens

@@ -1,4 +1,4 @@
-"""``POST /v1/denoise``: one call in, the cleaned PLY out."""
+"""``POST /v1/denoise``: one call in, the cleaned cloud out."""
 
 from __future__ import annotations
 
@@ -15,7 +15,12 @@ from scanclean.service.jobfiles import JobStatus
 from scanclean.service.logs import job_id_var
 from scanclean.service.problems import problem
 from scanclean.service.routes.jobs import IdempotencyKey
-from scanclean.service.views import BINARY_CONTENT, UPLOAD_REQUEST_BODY, admit_job_request
+from scanclean.service.views import (
+    BINARY_CONTENT,
+    UPLOAD_REQUEST_BODY,
+    admit_job_request,
+    result_file,
+)
 
 router = APIRouter(tags=["denoise"])
 
@@ -26,7 +31,8 @@ _HEADERS: dict[str, Any] = {
         "total (the pipeline).",
         "Scanclean-Job-Id": "Id of the job; labels and stats stay at /v1/jobs/{id} until it "
         "expires.",
-        "Scanclean-Counts": "Points per label: input=..;kept=..;outlier=..;invalid=..;segments=..",
+        "Scanclean-Counts": "Points per label and reason: input=..;kept=..;outlier=..;invalid=..;"
+        "segments=..;count_test=..;residual_test=..",
         "Content-Location": "URL of this result as a job resource.",
         "Link": "The job and its labels (rel=job, rel=labels).",
     }.items()
@@ -42,12 +48,14 @@ _HEADERS: dict[str, Any] = {
     openapi_extra=UPLOAD_REQUEST_BODY,
     responses={
         200: {
-            "description": "The cleaned PLY.",
+            "description": "The cleaned cloud, in the input's format unless "
+            "params.output.format names another (see GET /v1/jobs/{id}/result).",
             "content": BINARY_CONTENT,
             "headers": _HEADERS,
         },
         **problem_responses(
             "unauthorized", "invalid-request", "invalid-params", "malformed-ply",
+            "malformed-scan", "unsupported-format", "format-not-installed", "everything-removed",
             "degenerate-input", "idempotency-key-reused", "unsupported-media-type",
             "upload-too-large", "too-many-points", "over-memory-budget", "overloaded",
             "draining", "insufficient-storage", "out-of-memory", "cancelled",
@@ -61,10 +69,10 @@ async def denoise(
     owner: OwnerDep,
     idempotency_key: IdempotencyKey = None,
 ) -> StreamingResponse | JSONResponse:
-    """Same inputs as `POST /v1/jobs`; waits for the job and answers with the cleaned PLY.
+    """Same inputs as `POST /v1/jobs`; waits for the job and answers with the cleaned cloud.
 
-    Errors of the job itself (malformed body, degenerate cloud, crash, timeout) come back as
-    the job's problem document, with its status.
+    Errors of the job itself (malformed body, degenerate cloud, every point removed, crash,
+    timeout) come back as the job's problem document, with its status.
     """
     state, _, upload_ms = await admit_job_request(
         request, store, owner=owner, idempotency_key=idempotency_key
@@ -98,7 +106,7 @@ async def denoise(
         timings["queue"] = max(0.0, (final.started_at - final.created_at) * 1000)
     timings.update({k: float(v) for k, v in stats.get("timings_ms", {}).items()})
     counts = stats.get("counts", {})
-    stem = (final.filename or "scan").removesuffix(".ply") or "scan"
+    filename, media_type = result_file(final)
     headers = {
         **links,
         "Server-Timing": ", ".join(f"{k};dur={v:.1f}" for k, v in timings.items()),
@@ -106,8 +114,9 @@ async def denoise(
         "Content-Location": f"/v1/jobs/{job_id}/result",
     }
     try:
-        return await open_download(job_dir / jobfiles.RESULT, filename=f"{stem}.clean.ply",
-                                   headers=headers)  # fmt: skip
+        return await open_download(
+            job_dir / jobfiles.RESULT, filename=filename, media_type=media_type, headers=headers
+        )
     except FileNotFoundError:  # deleted by a DELETE racing this answer
         raise ServiceError(
             "cancelled", f"job {job_id} was deleted before its result was sent", job_id=job_id

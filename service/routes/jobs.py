@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
@@ -23,6 +24,7 @@ from scanclean.service.views import (
     UPLOAD_REQUEST_BODY,
     admit_job_request,
     job_view,
+    result_file,
 )
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -31,6 +33,7 @@ NPY_MEDIA_TYPE = "application/x-npy"
 _AUTH = ("unauthorized",)
 _LOOKUP = (*_AUTH, "unknown-job", "job-damaged", "invalid-request")
 LABEL_LEGEND = {"kept": 0, "outlier": 1, "invalid": 2}
+REASON_LEGEND = {"none": 0, "count_test": 1, "residual_test": 2, "invalid": 3}
 
 IdempotencyKey = Annotated[
     str | None,
@@ -82,7 +85,8 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
         }},
         **problem_responses(
             *_AUTH, "invalid-request", "invalid-params", "malformed-ply",
-            "idempotency-key-reused", "unsupported-media-type", "upload-too-large",
+            "unsupported-format", "format-not-installed", "idempotency-key-reused",
+            "unsupported-media-type", "upload-too-large",
             "too-many-points", "over-memory-budget", "overloaded", "draining",
             "insufficient-storage", "request-timeout",
         ),
@@ -95,12 +99,14 @@ async def create_job(
     owner: OwnerDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Job:
-    """Upload a PLY scan (multipart `scan`) with optional `params` (JSON) and queue a job.
+    """Upload a scan (multipart `scan`: PLY, LAS, LAZ, E57, PCD or XYZ) with optional `params`
+    (JSON) and queue a job.
 
     Back-pressure (queue full, disk full, draining) answers before the body is read. The upload
-    streams to disk with a byte cap; the PLY header is checked (format, vertex count, memory
+    streams to disk with a byte cap; its header is checked (format, point count, memory
     estimate) before the job is queued. The rest of the file is read by the worker: a malformed
-    body makes the job fail with a `malformed-ply` error.
+    body makes the job fail with `malformed-ply` (or `malformed-scan` for the other formats),
+    and a job that removes every point (with output.removed='drop') with `everything-removed`.
     """
     state, replayed, _ = await admit_job_request(
         request, store, owner=owner, idempotency_key=idempotency_key
@@ -126,13 +132,17 @@ async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
 @router.get(
     "/{job_id}/result",
     operation_id="getJobResult",
-    summary="The cleaned PLY",
+    summary="The cleaned cloud",
     response_class=FileResponse,
     responses={
         200: {
             "content": BINARY_CONTENT,
-            "description": "The cleaned cloud, same PLY encoding as the input unless "
-            "params.output.encoding says otherwise.",
+            "description": "The cleaned cloud, in the input's format (an E57 input gives "
+            "PLY) unless params.output.format names another; a PLY keeps the input's "
+            "encoding unless params.output.encoding says otherwise. Content-Type and the "
+            "file name's suffix follow the format (application/vnd.las for LAS, "
+            "application/vnd.laszip for LAZ, text/plain for XYZ, application/octet-stream "
+            "for PLY and PCD).",
         },
         **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
     },
@@ -140,10 +150,10 @@ async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
 async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> StreamingResponse:
     """The result of a succeeded job (409 `result-not-ready` before, `job-failed` if failed)."""
     state = _finished_job(store, owner, job_id)
-    stem = (state.filename or "scan").removesuffix(".ply") or "scan"
+    filename, media_type = result_file(state)
     try:
         return await open_download(
-            store.job_dir(job_id) / jobfiles.RESULT, filename=f"{stem}.clean.ply"
+            store.job_dir(job_id) / jobfiles.RESULT, filename=filename, media_type=media_type
         )
     except FileNotFoundError:  # deleted between the lookup and the open
         raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
@@ -152,15 +162,16 @@ async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> Streaming
 @router.get(
     "/{job_id}/labels",
     operation_id="getJobLabels",
-    summary="Label per input point",
+    summary="Label and removal reason per input point",
     response_model=Labels,
     responses={
         200: {
             "content": {
                 NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
             },
-            "description": "JSON by default; a `(n,) uint8` .npy file with `format=npy` or "
-            f"`Accept: {NPY_MEDIA_TYPE}`.",
+            "description": "JSON by default (labels and reasons); a `(n,) uint8` .npy file "
+            f"with `format=npy` or `Accept: {NPY_MEDIA_TYPE}`: the labels, or the reasons "
+            "with `field=reasons`.",
         },
         **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
     },
@@ -174,24 +185,52 @@ async def get_labels(
         Literal["json", "npy"] | None,
         Query(description="Force the representation (overrides Accept)."),
     ] = None,
+    field: Annotated[
+        Literal["labels", "reasons"],
+        Query(description="Which array a .npy answer holds (JSON holds both)."),
+    ] = "labels",
 ) -> Response:
-    """One label per input point, in input order: 0 kept, 1 outlier, 2 invalid."""
+    """One label per input point, in input order (0 kept, 1 outlier, 2 invalid), and which
+    test removed it (0 none, 1 count test, 2 residual test, 3 invalid)."""
     _finished_job(store, owner, job_id)
-    path = store.job_dir(job_id) / jobfiles.LABELS
+    job_dir = store.job_dir(job_id)
     wants_npy = format == "npy" or (
         format is None and NPY_MEDIA_TYPE in request.headers.get("accept", "")
     )
-    try:
-        raw = await asyncio.to_thread(path.read_bytes)
-    except FileNotFoundError:  # deleted between the lookup and the read
-        raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
     if wants_npy:
-        return Response(raw, media_type=NPY_MEDIA_TYPE)
-    labels = np.load(io.BytesIO(raw), allow_pickle=False)
+        name = jobfiles.REASONS if field == "reasons" else jobfiles.LABELS
+        return Response(await _read_job_file(job_dir / name, job_id), media_type=NPY_MEDIA_TYPE)
+    labels = np.load(io.BytesIO(await _read_job_file(job_dir / jobfiles.LABELS, job_id)))
+    try:
+        raw_reasons = await _read_job_file(job_dir / jobfiles.REASONS, job_id)
+        reasons: list[int] | None = np.load(io.BytesIO(raw_reasons)).tolist()
+    except ServiceError:
+        if not job_dir.exists():
+            raise
+        reasons = None  # a job finished by a version that did not record them
     body = Labels(
-        job_id=job_id, count=int(labels.size), legend=LABEL_LEGEND, labels=labels.tolist()
+        job_id=job_id,
+        count=int(labels.size),
+        legend=LABEL_LEGEND,
+        labels=labels.tolist(),
+        reason_legend=REASON_LEGEND,
+        reasons=reasons,
     )
     return Response(body.model_dump_json(), media_type="application/json")
+
+
+async def _read_job_file(path: Path, job_id: str) -> bytes:
+    """A job file's bytes.
+
+    Raises
+    ------
+    ServiceError
+        ``unknown-job`` when it is gone (deleted between the lookup and the read).
+    """
+    try:
+        return await asyncio.to_thread(path.read_bytes)
+    except FileNotFoundError:
+        raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
 
 
 @router.delete(

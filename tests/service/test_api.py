@@ -66,7 +66,12 @@ async def test_create_returns_queued_job_with_location(client: httpx.AsyncClient
     body = r.json()
     assert r.headers["location"] == f"/v1/jobs/{body['id']}"
     assert body["status"] in ("queued", "running")
-    assert body["input"] == {"filename": "a.ply", "bytes": len(make_ply(seed=1)), "points": 410}
+    assert body["input"] == {
+        "filename": "a.ply",
+        "bytes": len(make_ply(seed=1)),
+        "format": "ply",
+        "points": 410,
+    }
     assert body["params"] == DenoiseParams().model_dump(mode="json")
     assert body["links"]["result"] == f"/v1/jobs/{body['id']}/result"
     assert len(body["id"]) == 22
@@ -175,7 +180,6 @@ async def test_blank_params_mean_defaults(client: httpx.AsyncClient) -> None:
 @pytest.mark.parametrize(
     ("ply", "line"),
     [
-        (b"hello world\n", 1),
         (b"ply\nformat ascii 1.0\nelement vertex many\nend_header\n", 3),
         (b"ply\nformat utf16 1.0\nelement vertex 3\nend_header\n", 2),
     ],
@@ -186,6 +190,16 @@ async def test_malformed_header_is_refused_at_upload(
     before = job_folders(data_dir)
     body = assert_problem(await client.post("/v1/jobs", files=upload(ply)), 422, "malformed-ply")
     assert body["line"] == line
+    assert job_folders(data_dir) == before
+
+
+async def test_no_known_format_is_refused_at_upload(
+    client: httpx.AsyncClient, data_dir: Path
+) -> None:
+    before = job_folders(data_dir)
+    r = await client.post("/v1/jobs", files=upload(b"hello world\n"))
+    body = assert_problem(r, 415, "unsupported-format")
+    assert "b'hello world\\n'" in body["detail"]  # what was seen
     assert job_folders(data_dir) == before
 
 
