@@ -23,7 +23,9 @@ class Problem(BaseModel):
 
     ``type`` is a stable relative URI ``/problems/<slug>``; ``GET /problems/<slug>`` describes
     it. Members beyond the standard five carry context: ``job_id``, ``errors`` (field errors),
-    and for malformed PLY files ``element``, ``line``, ``row``, ``property``, ``offset``.
+    for malformed PLY files ``element``, ``line``, ``row``, ``property``, ``offset``, for the
+    other formats ``format`` (and ``extra``, the pip extra, for ``format-not-installed``), and
+    for ``everything-removed`` the ``counts`` by reason.
     """
 
     model_config = ConfigDict(extra="allow")

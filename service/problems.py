@@ -90,7 +90,9 @@ _TYPES = [
     ProblemType("request-timeout", "Request timed out", 408,
                 "The client sent nothing for longer than the body timeout; nothing was kept."),
     ProblemType("too-many-points", "Too many points", 413,
-                "The PLY header declares more vertices than the service accepts (max_points)."),
+                "The scan holds more points than the service accepts (max_points): declared "
+                "by its PLY, LAS/LAZ or PCD header at upload, counted by the worker for E57 "
+                "and XYZ."),
     ProblemType("overloaded", "Service overloaded", 503,
                 "The job queue is full; retry after the number of seconds in Retry-After."),
     ProblemType("draining", "Service shutting down", 503,
@@ -101,7 +103,7 @@ _TYPES = [
                 "The data disk has less free space than the upload and its outputs need (or "
                 "filled up while the job wrote them). Nothing was kept; retry later."),
     ProblemType("over-memory-budget", "Job needs too much memory", 413,
-                "The memory this scan and these params need, estimated from the PLY header, "
+                "The memory this scan and these params need, estimated from its header, "
                 "exceeds a worker's budget (worker_memory_bytes). Send fewer points, a "
                 "smaller small_scale.k or fewer passes."),
     ProblemType("out-of-memory", "Job ran out of memory", 507,
