@@ -14,7 +14,8 @@ Parameters: ``--params P.json``, ``--paper`` and the same flags as ``denoise``. 
 come from ``SCANCLEAN_API_KEY``. Retries, back-off and idempotency: :mod:`scanclean.client`.
 
 Exit status: 0 every scan done; 1 a scan or a local file is bad (``malformed-ply``,
-``degenerate-input``, ``too-many-points``, ``upload-too-large``, unreadable input, unwritable
+``malformed-scan``, ``unsupported-format``, ``format-not-installed``, ``degenerate-input``,
+``everything-removed``, ``too-many-points``, ``upload-too-large``, unreadable input, unwritable
 output); 2 usage or parameters (``invalid-params``); 3 the API key was refused
 (``unauthorized``); 4 the service stayed unavailable (overloaded, draining, unreachable) past
 ``--max-wait``; 5 the job failed on the service (worker crash, timeout, internal error). With
@@ -50,6 +51,10 @@ _STATUS_OF_KIND = {
     "too-many-points": EXIT_DATA,
     "upload-too-large": EXIT_DATA,
     "unsupported-media-type": EXIT_DATA,
+    "unsupported-format": EXIT_DATA,
+    "format-not-installed": EXIT_DATA,
+    "malformed-scan": EXIT_DATA,
+    "everything-removed": EXIT_DATA,
     "invalid-params": EXIT_USAGE,
     "invalid-request": EXIT_USAGE,
     "idempotency-key-reused": EXIT_USAGE,

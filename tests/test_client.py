@@ -188,16 +188,20 @@ def test_a_wrong_key_is_exit_3_and_one_line(
 
 
 @pytest.mark.parametrize(
-    ("content", "where"),
+    ("content", "where", "kind"),
     [
-        (b"hello, not a ply\n", "at upload"),  # refused by the header check: 422
+        (b"hello, not a ply\n", "at upload", "unsupported-format"),  # no format: 415
+        (b"ply\nformat ascii 1.0\nelement vertex\nend_header\n", "at upload",
+         "malformed-ply"),  # refused by the header check: 422
         (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-         b"property float z\nend_header\n0 0 0\n1 1\n", "in the worker"),  # the job fails
+         b"property float z\nend_header\n0 0 0\n1 1\n", "in the worker",
+         "malformed-ply"),  # the job fails
     ],
 )  # fmt: skip
 def test_a_malformed_scan_is_exit_1_naming_the_problem(
     content: bytes,
     where: str,
+    kind: str,
     busy_server: LiveServer,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -209,7 +213,7 @@ def test_a_malformed_scan_is_exit_1_naming_the_problem(
     )
     assert code == 1, (where, err)
     (line,) = err.splitlines()
-    assert "malformed-ply: " in line, where
+    assert f"{kind}: " in line, where
 
 
 def test_invalid_params_are_exit_2(

@@ -17,6 +17,7 @@ const maxPoints = () => Number($("max-points").value);
 /** Problems about the uploaded file itself: shown next to the file control. */
 const SCAN_PROBLEMS = new Set([
   "malformed-ply", "too-many-points", "upload-too-large", "unsupported-media-type", "degenerate-input",
+  "malformed-scan", "unsupported-format", "format-not-installed", "everything-removed",
 ]);
 
 const state = {
