@@ -19,8 +19,10 @@ from _svc import REPO, LiveServer, assert_problem, live_server, make_ply, upload
 
 from scanclean.core.formats import MissingExtraError, read_cloud, write_cloud
 from scanclean.core.plyio import read_ply
-from scanclean.service import plyheader
+from scanclean.service import jobfiles, plyheader
+from scanclean.service.jobfiles import JobState
 from scanclean.service.problems import problem_from_core
+from scanclean.service.worker import MAX_POINTS_ENV, run_job
 
 SCENE_PCD = REPO.parent / "shared/data/scans/pcl_scenes/table_scene_mug_stereo_textured.pcd"
 #: Every ``_STRIDE``-th point of the 640 x 480 organised scene: ~4800 real points (NaNs too).
@@ -248,3 +250,43 @@ def test_missing_extra_is_refused_naming_it(
     )
     assert "scanclean[las]" in doc["detail"]
     json.dumps(doc)  # a document the worker can store
+
+
+def test_e57_in_gives_ply_out_and_the_points_counted_by_the_worker(
+    client: httpx.Client, tmp_path: Path
+) -> None:
+    import pye57
+
+    pts = read_ply(make_ply(400, outliers=10)).points().astype(np.float64)
+    path = tmp_path / "station.e57"
+    e57 = pye57.E57(str(path), mode="w")
+    e57.write_scan_raw(
+        {"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]},
+        name="station 1",
+    )
+    e57.close()
+    r = client.post("/v1/jobs", files=upload(path.read_bytes(), name="station.e57"))
+    assert r.status_code == 202, r.text
+    assert (r.json()["input"]["format"], r.json()["input"]["points"]) == ("e57", 0)  # undeclared
+    body = _wait(client, r.json()["id"])
+    assert body["status"] == "succeeded", body["error"]
+    assert body["input"]["points"] == 410
+    result = client.get(body["links"]["result"])
+    assert 'filename="station.clean.ply"' in result.headers["content-disposition"]
+    assert read_ply(result.content).vertex_count == body["stats"]["counts"]["kept"]
+
+
+def test_the_worker_caps_formats_that_declare_no_count(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pts = read_ply(make_ply(400, outliers=10)).points()
+    (tmp_path / jobfiles.INPUT).write_bytes("\n".join(f"{x} {y} {z}" for x, y, z in pts).encode())
+    (tmp_path / jobfiles.PARAMS).write_text("{}")
+    jobfiles.write_state(tmp_path, JobState(id="j" * 22, owner="", created_at=0, format="xyz"))
+    monkeypatch.setenv(MAX_POINTS_ENV, "409")
+    assert run_job(tmp_path) == "failed"
+    state = jobfiles.read_state(tmp_path)
+    assert state is not None
+    assert state.error is not None
+    assert (state.error["type"], state.error["points"]) == ("/problems/too-many-points", 410)
+    assert not (tmp_path / jobfiles.RESULT).exists()
