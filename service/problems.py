@@ -17,6 +17,7 @@ from scanclean.core.errors import (
     PlyFormatError,
     ScancleanError,
 )
+from scanclean.core.formats import CloudFormatError, MissingExtraError, UnknownFormatError
 
 #: Prefix of every problem ``type``.
 TYPE_PREFIX = "/problems/"
@@ -44,6 +45,19 @@ _TYPES = [
     ProblemType("malformed-ply", "Malformed PLY file", 422,
                 "The scan is not a PLY file the service can read; detail names the line, "
                 "element or property."),
+    ProblemType("malformed-scan", "Malformed scan file", 422,
+                "The scan is a LAS, LAZ, E57, PCD or XYZ file the service cannot read; "
+                "`format` names the format, detail what is wrong."),
+    ProblemType("unsupported-format", "Unsupported scan format", 415,
+                "The scan is of no format the service reads (PLY, LAS, LAZ, E57, PCD, XYZ); "
+                "detail shows the first bytes seen."),
+    ProblemType("format-not-installed", "Format support not installed", 415,
+                "The scan's format needs an optional extra the service was installed "
+                "without; `extra` names it (pip install 'scanclean[<extra>]')."),
+    ProblemType("everything-removed", "Every point was removed", 422,
+                "The job ran, but every point was removed and output.removed is 'drop', so "
+                "there is no result; `counts` gives the points removed by each test. Check "
+                "the scan's units and the params, or use output.removed='keep' to see them."),
     ProblemType("degenerate-input", "Cloud cannot be denoised", 422,
                 "The file is valid but the cloud cannot be processed as asked (no finite "
                 "point, fewer points than a stage needs)."),
@@ -76,7 +90,9 @@ _TYPES = [
     ProblemType("request-timeout", "Request timed out", 408,
                 "The client sent nothing for longer than the body timeout; nothing was kept."),
     ProblemType("too-many-points", "Too many points", 413,
-                "The PLY header declares more vertices than the service accepts (max_points)."),
+                "The scan holds more points than the service accepts (max_points): declared "
+                "by its PLY, LAS/LAZ or PCD header at upload, counted by the worker for E57 "
+                "and XYZ."),
     ProblemType("overloaded", "Service overloaded", 503,
                 "The job queue is full; retry after the number of seconds in Retry-After."),
     ProblemType("draining", "Service shutting down", 503,
@@ -87,7 +103,7 @@ _TYPES = [
                 "The data disk has less free space than the upload and its outputs need (or "
                 "filled up while the job wrote them). Nothing was kept; retry later."),
     ProblemType("over-memory-budget", "Job needs too much memory", 413,
-                "The memory this scan and these params need, estimated from the PLY header, "
+                "The memory this scan and these params need, estimated from its header, "
                 "exceeds a worker's budget (worker_memory_bytes). Send fewer points, a "
                 "smaller small_scale.k or fewer passes."),
     ProblemType("out-of-memory", "Job ran out of memory", 507,
@@ -160,6 +176,14 @@ def problem_from_core(exc: ScancleanError, *, job_id: str | None = None) -> dict
             row=exc.row,
             property=exc.prop,
             offset=exc.offset,
+        )
+    if isinstance(exc, UnknownFormatError):  # before CloudFormatError, its base
+        return problem("unsupported-format", str(exc), job_id=job_id)
+    if isinstance(exc, CloudFormatError):
+        return problem("malformed-scan", str(exc), job_id=job_id, format=exc.format)
+    if isinstance(exc, MissingExtraError):
+        return problem(
+            "format-not-installed", str(exc), job_id=job_id, format=exc.format, extra=exc.extra
         )
     if isinstance(exc, DegenerateInputError):
         return problem(
