@@ -1,9 +1,9 @@
 """``scanclean submit``: send scans to a ``scanclean serve`` and fetch the results.
 
 ``scanclean submit SCAN.ply --server URL [--api-key K] [-o CLEAN.ply] [--labels L.npy]``
-    One scan: upload, wait (progress on stderr), write the cleaned PLY (default
-    ``SCAN.clean.ply`` beside the scan) and, with ``--labels``, one label per input point as
-    ``.npy``.
+    One scan: upload, wait (progress on stderr), write the cleaned scan (default
+    ``SCAN.clean.<ext>`` beside the scan, in the scan's format; E57 gives PLY) and, with
+    ``--labels``, one label per input point as ``.npy``.
 ``scanclean submit A.ply B.ply 'scans/*.ply' folder/ --server URL [-o DIR] [--labels DIR]``
     Many scans (files, quoted globs, folders of ``*.ply``), at most ``--jobs`` in flight;
     ``-o`` and ``--labels`` then name folders.
@@ -146,12 +146,21 @@ def expand_scans(patterns: Iterable[str]) -> list[Path]:
     return list(found)
 
 
+def _clean_name(scan: Path) -> str:
+    """``<stem>.clean.<ext>``: the service answers in the scan's own format (E57 in PLY)."""
+    from scanclean.core.formats import format_of_path
+
+    fmt = format_of_path(scan)
+    suffix = scan.suffix.lower() if fmt is not None and fmt != "e57" else ".ply"
+    return f"{scan.stem}.clean{suffix}"
+
+
 def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_Task]:
     from scanclean.cli import CliError
 
     if len(scans) == 1 and not (output and Path(output).is_dir()):
         scan = scans[0]
-        out = Path(output) if output else scan.with_name(f"{scan.stem}.clean.ply")
+        out = Path(output) if output else scan.with_name(_clean_name(scan))
         return [_Task(scan, out, Path(labels) if labels else None)]
     for name, folder in (("-o", output), ("--labels", labels)):
         if folder is not None and not Path(folder).is_dir():
@@ -162,7 +171,7 @@ def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_T
     return [
         _Task(
             scan,
-            (Path(output) if output else scan.parent) / f"{scan.stem}.clean.ply",
+            (Path(output) if output else scan.parent) / _clean_name(scan),
             Path(labels) / f"{scan.stem}.labels.npy" if labels else None,
         )
         for scan in scans
