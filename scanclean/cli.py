@@ -238,9 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the input's format; E57 input gives PLY)"
     )  # fmt: skip
     den.add_argument(
-        "--noise-class", type=int, default=LOW_NOISE, metavar="N",
+        "--noise-class", type=int, metavar="N",
         help=f"LAS/LAZ output: ASPRS class of removed points kept with --keep-removed "
-        f"(default {LOW_NOISE} low noise; {HIGH_NOISE} high noise)",
+        f"(default output.las_noise_class, {LOW_NOISE} low noise; {HIGH_NOISE} high noise)",
     )  # fmt: skip
     den.add_argument("--example", action="store_true", help="use the bundled example scan")
     add_params_arguments(den)
@@ -330,8 +330,11 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     cloud, _ = _read(source)
     read_ms = _ms(clock)
 
+    # The flags win over the parameters (output.format, output.las_noise_class), as everywhere.
+    asked = args.format or (None if params.output.format == "same" else params.output.format)
+    noise_class = params.output.las_noise_class if args.noise_class is None else args.noise_class
     try:
-        fmt = output_format(cloud, args.format, path=None if is_stdio(target) else target)
+        fmt = output_format(cloud, asked, path=None if is_stdio(target) else target)
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from exc
 
@@ -359,7 +362,7 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     clock = time.perf_counter()
     try:
         buffer = io.BytesIO()
-        write_cloud(buffer, out, format=fmt, noise_class=args.noise_class)
+        write_cloud(buffer, out, format=fmt, noise_class=noise_class)
         write_output(target, buffer.getvalue())
     except (CloudFormatError, MissingExtraError) as exc:
         raise CliError(f"cannot write {target}: {exc}", EXIT_DATA) from exc

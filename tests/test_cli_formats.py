@@ -77,3 +77,17 @@ def test_everything_removed_exits_3_and_writes_nothing(
     assert code == EXIT_EMPTY, err
     assert "every point was removed" in err
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_the_output_parameters_choose_format_and_noise_class_too(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _las(source := tmp_path / "scan.las", rng)
+    (params := tmp_path / "p.json").write_text(
+        '{"output": {"format": "laz", "las_noise_class": 18, "removed": "keep"}}'
+    )
+    target = tmp_path / "clean.out"  # no extension: the parameters decide
+    assert main(["denoise", str(source), "-o", str(target), "--params", str(params), "-q"]) == 0
+    back = laspy.read(str(target))
+    assert back.header.are_points_compressed
+    assert set(np.unique(np.asarray(back.classification))) == {2, 18}
