@@ -526,10 +526,9 @@ def denoise_cloud(
         two added properties share a name.
     """
     params = params or DenoiseParams()
-    _output_names(cloud, params.output)  # a name clash fails before the work, not after
+    names = _output_names(cloud, params.output)  # a name clash fails before the work
     result = denoise(cloud.points(), params, progress=progress)
-    out = cloud_output(cloud, result, params.output)
-    return out, replace(result, output_names=_output_names(cloud, params.output))
+    return cloud_output(cloud, result, params.output), replace(result, output_names=names)
 
 
 def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> PlyCloud:
