@@ -357,12 +357,13 @@ class DaskExecutor:
                 key=f"scanclean-job-{job.job_id}", pure=False,
             )  # fmt: skip
         try:
+            deadline = start + self._timeout_s
             while not task.done():
                 if job.cancel_requested:
                     return Outcome("cancelled")
-                if time.monotonic() - start > self._timeout_s:
+                if time.monotonic() > deadline:
                     return Outcome("timed-out")
-                time.sleep(_POLL_S)
+                time.sleep(min(_POLL_S, max(deadline - time.monotonic(), 0.0) + 0.01))
             if task.status != "finished":
                 reason = task.exception() if task.status == "error" else task.status
                 _log_crash(job.job_dir, repr(reason))

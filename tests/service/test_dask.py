@@ -86,9 +86,10 @@ async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path
 
 
 async def test_cancel_and_timeout(cluster: str, tmp_path: Path) -> None:
-    ply = big_ply(30_000, seed=5)
+    # 60k points take seconds even on a warm worker; the limit is a small fraction of that.
+    ply = big_ply(60_000, seed=5)
     settings = settings_for(
-        tmp_path, dask_scheduler=cluster, job_timeout_s=0.5, max_upload_bytes=10**7,
+        tmp_path, dask_scheduler=cluster, job_timeout_s=0.15, max_upload_bytes=10**7,
         max_points=10**5,
     )  # fmt: skip
     async with running_app(settings) as (app, client):
