@@ -167,8 +167,8 @@ def source_format(cloud: PlyCloud) -> Format:
     las = get_record(cloud, "las")
     if las is not None:
         return "laz" if las.get("compressed") else "las"
-    pair: tuple[Format, ...] = ("e57", "pcd")
-    for fmt in pair:
+    recorded: tuple[Format, ...] = ("e57", "pcd", "xyz")
+    for fmt in recorded:
         if get_record(cloud, fmt) is not None:
             return fmt
     return "ply"

@@ -14,8 +14,10 @@ Reading
 
 Writing
 -------
-A ``# x y z ...`` header line, then one line per point, values separated by one space, each in
-the shortest form that reads back exactly. Other elements (faces) are not written.
+A ``# x y z ...`` header line, then one line per point, each value in the shortest form that
+reads back exactly. Values are separated as in the file the cloud was read from (its
+``scanclean.xyz`` record keeps the separator: a station's CSV comes back as CSV), else by one
+space. Other elements (faces) are not written.
 """
 
 from __future__ import annotations
@@ -28,12 +30,20 @@ from typing import IO, Any
 import numpy as np
 import numpy.typing as npt
 
-from scanclean.core.formats._common import CloudFormatError, cloud_from_columns, scalar_columns
+from scanclean.core.formats._common import (
+    CloudFormatError,
+    cloud_from_columns,
+    get_record,
+    scalar_columns,
+    with_record,
+)
 from scanclean.core.plyio import PlyCloud
 
 _SPLIT = re.compile(r"[\s,;]+")
 _ALIASES = {"r": "red", "g": "green", "b": "blue", "//x": "x"}
 _COLOURS = ("red", "green", "blue")
+#: Separators a written file may use (the ones the reader recognises).
+_SEPARATORS = (" ", ",", ";")
 
 
 def _fail(message: str) -> CloudFormatError:
@@ -130,7 +140,7 @@ def read_xyz(data: bytes) -> PlyCloud:
             columns[name] = column.astype(np.uint8)
         else:
             columns[name] = column.copy()
-    return cloud_from_columns(columns)
+    return with_record(cloud_from_columns(columns), "xyz", {"separator": delimiter or " "})
 
 
 def _last_comment(lines: list[str]) -> list[str] | None:
@@ -162,19 +172,23 @@ def _default_names(table: npt.NDArray[np.float64]) -> list[str]:
 
 
 def write_xyz(target: IO[bytes], cloud: PlyCloud) -> None:
-    """Write ``cloud`` as space-separated text with a ``# names`` header line."""
+    """Write ``cloud`` as text with a ``# names`` header line, separated as it was read."""
+    record = get_record(cloud, "xyz") or {}
+    separator = record.get("separator", " ")
+    if separator not in _SEPARATORS:
+        separator = " "  # a hand-edited record must not corrupt the file
     columns = scalar_columns(cloud, format="xyz")
-    target.write(("# " + " ".join(columns) + "\n").encode("utf-8"))
-    target.write(text_rows(list(columns.values())).encode("ascii"))
+    target.write(("# " + separator.join(columns) + "\n").encode("utf-8"))
+    target.write(text_rows(list(columns.values()), separator).encode("ascii"))
 
 
-def text_rows(values: list[npt.NDArray[Any]]) -> str:
-    """Rows of ``values`` (``k`` arrays of ``(n,)``), space-separated, ``\\n``-terminated, each
-    value in the shortest decimal form that reads back exactly in its dtype."""
+def text_rows(values: list[npt.NDArray[Any]], separator: str = " ") -> str:
+    """Rows of ``values`` (``k`` arrays of ``(n,)``) joined by ``separator``, ``\\n``-terminated,
+    each value in the shortest decimal form that reads back exactly in its dtype."""
     if not values or not len(values[0]):
         return ""
     strings = [_strings(v) for v in values]
-    return "\n".join(map(" ".join, zip(*strings, strict=True))) + "\n"
+    return "\n".join(map(separator.join, zip(*strings, strict=True))) + "\n"
 
 
 def _strings(values: npt.NDArray[Any]) -> list[str]:

@@ -21,6 +21,7 @@ from scanclean.core.formats import (
     format_of_media_type,
     output_format,
     read_cloud,
+    source_format,
     write_cloud,
 )
 from scanclean.core.formats._common import get_record
@@ -388,3 +389,21 @@ def test_an_implausible_compressed_size_is_refused_before_allocating() -> None:
     body = struct.pack("<II", 16, size) + bytes(16)
     with pytest.raises(CloudFormatError, match=r"binary_compressed sizes do not match"):
         read_cloud(header + b"DATA binary_compressed\n" + body)
+
+
+@pytest.mark.parametrize("separator", [",", ";", " "])
+def test_a_text_scan_is_written_back_as_it_came(separator: str) -> None:
+    # A station's CSV cleaned without naming a format comes back as the same kind of text.
+    text = separator.join(["x", "y", "z", "intensity"]) + "\n1.5{0}2{0}3{0}7\n4{0}5{0}6.25{0}8\n"
+    cloud = read_cloud(text.format(separator).encode())
+    assert source_format(cloud) == "xyz"
+    assert output_format(cloud) == "xyz"
+    buffer = io.BytesIO()
+    assert write_cloud(buffer, cloud) == "xyz"
+    lines = buffer.getvalue().decode().splitlines()
+    assert lines[0] == "# " + separator.join(["x", "y", "z", "intensity"])
+    assert lines[1:] == [
+        separator.join(["1.5", "2.0", "3.0", "7.0"]),
+        separator.join(["4.0", "5.0", "6.25", "8.0"]),
+    ]
+    np.testing.assert_array_equal(read_cloud(buffer.getvalue()).points(), cloud.points())
