@@ -564,3 +564,191 @@ def face_residuals(  # type: ignore[no-untyped-def]
             best = min(best, _plane_offset(original[i], surface, idx[i], other, n_other))
         out[i] = best
     return out
+
+
+@njit(cache=True, inline="always")
+def _cell_of(x, origin, inv, size):  # type: ignore[no-untyped-def]
+    """Cell index along one axis, clipped to [0, size − 1] (NaN-safe: NaN goes to 0)."""
+    f = (x - origin) * inv
+    if not f >= 0.0:
+        return 0
+    if f >= size - 1:
+        return size - 1
+    return int(f)
+
+
+@njit(cache=True)
+def _select(d, j, m, kth):  # type: ignore[no-untyped-def]
+    """Quickselect in place over the first m entries (Hoare partition, median-of-three pivot):
+    afterwards d[kth] is the (kth+1)-th smallest, d[:kth] ≤ d[kth] ≤ d[kth+1:m]; j follows d.
+
+    numba's np.partition and np.argsort cost 4× and 15× as much on these short arrays."""
+    lo, hi = 0, m - 1
+    while hi > lo:
+        mid = (lo + hi) // 2
+        a, b, c = d[lo], d[mid], d[hi]
+        pivot = max(min(a, b), min(max(a, b), c))
+        i, e = lo, hi
+        while i <= e:
+            while d[i] < pivot:
+                i += 1
+            while d[e] > pivot:
+                e -= 1
+            if i <= e:
+                d[i], d[e] = d[e], d[i]
+                j[i], j[e] = j[e], j[i]
+                i += 1
+                e -= 1
+        if kth <= e:
+            hi = e
+        elif kth >= i:
+            lo = i
+        else:
+            return
+
+
+@njit(cache=True)
+def _sort_head(d, j, m):  # type: ignore[no-untyped-def]
+    """Insertion sort of the first m entries of d (j follows; equal entries keep their order)."""
+    for a in range(1, m):
+        key, kj = d[a], j[a]
+        b = a - 1
+        while b >= 0 and d[b] > key:
+            d[b + 1] = d[b]
+            j[b + 1] = j[b]
+            b -= 1
+        d[b + 1] = key
+        j[b + 1] = kj
+
+
+@njit(parallel=True, cache=True)
+def grid_knn(points, queries, own, k, origin, cell, dims, order, starts, first_ring, max_cells, max_candidates):  # type: ignore[no-untyped-def]
+    """Exact k nearest ``points`` of every query from a uniform cell grid (see core.neighbors).
+
+    ``order`` lists the points cell by cell, cell ``c = (x·dims[1] + y)·dims[2] + z`` holding
+    ``order[starts[c]:starts[c + 1]]`` (so a column of cells along z is one slice); points
+    outside the grid sit in its border cells. The candidates are the points of the block of
+    cells within Chebyshev radius r of the query's cell, r = first_ring, first_ring + 1, … until the k-th distance
+    is within the distance to the cells outside the block (exact). ``own[s] ≥ 0`` puts that
+    point first at distance 0 (the query itself). Returns (dist (q,k) float64, idx (q,k) int32,
+    failed (q,) bool): rows whose block would exceed ``max_cells`` cells or ``max_candidates``
+    points are left to the caller.
+    Neighbours at equal distances come in the grid's order (deterministic).
+    """
+    q = queries.shape[0]
+    dist = np.empty((q, k))
+    idx = np.empty((q, k), np.int32)
+    failed = np.zeros(q, np.bool_)
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    inv = 1.0 / cell
+    for s in prange(q):
+        me = own[s]
+        # The query itself (when it is one of the points) comes first; the search finds the rest.
+        first = 1 if me >= 0 else 0
+        cap = k - first
+        qx, qy, qz = queries[s, 0], queries[s, 1], queries[s, 2]
+        cx = _cell_of(qx, origin[0], inv, nx)
+        cy = _cell_of(qy, origin[1], inv, ny)
+        cz = _cell_of(qz, origin[2], inv, nz)
+        if first:
+            dist[s, 0] = 0.0
+            idx[s, 0] = me
+        r = first_ring
+        while cap > 0:
+            xlo, xhi = max(cx - r, 0), min(cx + r, nx - 1)
+            ylo, yhi = max(cy - r, 0), min(cy + r, ny - 1)
+            zlo, zhi = max(cz - r, 0), min(cz + r, nz - 1)
+            # Distance from the query to the nearest cell outside the block (none beyond a
+            # border of the grid).
+            bound = np.inf
+            if xlo > 0:
+                bound = min(bound, qx - (origin[0] + xlo * cell))
+            if xhi < nx - 1:
+                bound = min(bound, origin[0] + (xhi + 1) * cell - qx)
+            if ylo > 0:
+                bound = min(bound, qy - (origin[1] + ylo * cell))
+            if yhi < ny - 1:
+                bound = min(bound, origin[1] + (yhi + 1) * cell - qy)
+            if zlo > 0:
+                bound = min(bound, qz - (origin[2] + zlo * cell))
+            if zhi < nz - 1:
+                bound = min(bound, origin[2] + (zhi + 1) * cell - qz)
+            bound2 = max(bound, 0.0) ** 2
+            total = 0
+            for x in range(xlo, xhi + 1):
+                for y in range(ylo, yhi + 1):
+                    col = (x * ny + y) * nz
+                    total += starts[col + zhi + 1] - starts[col + zlo]
+            if total > max_candidates:
+                failed[s] = True
+                break
+            cand_d = np.empty(total)
+            cand_j = np.empty(total, np.int64)
+            cand_b = np.empty(total, np.int64)
+            sort_d = np.empty(total)
+            sort_j = np.empty(total, np.int64)
+            m = 0
+            for x in range(xlo, xhi + 1):
+                for y in range(ylo, yhi + 1):
+                    col = (x * ny + y) * nz
+                    for t in range(starts[col + zlo], starts[col + zhi + 1]):
+                        j = order[t]
+                        if j == me:
+                            continue
+                        dx = points[j, 0] - qx
+                        dy = points[j, 1] - qy
+                        dz = points[j, 2] - qz
+                        cand_d[m] = dx * dx + dy * dy + dz * dz
+                        cand_j[m] = j
+                        m += 1
+            # Bucket the candidates by squared distance, in 2·cap equal bins of [0, bound²)
+            # (a surface puts about as many points in each) plus one for the rest; the k
+            # nearest are then the first buckets, sorted within (a counting sort, no
+            # branches to mispredict).
+            full = bound == np.inf
+            if full:
+                bound2 = 0.0
+                for t in range(m):
+                    bound2 = max(bound2, cand_d[t])
+                bound2 = bound2 * 1.0001 + 1e-300
+            nb = 2 * cap
+            scale = nb / bound2 if bound2 > 0.0 else 0.0
+            count = np.zeros(nb + 2, np.int64)
+            for t in range(m):
+                b = min(int(cand_d[t] * scale), nb) if cand_d[t] < bound2 else nb
+                cand_b[t] = b
+                count[b + 1] += 1
+            inside = m - count[nb + 1]
+            if inside >= cap or full or (
+                (xhi - xlo + 1) * (yhi - ylo + 1) * (zhi - zlo + 1) > max_cells
+            ):
+                failed[s] = inside < cap and not full
+                for b in range(nb + 1):
+                    count[b + 1] += count[b]
+                for t in range(m):
+                    b = cand_b[t]
+                    sort_d[count[b]] = cand_d[t]
+                    sort_j[count[b]] = cand_j[t]
+                    count[b] += 1
+                # Buckets up to the one holding the cap-th nearest, sorted (few inversions).
+                end = min(m, cap)
+                while end < m and sort_d[end] < bound2 and int(sort_d[end] * scale) == int(
+                    sort_d[end - 1] * scale
+                ):
+                    end += 1
+                if end > 2 * cap:
+                    # A crowded bucket (a cloud far denser here than the grid expects): select
+                    # first, so the sort stays O(cap²).
+                    _select(sort_d, sort_j, end, cap - 1)
+                    end = cap
+                _sort_head(sort_d, sort_j, end)
+                for t in range(cap):
+                    if t < min(m, inside if not full else m):
+                        dist[s, first + t] = math.sqrt(sort_d[t])
+                        idx[s, first + t] = sort_j[t]
+                    else:
+                        dist[s, first + t] = np.inf
+                        idx[s, first + t] = points.shape[0]
+                break
+            r += 1
+    return dist, idx, failed

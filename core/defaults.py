@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from scanclean.core._types import Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
-from scanclean.core.neighbors import NeighborIndex, knn
+from scanclean.core.neighbors import NeighborIndex, build_grid, build_tree, grid_knn, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 from scanclean.core.trilateral import offset_spread
 
@@ -60,14 +60,16 @@ def _no_spacing(points: Points) -> DegenerateInputError:
     )
 
 
-def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
+def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, float]:
     """Median spacing s̄, noise level σ̂ and median 12-neighbour radius of a cloud.
 
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-        Finite points, n ≥ MIN_POINTS; ``tree`` is built over them.
-    tree : cKDTree
+        Finite points, n ≥ MIN_POINTS.
+    tree : cKDTree, optional
+        A kd-tree over ``points``, used where the neighbour grid declines the cloud
+        (:func:`core.neighbors.build_grid`); built when needed.
 
     Returns
     -------
@@ -100,7 +102,12 @@ def measure_scale(points: Points, tree: cKDTree) -> tuple[Scale, float]:
         core_extent = float(np.max(hi - lo))
     if core_extent > 0 and not _EXTENT_RANGE[0] <= core_extent <= _EXTENT_RANGE[1]:
         raise _no_spacing(points)
-    dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
+    grid = build_grid(points, _SCALE_K[-1] + 1)
+    if grid is not None:
+        own = np.arange(0, len(points), stride, dtype=np.int64)
+        dist, idx = grid_knn(grid, sample, _SCALE_K[-1] + 1, own)
+    else:
+        dist, idx = knn(tree if tree is not None else build_tree(points), sample, _SCALE_K[-1] + 1)
     # Distances to a point near the float64 limit overflow, and the tree reports such
     # neighbours as missing (index n): they stand for the query itself (column 0), at inf.
     missing = idx >= len(points)

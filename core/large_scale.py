@@ -31,7 +31,7 @@ from scanclean.core._kernels import face_residuals
 from scanclean.core._types import Counts, Floats, Mask, Normals, Points
 from scanclean.core.features import local_frames
 from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
-from scanclean.core.neighbors import NeighborIndex, chunks, knn
+from scanclean.core.neighbors import NeighborIndex, chunks, self_knn
 
 #: Spheres per FCM batch: bounds the (b, K, 3) gathers to tens of MB.
 _FCM_CHUNK = 65_536
@@ -78,7 +78,7 @@ class LargeScaleResult:
 
 def remove_large_scale_noise(
     points: Points,
-    tree: cKDTree,
+    tree: cKDTree | None,
     *,
     radius: float,
     min_neighbors: int | None,
@@ -98,8 +98,10 @@ def remove_large_scale_noise(
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-        Finite input points; ``tree`` is built over them.
-    tree : cKDTree
+        Finite input points.
+    tree : cKDTree or None
+        A kd-tree over ``points``, used where the neighbour grid declines the cloud
+        (:func:`core.neighbors.self_knn`); None builds one if needed.
     radius : float
         Sphere radius r (cloud units).
     min_neighbors : int or None
@@ -132,7 +134,7 @@ def remove_large_scale_noise(
     sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
     """
     report = progress or (lambda fraction: None)
-    dist, idx = knn(tree, points, SPHERE_CAP)
+    dist, idx = self_knn(points, SPHERE_CAP, tree)
     # Distances to a point near the float64 limit (1e308) overflow to inf, and the tree reports
     # such neighbours as missing (index n). Point those slots at the point itself (their
     # distance stays inf, so they are never inside a sphere); a point with no finite

@@ -52,7 +52,7 @@ from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, orient_outward
 from scanclean.core.large_scale import SPHERE_CAP, remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
-from scanclean.core.neighbors import NeighborIndex, build_tree, knn
+from scanclean.core.neighbors import NeighborIndex, build_tree, knn, self_knn
 from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
 from scanclean.core.plyio import PlyCloud
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
@@ -206,7 +206,9 @@ def denoise(
     # 2. Measure; resolve the defaults that depend only on the input. A tile of a tiled run
     # (core.tiling) comes with parameters resolved on the whole cloud, and keeps them.
     report("scale", 0.0)
-    tree = build_tree(work)  # serves the measurement and stage 1 (same points)
+    # The neighbour queries of the measurement and of stage 1 run on a grid
+    # (core.neighbors.self_knn), which builds a kd-tree only for clouds it declines.
+    tree = None
     report("scale", 0.3)
     if isinstance(params, ResolvedParams):
         resolved = params
@@ -386,7 +388,7 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
 
 def _stage_one(
     points: Points,
-    tree: cKDTree,
+    tree: cKDTree | None,
     resolved: ResolvedParams,
     progress: Callable[[float], None] | None = None,
 ) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams, Counts]:
@@ -432,7 +434,7 @@ def _stage_two(
     # about the noise level, far less than the neighbourhood radius, so the k nearest barely
     # change while a new query would cost as much as the rest of the pass.
     report("small_scale", 0.0)
-    dist, idx = knn(build_tree(points), points, ss.k)
+    dist, idx = self_knn(points, ss.k)
     assert ss.passes is not None  # filled by resolve_params
     # Each pass is a 1/passes share of the stage: neighbours (first pass) and normals, mean
     # shift, segmentation and the filter at roughly their share of the time.
