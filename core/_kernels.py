@@ -622,18 +622,31 @@ def _sort_head(d, j, m):  # type: ignore[no-untyped-def]
 
 
 @njit(parallel=True, cache=True)
-def grid_knn(points, queries, own, k, origin, cell, dims, order, starts, first_ring, max_cells, max_candidates):  # type: ignore[no-untyped-def]
+def grid_knn(  # type: ignore[no-untyped-def]
+    points,
+    queries,
+    own,
+    k,
+    origin,
+    cell,
+    dims,
+    order,
+    starts,
+    first_ring,
+    max_cells,
+    max_candidates,
+):
     """Exact k nearest ``points`` of every query from a uniform cell grid (see core.neighbors).
 
     ``order`` lists the points cell by cell, cell ``c = (x·dims[1] + y)·dims[2] + z`` holding
     ``order[starts[c]:starts[c + 1]]`` (so a column of cells along z is one slice); points
     outside the grid sit in its border cells. The candidates are the points of the block of
-    cells within Chebyshev radius r of the query's cell, r = first_ring, first_ring + 1, … until the k-th distance
-    is within the distance to the cells outside the block (exact). ``own[s] ≥ 0`` puts that
-    point first at distance 0 (the query itself). Returns (dist (q,k) float64, idx (q,k) int32,
-    failed (q,) bool): rows whose block would exceed ``max_cells`` cells or ``max_candidates``
-    points are left to the caller.
-    Neighbours at equal distances come in the grid's order (deterministic).
+    cells within Chebyshev radius r of the query's cell, r = first_ring, first_ring + 1, …
+    until the k-th distance is within the distance to the cells outside the block (exact).
+    ``own[s] ≥ 0`` puts that point first at distance 0 (the query itself). Returns (dist (q,k)
+    float64, idx (q,k) int32, failed (q,) bool): rows whose block would exceed ``max_cells``
+    cells or ``max_candidates`` points are left to the caller. Neighbours at equal distances
+    come in the grid's order (deterministic).
     """
     q = queries.shape[0]
     dist = np.empty((q, k))
@@ -719,8 +732,10 @@ def grid_knn(points, queries, own, k, origin, cell, dims, order, starts, first_r
                 cand_b[t] = b
                 count[b + 1] += 1
             inside = m - count[nb + 1]
-            if inside >= cap or full or (
-                (xhi - xlo + 1) * (yhi - ylo + 1) * (zhi - zlo + 1) > max_cells
+            if (
+                inside >= cap
+                or full
+                or ((xhi - xlo + 1) * (yhi - ylo + 1) * (zhi - zlo + 1) > max_cells)
             ):
                 failed[s] = inside < cap and not full
                 for b in range(nb + 1):
@@ -732,8 +747,10 @@ def grid_knn(points, queries, own, k, origin, cell, dims, order, starts, first_r
                     count[b] += 1
                 # Buckets up to the one holding the cap-th nearest, sorted (few inversions).
                 end = min(m, cap)
-                while end < m and sort_d[end] < bound2 and int(sort_d[end] * scale) == int(
-                    sort_d[end - 1] * scale
+                while (
+                    end < m
+                    and sort_d[end] < bound2
+                    and int(sort_d[end] * scale) == int(sort_d[end - 1] * scale)
                 ):
                     end += 1
                 if end > 2 * cap:

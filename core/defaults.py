@@ -104,8 +104,8 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         raise _no_spacing(points)
     grid = build_grid(points, _SCALE_K[-1] + 1)
     if grid is not None:
-        own = np.arange(0, len(points), stride, dtype=np.int64)
-        dist, idx = grid_knn(grid, sample, _SCALE_K[-1] + 1, own)
+        rows = np.arange(0, len(points), stride, dtype=np.int64)
+        dist, idx = grid_knn(grid, sample, _SCALE_K[-1] + 1, rows)
     else:
         dist, idx = knn(tree if tree is not None else build_tree(points), sample, _SCALE_K[-1] + 1)
     # Distances to a point near the float64 limit overflow, and the tree reports such

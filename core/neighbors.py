@@ -244,9 +244,7 @@ def _self_first(
     return dist, idx
 
 
-def self_knn(
-    points: Points, k: int, tree: cKDTree | None = None
-) -> tuple[Floats, NeighborIndex]:
+def self_knn(points: Points, k: int, tree: cKDTree | None = None) -> tuple[Floats, NeighborIndex]:
     """The ``k`` nearest neighbours of every point among ``points``, itself in column 0.
 
     A grid query (:func:`grid_knn`, compiled, several times faster than the kd-tree at
