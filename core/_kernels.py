@@ -162,6 +162,14 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
     inv_n2 = 1.0 / (h_n * h_n)
     inv_k2 = 1.0 / (h_k * h_k)
     for i in prange(n):
+        # The neighbours' data, gathered once into one contiguous block: every iteration then
+        # reads L1-resident memory instead of seven scattered loads per neighbour.
+        nb = np.empty((k, 7))
+        for s in range(k):
+            j = idx[i, s]
+            nb[s, 0], nb[s, 1], nb[s, 2] = points[j, 0], points[j, 1], points[j, 2]
+            nb[s, 3], nb[s, 4], nb[s, 5] = normals[j, 0], normals[j, 1], normals[j, 2]
+            nb[s, 6] = curvature[j]
         yx, yy, yz = points[i, 0], points[i, 1], points[i, 2]
         nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
         yk = curvature[i]
@@ -171,28 +179,29 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
             tx = ty = tz = 0.0
             sk = 0.0
             for s in range(k):
-                j = idx[i, s]
-                dx = points[j, 0] - yx
-                dy = points[j, 1] - yy
-                dz = points[j, 2] - yz
+                px, py, pz = nb[s, 0], nb[s, 1], nb[s, 2]
+                dx = px - yx
+                dy = py - yy
+                dz = pz - yz
                 if dx * dx + dy * dy + dz * dz > h_s2:
                     continue
-                dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
+                mx, my, mz = nb[s, 3], nb[s, 4], nb[s, 5]
+                dot = mx * nx + my * ny + mz * nz
                 dn2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2
-                dk = curvature[j] - yk
+                dk = nb[s, 6] - yk
                 r2 = dn2 + dk * dk * inv_k2
                 w = math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
                 if w == 0.0:
                     continue
                 sgn = w if dot >= 0.0 else -w
                 sw += w
-                sx += w * points[j, 0]
-                sy += w * points[j, 1]
-                sz += w * points[j, 2]
-                tx += sgn * normals[j, 0]
-                ty += sgn * normals[j, 1]
-                tz += sgn * normals[j, 2]
-                sk += w * curvature[j]
+                sx += w * px
+                sy += w * py
+                sz += w * pz
+                tx += sgn * mx
+                ty += sgn * my
+                tz += sgn * mz
+                sk += w * nb[s, 6]
             if sw == 0.0:
                 break
             ox, oy, oz = sx / sw, sy / sw, sz / sw
