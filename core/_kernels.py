@@ -630,38 +630,41 @@ def _sort_head(d, j, m):  # type: ignore[no-untyped-def]
         j[b + 1] = kj
 
 
+@njit(cache=True, inline="always")
+def _lower_bound(values, lo, hi, x):  # type: ignore[no-untyped-def]
+    """First position in [lo, hi) of the ascending ``values`` whose value is ≥ x."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if values[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @njit(parallel=True, cache=True)
 def grid_knn(  # type: ignore[no-untyped-def]
-    points,
-    queries,
-    own,
-    k,
-    origin,
-    cell,
-    dims,
-    order,
-    starts,
-    first_ring,
-    max_cells,
-    max_candidates,
+    points, queries, own, k, origin, cell, dims, order, zcell, starts, first_ring, limits
 ):
     """Exact k nearest ``points`` of every query from a uniform cell grid (see core.neighbors).
 
-    ``order`` lists the points cell by cell, cell ``c = (x·dims[1] + y)·dims[2] + z`` holding
-    ``order[starts[c]:starts[c + 1]]`` (so a column of cells along z is one slice); points
-    outside the grid sit in its border cells. The candidates are the points of the block of
-    cells within Chebyshev radius r of the query's cell, r = first_ring, first_ring + 1, …
-    until the k-th distance is within the distance to the cells outside the block (exact).
-    ``own[s] ≥ 0`` puts that point first at distance 0 (the query itself). Returns (dist (q,k)
-    float64, idx (q,k) int32, failed (q,) bool): rows whose block would exceed ``max_cells``
-    cells or ``max_candidates`` points are left to the caller. Neighbours at equal distances
-    come in the grid's order (deterministic).
+    Cells form columns along z: column ``c = x·dims[1] + y`` holds ``order[starts[c]:
+    starts[c + 1]]``, sorted by their z cell ``zcell`` (so a run of cells along z is one slice,
+    found by binary search, and only the x–y columns need an array: a million-point surface
+    needs about 10⁵ of them). Points outside the grid sit in its border cells. The candidates
+    are the points of the block of cells within Chebyshev radius r of the query's cell,
+    r = first_ring, first_ring + 1, … until the k-th distance is within the distance to the
+    cells outside the block (exact). ``own[s] ≥ 0`` puts that point first at distance 0 (the
+    query itself). ``limits`` = (cells, candidates): rows whose block would exceed either are
+    marked failed and left to the caller. Returns (dist (q,k) float64, idx (q,k) int32,
+    failed (q,) bool); neighbours at equal distances come in the grid's order (deterministic).
     """
     q = queries.shape[0]
     dist = np.empty((q, k))
     idx = np.empty((q, k), np.int32)
     failed = np.zeros(q, np.bool_)
     nx, ny, nz = dims[0], dims[1], dims[2]
+    max_cells, max_candidates = limits[0], limits[1]
     inv = 1.0 / cell
     for s in prange(q):
         me = own[s]
@@ -696,11 +699,20 @@ def grid_knn(  # type: ignore[no-untyped-def]
             if zhi < nz - 1:
                 bound = min(bound, origin[2] + (zhi + 1) * cell - qz)
             bound2 = max(bound, 0.0) ** 2
+            # The block's slice of every column.
+            ncol = (xhi - xlo + 1) * (yhi - ylo + 1)
+            run_lo = np.empty(ncol, np.int64)
+            run_hi = np.empty(ncol, np.int64)
             total = 0
+            u = 0
             for x in range(xlo, xhi + 1):
                 for y in range(ylo, yhi + 1):
-                    col = (x * ny + y) * nz
-                    total += starts[col + zhi + 1] - starts[col + zlo]
+                    c = x * ny + y
+                    a = _lower_bound(zcell, starts[c], starts[c + 1], zlo)
+                    b = _lower_bound(zcell, a, starts[c + 1], zhi + 1)
+                    run_lo[u], run_hi[u] = a, b
+                    total += b - a
+                    u += 1
             if total > max_candidates:
                 failed[s] = True
                 break
@@ -710,19 +722,17 @@ def grid_knn(  # type: ignore[no-untyped-def]
             sort_d = np.empty(total)
             sort_j = np.empty(total, np.int64)
             m = 0
-            for x in range(xlo, xhi + 1):
-                for y in range(ylo, yhi + 1):
-                    col = (x * ny + y) * nz
-                    for t in range(starts[col + zlo], starts[col + zhi + 1]):
-                        j = order[t]
-                        if j == me:
-                            continue
-                        dx = points[j, 0] - qx
-                        dy = points[j, 1] - qy
-                        dz = points[j, 2] - qz
-                        cand_d[m] = dx * dx + dy * dy + dz * dz
-                        cand_j[m] = j
-                        m += 1
+            for u in range(ncol):
+                for t in range(run_lo[u], run_hi[u]):
+                    j = order[t]
+                    if j == me:
+                        continue
+                    dx = points[j, 0] - qx
+                    dy = points[j, 1] - qy
+                    dz = points[j, 2] - qz
+                    cand_d[m] = dx * dx + dy * dy + dz * dz
+                    cand_j[m] = j
+                    m += 1
             # Bucket the candidates by squared distance, in 2·cap equal bins of [0, bound²)
             # (a surface puts about as many points in each) plus one for the rest; the k
             # nearest are then the first buckets, sorted within (a counting sort, no
@@ -778,3 +788,37 @@ def grid_knn(  # type: ignore[no-untyped-def]
                 break
             r += 1
     return dist, idx, failed
+
+
+@njit(parallel=True, cache=True)
+def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
+    """(n,) median of values[idx[i, start:stop]] for every row i, equal to numpy's median
+    (the middle order statistic, or the mean of the two middle ones; NaN if any is NaN).
+
+    numpy's ``median(values[idx], axis=1)`` gathers an (n, k) array and partitions each row
+    through a generic path: 1.7 s for a million rows of 63 (this kernel: a few per cent)."""
+    n = idx.shape[0]
+    m = stop - start
+    out = np.empty(n)
+    for i in prange(n):
+        buf = np.empty(m)
+        pos = np.empty(m, np.int64)
+        nan = False
+        for t in range(m):
+            v = values[idx[i, start + t]]
+            nan = nan or v != v
+            buf[t] = v
+        if nan or m == 0:
+            out[i] = np.nan
+            continue
+        half = m // 2
+        _select(buf, pos, m, half)
+        hi = buf[half]
+        if m % 2:
+            out[i] = hi
+        else:
+            lo = buf[0]
+            for t in range(1, half):
+                lo = max(lo, buf[t])
+            out[i] = (lo + hi) / 2.0
+    return out

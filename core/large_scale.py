@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scanclean.core._kernels import face_residuals
+from scanclean.core._kernels import face_residuals, row_median
 from scanclean.core._types import Counts, Floats, Mask, Normals, Points
 from scanclean.core.features import local_frames
 from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
@@ -150,7 +150,7 @@ def remove_large_scale_noise(
         # nearest neighbours — but only where the neighbourhood is a piece of surface (flat
         # PCA): a sparse cloud of stray points is as thin, yet volumetric, and keeps r.
         nearest = dist[:, 1]
-        local = np.median(nearest[idx[:, 1 : _LOCAL + 1]], axis=1)
+        local = row_median(nearest, idx, 1, min(_LOCAL + 1, idx.shape[1]))
         # A ramp rather than a cut, so that rounding cannot flip a point's sphere.
         curvature = local_frames(points, idx[:, : _LOCAL_PCA + 1]).curvature
         flat = np.clip((_FLAT[1] - curvature) / (_FLAT[1] - _FLAT[0]), 0.0, 1.0)
@@ -252,7 +252,7 @@ def surface_outliers(
     # The noise level where each point is: real scans are noisier in some parts than in others
     # (a stereo scan's depth noise grows with the square of the distance), so the cloud-wide
     # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
-    local = _MAD_TO_SIGMA * np.median(residual[idx[:, 1:]], axis=1)
+    local = _MAD_TO_SIGMA * row_median(residual, np.ascontiguousarray(idx), 1, idx.shape[1])
     limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
     if progress is not None:
         progress(0.5)

@@ -90,8 +90,8 @@ _CELL_FACTOR = 0.5
 #: The first block searched reaches this many estimated k-th neighbour distances past the
 #: query's cell, so that it nearly always holds the k nearest (a second block costs as much).
 _FIRST_REACH = 1.0
-#: At most this many cells per point (empty space around sparse strays costs memory only).
-_CELLS_PER_POINT = 4
+#: At most this many x–y columns of cells per point.
+_COLUMNS_PER_POINT = 4
 #: A query that would visit more cells than this (a stray far from the cloud) is answered by
 #: the kd-tree instead.
 _MAX_CELLS = 4_096
@@ -107,6 +107,9 @@ _MAX_COORD = 1e100
 class Grid:
     """A uniform cell grid over ``points`` for exact k-nearest queries (:func:`grid_knn`).
 
+    Only the x–y columns of cells have an array (``starts``); within a column the points are
+    sorted by their z cell, so memory grows with the surface, not the bounding volume.
+
     Attributes
     ----------
     points : (n, 3) float64 ndarray
@@ -117,9 +120,11 @@ class Grid:
     dims : (3,) int64 ndarray
         Cells per axis; points outside the grid belong to its border cells.
     order : (n,) int32 ndarray
-        Point indices cell by cell.
-    starts : (cells + 1,) int64 ndarray
-        Cell ``c`` holds ``order[starts[c]:starts[c + 1]]``.
+        Point indices column by column, by z cell within a column.
+    zcell : (n,) int64 ndarray
+        The z cell of each entry of ``order``.
+    starts : (nx · ny + 1,) int64 ndarray
+        Column ``x · ny + y`` holds ``order[starts[c]:starts[c + 1]]``.
     first_ring : int
         Chebyshev radius (cells) of the first block searched around a query's cell.
     """
@@ -129,6 +134,7 @@ class Grid:
     cell: float
     dims: npt.NDArray[np.int64]
     order: npt.NDArray[np.int32]
+    zcell: npt.NDArray[np.int64]
     starts: npt.NDArray[np.int64]
     first_ring: int
 
@@ -136,10 +142,10 @@ class Grid:
 def build_grid(points: Points, k: int) -> Grid | None:
     """A grid for ``k``-nearest queries over ``points``, or None where a kd-tree is better.
 
-    The cell edge is about the k-th neighbour distance, estimated on a thinned sample (a
-    cloud thinned by f has its k-th neighbour where the full one has its k/f-th, for any
-    local density); the grid spans the central 98 % of the points along each axis, so a
-    few far strays do not inflate it (they go to the border cells).
+    The cell edge is about half the k-th neighbour distance, estimated on a thinned sample
+    (a cloud thinned by f has its k-th neighbour where the full one has its k/f-th, for any
+    local density); the grid spans the central 98 % of the points along each axis, so a few
+    far strays do not inflate it (they go to the border cells).
 
     Returns None for small clouds, coordinates beyond ``_MAX_COORD`` or a degenerate extent.
     """
@@ -161,9 +167,9 @@ def build_grid(points: Points, k: int) -> Grid | None:
     if not (np.isfinite(reach) and reach > 0 and np.all(np.isfinite(extent))):
         return None
     cell = _CELL_FACTOR * reach
-    # Cap the cell count: a grid of cells far smaller than the extent (an elongated scan)
+    # Cap the column count: a grid of cells far smaller than the extent (an elongated scan)
     # grows the cell edge until it fits.
-    while float(np.prod(np.floor(extent / cell) + 1)) > _CELLS_PER_POINT * n:
+    while float(np.prod(np.floor(extent[:2] / cell) + 1)) > _COLUMNS_PER_POINT * n:
         cell *= 1.25
     dims = (np.floor(extent / cell) + 1).astype(np.int64)
     inv = 1.0 / cell
@@ -172,11 +178,20 @@ def build_grid(points: Points, k: int) -> Grid | None:
     for axis in range(3):
         f = np.nan_to_num((points[:, axis] - lo[axis]) * inv, nan=0.0)
         coords[:, axis] = np.clip(f, 0, dims[axis] - 1).astype(np.int64)
-    key = (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]
-    order = np.argsort(key, kind="stable").astype(np.int32)
-    starts = np.searchsorted(key[order], np.arange(int(np.prod(dims)) + 1)).astype(np.int64)
+    column = coords[:, 0] * dims[1] + coords[:, 1]
+    order = np.lexsort((coords[:, 2], column)).astype(np.int32)
+    starts = np.searchsorted(column[order], np.arange(int(dims[0] * dims[1]) + 1))
     first_ring = max(1, math.ceil(_FIRST_REACH * reach / cell))
-    return Grid(points, lo.astype(np.float64), cell, dims, order, starts, first_ring)
+    return Grid(
+        points,
+        lo.astype(np.float64),
+        cell,
+        dims,
+        order,
+        np.ascontiguousarray(coords[order, 2]),
+        starts.astype(np.int64),
+        first_ring,
+    )
 
 
 def grid_knn(
@@ -212,10 +227,10 @@ def grid_knn(
         float(grid.cell),
         grid.dims,
         grid.order,
+        grid.zcell,
         grid.starts,
         grid.first_ring,
-        _MAX_CELLS,
-        _MAX_CANDIDATES * k + 1000,
+        np.array([_MAX_CELLS, _MAX_CANDIDATES * k + 1000], dtype=np.int64),
     )
     if failed.any():
         # Far strays: the kd-tree finds their neighbours faster than growing rings.
