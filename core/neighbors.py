@@ -259,11 +259,13 @@ def _self_first(
     return dist, idx
 
 
-def self_knn(points: Points, k: int, tree: cKDTree | None = None) -> tuple[Floats, NeighborIndex]:
+def self_knn(
+    points: Points, k: int, tree: cKDTree | None = None, *, last_only: bool = False
+) -> tuple[Floats, NeighborIndex]:
     """The ``k`` nearest neighbours of every point among ``points``, itself in column 0.
 
-    A grid query (:func:`grid_knn`, compiled, several times faster than the kd-tree at
-    k = 32–64) where :func:`build_grid` accepts the cloud, else :func:`knn` on a kd-tree.
+    A grid query (:func:`grid_knn`, compiled; 1.4× faster than the kd-tree at k = 64 on one
+    thread) where :func:`build_grid` accepts the cloud, else :func:`knn` on a kd-tree.
     Both are exact; they may order neighbours at exactly equal distances differently.
 
     Parameters
@@ -273,13 +275,26 @@ def self_knn(points: Points, k: int, tree: cKDTree | None = None) -> tuple[Float
         Clipped to n.
     tree : cKDTree, optional
         A kd-tree over ``points`` to use where the grid declines (built when needed).
+    last_only : bool
+        Keep only the k-th distance (column k − 1): stage 2 needs no other, and at a million
+        points and k = 64 the full array is 0.5 GB.
 
     Returns
     -------
-    dist : (n, k) float64 ndarray
+    dist : (n, k) float64 ndarray, or (n, 1) with ``last_only``
     idx : (n, k) int32 ndarray
     """
     grid = build_grid(points, k)
     if grid is None:
-        return knn(tree if tree is not None else build_tree(points), points, k)
-    return grid_knn(grid, points, k, np.arange(len(points), dtype=np.int64))
+        dist, idx = knn(tree if tree is not None else build_tree(points), points, k)
+        return (dist[:, -1:].copy() if last_only else dist), idx
+    if not last_only:
+        return grid_knn(grid, points, k, np.arange(len(points), dtype=np.int64))
+    k = min(k, len(points))
+    last = np.empty((len(points), 1))
+    idx = np.empty((len(points), k), dtype=np.int32)
+    for part in chunks(len(points)):
+        own = np.arange(part.start, part.stop, dtype=np.int64)
+        d, idx[part] = grid_knn(grid, points[part], k, own)
+        last[part] = d[:, -1:]
+    return last, idx

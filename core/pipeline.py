@@ -434,7 +434,8 @@ def _stage_two(
     # about the noise level, far less than the neighbourhood radius, so the k nearest barely
     # change while a new query would cost as much as the rest of the pass.
     report("small_scale", 0.0)
-    dist, idx = self_knn(points, ss.k)
+    # Only the k-th distance is needed (resolve_widths): the (n, k) distances are not kept.
+    dist, idx = self_knn(points, ss.k, last_only=True)
     assert ss.passes is not None  # filled by resolve_params
     # Each pass is a 1/passes share of the stage: neighbours (first pass) and normals, mean
     # shift, segmentation and the filter at roughly their share of the time.
