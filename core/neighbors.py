@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -127,6 +127,8 @@ class Grid:
         Column ``x · ny + y`` holds ``order[starts[c]:starts[c + 1]]``.
     first_ring : int
         Chebyshev radius (cells) of the first block searched around a query's cell.
+    fallback : list of cKDTree
+        The kd-tree over ``points`` once a query needed it (built at most once per grid).
     """
 
     points: Points
@@ -137,6 +139,7 @@ class Grid:
     zcell: npt.NDArray[np.int64]
     starts: npt.NDArray[np.int64]
     first_ring: int
+    fallback: list[cKDTree] = field(default_factory=list, repr=False, compare=False)
 
 
 def build_grid(points: Points, k: int) -> Grid | None:
@@ -235,7 +238,10 @@ def grid_knn(
     if failed.any():
         # Far strays: the kd-tree finds their neighbours faster than growing rings.
         rows = np.flatnonzero(failed)
-        d, i = knn(build_tree(grid.points), queries[rows], k)
+        if not grid.fallback:
+            # Once per grid: stage 2 queries it chunk by chunk, each with a few strays.
+            grid.fallback.append(build_tree(grid.points))
+        d, i = knn(grid.fallback[0], queries[rows], k)
         dist[rows], idx[rows] = d, i
         mine = own_rows[rows] >= 0
         if mine.any():
