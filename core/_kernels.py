@@ -162,6 +162,14 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
     inv_n2 = 1.0 / (h_n * h_n)
     inv_k2 = 1.0 / (h_k * h_k)
     for i in prange(n):
+        # The neighbours' data, gathered once into one contiguous block: every iteration then
+        # reads L1-resident memory instead of seven scattered loads per neighbour.
+        nb = np.empty((k, 7))
+        for s in range(k):
+            j = idx[i, s]
+            nb[s, 0], nb[s, 1], nb[s, 2] = points[j, 0], points[j, 1], points[j, 2]
+            nb[s, 3], nb[s, 4], nb[s, 5] = normals[j, 0], normals[j, 1], normals[j, 2]
+            nb[s, 6] = curvature[j]
         yx, yy, yz = points[i, 0], points[i, 1], points[i, 2]
         nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
         yk = curvature[i]
@@ -171,28 +179,29 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
             tx = ty = tz = 0.0
             sk = 0.0
             for s in range(k):
-                j = idx[i, s]
-                dx = points[j, 0] - yx
-                dy = points[j, 1] - yy
-                dz = points[j, 2] - yz
+                px, py, pz = nb[s, 0], nb[s, 1], nb[s, 2]
+                dx = px - yx
+                dy = py - yy
+                dz = pz - yz
                 if dx * dx + dy * dy + dz * dz > h_s2:
                     continue
-                dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
+                mx, my, mz = nb[s, 3], nb[s, 4], nb[s, 5]
+                dot = mx * nx + my * ny + mz * nz
                 dn2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2
-                dk = curvature[j] - yk
+                dk = nb[s, 6] - yk
                 r2 = dn2 + dk * dk * inv_k2
                 w = math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
                 if w == 0.0:
                     continue
                 sgn = w if dot >= 0.0 else -w
                 sw += w
-                sx += w * points[j, 0]
-                sy += w * points[j, 1]
-                sz += w * points[j, 2]
-                tx += sgn * normals[j, 0]
-                ty += sgn * normals[j, 1]
-                tz += sgn * normals[j, 2]
-                sk += w * curvature[j]
+                sx += w * px
+                sy += w * py
+                sz += w * pz
+                tx += sgn * mx
+                ty += sgn * my
+                tz += sgn * mz
+                sk += w * nb[s, 6]
             if sw == 0.0:
                 break
             ox, oy, oz = sx / sw, sy / sw, sz / sw
@@ -563,4 +572,253 @@ def face_residuals(  # type: ignore[no-untyped-def]
         if n_other >= least:
             best = min(best, _plane_offset(original[i], surface, idx[i], other, n_other))
         out[i] = best
+    return out
+
+
+@njit(cache=True, inline="always")
+def _cell_of(x, origin, inv, size):  # type: ignore[no-untyped-def]
+    """Cell index along one axis, clipped to [0, size − 1] (NaN-safe: NaN goes to 0)."""
+    f = (x - origin) * inv
+    if not f >= 0.0:
+        return 0
+    if f >= size - 1:
+        return size - 1
+    return int(f)
+
+
+@njit(cache=True)
+def _select(d, j, m, kth):  # type: ignore[no-untyped-def]
+    """Quickselect in place over the first m entries (Hoare partition, median-of-three pivot):
+    afterwards d[kth] is the (kth+1)-th smallest, d[:kth] ≤ d[kth] ≤ d[kth+1:m]; j follows d.
+
+    numba's np.partition and np.argsort cost 4× and 15× as much on these short arrays."""
+    lo, hi = 0, m - 1
+    while hi > lo:
+        mid = (lo + hi) // 2
+        a, b, c = d[lo], d[mid], d[hi]
+        pivot = max(min(a, b), min(max(a, b), c))
+        i, e = lo, hi
+        while i <= e:
+            while d[i] < pivot:
+                i += 1
+            while d[e] > pivot:
+                e -= 1
+            if i <= e:
+                d[i], d[e] = d[e], d[i]
+                j[i], j[e] = j[e], j[i]
+                i += 1
+                e -= 1
+        if kth <= e:
+            hi = e
+        elif kth >= i:
+            lo = i
+        else:
+            return
+
+
+@njit(cache=True)
+def _sort_head(d, j, m):  # type: ignore[no-untyped-def]
+    """Insertion sort of the first m entries of d (j follows; equal entries keep their order)."""
+    for a in range(1, m):
+        key, kj = d[a], j[a]
+        b = a - 1
+        while b >= 0 and d[b] > key:
+            d[b + 1] = d[b]
+            j[b + 1] = j[b]
+            b -= 1
+        d[b + 1] = key
+        j[b + 1] = kj
+
+
+@njit(cache=True, inline="always")
+def _lower_bound(values, lo, hi, x):  # type: ignore[no-untyped-def]
+    """First position in [lo, hi) of the ascending ``values`` whose value is ≥ x."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if values[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(parallel=True, cache=True)
+def grid_knn(  # type: ignore[no-untyped-def]
+    points, queries, own, k, origin, cell, dims, order, zcell, starts, first_ring, limits
+):
+    """Exact k nearest ``points`` of every query from a uniform cell grid (see core.neighbors).
+
+    Cells form columns along z: column ``c = x·dims[1] + y`` holds ``order[starts[c]:
+    starts[c + 1]]``, sorted by their z cell ``zcell`` (so a run of cells along z is one slice,
+    found by binary search, and only the x–y columns need an array: a million-point surface
+    needs about 10⁵ of them). Points outside the grid sit in its border cells. The candidates
+    are the points of the block of cells within Chebyshev radius r of the query's cell,
+    r = first_ring, first_ring + 1, … until the k-th distance is within the distance to the
+    cells outside the block (exact). ``own[s] ≥ 0`` puts that point first at distance 0 (the
+    query itself). ``limits`` = (cells, candidates): rows whose block would exceed either are
+    marked failed and left to the caller. Returns (dist (q,k) float64, idx (q,k) int32,
+    failed (q,) bool); neighbours at equal distances come in the grid's order (deterministic).
+    """
+    q = queries.shape[0]
+    dist = np.empty((q, k))
+    idx = np.empty((q, k), np.int32)
+    failed = np.zeros(q, np.bool_)
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    max_cells, max_candidates = limits[0], limits[1]
+    inv = 1.0 / cell
+    for s in prange(q):
+        me = own[s]
+        # The query itself (when it is one of the points) comes first; the search finds the rest.
+        first = 1 if me >= 0 else 0
+        cap = k - first
+        qx, qy, qz = queries[s, 0], queries[s, 1], queries[s, 2]
+        cx = _cell_of(qx, origin[0], inv, nx)
+        cy = _cell_of(qy, origin[1], inv, ny)
+        cz = _cell_of(qz, origin[2], inv, nz)
+        if first:
+            dist[s, 0] = 0.0
+            idx[s, 0] = me
+        r = first_ring
+        while cap > 0:
+            xlo, xhi = max(cx - r, 0), min(cx + r, nx - 1)
+            ylo, yhi = max(cy - r, 0), min(cy + r, ny - 1)
+            zlo, zhi = max(cz - r, 0), min(cz + r, nz - 1)
+            # Distance from the query to the nearest cell outside the block (none beyond a
+            # border of the grid).
+            bound = np.inf
+            if xlo > 0:
+                bound = min(bound, qx - (origin[0] + xlo * cell))
+            if xhi < nx - 1:
+                bound = min(bound, origin[0] + (xhi + 1) * cell - qx)
+            if ylo > 0:
+                bound = min(bound, qy - (origin[1] + ylo * cell))
+            if yhi < ny - 1:
+                bound = min(bound, origin[1] + (yhi + 1) * cell - qy)
+            if zlo > 0:
+                bound = min(bound, qz - (origin[2] + zlo * cell))
+            if zhi < nz - 1:
+                bound = min(bound, origin[2] + (zhi + 1) * cell - qz)
+            bound2 = max(bound, 0.0) ** 2
+            # The block's slice of every column.
+            ncol = (xhi - xlo + 1) * (yhi - ylo + 1)
+            run_lo = np.empty(ncol, np.int64)
+            run_hi = np.empty(ncol, np.int64)
+            total = 0
+            u = 0
+            for x in range(xlo, xhi + 1):
+                for y in range(ylo, yhi + 1):
+                    c = x * ny + y
+                    a = _lower_bound(zcell, starts[c], starts[c + 1], zlo)
+                    b = _lower_bound(zcell, a, starts[c + 1], zhi + 1)
+                    run_lo[u], run_hi[u] = a, b
+                    total += b - a
+                    u += 1
+            if total > max_candidates:
+                failed[s] = True
+                break
+            cand_d = np.empty(total)
+            cand_j = np.empty(total, np.int64)
+            cand_b = np.empty(total, np.int64)
+            sort_d = np.empty(total)
+            sort_j = np.empty(total, np.int64)
+            m = 0
+            for u in range(ncol):
+                for t in range(run_lo[u], run_hi[u]):
+                    j = order[t]
+                    if j == me:
+                        continue
+                    dx = points[j, 0] - qx
+                    dy = points[j, 1] - qy
+                    dz = points[j, 2] - qz
+                    cand_d[m] = dx * dx + dy * dy + dz * dz
+                    cand_j[m] = j
+                    m += 1
+            # Bucket the candidates by squared distance, in 2·cap equal bins of [0, bound²)
+            # (a surface puts about as many points in each) plus one for the rest; the k
+            # nearest are then the first buckets, sorted within (a counting sort, no
+            # branches to mispredict).
+            full = bound == np.inf
+            if full:
+                bound2 = 0.0
+                for t in range(m):
+                    bound2 = max(bound2, cand_d[t])
+                bound2 = bound2 * 1.0001 + 1e-300
+            nb = 2 * cap
+            scale = nb / bound2 if bound2 > 0.0 else 0.0
+            count = np.zeros(nb + 2, np.int64)
+            for t in range(m):
+                b = min(int(cand_d[t] * scale), nb) if cand_d[t] < bound2 else nb
+                cand_b[t] = b
+                count[b + 1] += 1
+            inside = m - count[nb + 1]
+            if (
+                inside >= cap
+                or full
+                or ((xhi - xlo + 1) * (yhi - ylo + 1) * (zhi - zlo + 1) > max_cells)
+            ):
+                failed[s] = inside < cap and not full
+                for b in range(nb + 1):
+                    count[b + 1] += count[b]
+                for t in range(m):
+                    b = cand_b[t]
+                    sort_d[count[b]] = cand_d[t]
+                    sort_j[count[b]] = cand_j[t]
+                    count[b] += 1
+                # Buckets up to the one holding the cap-th nearest, sorted (few inversions).
+                end = min(m, cap)
+                while (
+                    end < m
+                    and sort_d[end] < bound2
+                    and int(sort_d[end] * scale) == int(sort_d[end - 1] * scale)
+                ):
+                    end += 1
+                if end > 2 * cap:
+                    # A crowded bucket (a cloud far denser here than the grid expects): select
+                    # first, so the sort stays O(cap²).
+                    _select(sort_d, sort_j, end, cap - 1)
+                    end = cap
+                _sort_head(sort_d, sort_j, end)
+                for t in range(cap):
+                    if t < min(m, inside if not full else m):
+                        dist[s, first + t] = math.sqrt(sort_d[t])
+                        idx[s, first + t] = sort_j[t]
+                    else:
+                        dist[s, first + t] = np.inf
+                        idx[s, first + t] = points.shape[0]
+                break
+            r += 1
+    return dist, idx, failed
+
+
+@njit(parallel=True, cache=True)
+def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
+    """(n,) median of values[idx[i, start:stop]] for every row i, equal to numpy's median
+    (the middle order statistic, or the mean of the two middle ones; NaN if any is NaN).
+
+    numpy's ``median(values[idx], axis=1)`` gathers an (n, k) array and partitions each row
+    through a generic path: 1.7 s for a million rows of 63 (this kernel: a few per cent)."""
+    n = idx.shape[0]
+    m = stop - start
+    out = np.empty(n)
+    for i in prange(n):
+        buf = np.empty(m)
+        pos = np.empty(m, np.int64)
+        nan = False
+        for t in range(m):
+            v = values[idx[i, start + t]]
+            nan = nan or v != v
+            buf[t] = v
+        if nan or m == 0:
+            out[i] = np.nan
+            continue
+        half = m // 2
+        _select(buf, pos, m, half)
+        hi = buf[half]
+        if m % 2:
+            out[i] = hi
+        else:
+            lo = buf[0]
+            for t in range(1, half):
+                lo = max(lo, buf[t])
+            out[i] = (lo + hi) / 2.0
     return out

@@ -27,11 +27,11 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scanclean.core._kernels import face_residuals
+from scanclean.core._kernels import face_residuals, row_median
 from scanclean.core._types import Counts, Floats, Mask, Normals, Points
 from scanclean.core.features import local_frames
 from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
-from scanclean.core.neighbors import NeighborIndex, chunks, knn
+from scanclean.core.neighbors import NeighborIndex, chunks, self_knn
 
 #: Spheres per FCM batch: bounds the (b, K, 3) gathers to tens of MB.
 _FCM_CHUNK = 65_536
@@ -78,7 +78,7 @@ class LargeScaleResult:
 
 def remove_large_scale_noise(
     points: Points,
-    tree: cKDTree,
+    tree: cKDTree | None,
     *,
     radius: float,
     min_neighbors: int | None,
@@ -98,8 +98,10 @@ def remove_large_scale_noise(
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-        Finite input points; ``tree`` is built over them.
-    tree : cKDTree
+        Finite input points.
+    tree : cKDTree or None
+        A kd-tree over ``points``, used where the neighbour grid declines the cloud
+        (:func:`core.neighbors.self_knn`); None builds one if needed.
     radius : float
         Sphere radius r (cloud units).
     min_neighbors : int or None
@@ -132,7 +134,7 @@ def remove_large_scale_noise(
     sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
     """
     report = progress or (lambda fraction: None)
-    dist, idx = knn(tree, points, SPHERE_CAP)
+    dist, idx = self_knn(points, SPHERE_CAP, tree)
     # Distances to a point near the float64 limit (1e308) overflow to inf, and the tree reports
     # such neighbours as missing (index n). Point those slots at the point itself (their
     # distance stays inf, so they are never inside a sphere); a point with no finite
@@ -148,7 +150,7 @@ def remove_large_scale_noise(
         # nearest neighbours — but only where the neighbourhood is a piece of surface (flat
         # PCA): a sparse cloud of stray points is as thin, yet volumetric, and keeps r.
         nearest = dist[:, 1]
-        local = np.median(nearest[idx[:, 1 : _LOCAL + 1]], axis=1)
+        local = row_median(nearest, idx, 1, min(_LOCAL + 1, idx.shape[1]))
         # A ramp rather than a cut, so that rounding cannot flip a point's sphere.
         curvature = local_frames(points, idx[:, : _LOCAL_PCA + 1]).curvature
         flat = np.clip((_FLAT[1] - curvature) / (_FLAT[1] - _FLAT[0]), 0.0, 1.0)
@@ -250,7 +252,7 @@ def surface_outliers(
     # The noise level where each point is: real scans are noisier in some parts than in others
     # (a stereo scan's depth noise grows with the square of the distance), so the cloud-wide
     # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
-    local = _MAD_TO_SIGMA * np.median(residual[idx[:, 1:]], axis=1)
+    local = _MAD_TO_SIGMA * row_median(residual, np.ascontiguousarray(idx), 1, idx.shape[1])
     limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
     if progress is not None:
         progress(0.5)
