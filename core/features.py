@@ -158,6 +158,80 @@ def own_side(
     return own
 
 
+def crease_normals(
+    points: Points,
+    candidates: NeighborIndex,
+    k: int,
+    floor: float,
+    *,
+    crease: float = 4.0,
+    thinner: float = 0.5,
+) -> tuple[Normals, Mask]:
+    """PCA normals that do not blend the two faces of a crease (shifted neighbourhoods).
+
+    Near a crease a point's own k-neighbourhood spans both faces and its PCA normal lies
+    between them (about 45° off at a 90° crease). Some of its neighbours' neighbourhoods lie
+    on one face only and still contain the point: their plane is the point's face. So, where a
+    point's own neighbourhood is thick (its plane-fit spread sqrt(λ0) above ``crease`` times
+    the cloud's median), the normal is taken from the flattest neighbourhood among its
+    ``candidates`` whose plane passes within max(its spread, ``floor``) of the point, when
+    that one is at most ``thinner`` times as thick as the point's own; elsewhere the plain
+    PCA normal stays (on smooth surfaces a shifted neighbourhood only adds tilt). This is the
+    neighbourhood-shifting idea of Wang, Yu, Zhu & Cao (2013, "Decoupling noise and features
+    via weighted l1-analysis compressed sensing", Sec. 4.1), with the spread as its score.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+    candidates : (n, c) int32 ndarray
+        Nearest neighbours of every point, itself first, nearest first, c ≥ k; the first
+        ``k`` columns are its own neighbourhood, all ``c`` the neighbourhoods it may take.
+    k : int
+        Neighbourhood size of every plane fit.
+    floor : float
+        Smallest distance (cloud units) within which a plane counts as passing through the
+        point: about the noise level, so that a flat, noise-free face still qualifies.
+    crease, thinner : float
+        See above.
+
+    Returns
+    -------
+    normals : (n, 3) float64 ndarray
+        Unit normals (sign arbitrary).
+    valid : (n,) bool ndarray
+        False where the point's own neighbourhood is degenerate (see :func:`local_frames`).
+    """
+    n = len(points)
+    normals = np.zeros((n, 3))
+    means = np.zeros((n, 3))
+    spread = np.zeros(n)
+    valid = np.zeros(n, dtype=bool)
+    for part in chunks(n):
+        mean, evals, evecs = neighborhood_pca(points, candidates[part, :k])
+        evals = np.maximum(evals, 0.0)
+        total = np.maximum(evals.sum(axis=1), np.finfo(np.float64).tiny)
+        normals[part], means[part] = evecs[:, :, 0], mean
+        spread[part] = np.sqrt(evals[:, 0])
+        valid[part] = (evals[:, 1] > 1e-12 * total) & (evals.sum(axis=1) > 0)
+    typical = float(np.median(spread[valid])) if valid.any() else 0.0
+    thick = np.flatnonzero(valid & (spread > crease * max(typical, 1e-2 * floor)))
+    out = normals.copy()
+    for part in chunks(len(thick)):
+        rows = thick[part]
+        cand = candidates[rows]
+        # Distance of the point from each candidate's plane, and whether that plane is usable.
+        off = np.abs(np.einsum("qcd,qcd->qc", points[rows][:, None] - means[cand], normals[cand]))
+        usable = valid[cand] & (off <= np.maximum(spread[cand], floor))
+        score = np.where(usable, spread[cand], np.inf)
+        best = np.argmin(score, axis=1)
+        pick = cand[np.arange(len(rows)), best]
+        better = np.isfinite(score[np.arange(len(rows)), best]) & (
+            spread[pick] < thinner * spread[rows]
+        )
+        out[rows[better]] = normals[pick[better]]
+    return out, valid
+
+
 def sign_free_distance(a: Normals, b: Normals) -> Floats:
     """Distance between unoriented unit normals, δ(a, b) = sqrt(2 − 2|a·b|) ∈ [0, √2].
 

@@ -150,8 +150,17 @@ def remove_large_scale_noise(
         nearest = dist[:, 1]
         local = np.median(nearest[idx[:, 1 : _LOCAL + 1]], axis=1)
         # A ramp rather than a cut, so that rounding cannot flip a point's sphere.
-        curvature = local_frames(points, idx[:, : _LOCAL_PCA + 1]).curvature
+        curvature, offset = _flatness(points, idx[:, : _LOCAL_PCA + 1])
         flat = np.clip((_FLAT[1] - curvature) / (_FLAT[1] - _FLAT[0]), 0.0, 1.0)
+        # The point must also belong to that piece of surface. A stray point inside a closed
+        # surface has a flat neighbourhood too (a cap of the surface, reached past a few other
+        # stray points): its own 8 neighbours are strays, far sparser than the rest of its
+        # neighbourhood, where a scan that thins out is about as sparse throughout (ramp from
+        # twice to three times the neighbourhood's median spacing); and it may sit off the
+        # cap's plane (ramp from one to two sphere widths).
+        sparser = local / np.maximum(np.median(nearest[idx[:, 1:]], axis=1), 1e-300)
+        flat *= np.clip(3.0 - sparser, 0.0, 1.0)
+        flat *= np.clip(2.0 - offset / np.maximum(radius, local), 0.0, 1.0)
         wide = np.maximum(radius, local_factor * local)
         inside = dist <= (radius + flat * (wide - radius))[:, None]
     else:
@@ -192,6 +201,31 @@ def remove_large_scale_noise(
         report(0.2 + 0.8 * (part.stop / max(len(kept), 1)))
     report(1.0)
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors)
+
+
+def _flatness(points: Points, idx: NeighborIndex) -> tuple[Floats, Floats]:
+    """Surface variation of every neighbourhood and the point's offset from its plane.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+    idx : (n, k) int32 ndarray
+        Neighbourhoods, the point itself first.
+
+    Returns
+    -------
+    curvature : (n,) float64 ndarray
+        λ0 / (λ0 + λ1 + λ2) (Eq. 4); 0 where the neighbourhood is degenerate.
+    offset : (n,) float64 ndarray
+        Unsigned distance of the point from the plane through its neighbourhood's mean along
+        the PCA normal (cloud units).
+    """
+    frames = local_frames(points, idx)
+    offset = np.empty(len(points))
+    for part in chunks(len(points)):
+        mean = points[idx[part]].mean(axis=1)
+        offset[part] = np.abs(np.einsum("nd,nd->n", points[part] - mean, frames.normals[part]))
+    return frames.curvature, offset
 
 
 def surface_outliers(

@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from scanclean.core._types import Counts, Indices, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from scanclean.core.errors import DegenerateInputError, ParameterError
-from scanclean.core.features import local_frames, orient_outward
+from scanclean.core.features import crease_normals, local_frames, orient_outward
 from scanclean.core.large_scale import SPHERE_CAP, remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
@@ -487,7 +487,36 @@ def _stage_two(
         points = np.where(frames.valid[:, None], filtered, points)
         normals = modes.normals
         report("small_scale", step * (p + 1))
+    assert ss.k is not None
+    normals = _final_normals(points, normals, ss.k, resolved.scale.noise)
     return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
+
+
+def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> Normals:
+    """Normals of the filtered points: PCA over their k nearest, crease-aware.
+
+    The last pass's mode normals describe the surface before its filter moved the points, and
+    near a crease they average both faces (measured on a noisy cube: 35° mean error within 2.5
+    spacings of an edge, more than the raw input's PCA normals, 28°). A plane fit to the
+    filtered positions does better everywhere, and near creases
+    :func:`core.features.crease_normals` takes the plane of a neighbourhood on the point's own
+    face (16–17° there; on a sphere and a torus equal to plain PCA). Candidates are the 2k
+    nearest; points whose neighbourhood is degenerate keep ``fallback``.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+        Filtered positions, n > k.
+    fallback : (n, 3) float64 ndarray
+        Normals kept where the neighbourhood is degenerate (the mode normals).
+    k : int
+        Stage 2's neighbourhood size.
+    noise : float
+        The cloud's noise level σ̂ (cloud units).
+    """
+    _, candidates = knn(build_tree(points), points, min(2 * k, len(points)))
+    normals, valid = crease_normals(points, candidates, k, noise)
+    return np.where(valid[:, None], normals, fallback)
 
 
 def denoise_cloud(

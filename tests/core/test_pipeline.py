@@ -331,6 +331,7 @@ def test_cube_creases_survive_better_than_isotropic_smoothing(rng: np.random.Gen
     smooth = scan.points[idx].mean(axis=1)
     _, idx_s = knn(build_tree(smooth), smooth, k)
     smooth_normals = local_frames(smooth, idx_s).normals
+    raw_normals = local_frames(scan.points, idx).normals  # PCA of the noisy input itself
     # Near an edge: the true sample is within 0.1 (≈ 2.5 spacings) of a second face.
     near = np.sort(np.abs(scan.clean), axis=1)[:, 1] > 0.9
     near_kept = near[r.source_index]
@@ -343,12 +344,15 @@ def test_cube_creases_survive_better_than_isotropic_smoothing(rng: np.random.Gen
     dist_iso = float(scan.distance(smooth)[near].mean())
     angle_ours = float(angle(r.normals, scan.normals[r.source_index])[near_kept].mean())
     angle_iso = float(angle(smooth_normals, scan.normals)[near].mean())
+    angle_raw = float(angle(raw_normals, scan.normals)[near].mean())
     report = (
         f"near edges: mean distance {dist_ours:.4g} vs isotropic {dist_iso:.4g}; "
-        f"normal error {angle_ours:.2f}° vs isotropic {angle_iso:.2f}°"
+        f"normal error {angle_ours:.2f}° vs isotropic {angle_iso:.2f}°, raw PCA {angle_raw:.2f}°"
     )
     assert dist_ours < dist_iso, report
     assert angle_ours < angle_iso, report
+    # The target: at most 0.8 times the error of PCA normals of the noisy input.
+    assert angle_ours <= 0.8 * angle_raw, report
 
 
 # -------------------------------------------------------------------------------- bad input
