@@ -1,8 +1,11 @@
 """The benchmarked methods: scanclean and its peers, all on an in-memory ``(n, 3)`` array.
 
-Every method is ``f(points) -> MethodOutput`` and times itself; ``timings_ms["total"]`` is the
-algorithm alone, ``"convert"`` the copy into and out of the peer's own structure (Open3D's
-``PointCloud``, CGAL's ``Point_set_3``), reported apart.
+Every method is ``f(points, *, view=None, outliers=True) -> MethodOutput`` and times itself;
+``view`` is the unit direction towards the scanner when the data has one (a range scan's +z,
+see :class:`bench.shapes.Case`), ``outliers`` whether the data may hold any (a method that
+only removes outliers keeps its setting; a smoother with a removal step skips it when False).
+``timings_ms["total"]`` is the algorithm alone, ``"convert"`` the copy into and out of the
+peer's own structure (Open3D's ``PointCloud``, CGAL's ``Point_set_3``), reported apart.
 
 ========================  ========================================================================
 ``noisy``                 the input unchanged (baseline)
@@ -11,11 +14,18 @@ algorithm alone, ``"convert"`` the copy into and out of the peer's own structure
                           nearest-neighbour distance (timed): a planar sample at spacing s̄ has
                           about 17 points in that ball, so few surface points fall below 6
 ``cgal-bilateral-k12``    CGAL ``remove_outliers`` (k = 24, threshold_percent = 100,
-                          threshold_distance = 2 × ``compute_average_spacing(k=6)``: CGAL's
-                          manual example for an unknown outlier ratio), ``jet_estimate_normals``
-                          (k = 12), then 3 × ``bilateral_smooth_point_set`` (k = 12, 25°)
+                          threshold_distance = 2 × the median over points of the mean distance
+                          to their 24 nearest: the same statistic the step thresholds, so it
+                          keeps 98–99.9 % of a raw scan; skipped where the data has no
+                          outliers), ``jet_estimate_normals`` (k = 12), oriented towards the
+                          scanner where the data has one, then 3 × ``bilateral_smooth_point_set``
+                          (k = 12, 25°)
 ``cgal-bilateral-k120``   the same with k = 120 for normals and smoothing: CGAL's example setting
                           (k = 120, sharpness 25°, 3 iterations)
+``cgal-bilateral-k120-``  as the bench had it before (issue 9 §5): removal threshold 2 ×
+``example``               ``compute_average_spacing(k=6)`` (CGAL's manual example for an unknown
+                          outlier ratio; deletes up to 41 % of a raw bunny scan), always run,
+                          normals unoriented
 ``cgal-jet-k24``          CGAL ``jet_smooth_point_set`` (k = 24), a smoother only: no removal
 ``cgal-jet-k120``         the same with k = 120
 ``scanclean``             ``core.denoise(points, DenoiseParams())``
@@ -30,14 +40,21 @@ from functools import partial
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from bench.common import MethodOutput, Stopwatch, median_spacing
 from scanclean.core._types import Indices, Normals, Points
 
-Method = Callable[[Points], MethodOutput]
+Method = Callable[..., MethodOutput]
+#: k of CGAL ``remove_outliers`` (its manual's example) and of the statistic its threshold uses.
+_OUTLIER_K = 24
+#: The tuned threshold, in medians of the mean distance to the ``_OUTLIER_K`` nearest
+#: (measured on the raw bunny scans: 2 → 1.6–2.0 % of the scan deleted, 3 → 0.1–0.2 % but
+#: 0.78 of the far outliers of sphere-n1-o10 found instead of 0.96).
+_OUTLIER_FACTOR = 2.0
 
 
-def noisy(points: Points) -> MethodOutput:
+def noisy(points: Points, *, view: Normals | None = None, outliers: bool = True) -> MethodOutput:
     """The input, unchanged."""
     return MethodOutput(points.copy(), np.arange(len(points)), None, {"total": 0.0})
 
@@ -68,7 +85,9 @@ def _o3d_result(cloud: Any, index: Any, sw: Stopwatch) -> MethodOutput:
     return MethodOutput(pts, kept, None, sw.timings())
 
 
-def o3d_statistical(points: Points) -> MethodOutput:
+def o3d_statistical(
+    points: Points, *, view: Normals | None = None, outliers: bool = True
+) -> MethodOutput:
     """Open3D statistical outlier removal, 20 neighbours, 2 standard deviations."""
     _import_open3d()
     sw = Stopwatch()
@@ -79,7 +98,9 @@ def o3d_statistical(points: Points) -> MethodOutput:
     return _o3d_result(out, index, sw)
 
 
-def o3d_radius(points: Points) -> MethodOutput:
+def o3d_radius(
+    points: Points, *, view: Normals | None = None, outliers: bool = True
+) -> MethodOutput:
     """Open3D radius outlier removal: fewer than 6 points within 5 s̄ → removed."""
     _import_open3d()
     sw = Stopwatch()
@@ -125,11 +146,19 @@ def cgal_bilateral(
     sharpness: float = 25.0,
     iterations: int = 3,
     remove_outliers: bool = True,
+    example: bool = False,
+    view: Normals | None = None,
+    outliers: bool = True,
 ) -> MethodOutput:
     """CGAL ``remove_outliers`` → ``jet_estimate_normals`` → ``bilateral_smooth_point_set``.
 
-    ``remove_outliers=False`` skips the first step (its honest setting on data without
-    outliers: the step can only delete surface there).
+    The removal runs when ``remove_outliers`` and ``outliers`` (data without outliers: the
+    step can only delete surface there) with the tuned threshold (module docstring), or with
+    ``example`` the CGAL manual's 2 × ``compute_average_spacing(k=6)``. With ``view`` the
+    jet normals are flipped towards it (a range scan looks along its own +z), without the
+    ``mst_orient_normals`` pass, which on a raw range scan leaves most points unoriented and
+    (after ``collect_garbage``) deletes them; without, and with ``example``, they stay as
+    ``jet_estimate_normals`` leaves them.
     """
     from CGAL import CGAL_Point_set_processing_3 as psp
 
@@ -137,13 +166,21 @@ def cgal_bilateral(
     sw = Stopwatch()
     with sw.section("convert"):
         ps, idx = _cgal_set(points)
-    if remove_outliers:
+    if remove_outliers and (outliers or example):
         with sw.section("outliers"):
-            spacing = psp.compute_average_spacing(ps, 6)
-            psp.remove_outliers(ps, 24, 0.0, 100.0, 2.0 * spacing)
+            if example:
+                threshold = 2.0 * psp.compute_average_spacing(ps, 6)
+            else:
+                dist, _ = cKDTree(points).query(points, k=_OUTLIER_K + 1)
+                typical = float(np.median(np.asarray(dist)[:, 1:].mean(axis=1)))
+                threshold = _OUTLIER_FACTOR * typical
+            psp.remove_outliers(ps, _OUTLIER_K, 0.0, 100.0, threshold)
             ps.collect_garbage()
     with sw.section("normals"):
         psp.jet_estimate_normals(ps, k)
+    if view is not None and not example:
+        with sw.section("orient"):
+            _orient_towards(ps, np.asarray(view, dtype=np.float64))
     with sw.section("smooth"):
         for _ in range(iterations):
             psp.bilateral_smooth_point_set(ps, k, 0.0, sharpness)
@@ -152,7 +189,26 @@ def cgal_bilateral(
     return MethodOutput(pts, kept, normals, sw.timings())
 
 
-def cgal_jet(points: Points, *, k: int, iterations: int = 1) -> MethodOutput:
+def _orient_towards(ps: Any, view: Normals) -> None:
+    """Flip the normals of ``ps`` whose dot product with ``view`` (3,) is negative."""
+    from CGAL.CGAL_Kernel import Vector_3
+
+    normal_map = ps.normal_map()
+    handles = list(ps.indices())
+    normals = np.array([(v.x(), v.y(), v.z()) for v in ps.normals()], dtype=np.float64)
+    for i in np.flatnonzero(normals.reshape(-1, 3) @ view < 0).tolist():
+        x, y, z = (-normals[i]).tolist()
+        normal_map.set(handles[i], Vector_3(x, y, z))
+
+
+def cgal_jet(
+    points: Points,
+    *,
+    k: int,
+    iterations: int = 1,
+    view: Normals | None = None,
+    outliers: bool = True,
+) -> MethodOutput:
     """CGAL ``jet_smooth_point_set`` (degree-2 jets), ``iterations`` times; no point is removed."""
     from CGAL import CGAL_Point_set_processing_3 as psp
 
@@ -171,7 +227,13 @@ def cgal_jet(points: Points, *, k: int, iterations: int = 1) -> MethodOutput:
 # --- scanclean ---------------------------------------------------------------------------------
 
 
-def scanclean(points: Points, *, paper: bool = False) -> MethodOutput:
+def scanclean(
+    points: Points,
+    *,
+    paper: bool = False,
+    view: Normals | None = None,
+    outliers: bool = True,
+) -> MethodOutput:
     """``core.denoise`` with the default parameters, or the paper's literal ones."""
     from scanclean.core import DenoiseParams, denoise
 
@@ -187,6 +249,7 @@ METHODS: dict[str, Method] = {
     "o3d-radius": o3d_radius,
     "cgal-bilateral-k12": partial(cgal_bilateral, k=12),
     "cgal-bilateral-k120": partial(cgal_bilateral, k=120),
+    "cgal-bilateral-k120-example": partial(cgal_bilateral, k=120, example=True),
     "cgal-jet-k24": partial(cgal_jet, k=24),
     "cgal-jet-k120": partial(cgal_jet, k=120),
     "scanclean": scanclean,

@@ -23,6 +23,8 @@ import traceback
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from bench.common import header, machine, table, write_json
 from bench.metrics import evaluate
 from bench.peers import METHODS, get_method
@@ -103,6 +105,7 @@ COLUMNS = [
     ("recall", "recall", ".3f"),
     ("recall_far", "rec>3σ", ".4f"),
     ("surface_deleted_pct", "surf del %", ".2f"),
+    ("dropped_pct", "drop %", ".2f"),
     ("crease_normal_error", "crease °", ".1f"),
     ("time_s", "time s", ".2f"),
 ]
@@ -115,8 +118,13 @@ def run_case(case: Case, methods: Sequence[str]) -> list[dict[str, Any]]:
     for name in methods:
         row: dict[str, Any] = {"method": name}
         try:
-            out = get_method(name)(case.points)
+            # What a user of each method would know: where the scanner is (range scans) and
+            # whether the data holds outliers at all (a removal step is then skipped).
+            out = get_method(name)(
+                case.points, view=case.view, outliers=bool(case.is_outlier.any())
+            )
             row |= evaluate(case, out)
+            row["dropped_pct"] = 100.0 * (1.0 - len(out.points) / len(case.points))
             row["timings_ms"] = out.timings_ms
             row["time_s"] = out.timings_ms["total"] / 1e3
         except Exception as exc:  # a peer failing must not stop the benchmark
@@ -169,6 +177,66 @@ SUMMARY_COLUMNS = [
 ]
 
 
+def crease_normals(seeds: Sequence[int]) -> list[dict[str, Any]]:
+    """Near-crease normal error of each method's own normals (issue 9 §3), one row per seed.
+
+    The case of ``tests/core/test_pipeline.py``'s crease test: a cube of 8000 points with
+    0.5 % isotropic noise (``core.synthetic.make_scan``), points whose true sample lies within
+    0.1 (about 2.5 spacings) of a second face. Columns: scanclean's output normals; PCA
+    normals of the noisy input over scanclean's k; isotropic smoothing (each point to its
+    k-NN centroid, then PCA over k); CGAL bilateral k = 120's own normals. Mean sign-free
+    angle to the true face normal, in degrees.
+    """
+    from scanclean.core import denoise
+    from scanclean.core.features import local_frames
+    from scanclean.core.neighbors import build_tree, knn
+    from scanclean.core.synthetic import make_scan
+
+    def angle(a: Any, b: Any) -> float:
+        cos = np.clip(np.abs(np.einsum("nd,nd->n", a, b)), 0.0, 1.0)
+        return float(np.degrees(np.arccos(cos)).mean())
+
+    rows: list[dict[str, Any]] = []
+    for seed in seeds:
+        scan = make_scan("cube", 8000, noise=0.005, rng=np.random.default_rng(seed))
+        near = np.sort(np.abs(scan.clean), axis=1)[:, 1] > 0.9
+        r = denoise(scan.points)
+        k = int(r.params.small_scale.k or 24)
+        _, idx = knn(build_tree(scan.points), scan.points, k)
+        smooth = scan.points[idx].mean(axis=1)
+        _, idx_s = knn(build_tree(smooth), smooth, k)
+        cgal = get_method("cgal-bilateral-k120")(scan.points, outliers=False)
+        assert cgal.normals is not None
+        assert cgal.kept_index is not None
+        ours_near = near[r.source_index]
+        rows.append(
+            {
+                "seed": seed,
+                "scanclean": angle(r.normals[ours_near], scan.normals[r.source_index][ours_near]),
+                "raw_pca": angle(local_frames(scan.points, idx).normals[near], scan.normals[near]),
+                "isotropic": angle(local_frames(smooth, idx_s).normals[near], scan.normals[near]),
+                "cgal_bilateral_k120": angle(
+                    cgal.normals[near[cgal.kept_index]],
+                    scan.normals[cgal.kept_index][near[cgal.kept_index]],
+                ),
+                "segments": r.counts["segments"],
+            }
+        )
+        rows[-1]["ratio_to_raw"] = rows[-1]["scanclean"] / rows[-1]["raw_pca"]
+    return rows
+
+
+CREASE_COLUMNS = [
+    ("seed", "seed", ""),
+    ("scanclean", "scanclean °", ".2f"),
+    ("raw_pca", "raw PCA °", ".2f"),
+    ("isotropic", "isotropic °", ".2f"),
+    ("cgal_bilateral_k120", "CGAL bilateral k120 °", ".2f"),
+    ("ratio_to_raw", "ours/raw", ".3f"),
+    ("segments", "segments", ""),
+]
+
+
 def _warm_up(methods: Sequence[str]) -> None:
     """Load scanclean's numba kernels (compiled once, cached on disk) before anything is timed."""
     for name in methods:
@@ -183,7 +251,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--n", type=int, default=30_000, help="surface points per synthetic case")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--crease-normals",
+        type=int,
+        metavar="SEEDS",
+        help="instead: the near-crease normal table (issue 9 §3) over seeds 0..SEEDS-1",
+    )
     args = parser.parse_args(argv)
+    if args.crease_normals:
+        print(header())
+        print("\n### Near-crease normal error, cube 8000 points, 0.5 % noise\n")
+        print(table(crease_normals(range(args.crease_normals)), CREASE_COLUMNS))
+        return
 
     names = select_cases(args.cases, quick=args.quick)
     print(header())

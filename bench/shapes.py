@@ -426,6 +426,9 @@ class Case:
     truth : Truth
     reference : (r, 3) float64 ndarray
         A dense noise-free sample of the surface the scan covers, for the Chamfer distance.
+    view : (3,) float64 ndarray or None
+        Unit direction towards the scanner, for a range scan (its own +z, in the case's
+        frame); None for synthetic cases, which have no scanner.
     """
 
     name: str
@@ -435,6 +438,7 @@ class Case:
     diagonal: float
     truth: Truth
     reference: Points
+    view: Normals | None = None
 
 
 def _inject(
@@ -482,9 +486,9 @@ def _quaternion_matrix(qx: float, qy: float, qz: float, qw: float) -> Floats:
     )
 
 
-@lru_cache(maxsize=8)
-def bunny_scan(scan: str) -> Points:
-    """A raw bunny scan mapped into the frame of ``bun_zipper.ply`` (``bun.conf``)."""
+def bunny_pose(scan: str) -> tuple[Floats, Floats]:
+    """Rotation ``R`` (3, 3) and translation ``t`` (3,) of a raw bunny scan (``bun.conf``):
+    a row ``p`` of the scan's own frame is ``p @ R + t`` in the frame of ``bun_zipper.ply``."""
     for line in (BUNNY_RAW / "bun.conf").read_text().splitlines():
         parts = line.split()
         if parts[:2] == ["bmesh", f"{scan}.ply"]:
@@ -492,10 +496,16 @@ def bunny_scan(scan: str) -> Points:
             break
     else:
         raise ValueError(f"{scan}.ply is not in bun.conf")
+    return _quaternion_matrix(qx, qy, qz, qw), np.array([tx, ty, tz])
+
+
+@lru_cache(maxsize=8)
+def bunny_scan(scan: str) -> Points:
+    """A raw bunny scan mapped into the frame of ``bun_zipper.ply`` (``bun.conf``)."""
+    R, t = bunny_pose(scan)
     points = read_ply(BUNNY_RAW / f"{scan}.ply").points()
-    R = _quaternion_matrix(qx, qy, qz, qw)
     # p_world = Rᵀ·p + t for column vectors, i.e. P·R + t for rows.
-    aligned: Points = points @ R + np.array([tx, ty, tz])
+    aligned: Points = points @ R + t
     return aligned
 
 
@@ -580,7 +590,10 @@ def bunny_case(scan: str, *, outliers: float = 0.0, seed: int = 0) -> Case:
     dense, _ = mesh.sample(max(8 * len(raw), 200_000), np.random.default_rng(seed + 1))
     seen = nearest_distance(dense, raw) <= 4 * median_spacing(raw)
     name = f"bunny-{scan}" + (f"-o{100 * outliers:g}" if outliers else "")
-    return Case(name, points, mask, sigma, mesh.diagonal, truth, dense[seen])
+    # The scanner looks along the scan's own z: +z of its frame points towards it (on every
+    # raw scan, PCA normals flipped to +z agree with the mesh's outward normals, mean dot 0.99).
+    view = bunny_pose(scan)[0][2]
+    return Case(name, points, mask, sigma, mesh.diagonal, truth, dense[seen], view)
 
 
 # --- self-check --------------------------------------------------------------------------------
