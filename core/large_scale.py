@@ -20,6 +20,7 @@ widens to ``radius_factor`` local spacings (``adaptive_radius``).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -291,12 +292,32 @@ def surface_outliers(
     # Second round: only surface-like neighbours (residual within the limit) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
     # than three such neighbours has no surface near it.
-    residual, _ = _residuals(
-        original, surface, idx, ok & (residual <= limit), min_noise, face, np.inf
+    surface_like = ok & (residual <= limit)
+    residual, _ = _residuals(original, surface, idx, surface_like, min_noise, face, np.inf)
+    # The local noise level again, from the surface-like neighbours alone: among many stray
+    # points the first round's spread counts them too and lets stray points 3-4 σ off the
+    # surface through (cube, 0.5 % noise, 30 % outliers: limit 3.6 σ̂ at the median).
+    limit = np.minimum(
+        limit,
+        threshold * np.clip(_local_noise(residual, idx, surface_like), noise, _LOCAL_NOISE * noise),
     )
     if progress is not None:
         progress(1.0)
     return residual > limit, residual, noise
+
+
+def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> Floats:
+    """1.4826 · the median residual of each row's usable neighbours (column 0 skipped); 0
+    where none is usable (the caller's floor applies)."""
+    local = np.zeros(len(residual))
+    for part in chunks(len(residual)):
+        nb = idx[part, 1:]
+        values = np.where(usable[nb] & np.isfinite(residual[nb]), residual[nb], np.nan)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no usable one
+            med = np.nanmedian(values, axis=1)
+        local[part] = np.where(np.isfinite(med), _MAD_TO_SIGMA * med, 0.0)
+    return local
 
 
 def _residuals(

@@ -279,6 +279,12 @@ def denoise(
         kept, work, normals = kept[~far], work[~far], normals[~far]
         segments = segments[~far]
         timings["large_scale"] += _ms(start)
+    k = resolved.small_scale.k
+    if stage_two_idx is not None and k is not None and len(work) > k:
+        # After the residual test, which judges faces by the mode normals (with these it
+        # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
+        # points it removed.
+        normals = _final_normals(work, normals, k, scale.noise)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     timings["total"] = _ms(clock)
@@ -487,13 +493,11 @@ def _stage_two(
         points = np.where(frames.valid[:, None], filtered, points)
         normals = modes.normals
         report("small_scale", step * (p + 1))
-    assert ss.k is not None
-    normals = _final_normals(points, normals, ss.k, resolved.scale.noise)
     return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
 
 
 def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> Normals:
-    """Normals of the filtered points: PCA over their k nearest, crease-aware.
+    """Normals of the filtered points: PCA over their k nearest, crease-aware (the output's).
 
     The last pass's mode normals describe the surface before its filter moved the points, and
     near a crease they average both faces (measured on a noisy cube: 35° mean error within 2.5
