@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from scanclean.core.features import (
+    crease_normals,
     local_frames,
     neighborhood_pca,
     orient_outward,
@@ -206,3 +207,36 @@ def test_own_side_leaves_out_the_facing_sheet_and_only_it(rng: np.random.Generat
     inner = (np.abs(points[:, :2]) < 0.8).all(axis=1)
     assert own[inner][~same[inner]].mean() <= 0.01
     assert own[inner][same[inner]].mean() >= 0.95
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    cos = np.clip(np.abs(np.einsum("nd,nd->n", a, b)), 0.0, 1.0)
+    return np.asarray(np.degrees(np.arccos(cos)))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_crease_normals_take_the_face_of_the_point_not_the_mean_of_both(
+    rng: np.random.Generator, noise: float
+) -> None:
+    # An L-shaped profile (face A: z = 0, x < 0; face B: x = 0, z > 0), randomly rotated;
+    # noise as light as on filtered points, which the function is for.
+    n, k = 6000, 24
+    on_b = rng.random(n) < 0.5
+    u, y = rng.uniform(0, 1, n), rng.uniform(-1, 1, n)  # u: distance to the crease line
+    flat = np.where(
+        on_b[:, None], np.column_stack([np.zeros(n), y, u]), np.column_stack([-u, y, np.zeros(n)])
+    )
+    rot = _rotation(rng)
+    points = (flat + noise * rng.normal(size=(n, 3))) @ rot.T
+    truth = np.where(on_b[:, None], rot[:, 0], rot[:, 2])
+    dist, cand = knn(build_tree(points), points, 2 * k)
+    plain = local_frames(points, cand[:, :k]).normals
+    normals, valid = crease_normals(points, cand, k, max(noise, 1e-3 * float(dist[:, 1].mean())))
+    assert valid.all()
+    # Near the crease a plain fit averages both faces; the crease-aware one keeps its face.
+    near = u < 0.5 * float(np.median(dist[:, k - 1]))
+    err_plain, err_ours = _angle(plain, truth)[near], _angle(normals, truth)[near]
+    assert err_ours.mean() <= 0.5 * err_plain.mean(), (err_ours.mean(), err_plain.mean())
+    # Where a neighbourhood lies on one face, nothing changes.
+    one_face = (on_b[cand[:, :k]] == on_b[:, None]).all(axis=1)
+    np.testing.assert_array_equal(normals[one_face], plain[one_face])
