@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from scanclean.core._types import Counts, Indices, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from scanclean.core.errors import DegenerateInputError, ParameterError
-from scanclean.core.features import local_frames, orient_outward
+from scanclean.core.features import crease_normals, local_frames, orient_outward
 from scanclean.core.large_scale import SPHERE_CAP, remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn, self_knn
@@ -281,6 +281,12 @@ def denoise(
         kept, work, normals = kept[~far], work[~far], normals[~far]
         segments = segments[~far]
         timings["large_scale"] += _ms(start)
+    k = resolved.small_scale.k
+    if stage_two_idx is not None and k is not None and len(work) > k:
+        # After the residual test, which judges faces by the mode normals (with these it
+        # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
+        # points it removed.
+        normals = _final_normals(work, normals, k, scale.noise)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     timings["total"] = _ms(clock)
@@ -491,6 +497,33 @@ def _stage_two(
         normals = modes.normals
         report("small_scale", step * (p + 1))
     return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
+
+
+def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> Normals:
+    """Normals of the filtered points: PCA over their k nearest, crease-aware (the output's).
+
+    The last pass's mode normals describe the surface before its filter moved the points, and
+    near a crease they average both faces (measured on a noisy cube: 35° mean error within 2.5
+    spacings of an edge, more than the raw input's PCA normals, 28°). A plane fit to the
+    filtered positions does better everywhere, and near creases
+    :func:`core.features.crease_normals` takes the plane of a neighbourhood on the point's own
+    face (16–17° there; on a sphere and a torus equal to plain PCA). Candidates are the 2k
+    nearest; points whose neighbourhood is degenerate keep ``fallback``.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+        Filtered positions, n > k.
+    fallback : (n, 3) float64 ndarray
+        Normals kept where the neighbourhood is degenerate (the mode normals).
+    k : int
+        Stage 2's neighbourhood size.
+    noise : float
+        The cloud's noise level σ̂ (cloud units).
+    """
+    _, candidates = knn(build_tree(points), points, min(2 * k, len(points)))
+    normals, valid = crease_normals(points, candidates, k, noise)
+    return np.where(valid[:, None], normals, fallback)
 
 
 def denoise_cloud(
