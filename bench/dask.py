@@ -123,7 +123,7 @@ def big_table(n: int, tile_points: int) -> str:
     return (
         f"{len(points):,} points, {len(plan.tiles)} tiles of ≤ {tile_points:,} "
         f"(halo {plan.halo / plan.params.scale.spacing:.1f} s̄), planned in {plan_s:.0f} s "
-        f"(scale + pilot + split, not in the rows)\n" + table(rows, cols)
+        f"(scale + split, not in the rows)\n" + table(rows, cols)
     )
 
 

@@ -47,11 +47,12 @@ def _peak_rss() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def child(mode: str, n: int, tile_points: int, k: int, out: Path, pilot: int = 0) -> None:
+def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
     """One run in this process; pickles ``{result, seconds, peak_rss, border}`` to ``out``."""
     from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import denoise
-    from scanclean.core.tiling import PILOT_POINTS, border_distance, plan_tiles, run_tiles
+    from scanclean.core.tile_agreement import border_distance
+    from scanclean.core.tiling import plan_tiles, run_tiles
 
     points = torus_scan(n)
     params = DenoiseParams(small_scale={"k": k}) if k else DenoiseParams()
@@ -60,9 +61,7 @@ def child(mode: str, n: int, tile_points: int, k: int, out: Path, pilot: int = 0
     if mode == "untiled":
         result = denoise(points, params)
     else:
-        plan = plan_tiles(
-            points, params, tile_points=tile_points, pilot_points=pilot or PILOT_POINTS
-        )
+        plan = plan_tiles(points, params, tile_points=tile_points)
         result = run_tiles(points, plan)
         border = border_distance(points, plan)
     seconds = time.perf_counter() - start
@@ -81,16 +80,15 @@ def _run_child(*args: str) -> dict[str, Any]:
         return record
 
 
-def agree(n: int, tile_points: int, pilot: int = 0) -> str:
+def agree(n: int, tile_points: int) -> str:
     """Untiled vs tiled at ``n`` points: time, memory, agreement."""
-    from scanclean.core.tiling import agreement
+    from scanclean.core.tile_agreement import agreement
 
     untiled = _run_child("untiled", str(n), "0", "0")
-    tiled = _run_child("tiled", str(n), str(tile_points), "0", f"--pilot={pilot}")
+    tiled = _run_child("tiled", str(n), str(tile_points), "0")
     found = agreement(tiled["border"], untiled["result"], tiled["result"])
     rows = []
-    pilot_text = f", pilot {pilot:,}" if pilot else ""
-    for name, rec in (("untiled", untiled), (f"tiles of {tile_points:,}{pilot_text}", tiled)):
+    for name, rec in (("untiled", untiled), (f"tiles of {tile_points:,}", tiled)):
         res = rec["result"]
         rows.append({
             "run": name, "points": res.counts["input"], "tiles": res.counts.get("tiles", 1),
@@ -109,7 +107,9 @@ def agree(n: int, tile_points: int, pilot: int = 0) -> str:
         f"{100 * found.positions:.3f} %",
         f"worst position difference {found.worst:.3g} s̄, at {found.worst_border:.1f} s̄ from "
         f"the nearest tile border; points with different labels lie at a median "
-        f"{found.label_border:.1f} s̄ from a border",
+        f"{found.label_border:.1f} s̄ from a border, points off by more than 0.01 s̄ at "
+        f"{found.position_border:.1f} s̄ (all points: {found.typical_border:.1f} s̄)",
+        f"position offsets (s̄): 99th percentile {found.p99:.2g}, 99.9th {found.p999:.2g}",
         f"segments untiled / tiled: {found.segments[0]} / {found.segments[1]}",
     ])  # fmt: skip
 
@@ -169,7 +169,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = sub.add_parser("agree")
     a.add_argument("--points", type=int, default=1_000_000)
     a.add_argument("--tile-points", type=int, default=250_000)
-    a.add_argument("--pilot-points", type=int, default=0, help="0: core.tiling's default")
     b = sub.add_parser("big")
     b.add_argument("--points", type=int, default=10_000_000)
     b.add_argument("--budget", default="3G")
@@ -179,16 +178,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     c = sub.add_parser("child")
     for name in ("mode", "n", "tile_points", "k", "out"):
         c.add_argument(name)
-    c.add_argument("--pilot", type=int, default=0)
     args = parser.parse_args(argv)
     if args.command == "child":
-        child(
-            args.mode, int(args.n), int(args.tile_points), int(args.k), Path(args.out), args.pilot
-        )
+        child(args.mode, int(args.n), int(args.tile_points), int(args.k), Path(args.out))
         return
     print(header())
     if args.command == "agree":
-        print(agree(args.points, args.tile_points, args.pilot_points))
+        print(agree(args.points, args.tile_points))
     elif args.command == "big":
         print(big(args.points, args.budget))
     else:

@@ -13,12 +13,12 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from scanclean.core._types import Normals, Points
+from scanclean.core._kernels import offset_std
+from scanclean.core._types import Floats, Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
 from scanclean.core.neighbors import NeighborIndex, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
-from scanclean.core.trilateral import offset_spread
 
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
 _SCALE_K = (16, 32, 64)
@@ -211,12 +211,49 @@ def resolve_widths(
     """Data-derived mean-shift bandwidths and trilateral widths (DESIGN §2).
 
     Lengths are floored at the spacing s̄ (> 0 by construction), so clouds made mostly of
-    duplicates still get positive widths.
+    duplicates still get positive widths. The statistics are per point, so a tiled run
+    (:mod:`core.tiling`) gathers them tile by tile and calls :func:`widths_from_statistics`.
+    """
+    spread = offset_std_per_point(points, normals, idx) if ss.sigma_offset is None else None
+    return widths_from_statistics(ss, scale, dist[:, -1], curvature, spread)
+
+
+def offset_std_per_point(points: Points, normals: Normals, idx: NeighborIndex) -> Floats:
+    """(q,) standard deviation of the offsets h_ij over each row of ``idx`` (the rows of
+    ``idx`` and ``normals`` are the first q rows of ``points``; cloud units)."""
+    return np.asarray(
+        offset_std(
+            np.ascontiguousarray(points),
+            np.ascontiguousarray(normals),
+            np.ascontiguousarray(idx),
+        )
+    )
+
+
+def widths_from_statistics(
+    ss: SmallScaleParams,
+    scale: Scale,
+    kth_distance: Floats,
+    curvature: Floats,
+    offset_spread: Floats | None,
+) -> SmallScaleParams:
+    """:func:`resolve_widths` from its per-point statistics (any subset of points, any order).
+
+    Parameters
+    ----------
+    ss : SmallScaleParams
+    scale : Scale
+    kth_distance : (n,) float64 ndarray
+        Distance of every point to its k-th nearest neighbour (itself counted).
+    curvature : (n,) float64 ndarray
+        PCA curvature λ₀/(λ₀+λ₁+λ₂) of every point's k-neighbourhood.
+    offset_spread : (n,) float64 ndarray or None
+        :func:`offset_std_per_point` of every point (None when ``ss.sigma_offset`` is set).
     """
     update: dict[str, float] = {}
     h_s = ss.spatial_bandwidth
     if h_s is None:
-        h_s = ss.spatial_bandwidth_factor * max(float(np.median(dist[:, -1])), scale.spacing)
+        h_s = ss.spatial_bandwidth_factor * max(float(np.median(kth_distance)), scale.spacing)
         update["spatial_bandwidth"] = h_s
     spread = float(np.std(curvature))
     if ss.curvature_bandwidth is None:
@@ -226,7 +263,9 @@ def resolve_widths(
     if ss.sigma_offset is None:
         # Twice the typical offset spread, so inliers of the local surface all count and only
         # the far side of a crease is cut off; floor for a perfect plane.
-        update["sigma_offset"] = max(2.0 * offset_spread(points, normals, idx), 1e-3 * h_s)
+        assert offset_spread is not None
+        typical = float(np.median(offset_spread)) if len(offset_spread) else 0.0
+        update["sigma_offset"] = max(2.0 * typical, 1e-3 * h_s)
     if ss.sigma_curvature is None:
         update["sigma_curvature"] = max(spread, 0.01)
     return ss.model_copy(update=update)

@@ -325,6 +325,80 @@ def denoise(
     )
 
 
+def denoise_after_stage_one(
+    original: Points,
+    mapped: Points,
+    params: ResolvedParams,
+    *,
+    progress: Progress | None = None,
+) -> Result:
+    """Stage 2 and the residual test of :func:`denoise` on points stage 1 already kept.
+
+    The second phase of a tiled run (:mod:`core.tiling`): stage 1 runs tile by tile first,
+    the stage-2 widths are measured on its whole output, and this runs the rest of
+    :func:`denoise` on each tile's share, exactly as :func:`denoise` would after stage 1.
+
+    Parameters
+    ----------
+    original : (m, 3) float64 ndarray
+        Input positions of the points stage 1 kept (finite).
+    mapped : (m, 3) float64 ndarray
+        Their stage-1 (fuzzy c-means) positions, same rows.
+    params : ResolvedParams
+        Every parameter resolved (stage-2 widths included, or they are measured here);
+        ``small_scale.enabled`` must be true.
+    progress : callable(stage, fraction), optional
+        As :func:`denoise` ("small_scale", then "residual").
+
+    Returns
+    -------
+    Result
+        Over the m rows: ``labels`` KEPT or OUTLIER (``reasons`` RESIDUAL_TEST), the kept
+        rows' ``points``, ``segments`` and ``normals`` (unoriented).
+    """
+    report: Progress = progress or (lambda stage, fraction: None)
+    clock = time.perf_counter()
+    resolved = params
+    # kd-tree order, as denoise (the neighbourhood gathers are then cache friendly).
+    source = build_tree(mapped).indices.astype(np.int64)
+    start_points, work = original[source], mapped[source]
+    work, normals, segments, idx, resolved = _stage_two(work, resolved, report)
+    timings = {"small_scale": _ms(clock)}
+    far = np.zeros(len(work), dtype=bool)
+    threshold = resolved.large_scale.residual_threshold
+    if resolved.large_scale.enabled and threshold is not None:
+        start = time.perf_counter()
+        report("residual", 0.0)
+        far, _, _ = surface_outliers(
+            start_points,
+            work,
+            idx,
+            threshold,
+            min_noise=_MIN_NOISE * resolved.scale.spacing,
+            normals=normals,
+            normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
+            progress=functools.partial(report, "residual"),
+        )
+        timings["large_scale"] = _ms(start)
+    kept = np.flatnonzero(~far)
+    back = np.argsort(source[kept], kind="stable")
+    rows = source[kept][back]
+    labels = np.full(len(original), Label.KEPT, dtype=np.uint8)
+    labels[source[far]] = Label.OUTLIER
+    reasons = np.where(labels == Label.OUTLIER, Reason.RESIDUAL_TEST, Reason.NONE)
+    return Result(
+        points=work[kept][back],
+        source_index=rows,
+        labels=labels,
+        reasons=reasons.astype(np.uint8),
+        segments=segments[kept][back],
+        normals=normals[kept][back],
+        params=resolved,
+        counts={"input": len(original), "kept": len(rows), "residual_test": int(far.sum())},
+        timings_ms=timings,
+    )
+
+
 def resolve_stage_params(
     points: Points, resolved: ResolvedParams, judged: npt.NDArray[np.bool_] | None = None
 ) -> ResolvedParams:

@@ -1,35 +1,49 @@
-"""Big clouds in tiles with halos: plan → process tile → stitch (DESIGN §6).
+"""Big clouds in tiles with halos: plan → stage 1 per tile → widths → stage 2 per tile → stitch.
 
 The denoiser is local except for its scale and a few cloud-wide statistics, and the
-segmentation's connected components. A tiled run therefore
+segmentation's connected components. A tiled run (DESIGN §6) therefore
 
-1. measures the whole cloud once (:func:`plan_tiles`): the scale (s̄, σ̂) on a bounded sample of
-   queries against the whole cloud, then the data-derived parameters (``min_neighbors``, the
-   stage-2 widths) on a bounded *pilot* of a few spatially compact blocks spread over the
-   cloud (processed with their halos, their statistics taken over the blocks alone), so every
-   tile runs with the same :class:`~core.params.ResolvedParams`. A cloud no larger than the
-   pilot is its own pilot: its parameters are exactly the untiled run's;
-2. splits the finite points into tiles of at most ``tile_points`` by a kd-split (the widest
-   axis at the median, recursively) and gives each tile the points within ``halo`` of its
-   bounding box;
-3. denoises each tile with its halo (:func:`process_tile`, arrays in, arrays out: any
-   executor can run it) and keeps only the points the tile owns;
-4. stitches (:func:`stitch`): each point's output comes from its owner; segments that cross a
+1. measures the whole cloud once (:func:`plan_tiles`): the scale (s̄, σ̂) and the parameters
+   that depend only on it, exactly as :func:`core.pipeline.denoise` (the same sample of the
+   same kd-ordered points), then splits the finite points into tiles of at most
+   ``tile_points`` by a kd-split (the widest axis at the median, recursively);
+2. runs stage 1 tile by tile (:func:`stage_one_tile`, each tile with a halo of the stage's
+   dependence D₁): every owned point's sphere count and fuzzy c-means position. Its
+   ``min_neighbors`` threshold is the cloud-wide median count's fraction, so the tiles map
+   every point that any threshold could keep (count ≥ 2) and the driver then applies the
+   threshold of the *whole cloud's* median count: the outliers are exactly the untiled ones;
+3. measures the stage-2 widths (:func:`core.defaults.widths_from_statistics`) on the whole
+   stage-1 output: per-point statistics gathered tile by tile (:func:`width_statistics_tile`,
+   halo 2 ρ_k over stage 1's output), so they are the untiled widths, not a sample's;
+4. runs stage 2 and the residual test tile by tile (:func:`stage_two_tile`, through
+   :func:`core.pipeline.denoise_after_stage_one`, halo D₂ over stage 1's output) and keeps
+   only the points each tile owns;
+5. stitches (:func:`stitch`): each point's output comes from its owner; segments that cross a
    tile border are merged by a union-find over the halo correspondences (a halo point near the
    tile's border carries the neighbouring tile's segment of that point), so segment ids are
    global; normals are oriented once, about the whole cloud's centroid.
 
-The halo
---------
-A point's output depends on the input within a distance D, built from hop radii measured on
-the scale sample (:func:`halo_width`; ρ_j is the 90th percentile over the sample of the
-distance to the j-th nearest neighbour; the top decile is mostly stray points, which stage 1
-deletes, and a chain of hops over a surface uses typical radii):
+Every map over the tiles is a plain ``map`` (:data:`TileMap`): arrays in, arrays out, so any
+executor (a process pool, Dask) can run the tiles. With stage 2 off, one map runs
+:func:`process_tile` (the whole :func:`core.pipeline.denoise` per tile, halo D) after a
+counts-only stage-1 map that fixes ``min_neighbors``.
+
+The halos
+---------
+A point's output depends on the input within a distance, built from hop radii measured on
+the scale sample (ρ_j is the 90th percentile over the sample of the distance to the j-th
+nearest neighbour; the top decile is mostly stray points, which stage 1 deletes, and a chain
+of hops over a surface uses typical radii):
 
 * stage 1 (:func:`core.large_scale.remove_large_scale_noise`): the count and the fuzzy
   c-means mapping of ``p`` use its ``SPHERE_CAP`` = 32 nearest neighbours (the sphere is their
   part within r), and the adaptive sphere uses the nearest-neighbour distance of its 8 nearest:
-  D₁ = ρ₃₂ + ρ₁;
+  D₁ = ρ₃₂ + ρ₁ (over the input). A stray point far from the surface can depend on more: its
+  32 nearest reach far, and a flat-looking set of them widens its sphere; near a border its
+  count and position may differ from the untiled ones (a few per 10k points; most of them
+  are deleted either way);
+* the widths: the k-neighbourhood of ``p`` (1 hop: ρ_k, doubled for the points whose k-th
+  neighbour lies beyond the 90th percentile), over stage 1's output;
 * stage 2 (:func:`core.pipeline.denoise`): one k-neighbour graph over stage 1's output
   (one hop: ρ_k); per pass the PCA frame of ``p`` uses its neighbours (1 hop), the mean shift
   climbs over the neighbours' frames (2 hops) and the trilateral filter uses the neighbours'
@@ -39,11 +53,12 @@ deletes, and a chain of hops over a surface uses typical radii):
   (2 hops) and the second round the neighbours' limits (3 hops), over the stage-2 graph, or
   over stage 1's 32-neighbour graph when stage 2 is off.
 
-Hence D = D₁ + ρ_k · (3P + 3) (stage 1 on, stage 2 on, residual on), each term dropped with
-its stage. Two things stay cloud-wide and are the documented difference from the untiled
-run: a segment's size (small segments merge into a neighbour) and the residual test's
-cloud-wide σ̂ floor are taken per tile. Their effect is measured in
-``tests/core/test_tiling.py`` and ``bench/tiling.py``.
+Hence D₂ = ρ_k · (3P + 3) (residual on) over stage 1's output, and for a one-map run
+D = D₁ + D₂ (each term dropped with its stage; :func:`halo_width`). Two things stay per tile
+and are the documented difference from the untiled run: a segment's size (small segments
+merge into a neighbour, and a segment cut by a border is small in each tile) and the residual
+test's cloud-wide σ̂ floor (a median residual, taken over the tile). Their effect is measured
+by :mod:`core.tile_agreement` in ``tests/core/test_tiling.py`` and ``bench/tiling.py``.
 
 References
 ----------
@@ -56,6 +71,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -63,9 +79,15 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from scanclean.core._types import Floats, Indices, Normals, Points
-from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
+from scanclean.core.defaults import (
+    check_lengths,
+    measure_scale,
+    offset_std_per_point,
+    resolve_params,
+    widths_from_statistics,
+)
 from scanclean.core.errors import DegenerateInputError
-from scanclean.core.features import orient_outward
+from scanclean.core.features import local_frames, orient_outward
 from scanclean.core.large_scale import SPHERE_CAP
 from scanclean.core.mean_shift import renumber
 from scanclean.core.neighbors import build_tree, knn
@@ -75,29 +97,36 @@ from scanclean.core.pipeline import (
     Label,
     Reason,
     Result,
+    _stage_one,  # stage 1 with the pipeline's own parameter mapping (one source of truth)
     denoise,
-    resolve_stage_params,
+    denoise_after_stage_one,
 )
 
-#: Points the scale and hop radii are measured at (queried against the whole cloud).
+#: Points the hop radii are measured at (queried against the whole cloud).
 _SAMPLE = 20_000
 #: Quantile of the hop radii (see the module docstring).
 _HOP_QUANTILE = 90.0
-#: Points of the pilot that measures min_neighbors and the stage-2 widths, and its blocks.
-PILOT_POINTS = 250_000
-_PILOT_BLOCKS = 4
 #: Hops of stage 2 per pass, and of the residual test (module docstring).
 _PASS_HOPS = 3
 _RESIDUAL_HOPS = 3
+#: Halo of the width statistics, in ρ_k (module docstring).
+_WIDTH_HOPS = 2
+#: Lowest threshold stage 1's count test can have (core.large_scale: max(2, ...)): a tile maps
+#: every point with at least this many neighbours, whatever the cloud-wide threshold.
+_LEAST_THRESHOLD = 2
 #: Peak bytes of an untiled job: _BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), fitted to the
 #: peak RSS of whole processes (numpy, scipy, numba loaded; a torus with 1 % outliers) by
-#: ``python -m bench.tiling --memory``: 100k points at k 24: 405 MB; 400k at k 24: 640 MB,
+#: ``python -m bench.tiling memory``: 100k points at k 24: 405 MB; 400k at k 24: 640 MB,
 #: at k 64: 979 MB.
 _BASE_BYTES = 330 * 2**20
 _PER_POINT_BYTES = 280
 _PER_NEIGHBOUR_BYTES = 22
-#: Bytes per point the driver of a tiled run holds for the whole cloud (input, owner, results).
-_DRIVER_BYTES = 120
+#: Bytes per point the driver of a tiled run holds for the whole cloud: the input and stage
+#: 1's positions (24 + 24), counts, flags and tile rows (~30), the width statistics (24), the
+#: stitched positions, normals and segments (52, and as much again while concatenating).
+_DRIVER_BYTES = 200
+
+Progress = Callable[[str, float], None]
 
 
 @dataclass(frozen=True)
@@ -107,7 +136,7 @@ class Tile:
     Attributes
     ----------
     owned : (m,) int64 ndarray
-        Rows whose output this tile gives.
+        Rows whose output this tile gives (ascending).
     halo : (h,) int64 ndarray
         Rows within the halo of the owned rows' bounding box, owned by other tiles.
     """
@@ -117,8 +146,8 @@ class Tile:
 
     @property
     def rows(self) -> Indices:
-        """``owned`` then ``halo``: the rows to process, in the order :func:`process_tile`
-        expects."""
+        """``owned`` then ``halo``: the rows to process, in the order the tile functions
+        expect."""
         return np.concatenate([self.owned, self.halo])
 
 
@@ -129,17 +158,23 @@ class TilePlan:
     Attributes
     ----------
     tiles : tuple of Tile
-        Their ``owned`` rows partition the finite rows.
+        Their ``owned`` rows partition the finite rows; their halos are stage 1's (D₁), or
+        the whole pipeline's (D) when stage 2 is off.
     params : ResolvedParams
-        Every parameter, resolved once for the whole cloud.
+        The scale and the parameters that depend only on it, resolved once for the whole
+        cloud (:func:`run_tiles` fills ``min_neighbors`` and the widths).
     halo : float
-        Halo width D (cloud units; module docstring).
+        Width of the tiles' halos (cloud units; module docstring).
     link_depth : float
         Halo points closer than this to the owned box link segments across the border.
     n_points : int
         Rows of the input, finite or not.
     timings_ms : dict[str, float]
-        ``scale`` (measurement and pilot) and ``plan`` (kd-split and halos).
+        ``scale`` (measurement) and ``plan`` (kd-split and halos).
+    stage_two_halo : float
+        D₂, the halo of stage 2 and the residual test over stage 1's output.
+    width_halo : float
+        The halo of the width statistics over stage 1's output.
     """
 
     tiles: tuple[Tile, ...]
@@ -148,11 +183,51 @@ class TilePlan:
     link_depth: float
     n_points: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    stage_two_halo: float = 0.0
+    width_halo: float = 0.0
+
+    @property
+    def two_phase(self) -> bool:
+        """Stage 2 is on: stage 1, the widths and stage 2 run as separate maps."""
+        return bool(self.params.small_scale.enabled)
+
+
+@dataclass(frozen=True)
+class StageOneTile:
+    """What :func:`stage_one_tile` returns for ``m`` owned points.
+
+    Attributes
+    ----------
+    counts : (m,) int32 ndarray
+        Sphere counts (the paper's neighbour count; saturates at ``SPHERE_CAP`` − 1).
+    outlier : (m,) bool ndarray
+        Outliers at the tile's own threshold (the plan's, or the lowest possible).
+    mapped : (m, 3) float64 ndarray
+        Fuzzy c-means positions (the input position for outliers); empty with
+        ``counts_only``.
+    timings_ms : dict[str, float]
+    """
+
+    counts: npt.NDArray[np.int32]
+    outlier: npt.NDArray[np.bool_]
+    mapped: Points
+    timings_ms: dict[str, float]
+
+
+@dataclass(frozen=True)
+class WidthStatistics:
+    """Per-point statistics of :func:`core.defaults.widths_from_statistics` for ``m`` owned
+    points (:func:`width_statistics_tile`): the k-th neighbour distance, the PCA curvature
+    and the offset spread, each (m,) float64."""
+
+    kth_distance: Floats
+    curvature: Floats
+    offset_spread: Floats
 
 
 @dataclass(frozen=True)
 class TileResult:
-    """What :func:`process_tile` returns for one tile of ``m`` owned points, ``q`` kept.
+    """What :func:`stage_two_tile` / :func:`process_tile` return for ``m`` owned points.
 
     Attributes
     ----------
@@ -188,14 +263,15 @@ class TileResult:
 def estimate_peak_bytes(n_points: int, params: DenoiseParams | None = None) -> int:
     """Peak memory of an untiled :func:`core.pipeline.denoise` of ``n_points`` points (bytes).
 
-    A linear model of the process's peak RSS fitted by ``python -m bench.tiling --memory``:
+    A linear model of the process's peak RSS fitted by ``python -m bench.tiling memory``:
     the kd-trees, the ``(n, k)`` neighbour graphs and their batched gathers dominate, so the
     cost per point grows with k (the automatic k is at most ``k_max``, which is used when k
-    is unset: the estimate is then an upper bound). Measured: about 280 + 22 · k bytes per
-    point over a base of 330 MiB (1.7 KB per point at k 64).
+    is unset: the estimate is then an upper bound; k counts 0 with stage 2 off). Measured:
+    about 280 + 22 · k bytes per point over a base of 330 MiB (1.7 KB per point at k 64).
     """
     params = params or DenoiseParams()
-    k = params.small_scale.k or params.small_scale.k_max
+    ss = params.small_scale
+    k = (ss.k or ss.k_max) if ss.enabled else 0
     return int(_BASE_BYTES + n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k))
 
 
@@ -227,13 +303,9 @@ def tile_points_for_budget(
 
 
 def plan_tiles(
-    points: npt.ArrayLike,
-    params: DenoiseParams | None = None,
-    *,
-    tile_points: int,
-    pilot_points: int = PILOT_POINTS,
+    points: npt.ArrayLike, params: DenoiseParams | None = None, *, tile_points: int
 ) -> TilePlan:
-    """Measure the cloud, resolve every parameter once, and split it into tiles with halos.
+    """Measure the cloud, resolve the scale-derived parameters once, and split it into tiles.
 
     Parameters
     ----------
@@ -242,9 +314,6 @@ def plan_tiles(
     params : DenoiseParams, optional
     tile_points : int
         Most points a tile owns (≥ 1000).
-    pilot_points : int
-        Points of the pilot blocks that measure ``min_neighbors`` and the stage-2 widths
-        (the whole cloud when it is smaller: then they are exactly the untiled ones).
 
     Returns
     -------
@@ -281,24 +350,25 @@ def plan_tiles(
     scale, radius12 = measure_scale(work, tree)
     check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
     resolved = resolve_params(params, scale, radius12, len(work))
+    resolved = resolved.model_copy(update={"user_data": params.user_data})
     sample = work[:: -(-len(work) // _SAMPLE)]
     assert resolved.small_scale.k is not None
     k = resolved.small_scale.k
     dist, _ = knn(tree, sample, max(SPHERE_CAP, k))
     del tree
     radii = np.percentile(dist, _HOP_QUANTILE, axis=0)
-    halo = halo_width(resolved, nearest=radii[1], sphere=radii[SPHERE_CAP - 1], hop=radii[k - 1])
-
-    # 2. The pilot: min_neighbors and the stage-2 widths, on a few blocks with their halos.
-    pilot_size = max(pilot_points // _PILOT_BLOCKS, 1000)
-    blocks = _kd_split(work, np.arange(len(work)), pilot_size)
-    chosen = np.linspace(0, len(blocks) - 1, min(_PILOT_BLOCKS, len(blocks))).round()
-    pilot = np.unique(np.concatenate([_within(work, work[blocks[int(i)]], halo) for i in chosen]))
-    inner = np.isin(pilot, np.concatenate([blocks[int(i)] for i in chosen]))
-    resolved = resolve_stage_params(work[pilot], resolved, inner)
+    nearest, sphere, hop = radii[1], radii[SPHERE_CAP - 1], radii[k - 1]
+    ls, ss = resolved.large_scale, resolved.small_scale
+    assert ss.passes is not None
+    residual = ls.enabled and ls.residual_threshold is not None
+    stage_two = hop * (_PASS_HOPS * ss.passes + (_RESIDUAL_HOPS if residual else 0))
+    if ss.enabled:
+        halo = float(sphere + nearest) if ls.enabled else 0.0
+    else:
+        halo = halo_width(resolved, nearest=nearest, sphere=sphere, hop=hop)
     timings = {"scale": _ms(clock)}
 
-    # 3. Tiles: a kd-split of the finite rows, each with its halo.
+    # 2. Tiles: a kd-split of the finite rows, each with its halo.
     start = time.perf_counter()
     tiles = []
     for owned in _kd_split(work, np.arange(len(work)), tile_points):
@@ -307,11 +377,14 @@ def plan_tiles(
         is_owned[owned] = True
         tiles.append(Tile(np.sort(finite[owned]), finite[near[~is_owned[near]]]))
     timings["plan"] = _ms(start)
-    return TilePlan(tuple(tiles), resolved, halo, radii[k - 1], len(arr), timings)
+    return TilePlan(
+        tuple(tiles), resolved, halo, float(hop), len(arr), timings,
+        stage_two_halo=float(stage_two), width_halo=float(_WIDTH_HOPS * hop),
+    )  # fmt: skip
 
 
 def halo_width(resolved: ResolvedParams, *, nearest: float, sphere: float, hop: float) -> float:
-    """Halo width D of the module docstring (cloud units).
+    """Halo width D of a one-map run (the whole pipeline per tile; module docstring).
 
     Parameters
     ----------
@@ -330,10 +403,10 @@ def halo_width(resolved: ResolvedParams, *, nearest: float, sphere: float, hop: 
     return float(width)
 
 
-def process_tile(
-    points: npt.ArrayLike, n_owned: int, params: ResolvedParams, link_depth: float
-) -> TileResult:
-    """Denoise one tile with its halo and return what its owned points get.
+def stage_one_tile(
+    points: npt.ArrayLike, n_owned: int, params: ResolvedParams, counts_only: bool = False
+) -> StageOneTile:
+    """Stage 1 on one tile with its halo (D₁); what its owned points get.
 
     Parameters
     ----------
@@ -341,17 +414,109 @@ def process_tile(
         The tile's owned points (first ``n_owned`` rows) then its halo (finite points).
     n_owned : int
     params : ResolvedParams
-        The plan's parameters (:attr:`TilePlan.params`), the same for every tile.
-    link_depth : float
-        Halo points within this distance of the owned points' bounding box report their
-        segment, for :func:`stitch` (:attr:`TilePlan.link_depth`).
+        The plan's parameters. Without a ``min_neighbors`` every point with at least 2
+        neighbours is mapped (the lowest threshold the cloud-wide rule can give); the caller
+        applies the cloud's threshold to the counts.
+    counts_only : bool
+        Only the sphere counts (no fuzzy c-means; ``mapped`` is empty).
 
     Returns
     -------
-    TileResult
+    StageOneTile
+    """
+    start = time.perf_counter()
+    arr = np.asarray(points, dtype=np.float64)
+    order = build_tree(arr).indices  # kd order, as denoise works (cache-friendly gathers)
+    work = arr[order]
+    ls = params.large_scale
+    threshold = ls.min_neighbors
+    if counts_only:
+        threshold = SPHERE_CAP  # above every count: everything an outlier, no FCM
+    elif threshold is None:
+        threshold = _LEAST_THRESHOLD
+    probe = params.model_copy(
+        update={"large_scale": ls.model_copy(update={"min_neighbors": threshold})}
+    )
+    mapped, outlier, _, _, counts = _stage_one(work, build_tree(work), probe)
+    own = np.empty(len(arr), dtype=np.int64)
+    own[order] = np.arange(len(arr))  # working row of every input row
+    rows = own[:n_owned]
+    return StageOneTile(
+        counts=counts[rows].astype(np.int32),
+        outlier=outlier[rows],
+        mapped=np.zeros((0, 3)) if counts_only else mapped[rows],
+        timings_ms={"large_scale": _ms(start)},
+    )
+
+
+def width_statistics_tile(points: npt.ArrayLike, n_owned: int, k: int) -> WidthStatistics:
+    """The width statistics of the owned points of one tile of stage 1's output.
+
+    Parameters
+    ----------
+    points : (t, 3) array_like of float
+        Stage-1 positions of the tile's kept owned points (first ``n_owned`` rows), then of
+        the kept points within the plan's ``width_halo``.
+    n_owned : int
+    k : int
+        The resolved ``small_scale.k``.
     """
     arr = np.asarray(points, dtype=np.float64)
-    result = denoise(arr, params)
+    work = arr[_owned_first_kd_order(arr, n_owned)]
+    dist, idx = knn(build_tree(work), work[:n_owned], k)
+    frames = local_frames(work, idx)
+    spread = offset_std_per_point(work, frames.normals, idx)
+    return WidthStatistics(dist[:, -1].copy(), np.asarray(frames.curvature), spread)
+
+
+def stage_two_tile(
+    original: npt.ArrayLike,
+    mapped: npt.ArrayLike,
+    n_owned: int,
+    params: ResolvedParams,
+    link_depth: float,
+) -> TileResult:
+    """Stage 2 and the residual test on one tile of stage 1's output (halo D₂).
+
+    Parameters
+    ----------
+    original, mapped : (t, 3) array_like of float
+        Input and stage-1 positions of the tile's kept owned points (first ``n_owned``
+        rows) then of its halo.
+    n_owned : int
+    params : ResolvedParams
+        Fully resolved (``min_neighbors`` and the widths of the whole cloud).
+    link_depth : float
+        Halo points within this distance of the owned points' bounding box report their
+        segment, for :func:`stitch`.
+    """
+    start = np.asarray(original, dtype=np.float64)
+    arr = np.asarray(mapped, dtype=np.float64)
+    return _tile_result(arr, n_owned, denoise_after_stage_one(start, arr, params), link_depth)
+
+
+def process_tile(
+    points: npt.ArrayLike, n_owned: int, params: ResolvedParams, link_depth: float
+) -> TileResult:
+    """The whole :func:`core.pipeline.denoise` on one tile with its halo (D), for the one-map
+    run (stage 2 off).
+
+    Parameters
+    ----------
+    points : (t, 3) array_like of float
+        The tile's owned points (first ``n_owned`` rows) then its halo (finite points).
+    n_owned : int
+    params : ResolvedParams
+        The plan's parameters, ``min_neighbors`` resolved (the same for every tile).
+    link_depth : float
+        As :func:`stage_two_tile`.
+    """
+    arr = np.asarray(points, dtype=np.float64)
+    return _tile_result(arr, n_owned, denoise(arr, params), link_depth)
+
+
+def _tile_result(arr: Points, n_owned: int, result: Result, link_depth: float) -> TileResult:
+    """The owned points' share of a tile's ``result`` and its segment links."""
     rows = result.source_index
     own = rows < n_owned
     low, high = arr[:n_owned].min(axis=0), arr[:n_owned].max(axis=0)
@@ -370,42 +535,68 @@ def process_tile(
     )
 
 
-def stitch(plan: TilePlan, results: Sequence[TileResult]) -> Result:
+def stitch(
+    plan: TilePlan,
+    results: Sequence[TileResult],
+    *,
+    tiles: Sequence[Tile] | None = None,
+    labels: npt.NDArray[np.uint8] | None = None,
+    reasons: npt.NDArray[np.uint8] | None = None,
+    params: ResolvedParams | None = None,
+    timings_ms: dict[str, float] | None = None,
+) -> Result:
     """Assemble the tiles' outputs into one :class:`~core.pipeline.Result`, as untiled.
 
     Segments are merged across borders: the connected components of the graph whose nodes
     are (tile, local segment) and whose edges join a halo point's segment in one tile to the
     same point's segment in its owner.
+
+    Parameters
+    ----------
+    plan : TilePlan
+    results : sequence of TileResult
+        One per tile of ``tiles``.
+    tiles : sequence of Tile, optional
+        The tiles the results are for (default ``plan.tiles``; stage 2's tiles own only the
+        points stage 1 kept).
+    labels, reasons : (n,) uint8 ndarray, optional
+        Labels and reasons of the rows no tile owns (default: ``invalid``).
+    params : ResolvedParams, optional
+        The parameters to report (default ``plan.params``).
+    timings_ms : dict, optional
+        Stage times so far (default ``plan.timings_ms``); the tiles' are added.
     """
     start = time.perf_counter()
-    labels = np.full(plan.n_points, Label.INVALID, dtype=np.uint8)
-    reasons = np.full(plan.n_points, Reason.INVALID, dtype=np.uint8)
+    tiles = plan.tiles if tiles is None else tiles
+    labels = np.full(plan.n_points, Label.INVALID, np.uint8) if labels is None else labels
+    reasons = np.full(plan.n_points, Reason.INVALID, np.uint8) if reasons is None else reasons
     # Node ids of each tile's local segments (a segment may appear only among its halo links).
     sizes = [max(r.segments.max(initial=-1), r.link_segments.max(initial=-1)) + 1 for r in results]
     offsets = np.cumsum([0, *(int(size) for size in sizes)])
     segment_of = np.full(plan.n_points, -1, dtype=np.int64)  # global node of each kept row
-    for tile, res, offset in zip(plan.tiles, results, offsets, strict=False):
+    for tile, res, offset in zip(tiles, results, offsets, strict=False):
         labels[tile.owned] = res.labels
         reasons[tile.owned] = res.reasons
         segment_of[tile.owned[res.kept]] = res.segments + offset
     # One edge per kept halo correspondence (the node's own id is a self-loop for the rest).
     here = [r.link_segments + o for r, o in zip(results, offsets, strict=False)]
-    there = [segment_of[t.halo[r.link_rows]] for t, r in zip(plan.tiles, results, strict=True)]
+    there = [segment_of[t.halo[r.link_rows]] for t, r in zip(tiles, results, strict=True)]
     a, b = np.concatenate(here), np.concatenate(there)
     ok = b >= 0
     n_nodes = int(offsets[-1])
     graph = coo_matrix((np.ones(int(ok.sum())), (a[ok], b[ok])), shape=(n_nodes, n_nodes))
     _, component = connected_components(graph, directed=False)
 
-    kept = np.concatenate([t.owned[r.kept] for t, r in zip(plan.tiles, results, strict=True)])
+    kept = np.concatenate([t.owned[r.kept] for t, r in zip(tiles, results, strict=True)])
     order = np.argsort(kept, kind="stable")
     kept = kept[order]
     points = np.concatenate([r.points for r in results])[order]
     normals = np.concatenate([r.normals for r in results])[order]
     segments = renumber(component[segment_of[kept]])
-    timings = dict(plan.timings_ms)
+    timings = dict(plan.timings_ms if timings_ms is None else timings_ms)
     for stage in ("large_scale", "small_scale"):
-        timings[stage] = round(sum(r.timings_ms.get(stage, 0.0) for r in results), 3)
+        summed = sum(r.timings_ms.get(stage, 0.0) for r in results)
+        timings[stage] = round(timings.get(stage, 0.0) + summed, 3)
     timings["stitch"] = _ms(start)
     counts = {
         "input": plan.n_points,
@@ -415,7 +606,7 @@ def stitch(plan: TilePlan, results: Sequence[TileResult]) -> Result:
         "segments": int(segments.max()) + 1 if len(segments) else 0,
         "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
         "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
-        "tiles": len(plan.tiles),
+        "tiles": len(tiles),
     }
     return Result(
         points=points,
@@ -424,14 +615,15 @@ def stitch(plan: TilePlan, results: Sequence[TileResult]) -> Result:
         reasons=reasons,
         segments=segments,
         normals=orient_outward(points, normals),
-        params=plan.params,
+        params=plan.params if params is None else params,
         counts=counts,
         timings_ms=timings,
     )
 
 
-#: ``map``-like: applies process_tile to argument tuples (the builtin, an executor's map).
-TileMap = Callable[..., Iterable[TileResult]]
+#: ``map``-like: applies a tile function to argument iterables, one result per tile, in
+#: order (the builtin, an executor's map). Results may be yielded as they finish.
+TileMap = Callable[..., Iterable[Any]]
 
 
 def denoise_tiled(
@@ -440,9 +632,9 @@ def denoise_tiled(
     *,
     tile_points: int,
     map_tiles: TileMap = map,
-    pilot_points: int = PILOT_POINTS,
+    progress: Progress | None = None,
 ) -> Result:
-    """:func:`core.pipeline.denoise` in tiles: plan, process every tile, stitch.
+    """:func:`core.pipeline.denoise` in tiles: plan, run the tile maps, stitch.
 
     Parameters
     ----------
@@ -451,28 +643,38 @@ def denoise_tiled(
     tile_points : int
         Most points a tile owns.
     map_tiles : callable, optional
-        Called as ``map_tiles(process_tile, tile_points_iter, n_owned_iter, params_iter,
-        depth_iter)`` like the builtin :func:`map` (the default, one tile after the other);
-        an executor's ``map`` runs them in parallel.
-    pilot_points : int
-        See :func:`plan_tiles`.
+        Called like the builtin :func:`map` (the default, one tile after the other) with a
+        tile function of this module and its argument iterables; an executor's ``map``
+        runs the tiles in parallel.
+    progress : callable(stage, fraction), optional
+        As :func:`core.pipeline.denoise`: "scale" around the plan, "large_scale" with each
+        stage-1 tile, "small_scale" with each width and stage-2 tile.
 
     Returns
     -------
     Result
-        ``counts`` also has ``tiles``; ``timings_ms`` has ``plan`` and ``stitch``, and the
-        stage times summed over tiles.
+        ``counts`` also has ``tiles``; ``timings_ms`` has ``plan``, ``widths`` and
+        ``stitch``, and the stage times summed over tiles.
     """
     clock = time.perf_counter()
+    report: Progress = progress or (lambda stage, fraction: None)
     arr = np.asarray(points, dtype=np.float64)
-    plan = plan_tiles(arr, params, tile_points=tile_points, pilot_points=pilot_points)
-    result = run_tiles(arr, plan, map_tiles)
+    report("scale", 0.0)
+    plan = plan_tiles(arr, params, tile_points=tile_points)
+    report("scale", 1.0)
+    result = run_tiles(arr, plan, map_tiles, progress=report)
     result.timings_ms["total"] = _ms(clock)
     return result
 
 
-def run_tiles(points: Points, plan: TilePlan, map_tiles: TileMap = map) -> Result:
-    """Process every tile of ``plan`` with ``map_tiles`` (see :func:`denoise_tiled`) and stitch.
+def run_tiles(
+    points: Points,
+    plan: TilePlan,
+    map_tiles: TileMap = map,
+    *,
+    progress: Progress | None = None,
+) -> Result:
+    """Run the tile maps of ``plan`` with ``map_tiles`` (see :func:`denoise_tiled`), stitch.
 
     Parameters
     ----------
@@ -480,100 +682,154 @@ def run_tiles(points: Points, plan: TilePlan, map_tiles: TileMap = map) -> Resul
         The cloud the plan was made for.
     plan : TilePlan
     map_tiles : callable, optional
+    progress : callable(stage, fraction), optional
     """
-    n = len(plan.tiles)
-    results = list(
-        map_tiles(
-            process_tile,
-            (points[t.rows] for t in plan.tiles),
-            (len(t.owned) for t in plan.tiles),
-            [plan.params] * n,
-            [plan.link_depth] * n,
+    report: Progress = progress or (lambda stage, fraction: None)
+    n_tiles = len(plan.tiles)
+    params = plan.params
+    ls, ss = params.large_scale, params.small_scale
+    timings = dict(plan.timings_ms)
+    labels = np.full(plan.n_points, Label.INVALID, dtype=np.uint8)
+    reasons = np.full(plan.n_points, Reason.INVALID, dtype=np.uint8)
+    owned = np.concatenate([t.owned for t in plan.tiles])
+    labels[owned], reasons[owned] = Label.KEPT, Reason.NONE
+    mapped = points
+
+    # Stage 1 per tile, then the cloud-wide threshold (exact: every count is the untiled one).
+    if ls.enabled:
+        counts_only = not plan.two_phase
+        if counts_only and ls.min_neighbors is not None:
+            ones: list[StageOneTile] = []  # nothing to measure: process_tile runs stage 1
+        else:
+            report("large_scale", 0.0)
+            ones = _collect(
+                map_tiles(
+                    stage_one_tile,
+                    (points[t.rows] for t in plan.tiles),
+                    [len(t.owned) for t in plan.tiles],
+                    [params] * n_tiles,
+                    [counts_only] * n_tiles,
+                ),
+                n_tiles,
+                lambda i: report("large_scale", i / n_tiles),
+            )
+        if ones:
+            counts = np.concatenate([one.counts for one in ones])
+            threshold = ls.min_neighbors
+            if threshold is None:
+                median = float(np.median(counts))
+                threshold = max(_LEAST_THRESHOLD, int(ls.min_neighbors_fraction * median))
+            ls = ls.model_copy(update={"min_neighbors": threshold})
+            params = params.model_copy(update={"large_scale": ls})
+            timings["large_scale"] = round(sum(o.timings_ms["large_scale"] for o in ones), 3)
+            if plan.two_phase:
+                outlier = np.concatenate([o.outlier for o in ones]) | (counts < threshold)
+                labels[owned[outlier]] = Label.OUTLIER
+                reasons[owned[outlier]] = Reason.COUNT_TEST
+                mapped = np.full_like(points, np.nan)
+                mapped[owned] = np.concatenate([one.mapped for one in ones])
+        del ones
+
+    if not plan.two_phase:
+        report("small_scale", 0.0)
+        results = _collect(
+            map_tiles(
+                process_tile,
+                (points[t.rows] for t in plan.tiles),
+                [len(t.owned) for t in plan.tiles],
+                [params] * n_tiles,
+                [plan.link_depth] * n_tiles,
+            ),
+            n_tiles,
+            lambda i: report("small_scale", i / n_tiles),
         )
-    )
-    return stitch(plan, results)
+        return stitch(plan, results, params=params, timings_ms=timings)
 
-
-@dataclass(frozen=True)
-class Agreement:
-    """How a tiled result compares with the untiled one (:func:`agreement`).
-
-    Attributes
-    ----------
-    labels : float
-        Fraction of input points with the same label.
-    positions : float
-        Fraction of points kept by both whose positions differ by at most ``tolerance``.
-    worst : float
-        Largest position difference (in spacings s̄).
-    worst_border : float
-        Distance of that point to the nearest tile border (spacings s̄).
-    label_border : float
-        Median distance of the points with different labels to the nearest border (s̄; inf
-        when none differ).
-    segments : tuple of int
-        Segment counts (untiled, tiled).
-    """
-
-    labels: float
-    positions: float
-    worst: float
-    worst_border: float
-    label_border: float
-    segments: tuple[int, int]
-
-
-def agreement(
-    border: Floats, untiled: Result, tiled: Result, *, tolerance: float = 0.01
-) -> Agreement:
-    """Compare a tiled run with the untiled one (issue targets: ≥ 99.9 % equal labels and
-    ≥ 99.9 % of positions within ``tolerance`` · s̄).
-
-    Parameters
-    ----------
-    border : (n,) float64 ndarray
-        Distance of every input point to the nearest tile border (:func:`border_distance`).
-    untiled, tiled : Result
-    tolerance : float
-        In spacings s̄.
-    """
-    spacing = untiled.params.scale.spacing
-    both = np.intersect1d(untiled.source_index, tiled.source_index)
-    moved = np.full((len(border), 3), np.nan)
-    moved[untiled.source_index] = untiled.points
-    moved[tiled.source_index] -= tiled.points
-    offset = np.linalg.norm(moved[both], axis=1) / spacing
-    border = border / spacing
-    differ = np.flatnonzero(untiled.labels != tiled.labels)
-    worst = int(np.argmax(offset)) if len(offset) else 0
-    return Agreement(
-        labels=float(np.mean(untiled.labels == tiled.labels)),
-        positions=float(np.mean(offset <= tolerance)) if len(offset) else 1.0,
-        worst=float(offset[worst]) if len(offset) else 0.0,
-        worst_border=float(border[both[worst]]) if len(offset) else np.inf,
-        label_border=float(np.median(border[differ])) if len(differ) else np.inf,
-        segments=(untiled.counts["segments"], tiled.counts["segments"]),
-    )
-
-
-def border_distance(points: Points, plan: TilePlan) -> Floats:
-    """Distance of every owned point to the nearest face of its tile's box that has a
-    neighbouring tile (the cloud's own bounding box is no border); inf for invalid rows."""
-    out = np.full(len(points), np.inf)
-    every = np.concatenate([t.owned for t in plan.tiles])
-    outer_low, outer_high = points[every].min(axis=0), points[every].max(axis=0)
+    # The tiles of stage 2: each tile's kept points, with halos over stage 1's output.
+    start = time.perf_counter()
+    kept = np.flatnonzero(labels == Label.KEPT)
+    surface = mapped[kept]
+    tiles, widths = [], []
     for tile in plan.tiles:
-        own = points[tile.owned]
-        low, high = own.min(axis=0), own.max(axis=0)
-        gaps = np.concatenate(
-            [
-                np.where(low > outer_low, own - low, np.inf),
-                np.where(high < outer_high, high - own, np.inf),
-            ],
-            axis=1,
+        own = tile.owned[labels[tile.owned] == Label.KEPT]
+        mine = np.searchsorted(kept, own)
+        gap = _box_gap(surface, surface[mine]) if len(own) else np.full(len(kept), np.inf)
+        gap[mine] = np.inf
+        near = np.flatnonzero(gap <= plan.stage_two_halo)
+        tiles.append(Tile(own, kept[near]))
+        widths.append(kept[near[gap[near] <= plan.width_halo]])
+    timings["plan"] = round(timings.get("plan", 0.0) + _ms(start), 3)
+
+    # The widths, from per-point statistics over the whole of stage 1's output.
+    start = time.perf_counter()
+    assert ss.k is not None
+    needed = [ss.spatial_bandwidth, ss.curvature_bandwidth, ss.sigma_spatial,
+              ss.sigma_offset, ss.sigma_curvature]  # fmt: skip
+    if any(value is None for value in needed):
+        report("small_scale", 0.0)
+        stats = _collect(
+            map_tiles(
+                width_statistics_tile,
+                (mapped[np.concatenate([t.owned, w])] for t, w in zip(tiles, widths, strict=True)),
+                [len(t.owned) for t in tiles],
+                [ss.k] * n_tiles,
+            ),
+            n_tiles,
+            lambda i: report("small_scale", 0.1 * i / n_tiles),
         )
-        out[tile.owned] = gaps.min(axis=1)
+        ss = widths_from_statistics(
+            ss,
+            params.scale,
+            np.concatenate([s.kth_distance for s in stats]),
+            np.concatenate([s.curvature for s in stats]),
+            np.concatenate([s.offset_spread for s in stats]),
+        )
+        params = params.model_copy(update={"small_scale": ss})
+        del stats
+    timings["widths"] = _ms(start)
+    del widths
+
+    # Stage 2 and the residual test per tile.
+    results = _collect(
+        map_tiles(
+            stage_two_tile,
+            (points[t.rows] for t in tiles),
+            (mapped[t.rows] for t in tiles),
+            [len(t.owned) for t in tiles],
+            [params] * n_tiles,
+            [plan.link_depth] * n_tiles,
+        ),
+        n_tiles,
+        lambda i: report("small_scale", 0.1 + 0.9 * i / n_tiles),
+    )
+    return stitch(
+        plan, results, tiles=tiles, labels=labels, reasons=reasons, params=params,
+        timings_ms=timings,
+    )  # fmt: skip
+
+
+def _collect(results: Iterable[Any], n: int, done: Callable[[int], None]) -> list[Any]:
+    """The ``n`` results of a tile map as a list, calling ``done(i)`` after the i-th."""
+    out = []
+    for i, result in enumerate(results, start=1):
+        out.append(result)
+        done(i)
+    if len(out) != n:
+        raise RuntimeError(f"the tile map returned {len(out)} results for {n} tiles")
     return out
+
+
+def _owned_first_kd_order(points: Points, n_owned: int) -> Indices:
+    """A permutation of the rows: the first ``n_owned`` first, each part in kd-tree order."""
+    order = build_tree(points).indices.astype(np.int64)
+    return order[np.argsort(order >= n_owned, kind="stable")]
+
+
+def _box_gap(points: Points, block: Points) -> Floats:
+    """Distance of every row of ``points`` to the bounding box of ``block`` (0 inside)."""
+    low, high = block.min(axis=0), block.max(axis=0)
+    outside = np.maximum(np.maximum(low - points, points - high), 0.0)
+    return np.asarray(np.sqrt(np.einsum("ij,ij->i", outside, outside)))
 
 
 def _kd_split(points: Points, rows: Indices, size: int) -> list[Indices]:
@@ -606,19 +862,21 @@ def _ms(start: float) -> float:
 
 
 __all__ = [
-    "PILOT_POINTS",
-    "Agreement",
+    "StageOneTile",
     "Tile",
+    "TileMap",
     "TilePlan",
     "TileResult",
-    "agreement",
-    "border_distance",
+    "WidthStatistics",
     "denoise_tiled",
     "estimate_peak_bytes",
     "halo_width",
     "plan_tiles",
     "process_tile",
     "run_tiles",
+    "stage_one_tile",
+    "stage_two_tile",
     "stitch",
     "tile_points_for_budget",
+    "width_statistics_tile",
 ]

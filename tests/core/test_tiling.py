@@ -15,9 +15,8 @@ import pytest
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, denoise
 from scanclean.core.synthetic import make_scan
+from scanclean.core.tile_agreement import agreement, border_distance
 from scanclean.core.tiling import (
-    agreement,
-    border_distance,
     denoise_tiled,
     estimate_peak_bytes,
     plan_tiles,
@@ -38,7 +37,12 @@ def test_tiled_run_agrees_with_untiled(rng: np.random.Generator) -> None:
     # Segments crossing tile borders are merged: as many as untiled (the torus is one or a
     # few smooth pieces, and no tile border may cut one into two).
     assert found.segments[1] == found.segments[0], found
-    assert tiled.params == plan.params
+    # Every parameter is the whole cloud's, as untiled: min_neighbors exactly, the widths up
+    # to the few stray points near a border whose stage-1 fate differs (core.tiling, halos).
+    assert tiled.params.large_scale == untiled.params.large_scale
+    mine, theirs = tiled.params.small_scale, untiled.params.small_scale
+    for name in ("spatial_bandwidth", "curvature_bandwidth", "sigma_offset", "sigma_curvature"):
+        assert getattr(mine, name) == pytest.approx(getattr(theirs, name), rel=1e-3), name
     assert tiled.counts["kept"] + tiled.counts["outlier"] == len(scan.points)
 
 
