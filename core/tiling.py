@@ -114,17 +114,18 @@ _WIDTH_HOPS = 2
 #: Lowest threshold stage 1's count test can have (core.large_scale: max(2, ...)): a tile maps
 #: every point with at least this many neighbours, whatever the cloud-wide threshold.
 _LEAST_THRESHOLD = 2
-#: Peak bytes of an untiled job: _BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), fitted to the
+#: Peak bytes of an untiled job: BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), fitted to the
 #: peak RSS of whole processes (numpy, scipy, numba loaded; a torus with 1 % outliers) by
 #: ``python -m bench.tiling memory``: 100k points at k 24: 405 MB; 400k at k 24: 640 MB,
-#: at k 64: 979 MB.
-_BASE_BYTES = 330 * 2**20
+#: at k 64: 979 MB; and to the service's calibration (service.budget: 55k points at k 256,
+#: 397 MiB above the idle worker), so that it bounds both from above.
+BASE_BYTES = 330 * 2**20
 _PER_POINT_BYTES = 280
-_PER_NEIGHBOUR_BYTES = 22
+_PER_NEIGHBOUR_BYTES = 27
 #: Bytes per point the driver of a tiled run holds for the whole cloud: the input and stage
 #: 1's positions (24 + 24), counts, flags and tile rows (~30), the width statistics (24), the
 #: stitched positions, normals and segments (52, and as much again while concatenating).
-_DRIVER_BYTES = 200
+DRIVER_BYTES = 200
 
 Progress = Callable[[str, float], None]
 
@@ -260,44 +261,71 @@ class TileResult:
     timings_ms: dict[str, float]
 
 
-def estimate_peak_bytes(n_points: int, params: DenoiseParams | None = None) -> int:
+def estimate_peak_bytes(
+    n_points: int, params: DenoiseParams | None = None, *, base_bytes: int = BASE_BYTES
+) -> int:
     """Peak memory of an untiled :func:`core.pipeline.denoise` of ``n_points`` points (bytes).
 
     A linear model of the process's peak RSS fitted by ``python -m bench.tiling memory``:
     the kd-trees, the ``(n, k)`` neighbour graphs and their batched gathers dominate, so the
     cost per point grows with k (the automatic k is at most ``k_max``, which is used when k
     is unset: the estimate is then an upper bound; k counts 0 with stage 2 off). Measured:
-    about 280 + 22 · k bytes per point over a base of 330 MiB (1.7 KB per point at k 64).
+    about 280 + 27 · k bytes per point over a base of 330 MiB (2 KB per point at k 64).
+
+    Parameters
+    ----------
+    n_points : int
+    params : DenoiseParams, optional
+    base_bytes : int
+        The fixed part: a fresh process's libraries and buffers (the default), or less when
+        the budget is counted above an idle process that has them loaded (the service's
+        workers, :mod:`service.budget`).
     """
     params = params or DenoiseParams()
     ss = params.small_scale
     k = (ss.k or ss.k_max) if ss.enabled else 0
-    return int(_BASE_BYTES + n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k))
+    return int(base_bytes + n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k))
 
 
 def tile_points_for_budget(
-    n_points: int, budget_bytes: int, params: DenoiseParams | None = None
+    n_points: int,
+    budget_bytes: int,
+    params: DenoiseParams | None = None,
+    *,
+    base_bytes: int = BASE_BYTES,
+    driver_bytes: int = DRIVER_BYTES,
 ) -> int | None:
     """Tile size that keeps a job within ``budget_bytes``, or None when it fits untiled.
 
-    The driver holds ``_DRIVER_BYTES`` per point of the whole cloud; a tile (with its halo,
+    The driver holds ``driver_bytes`` per point of the whole cloud; a tile (with its halo,
     taken as doubling it at worst) must fit in what is left.
+
+    Parameters
+    ----------
+    n_points : int
+    budget_bytes : int
+    params : DenoiseParams, optional
+    base_bytes : int
+        As :func:`estimate_peak_bytes`.
+    driver_bytes : int
+        Per point of the whole cloud held by the driver (more when it also holds a cloud
+        to write, as the service and the CLI do).
 
     Raises
     ------
     ValueError
         When the budget cannot hold even the driver's share.
     """
-    if estimate_peak_bytes(n_points, params) <= budget_bytes:
+    if estimate_peak_bytes(n_points, params, base_bytes=base_bytes) <= budget_bytes:
         return None
-    free = budget_bytes - _BASE_BYTES - _DRIVER_BYTES * n_points
-    per_point = estimate_peak_bytes(1, params) - _BASE_BYTES
+    free = budget_bytes - base_bytes - driver_bytes * n_points
+    per_point = estimate_peak_bytes(1, params, base_bytes=0)
     tile = free // (2 * per_point)
     if tile < 10_000:
         raise ValueError(
             f"a memory budget of {budget_bytes / 2**20:.0f} MiB is too small for "
             f"{n_points} points (holding the cloud alone takes "
-            f"{(_BASE_BYTES + _DRIVER_BYTES * n_points) / 2**20:.0f} MiB)"
+            f"{(base_bytes + driver_bytes * n_points) / 2**20:.0f} MiB)"
         )
     return int(tile)
 
@@ -833,8 +861,9 @@ def _box_gap(points: Points, block: Points) -> Floats:
 
 
 def _kd_split(points: Points, rows: Indices, size: int) -> list[Indices]:
-    """Split ``rows`` into blocks of at most ``size``: the widest axis at the median, recursively
-    (a loop over blocks, not points). Blocks come in kd order (neighbours in the list are near)."""
+    """Split ``rows`` into ⌈n / size⌉ blocks of at most ``size``: the widest axis cut in
+    proportion to the blocks on each side, recursively (a loop over blocks, not points). Blocks
+    come in kd order (neighbours in the list are near)."""
     out: list[Indices] = []
     stack = [rows]
     while stack:
@@ -844,9 +873,12 @@ def _kd_split(points: Points, rows: Indices, size: int) -> list[Indices]:
             continue
         coords = points[block]
         axis = int(np.argmax(np.ptp(coords, axis=0)))
-        half = len(block) // 2
-        split = np.argpartition(coords[:, axis], half)
-        stack += [block[split[half:]], block[split[:half]]]
+        # Cut where the parts come out even: ceil(m / size) blocks of about m / parts each
+        # (halving would give 2^j blocks, up to twice as many as needed, and more halo).
+        parts = -(-len(block) // size)
+        cut = len(block) * (parts // 2) // parts
+        split = np.argpartition(coords[:, axis], cut)
+        stack += [block[split[cut:]], block[split[:cut]]]
     return out
 
 
@@ -862,6 +894,8 @@ def _ms(start: float) -> float:
 
 
 __all__ = [
+    "BASE_BYTES",
+    "DRIVER_BYTES",
     "StageOneTile",
     "Tile",
     "TileMap",

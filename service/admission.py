@@ -20,7 +20,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from scanclean.core.params import DenoiseParams
-from scanclean.service.budget import estimate_job_bytes, estimate_output_bytes
+from scanclean.service.budget import (
+    estimate_job_bytes,
+    estimate_output_bytes,
+    tile_points_for_job,
+)
 from scanclean.service.errors import ServiceError
 from scanclean.service.metrics import Metrics
 from scanclean.service.plyheader import ScanHeader
@@ -126,17 +130,24 @@ class Admission:
         points = header.points
         if points is None:
             points = input_bytes // BYTES_PER_UNDECLARED_POINT
-        budget = self.settings.worker_memory_bytes
+        budget = self.settings.job_memory_bytes
         need = estimate_job_bytes(points, params, encoding=header.encoding, input_bytes=input_bytes)
         if budget and need > budget:
-            self.metrics.jobs_rejected.labels("memory-budget").inc()
-            raise ServiceError(
-                "over-memory-budget",
-                f"{points} points with these params need about {need / 2**20:.0f} MiB; a "
-                f"worker's budget is {budget / 2**20:.0f} MiB",
-                estimated_bytes=need,
-                budget_bytes=budget,
-            )
+            # Over the budget untiled: the worker runs it in tiles, unless even that won't fit.
+            try:
+                tile_points_for_job(
+                    points, params, budget, encoding=header.encoding, input_bytes=input_bytes
+                )
+            except ValueError as exc:
+                self.metrics.jobs_rejected.labels("memory-budget").inc()
+                raise ServiceError(
+                    "over-memory-budget",
+                    f"{points} points with these params need about {need / 2**20:.0f} MiB "
+                    f"untiled, and in tiles {exc}; a worker's budget is "
+                    f"{budget / 2**20:.0f} MiB",
+                    estimated_bytes=need,
+                    budget_bytes=budget,
+                ) from exc
         self.check_disk(estimate_output_bytes(input_bytes, points))
 
     def overloaded(self) -> ServiceError:

@@ -22,21 +22,27 @@ points      params                        peak MiB    bytes per point
 
 So memory grows with ``n · k`` (the neighbour tables of stage 2), not with the number of
 passes (each pass frees the previous one's tables) nor with the sphere radius (stage 1 works
-in chunks). The model below lies above every one of these points: estimate / measured is
-1.48, 1.43, 1.14, 1.51 and 1.41 (an automatic k is costed at ``k_max``; the cloud's own k is
-only known once its noise is measured).
+in chunks). The estimate is the core's (:func:`core.tiling.estimate_peak_bytes`, one model
+for the library, the CLI and the service) over this fixed cost instead of a fresh process's
+(the idle worker has the libraries loaded), plus the cost of the cloud as read and the cloud
+to write, and of reading the file. It lies above every row of the table (an automatic k is
+costed at ``k_max``; the cloud's own k is only known once its noise is measured).
+
+A job over the budget is not refused when it fits in tiles: the worker runs it tiled
+(:func:`tile_points_for_job`), and admission refuses only a job whose tiled run would not fit
+either (``over-memory-budget``).
 """
 
 from __future__ import annotations
 
 from scanclean.core.params import DenoiseParams
+from scanclean.core.tiling import estimate_peak_bytes, tile_points_for_budget
 
 #: Fixed cost of a job beyond the idle worker (kd-trees' overhead, kernels' buffers).
 FIXED_BYTES = 64 * 2**20
-#: Per point, whatever the neighbourhood size: coordinates, labels, features, the output copy.
-PER_POINT_BYTES = 500
-#: Per point and neighbour of stage 2 (indices, distances, gathered coordinates).
-PER_NEIGHBOUR_BYTES = 27
+#: Per point, beyond the core's estimate: the cloud as read (all its properties) and the
+#: cloud to write (the kept points and the added properties).
+CLOUD_BYTES_PER_POINT = 120
 #: Peak memory of reading the input, per byte of the file: a binary body is memory-mapped
 #: and copied once into the cloud; an ASCII body is parsed in a stream (the core's target
 #: is at most 3x the file).
@@ -46,6 +52,10 @@ READ_BYTES_PER_FILE_BYTE = {"ascii": 3.0, "binary_little_endian": 1.0, "binary_b
 OUTPUT_BYTES_PER_POINT = 64
 
 
+def _reading_bytes(encoding: str, input_bytes: int) -> int:
+    return int(READ_BYTES_PER_FILE_BYTE.get(encoding, 3.0) * input_bytes)
+
+
 def estimate_job_bytes(
     vertex_count: int,
     params: DenoiseParams,
@@ -53,12 +63,12 @@ def estimate_job_bytes(
     encoding: str = "binary_little_endian",
     input_bytes: int = 0,
 ) -> int:
-    """Peak memory of one job above an idle worker, in bytes.
+    """Peak memory of one untiled job above an idle worker, in bytes.
 
     Parameters
     ----------
     vertex_count : int
-        Vertices declared in the PLY header.
+        Vertices declared in the header.
     params : DenoiseParams
         The job's parameters; ``small_scale.k`` (or ``k_max`` when automatic) sets the size
         of the neighbour tables.
@@ -70,14 +80,37 @@ def estimate_job_bytes(
     Returns
     -------
     int
-        The estimate (an upper bound on the calibration runs).
+        :func:`core.tiling.estimate_peak_bytes` over :data:`FIXED_BYTES`, plus the clouds
+        and the reading (an upper bound on the calibration runs).
     """
-    k = 0
-    if params.small_scale.enabled:
-        k = params.small_scale.k if params.small_scale.k is not None else params.small_scale.k_max
-    per_point = PER_POINT_BYTES + PER_NEIGHBOUR_BYTES * k
-    reading = READ_BYTES_PER_FILE_BYTE.get(encoding, 3.0) * input_bytes
-    return int(FIXED_BYTES + per_point * vertex_count + reading)
+    work = estimate_peak_bytes(vertex_count, params, base_bytes=FIXED_BYTES)
+    return int(work + CLOUD_BYTES_PER_POINT * vertex_count + _reading_bytes(encoding, input_bytes))
+
+
+def tile_points_for_job(
+    vertex_count: int,
+    params: DenoiseParams,
+    budget_bytes: int,
+    *,
+    encoding: str = "binary_little_endian",
+    input_bytes: int = 0,
+) -> int | None:
+    """Tile size that keeps the job within ``budget_bytes`` (above an idle worker), or None
+    when it fits untiled, i.e. when :func:`estimate_job_bytes` is within the budget
+    (:func:`core.tiling.tile_points_for_budget` on what the reading and the clouds leave).
+
+    Raises
+    ------
+    ValueError
+        Not even a tiled run fits.
+    """
+    if budget_bytes <= 0:
+        return None
+    # The reading and the clouds come off the budget; the rest is the core's to split.
+    clouds = CLOUD_BYTES_PER_POINT * vertex_count + _reading_bytes(encoding, input_bytes)
+    return tile_points_for_budget(
+        vertex_count, budget_bytes - clouds, params, base_bytes=FIXED_BYTES
+    )
 
 
 def estimate_output_bytes(input_bytes: int, vertex_count: int) -> int:

@@ -65,10 +65,11 @@ class Settings(BaseSettings):
     worker_memory_bytes: int = Field(
         2560 * 1024 * 1024,
         ge=0,
-        description="Memory budget of one worker's job (bytes; 0 = unlimited). Jobs whose "
-        "estimate exceeds it are refused (413 over-memory-budget); each worker's address "
-        "space is capped at its start-up size plus this, so an overrun fails the job "
-        "(out-of-memory). Size the container at workers x (this + 300 MiB) + 300 MiB.",
+        description="Memory budget of one worker's job (bytes; 0 = unlimited). A job whose "
+        "estimate exceeds it runs in tiles (core.tiling); one that would not fit even in "
+        "tiles is refused (413 over-memory-budget). Each worker's address space is capped "
+        "at its start-up size plus this, so an overrun fails the job (out-of-memory). Size "
+        "the container at workers x (this + 300 MiB) + 300 MiB.",
     )
     max_connections: int = Field(
         256,
@@ -103,9 +104,11 @@ class Settings(BaseSettings):
     )
     memory_budget_bytes: int = Field(
         3 * 1024**3,
-        ge=256 * 1024**2,
+        ge=64 * 1024**2,
         description="Memory a job may use on one Dask worker: a scan estimated above it is "
-        "processed in tiles (core.tiling). Used by the Dask back end.",
+        "processed in tiles (core.tiling), one that would not fit even in tiles is refused "
+        "(413 over-memory-budget). Used by the Dask back end (worker_memory_bytes is the "
+        "local pool's).",
     )
     test_fault: TestFault = Field(
         "",
@@ -125,6 +128,11 @@ class Settings(BaseSettings):
     @classmethod
     def _lower(cls, value: object) -> object:
         return value.lower() if isinstance(value, str) else value
+
+    @property
+    def job_memory_bytes(self) -> int:
+        """The memory budget of a job on the back end in use (0: unlimited)."""
+        return self.memory_budget_bytes if self.dask_scheduler else self.worker_memory_bytes
 
     @property
     def jobs_dir(self) -> Path:

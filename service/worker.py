@@ -34,11 +34,14 @@ import threading
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from scanclean.service import jobfiles
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.problems import problem, problem_from_core
+
+if TYPE_CHECKING:
+    from scanclean.core.formats import Format
 
 #: Environment variable carrying a worker's memory budget in bytes (0 or unset: no limit).
 MEMORY_ENV = "SCANCLEAN_WORKER_MEMORY_BYTES"
@@ -158,15 +161,51 @@ class JobRefusedError(Exception):
 
 
 def _process(job_dir: Path, state: JobState, progress: Any) -> dict[str, Any]:
+    """:func:`process_folder` for a local pool worker (its budget from the environment)."""
+    budget = int(os.environ.get(MEMORY_ENV) or 0)
+    return process_folder(job_dir, state.id, state.format, progress, budget_bytes=budget)
+
+
+def process_folder(
+    job_dir: Path,
+    job_id: str,
+    input_format: Format,
+    progress: Any,
+    *,
+    budget_bytes: int,
+    map_tiles: Any = map,
+    backend: str = "local",
+) -> dict[str, Any]:
     """Read, denoise, write the outputs (everything but ``state.json``); return the updates
     of the job state (``output_format``, ``input_points``).
+
+    The one implementation of a job's work, for the local pool (:func:`run_job`) and the Dask
+    back end (:func:`service.executors.dask.run_shipped_job`, in a temporary folder). A job
+    whose estimate exceeds ``budget_bytes`` (:func:`service.budget.tile_points_for_job`) runs
+    in tiles (:func:`core.tiling.denoise_tiled`), its tiles mapped by ``map_tiles``.
+
+    Parameters
+    ----------
+    job_dir : Path
+        Holds ``input.ply`` (in ``input_format``) and ``params.json``.
+    job_id : str
+    input_format : str
+        As detected at admission (:class:`service.jobfiles.JobState` ``format``).
+    progress : callable(stage, fraction)
+    budget_bytes : int
+        Memory the job may use above an idle worker (0: unlimited, never tiled).
+    map_tiles : callable, optional
+        How the tiles of a tiled run are mapped (the builtin: one after the other).
+    backend : str
+        Recorded in ``stats.json``.
 
     Raises
     ------
     JobRefusedError
         No point is left and removed points are dropped (``everything-removed``; nothing is
-        written), or more points than ``SCANCLEAN_WORKER_MAX_POINTS`` (``too-many-points``:
-        the formats that declare no count are only counted here).
+        written), more points than ``SCANCLEAN_WORKER_MAX_POINTS`` (``too-many-points``:
+        the formats that declare no count are only counted here), or a budget that not even
+        a tiled run fits (``over-memory-budget``; admission refuses those it can count).
     """
     import warnings
 
@@ -174,21 +213,42 @@ def _process(job_dir: Path, state: JobState, progress: Any) -> dict[str, Any]:
 
     from scanclean.core.formats import WRITABLE, output_format, read_cloud, write_cloud
     from scanclean.core.params import DenoiseParams
-    from scanclean.core.pipeline import EverythingRemovedWarning, denoise_cloud
+    from scanclean.core.pipeline import EverythingRemovedWarning, cloud_output, denoise_cloud
+    from scanclean.core.tiling import denoise_tiled
+    from scanclean.service.budget import tile_points_for_job
 
     params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
-    cloud = read_cloud(job_dir / jobfiles.INPUT, format=state.format)
+    source = job_dir / jobfiles.INPUT
+    cloud = read_cloud(source, format=input_format)
     limit = int(os.environ.get(MAX_POINTS_ENV) or 0)
     if limit and cloud.vertex_count > limit:
-        raise JobRefusedError(_too_many_points(cloud.vertex_count, limit, state.id))
-    same = state.format if state.format in WRITABLE else None  # E57, read only: PLY
+        raise JobRefusedError(_too_many_points(cloud.vertex_count, limit, job_id))
+    same = input_format if input_format in WRITABLE else None  # E57, read only: PLY
     fmt = output_format(cloud, same if params.output.format == "same" else params.output.format)
+    try:
+        tile_points = tile_points_for_job(
+            cloud.vertex_count, params, budget_bytes,
+            encoding=cloud.encoding, input_bytes=source.stat().st_size,
+        )  # fmt: skip
+    except ValueError as exc:
+        detail = f"{cloud.vertex_count} points do not fit the budget even in tiles: {exc}"
+        raise JobRefusedError(
+            problem("over-memory-budget", detail, job_id=job_id, budget_bytes=budget_bytes)
+        ) from exc
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EverythingRemovedWarning)  # answered as a problem
-        out, result = denoise_cloud(cloud, params, progress=progress)
+        if tile_points is None:
+            out, result = denoise_cloud(cloud, params, progress=progress)
+        else:
+            result = denoise_tiled(
+                cloud.points(), params, tile_points=tile_points, map_tiles=map_tiles,
+                progress=progress,
+            )  # fmt: skip
+            out = cloud_output(cloud, result, params.output)
     counts = {k: int(v) for k, v in result.counts.items()}
+    counts.setdefault("tiles", 1)
     if counts["kept"] == 0 and params.output.removed == "drop":
-        raise JobRefusedError(_everything_removed(counts, state.id))
+        raise JobRefusedError(_everything_removed(counts, job_id))
     labels, reasons = np.asarray(result.labels, np.uint8), np.asarray(result.reasons, np.uint8)
     jobfiles.atomic_write_with(job_dir / jobfiles.LABELS, lambda f: np.save(f, labels))
     jobfiles.atomic_write_with(job_dir / jobfiles.REASONS, lambda f: np.save(f, reasons))
@@ -198,10 +258,12 @@ def _process(job_dir: Path, state: JobState, progress: Any) -> dict[str, Any]:
     stats: dict[str, Any] = {
         "counts": counts,
         "timings_ms": {k: float(v) for k, v in result.timings_ms.items()},
+        # The worker process's peak so far (a reused worker may have run bigger jobs).
         "peak_rss_bytes": _peak_rss_bytes(),
         "output_points": int(out.vertex_count),
         "output_format": fmt,
         "resolved_params": result.params.model_dump(mode="json"),
+        "backend": backend,
     }
     jobfiles.atomic_write_json(job_dir / jobfiles.STATS, stats)
     jobfiles.atomic_write_json(job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0})

@@ -2,8 +2,10 @@
 
 Selected by ``SCANCLEAN_DASK_SCHEDULER=tcp://host:port``. Nothing is shared on disk: the
 service reads the job's ``input.ply`` and ``params.json`` and ships their bytes to the
-cluster; one task (:func:`run_shipped_job`) parses, denoises and writes the result PLY in
-memory and returns the bytes, which the service writes into the job folder. A scan whose
+cluster; one task (:func:`run_shipped_job`) runs the local pool's own job code
+(:func:`service.worker.process_folder`: every format in, the answered format out, labels,
+reasons and stats) in a temporary folder and returns the files' bytes, which the service
+writes into the job folder. A scan whose
 estimated memory exceeds the budget (:func:`core.tiling.tile_points_for_budget`) is tiled
 inside that task: its tiles fan out over the cluster as separate tasks
 (:func:`dask_tile_map`, the job task seceding from its worker thread while it waits) and are
@@ -17,7 +19,9 @@ Where this back end differs from the local pool (README, "Dask")
   and its task is released as on cancel.
 * A lost Dask worker: the scheduler re-runs its tasks elsewhere (up to Dask's
   ``allowed-failures``); beyond that the job fails ``worker-crashed`` naming Dask's reason.
-* Progress: reported as running until done (the workers have no path to ``progress.json``).
+* Progress: the job task publishes it in a Dask ``Variable`` (the workers have no path to
+  ``progress.json``) and the service copies it about twice a second; a tiled run moves
+  with each tile.
 * Readiness: ``workers_alive`` is the number of Dask workers the scheduler knows, 0 when the
   scheduler cannot be reached (``/readyz`` then answers 503); jobs submitted meanwhile get 503.
 """
@@ -25,18 +29,16 @@ Where this back end differs from the local pool (README, "Dask")
 from __future__ import annotations
 
 import concurrent.futures
-import io
-import json
+import contextlib
 import logging
-import resource
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from prometheus_client import Counter, Gauge
 
@@ -48,7 +50,8 @@ from scanclean.service.metrics import Metrics
 if TYPE_CHECKING:
     from distributed import Client
 
-    from scanclean.core.tiling import TileMap, TileResult
+    from scanclean.core.formats import Format
+    from scanclean.core.tiling import TileMap
 
 log = logging.getLogger("scanclean.executor")
 
@@ -57,70 +60,84 @@ _POLL_S = 0.2
 _MONITOR_S = 1.0
 #: Seconds to wait for the scheduler when connecting or asking it something.
 _CONNECT_TIMEOUT_S = 3.0
+#: How often a job task publishes its progress, and the service copies it (seconds).
+_PROGRESS_S = 0.5
 #: Task graphs carry scans and tiles (tens of MB); Dask's warning about large graphs is moot.
 _LARGE = "4GiB"
 
 
 def run_shipped_job(
-    ply: bytes, params_json: bytes, job_id: str, budget_bytes: int
+    data: bytes,
+    params_json: bytes,
+    job_id: str,
+    budget_bytes: int,
+    input_format: str = "ply",
+    progress_key: str | None = None,
 ) -> dict[str, Any]:
     """The job task: denoise one scan given as bytes; return the job folder's files as bytes.
 
-    Runs on a Dask worker. Library errors become ``{"status": "failed", "error": problem}``
-    (the same problem documents as the local pool's worker); anything else raises, and the
-    service reports the job ``worker-crashed`` with the exception's text.
+    Runs on a Dask worker, through the local pool's own code
+    (:func:`service.worker.process_folder`, in a temporary folder): the same formats in and
+    out, the same files, the same problem documents. Library errors and refusals become
+    ``{"status": "failed", "error": problem}``; anything else raises, and the service reports
+    the job ``worker-crashed`` with the exception's text. With ``progress_key`` the progress
+    goes into the Dask :class:`distributed.Variable` of that name (the service copies it into
+    ``progress.json``).
 
     Returns
     -------
     dict
         ``status`` ("succeeded" / "failed"), ``error`` (problem or None), ``files`` (name →
-        bytes: ``result.ply``, ``labels.npy``, ``stats.json``).
+        bytes: ``result.ply``, ``labels.npy``, ``reasons.npy``, ``stats.json``) and
+        ``updates`` (of the job state: ``output_format``, ``input_points``).
     """
-    import numpy as np
-
     from scanclean.core.errors import ScancleanError
-    from scanclean.core.params import DenoiseParams
-    from scanclean.core.pipeline import cloud_output, denoise
-    from scanclean.core.plyio import read_ply, write_ply
-    from scanclean.core.tiling import denoise_tiled, tile_points_for_budget
     from scanclean.service.problems import problem_from_core
+    from scanclean.service.worker import JobRefusedError, process_folder
+
+    report = _progress_reporter(progress_key)
+    with tempfile.TemporaryDirectory(prefix="scanclean-") as tmp:
+        folder = Path(tmp)
+        (folder / jobfiles.INPUT).write_bytes(data)
+        (folder / jobfiles.PARAMS).write_bytes(params_json)
+        try:
+            updates = process_folder(
+                folder, job_id, cast("Format", input_format), report,
+                budget_bytes=budget_bytes, map_tiles=dask_tile_map(), backend="dask",
+            )  # fmt: skip
+        except JobRefusedError as exc:
+            return {"status": "failed", "error": exc.document, "files": {}, "updates": {}}
+        except ScancleanError as exc:
+            error = problem_from_core(exc, job_id=job_id)
+            return {"status": "failed", "error": error, "files": {}, "updates": {}}
+        names = (jobfiles.RESULT, jobfiles.LABELS, jobfiles.REASONS, jobfiles.STATS)
+        files = {name: (folder / name).read_bytes() for name in names}
+    return {"status": "succeeded", "error": None, "files": files, "updates": updates}
+
+
+def _progress_reporter(key: str | None) -> Callable[[str, float], None]:
+    """A progress callback that publishes ``{"stage", "fraction"}`` in the Dask Variable
+    ``key`` (at most every ``_PROGRESS_S`` seconds and at each new stage: each set is a
+    round trip to the scheduler); a no-op without a key or outside a Dask task."""
+    if key is None:
+        return lambda stage, fraction: None
+    import distributed
 
     try:
-        params = DenoiseParams.model_validate_json(params_json)
-        with tempfile.TemporaryDirectory(prefix="scanclean-") as tmp:
-            source, target = Path(tmp, jobfiles.INPUT), Path(tmp, jobfiles.RESULT)
-            source.write_bytes(ply)
-            cloud = read_ply(source)
-            points = cloud.points()
-            tile_points = tile_points_for_budget(len(points), budget_bytes, params)
-            if tile_points is None:
-                result = denoise(points, params)
-            else:
-                result = denoise_tiled(
-                    points, params, tile_points=tile_points, map_tiles=dask_tile_map()
-                )
-            out = cloud_output(cloud, result, params.output)
-            write_ply(target, out)
-            result_bytes = target.read_bytes()
-    except ScancleanError as exc:
-        return {"status": "failed", "error": problem_from_core(exc, job_id=job_id), "files": {}}
-    labels = io.BytesIO()
-    np.save(labels, np.asarray(result.labels, np.uint8))
-    stats = {
-        "counts": {k: int(v) for k, v in result.counts.items()},
-        "timings_ms": {k: float(v) for k, v in result.timings_ms.items()},
-        "output_points": int(out.vertex_count),
-        # The Dask worker process's peak so far (it may have run other tasks before).
-        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-        "resolved_params": result.params.model_dump(mode="json"),
-        "backend": "dask",
-    }
-    files = {
-        jobfiles.RESULT: result_bytes,
-        jobfiles.LABELS: labels.getvalue(),
-        jobfiles.STATS: json.dumps(stats).encode(),
-    }
-    return {"status": "succeeded", "error": None, "files": files}
+        variable = distributed.Variable(key, client=distributed.get_client())
+    except ValueError:  # not inside a Dask task
+        return lambda stage, fraction: None
+    last_stage, last_at = [""], [0.0]
+
+    def report(stage: str, fraction: float) -> None:
+        now = time.monotonic()
+        if stage == last_stage[0] and now - last_at[0] < _PROGRESS_S:
+            return
+        last_stage[0], last_at[0] = stage, now
+        with contextlib.suppress(Exception):  # progress is best effort
+            variable.set({"stage": stage, "fraction": float(fraction)})
+
+    return report
 
 
 def dask_tile_map(client: Client | None = None) -> TileMap:
@@ -134,21 +151,24 @@ def dask_tile_map(client: Client | None = None) -> TileMap:
     import dask
     import distributed
 
-    def run(
-        client: Client, fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]
-    ) -> list[TileResult]:
+    def run(client: Client, fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]) -> Iterator[Any]:
         # The tiles travel inside their tasks (through the scheduler), not scattered: scattered
         # data lives only on the worker that got it and is lost with it, while a task keeps
         # its arguments and is re-run elsewhere when its worker dies.
         with dask.config.set({"distributed.admin.large-graph-warning-threshold": _LARGE}):
             futures = client.map(fn, list(tiles), *[list(r) for r in rest], pure=False)
-        return list(client.gather(futures))
+        # In order, each as soon as it is there (so the caller's progress moves per tile).
+        for future in futures:
+            yield future.result()
 
-    def map_tiles(fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]) -> Iterator[TileResult]:
+    def map_tiles(fn: Any, tiles: Iterable[Any], *rest: Iterable[Any]) -> Iterator[Any]:
+        # A generator: the worker client stays open (and the task seceded) while the caller
+        # takes the results one by one.
         if client is not None:
-            return iter(run(client, fn, tiles, *rest))
+            yield from run(client, fn, tiles, *rest)
+            return
         with distributed.worker_client() as inner:
-            return iter(run(inner, fn, tiles, *rest))
+            yield from run(inner, fn, tiles, *rest)
 
     return map_tiles
 
@@ -351,11 +371,13 @@ class DaskExecutor:
             state.model_copy(update={"status": JobStatus.RUNNING, "started_at": jobfiles.now()}),
         )
         # The upload travels inside the task (see dask_tile_map: a task survives its worker).
+        key = f"scanclean-job-{job.job_id}"
         with dask.config.set({"distributed.admin.large-graph-warning-threshold": _LARGE}):
             task = client.submit(
-                run_shipped_job, ply, params, job.job_id, self._budget,
-                key=f"scanclean-job-{job.job_id}", pure=False,
+                run_shipped_job, ply, params, job.job_id, self._budget, state.format,
+                f"{key}-progress", key=key, pure=False,
             )  # fmt: skip
+        progress = _ProgressCopier(client, f"{key}-progress", job.job_dir)
         try:
             deadline = start + self._timeout_s
             while not task.done():
@@ -363,6 +385,7 @@ class DaskExecutor:
                     return Outcome("cancelled")
                 if time.monotonic() > deadline:
                     return Outcome("timed-out")
+                progress.poll()
                 time.sleep(min(_POLL_S, max(deadline - time.monotonic(), 0.0) + 0.01))
             if task.status != "finished":
                 reason = task.exception() if task.status == "error" else task.status
@@ -371,6 +394,7 @@ class DaskExecutor:
             answer: dict[str, Any] = task.result()
         finally:
             client.cancel([task])
+            progress.close()
         if job.cancel_requested or not job.job_dir.exists():
             return Outcome("cancelled")
         for name, content in answer["files"].items():
@@ -383,6 +407,7 @@ class DaskExecutor:
             return Outcome("cancelled")
         final = final.model_copy(
             update={
+                **answer.get("updates", {}),
                 "status": JobStatus(answer["status"]),
                 "finished_at": jobfiles.now(),
                 "error": answer["error"],
@@ -390,6 +415,37 @@ class DaskExecutor:
         )
         jobfiles.write_state(job.job_dir, final)
         return Outcome("completed", status=answer["status"])
+
+
+class _ProgressCopier:
+    """Copies a job task's progress (its Dask Variable, see :func:`run_shipped_job`) into the
+    job's ``progress.json``, at most every ``_PROGRESS_S`` seconds."""
+
+    def __init__(self, client: Client, key: str, job_dir: Path) -> None:
+        from distributed import Variable
+
+        self._variable = Variable(key, client=client)
+        self._job_dir = job_dir
+        self._next = 0.0
+        self._seen: Any = None
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + _PROGRESS_S
+        try:
+            value = self._variable.get(timeout=0.05)
+        except Exception:  # not set yet (TimeoutError), or the scheduler is busy
+            return
+        if value != self._seen and isinstance(value, dict):
+            self._seen = value
+            with contextlib.suppress(OSError):
+                jobfiles.atomic_write_json(self._job_dir / jobfiles.PROGRESS, value)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._variable.delete()
 
 
 def _log_crash(job_dir: Path, reason: str) -> None:
