@@ -52,8 +52,9 @@ class Progress(BaseModel):
     """Where the job is."""
 
     stage: str = Field(
-        description="'queued', 'starting', 'large_scale', 'small_scale', 'done', or the "
-        "stage it stopped in."
+        description="'queued', 'starting', 'scale', 'large_scale', 'small_scale', "
+        "'residual', 'done', or the stage it stopped in. A tiled run moves with each tile: "
+        "'large_scale' over stage 1's tiles, then 'small_scale' over stage 2's."
     )
     fraction: float = Field(ge=0, le=1, description="Completed fraction of the stage.")
 
@@ -70,6 +71,12 @@ class Counts(BaseModel):
         0, description="Outliers removed by the residual test after stage 2 (reason 2)."
     )
     segments: int = Field(description="Segments found by stage 2.")
+    tiles: int = Field(
+        1,
+        description="Spatial tiles the scan was processed in: 1 untiled; more when its "
+        "memory estimate exceeded the worker's budget (the result is the same up to the "
+        "documented tiling differences).",
+    )
 
 
 class Timings(BaseModel):

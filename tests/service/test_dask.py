@@ -74,8 +74,17 @@ async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path
     )  # fmt: skip
     async with running_app(settings) as (_, client):
         job = (await client.post("/v1/jobs", files=upload(ply))).json()
-        done = await wait_finished(client, job["id"], timeout=120)
+        seen = set()
+        for _ in range(1200):  # the progress moves with the tiles
+            done = (await client.get(f"/v1/jobs/{job['id']}")).json()
+            seen.add((done["progress"]["stage"], done["progress"]["fraction"]))
+            if done["status"] in ("succeeded", "failed"):
+                break
+            await asyncio.sleep(0.1)
         assert done["status"] == "succeeded", done
+        assert done["stats"]["counts"]["tiles"] >= 2
+        tiles = {fraction for stage, fraction in seen if stage in ("large_scale", "small_scale")}
+        assert tiles - {0.0, 1.0}, seen  # at least one tile reported between start and end
         assert done["stats"]["counts"]["kept"] > 0
         stats = jobfiles.read_json(settings.jobs_dir / job["id"] / jobfiles.STATS)
         assert stats["counts"]["tiles"] >= 2
@@ -84,6 +93,44 @@ async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path
             f"/v1/jobs/{job['id']}/labels", headers={"Accept": "application/json"}
         )
         assert np.mean(np.asarray(labels.json()["labels"]) == untiled.labels) >= 0.999
+
+
+async def test_every_format_runs_on_the_cluster_with_the_local_pools_files(
+    cluster: str, tmp_path: Path
+) -> None:
+    # The job task runs the local pool's own job code: an XYZ scan comes back as XYZ, with
+    # the reasons of every removed point, and the progress moves while it runs.
+    from scanclean.core.formats import read_cloud
+
+    pts = read_ply(make_ply(4_000, seed=7, outliers=40)).points()
+    text = "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in pts).encode()
+    settings = settings_for(tmp_path, dask_scheduler=cluster)
+    async with running_app(settings) as (_, client):
+        job = (await client.post("/v1/jobs", files=upload(text, name="scan.xyz"))).json()
+        assert "id" in job, job
+        seen = set()
+        for _ in range(600):
+            body = (await client.get(f"/v1/jobs/{job['id']}")).json()
+            seen.add((body["progress"]["stage"], body["progress"]["fraction"]))
+            if body["status"] in ("succeeded", "failed"):
+                break
+            await asyncio.sleep(0.05)
+        assert body["status"] == "succeeded", body
+        assert body["input"]["format"] == "xyz"
+        counts = body["stats"]["counts"]
+        assert counts["input"] == 4_040
+        result = await client.get(f"/v1/jobs/{job['id']}/result")
+        assert result.headers["content-type"].startswith("text/plain")
+        assert read_cloud(result.content).vertex_count == counts["kept"]
+        doc = (await client.get(f"/v1/jobs/{job['id']}/labels")).json()
+        reasons = np.asarray(doc["reasons"])
+        assert np.count_nonzero(reasons == 1) == counts["count_test"]
+        assert np.count_nonzero(reasons == 2) == counts["residual_test"]
+        assert (settings.jobs_dir / job["id"] / jobfiles.REASONS).exists()
+        stats = jobfiles.read_json(settings.jobs_dir / job["id"] / jobfiles.STATS)
+        assert stats["backend"] == "dask"
+        running = {stage for stage, _ in seen} - {"queued", "starting", "done"}
+        assert running, seen
 
 
 async def test_cancel_and_timeout(cluster: str, tmp_path: Path) -> None:

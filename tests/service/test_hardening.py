@@ -243,6 +243,42 @@ def test_memory_budget_refuses_big_jobs_and_caps_workers(tmp_path: Path) -> None
         srv.proc.wait()
 
 
+def test_a_job_over_the_budget_runs_tiled_in_the_local_pool(tmp_path: Path) -> None:
+    # 40k points need ~149 MiB untiled (service.budget); a 120 MiB budget tiles them in the
+    # worker (core.tiling) instead of refusing them, and the result is the untiled one.
+    import numpy as np
+
+    from scanclean.core.pipeline import denoise
+    from scanclean.core.plyio import read_ply
+
+    ply = make_ply(40_000, seed=4, outliers=400, encoding="binary_little_endian")
+    srv = start_server(
+        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_WORKER_MEMORY_BYTES=str(120 * 2**20),
+        SCANCLEAN_MAX_UPLOAD_BYTES=str(10**7),
+    )  # fmt: skip
+    try:
+        with srv.client() as client:
+            job_id = client.post("/v1/jobs", files=files(ply)).json()["id"]
+            seen = set()
+            deadline = time.monotonic() + 240
+            while time.monotonic() < deadline:
+                body = client.get(f"/v1/jobs/{job_id}").json()
+                seen.add((body["progress"]["stage"], body["progress"]["fraction"]))
+                if body["status"] in ("succeeded", "failed"):
+                    break
+                time.sleep(0.05)
+            assert body["status"] == "succeeded", body
+            assert body["stats"]["counts"]["tiles"] >= 2
+            # the progress file moved tile by tile
+            stage_one = {f for stage, f in seen if stage == "large_scale"} - {0.0, 1.0}
+            assert stage_one, seen
+            labels = np.asarray(client.get(f"/v1/jobs/{job_id}/labels").json()["labels"])
+            untiled = denoise(read_ply(ply).points())
+            assert np.mean(labels == untiled.labels) >= 0.999
+    finally:
+        stop_server(srv)
+
+
 # -- 5. orphaned workers -----------------------------------------------------------------------
 
 
