@@ -1,6 +1,7 @@
 """Service benchmarks: ``python bench/service.py [--rounds N] [--jobs N]`` (overhead),
 ``--faults`` (issue 7's fault table), ``--load`` (100 clients, early refusal),
-``--calibrate-memory`` (the memory model of ``service.budget``), ``--health DIR...``
+``--calibrate-memory`` (the memory model of ``service.budget``), ``--lone DIR...`` (a lone
+job's latency on an idle pool, servers of each checkout taking turns), ``--health DIR...``
 (``/healthz`` latency during big uploads, servers from each checkout in turn).
 ``--pythonpath DIR`` runs the server of ``--faults`` / ``--load`` from another checkout (e.g. an
 export of the commit before the hardening: "before").
@@ -34,7 +35,8 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from scanclean.service.worker import WORKER_ENV  # noqa: E402
 
-os.environ.update(WORKER_ENV)  # before numpy loads
+# Before numpy loads; the direct runs use one numba thread, as a worker of a busy pool.
+os.environ.update(WORKER_ENV | {"NUMBA_NUM_THREADS": "1"})
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
@@ -99,8 +101,11 @@ def request_once(client: httpx.Client, raw: bytes) -> tuple[float, float]:
     return elapsed, float(timing["total"]) / 1000
 
 
-def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
-    """``python -m scanclean serve`` on a free loopback port, ready."""
+def start_server(
+    data_dir: Path, pythonpath: str | None = None
+) -> tuple[subprocess.Popen[bytes], str]:
+    """``python -m scanclean serve`` on a free loopback port, ready (from the checkout at
+    ``pythonpath``, default this one)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -110,8 +115,10 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
         "SCANCLEAN_QUEUE_SIZE": "32",
         "SCANCLEAN_LOG_LEVEL": "warning",
     }
+    if pythonpath is not None:
+        env["PYTHONPATH"] = pythonpath
     cmd = [sys.executable, "-m", "scanclean", "serve", "--host", "127.0.0.1", "--port", str(port)]
-    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, env=env, cwd=pythonpath or REPO, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -193,6 +200,36 @@ def health_main(pythonpaths: list[str], rounds: int = 2) -> int:
     return 0
 
 
+def lone_main(pythonpaths: list[str], rounds: int) -> int:
+    """Latency of a lone job (one request at a time, the pool otherwise idle) on servers of
+    ``pythonpaths`` taking turns request by request (so they see the same machine load)."""
+    import tempfile
+
+    raw = SCAN.read_bytes()
+    servers = []
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            for i, pp in enumerate(pythonpaths):
+                servers.append(start_server(Path(tmp, f"data{i}"), pp))
+            clients = [httpx.Client(base_url=url, timeout=600) for _, url in servers]
+            for client in clients:
+                request_once(client, raw)  # warm-up: the kernels compile or load
+            times: list[list[tuple[float, float]]] = [[] for _ in servers]
+            for _ in range(rounds):
+                for i, client in enumerate(clients):
+                    times[i].append(request_once(client, raw))
+        finally:
+            for proc, _ in servers:
+                proc.terminate()
+                proc.wait(30)
+    print(f"\nlone job: {SCAN.name}, one request at a time, {WORKERS} workers, {rounds} rounds\n")
+    print("| server | median latency s | median pipeline s |\n|---|---:|---:|")
+    for pp, rows in zip(pythonpaths, times, strict=True):
+        lat, pipe = [r[0] for r in rows], [r[1] for r in rows]
+        print(f"| {pp} | {pct(lat, 50):.2f} | {pct(pipe, 50):.2f} |")
+    return 0
+
+
 def calibrate_main() -> int:
     """Print measured peak memory next to ``service.budget``'s estimate."""
     from bench.service_faults import calibrate_memory
@@ -222,6 +259,10 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--clients", type=int, default=100, help="clients of --load")
     ap.add_argument("--calibrate-memory", action="store_true", help="service.budget's model")
     ap.add_argument(
+        "--lone", nargs="+", metavar="DIR",
+        help="latency of a lone job on an idle pool, servers of these checkouts taking turns",
+    )  # fmt: skip
+    ap.add_argument(
         "--health", nargs="+", metavar="DIR", help="/healthz during uploads, per checkout"
     )
     ap.add_argument("--pythonpath", default=str(REPO), help="checkout the server runs from")
@@ -234,6 +275,8 @@ def main(argv: list[str]) -> int:
         return calibrate_main()
     if args.health:
         return health_main(args.health)
+    if args.lone:
+        return lone_main(args.lone, args.rounds)
     raw = SCAN.read_bytes()
     points = read_ply(raw).vertex_count
     load_before = os.getloadavg()[0]

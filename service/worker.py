@@ -52,13 +52,15 @@ MAX_POINTS_ENV = "SCANCLEAN_WORKER_MAX_POINTS"
 log = logging.getLogger("scanclean.worker")
 
 #: Environment set for every worker process before numpy loads: one BLAS thread per worker,
-#: since the pool already runs one process per core.
+#: since the pool already runs one process per core. Numba's pool is sized for the machine,
+#: but a job runs on as many of its threads as the pool gives it (:func:`worker_loop`): one
+#: when other jobs run or wait, every core for a lone job on an idle pool.
 WORKER_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
     "NUMEXPR_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": str(os.cpu_count() or 1),
 }
 
 
@@ -381,12 +383,21 @@ def _die_with_parent() -> None:
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
+def _use_threads(threads: int) -> None:
+    """Let the next job's numba kernels run on ``threads`` threads (at most numba's pool)."""
+    import numba
+
+    most = int(getattr(numba.config, "NUMBA_NUM_THREADS", 1))
+    numba.set_num_threads(max(1, min(threads, most)))
+
+
 def worker_loop(conn: Connection) -> None:
     """Body of a pool worker process: run the jobs sent over ``conn`` one at a time.
 
-    Protocol: the pool sends ``(job_id, job_dir)`` or ``None`` (stop); the worker answers
-    ``("ready", None)`` once after start-up and ``(job_id, status, error)`` after each job
-    (``error`` is ``None`` unless the final state could not be written).
+    Protocol: the pool sends ``(job_id, job_dir[, threads])`` or ``None`` (stop); the worker
+    answers ``("ready", None)`` once after start-up and ``(job_id, status, error)`` after each
+    job (``error`` is ``None`` unless the final state could not be written). ``threads``
+    (default 1) is how many numba threads the job's kernels may use.
     """
     _die_with_parent()
     for key, value in WORKER_ENV.items():  # already set by the pool; kept for other launchers
@@ -407,6 +418,7 @@ def worker_loop(conn: Connection) -> None:
             return
         if msg is None:
             return
-        job_id, job_dir = msg
+        job_id, job_dir, *rest = msg
+        _use_threads(int(rest[0]) if rest else 1)
         status, error = run_job_reporting(Path(job_dir))
         conn.send((job_id, status, error))

@@ -260,7 +260,7 @@ class ProcessPool:
         assert slot.conn is not None
         assert slot.process is not None
         try:
-            slot.conn.send((task.job_id, str(task.job_dir)))
+            slot.conn.send((task.job_id, str(task.job_dir), self._threads_for(slot)))
         except OSError:
             self._replace(slot, "crashed")
             return Outcome("crashed")
@@ -288,6 +288,15 @@ class ProcessPool:
             if time.monotonic() > deadline:
                 self._replace(slot, "timed-out")
                 return Outcome("timed-out")
+
+    def _threads_for(self, slot: _Slot) -> int:
+        """Numba threads for the job about to start in ``slot``: the machine's cores when it
+        is the only job (none other running or waiting), else one (one process per core is
+        already the pool's parallelism). A job that arrives while a lone job runs gets one
+        thread; the two share the cores until the lone one ends."""
+        with self._cond:
+            alone = not self._pending and all(s.task is None for s in self._slots if s is not slot)
+        return (os.cpu_count() or 1) if alone else 1
 
     def _await_ready(self, slot: _Slot, task: _Task) -> bool:
         """Wait for the slot's process to report it has loaded; False if it died or the task
