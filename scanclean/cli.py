@@ -412,7 +412,9 @@ def _denoise_big(
             tile = tile or max(-(-n // max(sum(client.nthreads().values()), 1)), 1000)
             map_tiles = dask_tile_map(client)
         assert tile is not None
-        result = denoise_tiled(cloud.points(), params, tile_points=tile, map_tiles=map_tiles)
+        result = denoise_tiled(
+            cloud.points(), params, tile_points=tile, map_tiles=map_tiles, progress=display
+        )
     return cloud_output(cloud, result, params.output), result
 
 
