@@ -22,7 +22,7 @@ import os
 
 from scanclean.service.worker import WORKER_ENV
 
-os.environ.update(WORKER_ENV)  # before numpy loads, inherited by every worker process
+os.environ.update(WORKER_ENV | {"NUMBA_NUM_THREADS": "1"})  # before numpy loads; inherited
 
 import argparse
 import asyncio
@@ -122,7 +122,9 @@ def big_table(n: int, tile_points: int) -> str:
             ("kept", "kept", ",d")]  # fmt: skip
     return (
         f"{len(points):,} points, {len(plan.tiles)} tiles of ≤ {tile_points:,} "
-        f"(halo {plan.halo / plan.params.scale.spacing:.1f} s̄), planned in {plan_s:.0f} s "
+        f"(halos {plan.halo / plan.params.scale.spacing:.1f} s̄ for stage 1, "
+        f"{plan.stage_two_halo / plan.params.scale.spacing:.1f} s̄ for stage 2), planned in "
+        f"{plan_s:.0f} s "
         f"(scale + split, not in the rows)\n" + table(rows, cols)
     )
 

@@ -634,7 +634,7 @@ def stitch(
         "segments": int(segments.max()) + 1 if len(segments) else 0,
         "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
         "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
-        "tiles": len(tiles),
+        "tiles": len(plan.tiles),
     }
     return Result(
         points=points,
@@ -780,13 +780,27 @@ def run_tiles(
     tiles, widths = [], []
     for tile in plan.tiles:
         own = tile.owned[labels[tile.owned] == Label.KEPT]
+        if not len(own):  # every owned point an outlier: nothing left for stage 2 here
+            continue
         mine = np.searchsorted(kept, own)
-        gap = _box_gap(surface, surface[mine]) if len(own) else np.full(len(kept), np.inf)
+        gap = _box_gap(surface, surface[mine])
         gap[mine] = np.inf
         near = np.flatnonzero(gap <= plan.stage_two_halo)
         tiles.append(Tile(own, kept[near]))
         widths.append(kept[near[gap[near] <= plan.width_halo]])
     timings["plan"] = round(timings.get("plan", 0.0) + _ms(start), 3)
+
+    n_tiles = len(tiles)
+    if not n_tiles:  # stage 1 removed everything (core.pipeline: an empty result)
+        empty = Tile(np.zeros(0, np.int64), np.zeros(0, np.int64))
+        nothing = TileResult(
+            labels=np.zeros(0, np.uint8), reasons=np.zeros(0, np.uint8),
+            kept=np.zeros(0, np.int64), points=np.zeros((0, 3)), normals=np.zeros((0, 3)),
+            segments=np.zeros(0, np.int32), link_rows=np.zeros(0, np.int64),
+            link_segments=np.zeros(0, np.int32), timings_ms={},
+        )  # fmt: skip
+        return stitch(plan, [nothing], tiles=[empty], labels=labels, reasons=reasons,
+                      params=params, timings_ms=timings)  # fmt: skip
 
     # The widths, from per-point statistics over the whole of stage 1's output.
     start = time.perf_counter()

@@ -134,3 +134,33 @@ def test_stitch_links_segments_seen_only_in_a_halo() -> None:
     assert joined.counts["segments"] == 1
     apart = stitch(plan, [result([0, 1], [], []), result([0, 0], [], [])])
     assert apart.counts["segments"] == 3
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        DenoiseParams(small_scale={"enabled": False}),  # one map of process_tile
+        DenoiseParams(large_scale={"enabled": False}),  # stage 2 alone, on the input
+        DenoiseParams(large_scale={"min_neighbors": 3}),  # a threshold given, not derived
+    ],
+    ids=["stage-2-off", "stage-1-off", "threshold-given"],
+)
+def test_every_stage_combination_agrees(params: DenoiseParams, rng: np.random.Generator) -> None:
+    xy = rng.uniform(0, 1, size=(12_000, 2))
+    points = np.column_stack([xy, 0.001 * rng.standard_normal(12_000)])
+    points[:60] = rng.uniform(-0.5, 1.5, size=(60, 3))  # stray points
+    tiled = denoise_tiled(points, params, tile_points=3_000)
+    untiled = denoise(points, params)
+    assert tiled.counts["tiles"] >= 4
+    assert np.mean(tiled.labels == untiled.labels) >= 0.999
+    assert tiled.params.large_scale.min_neighbors == untiled.params.large_scale.min_neighbors
+
+
+def test_everything_removed_in_tiles_is_an_empty_result(rng: np.random.Generator) -> None:
+    points = rng.uniform(0, 1, size=(5_000, 3))  # a sparse volume: nobody has 40 neighbours
+    result = denoise_tiled(points, DenoiseParams(large_scale={"min_neighbors": 40}),
+                           tile_points=1_000)  # fmt: skip
+    assert result.counts["kept"] == 0
+    assert result.counts["count_test"] == 5_000
+    assert result.counts["tiles"] == 5
+    assert result.points.shape == (0, 3)
