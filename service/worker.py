@@ -266,6 +266,7 @@ def process_folder(
         "output_format": fmt,
         "resolved_params": result.params.model_dump(mode="json"),
         "backend": backend,
+        "numba_threads": _numba_threads(),
     }
     jobfiles.atomic_write_json(job_dir / jobfiles.STATS, stats)
     jobfiles.atomic_write_json(job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0})
@@ -381,6 +382,13 @@ def _die_with_parent() -> None:
         os._exit(75)
 
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+def _numba_threads() -> int:
+    """Threads the job's numba kernels ran on."""
+    import numba
+
+    return int(numba.get_num_threads())
 
 
 def _use_threads(threads: int) -> None:

@@ -279,6 +279,30 @@ def test_a_job_over_the_budget_runs_tiled_in_the_local_pool(tmp_path: Path) -> N
         stop_server(srv)
 
 
+def test_a_lone_job_uses_every_core_and_a_busy_pool_one_each(tmp_path: Path) -> None:
+    srv = start_server(tmp_path, SCANCLEAN_WORKERS="2")
+    try:
+        with srv.client() as client:
+            lone = client.post("/v1/jobs", files=files(make_ply(2_000))).json()["id"]
+            poll(client, lone)
+            stats = jobfiles.read_json(srv.data_dir / "jobs" / lone / jobfiles.STATS)
+            assert stats["numba_threads"] == (os.cpu_count() or 1)
+            busy = [
+                client.post("/v1/jobs", files=files(make_ply(20_000, seed=i))).json()["id"]
+                for i in range(4)
+            ]
+            for job_id in busy:
+                poll(client, job_id)
+            threads = [
+                jobfiles.read_json(srv.data_dir / "jobs" / j / jobfiles.STATS)["numba_threads"]
+                for j in busy
+            ]
+            # the jobs that started while another ran or waited had one thread each
+            assert threads.count(1) >= 2, threads
+    finally:
+        stop_server(srv)
+
+
 # -- 5. orphaned workers -----------------------------------------------------------------------
 
 
