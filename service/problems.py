@@ -104,8 +104,10 @@ _TYPES = [
                 "filled up while the job wrote them). Nothing was kept; retry later."),
     ProblemType("over-memory-budget", "Job needs too much memory", 413,
                 "The memory this scan and these params need, estimated from its header, "
-                "exceeds a worker's budget (worker_memory_bytes). Send fewer points, a "
-                "smaller small_scale.k or fewer passes."),
+                "exceeds a worker's budget (worker_memory_bytes; memory_budget_bytes on Dask) "
+                "even when processed in tiles (a scan over the budget that fits in tiles is "
+                "tiled, not refused). Send fewer points, a smaller small_scale.k or fewer "
+                "passes."),
     ProblemType("out-of-memory", "Job ran out of memory", 507,
                 "The job needed more memory than the worker's hard limit and was stopped; "
                 "other jobs are unaffected."),
