@@ -143,8 +143,9 @@ def _progress_reporter(key: str | None) -> Callable[[str, float], None]:
 def dask_tile_map(client: Client | None = None) -> TileMap:
     """A ``map_tiles`` for :func:`core.tiling.run_tiles` that runs each tile as a Dask task.
 
-    Tiles are scattered to the workers (never through the scheduler), mapped with
-    :func:`core.tiling.process_tile` and gathered in order. Without ``client`` it must be
+    Each of the tiled run's maps (stage 1, the width statistics, stage 2) becomes one task
+    per tile, the tile's arrays inside its task; the results come back in order, each as
+    soon as it is there (so the run's progress moves per tile). Without ``client`` it must be
     called inside a Dask task: it then uses :func:`distributed.worker_client`, which secedes
     the task from its worker thread while the tiles run, so a one-thread worker can run them.
     """
