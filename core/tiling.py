@@ -615,11 +615,17 @@ def stitch(
     graph = coo_matrix((np.ones(int(ok.sum())), (a[ok], b[ok])), shape=(n_nodes, n_nodes))
     _, component = connected_components(graph, directed=False)
 
-    kept = np.concatenate([t.owned[r.kept] for t, r in zip(tiles, results, strict=True)])
-    order = np.argsort(kept, kind="stable")
-    kept = kept[order]
-    points = np.concatenate([r.points for r in results])[order]
-    normals = np.concatenate([r.normals for r in results])[order]
+    # Every kept row's place in the output (input order), then each tile's share written
+    # straight there (no concatenated copy of the whole cloud's points and normals).
+    is_kept = np.zeros(plan.n_points, dtype=bool)
+    for tile, res in zip(tiles, results, strict=True):
+        is_kept[tile.owned[res.kept]] = True
+    kept = np.flatnonzero(is_kept)
+    del is_kept
+    points, normals = np.empty((len(kept), 3)), np.empty((len(kept), 3))
+    for tile, res in zip(tiles, results, strict=True):
+        at = np.searchsorted(kept, tile.owned[res.kept])
+        points[at], normals[at] = res.points, res.normals
     segments = renumber(component[segment_of[kept]])
     timings = dict(plan.timings_ms if timings_ms is None else timings_ms)
     for stage in ("large_scale", "small_scale"):
@@ -724,39 +730,43 @@ def run_tiles(
     mapped = points
 
     # Stage 1 per tile, then the cloud-wide threshold (exact: every count is the untiled one).
-    if ls.enabled:
+    # Each tile's results go straight into the cloud-wide arrays (no list of them: memory).
+    if ls.enabled and (plan.two_phase or ls.min_neighbors is None):
         counts_only = not plan.two_phase
-        if counts_only and ls.min_neighbors is not None:
-            ones: list[StageOneTile] = []  # nothing to measure: process_tile runs stage 1
-        else:
-            report("large_scale", 0.0)
-            ones = _collect(
-                map_tiles(
-                    stage_one_tile,
-                    (points[t.rows] for t in plan.tiles),
-                    [len(t.owned) for t in plan.tiles],
-                    [params] * n_tiles,
-                    [counts_only] * n_tiles,
-                ),
-                n_tiles,
-                lambda i: report("large_scale", i / n_tiles),
-            )
-        if ones:
-            counts = np.concatenate([one.counts for one in ones])
-            threshold = ls.min_neighbors
-            if threshold is None:
-                median = float(np.median(counts))
-                threshold = max(_LEAST_THRESHOLD, int(ls.min_neighbors_fraction * median))
-            ls = ls.model_copy(update={"min_neighbors": threshold})
-            params = params.model_copy(update={"large_scale": ls})
-            timings["large_scale"] = round(sum(o.timings_ms["large_scale"] for o in ones), 3)
+        counts = np.zeros(len(owned), dtype=np.int32)  # in the order of `owned`
+        outlier = np.zeros(len(owned), dtype=bool)
+        if plan.two_phase:
+            mapped = np.full_like(points, np.nan)
+        report("large_scale", 0.0)
+        spent, at = 0.0, 0
+        done = map_tiles(
+            stage_one_tile,
+            (points[t.rows] for t in plan.tiles),
+            [len(t.owned) for t in plan.tiles],
+            [params] * n_tiles,
+            [counts_only] * n_tiles,
+        )
+        for i, (tile, one) in enumerate(zip(plan.tiles, done, strict=True), start=1):
+            counts[at : at + len(tile.owned)] = one.counts
+            outlier[at : at + len(tile.owned)] = one.outlier
             if plan.two_phase:
-                outlier = np.concatenate([o.outlier for o in ones]) | (counts < threshold)
-                labels[owned[outlier]] = Label.OUTLIER
-                reasons[owned[outlier]] = Reason.COUNT_TEST
-                mapped = np.full_like(points, np.nan)
-                mapped[owned] = np.concatenate([one.mapped for one in ones])
-        del ones
+                mapped[tile.owned] = one.mapped
+            at += len(tile.owned)
+            spent += one.timings_ms["large_scale"]
+            report("large_scale", i / n_tiles)
+        threshold = ls.min_neighbors
+        if threshold is None:
+            median = float(np.median(counts))
+            threshold = max(_LEAST_THRESHOLD, int(ls.min_neighbors_fraction * median))
+        ls = ls.model_copy(update={"min_neighbors": threshold})
+        params = params.model_copy(update={"large_scale": ls})
+        timings["large_scale"] = round(spent, 3)
+        if plan.two_phase:
+            outlier |= counts < threshold
+            labels[owned[outlier]] = Label.OUTLIER
+            reasons[owned[outlier]] = Reason.COUNT_TEST
+        del counts, outlier
+    del owned
 
     if not plan.two_phase:
         report("small_scale", 0.0)
@@ -788,6 +798,8 @@ def run_tiles(
         near = np.flatnonzero(gap <= plan.stage_two_halo)
         tiles.append(Tile(own, kept[near]))
         widths.append(kept[near[gap[near] <= plan.width_halo]])
+        del gap
+    del surface, kept
     timings["plan"] = round(timings.get("plan", 0.0) + _ms(start), 3)
 
     n_tiles = len(tiles)
@@ -809,25 +821,24 @@ def run_tiles(
               ss.sigma_offset, ss.sigma_curvature]  # fmt: skip
     if any(value is None for value in needed):
         report("small_scale", 0.0)
-        stats = _collect(
-            map_tiles(
-                width_statistics_tile,
-                (mapped[np.concatenate([t.owned, w])] for t, w in zip(tiles, widths, strict=True)),
-                [len(t.owned) for t in tiles],
-                [ss.k] * n_tiles,
-            ),
-            n_tiles,
-            lambda i: report("small_scale", 0.1 * i / n_tiles),
+        total = sum(len(t.owned) for t in tiles)
+        kth, curvature, spread = np.empty(total), np.empty(total), np.empty(total)
+        done = map_tiles(
+            width_statistics_tile,
+            (mapped[np.concatenate([t.owned, w])] for t, w in zip(tiles, widths, strict=True)),
+            [len(t.owned) for t in tiles],
+            [ss.k] * n_tiles,
         )
-        ss = widths_from_statistics(
-            ss,
-            params.scale,
-            np.concatenate([s.kth_distance for s in stats]),
-            np.concatenate([s.curvature for s in stats]),
-            np.concatenate([s.offset_spread for s in stats]),
-        )
+        at = 0
+        for i, (tile, stat) in enumerate(zip(tiles, done, strict=True), start=1):
+            rows = slice(at, at + len(tile.owned))
+            kth[rows], curvature[rows] = stat.kth_distance, stat.curvature
+            spread[rows] = stat.offset_spread
+            at += len(tile.owned)
+            report("small_scale", 0.1 * i / n_tiles)
+        ss = widths_from_statistics(ss, params.scale, kth, curvature, spread)
         params = params.model_copy(update={"small_scale": ss})
-        del stats
+        del kth, curvature, spread
     timings["widths"] = _ms(start)
     del widths
 
@@ -844,6 +855,7 @@ def run_tiles(
         n_tiles,
         lambda i: report("small_scale", 0.1 + 0.9 * i / n_tiles),
     )
+    del mapped
     return stitch(
         plan, results, tiles=tiles, labels=labels, reasons=reasons, params=params,
         timings_ms=timings,
