@@ -5,9 +5,9 @@ service reads the job's ``input.ply`` and ``params.json`` and ships their bytes 
 cluster; one task (:func:`run_shipped_job`) runs the local pool's own job code
 (:func:`service.worker.process_folder`: every format in, the answered format out, labels,
 reasons and stats) in a temporary folder and returns the files' bytes, which the service
-writes into the job folder. A scan whose
-estimated memory exceeds the budget (:func:`core.tiling.tile_points_for_budget`) is tiled
-inside that task: its tiles fan out over the cluster as separate tasks
+writes into the job folder. A scan whose estimated memory exceeds the budget
+(:func:`service.budget.tile_points_for_job`) is tiled inside that task: its tiles fan out
+over the cluster as separate tasks
 (:func:`dask_tile_map`, the job task seceding from its worker thread while it waits) and are
 stitched back (:mod:`core.tiling`).
 
