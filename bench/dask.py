@@ -81,7 +81,7 @@ def jobs_table() -> str:
         for workers in (1, 2):
             with distributed.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None,
+                dashboard_address="127.0.0.1:0",
             ) as cluster:  # fmt: skip
                 settings = Settings(**base, dask_scheduler=cluster.scheduler_address)
                 seconds = asyncio.run(_run_jobs(settings))
@@ -114,7 +114,7 @@ def big_table(n: int, tile_points: int) -> str:
     for workers in (1, 2):
         with distributed.LocalCluster(
             n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address=None, memory_limit=0,
+            dashboard_address="127.0.0.1:0", memory_limit=0,
         ) as cluster, distributed.Client(cluster, set_as_default=False) as client:  # fmt: skip
             run("dask", workers, dask_tile_map(client))
     cols = [("run", "tiles run by", "s"), ("workers", "workers", "d"),

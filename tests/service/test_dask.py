@@ -28,10 +28,12 @@ pytestmark = pytest.mark.anyio
 
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[str]:
-    """Two one-thread worker processes on loopback; yields the scheduler address."""
+    """Two one-thread worker processes on loopback; yields the scheduler address. The
+    scheduler's HTTP server (its /metrics, even without a dashboard) takes a free port: the
+    default 8787 may be another test run's."""
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-        dashboard_address=None,
+        dashboard_address="127.0.0.1:0",
     ) as local:  # fmt: skip
         yield local.scheduler_address
 
