@@ -22,7 +22,7 @@ import os
 
 from scanclean.service.worker import WORKER_ENV
 
-os.environ.update(WORKER_ENV)  # before numpy loads, inherited by every worker process
+os.environ.update(WORKER_ENV | {"NUMBA_NUM_THREADS": "1"})  # before numpy loads; inherited
 
 import argparse
 import asyncio
@@ -81,7 +81,7 @@ def jobs_table() -> str:
         for workers in (1, 2):
             with distributed.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address=None,
+                dashboard_address="127.0.0.1:0",
             ) as cluster:  # fmt: skip
                 settings = Settings(**base, dask_scheduler=cluster.scheduler_address)
                 seconds = asyncio.run(_run_jobs(settings))
@@ -114,7 +114,7 @@ def big_table(n: int, tile_points: int) -> str:
     for workers in (1, 2):
         with distributed.LocalCluster(
             n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address=None, memory_limit=0,
+            dashboard_address="127.0.0.1:0", memory_limit=0,
         ) as cluster, distributed.Client(cluster, set_as_default=False) as client:  # fmt: skip
             run("dask", workers, dask_tile_map(client))
     cols = [("run", "tiles run by", "s"), ("workers", "workers", "d"),
@@ -122,8 +122,10 @@ def big_table(n: int, tile_points: int) -> str:
             ("kept", "kept", ",d")]  # fmt: skip
     return (
         f"{len(points):,} points, {len(plan.tiles)} tiles of ≤ {tile_points:,} "
-        f"(halo {plan.halo / plan.params.scale.spacing:.1f} s̄), planned in {plan_s:.0f} s "
-        f"(scale + pilot + split, not in the rows)\n" + table(rows, cols)
+        f"(halos {plan.halo / plan.params.scale.spacing:.1f} s̄ for stage 1, "
+        f"{plan.stage_two_halo / plan.params.scale.spacing:.1f} s̄ for stage 2), planned in "
+        f"{plan_s:.0f} s "
+        f"(scale + split, not in the rows)\n" + table(rows, cols)
     )
 
 
