@@ -21,9 +21,6 @@ peak memory per point grow. ``--cli N`` times the whole command line on N points
 write) with the peak RSS of that process (``wait4``). ``--startup`` measures, in fresh
 processes, the kernel load (first ``denoise`` call on 5,000 points minus the second) with a
 warm cache, and the compilation with an empty one (``NUMBA_CACHE_DIR`` set to a new folder).
-``--knn`` times the hand-written grid k-NN (``core.neighbors.self_knn``) against scipy's
-cKDTree (build and query, one thread and all cores) on the same input, at k = 32 and 64: the
-measurement that keeps the grid in the library.
 """
 
 from __future__ import annotations
@@ -245,53 +242,6 @@ def startup() -> dict[str, float]:
     }
 
 
-KNN_COLUMNS = [
-    ("points", "points", ","),
-    ("k", "k", ""),
-    ("kd_1", "cKDTree 1 thread s", ".2f"),
-    ("kd_all", "cKDTree all cores s", ".2f"),
-    ("grid", "grid s", ".2f"),
-    ("speedup", "× (cKDTree all cores / grid)", ".2f"),
-    ("equal", "same distances", ""),
-]
-
-
-def _knn_once(method: str, points: np.ndarray, k: int) -> tuple[float, np.ndarray]:
-    """Seconds and distances of one all-points k-NN query (tree or grid built inside)."""
-    from scipy.spatial import cKDTree
-
-    from scanclean.core.neighbors import self_knn
-
-    start = time.perf_counter()
-    if method == "grid":
-        dist = self_knn(points, k)[0]
-    else:
-        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
-        dist = tree.query(points, k=k, workers=1 if method == "kd_1" else -1)[0]
-    return time.perf_counter() - start, dist
-
-
-def knn_table(sizes: Sequence[int]) -> list[dict[str, Any]]:
-    """One row per (size, k): best of two runs of each method, after one untimed grid call
-    (kernel load)."""
-    _knn_once("grid", np.load(input_path(5000)), 8)
-    rows: list[dict[str, Any]] = []
-    for size in sizes:
-        points = np.load(input_path(size))
-        for k in (32, 64):
-            row: dict[str, Any] = {"points": size, "k": k}
-            answers = {}
-            for method in ("kd_1", "kd_all", "grid"):
-                runs = [_knn_once(method, points, k) for _ in range(2)]
-                row[method] = min(t for t, _ in runs)
-                answers[method] = runs[0][1]
-            row["speedup"] = row["kd_all"] / row["grid"]
-            row["equal"] = "yes" if np.array_equal(answers["grid"], answers["kd_all"]) else "no"
-            rows.append(row)
-            print(row, flush=True)
-    return rows
-
-
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", type=int, help="default 10k 100k 1M (growth: 10k…3M)")
@@ -303,15 +253,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--growth", action="store_true", help="scanclean alone, 10k to 3M")
     parser.add_argument("--cli", type=int, metavar="N", help="time the CLI on N points")
     parser.add_argument("--startup", action="store_true", help="kernel load and compile time")
-    parser.add_argument("--knn", action="store_true", help="grid k-NN against cKDTree")
     args = parser.parse_args(argv)
-    if args.knn:
-        print(header())
-        rows = knn_table(args.sizes or (100_000, 1_000_000))
-        print("\n### k nearest neighbours of every point (torus, 1 % noise, 10 % outliers)\n")
-        print(table(rows, KNN_COLUMNS))
-        write_json("speed-knn", {"machine": machine(), "rows": rows})
-        return
     if args.child:
         print(json.dumps(child(args.child[0], Path(args.child[1]))))
         return

@@ -17,7 +17,7 @@ from scanclean.core._kernels import offset_std
 from scanclean.core._types import Floats, Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
-from scanclean.core.neighbors import NeighborIndex, build_grid, build_tree, grid_knn, knn
+from scanclean.core.neighbors import NeighborIndex, build_tree, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
@@ -68,8 +68,7 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
     points : (n, 3) float64 ndarray
         Finite points, n ≥ MIN_POINTS.
     tree : cKDTree, optional
-        A kd-tree over ``points``, used where the neighbour grid declines the cloud
-        (:func:`core.neighbors.build_grid`); built when needed.
+        A kd-tree over ``points`` (built when omitted).
 
     Returns
     -------
@@ -102,12 +101,8 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         core_extent = float(np.max(hi - lo))
     if core_extent > 0 and not _EXTENT_RANGE[0] <= core_extent <= _EXTENT_RANGE[1]:
         raise _no_spacing(points)
-    grid = build_grid(points, _SCALE_K[-1] + 1)
-    if grid is not None:
-        rows = np.arange(0, len(points), stride, dtype=np.int64)
-        dist, idx = grid_knn(grid, sample, _SCALE_K[-1] + 1, rows)
-    else:
-        dist, idx = knn(tree if tree is not None else build_tree(points), sample, _SCALE_K[-1] + 1)
+    tree = tree if tree is not None else build_tree(points)
+    dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
     # Distances to a point near the float64 limit overflow, and the tree reports such
     # neighbours as missing (index n): they stand for the query itself (column 0), at inf.
     missing = idx >= len(points)

@@ -101,8 +101,7 @@ def remove_large_scale_noise(
     points : (n, 3) float64 ndarray
         Finite input points.
     tree : cKDTree or None
-        A kd-tree over ``points``, used where the neighbour grid declines the cloud
-        (:func:`core.neighbors.self_knn`); None builds one if needed.
+        A kd-tree over ``points``; None builds one.
     radius : float
         Sphere radius r (cloud units).
     min_neighbors : int or None

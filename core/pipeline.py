@@ -206,9 +206,8 @@ def denoise(
     # 2. Measure; resolve the defaults that depend only on the input. A tile of a tiled run
     # (core.tiling) comes with parameters resolved on the whole cloud, and keeps them.
     report("scale", 0.0)
-    # The neighbour queries of the measurement and of stage 1 run on a grid
-    # (core.neighbors.self_knn), which builds a kd-tree only for clouds it declines.
-    tree = None
+    # One kd-tree serves the measurement and stage 1.
+    tree = build_tree(work)
     report("scale", 0.3)
     if isinstance(params, ResolvedParams):
         resolved = params

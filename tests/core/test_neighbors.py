@@ -8,15 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from scanclean.core.neighbors import (
-    build_grid,
-    build_tree,
-    chunks,
-    grid_knn,
-    knn,
-    median_spacing,
-    self_knn,
-)
+from scanclean.core.neighbors import CHUNK, build_tree, chunks, knn, median_spacing, self_knn
 
 
 def _brute(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -153,52 +145,14 @@ def test_capped_counts_match_brute_force_on_grid_clouds(points: np.ndarray, radi
     np.testing.assert_array_equal(np.isfinite(dist).sum(axis=1), (full < radius).sum(axis=1))
 
 
-def _grid_case(rng: np.random.Generator, case: str) -> np.ndarray:
-    """Clouds the grid must answer exactly: a noisy surface with volume strays, a flat one (a
-    single layer of cells), duplicates, and far strays outside the grid's central extent."""
-    n = 6000
-    if case == "flat":
-        return np.column_stack([rng.uniform(0, 1, (n, 2)), np.zeros(n)])
-    if case == "duplicates":
-        return _cloud_with_duplicates(rng, n)
-    u, v = rng.uniform(0, 2 * np.pi, size=(2, n))
-    torus = np.column_stack(
-        [(2 + np.cos(v)) * np.cos(u), (2 + np.cos(v)) * np.sin(u), np.sin(v)]
-    ) + rng.normal(0, 0.01, (n, 3))
-    torus = np.vstack([torus, rng.uniform(-3.5, 3.5, size=(n // 10, 3))])
-    if case == "far":
-        return np.vstack([torus, [[1e5, 0, 0], [-3e3, 7, 1]], rng.uniform(-1e3, 1e3, (20, 3))])
-    return torus
-
-
-@pytest.mark.parametrize("case", ["torus", "flat", "duplicates", "far"])
-@pytest.mark.parametrize("k", [1, 5, 32, 65])
-def test_self_knn_grid_matches_the_tree(rng: np.random.Generator, case: str, k: int) -> None:
-    points = _grid_case(rng, case)
-    assert build_grid(points, k) is not None  # the grid answers, not the fallback
-    dist, idx = self_knn(points, k)
+@pytest.mark.parametrize("k", [1, 5, 32])
+def test_self_knn_last_only_is_the_last_column(rng: np.random.Generator, k: int) -> None:
+    # More rows than one chunk, so the chunked path is the one checked.
+    points = _cloud_with_duplicates(rng, CHUNK + 1000)
+    dist, _ = self_knn(points, k)
+    last, idx_last = self_knn(points, k, last_only=True)
     ref, _ = knn(build_tree(points), points, k)
-    np.testing.assert_array_equal(dist, ref)  # same arithmetic: bit-equal distances
-    assert (idx[:, 0] == np.arange(len(points))).all()  # itself first, even with duplicates
-    # Indices name points at the reported distances.
-    got = np.linalg.norm(points[idx] - points[:, None, :], axis=2)
-    np.testing.assert_allclose(got, dist, rtol=1e-12, atol=0)
-    assert (np.sort(idx, axis=1)[:, 1:] != np.sort(idx, axis=1)[:, :-1]).all()  # distinct
-
-
-def test_grid_knn_other_queries_match_the_tree(rng: np.random.Generator) -> None:
-    points = _grid_case(rng, "torus")
-    queries = rng.uniform(-4, 4, size=(500, 3))
-    grid = build_grid(points, 16)
-    assert grid is not None
-    dist, _ = grid_knn(grid, queries, 16)
-    ref, _ = knn(build_tree(points), queries, 16)
     np.testing.assert_array_equal(dist, ref)
-
-
-def test_grid_declines_small_and_huge_clouds(rng: np.random.Generator) -> None:
-    assert build_grid(rng.uniform(size=(100, 3)), 8) is None
-    huge = rng.uniform(size=(5000, 3))
-    huge[0] = 1e300
-    assert build_grid(huge, 8) is None
-    assert build_grid(np.zeros((5000, 3)), 8) is None  # no extent
+    np.testing.assert_array_equal(last[:, 0], ref[:, -1])
+    got = np.linalg.norm(points[idx_last] - points[:, None, :], axis=2)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=0)
