@@ -36,8 +36,22 @@ def browser() -> Iterator[Browser]:
         chromium.close()
 
 
+@pytest.fixture(scope="session")
+def compiled_kernels() -> None:
+    """Compile numba's kernels into the on-disk cache the servers load (47 s on two busy
+    cores): the first job of a fresh checkout would spend its whole browser wait compiling."""
+    import numpy as np
+
+    from scanclean.core.pipeline import denoise
+    from scanclean.core.synthetic import make_scan
+
+    denoise(
+        make_scan("sphere", 2000, noise=0.005, outliers=0.01, rng=np.random.default_rng(0)).points
+    )
+
+
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+def server(tmp_path_factory: pytest.TempPathFactory, compiled_kernels: None) -> Iterator[Server]:
     """The service as shipped: open (no keys), console on."""
     yield from serve(tmp_path_factory.mktemp("console-server"))
 
