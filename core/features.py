@@ -11,9 +11,11 @@ about 20× faster than covariances plus a batched ``numpy.linalg.eigh`` (measure
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from scanclean.core._kernels import pca_frames
 from scanclean.core._types import Floats, Mask, Normals, Points
@@ -160,8 +162,8 @@ def own_side(
 
 def crease_normals(
     points: Points,
-    candidates: NeighborIndex,
-    k: int,
+    neighbors: NeighborIndex,
+    candidates: Callable[[npt.NDArray[np.intp]], NeighborIndex],
     floor: float,
     *,
     crease: float = 4.0,
@@ -183,11 +185,13 @@ def crease_normals(
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-    candidates : (n, c) int32 ndarray
-        Nearest neighbours of every point, itself first, nearest first, c ≥ k; the first
-        ``k`` columns are its own neighbourhood, all ``c`` the neighbourhoods it may take.
-    k : int
-        Neighbourhood size of every plane fit.
+    neighbors : (n, k) int32 ndarray
+        Every point's own neighbourhood (itself first): the size of every plane fit.
+    candidates : callable
+        ``candidates(rows)`` gives the ``(len(rows), c)`` nearest points (c ≥ k, itself
+        first) of the given rows, whose neighbourhoods such a point may take. It is asked only
+        for the thick rows (a few per cent near creases): a wide query for every point would
+        cost a million-point cloud 1.5 GB at c = 128.
     floor : float
         Smallest distance (cloud units) within which a plane counts as passing through the
         point: about the noise level, so that a flat, noise-free face still qualifies.
@@ -207,7 +211,7 @@ def crease_normals(
     spread = np.zeros(n)
     valid = np.zeros(n, dtype=bool)
     for part in chunks(n):
-        mean, evals, evecs = neighborhood_pca(points, candidates[part, :k])
+        mean, evals, evecs = neighborhood_pca(points, neighbors[part])
         evals = np.maximum(evals, 0.0)
         total = np.maximum(evals.sum(axis=1), np.finfo(np.float64).tiny)
         normals[part], means[part] = evecs[:, :, 0], mean
@@ -218,7 +222,7 @@ def crease_normals(
     out = normals.copy()
     for part in chunks(len(thick)):
         rows = thick[part]
-        cand = candidates[rows]
+        cand = candidates(rows)
         # Distance of the point from each candidate's plane, and whether that plane is usable.
         off = np.abs(np.einsum("qcd,qcd->qc", points[rows][:, None] - means[cand], normals[cand]))
         usable = valid[cand] & (off <= np.maximum(spread[cand], floor))

@@ -594,8 +594,13 @@ def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> N
     noise : float
         The cloud's noise level σ̂ (cloud units).
     """
-    _, candidates = knn(build_tree(points), points, min(2 * k, len(points)))
-    normals, valid = crease_normals(points, candidates, k, noise)
+    tree = build_tree(points)
+    _, neighbors = knn(tree, points, k)
+
+    def candidates(rows: npt.NDArray[np.intp]) -> NeighborIndex:
+        return knn(tree, points[rows], min(2 * k, len(points)))[1]
+
+    normals, valid = crease_normals(points, neighbors, candidates, noise)
     return np.where(valid[:, None], normals, fallback)
 
 

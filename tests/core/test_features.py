@@ -231,7 +231,8 @@ def test_crease_normals_take_the_face_of_the_point_not_the_mean_of_both(
     truth = np.where(on_b[:, None], rot[:, 0], rot[:, 2])
     dist, cand = knn(build_tree(points), points, 2 * k)
     plain = local_frames(points, cand[:, :k]).normals
-    normals, valid = crease_normals(points, cand, k, max(noise, 1e-3 * float(dist[:, 1].mean())))
+    floor = max(noise, 1e-3 * float(dist[:, 1].mean()))
+    normals, valid = crease_normals(points, cand[:, :k], lambda rows: cand[rows], floor)
     assert valid.all()
     # Near the crease a plain fit averages both faces; the crease-aware one keeps its face.
     near = u < 0.5 * float(np.median(dist[:, k - 1]))
