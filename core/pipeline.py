@@ -595,7 +595,7 @@ def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> N
         The cloud's noise level σ̂ (cloud units).
     """
     tree = build_tree(points)
-    _, neighbors = knn(tree, points, k)
+    _, neighbors = self_knn(points, k, tree, last_only=True)  # no (n, k) distances: 0.5 GB at 1M
 
     def candidates(rows: npt.NDArray[np.intp]) -> NeighborIndex:
         return knn(tree, points[rows], min(2 * k, len(points)))[1]
