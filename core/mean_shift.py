@@ -13,7 +13,9 @@ are its k nearest neighbours, computed once; the iterations run in a compiled ke
 
 Points whose modes are close in all three parts (within two spatial windows and 0.35 of the
 range bandwidths) and that are k-neighbours of each other form a segment (union–find,
-compiled); segments smaller than ``min_size`` are merged into the neighbouring segment whose
+compiled), provided both are *core* points: a point whose mode is more curved than the typical
+mode and agrees with fewer than half its neighbours (the band of turning modes along a crease)
+links to nothing and joins the segment of its range-nearest agreeing core neighbour; segments smaller than ``min_size`` are merged into the neighbouring segment whose
 mode is nearest in range.
 """
 
@@ -40,6 +42,13 @@ Kernel = Literal["gaussian", "epanechnikov"]
 #: draws; at 0.35 in none of 20 (each face stays one segment).
 _LINK = 0.35
 _LINK_SPATIAL = 3.0
+#: Share of a point's k-neighbours its mode must agree with for the point to link at all. Near
+#: a crease the modes turn gradually from one face's normal to the other's, a few degrees per
+#: neighbour, so links of any tightness chain across (in the pipeline, on a 5000-point cube at
+#: 0.5 % noise, one segment held all six faces on every seed). A mode in that band agrees with
+#: the neighbours along the crease but not with those across it, while a mode on a face
+#: (plane, sphere or torus alike) agrees with nearly all of them.
+_CORE = 0.5
 
 
 @dataclass(frozen=True)
@@ -148,7 +157,9 @@ def cluster_modes(
         Two modes agree when their positions are within 2 h_s, their normals within 0.35 h_n
         (δ units) and their curvatures within 0.35 h_κ. Joining is transitive, so a link must
         be tighter than the bandwidth itself: with the full h_n, chains of points across a
-        crease (whose PCA normals turn gradually) join both faces.
+        crease (whose PCA normals turn gradually) join both faces. Even tight links chain
+        through the band of modes that turn along a crease, so only core points link (see
+        ``_CORE``); the others each join one core neighbour's segment.
     min_size : int
         Segments with fewer points merge into the neighbouring segment whose mode is nearest
         in range (up to three sweeps; a segment with no larger neighbour stays).
@@ -167,7 +178,20 @@ def cluster_modes(
         _LINK * normal_bandwidth,
         _LINK * curvature_bandwidth,
     )
-    labels: npt.NDArray[np.int64] = link_components(close, np.ascontiguousarray(idx))
+    # Only points whose mode agrees with most of their neighbours ("core" points, as in
+    # DBSCAN) link to each other; every other point then joins the segment of its range-nearest
+    # agreeing core neighbour. One parent each cannot join two segments, so the band of
+    # turning modes along a crease no longer bridges the faces.
+    # The band's modes are also more curved than the typical mode (a crease neighbourhood is
+    # far from flat) by more than a link allows; on a torus the modes that disagree with many
+    # neighbours (where the normal turns fastest) are not, and must stay core.
+    creased = modes.curvature > np.median(modes.curvature) + _LINK * curvature_bandwidth
+    core = (close[:, 1:].mean(axis=1) >= _CORE) | ~creased
+    linked = close & core[:, None] & core[idx]
+    labels: npt.NDArray[np.int64] = link_components(linked, np.ascontiguousarray(idx))
+    labels = _attach(
+        labels, close & core[idx], ~core, modes, idx, normal_bandwidth, curvature_bandwidth
+    )
     for _ in range(3):
         small = np.bincount(labels)[labels] < min_size
         if not small.any():
@@ -181,6 +205,37 @@ def renumber(segments: npt.NDArray[np.integer[Any]]) -> Segments:
     _, first, inverse = np.unique(segments, return_index=True, return_inverse=True)
     rank = np.argsort(np.argsort(first))
     return rank[inverse].astype(np.int32)
+
+
+def _attach(
+    labels: npt.NDArray[np.int64],
+    allowed: npt.NDArray[np.bool_],
+    who: Mask,
+    modes: Modes,
+    idx: NeighborIndex,
+    h_n: float,
+    h_k: float,
+) -> npt.NDArray[np.int64]:
+    """Give every point of ``who`` the label of its range-nearest neighbour where ``allowed``
+    ((n, k) bool over ``idx``); a point with no allowed neighbour keeps its label."""
+    rows = np.flatnonzero(who)
+    out = labels.copy()
+    if not len(rows):
+        return out
+    cand = idx[rows]
+    d2 = range_distance2(
+        modes.normals[rows][:, None],
+        modes.curvature[rows][:, None],
+        modes.normals[cand],
+        modes.curvature[cand],
+        h_n,
+        h_k,
+    )
+    d2 = np.where(allowed[rows], d2, np.inf)
+    best = np.argmin(d2, axis=1)
+    found = np.isfinite(d2[np.arange(len(rows)), best])
+    out[rows[found]] = labels[cand[found, best[found]]]
+    return out
 
 
 def _merge_small(

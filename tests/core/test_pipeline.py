@@ -321,6 +321,22 @@ def test_the_two_sides_of_a_thin_wall_stay_apart(
 # -------------------------------------------------------------------------------- creases
 
 
+def test_a_cubes_faces_are_separate_segments(rng: np.random.Generator) -> None:
+    # The band of turning modes along each edge once chained all six faces into one segment.
+    scan = make_scan("cube", 5000, noise=0.005, rng=rng)
+    r = denoise(scan.points)
+    clean = scan.clean[r.source_index]
+    axis = np.argmax(np.abs(clean), axis=1)
+    face = 2 * axis + (clean[np.arange(len(clean)), axis] > 0)
+    dominant = []
+    for f in range(6):
+        counts = np.bincount(r.segments[face == f])
+        dominant.append(int(np.argmax(counts)))
+        # Each face is mostly one segment (its edges' bands may go to a neighbouring face).
+        assert counts.max() >= 0.6 * counts.sum(), f"face {f}: {counts.max()} of {counts.sum()}"
+    assert len(set(dominant)) == 6, f"faces share segments: {dominant}"
+
+
 def test_cube_creases_survive_better_than_isotropic_smoothing(rng: np.random.Generator) -> None:
     scan = make_scan("cube", 8000, noise=0.005, rng=rng)
     r = denoise(scan.points)
