@@ -20,7 +20,6 @@ widens to ``radius_factor`` local spacings (``adaptive_radius``).
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -50,6 +49,8 @@ _LOCAL_PCA = SPHERE_CAP - 1
 _FLAT = (0.07, 0.13)
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
+#: Mean absolute deviation → σ for a Gaussian (√(π/2)).
+_MEAN_TO_SIGMA = 1.2533
 
 
 @dataclass(frozen=True)
@@ -253,7 +254,8 @@ def surface_outliers(
     threshold : float
         Multiple of the local σ̂ beyond which a point is an outlier: σ̂ around a point is
         1.4826 · the median residual of its neighbours, clipped to [1, 4] times the
-        cloud-wide value.
+        cloud-wide value; the second round may lower it to √(π/2) · the mean residual of the
+        surface-like neighbours (same clip).
     usable : (m,) bool ndarray, optional
         Rows that may serve as neighbours (default: all).
     min_noise : float
@@ -294,9 +296,10 @@ def surface_outliers(
     # than three such neighbours has no surface near it.
     surface_like = ok & (residual <= limit)
     residual, _ = _residuals(original, surface, idx, surface_like, min_noise, face, np.inf)
-    # The local noise level again, from the surface-like neighbours alone: among many stray
-    # points the first round's spread counts them too and lets stray points 3-4 σ off the
-    # surface through (cube, 0.5 % noise, 30 % outliers: limit 3.6 σ̂ at the median).
+    # The local noise level again, from the surface-like neighbours alone (their mean
+    # residual, see _local_noise): among many stray points the first round's spread counts
+    # them too and lets stray points 3-4 σ off the surface through (cube, 0.5 % noise, 30 %
+    # outliers: limit 3.6 σ̂ at the median).
     limit = np.minimum(
         limit,
         threshold * np.clip(_local_noise(residual, idx, surface_like), noise, _LOCAL_NOISE * noise),
@@ -307,16 +310,24 @@ def surface_outliers(
 
 
 def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> Floats:
-    """1.4826 · the median residual of each row's usable neighbours (column 0 skipped); 0
-    where none is usable (the caller's floor applies)."""
+    """σ̂ from each row's usable neighbours (column 0 skipped): √(π/2) · their mean residual
+    (the mean of |N(0, σ²)| is σ·√(2/π)); 0 where none is usable (the caller's floor applies).
+
+    The mean, not the median: only surface-like neighbours are usable, whose residuals are
+    bounded by the first round's limit, so the mean's lack of robustness costs little, while
+    from ~k = 24 residuals its relative spread is about 16 % against the median's 24 %. With
+    the median, stray points 4.4-5 σ off a sphere passed where chance had put the estimate at
+    1.5 times the true noise (2 % of them on one draw); a spatially smoothed median also caught
+    them but, blurring the higher noise level near creases, deleted 1.8 % of fandisk's surface
+    at 2 % noise instead of 0.7 %.
+    """
     local = np.zeros(len(residual))
     for part in chunks(len(residual)):
         nb = idx[part, 1:]
-        values = np.where(usable[nb] & np.isfinite(residual[nb]), residual[nb], np.nan)
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no usable one
-            med = np.nanmedian(values, axis=1)
-        local[part] = np.where(np.isfinite(med), _MAD_TO_SIGMA * med, 0.0)
+        use = usable[nb] & np.isfinite(residual[nb])
+        total = np.where(use, residual[nb], 0.0).sum(axis=1)
+        count = use.sum(axis=1)
+        local[part] = np.where(count > 0, _MEAN_TO_SIGMA * total / np.maximum(count, 1), 0.0)
     return local
 
 
