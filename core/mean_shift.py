@@ -15,8 +15,9 @@ Points whose modes are close in all three parts (within two spatial windows and 
 range bandwidths) and that are k-neighbours of each other form a segment (union–find,
 compiled), provided both are *core* points: a point whose mode is more curved than the typical
 mode and agrees with fewer than half its neighbours (the band of turning modes along a crease)
-links to nothing and joins the segment of its range-nearest agreeing core neighbour; segments smaller than ``min_size`` are merged into the neighbouring segment whose
-mode is nearest in range.
+links to nothing and joins the segment of its range-nearest agreeing core neighbour.
+Segments smaller than ``min_size`` are merged into the neighbouring segment whose mode is
+nearest in range.
 """
 
 from __future__ import annotations
