@@ -62,8 +62,16 @@ def knn(
     k = min(k, tree.n)
     dist = np.empty((len(queries), k), dtype=np.float64)
     idx = np.empty((len(queries), k), dtype=np.int32)
+    workers = -1
     for part in chunks(len(queries)):
-        d, i = tree.query(queries[part], k=k, distance_upper_bound=upper_bound, workers=-1)
+        try:
+            d, i = tree.query(queries[part], k=k, distance_upper_bound=upper_bound, workers=workers)
+        except RuntimeError:
+            # "can't start new thread": under an address-space limit (the service's worker
+            # budget, RLIMIT_AS) a thread's stack and malloc arena may not fit. Threads are
+            # only an optimisation; the query itself needs none.
+            workers = 1
+            d, i = tree.query(queries[part], k=k, distance_upper_bound=upper_bound, workers=1)
         dist[part] = np.reshape(d, (-1, k))
         idx[part] = np.reshape(i, (-1, k))
     return dist, idx

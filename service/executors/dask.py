@@ -117,8 +117,10 @@ def run_shipped_job(
 
 def _progress_reporter(key: str | None) -> Callable[[str, float], None]:
     """A progress callback that publishes ``{"stage", "fraction"}`` in the Dask Variable
-    ``key`` (at most every ``_PROGRESS_S`` seconds and at each new stage: each set is a
-    round trip to the scheduler); a no-op without a key or outside a Dask task."""
+    ``key`` (each set is a round trip to the scheduler, so at most every ``_PROGRESS_S``
+    seconds, except at each new stage and each step of a tenth: tiles finishing in a burst
+    must not be dropped as too soon after the stage began); a no-op without a key or outside
+    a Dask task."""
     if key is None:
         return lambda stage, fraction: None
     import distributed
@@ -127,13 +129,14 @@ def _progress_reporter(key: str | None) -> Callable[[str, float], None]:
         variable = distributed.Variable(key, client=distributed.get_client())
     except ValueError:  # not inside a Dask task
         return lambda stage, fraction: None
-    last_stage, last_at = [""], [0.0]
+    last_stage, last_at, last_fraction = [""], [0.0], [0.0]
 
     def report(stage: str, fraction: float) -> None:
         now = time.monotonic()
-        if stage == last_stage[0] and now - last_at[0] < _PROGRESS_S:
+        soon = now - last_at[0] < _PROGRESS_S
+        if stage == last_stage[0] and soon and fraction - last_fraction[0] < 0.1:
             return
-        last_stage[0], last_at[0] = stage, now
+        last_stage[0], last_at[0], last_fraction[0] = stage, now, fraction
         with contextlib.suppress(Exception):  # progress is best effort
             variable.set({"stage": stage, "fraction": float(fraction)})
 
