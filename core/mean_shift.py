@@ -197,7 +197,9 @@ def cluster_modes(
         small = np.bincount(labels)[labels] < min_size
         if not small.any():
             break
-        labels = _merge_small(labels, small, modes, idx, normal_bandwidth, curvature_bandwidth)
+        # Each point of a small segment takes its range-nearest neighbour outside small ones.
+        outside = ~small[idx]
+        labels = _attach(labels, outside, small, modes, idx, normal_bandwidth, curvature_bandwidth)
     return renumber(labels)
 
 
@@ -236,31 +238,4 @@ def _attach(
     best = np.argmin(d2, axis=1)
     found = np.isfinite(d2[np.arange(len(rows)), best])
     out[rows[found]] = labels[cand[found, best[found]]]
-    return out
-
-
-def _merge_small(
-    labels: npt.NDArray[np.int64],
-    small: Mask,
-    modes: Modes,
-    idx: NeighborIndex,
-    h_n: float,
-    h_k: float,
-) -> npt.NDArray[np.int64]:
-    """Give every point of a small segment the label of its range-nearest neighbour outside."""
-    who = np.flatnonzero(small)
-    cand = idx[who]
-    d2 = range_distance2(
-        modes.normals[who][:, None],
-        modes.curvature[who][:, None],
-        modes.normals[cand],
-        modes.curvature[cand],
-        h_n,
-        h_k,
-    )
-    d2 = np.where(small[cand], np.inf, d2)
-    best = np.argmin(d2, axis=1)
-    found = np.isfinite(d2[np.arange(len(who)), best])
-    out = labels.copy()
-    out[who[found]] = labels[cand[found, best[found]]]
     return out
