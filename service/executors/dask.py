@@ -20,7 +20,7 @@ Where this back end differs from the local pool (README, "Dask")
 * A lost Dask worker: the scheduler re-runs its tasks elsewhere (up to Dask's
   ``allowed-failures``); beyond that the job fails ``worker-crashed`` naming Dask's reason.
 * Progress: the job task publishes it in a Dask ``Variable`` (the workers have no path to
-  ``progress.json``) and the service copies it about twice a second; a tiled run moves
+  ``progress.json``) and the service copies it five times a second; a tiled run moves
   with each tile.
 * Readiness: ``workers_alive`` is the number of Dask workers the scheduler knows, 0 when the
   scheduler cannot be reached (``/readyz`` then answers 503); jobs submitted meanwhile get 503.
@@ -60,7 +60,7 @@ _POLL_S = 0.2
 _MONITOR_S = 1.0
 #: Seconds to wait for the scheduler when connecting or asking it something.
 _CONNECT_TIMEOUT_S = 3.0
-#: How often a job task publishes its progress, and the service copies it (seconds).
+#: How often a job task publishes its progress within a stage (seconds; see _progress_reporter).
 _PROGRESS_S = 0.5
 #: Task graphs carry scans and tiles (tens of MB); Dask's warning about large graphs is moot.
 _LARGE = "4GiB"
@@ -423,21 +423,17 @@ class DaskExecutor:
 
 class _ProgressCopier:
     """Copies a job task's progress (its Dask Variable, see :func:`run_shipped_job`) into the
-    job's ``progress.json``, at most every ``_PROGRESS_S`` seconds."""
+    job's ``progress.json`` at each look of the supervisor (every ``_POLL_S`` seconds: a tile
+    step can be shorter than ``_PROGRESS_S``, and one round trip per job and look is cheap)."""
 
     def __init__(self, client: Client, key: str, job_dir: Path) -> None:
         from distributed import Variable
 
         self._variable = Variable(key, client=client)
         self._job_dir = job_dir
-        self._next = 0.0
         self._seen: Any = None
 
     def poll(self) -> None:
-        now = time.monotonic()
-        if now < self._next:
-            return
-        self._next = now + _PROGRESS_S
         try:
             value = self._variable.get(timeout=0.05)
         except Exception:  # not set yet (TimeoutError), or the scheduler is busy

@@ -77,12 +77,13 @@ async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path
     async with running_app(settings) as (_, client):
         job = (await client.post("/v1/jobs", files=upload(ply))).json()
         seen = set()
-        for _ in range(1200):  # the progress moves with the tiles
+        for _ in range(6000):  # the progress moves with the tiles
             done = (await client.get(f"/v1/jobs/{job['id']}")).json()
             seen.add((done["progress"]["stage"], done["progress"]["fraction"]))
             if done["status"] in ("succeeded", "failed"):
                 break
-            await asyncio.sleep(0.1)
+            # Often: a step between two tiles lasts one tile's run (~0.3 s at 11k points).
+            await asyncio.sleep(0.02)
         assert done["status"] == "succeeded", done
         assert done["stats"]["counts"]["tiles"] >= 2
         tiles = {fraction for stage, fraction in seen if stage in ("large_scale", "small_scale")}
