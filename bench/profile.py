@@ -44,6 +44,8 @@ class Profile:
     def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         @functools.wraps(fn)
         def timed(*args: Any, **kwargs: Any) -> Any:
+            # Neighbour queries by size: which stage asks for how many is the question.
+            label = f"{name} k={args[2]} of {len(args[1]):,}" if name == "knn" else name
             self._stack.append([0.0, 0.0])
             wall, cpu = time.perf_counter(), time.process_time()
             try:
@@ -51,9 +53,9 @@ class Profile:
             finally:
                 wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
                 inner = self._stack.pop()
-                self.wall[name] += wall - inner[0]
-                self.cpu[name] += cpu - inner[1]
-                self.calls[name] += 1
+                self.wall[label] += wall - inner[0]
+                self.cpu[label] += cpu - inner[1]
+                self.calls[label] += 1
                 if self._stack:
                     self._stack[-1][0] += wall
                     self._stack[-1][1] += cpu

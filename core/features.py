@@ -166,6 +166,7 @@ def crease_normals(
     candidates: Callable[[npt.NDArray[np.intp]], NeighborIndex],
     floor: float,
     *,
+    mask: Mask | None = None,
     crease: float = 4.0,
     thinner: float = 0.5,
 ) -> tuple[Normals, Mask]:
@@ -195,6 +196,9 @@ def crease_normals(
     floor : float
         Smallest distance (cloud units) within which a plane counts as passing through the
         point: about the noise level, so that a flat, noise-free face still qualifies.
+    mask : (n, k) bool ndarray, optional
+        Which slots of ``neighbors`` are real (False slots may hold any index); all of them
+        by default.
     crease, thinner : float
         See above.
 
@@ -211,7 +215,8 @@ def crease_normals(
     spread = np.zeros(n)
     valid = np.zeros(n, dtype=bool)
     for part in chunks(n):
-        mean, evals, evecs = neighborhood_pca(points, neighbors[part])
+        weights = None if mask is None else mask[part].astype(np.float64)
+        mean, evals, evecs = neighborhood_pca(points, neighbors[part], weights)
         evals = np.maximum(evals, 0.0)
         total = np.maximum(evals.sum(axis=1), np.finfo(np.float64).tiny)
         normals[part], means[part] = evecs[:, :, 0], mean

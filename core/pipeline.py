@@ -46,13 +46,13 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from scanclean.core._types import Counts, Indices, Normals, Points
+from scanclean.core._types import Counts, Indices, Mask, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import crease_normals, local_frames, orient_outward
 from scanclean.core.large_scale import SPHERE_CAP, remove_large_scale_noise, surface_outliers
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
-from scanclean.core.neighbors import NeighborIndex, build_tree, knn, self_knn
+from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn, self_knn
 from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
 from scanclean.core.plyio import PlyCloud
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
@@ -241,6 +241,7 @@ def denoise(
     segments = np.zeros(len(work), dtype=np.int32)
     normals = np.zeros_like(work)
     stage_two_idx = None
+    removed = np.zeros(len(work), dtype=bool)  # by the residual test, of stage 2's points
     if resolved.small_scale.enabled and len(work):
         work, normals, segments, stage_two_idx, resolved = _stage_two(work, resolved, report)
     timings["small_scale"] = _ms(start) if resolved.small_scale.enabled else 0.0
@@ -277,15 +278,15 @@ def denoise(
             far = far_all[kept]
         outlier[kept[far]] = True
         residual[kept[far]] = True
+        removed = far
         kept, work, normals = kept[~far], work[~far], normals[~far]
         segments = segments[~far]
         timings["large_scale"] += _ms(start)
-    k = resolved.small_scale.k
-    if stage_two_idx is not None and k is not None and len(work) > k:
+    if stage_two_idx is not None and len(work) > stage_two_idx.shape[1]:
         # After the residual test, which judges faces by the mode normals (with these it
         # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
         # points it removed.
-        normals = _final_normals(work, normals, k, scale.noise)
+        normals = _final_normals(work, normals, stage_two_idx, removed, scale.noise)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     timings["total"] = _ms(clock)
@@ -361,7 +362,7 @@ def denoise_after_stage_one(
     -------
     Result
         Over the m rows: ``labels`` KEPT or OUTLIER (``reasons`` RESIDUAL_TEST), the kept
-        rows' ``points``, ``segments`` and ``normals`` (unoriented).
+        rows' ``points``, ``segments`` and ``normals`` (unoriented; those of :func:`denoise`).
     """
     report: Progress = progress or (lambda stage, fraction: None)
     clock = time.perf_counter()
@@ -388,6 +389,8 @@ def denoise_after_stage_one(
         )
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
+    if len(kept) > idx.shape[1]:  # the output's normals, as denoise
+        normals[kept] = _final_normals(work[kept], normals[kept], idx, far, resolved.scale.noise)
     back = np.argsort(source[kept], kind="stable")
     rows = source[kept][back]
     labels = np.full(len(original), Label.KEPT, dtype=np.uint8)
@@ -572,7 +575,9 @@ def _stage_two(
     return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
 
 
-def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> Normals:
+def _final_normals(
+    points: Points, fallback: Normals, graph: NeighborIndex, removed: Mask, noise: float
+) -> Normals:
     """Normals of the filtered points: PCA over their k nearest, crease-aware (the output's).
 
     The last pass's mode normals describe the surface before its filter moved the points, and
@@ -580,27 +585,44 @@ def _final_normals(points: Points, fallback: Normals, k: int, noise: float) -> N
     spacings of an edge, more than the raw input's PCA normals, 28°). A plane fit to the
     filtered positions does better everywhere, and near creases
     :func:`core.features.crease_normals` takes the plane of a neighbourhood on the point's own
-    face (16–17° there; on a sphere and a torus equal to plain PCA). Candidates are the 2k
-    nearest; points whose neighbourhood is degenerate keep ``fallback``.
+    face (16–17° there; on a sphere and a torus equal to plain PCA). The neighbourhoods are
+    stage 2's graph without the points the residual test removed: the filter moved every
+    point by about the noise level, far less than a neighbourhood's radius, so a new k-NN
+    query (a quarter of the k-NN time of a run, ``bench.profile``) would find nearly the same
+    sets. Candidates of the thick rows are their 2k nearest filtered points; points whose
+    neighbourhood is degenerate keep ``fallback``.
 
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-        Filtered positions, n > k.
+        Filtered positions of the points kept, n > k.
     fallback : (n, 3) float64 ndarray
         Normals kept where the neighbourhood is degenerate (the mode normals).
-    k : int
-        Stage 2's neighbourhood size.
+    graph : (m, k) int32 ndarray
+        Stage 2's neighbours (itself first) over the m points it ran on.
+    removed : (m,) bool ndarray
+        Which of those the residual test removed; the others are ``points``, in order.
     noise : float
         The cloud's noise level σ̂ (cloud units).
     """
+    keep = ~removed
+    neighbors = graph[keep]
+    mask = None
+    if removed.any():
+        # Renumber into the kept rows; the removed points' slots get weight 0.
+        renumbered = (np.cumsum(keep) - 1).astype(np.int32)
+        mask = np.empty(neighbors.shape, dtype=bool)
+        for part in chunks(len(neighbors)):  # in place: no second (n, k) table
+            rows = neighbors[part]
+            mask[part] = keep[rows]
+            neighbors[part] = renumbered[rows]
     tree = build_tree(points)
-    _, neighbors = self_knn(points, k, tree, last_only=True)  # no (n, k) distances: 0.5 GB at 1M
+    k = graph.shape[1]
 
     def candidates(rows: npt.NDArray[np.intp]) -> NeighborIndex:
         return knn(tree, points[rows], min(2 * k, len(points)))[1]
 
-    normals, valid = crease_normals(points, neighbors, candidates, noise)
+    normals, valid = crease_normals(points, neighbors, candidates, noise, mask=mask)
     return np.where(valid[:, None], normals, fallback)
 
 
