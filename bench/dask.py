@@ -29,10 +29,10 @@ import asyncio
 import multiprocessing
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import distributed
 import httpx
@@ -43,6 +43,11 @@ from scanclean.core.tiling import TileMap, plan_tiles, run_tiles
 from scanclean.service.app import create_app
 from scanclean.service.executors.dask import dask_tile_map
 from scanclean.service.settings import Settings
+
+# distributed's LocalCluster and Client constructors are unannotated (mypy --strict:
+# no-untyped-call); typed here once as what they construct.
+_LocalCluster = cast(Callable[..., distributed.LocalCluster], distributed.LocalCluster)
+_Client = cast(Callable[..., distributed.Client], distributed.Client)
 
 BUNNY = sorted((SHARED / "stanford_bunny" / "raw").glob("*.ply"))
 JOBS = 8
@@ -72,14 +77,14 @@ async def _run_jobs(settings: Settings) -> float:
 
 
 def jobs_table() -> str:
-    rows = []
+    rows: list[dict[str, Any]] = []  # table() rows: a column name to its value
     with tempfile.TemporaryDirectory() as tmp:
         base: dict[str, Any] = {"data_dir": Path(tmp), "queue_size": JOBS, "job_timeout_s": 3600}
         for workers in (1, 2):
             seconds = asyncio.run(_run_jobs(Settings(**base, workers=workers)))
             rows.append({"backend": "local pool", "workers": workers, "seconds": seconds})
         for workers in (1, 2):
-            with distributed.LocalCluster(
+            with _LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                 dashboard_address="127.0.0.1:0",
             ) as cluster:  # fmt: skip
@@ -112,10 +117,10 @@ def big_table(n: int, tile_points: int) -> str:
     with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         run("local process pool", 2, pool.map)
     for workers in (1, 2):
-        with distributed.LocalCluster(
+        with _LocalCluster(
             n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
             dashboard_address="127.0.0.1:0", memory_limit=0,
-        ) as cluster, distributed.Client(cluster, set_as_default=False) as client:  # fmt: skip
+        ) as cluster, _Client(cluster, set_as_default=False) as client:  # fmt: skip
             run("dask", workers, dask_tile_map(client))
     cols = [("run", "tiles run by", "s"), ("workers", "workers", "d"),
             ("seconds", "wall s", ".0f"), ("us_per_point", "µs/point", ".1f"),

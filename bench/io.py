@@ -104,7 +104,7 @@ def measure(codes: Sequence[Path], path: Path, out: Path, repeat: int) -> list[d
             else:
                 runs[code].append(json.loads(proc.stdout.strip().splitlines()[-1]))
     size_mb = path.stat().st_size / 2**20
-    records = []
+    records: list[dict[str, Any]] = []
     for code, done in runs.items():
         if code in errors or not done:
             records.append({"reader": _label(code), "error": errors.get(code, "no run")})

@@ -55,7 +55,7 @@ def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
     from scanclean.core.tiling import plan_tiles, run_tiles
 
     points = torus_scan(n)
-    params = DenoiseParams(small_scale={"k": k}) if k else DenoiseParams()
+    params = DenoiseParams.model_validate({"small_scale": {"k": k}}) if k else DenoiseParams()
     start = time.perf_counter()
     border = None
     if mode == "untiled":
@@ -155,7 +155,7 @@ def memory(sizes: Sequence[int], ks: Sequence[int]) -> str:
     for n in sizes:
         for k in ks:
             rec = _run_child("untiled", str(n), "0", str(k))
-            est = estimate_peak_bytes(n, DenoiseParams(small_scale={"k": k}))
+            est = estimate_peak_bytes(n, DenoiseParams.model_validate({"small_scale": {"k": k}}))
             rows.append({"points": n, "k": k, "peak_mb": rec["peak_rss"] / 2**20,
                          "estimate_mb": est / 2**20})  # fmt: skip
     cols = [("points", "points", ",d"), ("k", "k", "d"), ("peak_mb", "peak RSS MB", ".0f"),
