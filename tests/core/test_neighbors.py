@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -9,6 +15,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from scanclean.core.neighbors import CHUNK, build_tree, chunks, knn, median_spacing, self_knn
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _brute(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -156,3 +164,62 @@ def test_self_knn_last_only_is_the_last_column(rng: np.random.Generator, k: int)
     np.testing.assert_array_equal(last[:, 0], ref[:, -1])
     got = np.linalg.norm(points[idx_last] - points[:, None, :], axis=2)
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=0)
+
+
+#: A child process that queries under an address-space limit too low for a thread's stack.
+#: Thread stacks are set to 256 MiB and the limit to 64 MiB above what the process has mapped:
+#: no thread of the threaded query can start ("can't start new thread", as in a service worker
+#: whose RLIMIT_AS budget its data has nearly used up), while the one-thread query's own
+#: arrays fit (two chunks at k = 8 need about 24 MiB: measured). No thread runs before the
+#: limit: glibc would keep an exited thread's stack mapped and reuse it.
+_LIMITED_CHILD = """
+import json, resource, sys, threading
+import numpy as np
+from scanclean.core.neighbors import CHUNK, build_tree, knn
+
+seed, upper_bound = int(sys.argv[1]), float(sys.argv[2])
+rng = np.random.default_rng(seed)
+points = rng.uniform(-1.0, 1.0, size=(4000, 3))
+queries = rng.uniform(-1.2, 1.2, size=(CHUNK + 500, 3))  # the fallback's chunk, and one after
+tree = build_tree(points)
+ref_d, ref_i = tree.query(queries, k=8, distance_upper_bound=upper_bound, workers=1)
+
+def mapped():
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) * 1024 for line in status if line.startswith("VmSize"))
+
+threading.stack_size(256 * 2**20)
+resource.setrlimit(resource.RLIMIT_AS, (mapped() + 64 * 2**20, resource.RLIM_INFINITY))
+try:
+    tree.query(queries[:100], k=8, distance_upper_bound=upper_bound, workers=-1)
+    refused = ""
+except RuntimeError as error:
+    refused = str(error)
+dist, idx = knn(tree, queries, 8, upper_bound=upper_bound)
+print(json.dumps({
+    "refused": refused,
+    "dist_equal": bool(np.array_equal(dist, ref_d)),
+    "idx_equal": bool(np.array_equal(idx, ref_i)),
+}))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one CPU: scipy's query starts no threads")
+@pytest.mark.parametrize("upper_bound", [np.inf, 0.15])
+def test_knn_without_threads_equals_the_one_thread_query(
+    rng: np.random.Generator, upper_bound: float
+) -> None:
+    # A real address-space limit in a child process (RLIMIT_NPROC would not do: a process
+    # with CAP_SYS_RESOURCE, as root here, is exempt from it: checked).
+    seed = int(rng.integers(2**31))
+    out = subprocess.run(
+        [sys.executable, "-c", _LIMITED_CHILD, str(seed), str(upper_bound)],
+        cwd=REPO, capture_output=True, text=True, check=False, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    found = json.loads(out.stdout.strip().splitlines()[-1])
+    # The condition is reproduced: scipy's threaded query cannot start its threads ...
+    assert "can't start new thread" in found["refused"], found
+    # ... and knn answers what the one-thread query answers, in every chunk.
+    assert found["dist_equal"], found
+    assert found["idx_equal"], found
