@@ -111,10 +111,11 @@ class LargeScaleParams(_Model):
     )
     max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(
-        1e-3,
+        1e-2,
         ge=1e-6,
         le=0.1,
-        description="FCM stops when no centre moves more than tolerance · r.",
+        description="FCM stops when no centre moves more than tolerance · r (1e-3 takes "
+        "2.6 times the iterations for final positions within 0.02 σ̂ at the median).",
     )
 
 
@@ -165,11 +166,12 @@ class SmallScaleParams(_Model):
         "the benchmark shapes, at up to twice the time).",
     )
     tolerance: float = Field(
-        1e-3,
+        1e-2,
         ge=1e-6,
         le=0.5,
         description="Mean shift stops when a mode moves less than tolerance "
-        "bandwidths in position, normal and curvature alike.",
+        "bandwidths in position, normal and curvature alike (1e-3 costs a quarter more "
+        "for mode normals within 0.1° on average).",
     )
     sigma_spatial: float | None = Field(
         None, gt=0, description="σ1 of the trilateral filter (Eq. 8), absolute. Unset: h_s / 2."
