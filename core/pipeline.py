@@ -605,11 +605,12 @@ def _final_normals(
     noise : float
         The cloud's noise level σ̂ (cloud units).
     """
-    keep = ~removed
-    neighbors = graph[keep]
-    mask = None
+    neighbors: NeighborIndex = graph
+    mask: Mask | None = None
     if removed.any():
         # Renumber into the kept rows; the removed points' slots get weight 0.
+        keep = ~removed
+        neighbors = graph[keep]
         renumbered = (np.cumsum(keep) - 1).astype(np.int32)
         mask = np.empty(neighbors.shape, dtype=bool)
         for part in chunks(len(neighbors)):  # in place: no second (n, k) table
