@@ -285,8 +285,10 @@ def denoise(
     if stage_two_idx is not None and len(work) > stage_two_idx.shape[1]:
         # After the residual test, which judges faces by the mode normals (with these it
         # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
-        # points it removed.
+        # points it removed. Timed as part of stage 2, whose output they are.
+        start = time.perf_counter()
         normals = _final_normals(work, normals, stage_two_idx, removed, scale.noise)
+        timings["small_scale"] += _ms(start)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     timings["total"] = _ms(clock)

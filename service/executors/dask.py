@@ -376,12 +376,12 @@ class DaskExecutor:
         )
         # The upload travels inside the task (see dask_tile_map: a task survives its worker).
         key = f"scanclean-job-{job.job_id}"
+        progress = _ProgressCopier(client, f"{key}-progress", job.job_dir)  # before the task
         with dask.config.set({"distributed.admin.large-graph-warning-threshold": _LARGE}):
             task = client.submit(
                 run_shipped_job, ply, params, job.job_id, self._budget, state.format,
                 f"{key}-progress", key=key, pure=False,
             )  # fmt: skip
-        progress = _ProgressCopier(client, f"{key}-progress", job.job_dir)
         try:
             deadline = start + self._timeout_s
             while not task.done():
@@ -431,7 +431,12 @@ class _ProgressCopier:
 
         self._variable = Variable(key, client=client)
         self._job_dir = job_dir
-        self._seen: Any = None
+        # Set before the task is submitted, so that a look never waits for it: the scheduler
+        # logs every get that times out on an unset Variable as an ERROR with a traceback
+        # (300 of them in one bench.dask run, while tasks waited for a worker).
+        self._seen: Any = {"stage": "starting", "fraction": 0.0}  # what the API shows anyway
+        with contextlib.suppress(Exception):
+            self._variable.set(self._seen)
 
     def poll(self) -> None:
         try:

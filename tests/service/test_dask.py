@@ -105,7 +105,8 @@ async def test_every_format_runs_on_the_cluster_with_the_local_pools_files(
     # the reasons of every removed point, and the progress moves while it runs.
     from scanclean.core.formats import read_cloud
 
-    pts = read_ply(make_ply(4_000, seed=7, outliers=40)).points()
+    # 20k points: the run lasts several of the service's 0.2 s looks at its progress.
+    pts = read_ply(make_ply(20_000, seed=7, outliers=200)).points()
     text = "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in pts).encode()
     settings = settings_for(tmp_path, dask_scheduler=cluster)
     async with running_app(settings) as (_, client):
@@ -121,7 +122,7 @@ async def test_every_format_runs_on_the_cluster_with_the_local_pools_files(
         assert body["status"] == "succeeded", body
         assert body["input"]["format"] == "xyz"
         counts = body["stats"]["counts"]
-        assert counts["input"] == 4_040
+        assert counts["input"] == 20_200
         result = await client.get(f"/v1/jobs/{job['id']}/result")
         assert result.headers["content-type"].startswith("text/plain")
         assert read_cloud(result.content).vertex_count == counts["kept"]
