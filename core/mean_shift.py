@@ -31,7 +31,7 @@ import numpy.typing as npt
 from scanclean.core._kernels import agreeing_edges, link_components, mean_shift_modes
 from scanclean.core._types import Floats, Mask, Normals, Points
 from scanclean.core.features import sign_free_distance
-from scanclean.core.neighbors import NeighborIndex
+from scanclean.core.neighbors import NeighborIndex, chunks
 
 #: ``(n,) int32`` segment id of every point.
 Segments = npt.NDArray[np.int32]
@@ -221,21 +221,23 @@ def _attach(
 ) -> npt.NDArray[np.int64]:
     """Give every point of ``who`` the label of its range-nearest neighbour where ``allowed``
     ((n, k) bool over ``idx``); a point with no allowed neighbour keeps its label."""
-    rows = np.flatnonzero(who)
     out = labels.copy()
-    if not len(rows):
-        return out
-    cand = idx[rows]
-    d2 = range_distance2(
-        modes.normals[rows][:, None],
-        modes.curvature[rows][:, None],
-        modes.normals[cand],
-        modes.curvature[cand],
-        h_n,
-        h_k,
-    )
-    d2 = np.where(allowed[rows], d2, np.inf)
-    best = np.argmin(d2, axis=1)
-    found = np.isfinite(d2[np.arange(len(rows)), best])
-    out[rows[found]] = labels[cand[found, best[found]]]
+    everyone = np.flatnonzero(who)
+    # In chunks: the (rows, k, 3) gather of neighbour normals is 1.5 GB for every point of a
+    # million-point cloud at k = 64 (the segmentation was the run's memory peak).
+    for part in chunks(len(everyone)):
+        rows = everyone[part]
+        cand = idx[rows]
+        d2 = range_distance2(
+            modes.normals[rows][:, None],
+            modes.curvature[rows][:, None],
+            modes.normals[cand],
+            modes.curvature[cand],
+            h_n,
+            h_k,
+        )
+        d2 = np.where(allowed[rows], d2, np.inf)
+        best = np.argmin(d2, axis=1)
+        found = np.isfinite(d2[np.arange(len(rows)), best])
+        out[rows[found]] = labels[cand[found, best[found]]]
     return out
