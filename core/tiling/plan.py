@@ -23,7 +23,12 @@ of hops over a surface uses typical radii):
 * the residual test (:func:`core.large_scale.surface_outliers`): the residual of ``p`` uses
   its neighbours' denoised positions (1 hop), its local noise level the neighbours' residuals
   (2 hops) and the second round the neighbours' limits (3 hops), over the stage-2 graph, or
-  over stage 1's 32-neighbour graph when stage 2 is off.
+  over stage 1's 32-neighbour graph when stage 2 is off;
+* the output normals (:func:`core.pipeline.denoise`, after the residual test): a plane fit over
+  the stage-2 graph without the points that test removed, near creases over a neighbour's
+  neighbourhood: 2 hops more, left out of the halo (it would grow by a sixth at P = 3). Within
+  2 ρ_k of a border a normal may differ from the untiled one: on a 100k torus in tiles of 30k,
+  99.996 % of the output normals are within 1° of the untiled ones.
 
 Hence D₂ = ρ_k · (3P + 3) (residual on) over stage 1's output, and for a one-map run
 D = D₁ + D₂ (each term dropped with its stage; :func:`halo_width`). Two things stay per tile
