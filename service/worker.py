@@ -54,7 +54,8 @@ log = logging.getLogger("scanclean.worker")
 #: Environment set for every worker process before numpy loads: one BLAS thread per worker,
 #: since the pool already runs one process per core. Numba's pool is sized for the machine,
 #: but a job runs on as many of its threads as the pool gives it (:func:`worker_loop`): one
-#: when other jobs run or wait, every core for a lone job on an idle pool.
+#: when other jobs run or wait, every core for a lone job on an idle pool, until another job
+#: arrives (:func:`_share_cores`).
 WORKER_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
@@ -62,6 +63,27 @@ WORKER_ENV = {
     "NUMEXPR_NUM_THREADS": "1",
     "NUMBA_NUM_THREADS": str(os.cpu_count() or 1),
 }
+
+
+#: The pool's count of jobs queued or running (a shared ``multiprocessing.Value``), given to
+#: :func:`worker_loop` by the local pool; None in other processes.
+_pool_jobs: Any = None
+
+
+def _share_cores() -> None:
+    """Drop to one numba thread when the job runs on several and another job has come.
+
+    Called at each progress report (between kernels: at least once per stage, per FCM batch
+    and per stage-2 part), so a lone job on all cores stops competing with a job that
+    arrives while it runs. Kernels use static ``prange`` partitions, so three threads on two
+    cores leave one core's share waiting for a preempted thread.
+    """
+    if _pool_jobs is None or _pool_jobs.value <= 1:
+        return
+    import numba
+
+    if numba.get_num_threads() > 1:
+        numba.set_num_threads(1)
 
 
 def _peak_rss_bytes() -> int:
@@ -219,6 +241,7 @@ def process_folder(
     from scanclean.core.tiling import denoise_tiled
     from scanclean.service.budget import tile_points_for_job
 
+    threads = _numba_threads()  # given by the pool; may drop to one (_share_cores)
     params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
     source = job_dir / jobfiles.INPUT
     cloud = read_cloud(source, format=input_format)
@@ -266,7 +289,8 @@ def process_folder(
         "output_format": fmt,
         "resolved_params": result.params.model_dump(mode="json"),
         "backend": backend,
-        "numba_threads": _numba_threads(),
+        "numba_threads": threads,
+        "numba_threads_at_end": _numba_threads(),
     }
     jobfiles.atomic_write_json(job_dir / jobfiles.STATS, stats)
     jobfiles.atomic_write_json(job_dir / jobfiles.PROGRESS, {"stage": "done", "fraction": 1.0})
@@ -330,6 +354,7 @@ def run_job_reporting(job_dir: Path) -> tuple[str, dict[str, Any] | None]:
         if not faulted:
             faulted = True
             _fault_hook()
+        _share_cores()
 
     try:
         done = _process(job_dir, state, progress)
@@ -399,14 +424,18 @@ def _use_threads(threads: int) -> None:
     numba.set_num_threads(max(1, min(threads, most)))
 
 
-def worker_loop(conn: Connection) -> None:
+def worker_loop(conn: Connection, pool_jobs: Any = None) -> None:
     """Body of a pool worker process: run the jobs sent over ``conn`` one at a time.
 
     Protocol: the pool sends ``(job_id, job_dir[, threads])`` or ``None`` (stop); the worker
     answers ``("ready", None)`` once after start-up and ``(job_id, status, error)`` after each
     job (``error`` is ``None`` unless the final state could not be written). ``threads``
-    (default 1) is how many numba threads the job's kernels may use.
+    (default 1) is how many numba threads the job's kernels may use; ``pool_jobs`` (a shared
+    int: the pool's jobs queued or running) lets a job on several threads drop to one when
+    another job comes (:func:`_share_cores`).
     """
+    global _pool_jobs
+    _pool_jobs = pool_jobs
     _die_with_parent()
     for key, value in WORKER_ENV.items():  # already set by the pool; kept for other launchers
         os.environ.setdefault(key, value)

@@ -110,6 +110,9 @@ class ProcessPool:
         self._on_restart = on_restart
         self._pending: collections.deque[_Task] = collections.deque()
         self._tasks: dict[str, _Task] = {}
+        # len(self._tasks), shared with the workers: a job on every core drops to one thread
+        # when another comes (service.worker._share_cores). One int, written under _cond.
+        self._jobs = self._ctx.Value("i", 0, lock=False)
         self._cond = threading.Condition()
         self._closing = False
         self._threads: list[threading.Thread] = []
@@ -137,6 +140,7 @@ class ProcessPool:
                 raise QueueFullError(f"{len(self._tasks)} jobs queued or running")
             task = _Task(job_id, Path(job_dir))
             self._tasks[job_id] = task
+            self._jobs.value = len(self._tasks)
             self._pending.append(task)
             task.future.add_done_callback(lambda _f: self._forget(job_id))
             self._cond.notify()
@@ -191,11 +195,15 @@ class ProcessPool:
     def _forget(self, job_id: str) -> None:
         with self._cond:
             self._tasks.pop(job_id, None)
+            self._jobs.value = len(self._tasks)
 
     def _spawn(self, slot: _Slot) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
-            target=worker_loop, args=(child,), name=f"scanclean-worker-{slot.index}", daemon=True
+            target=worker_loop,
+            args=(child, self._jobs),
+            name=f"scanclean-worker-{slot.index}",
+            daemon=True,
         )
         with _child_environment(self._env):
             proc.start()
@@ -293,7 +301,8 @@ class ProcessPool:
         """Numba threads for the job about to start in ``slot``: the machine's cores when it
         is the only job (none other running or waiting), else one (one process per core is
         already the pool's parallelism). A job that arrives while a lone job runs gets one
-        thread; the two share the cores until the lone one ends."""
+        thread, and the lone one drops to one at its next progress report
+        (:func:`service.worker._share_cores`)."""
         with self._cond:
             alone = not self._pending and all(s.task is None for s in self._slots if s is not slot)
         return (os.cpu_count() or 1) if alone else 1

@@ -303,6 +303,31 @@ def test_a_lone_job_uses_every_core_and_a_busy_pool_one_each(tmp_path: Path) -> 
         stop_server(srv)
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: every job has one thread")
+def test_a_lone_job_drops_to_one_thread_when_another_job_comes(tmp_path: Path) -> None:
+    srv = start_server(tmp_path, SCANCLEAN_WORKERS="2")
+    try:
+        with srv.client() as client:
+            big = client.post("/v1/jobs", files=files(make_ply(150_000, seed=1))).json()["id"]
+            for _ in range(600):  # until it is past its first report: its kernels have started
+                body = client.get(f"/v1/jobs/{big}").json()
+                if body["status"] != "queued" and body["progress"]["stage"] != "starting":
+                    break
+                time.sleep(0.05)
+            assert body["status"] == "running", body
+            # Long enough to outlast the big job's longest stretch between two reports.
+            second = client.post("/v1/jobs", files=files(make_ply(60_000, seed=2))).json()["id"]
+            assert poll(client, second)["status"] == "succeeded"
+            assert poll(client, big)["status"] == "succeeded"
+            stats = jobfiles.read_json(srv.data_dir / "jobs" / big / jobfiles.STATS)
+            assert stats["numba_threads"] == (os.cpu_count() or 1)  # it started alone
+            assert stats["numba_threads_at_end"] == 1  # and gave a core to the newcomer
+            second_stats = jobfiles.read_json(srv.data_dir / "jobs" / second / jobfiles.STATS)
+            assert second_stats["numba_threads"] == 1
+    finally:
+        stop_server(srv)
+
+
 # -- 5. orphaned workers -----------------------------------------------------------------------
 
 
