@@ -2,7 +2,7 @@
 
 Commands (each prints a table; children run in their own processes so peak RSS is theirs)::
 
-    python -m bench.tiling agree  [--points 1000000] [--tile-points 250000]
+    python -m bench.tiling agree  [--points 1000000] [--tile-points 250000] [--noise 0.0005]
     python -m bench.tiling big    [--points 10000000] [--budget 3G]
     python -m bench.tiling memory [--points 100000 400000] [--k 24 64]
 
@@ -37,9 +37,9 @@ from scanclean.core.synthetic import make_scan
 NOISE, OUTLIERS = 0.0005, 0.01
 
 
-def torus_scan(n: int) -> np.ndarray[Any, Any]:
+def torus_scan(n: int, noise: float = NOISE) -> np.ndarray[Any, Any]:
     return make_scan(
-        "torus", n, noise=NOISE, outliers=OUTLIERS, rng=np.random.default_rng(0)
+        "torus", n, noise=noise, outliers=OUTLIERS, rng=np.random.default_rng(0)
     ).points
 
 
@@ -47,14 +47,14 @@ def _peak_rss() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
-def child(mode: str, n: int, tile_points: int, k: int, out: Path) -> None:
+def child(mode: str, n: int, tile_points: int, k: int, out: Path, noise: float = NOISE) -> None:
     """One run in this process; pickles ``{result, seconds, peak_rss, border}`` to ``out``."""
     from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import denoise
     from scanclean.core.tile_agreement import border_distance
     from scanclean.core.tiling import plan_tiles, run_tiles
 
-    points = torus_scan(n)
+    points = torus_scan(n, noise)
     params = DenoiseParams.model_validate({"small_scale": {"k": k}}) if k else DenoiseParams()
     start = time.perf_counter()
     border = None
@@ -80,12 +80,13 @@ def _run_child(*args: str) -> dict[str, Any]:
         return record
 
 
-def agree(n: int, tile_points: int) -> str:
-    """Untiled vs tiled at ``n`` points: time, memory, agreement."""
+def agree(n: int, tile_points: int, noise: float = NOISE) -> str:
+    """Untiled vs tiled at ``n`` points (noise σ as a fraction of the diagonal): time,
+    memory, agreement."""
     from scanclean.core.tile_agreement import agreement
 
-    untiled = _run_child("untiled", str(n), "0", "0")
-    tiled = _run_child("tiled", str(n), str(tile_points), "0")
+    untiled = _run_child("untiled", str(n), "0", "0", f"--noise={noise}")
+    tiled = _run_child("tiled", str(n), str(tile_points), "0", f"--noise={noise}")
     found = agreement(tiled["border"], untiled["result"], tiled["result"])
     rows = []
     for name, rec in (("untiled", untiled), (f"tiles of {tile_points:,}", tiled)):
@@ -169,6 +170,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = sub.add_parser("agree")
     a.add_argument("--points", type=int, default=1_000_000)
     a.add_argument("--tile-points", type=int, default=250_000)
+    a.add_argument("--noise", type=float, default=NOISE, help="σ / diagonal (default 0.0005)")
     b = sub.add_parser("big")
     b.add_argument("--points", type=int, default=10_000_000)
     b.add_argument("--budget", default="3G")
@@ -178,13 +180,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     c = sub.add_parser("child")
     for name in ("mode", "n", "tile_points", "k", "out"):
         c.add_argument(name)
+    c.add_argument("--noise", type=float, default=NOISE)
     args = parser.parse_args(argv)
     if args.command == "child":
-        child(args.mode, int(args.n), int(args.tile_points), int(args.k), Path(args.out))
+        child(args.mode, int(args.n), int(args.tile_points), int(args.k), Path(args.out),
+              args.noise)  # fmt: skip
         return
     print(header())
     if args.command == "agree":
-        print(agree(args.points, args.tile_points))
+        print(agree(args.points, args.tile_points, args.noise))
     elif args.command == "big":
         print(big(args.points, args.budget))
     else:

@@ -260,6 +260,8 @@ def widths_from_statistics(
     spread = float(np.std(curvature))
     if ss.curvature_bandwidth is None:
         update["curvature_bandwidth"] = max(2.0 * spread, 0.02)
+    if ss.typical_curvature is None:
+        update["typical_curvature"] = float(np.median(curvature)) if len(curvature) else 0.0
     if ss.sigma_spatial is None:
         update["sigma_spatial"] = h_s / 2.0
     if ss.sigma_offset is None:

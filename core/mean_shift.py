@@ -146,6 +146,7 @@ def cluster_modes(
     normal_bandwidth: float,
     curvature_bandwidth: float,
     min_size: int = 5,
+    typical_curvature: float | None = None,
 ) -> Segments:
     """Segment the cloud: k-neighbours whose modes agree within all bandwidths join (Step 3).
 
@@ -164,6 +165,10 @@ def cluster_modes(
     min_size : int
         Segments with fewer points merge into the neighbouring segment whose mode is nearest
         in range (up to three sweeps; a segment with no larger neighbour stays).
+    typical_curvature : float, optional
+        Surface variation of a typical mode, against which a mode counts as creased (see the
+        body); the median of ``modes.curvature`` by default. The pipeline passes one value
+        resolved for the whole cloud, so that the tiles of a tiled run decide alike.
 
     Returns
     -------
@@ -186,7 +191,8 @@ def cluster_modes(
     # The band's modes are also more curved than the typical mode (a crease neighbourhood is
     # far from flat) by more than a link allows; on a torus the modes that disagree with many
     # neighbours (where the normal turns fastest) are not, and must stay core.
-    creased = modes.curvature > np.median(modes.curvature) + _LINK * curvature_bandwidth
+    typical = np.median(modes.curvature) if typical_curvature is None else typical_curvature
+    creased = modes.curvature > typical + _LINK * curvature_bandwidth
     core = (close[:, 1:].mean(axis=1) >= _CORE) | ~creased
     linked = close & core[:, None] & core[idx]
     labels: npt.NDArray[np.int64] = link_components(linked, np.ascontiguousarray(idx))

@@ -155,6 +155,14 @@ class SmallScaleParams(_Model):
         le=1,
         description="Range bandwidth h_κ for surface variation. Unset: max(2·std κ, 0.02).",
     )
+    typical_curvature: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="Surface variation of a typical mode: the segmentation treats modes more "
+        "curved than this by 0.35 h_κ as lying on a crease. Unset: the median κ of the "
+        "first pass.",
+    )
     kernel: Literal["gaussian", "epanechnikov"] = Field(
         "gaussian", description="Shape of the mean-shift range kernel (Eq. 6)."
     )

@@ -554,6 +554,7 @@ def _stage_two(
             normal_bandwidth=ss.normal_bandwidth,
             curvature_bandwidth=ss.curvature_bandwidth,
             min_size=ss.min_segment_size,
+            typical_curvature=ss.typical_curvature,
         )
         assert ss.sigma_spatial is not None
         assert ss.sigma_offset is not None

@@ -113,7 +113,7 @@ def test_result_is_complete_and_consistent(rng: np.random.Generator) -> None:
     ls, ss = r.params.large_scale, r.params.small_scale
     for value in (ls.radius, ls.min_neighbors, ss.k, ss.spatial_bandwidth,
                   ss.curvature_bandwidth, ss.sigma_spatial, ss.sigma_offset,
-                  ss.sigma_curvature):  # fmt: skip
+                  ss.sigma_curvature, ss.typical_curvature):  # fmt: skip
         assert value is not None
         assert value > 0
     assert r.params.scale.spacing > 0

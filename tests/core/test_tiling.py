@@ -41,7 +41,9 @@ def test_tiled_run_agrees_with_untiled(rng: np.random.Generator) -> None:
     # to the few stray points near a border whose stage-1 fate differs (core.tiling, halos).
     assert tiled.params.large_scale == untiled.params.large_scale
     mine, theirs = tiled.params.small_scale, untiled.params.small_scale
-    for name in ("spatial_bandwidth", "curvature_bandwidth", "sigma_offset", "sigma_curvature"):
+    widths = ("spatial_bandwidth", "curvature_bandwidth", "sigma_offset", "sigma_curvature",
+              "typical_curvature")  # fmt: skip
+    for name in widths:
         assert getattr(mine, name) == pytest.approx(getattr(theirs, name), rel=1e-3), name
     assert tiled.counts["kept"] + tiled.counts["outlier"] == len(scan.points)
 
