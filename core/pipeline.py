@@ -591,7 +591,7 @@ def _final_normals(
     face (16–17° there; on a sphere and a torus equal to plain PCA). The neighbourhoods are
     stage 2's graph without the points the residual test removed: the filter moved every
     point by about the noise level, far less than a neighbourhood's radius, so a new k-NN
-    query (a quarter of the k-NN time of a run, ``bench.profile``) would find nearly the same
+    query (over a third of the k-NN time of a run, ``bench.profile``) would find nearly the same
     sets. Candidates of the thick rows are their 2k nearest filtered points; points whose
     neighbourhood is degenerate keep ``fallback``.
 
