@@ -63,8 +63,9 @@ def child(mode: str, n: int, tile_points: int, k: int, out: Path, noise: float =
     else:
         plan = plan_tiles(points, params, tile_points=tile_points)
         result = run_tiles(points, plan)
-        border = border_distance(points, plan)
     seconds = time.perf_counter() - start
+    if mode != "untiled":  # the bench's own analysis: not part of the tiled run's time
+        border = border_distance(points, plan)
     record = {"result": result, "seconds": seconds, "peak_rss": _peak_rss(), "border": border}
     out.write_bytes(pickle.dumps(record))
 
