@@ -136,7 +136,9 @@ def big(n: int, budget: str) -> str:
         cmd = [sys.executable, "-m", "scanclean", "denoise", str(source), "-o", str(target),
                "--memory-budget", budget]  # fmt: skip
         start = time.perf_counter()
-        done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode:  # e.g. a budget too small for the driver: say what the CLI said
+            sys.exit(f"scanclean denoise exited {done.returncode}:\n{done.stderr.strip()}")
         seconds = time.perf_counter() - start
         peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
         size = source.stat().st_size

@@ -6,7 +6,11 @@
 # BASE_IMAGE must provide Debian-style `python3` (3.11+) with the venv module:
 # the official python:3.11-slim image, or a local Debian bookworm base with
 # python3 + python3-venv installed (docker/smoke.sh builds one).
+#
+# SCANCLEAN_EXTRAS names optional extras to install, e.g. `--build-arg SCANCLEAN_EXTRAS=dask`
+# for the image of compose.yaml's "dask" profile (scheduler, workers and the service on them).
 ARG BASE_IMAGE=python:3.11-slim
+ARG SCANCLEAN_EXTRAS=
 
 # ---------------------------------------------------------------- build stage
 FROM ${BASE_IMAGE} AS build
@@ -14,6 +18,7 @@ FROM ${BASE_IMAGE} AS build
 # networks whose TLS goes through their own certificate authority. Empty: the
 # base image's default trust store.
 ARG PIP_CERT=
+ARG SCANCLEAN_EXTRAS
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
     PYTHONDONTWRITEBYTECODE=1
@@ -25,10 +30,12 @@ COPY . /src
 RUN set -eu; \
     if [ -n "${PIP_CERT}" ]; then export PIP_CERT; else unset PIP_CERT; fi; \
     /opt/build-venv/bin/pip wheel --no-deps --wheel-dir /wheels . ; \
-    /opt/build-venv/bin/pip wheel --wheel-dir /wheels /wheels/scanclean-*.whl
+    wheel=$(ls /wheels/scanclean-*.whl); \
+    /opt/build-venv/bin/pip wheel --wheel-dir /wheels "${wheel}${SCANCLEAN_EXTRAS:+[${SCANCLEAN_EXTRAS}]}"
 
 # -------------------------------------------------------------- runtime stage
 FROM ${BASE_IMAGE} AS runtime
+ARG SCANCLEAN_EXTRAS
 ENV PATH=/opt/venv/bin:${PATH} \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -56,7 +63,7 @@ RUN --mount=type=bind,from=build,source=/wheels,target=/tmp/wheels \
     set -eu; \
     python3 -m venv /opt/venv; \
     /opt/venv/bin/pip install --no-index --no-cache-dir --disable-pip-version-check \
-        --find-links /tmp/wheels scanclean; \
+        --find-links /tmp/wheels "scanclean${SCANCLEAN_EXTRAS:+[${SCANCLEAN_EXTRAS}]}"; \
     /opt/venv/bin/pip uninstall -y --disable-pip-version-check pip setuptools; \
     /opt/venv/bin/python -c "import scanclean.core, scanclean.service"
 

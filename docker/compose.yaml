@@ -94,18 +94,18 @@ services:
   # ---- profile "dask": the service on a Dask cluster (README, "Dask deployment") -----------
   # `docker compose -f docker/compose.yaml --profile dask up -d --build` adds a scheduler,
   # two workers and a second service (port 8001) whose jobs run on them. No volume is shared:
-  # scans and results travel through Dask. The image is scanclean's plus the 'dask' extra.
+  # scans and results travel through Dask. The image is scanclean's with the 'dask' extra,
+  # built from the same Dockerfile (every service that uses it says how, so it never depends
+  # on another service's build finishing first, nor on a registry).
   dask-scheduler:
     profiles: [dask]
     image: scanclean-dask:latest
-    build:
+    build: &dask-build
       context: ..
-      dockerfile_inline: |
-        FROM scanclean:latest
-        USER root
-        RUN python -m ensurepip && python -m pip install --no-cache-dir 'dask[distributed]>=2024.1' \
-            && python -m pip uninstall -y pip
-        USER 10001
+      dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${SCANCLEAN_BASE_IMAGE:-python:3.11-slim}
+        SCANCLEAN_EXTRAS: dask
     command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
     restart: unless-stopped
     cap_drop: [ALL]
@@ -114,6 +114,7 @@ services:
   dask-worker-1: &dask-worker
     profiles: [dask]
     image: scanclean-dask:latest
+    build: *dask-build
     depends_on: [dask-scheduler]
     # one thread per worker process: the kernels are single-threaded per job (BLAS pinned)
     command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1",
@@ -137,6 +138,7 @@ services:
   scanclean-dask:
     profiles: [dask]
     image: scanclean-dask:latest
+    build: *dask-build
     depends_on: [dask-scheduler]
     ports:
       - "${SCANCLEAN_DASK_PUBLISH:-8001}:8000"
