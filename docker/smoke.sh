@@ -12,13 +12,16 @@
 # container on a free loopback port -> wait for /readyz -> docker/smoke_client.py uploads a
 # real scan and checks the cleaned PLY and labels -> the server process runs as non-root,
 # exec form -> SIGTERM to it while a second upload is in flight -> that upload is answered
-# and the container exits with code 0 within SCANCLEAN_SMOKE_STOP_TIMEOUT seconds.
+# and the container exits with code 0 within SCANCLEAN_SMOKE_STOP_TIMEOUT seconds -> the
+# same Dockerfile built with the dask extra runs a scheduler, a worker and the service on them,
+# and a scan goes through.
 #
 # Knobs (environment): SCANCLEAN_SMOKE_BASE_IMAGE (skip the local base), SCANCLEAN_SMOKE_IMAGE
 # (tag, default localhost/scanclean:latest), SCANCLEAN_SMOKE_SCAN (PLY to upload),
 # SCANCLEAN_SMOKE_READY_TIMEOUT (s, default 120), SCANCLEAN_SMOKE_STOP_TIMEOUT (s, default 20),
 # SCANCLEAN_SMOKE_REBUILD_BASE=1 (rebuild the local base from scratch),
-# SCANCLEAN_SMOKE_SKIP_BUILD=1 (reuse an image already built under that tag).
+# SCANCLEAN_SMOKE_SKIP_BUILD=1 (reuse an image already built under that tag),
+# SCANCLEAN_SMOKE_DASK=0 (skip step 9, the dask profile's image on a scheduler and a worker).
 set -euo pipefail
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -26,6 +29,7 @@ ROOT=$PWD
 CACHE=$ROOT/docker/.cache
 LOGS=$CACHE/logs
 IMAGE=${SCANCLEAN_SMOKE_IMAGE:-localhost/scanclean:latest}
+DASK_IMAGE=${IMAGE%:*}-dask:latest
 LOCAL_BASE=localhost/scanclean-base:bookworm
 BASE_TARBALL=$CACHE/base-bookworm-python3.tar
 READY_TIMEOUT=${SCANCLEAN_SMOKE_READY_TIMEOUT:-120}
@@ -40,6 +44,7 @@ CTR=""
 RUN_PID=""
 SERVER_PID=""
 ROOTFS=""
+DASK_PIDS=()
 
 mkdir -p "$LOGS"
 
@@ -64,8 +69,21 @@ fail() {
     exit 1
 }
 
+# the dask step's processes: each `buildah run` leads its own process group (setsid)
+stop_dask() {
+    local pid
+    for pid in "${DASK_PIDS[@]}"; do
+        kill -TERM -- "-$pid" 2>/dev/null || true
+    done
+    for pid in "${DASK_PIDS[@]}"; do
+        wait "$pid" 2>/dev/null || true
+    done
+    DASK_PIDS=()
+}
+
 cleanup() {
     local rc=$?
+    stop_dask
     if [ -n "$SERVER_PID" ] && kill -0 "$SERVER_PID" 2>/dev/null; then
         kill -KILL "$SERVER_PID" 2>/dev/null || true
     fi
@@ -355,6 +373,59 @@ ok "container exit code 0 ($((SECONDS - t0)) s for the last upload and the shutd
 
 "${B[@]}" rm "$CTR" >/dev/null
 CTR=""
+
+# ------------------------------------------------------- 9. the dask profile
+# compose.yaml's "dask" profile: the same Dockerfile with SCANCLEAN_EXTRAS=dask, running a
+# scheduler, a worker and the service pointed at them (three processes of one container,
+# host network, as the profile's three services), and a real scan through them.
+if [ "${SCANCLEAN_SMOKE_DASK:-1}" = 1 ]; then
+    if [ "${SCANCLEAN_SMOKE_SKIP_BUILD:-0}" = 1 ] && [ -n "$(image_id "$DASK_IMAGE" || true)" ]; then
+        ok "image $DASK_IMAGE reused (SCANCLEAN_SMOKE_SKIP_BUILD=1)"
+    else
+        say "building $DASK_IMAGE (SCANCLEAN_EXTRAS=dask)"
+        t0=$SECONDS
+        nice "${B[@]}" bud "${build[@]}" --build-arg SCANCLEAN_EXTRAS=dask \
+            -f docker/Dockerfile -t "$DASK_IMAGE" . >"$LOGS/build-dask.log" 2>&1 ||
+            { show_log "$LOGS/build-dask.log" 60; fail "dask image build"; }
+        ok "dask image built in $((SECONDS - t0)) s"
+    fi
+    CTR=$("${B[@]}" from --name "scanclean-smoke-dask-$$" "$DASK_IMAGE")
+    free_port() { python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
+    SCHED_PORT=$(free_port)
+    PORT=$(free_port)
+    URL=http://127.0.0.1:$PORT
+    setsid "${run[@]}" "$CTR" -- dask scheduler --host 127.0.0.1 --port "$SCHED_PORT" \
+        --no-dashboard >"$LOGS/dask-scheduler.log" 2>&1 &
+    DASK_PIDS+=($!)
+    setsid "${run[@]}" "$CTR" -- dask worker "tcp://127.0.0.1:$SCHED_PORT" --nthreads 1 \
+        --no-dashboard >"$LOGS/dask-worker.log" 2>&1 &
+    DASK_PIDS+=($!)
+    setsid "${run[@]}" -e SCANCLEAN_HOST=127.0.0.1 -e SCANCLEAN_PORT="$PORT" \
+        -e SCANCLEAN_DASK_SCHEDULER="tcp://127.0.0.1:$SCHED_PORT" \
+        "$CTR" -- "${CMD[@]}" >"$LOGS/server-dask.log" 2>&1 &
+    DASK_PIDS+=($!)
+    t0=$SECONDS
+    # /readyz is 200 only once the scheduler answers and has a worker
+    "$CLIENT_PY" docker/smoke_client.py wait --url "$URL" --timeout "$READY_TIMEOUT" \
+        --pid "${DASK_PIDS[2]}" ||
+        { show_log "$LOGS/dask-scheduler.log"; show_log "$LOGS/dask-worker.log";
+          show_log "$LOGS/server-dask.log"; fail "the service on Dask did not become ready"; }
+    ok "scheduler, worker and service up, /readyz 200 after $((SECONDS - t0)) s"
+    t0=$SECONDS
+    "$CLIENT_PY" docker/smoke_client.py check --url "$URL" "${scan_arg[@]}" ||
+        { show_log "$LOGS/dask-worker.log"; show_log "$LOGS/server-dask.log";
+          fail "denoise round trip on Dask"; }
+    # the job counted by the Dask back end's own metric, not by the local pool's
+    "$CLIENT_PY" -c 'import sys, httpx; t = httpx.get(sys.argv[1] + "/metrics").text
+sys.exit(0 if "scanclean_dask_jobs_total{outcome=\"succeeded\"} 1.0" in t
+         else "no succeeded Dask job in /metrics: " + repr([l for l in t.splitlines() if "dask" in l]))' "$URL" ||
+        fail "the job did not run on Dask"
+    ok "denoise round trip through the Dask worker in $((SECONDS - t0)) s"
+    stop_dask
+    "${B[@]}" rm "$CTR" >/dev/null
+    CTR=""
+fi
+
 DONE=1
 echo "smoke: $PASSED passed, 0 failed"
 echo "SMOKE PASS ($((SECONDS - START)) s; logs in docker/.cache/logs)"
