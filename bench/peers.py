@@ -30,6 +30,7 @@ peer's own structure (Open3D's ``PointCloud``, CGAL's ``Point_set_3``), reported
 ``cgal-jet-k120``         the same with k = 120
 ``scanclean``             ``core.denoise(points, DenoiseParams())``
 ``scanclean-paper``       ``core.denoise(points, DenoiseParams.paper())``: the paper's settings
+``scanclean-quadric``     the defaults with ``small_scale.trilateral_order = 2`` (core.trilateral)
 ========================  ========================================================================
 """
 
@@ -231,13 +232,19 @@ def scanclean(
     points: Points,
     *,
     paper: bool = False,
+    quadric: bool = False,
     view: Normals | None = None,
     outliers: bool = True,
 ) -> MethodOutput:
-    """``core.denoise`` with the default parameters, or the paper's literal ones."""
+    """``core.denoise`` with the default parameters, the paper's literal ones, or the
+    defaults with ``small_scale.trilateral_order = 2``."""
     from scanclean.core import DenoiseParams, denoise
 
     params = DenoiseParams.paper() if paper else DenoiseParams()
+    if quadric:
+        params = params.model_copy(
+            update={"small_scale": params.small_scale.model_copy(update={"trilateral_order": 2})}
+        )
     result = denoise(points, params)
     timings = {key: float(value) for key, value in result.timings_ms.items()}
     return MethodOutput(result.points, result.source_index, result.normals, timings)
@@ -254,6 +261,7 @@ METHODS: dict[str, Method] = {
     "cgal-jet-k120": partial(cgal_jet, k=120),
     "scanclean": scanclean,
     "scanclean-paper": partial(scanclean, paper=True),
+    "scanclean-quadric": partial(scanclean, quadric=True),
 }
 
 

@@ -637,3 +637,142 @@ def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
                 lo = max(lo, buf[t])
             out[i] = (lo + hi) / 2.0
     return out
+
+
+@njit(cache=True, inline="always")
+def _cholesky6(m, chol):  # type: ignore[no-untyped-def]
+    """Upper Cholesky factor ``chol`` (Uᵀ U = m) of a 6×6 symmetric positive definite ``m``.
+
+    Only the upper triangle of ``m`` is read. Returns False when a pivot falls below 1e-6 of
+    the largest diagonal entry: too few or too degenerate samples to fit six coefficients.
+    """
+    floor = 0.0
+    for r in range(6):
+        floor = max(floor, m[r, r])
+    floor *= 1e-6
+    for r in range(6):
+        for c in range(r, 6):
+            s = m[r, c]
+            for t in range(r):
+                s -= chol[t, r] * chol[t, c]
+            if c == r:
+                if s <= floor:
+                    return False
+                chol[r, r] = math.sqrt(s)
+            else:
+                chol[r, c] = s / chol[r, r]
+    return True
+
+
+@njit(cache=True, inline="always")
+def _cholesky_solve6(chol, rhs, out):  # type: ignore[no-untyped-def]
+    """``out`` = m⁻¹ rhs, from the factor of :func:`_cholesky6`."""
+    for r in range(6):  # Uᵀ y = rhs
+        s = rhs[r]
+        for t in range(r):
+            s -= chol[t, r] * out[t]
+        out[r] = s / chol[r, r]
+    for r in range(5, -1, -1):  # U x = y
+        s = out[r]
+        for t in range(r + 1, 6):
+            s -= chol[r, t] * out[t]
+        out[r] = s / chol[r, r]
+
+
+@njit(parallel=True, cache=True)
+def trilateral_quadric_shift(  # type: ignore[no-untyped-def]
+    points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
+):
+    """Signed move along normals[i] corrected by a weighted quadric fit where the data show
+    curvature ((n,) float64); see :func:`core.trilateral.trilateral_filter` (order 2).
+    Arguments as :func:`trilateral_shift`.
+
+    With the weights w of Eq. (8), the mean offset m = Σ w h / Σ w is the intercept of the
+    weighted least-squares fit of a constant; the fit of h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v²
+    over the neighbours' tangent coordinates (u, v) (in units of σ1, for conditioning) gives
+    an intercept c₀ that is unbiased on curved surfaces but noisier. Their difference d = c₀ − m
+    has variance var(c₀) − var(m) when the surface is flat (Hausman 1978: m is the efficient
+    estimate under that hypothesis), so z² = d² / (var(c₀) − var(m)) measures the evidence
+    for curvature, and the move is m + max(0, 1 − 1/z²) · d (positive-part James–Stein
+    shrinkage): the plane estimate where the fit sees only noise, the quadric's where it sees
+    a curved surface. Variances use the weighted residual variance of the quadric fit
+    (Kish's effective count for the degrees of freedom). A degenerate fit gives m.
+    """
+    n, k = idx.shape
+    shift = np.zeros(n)
+    inv_n2 = 1.0 / (h_n * h_n)
+    inv_k2 = 1.0 / (h_k * h_k)
+    inv_unit = math.sqrt(-2.0 * s1)  # 1 / σ1
+    for i in prange(n):
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        # A tangent frame (t1, t2) ⟂ n: t1 = n × (the axis least aligned with n), t2 = n × t1.
+        ax, ay = (1.0, 0.0) if abs(nx) < 0.9 else (0.0, 1.0)
+        t1x, t1y, t1z = -nz * ay, nz * ax, nx * ay - ny * ax
+        norm = math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+        t1x, t1y, t1z = t1x / norm, t1y / norm, t1z / norm
+        t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
+        design = np.empty((k, 6))
+        offset = np.empty(k)
+        weight = np.empty(k)
+        gram = np.zeros((6, 6))
+        rhs = np.zeros(6)
+        num = 0.0
+        den = 0.0
+        den2 = 0.0
+        for t in range(k):
+            j = idx[i, t]
+            dx = points[j, 0] - points[i, 0]
+            dy = points[j, 1] - points[i, 1]
+            dz = points[j, 2] - points[i, 2]
+            h = dx * nx + dy * ny + dz * nz
+            dk = curvature[j] - curvature[i]
+            big_g = math.exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
+            if segments[j] == segments[i]:
+                big_g *= 2.0
+            dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
+            r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
+            w = big_g * (math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0))
+            num += w * h  # the plane estimate: exactly trilateral_shift's sums
+            den += w
+            den2 += w * w
+            u = (dx * t1x + dy * t1y + dz * t1z) * inv_unit
+            v = (dx * t2x + dy * t2y + dz * t2z) * inv_unit
+            row = design[t]
+            row[0], row[1], row[2], row[3], row[4], row[5] = 1.0, u, v, u * u, u * v, v * v
+            offset[t], weight[t] = h, w
+            for r in range(6):
+                wb = w * row[r]
+                rhs[r] += wb * h
+                for c in range(r, 6):
+                    gram[r, c] += wb * row[c]
+        if den <= 0.0:
+            continue
+        mean = num / den
+        shift[i] = mean
+        chol = np.zeros((6, 6))
+        if not _cholesky6(gram, chol):
+            continue
+        coef = np.empty(6)
+        _cholesky_solve6(chol, rhs, coef)
+        # var(c₀) ∝ Σ w² (xᵀ a)² with a = gram⁻¹ e₀ (the sandwich form of weighted LS)
+        unit = np.zeros(6)
+        unit[0] = 1.0
+        a = np.empty(6)
+        _cholesky_solve6(chol, unit, a)
+        spread = 0.0
+        rss = 0.0
+        for t in range(k):
+            xa = 0.0
+            fit = 0.0
+            for r in range(6):
+                xa += design[t, r] * a[r]
+                fit += design[t, r] * coef[r]
+            spread += weight[t] * weight[t] * xa * xa
+            rss += weight[t] * (offset[t] - fit) ** 2
+        effective = den * den / den2
+        variance = rss / den * effective / max(effective - 6.0, 1.0)
+        excess = max(variance * (spread - den2 / (den * den)), 0.0)
+        d = coef[0] - mean
+        if d * d > excess:  # z² > 1 (all of d on a noise-free surface)
+            shift[i] = mean + (1.0 - excess / (d * d)) * d
+    return shift

@@ -193,6 +193,18 @@ class SmallScaleParams(_Model):
     sigma_curvature: float | None = Field(
         None, ge=1e-6, le=1, description="σ3: curvature-difference kernel. Unset: max(std κ, 0.01)."
     )
+    trilateral_order: int = Field(
+        1,
+        ge=1,
+        le=2,
+        description="How the trilateral filter moves a point along its normal: 1, by the "
+        "weighted mean of its neighbours' offsets (Eq. 8); 2, by that mean corrected towards "
+        "a quadric fitted with the same weights, as far as the fit shows curvature above the "
+        "noise (core.trilateral). 2 keeps sparse clouds of curved shapes from shrinking "
+        "(bench.sampled, 10K points: mean P2M 0.572 -> 0.466 at 1 % noise, 1.526 -> 1.159 "
+        "at 2 %) but adds noise on dense or flat ones (bench.quality: 30k-point synthetic "
+        "shapes up to 25 % worse), so it is not the default.",
+    )
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
     )

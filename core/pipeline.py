@@ -570,6 +570,7 @@ def _stage_two(
             normal_bandwidth=ss.normal_bandwidth,
             curvature_bandwidth=ss.curvature_bandwidth,
             kernel=ss.kernel,
+            order=ss.trilateral_order,
         )
         # Degenerate neighbourhoods (collinear, coincident) stay where they are.
         points = np.where(frames.valid[:, None], filtered, points)

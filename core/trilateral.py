@@ -13,6 +13,17 @@ mean anything: the signed offset (as printed every point would move outward) and
 curvature *difference* (a Gaussian of its inverse would favour dissimilar curvature). The
 normalisation is the one every bilateral filter has (Fleishman et al. 2003). The sums run in a
 compiled kernel (:func:`core._kernels.trilateral_shift`).
+
+A weighted mean of offsets is a first-order (plane) estimate: on a surface of curvature κ the
+neighbours' offsets are biased by about κ r²/2, so every pass pulls points towards the inside
+of convex parts, by more where the sampling is sparse. ``order=2``
+(``small_scale.trilateral_order``) keeps the weights G_ij g_ij and also fits a weighted
+least-squares quadric h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v² over the neighbours' tangent
+coordinates (an osculating jet of order 2, Cazals & Pouget 2005, with the filter's robust
+weights), whose intercept c₀ is unbiased but noisier; the move is the mean shrunk towards c₀
+by the evidence that they differ (:func:`core._kernels.trilateral_quadric_shift`). Measured:
+sparse mesh samples gain (``bench.sampled``), dense synthetic shapes lose (``bench.quality``),
+so order 1 is the default.
 """
 
 from __future__ import annotations
@@ -21,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanclean.core._kernels import offset_std, trilateral_shift
+from scanclean.core._kernels import offset_std, trilateral_quadric_shift, trilateral_shift
 from scanclean.core._types import Floats, Points
 from scanclean.core.mean_shift import Kernel, Modes, Segments
 from scanclean.core.neighbors import NeighborIndex
@@ -66,6 +77,7 @@ def trilateral_filter(
     normal_bandwidth: float,
     curvature_bandwidth: float,
     kernel: Kernel = "gaussian",
+    order: int = 1,
 ) -> tuple[Points, Floats]:
     """Move every point along its filtered normal (Eq. 8).
 
@@ -82,6 +94,9 @@ def trilateral_filter(
     normal_bandwidth, curvature_bandwidth : float
         Bandwidths of the range kernel g between modes.
     kernel : {"gaussian", "epanechnikov"}
+    order : {1, 2}
+        1: the weighted mean offset (Eq. 8); 2: corrected by a weighted quadric fit (module
+        docstring).
 
     Returns
     -------
@@ -90,7 +105,10 @@ def trilateral_filter(
     displacement : (n,) float64 ndarray
         Signed move w_i along n_i (cloud units).
     """
-    shift = trilateral_shift(
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, not {order!r}")
+    shift_kernel = trilateral_shift if order == 1 else trilateral_quadric_shift
+    shift = shift_kernel(
         np.ascontiguousarray(points),
         np.ascontiguousarray(modes.normals),
         np.ascontiguousarray(modes.curvature),

@@ -262,6 +262,23 @@ def test_clean_noisy_shapes_lose_almost_no_points(
 # ------------------------------------------------------------------------- noise reduction
 
 
+def test_the_quadric_filter_keeps_a_sparse_sphere_from_shrinking(rng: np.random.Generator) -> None:
+    # small_scale.trilateral_order = 2 (core.trilateral): on 1,500 points the first-order
+    # filter pulls the sphere in (each neighbourhood spans a sixth of a radian); the quadric
+    # correction, shrunk by the noise, takes about half of that back (0.40-0.53 of it over
+    # 20 draws).
+    scan = make_scan("sphere", 1500, noise=0.01, noise_direction="normal", rng=rng)
+    radius = {}
+    for order in (1, 2):
+        params = DenoiseParams.model_validate({"small_scale": {"trilateral_order": order}})
+        r = denoise(scan.points, params)
+        assert r.params.small_scale.trilateral_order == order
+        radius[order] = float(np.mean(np.linalg.norm(r.points, axis=1)))
+    shrink = {order: 1.0 - radius[order] for order in radius}  # the unit sphere
+    assert shrink[1] > 0
+    assert abs(shrink[2]) < 0.7 * shrink[1], shrink
+
+
 @pytest.mark.parametrize("surface", ["plane", "sphere"])
 @pytest.mark.parametrize("noise", [0.005, 0.01])
 def test_noise_along_the_normal_is_reduced(

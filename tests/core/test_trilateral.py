@@ -14,10 +14,10 @@ K = 24
 
 
 def _filter(
-    points: np.ndarray, *, flip: np.ndarray | None = None
+    points: np.ndarray, *, flip: np.ndarray | None = None, order: int = 1, k: int = K
 ) -> tuple[np.ndarray, np.ndarray, Modes]:
     """Stage 2 once, with the pipeline's default widths (DESIGN §2)."""
-    dist, idx = knn(build_tree(points), points, K)
+    dist, idx = knn(build_tree(points), points, k)
     frames = local_frames(points, idx)
     h_s = float(np.median(dist[:, -1]))
     h_k = max(2 * float(np.std(frames.curvature)), 0.02)
@@ -36,9 +36,17 @@ def _filter(
         curvature=max(float(np.std(frames.curvature)), 0.01),
     )
     out, shift = trilateral_filter(
-        points, modes, segments, idx, widths, normal_bandwidth=0.5, curvature_bandwidth=h_k
-    )
+        points, modes, segments, idx, widths, normal_bandwidth=0.5, curvature_bandwidth=h_k,
+        order=order,
+    )  # fmt: skip
     return out, shift, modes
+
+
+def _sphere(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
+    """``n`` points on the unit sphere, moved radially by N(0, σ²)."""
+    unit = rng.normal(size=(n, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    return unit * (1.0 + sigma * rng.normal(size=(n, 1)))
 
 
 def _noisy_plane(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
@@ -46,11 +54,12 @@ def _noisy_plane(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
     return np.column_stack([xy, sigma * rng.normal(size=n)])
 
 
-def test_perfect_plane_has_zero_displacement(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("order", [1, 2])
+def test_perfect_plane_has_zero_displacement(rng: np.random.Generator, order: int) -> None:
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     flat = np.column_stack([rng.uniform(-1, 1, size=(3000, 2)), np.zeros(3000)])
     points = flat @ q.T + [10.0, -3.0, 2.0]
-    out, shift, _ = _filter(points)
+    out, shift, _ = _filter(points, order=order)
     assert np.max(np.abs(shift)) < 1e-9
     np.testing.assert_allclose(out, points, atol=1e-9)
 
@@ -78,16 +87,66 @@ def test_noisy_plane_rms_offset_decreases(rng: np.random.Generator, sigma: float
     assert after < 0.7 * before, f"RMS {before:.4g} -> {after:.4g}"
 
 
-def test_points_move_along_their_filtered_normals_only(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("order", [1, 2])
+def test_points_move_along_their_filtered_normals_only(
+    rng: np.random.Generator, order: int
+) -> None:
     points = _noisy_plane(rng, 3000, 0.01)
-    out, shift, modes = _filter(points)
+    out, shift, modes = _filter(points, order=order)
     np.testing.assert_allclose(out - points, shift[:, None] * modes.normals, atol=1e-15)
 
 
-def test_filter_does_not_depend_on_the_sign_of_the_normals(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("order", [1, 2])
+def test_filter_does_not_depend_on_the_sign_of_the_normals(
+    rng: np.random.Generator, order: int
+) -> None:
     points = _noisy_plane(rng, 3000, 0.01)
     flip = rng.random(3000) < 0.5
-    a, shift_a, _ = _filter(points)
-    b, shift_b, _ = _filter(points, flip=flip)
+    a, shift_a, _ = _filter(points, order=order)
+    b, shift_b, _ = _filter(points, flip=flip, order=order)
     np.testing.assert_allclose(b, a, atol=1e-12)
     np.testing.assert_allclose(shift_b, np.where(flip, -shift_a, shift_a), atol=1e-12)
+
+
+def test_order_1_shrinks_a_clean_sphere_and_order_2_does_not(rng: np.random.Generator) -> None:
+    # A weighted mean of offsets is a plane estimate: on a sphere every neighbour lies below
+    # the tangent plane (by r²/2), so the first-order filter moves points inwards; the
+    # quadric fit passes through the sphere and leaves them where they are.
+    points = _sphere(rng, 4000, 0.0)
+    plane, _, _ = _filter(points, order=1)
+    quadric, _, _ = _filter(points, order=2)
+    shrink = 1.0 - np.linalg.norm(plane, axis=1)
+    assert np.median(shrink) > 1e-3  # about 0.3 % of the radius at this density
+    assert np.max(np.abs(np.linalg.norm(quadric, axis=1) - 1.0)) < 0.02 * np.median(shrink)
+
+
+def test_order_2_reduces_the_bias_on_a_noisy_sphere_and_keeps_a_plane_as_smooth(
+    rng: np.random.Generator,
+) -> None:
+    # Where noise hides the curvature the move stays near the plane estimate (the shrinkage
+    # towards it), so only part of the bias goes; on a plane nearly all of the correction is
+    # shrunk away, so it smooths as well as order 1 (the unshrunk quadric: ~1.4x the RMS).
+    sphere = _sphere(rng, 4000, 0.005)
+    radius = {o: np.linalg.norm(_filter(sphere, order=o)[0], axis=1) for o in (1, 2)}
+    assert float(np.mean(radius[1])) - 1.0 < -1e-3
+    assert abs(float(np.mean(radius[2])) - 1.0) < 0.75 * abs(float(np.mean(radius[1])) - 1.0)
+    assert float(np.std(radius[2])) < 0.7 * 0.005  # and it still smooths
+    plane = _noisy_plane(rng, 5000, 0.01)
+    interior = np.all(np.abs(plane[:, :2]) < 0.9, axis=1)
+    rms = {o: float(np.sqrt(np.mean(_filter(plane, order=o)[0][interior, 2] ** 2))) for o in (1, 2)}
+    assert rms[2] < 1.06 * rms[1]
+
+
+def test_order_2_falls_back_to_the_mean_when_the_fit_is_underdetermined(
+    rng: np.random.Generator,
+) -> None:
+    # 5 neighbours (the point itself included) cannot determine 6 coefficients.
+    points = _sphere(rng, 2000, 0.005)
+    _, shift_plane, _ = _filter(points, order=1, k=5)
+    _, shift_quadric, _ = _filter(points, order=2, k=5)
+    np.testing.assert_array_equal(shift_quadric, shift_plane)
+
+
+def test_an_unknown_order_is_refused(rng: np.random.Generator) -> None:
+    with pytest.raises(ValueError, match="order must be 1 or 2"):
+        _filter(_noisy_plane(rng, 200, 0.01), order=3)
