@@ -19,10 +19,13 @@ import math
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir  # type: ignore[import-untyped]
+from numba import njit, prange, types
+from numba.extending import intrinsic
 
 
 def _choose_threading_layer() -> None:
@@ -146,7 +149,137 @@ def _memberships(d, mask, p, u):  # type: ignore[no-untyped-def]
             u[i, j] /= total
 
 
-@njit(parallel=True, cache=True)
+#: Fast-math flags of the kernels whose inner loop over the k neighbours is vectorised:
+#: ``reassoc`` lets LLVM split each sum over the neighbours into SIMD lanes (the sums then
+#: differ from the sequential ones by rounding), ``contract`` fuses multiply–adds. Not ``nnan``,
+#: ``ninf`` or ``nsz`` (NaN and infinite inputs keep their IEEE meaning), nor ``arcp``, ``afn``.
+_SIMD = {"reassoc", "contract"}
+
+
+def _fma_typer(typingctx, a, b, c):  # type: ignore[no-untyped-def]
+    """a·b + c rounded once (LLVM's ``llvm.fma.f64``: one FMA instruction on x86-64-v3).
+
+    An intrinsic call, so fast-math reassociation in the calling kernel cannot reorder the
+    steps of :func:`_exp` that depend on their order (Cody–Waite's exact reduction)."""
+    if not all(isinstance(t, types.Float) for t in (a, b, c)):
+        return None
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        f64 = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [f64], ir.FunctionType(f64, [f64] * 3))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+#: Called from compiled code only (numba types the call; mypy sees the typer's signature).
+_fma: Any = intrinsic(_fma_typer)
+
+
+def _pow2_typer(typingctx, m):  # type: ignore[no-untyped-def]
+    """2^m for an integer-valued float64 m in [−1022, 1023], built in the exponent bits.
+
+    m + (1023 + 1.5·2^52) is exact and holds the biased exponent m + 1023 in its low mantissa
+    bits; shifted left by 52 they are the exponent field of 2^m (mantissa 0, sign 0). Float add
+    and integer shift only, so the caller's loop still vectorises (AVX2 has no packed
+    float64→int64 conversion)."""
+    if not isinstance(m, types.Float):
+        return None
+    sig = types.float64(types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        f64, i64 = ir.DoubleType(), ir.IntType(64)
+        biased = builder.fadd(args[0], ir.Constant(f64, 1023.0 + 6755399441055744.0))
+        bits = builder.shl(builder.bitcast(biased, i64), ir.Constant(i64, 52))
+        return builder.bitcast(bits, f64)
+
+    return sig, codegen
+
+
+#: Called from compiled code only (numba types the call; mypy sees the typer's signature).
+_pow2: Any = intrinsic(_pow2_typer)
+
+
+_LOG2E = 1.4426950408889634  # 1 / ln 2
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 split as in fdlibm's e_exp.c: n·LN2_HI is exact
+_LN2_LO = 1.90821492927058770002e-10
+_EXP_LO = -708.3964185322641  # ln(2^−1022): below, exp(x) is subnormal
+_EXP_HI = 709.782712893384  # ln(DBL_MAX): above, exp(x) overflows
+
+
+@njit(cache=True, inline="always")
+def _exp(x):  # type: ignore[no-untyped-def]
+    """exp(x) for float64 x, in arithmetic that LLVM vectorises (``math.exp`` is a libm call).
+
+    Cody–Waite range reduction (W. J. Cody and W. Waite, *Software Manual for the Elementary
+    Functions*, 1980; as in fdlibm's ``e_exp.c``): n = round(x / ln 2), r = x − n·ln 2 by two
+    FMAs with ln 2 split into a high part whose products with n are exact and a low part, so
+    |r| ≤ ln 2 / 2 (a hair more where x / ln 2 rounds near a tie). exp(r) is its Taylor
+    polynomial of degree 13 by Horner's rule with FMAs: the truncation error is below
+    (ln 2 / 2)^14 / 14! ≈ 4·10⁻¹⁸ relative, far under the rounding of the evaluation. Then
+    exp(x) = exp(r)·2^n. FMAs are intrinsic calls, so the caller's fast-math flags cannot
+    reassociate the reduction.
+
+    Accuracy: within 1 ulp of ``math.exp`` for x in [−708.39, 709.43]
+    (``tests/core/test_kernels.py`` measures it). Results that would be subnormal
+    (x < ln 2^−1022 ≈ −708.396, exp(x) < 2.2·10⁻³⁰⁸) are 0: weights that small add nothing to
+    a sum of normal ones, and producing subnormals costs a microcode assist per lane (an exp
+    of x in [−745, −709] took 2.2× as long). +inf above ln(DBL_MAX) ≈ 709.78; between 709.43 and
+    that, where n is clamped at 1023, the error grows to ~10⁻¹³ relative (the kernels only
+    pass x ≤ 0). NaN gives NaN, −inf gives 0.
+    """
+    # Out-of-range lanes compute exp(0) and are replaced at the end, so that no lane makes a
+    # subnormal number on the way; NaN fails every comparison and stays NaN.
+    flush = x < _EXP_LO
+    t = 0.0 if flush else x
+    n = np.floor(_fma(t, _LOG2E, 0.5))
+    n = 1023.0 if n > 1023.0 else n  # 2^n stays finite
+    r = _fma(n, -_LN2_HI, t)
+    r = _fma(n, -_LN2_LO, r)
+    p = _fma(1.0 / 6227020800.0, r, 1.0 / 479001600.0)  # 1/13!, 1/12!
+    p = _fma(p, r, 1.0 / 39916800.0)
+    p = _fma(p, r, 1.0 / 3628800.0)
+    p = _fma(p, r, 1.0 / 362880.0)
+    p = _fma(p, r, 1.0 / 40320.0)
+    p = _fma(p, r, 1.0 / 5040.0)
+    p = _fma(p, r, 1.0 / 720.0)
+    p = _fma(p, r, 1.0 / 120.0)
+    p = _fma(p, r, 1.0 / 24.0)
+    p = _fma(p, r, 1.0 / 6.0)
+    p = _fma(p, r, 0.5)
+    p = _fma(p, r, 1.0)
+    p = _fma(p, r, 1.0)
+    y = 0.0 if flush else p * _pow2(n)
+    return math.inf if x > _EXP_HI else y
+
+
+@njit(cache=True, inline="always")
+def _shift_weights(  # type: ignore[no-untyped-def]
+    nb, w, yx, yy, yz, nx, ny, nz, yk, h_s2, inv_n2, inv_k2, gaussian
+):
+    """Mean-shift weights of the k neighbours in ``nb`` (7, k) around the mode y (Eq. 6).
+
+    w[0] (k,) gets the weights, w[1] the weights signed by the side of each neighbour's normal
+    (normals have no sign: each is flipped onto the mode's side before it is averaged).
+    Branch-free, so that LLVM vectorises it: a neighbour outside the h_s sphere gets weight 0
+    (a select, not a skip) and adds nothing to the sums, as a skipped one would.
+    """
+    for s in range(nb.shape[1]):
+        dx = nb[0, s] - yx
+        dy = nb[1, s] - yy
+        dz = nb[2, s] - yz
+        inside = dx * dx + dy * dy + dz * dz <= h_s2
+        dot = nb[3, s] * nx + nb[4, s] * ny + nb[5, s] * nz
+        dk = nb[6, s] - yk
+        r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
+        g = _exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
+        ws = g if inside else 0.0
+        w[0, s] = ws
+        w[1, s] = ws if dot >= 0.0 else -ws
+
+
+@njit(parallel=True, cache=True, fastmath=_SIMD)
 def mean_shift_modes(  # type: ignore[no-untyped-def]
     points, normals, curvature, idx, h_s, h_n, h_k, gaussian, max_iter, step
 ):
@@ -163,45 +296,39 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
     inv_k2 = 1.0 / (h_k * h_k)
     for i in prange(n):
         # The neighbours' data, gathered once into one contiguous block: every iteration then
-        # reads L1-resident memory instead of seven scattered loads per neighbour.
-        nb = np.empty((k, 7))
+        # reads L1-resident memory instead of seven scattered loads per neighbour. One row per
+        # field (structure of arrays), so the loop below loads SIMD lanes of k contiguous
+        # values.
+        nb = np.empty((7, k))
+        w = np.empty((2, k))
         for s in range(k):
             j = idx[i, s]
-            nb[s, 0], nb[s, 1], nb[s, 2] = points[j, 0], points[j, 1], points[j, 2]
-            nb[s, 3], nb[s, 4], nb[s, 5] = normals[j, 0], normals[j, 1], normals[j, 2]
-            nb[s, 6] = curvature[j]
+            nb[0, s], nb[1, s], nb[2, s] = points[j, 0], points[j, 1], points[j, 2]
+            nb[3, s], nb[4, s], nb[5, s] = normals[j, 0], normals[j, 1], normals[j, 2]
+            nb[6, s] = curvature[j]
         yx, yy, yz = points[i, 0], points[i, 1], points[i, 2]
         nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
         yk = curvature[i]
         for _ in range(max_iter):
+            # Weights first, then the weighted sums: two simple loops vectorise with fewer
+            # live registers than one. The literal profile lets LLVM drop the other branch.
+            if gaussian:
+                _shift_weights(nb, w, yx, yy, yz, nx, ny, nz, yk, h_s2, inv_n2, inv_k2, True)
+            else:
+                _shift_weights(nb, w, yx, yy, yz, nx, ny, nz, yk, h_s2, inv_n2, inv_k2, False)
             sw = 0.0
             sx = sy = sz = 0.0
             tx = ty = tz = 0.0
             sk = 0.0
             for s in range(k):
-                px, py, pz = nb[s, 0], nb[s, 1], nb[s, 2]
-                dx = px - yx
-                dy = py - yy
-                dz = pz - yz
-                if dx * dx + dy * dy + dz * dz > h_s2:
-                    continue
-                mx, my, mz = nb[s, 3], nb[s, 4], nb[s, 5]
-                dot = mx * nx + my * ny + mz * nz
-                dn2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2
-                dk = nb[s, 6] - yk
-                r2 = dn2 + dk * dk * inv_k2
-                w = math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
-                if w == 0.0:
-                    continue
-                sgn = w if dot >= 0.0 else -w
-                sw += w
-                sx += w * px
-                sy += w * py
-                sz += w * pz
-                tx += sgn * mx
-                ty += sgn * my
-                tz += sgn * mz
-                sk += w * nb[s, 6]
+                sw += w[0, s]
+                sx += w[0, s] * nb[0, s]
+                sy += w[0, s] * nb[1, s]
+                sz += w[0, s] * nb[2, s]
+                tx += w[1, s] * nb[3, s]
+                ty += w[1, s] * nb[4, s]
+                tz += w[1, s] * nb[5, s]
+                sk += w[0, s] * nb[6, s]
             if sw == 0.0:
                 break
             ox, oy, oz = sx / sw, sy / sw, sz / sw
@@ -228,7 +355,7 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
     return pos, nrm, cur
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, fastmath=_SIMD)
 def trilateral_shift(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
 ):
@@ -252,12 +379,12 @@ def trilateral_shift(  # type: ignore[no-untyped-def]
             dz = points[j, 2] - points[i, 2]
             h = dx * nx + dy * ny + dz * nz
             dk = curvature[j] - curvature[i]
-            big_g = math.exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
-            if segments[j] == segments[i]:
-                big_g *= 2.0
+            big_g = _exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
+            # Same segment: twice the weight (a select, not a branch).
+            big_g *= 2.0 if segments[j] == segments[i] else 1.0
             dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
             r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
-            g = math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
+            g = _exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
             num += big_g * g * h
             den += big_g * g
         if den > 0.0:
