@@ -9,6 +9,13 @@ keep one neighbourhood in registers and run the points in parallel (``bench/spee
 Each kernel transcribes the numpy-level description in :mod:`core.fuzzy`,
 :mod:`core.mean_shift`, :mod:`core.features` and :mod:`core.trilateral`, which hold the
 documentation. Kernels are compiled on first use and cached on disk (``cache=True``).
+
+The mean shift and the trilateral filter, the hottest two, vectorise their loop over the k
+neighbours (four float64 lanes with AVX2): the loop has no branch (a neighbour that must not
+count gets weight 0 by a select), the exp is :func:`_exp` (numba here has no SVML, so
+``math.exp`` would stay a scalar libm call), and the sums over the neighbours may be
+reassociated (:data:`_SIMD`), so they differ from sequential sums by rounding: the modes agree
+with the scalar loops' to ~4·10⁻¹⁴ h_s (``bench/kernels.py``, ``tests/core/test_kernels.py``).
 """
 
 from __future__ import annotations
@@ -362,7 +369,8 @@ def trilateral_shift(  # type: ignore[no-untyped-def]
     """Signed move w_i along normals[i] of Eq. (8) for every point ((n,) float64).
 
     s1, s2, s3 are −1/(2σ²) of the spatial, offset and curvature Gaussians; the range kernel
-    g between modes uses h_n, h_k as in the mean shift.
+    g between modes uses h_n, h_k as in the mean shift. The loop over the neighbours has no
+    branch (the same-segment factor is a select), so that it vectorises.
     """
     n, k = idx.shape
     shift = np.zeros(n)
