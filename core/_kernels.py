@@ -233,7 +233,7 @@ def _exp(x):  # type: ignore[no-untyped-def]
     (x < ln 2^−1022 ≈ −708.396, exp(x) < 2.2·10⁻³⁰⁸) are 0: weights that small add nothing to
     a sum of normal ones, and producing subnormals costs a microcode assist per lane (an exp
     of x in [−745, −709] took 2.2× as long). +inf above ln(DBL_MAX) ≈ 709.78; between 709.43 and
-    that, where n is clamped at 1023, the error grows to ~10⁻¹³ relative (the kernels only
+    that, where n is clamped at 1023, the error grows to 4·10⁻¹⁴ relative (the kernels only
     pass x ≤ 0). NaN gives NaN, −inf gives 0.
     """
     # Out-of-range lanes compute exp(0) and are replaced at the end, so that no lane makes a

@@ -77,7 +77,10 @@ def test_exp_underflows_to_zero_and_overflows_to_inf() -> None:
     assert np.all(_exp_loop(big) == np.inf)
     assert math.isnan(_exp(math.nan))
     assert np.isnan(_exp_loop(np.array([np.nan, 0.0])))[0]
-    assert 1.79e308 < _exp(_EXP_HI - 1e-12) < np.inf
+    # Between 709.43 and the overflow, n is clamped at 1023: finite, to ~10⁻¹³ relative.
+    top = np.linspace(709.43, _EXP_HI - 1e-10, 10_001)
+    rel = np.abs(_exp_loop(top) / np.array([math.exp(v) for v in top]) - 1.0)
+    assert np.max(rel) < 1e-13
 
 
 def _ref_mean_shift(
