@@ -867,7 +867,7 @@ def trilateral_quadric_shift(  # type: ignore[no-untyped-def]
             dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
             r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
             w = big_g * (math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0))
-            num += w * h  # the plane estimate: exactly trilateral_shift's sums
+            num += w * h  # the plane estimate: trilateral_shift's sums (to rounding)
             den += w
             den2 += w * w
             u = (dx * t1x + dy * t1y + dz * t1z) * inv_unit

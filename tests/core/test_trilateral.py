@@ -144,7 +144,8 @@ def test_order_2_falls_back_to_the_mean_when_the_fit_is_underdetermined(
     points = _sphere(rng, 2000, 0.005)
     _, shift_plane, _ = _filter(points, order=1, k=5)
     _, shift_quadric, _ = _filter(points, order=2, k=5)
-    np.testing.assert_array_equal(shift_quadric, shift_plane)
+    # equal to rounding: trilateral_shift sums in SIMD order with its own exp (core._kernels)
+    np.testing.assert_allclose(shift_quadric, shift_plane, rtol=1e-12, atol=1e-15 * 0.005)
 
 
 def test_an_unknown_order_is_refused(rng: np.random.Generator) -> None:
