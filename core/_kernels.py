@@ -362,6 +362,27 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
     return pos, nrm, cur
 
 
+@njit(cache=True, inline="always")
+def _trilateral_weight(  # type: ignore[no-untyped-def]
+    points, normals, curvature, segments, i, j, s1, s2, s3, inv_n2, inv_k2, gaussian
+):
+    """The weight G_ij g_ij of Eq. (8) of neighbour j for point i, with its offset h_ij and
+    the displacement (dx, dy, dz) = q_j − v_i; branch-free (the same-segment factor is a
+    select), so the loops that call it vectorise."""
+    nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+    dx = points[j, 0] - points[i, 0]
+    dy = points[j, 1] - points[i, 1]
+    dz = points[j, 2] - points[i, 2]
+    h = dx * nx + dy * ny + dz * nz
+    dk = curvature[j] - curvature[i]
+    big_g = _exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
+    big_g *= 2.0 if segments[j] == segments[i] else 1.0  # same segment: twice the weight
+    dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
+    r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
+    g = _exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
+    return big_g * g, h, dx, dy, dz
+
+
 @njit(parallel=True, cache=True, fastmath=_SIMD)
 def trilateral_shift(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
@@ -377,24 +398,15 @@ def trilateral_shift(  # type: ignore[no-untyped-def]
     inv_n2 = 1.0 / (h_n * h_n)
     inv_k2 = 1.0 / (h_k * h_k)
     for i in prange(n):
-        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
         num = 0.0
         den = 0.0
         for t in range(k):
-            j = idx[i, t]
-            dx = points[j, 0] - points[i, 0]
-            dy = points[j, 1] - points[i, 1]
-            dz = points[j, 2] - points[i, 2]
-            h = dx * nx + dy * ny + dz * nz
-            dk = curvature[j] - curvature[i]
-            big_g = _exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
-            # Same segment: twice the weight (a select, not a branch).
-            big_g *= 2.0 if segments[j] == segments[i] else 1.0
-            dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
-            r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
-            g = _exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0)
-            num += big_g * g * h
-            den += big_g * g
+            w, h, _, _, _ = _trilateral_weight(
+                points, normals, curvature, segments, i, idx[i, t], s1, s2, s3, inv_n2, inv_k2,
+                gaussian,
+            )  # fmt: skip
+            num += w * h
+            den += w
         if den > 0.0:
             shift[i] = num / den
     return shift
@@ -855,18 +867,10 @@ def trilateral_quadric_shift(  # type: ignore[no-untyped-def]
         den = 0.0
         den2 = 0.0
         for t in range(k):
-            j = idx[i, t]
-            dx = points[j, 0] - points[i, 0]
-            dy = points[j, 1] - points[i, 1]
-            dz = points[j, 2] - points[i, 2]
-            h = dx * nx + dy * ny + dz * nz
-            dk = curvature[j] - curvature[i]
-            big_g = math.exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h + s3 * dk * dk)
-            if segments[j] == segments[i]:
-                big_g *= 2.0
-            dot = normals[j, 0] * nx + normals[j, 1] * ny + normals[j, 2] * nz
-            r2 = max(2.0 - 2.0 * abs(dot), 0.0) * inv_n2 + dk * dk * inv_k2
-            w = big_g * (math.exp(-0.5 * r2) if gaussian else max(1.0 - r2, 0.0))
+            w, h, dx, dy, dz = _trilateral_weight(
+                points, normals, curvature, segments, i, idx[i, t], s1, s2, s3, inv_n2, inv_k2,
+                gaussian,
+            )  # fmt: skip
             num += w * h  # the plane estimate: trilateral_shift's sums (to rounding)
             den += w
             den2 += w * w
