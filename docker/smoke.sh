@@ -53,6 +53,7 @@ ok() {
     PASSED=$((PASSED + 1))
     say "ok - $*"
 }
+free_port() { python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
 show_log() { # file [lines]
     if [ -s "$1" ]; then
         echo "----- last ${2:-40} lines of $1"
@@ -258,7 +259,7 @@ run=("${B[@]}" run --isolation chroot --network host)
 ok "no CA bundle baked in; core and service import in the image"
 
 # ------------------------------------------------------------------ 5. start
-PORT=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+PORT=$(free_port)
 URL=http://127.0.0.1:$PORT
 say "starting the container on $URL"
 "${run[@]}" \
@@ -390,7 +391,6 @@ if [ "${SCANCLEAN_SMOKE_DASK:-1}" = 1 ]; then
         ok "dask image built in $((SECONDS - t0)) s"
     fi
     CTR=$("${B[@]}" from --name "scanclean-smoke-dask-$$" "$DASK_IMAGE")
-    free_port() { python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
     SCHED_PORT=$(free_port)
     PORT=$(free_port)
     URL=http://127.0.0.1:$PORT
