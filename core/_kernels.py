@@ -826,92 +826,158 @@ def _cholesky_solve6(chol, rhs, out):  # type: ignore[no-untyped-def]
         out[r] = s / chol[r, r]
 
 
+@njit(cache=True, inline="always")
+def _quadric_evidence(design, offset, weight, k, mean, den, den2, buf):  # type: ignore[no-untyped-def]
+    """(d, v) of one neighbourhood: d = c₀ − m between the intercept c₀ of the weighted
+    least-squares quadric fit and the weighted mean m, and v = var(d) on a flat surface.
+
+    ``design`` (k, 6) holds the rows (1, u, v, u², uv, v²), ``offset`` (k,) the offsets h and
+    ``weight`` (k,) the weights w; ``mean`` = Σ w h / Σ w, ``den`` = Σ w, ``den2`` = Σ w².
+    ``buf`` is (3, 6, 6) scratch. m is the efficient estimate on a flat surface, so
+    var(d) = var(c₀) − var(m) there (Hausman 1978); both use the quadric fit's weighted
+    residual variance, with Kish's effective count den²/den2 for its degrees of freedom.
+    A degenerate fit (too few or too collinear samples) gives (0, 0).
+    """
+    gram, chol = buf[0], buf[1]
+    rhs, coef, unit, a = buf[2, 0], buf[2, 1], buf[2, 2], buf[2, 3]
+    gram[:] = 0.0
+    rhs[:] = 0.0
+    for t in range(k):
+        w, h = weight[t], offset[t]
+        for r in range(6):
+            wb = w * design[t, r]
+            rhs[r] += wb * h
+            for q in range(r, 6):
+                gram[r, q] += wb * design[t, q]
+    if not _cholesky6(gram, chol):
+        return 0.0, 0.0
+    _cholesky_solve6(chol, rhs, coef)
+    # var(c₀) ∝ Σ w² (xᵀ a)² with a = gram⁻¹ e₀ (the sandwich form of weighted LS)
+    unit[:] = 0.0
+    unit[0] = 1.0
+    _cholesky_solve6(chol, unit, a)
+    spread = 0.0
+    rss = 0.0
+    for t in range(k):
+        xa = 0.0
+        fit = 0.0
+        for r in range(6):
+            xa += design[t, r] * a[r]
+            fit += design[t, r] * coef[r]
+        spread += weight[t] * weight[t] * xa * xa
+        rss += weight[t] * (offset[t] - fit) ** 2
+    effective = den * den / den2
+    variance = rss / den * effective / max(effective - 6.0, 1.0)
+    return coef[0] - mean, max(variance * (spread - den2 / (den * den)), 0.0)
+
+
+@njit(cache=True, inline="always")
+def _tangent_frame(nx, ny, nz):  # type: ignore[no-untyped-def]
+    """An orthonormal (t1, t2) ⟂ n: t1 = n × (the axis least aligned with n), t2 = n × t1."""
+    ax, ay = (1.0, 0.0) if abs(nx) < 0.9 else (0.0, 1.0)
+    t1x, t1y, t1z = -nz * ay, nz * ax, nx * ay - ny * ax
+    norm = math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+    t1x, t1y, t1z = t1x / norm, t1y / norm, t1z / norm
+    return t1x, t1y, t1z, ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
+
+
+@njit(cache=True, inline="always")
+def _design_row(row, dx, dy, dz, frame, inv_unit):  # type: ignore[no-untyped-def]
+    """Fill ``row`` (6,) with (1, u, v, u², uv, v²) of the displacement (dx, dy, dz) in the
+    tangent ``frame`` of :func:`_tangent_frame`, in units of 1 / ``inv_unit``."""
+    t1x, t1y, t1z, t2x, t2y, t2z = frame
+    u = (dx * t1x + dy * t1y + dz * t1z) * inv_unit
+    v = (dx * t2x + dy * t2y + dz * t2z) * inv_unit
+    row[0], row[1], row[2], row[3], row[4], row[5] = 1.0, u, v, u * u, u * v, v * v
+
+
+#: Rows per parallel task of the quadric kernels (their scratch is allocated once per task).
+_QUADRIC_CHUNK = 256
+
+
 @njit(parallel=True, cache=True)
-def trilateral_quadric_shift(  # type: ignore[no-untyped-def]
+def trilateral_quadric_terms(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
 ):
-    """Signed move along normals[i] corrected by a weighted quadric fit where the data show
-    curvature ((n,) float64); see :func:`core.trilateral.trilateral_filter` (order 2).
-    Arguments as :func:`trilateral_shift`.
-
-    With the weights w of Eq. (8), the mean offset m = Σ w h / Σ w is the intercept of the
-    weighted least-squares fit of a constant; the fit of h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v²
-    over the neighbours' tangent coordinates (u, v) (in units of σ1, for conditioning) gives
-    an intercept c₀ that is unbiased on curved surfaces but noisier. Their difference d = c₀ − m
-    has variance var(c₀) − var(m) when the surface is flat (Hausman 1978: m is the efficient
-    estimate under that hypothesis), so z² = d² / (var(c₀) − var(m)) measures the evidence
-    for curvature, and the move is m + max(0, 1 − 1/z²) · d (positive-part James–Stein
-    shrinkage): the plane estimate where the fit sees only noise, the quadric's where it sees
-    a curved surface. Variances use the weighted residual variance of the quadric fit
-    (Kish's effective count for the degrees of freedom). A degenerate fit gives m.
+    """The plane estimate m of every point's move along normals[i] (Eq. 8), and the quadric
+    fit's evidence (d, v) with the same weights ((n, 3) float64: m, d, v); see
+    :func:`core.trilateral.trilateral_filter` (order 2) and :func:`_quadric_evidence`.
+    Arguments as :func:`trilateral_shift`; tangent coordinates are in units of σ1 (for
+    conditioning). A point without weight gets (0, 0, 0).
     """
     n, k = idx.shape
-    shift = np.zeros(n)
+    out = np.zeros((n, 3))
     inv_n2 = 1.0 / (h_n * h_n)
     inv_k2 = 1.0 / (h_k * h_k)
     inv_unit = math.sqrt(-2.0 * s1)  # 1 / σ1
-    for i in prange(n):
-        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
-        # A tangent frame (t1, t2) ⟂ n: t1 = n × (the axis least aligned with n), t2 = n × t1.
-        ax, ay = (1.0, 0.0) if abs(nx) < 0.9 else (0.0, 1.0)
-        t1x, t1y, t1z = -nz * ay, nz * ax, nx * ay - ny * ax
-        norm = math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
-        t1x, t1y, t1z = t1x / norm, t1y / norm, t1z / norm
-        t2x, t2y, t2z = ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
+    for c in prange((n + _QUADRIC_CHUNK - 1) // _QUADRIC_CHUNK):
         design = np.empty((k, 6))
         offset = np.empty(k)
         weight = np.empty(k)
-        gram = np.zeros((6, 6))
-        rhs = np.zeros(6)
-        num = 0.0
-        den = 0.0
-        den2 = 0.0
-        for t in range(k):
-            w, h, dx, dy, dz = _trilateral_weight(
-                points, normals, curvature, segments, i, idx[i, t], s1, s2, s3, inv_n2, inv_k2,
-                gaussian,
-            )  # fmt: skip
-            num += w * h  # the plane estimate: trilateral_shift's sums (to rounding)
-            den += w
-            den2 += w * w
-            u = (dx * t1x + dy * t1y + dz * t1z) * inv_unit
-            v = (dx * t2x + dy * t2y + dz * t2z) * inv_unit
-            row = design[t]
-            row[0], row[1], row[2], row[3], row[4], row[5] = 1.0, u, v, u * u, u * v, v * v
-            offset[t], weight[t] = h, w
-            for r in range(6):
-                wb = w * row[r]
-                rhs[r] += wb * h
-                for c in range(r, 6):
-                    gram[r, c] += wb * row[c]
-        if den <= 0.0:
-            continue
-        mean = num / den
-        shift[i] = mean
-        chol = np.zeros((6, 6))
-        if not _cholesky6(gram, chol):
-            continue
-        coef = np.empty(6)
-        _cholesky_solve6(chol, rhs, coef)
-        # var(c₀) ∝ Σ w² (xᵀ a)² with a = gram⁻¹ e₀ (the sandwich form of weighted LS)
-        unit = np.zeros(6)
-        unit[0] = 1.0
-        a = np.empty(6)
-        _cholesky_solve6(chol, unit, a)
-        spread = 0.0
-        rss = 0.0
-        for t in range(k):
-            xa = 0.0
-            fit = 0.0
-            for r in range(6):
-                xa += design[t, r] * a[r]
-                fit += design[t, r] * coef[r]
-            spread += weight[t] * weight[t] * xa * xa
-            rss += weight[t] * (offset[t] - fit) ** 2
-        effective = den * den / den2
-        variance = rss / den * effective / max(effective - 6.0, 1.0)
-        excess = max(variance * (spread - den2 / (den * den)), 0.0)
-        d = coef[0] - mean
-        if d * d > excess:  # z² > 1 (all of d on a noise-free surface)
-            shift[i] = mean + (1.0 - excess / (d * d)) * d
-    return shift
+        buf = np.zeros((3, 6, 6))
+        for i in range(c * _QUADRIC_CHUNK, min(n, (c + 1) * _QUADRIC_CHUNK)):
+            frame = _tangent_frame(normals[i, 0], normals[i, 1], normals[i, 2])
+            num = 0.0
+            den = 0.0
+            den2 = 0.0
+            for t in range(k):
+                w, h, dx, dy, dz = _trilateral_weight(
+                    points, normals, curvature, segments, i, idx[i, t], s1, s2, s3, inv_n2,
+                    inv_k2, gaussian,
+                )  # fmt: skip
+                num += w * h  # the plane estimate: trilateral_shift's sums (to rounding)
+                den += w
+                den2 += w * w
+                _design_row(design[t], dx, dy, dz, frame, inv_unit)
+                offset[t], weight[t] = h, w
+            if den <= 0.0:
+                continue
+            out[i, 0] = num / den
+            out[i, 1], out[i, 2] = _quadric_evidence(
+                design, offset, weight, k, out[i, 0], den, den2, buf
+            )
+    return out
+
+
+@njit(parallel=True, cache=True)
+def plane_quadric_evidence(points, normals, idx, kth, spread):  # type: ignore[no-untyped-def]
+    """(d, v) of :func:`_quadric_evidence` for every row of ``idx`` ((q, 2) float64), with
+    PCA normals and each point's own widths: spatial Gaussian σ1 = kth[i] / 2, offset
+    Gaussian σ2 = 2 spread[i] (the defaults of the trilateral widths, taken locally, so that
+    a tile computes exactly what the whole cloud would; no curvature, segment or range
+    kernel). Rows with kth[i] = 0 or a degenerate fit get (0, 0).
+    """
+    q, k = idx.shape
+    out = np.zeros((q, 2))
+    for c in prange((q + _QUADRIC_CHUNK - 1) // _QUADRIC_CHUNK):
+        design = np.empty((k, 6))
+        offset = np.empty(k)
+        weight = np.empty(k)
+        buf = np.zeros((3, 6, 6))
+        for i in range(c * _QUADRIC_CHUNK, min(q, (c + 1) * _QUADRIC_CHUNK)):
+            if kth[i] <= 0.0:
+                continue
+            nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+            frame = _tangent_frame(nx, ny, nz)
+            inv_unit = 2.0 / kth[i]
+            s1 = -0.5 * inv_unit * inv_unit
+            s2 = -0.5 / max(2.0 * spread[i], 1e-3 * kth[i]) ** 2
+            num = 0.0
+            den = 0.0
+            den2 = 0.0
+            for t in range(k):
+                j = idx[i, t]
+                dx = points[j, 0] - points[i, 0]
+                dy = points[j, 1] - points[i, 1]
+                dz = points[j, 2] - points[i, 2]
+                h = dx * nx + dy * ny + dz * nz
+                w = _exp(s1 * (dx * dx + dy * dy + dz * dz) + s2 * h * h)
+                num += w * h
+                den += w
+                den2 += w * w
+                _design_row(design[t], dx, dy, dz, frame, inv_unit)
+                offset[t], weight[t] = h, w
+            out[i, 0], out[i, 1] = _quadric_evidence(
+                design, offset, weight, k, num / den, den, den2, buf
+            )
+    return out

@@ -19,6 +19,7 @@ from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
+from scanclean.core.trilateral import default_order, quadric_evidence
 
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
 _SCALE_K = (16, 32, 64)
@@ -210,14 +211,19 @@ def resolve_widths(
     curvature: npt.NDArray[np.float64],
     idx: NeighborIndex,
 ) -> SmallScaleParams:
-    """Data-derived mean-shift bandwidths and trilateral widths (DESIGN §2).
+    """Data-derived mean-shift bandwidths, trilateral widths and order (DESIGN §2).
 
     Lengths are floored at the spacing s̄ (> 0 by construction), so clouds made mostly of
     duplicates still get positive widths. The statistics are per point, so a tiled run
     (:mod:`core.tiling`) gathers them tile by tile and calls :func:`widths_from_statistics`.
     """
-    spread = offset_std_per_point(points, normals, idx) if ss.sigma_offset is None else None
-    return widths_from_statistics(ss, scale, dist[:, -1], curvature, spread)
+    needs_spread = ss.sigma_offset is None or ss.trilateral_order is None
+    spread = offset_std_per_point(points, normals, idx) if needs_spread else None
+    evidence = None
+    if ss.trilateral_order is None:
+        assert spread is not None
+        evidence = quadric_evidence(points, normals, idx, dist[:, -1], spread)
+    return widths_from_statistics(ss, scale, dist[:, -1], curvature, spread, evidence)
 
 
 def offset_std_per_point(points: Points, normals: Normals, idx: NeighborIndex) -> Floats:
@@ -238,6 +244,7 @@ def widths_from_statistics(
     kth_distance: Floats,
     curvature: Floats,
     offset_spread: Floats | None,
+    evidence: Floats | None = None,
 ) -> SmallScaleParams:
     """:func:`resolve_widths` from its per-point statistics (any subset of points, any order).
 
@@ -251,6 +258,9 @@ def widths_from_statistics(
         PCA curvature λ₀/(λ₀+λ₁+λ₂) of every point's k-neighbourhood.
     offset_spread : (n,) float64 ndarray or None
         :func:`offset_std_per_point` of every point (None when ``ss.sigma_offset`` is set).
+    evidence : (n,) float64 ndarray or None
+        :func:`core.trilateral.quadric_evidence` of every point (NaN allowed; None when
+        ``ss.trilateral_order`` is set).
     """
     update: dict[str, float] = {}
     h_s = ss.spatial_bandwidth
@@ -272,4 +282,7 @@ def widths_from_statistics(
         update["sigma_offset"] = max(2.0 * typical, 1e-3 * h_s)
     if ss.sigma_curvature is None:
         update["sigma_curvature"] = max(spread, 0.01)
+    if ss.trilateral_order is None:
+        assert evidence is not None
+        update["trilateral_order"] = default_order(evidence)
     return ss.model_copy(update=update)

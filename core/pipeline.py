@@ -559,6 +559,7 @@ def _stage_two(
         assert ss.sigma_spatial is not None
         assert ss.sigma_offset is not None
         assert ss.sigma_curvature is not None
+        assert ss.trilateral_order is not None
         widths = TrilateralWidths(ss.sigma_spatial, ss.sigma_offset, ss.sigma_curvature)
         report("small_scale", step * (p + 0.75))
         filtered, _ = trilateral_filter(

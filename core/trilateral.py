@@ -20,10 +20,13 @@ of convex parts, by more where the sampling is sparse. ``order=2``
 (``small_scale.trilateral_order``) keeps the weights G_ij g_ij and also fits a weighted
 least-squares quadric h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v² over the neighbours' tangent
 coordinates (an osculating jet of order 2, Cazals & Pouget 2005, with the filter's robust
-weights), whose intercept c₀ is unbiased but noisier; the move is the mean shrunk towards c₀
-by the evidence that they differ (:func:`core._kernels.trilateral_quadric_shift`). Measured:
-sparse mesh samples gain (``bench.sampled``), dense synthetic shapes lose (``bench.quality``),
-so order 1 is the default.
+weights), whose intercept c₀ is unbiased but noisier; the move is the mean m shrunk towards
+c₀ by the evidence that they differ: m + max(0, 1 − 1/z²)(c₀ − m), z² the Hausman statistic
+(:func:`core._kernels.trilateral_quadric_terms`; positive-part James–Stein). Measured: sparse
+mesh samples gain (``bench.sampled``), dense synthetic shapes lose (``bench.quality``).
+``trilateral_order = null`` makes the choice once per cloud from the same test on the first
+pass's PCA neighbourhoods (:func:`quadric_evidence`, :func:`default_order`); order 1 stays the
+default because with order 2 the residual test deletes more of a sparse curved surface.
 """
 
 from __future__ import annotations
@@ -32,10 +35,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanclean.core._kernels import offset_std, trilateral_quadric_shift, trilateral_shift
+from scanclean.core._kernels import (
+    offset_std,
+    plane_quadric_evidence,
+    trilateral_quadric_terms,
+    trilateral_shift,
+)
 from scanclean.core._types import Floats, Points
 from scanclean.core.mean_shift import Kernel, Modes, Segments
 from scanclean.core.neighbors import NeighborIndex
+
+#: Median :func:`quadric_evidence` from which an unset order is 2 (:func:`default_order`).
+ORDER_TWO_EVIDENCE = 1.0
 
 
 @dataclass(frozen=True)
@@ -65,6 +76,67 @@ def offset_spread(points: Points, normals: Points, idx: NeighborIndex) -> float:
         np.ascontiguousarray(points), np.ascontiguousarray(normals), np.ascontiguousarray(idx)
     )
     return float(np.median(spread)) if len(spread) else 0.0
+
+
+def quadric_evidence(
+    points: Points, normals: Points, idx: NeighborIndex, kth_distance: Floats, spread: Floats
+) -> Floats:
+    """Evidence z² for curvature beyond a plane in every point's PCA neighbourhood.
+
+    The test of ``order=2`` (module docstring) on the unfiltered neighbourhood: z² = d² / v
+    with d = c₀ − m between the intercepts of a weighted quadric and a weighted plane
+    (constant) fit of the offsets along the PCA normal, and v its variance on a flat surface
+    (:func:`core._kernels.plane_quadric_evidence`). The weights are the filter's defaults
+    taken per point (σ1 half the point's k-th neighbour distance, σ2 twice its offset
+    spread), so that every point's value depends only on its own neighbourhood and a tiled
+    run computes exactly the untiled values. On a flat or densely sampled surface z² ~ χ²₁
+    (median 0.455); it grows with κ r² / σ.
+
+    Parameters
+    ----------
+    points : (n, 3) float64 ndarray
+    normals : (q, 3) float64 ndarray
+        PCA normals of the first q points.
+    idx : (q, k) int32 ndarray
+        Neighbours of the first q points (itself first).
+    kth_distance : (q,) float64 ndarray
+        Distance to the k-th neighbour (cloud units).
+    spread : (q,) float64 ndarray
+        Standard deviation of the offsets over each row (:func:`core._kernels.offset_std`).
+
+    Returns
+    -------
+    (q,) float64 ndarray
+        z² (dimensionless); NaN where the fit is degenerate or the offsets have no spread.
+    """
+    dv = plane_quadric_evidence(
+        np.ascontiguousarray(points),
+        np.ascontiguousarray(normals),
+        np.ascontiguousarray(idx),
+        np.ascontiguousarray(kth_distance, dtype=np.float64),
+        np.ascontiguousarray(spread, dtype=np.float64),
+    )
+    d, v = np.asarray(dv[:, 0], dtype=np.float64), np.asarray(dv[:, 1], dtype=np.float64)
+    z2: Floats = np.full(len(d), np.nan)
+    np.divide(d * d, v, out=z2, where=v > 0)
+    return z2
+
+
+def default_order(evidence: Floats) -> int:
+    """``small_scale.trilateral_order`` when null: 2 if the median of the finite
+    :func:`quadric_evidence` values reaches :data:`ORDER_TWO_EVIDENCE`, else 1.
+
+    A cloud-wide rule, because the per-point test is too noisy to decide alone (with
+    ``order=2`` everywhere, 30k-point synthetic shapes come out up to 25 % worse). Measured
+    medians (``bench.sampled`` protocol, and ``bench.quality``'s cases at 30k points): 0.26–0.45
+    on the flat and thin meshes at 10K (woody, alligator), where order 2 hurts; 0.44–0.94 on
+    the 30k-point synthetic shapes and 0.23–0.84 on every mesh at 50K, where it hurts or
+    does not pay; 1.0–2.3 on the curved meshes at 10K and 1 % noise, 10.9–17.4 on raw range
+    scans of the bunny, where it helps (mean distance 1.3–5.5 % lower). Between 0.66 and 0.96
+    (beetle, cow and teapot at 10K) it helped a little and the rule forgoes it.
+    """
+    finite = evidence[np.isfinite(evidence)]
+    return 2 if len(finite) and float(np.median(finite)) >= ORDER_TWO_EVIDENCE else 1
 
 
 def trilateral_filter(
@@ -107,8 +179,7 @@ def trilateral_filter(
     """
     if order not in (1, 2):
         raise ValueError(f"order must be 1 or 2, not {order!r}")
-    shift_kernel = trilateral_shift if order == 1 else trilateral_quadric_shift
-    shift = shift_kernel(
+    args = (
         np.ascontiguousarray(points),
         np.ascontiguousarray(modes.normals),
         np.ascontiguousarray(modes.curvature),
@@ -121,5 +192,12 @@ def trilateral_filter(
         float(curvature_bandwidth),
         kernel == "gaussian",
     )
+    if order == 1:
+        shift = trilateral_shift(*args)
+    else:
+        mean, d, v = trilateral_quadric_terms(*args).T
+        # Positive-part James–Stein: m + max(0, 1 − 1/z²) d with z² = d² / v.
+        shrink = np.where(d * d > v, 1.0 - v / np.maximum(d * d, np.finfo(float).tiny), 0.0)
+        shift = mean + shrink * d
     out = points + shift[:, None] * modes.normals
     return out, shift

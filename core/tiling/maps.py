@@ -27,6 +27,7 @@ from scanclean.core.pipeline import (
     denoise_after_stage_one,
 )
 from scanclean.core.tiling._common import _ms
+from scanclean.core.trilateral import quadric_evidence
 
 #: Lowest threshold stage 1's count test can have (core.large_scale: max(2, ...)): a tile maps
 #: every point with at least this many neighbours, whatever the cloud-wide threshold.
@@ -58,12 +59,14 @@ class StageOneTile:
 @dataclass(frozen=True)
 class WidthStatistics:
     """Per-point statistics of :func:`core.defaults.widths_from_statistics` for ``m`` owned
-    points (:func:`width_statistics_tile`): the k-th neighbour distance, the PCA curvature
-    and the offset spread, each (m,) float64."""
+    points (:func:`width_statistics_tile`): the k-th neighbour distance, the PCA curvature,
+    the offset spread and the quadric evidence (:func:`core.trilateral.quadric_evidence`),
+    each (m,) float64."""
 
     kth_distance: Floats
     curvature: Floats
     offset_spread: Floats
+    quadric_evidence: Floats
 
 
 @dataclass(frozen=True)
@@ -164,7 +167,9 @@ def width_statistics_tile(points: npt.ArrayLike, n_owned: int, k: int) -> WidthS
     dist, idx = knn(build_tree(work), work[:n_owned], k)
     frames = local_frames(work, idx)
     spread = offset_std_per_point(work, frames.normals, idx)
-    return WidthStatistics(dist[:, -1].copy(), np.asarray(frames.curvature), spread)
+    kth = dist[:, -1].copy()
+    evidence = quadric_evidence(work, frames.normals, idx, kth, spread)
+    return WidthStatistics(kth, np.asarray(frames.curvature), spread, evidence)
 
 
 def stage_two_tile(

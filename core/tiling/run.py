@@ -191,11 +191,12 @@ def run_tiles(
     start = time.perf_counter()
     assert ss.k is not None
     needed = [ss.spatial_bandwidth, ss.curvature_bandwidth, ss.sigma_spatial,
-              ss.sigma_offset, ss.sigma_curvature, ss.typical_curvature]  # fmt: skip
+              ss.sigma_offset, ss.sigma_curvature, ss.typical_curvature,
+              ss.trilateral_order]  # fmt: skip
     if any(value is None for value in needed):
         report("small_scale", 0.0)
         total = sum(len(t.owned) for t in tiles)
-        kth, curvature, spread = np.empty(total), np.empty(total), np.empty(total)
+        kth, curvature, spread, evidence = (np.empty(total) for _ in range(4))
         done = map_tiles(
             width_statistics_tile,
             (mapped[np.concatenate([t.owned, w])] for t, w in zip(tiles, widths, strict=True)),
@@ -207,11 +208,12 @@ def run_tiles(
             rows = slice(at, at + len(tile.owned))
             kth[rows], curvature[rows] = stat.kth_distance, stat.curvature
             spread[rows] = stat.offset_spread
+            evidence[rows] = stat.quadric_evidence
             at += len(tile.owned)
             report("small_scale", 0.1 * i / n_tiles)
-        ss = widths_from_statistics(ss, params.scale, kth, curvature, spread)
+        ss = widths_from_statistics(ss, params.scale, kth, curvature, spread, evidence)
         params = params.model_copy(update={"small_scale": ss})
-        del kth, curvature, spread
+        del kth, curvature, spread, evidence
     timings["widths"] = _ms(start)
     del widths
 

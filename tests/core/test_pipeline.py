@@ -279,6 +279,28 @@ def test_the_quadric_filter_keeps_a_sparse_sphere_from_shrinking(rng: np.random.
     assert abs(shrink[2]) < 0.7 * shrink[1], shrink
 
 
+@pytest.mark.parametrize(
+    ("surface", "n_points", "noise", "order"),
+    [("sphere", 1500, 0.002, 2), ("torus", 5000, 0.005, 2), ("plane", 5000, 0.01, 1),
+     ("sphere", 20000, 0.01, 1)],
+)  # fmt: skip
+def test_a_null_trilateral_order_is_chosen_from_the_cloud(
+    rng: np.random.Generator, surface: SurfaceName, n_points: int, noise: float, order: int
+) -> None:
+    # Sparse for its curvature (median quadric evidence 4-95 on these draws) -> 2; a noisy
+    # plane and a dense noisy sphere (0.47-0.61) -> 1. The result reports the choice and is
+    # the run with that order given explicitly.
+    scan = make_scan(surface, n_points, noise=noise, rng=rng)
+    auto = denoise(
+        scan.points, DenoiseParams.model_validate({"small_scale": {"trilateral_order": None}})
+    )
+    assert auto.params.small_scale.trilateral_order == order
+    given = denoise(
+        scan.points, DenoiseParams.model_validate({"small_scale": {"trilateral_order": order}})
+    )
+    np.testing.assert_array_equal(auto.points, given.points)
+
+
 @pytest.mark.parametrize("surface", ["plane", "sphere"])
 @pytest.mark.parametrize("noise", [0.005, 0.01])
 def test_noise_along_the_normal_is_reduced(

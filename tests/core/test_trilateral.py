@@ -5,10 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from scanclean.core._kernels import offset_std
 from scanclean.core.features import local_frames
 from scanclean.core.mean_shift import Modes, cluster_modes, mean_shift
 from scanclean.core.neighbors import build_tree, knn
-from scanclean.core.trilateral import TrilateralWidths, offset_spread, trilateral_filter
+from scanclean.core.trilateral import (
+    ORDER_TWO_EVIDENCE,
+    TrilateralWidths,
+    default_order,
+    offset_spread,
+    quadric_evidence,
+    trilateral_filter,
+)
 
 K = 24
 
@@ -151,3 +159,36 @@ def test_order_2_falls_back_to_the_mean_when_the_fit_is_underdetermined(
 def test_an_unknown_order_is_refused(rng: np.random.Generator) -> None:
     with pytest.raises(ValueError, match="order must be 1 or 2"):
         _filter(_noisy_plane(rng, 200, 0.01), order=3)
+
+
+def _evidence(points: np.ndarray, k: int = 32) -> np.ndarray:
+    dist, idx = knn(build_tree(points), points, k)
+    frames = local_frames(points, idx)
+    spread = offset_std(points, frames.normals, idx)
+    return quadric_evidence(points, frames.normals, idx, dist[:, -1], spread)
+
+
+@pytest.mark.parametrize("sigma", [0.005, 0.01, 0.03])
+def test_quadric_evidence_is_small_on_a_noisy_plane(rng: np.random.Generator, sigma: float) -> None:
+    # Flat ground truth: d is noise, z² = d² / v of order 1 (χ²₁ has median 0.455; 0.47-0.57
+    # measured through the pipeline, after stage 1; ~0.2 on the raw cloud), so the rule says 1.
+    z2 = _evidence(_noisy_plane(rng, 6000, sigma))
+    assert np.isfinite(z2).mean() > 0.99
+    assert 0.05 < float(np.nanmedian(z2)) < 0.6 * ORDER_TWO_EVIDENCE
+    assert default_order(z2) == 1
+
+
+def test_quadric_evidence_is_large_on_a_sparse_sphere(rng: np.random.Generator) -> None:
+    # 1,500 points on a unit sphere, noise 0.2 % of the radius: each neighbourhood bends by
+    # far more than the noise (median z² ~ 90 through the pipeline).
+    z2 = _evidence(_sphere(rng, 1500, 0.002))
+    assert float(np.nanmedian(z2)) > 10 * ORDER_TWO_EVIDENCE
+    assert default_order(z2) == 2
+
+
+def test_quadric_evidence_is_undefined_without_spread_and_the_rule_ignores_it() -> None:
+    flat = np.column_stack([np.mgrid[0:20, 0:20].reshape(2, -1).T / 20.0, np.zeros(400)])
+    z2 = _evidence(flat)
+    assert np.isnan(z2).all()  # a perfect plane: no noise to measure against
+    assert default_order(z2) == 1
+    assert default_order(np.array([np.nan, 2.0, 3.0])) == 2
