@@ -128,12 +128,12 @@ def default_order(evidence: Floats) -> int:
 
     A cloud-wide rule, because the per-point test is too noisy to decide alone (with
     ``order=2`` everywhere, 30k-point synthetic shapes come out up to 25 % worse). Measured
-    medians (``bench.sampled`` protocol, and ``bench.quality``'s cases at 30k points): 0.26–0.45
-    on the flat and thin meshes at 10K (woody, alligator), where order 2 hurts; 0.44–0.94 on
-    the 30k-point synthetic shapes and 0.23–0.84 on every mesh at 50K, where it hurts or
-    does not pay; 1.0–2.3 on the curved meshes at 10K and 1 % noise, 10.9–17.4 on raw range
-    scans of the bunny, where it helps (mean distance 1.3–5.5 % lower). Between 0.66 and 0.96
-    (beetle, cow and teapot at 10K) it helped a little and the rule forgoes it.
+    medians (``bench.sampled`` protocol, and ``bench.quality``'s cases): 0.26–0.45 on the flat
+    and thin meshes at 10K (woody, alligator), where order 2 hurts; 0.24–0.94 on the 39
+    30k-point synthetic shapes and 0.23–0.84 on every mesh at 50K, where it hurts or does not
+    pay; 1.2–2.3 on 8 of the 12 meshes at 10K and 1 % noise and 10.2–17.4 on the 12 raw bunny
+    range scans, where it helps (bunny: mean distance 1.3–5.5 % lower). Between 0.66 and 0.96
+    (beetle, cow, teapot at 10K) it helped a little and the rule forgoes it.
     """
     finite = evidence[np.isfinite(evidence)]
     return 2 if len(finite) and float(np.median(finite)) >= ORDER_TWO_EVIDENCE else 1
