@@ -243,7 +243,9 @@ def denoise(
     stage_two_idx = None
     removed = np.zeros(len(work), dtype=bool)  # by the residual test, of stage 2's points
     if resolved.small_scale.enabled and len(work):
-        work, normals, segments, stage_two_idx, resolved = _stage_two(work, resolved, report)
+        work, normals, segments, stage_two_idx, resolved, reference = _stage_two(
+            work, resolved, report
+        )
     timings["small_scale"] = _ms(start) if resolved.small_scale.enabled else 0.0
 
     # 5. Residual test against the denoised surface (part of the large-scale stage).
@@ -256,7 +258,7 @@ def denoise(
         if stage_two_idx is not None:
             far, _, _ = surface_outliers(
                 original[kept],
-                work,
+                reference,
                 stage_two_idx,
                 threshold,
                 min_noise=floor,
@@ -372,7 +374,7 @@ def denoise_after_stage_one(
     # kd-tree order, as denoise (the neighbourhood gathers are then cache friendly).
     source = build_tree(mapped).indices.astype(np.int64)
     start_points, work = original[source], mapped[source]
-    work, normals, segments, idx, resolved = _stage_two(work, resolved, report)
+    work, normals, segments, idx, resolved, reference = _stage_two(work, resolved, report)
     timings = {"small_scale": _ms(clock)}
     far = np.zeros(len(work), dtype=bool)
     threshold = resolved.large_scale.residual_threshold
@@ -381,7 +383,7 @@ def denoise_after_stage_one(
         report("residual", 0.0)
         far, _, _ = surface_outliers(
             start_points,
-            work,
+            reference,
             idx,
             threshold,
             min_noise=_MIN_NOISE * resolved.scale.spacing,
@@ -502,8 +504,19 @@ def _stage_one(
 
 def _stage_two(
     points: Points, resolved: ResolvedParams, report: Progress
-) -> tuple[Points, Normals, npt.NDArray[np.int32], NeighborIndex, ResolvedParams]:
-    """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept."""
+) -> tuple[Points, Normals, npt.NDArray[np.int32], NeighborIndex, ResolvedParams, Points]:
+    """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept.
+
+    Returns the filtered points, their mode normals, segments, the neighbour graph, the
+    parameters with the widths resolved, and the surface the residual test judges against:
+    the last pass with its plane estimate (Eq. 8's mean offset) wherever ``order=2`` moved
+    the points by the quadric's. The quadric fit follows each point's own noise more than
+    the mean does (six coefficients from the same ~k_eff weighted neighbours), so it shrinks
+    the residuals of well-weighted points, not of the down-weighted ones far off, and the
+    residual test's σ̂ with them: on a 5,000-point torus (0.5 % noise) σ̂/σ = 0.83–0.87
+    against 0.97–1.00 with order 1, and the test deleted points 1.6–2.5 σ off (surface loss
+    0.44–0.86 % against 0.30–0.50 %; 0.36–0.68 % judged against the plane estimate).
+    """
     ss: SmallScaleParams = resolved.small_scale
     assert ss.k is not None
     if len(points) < ss.k + 1:
@@ -562,7 +575,7 @@ def _stage_two(
         assert ss.trilateral_order is not None
         widths = TrilateralWidths(ss.sigma_spatial, ss.sigma_offset, ss.sigma_curvature)
         report("small_scale", step * (p + 0.75))
-        filtered, _ = trilateral_filter(
+        filtered, _, plane = trilateral_filter(
             points,
             modes,
             segments,
@@ -574,10 +587,17 @@ def _stage_two(
             order=ss.trilateral_order,
         )
         # Degenerate neighbourhoods (collinear, coincident) stay where they are.
+        reference = points  # order 2: the plane estimate's positions (see the docstring)
+        if ss.trilateral_order == 2:
+            plane_points = points + plane[:, None] * modes.normals
+            reference = np.where(frames.valid[:, None], plane_points, points)
         points = np.where(frames.valid[:, None], filtered, points)
+        if ss.trilateral_order == 1:
+            reference = points
         normals = modes.normals
         report("small_scale", step * (p + 1))
-    return points, normals, segments, idx, resolved.model_copy(update={"small_scale": ss})
+    resolved = resolved.model_copy(update={"small_scale": ss})
+    return points, normals, segments, idx, resolved, reference
 
 
 def _final_normals(

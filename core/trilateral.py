@@ -150,7 +150,7 @@ def trilateral_filter(
     curvature_bandwidth: float,
     kernel: Kernel = "gaussian",
     order: int = 1,
-) -> tuple[Points, Floats]:
+) -> tuple[Points, Floats, Floats]:
     """Move every point along its filtered normal (Eq. 8).
 
     Parameters
@@ -176,6 +176,8 @@ def trilateral_filter(
         Filtered positions.
     displacement : (n,) float64 ndarray
         Signed move w_i along n_i (cloud units).
+    plane_displacement : (n,) float64 ndarray
+        The order-1 move (Eq. 8's weighted mean offset); ``displacement`` itself at order 1.
     """
     if order not in (1, 2):
         raise ValueError(f"order must be 1 or 2, not {order!r}")
@@ -194,10 +196,11 @@ def trilateral_filter(
     )
     if order == 1:
         shift = trilateral_shift(*args)
+        mean = shift
     else:
         mean, d, v = trilateral_quadric_terms(*args).T
         # Positive-part James–Stein: m + max(0, 1 − 1/z²) d with z² = d² / v.
         shrink = np.where(d * d > v, 1.0 - v / np.maximum(d * d, np.finfo(float).tiny), 0.0)
         shift = mean + shrink * d
     out = points + shift[:, None] * modes.normals
-    return out, shift
+    return out, shift, mean

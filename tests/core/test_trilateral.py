@@ -43,7 +43,7 @@ def _filter(
         offset=max(2 * offset_spread(points, frames.normals, idx), 1e-9 * h_s),
         curvature=max(float(np.std(frames.curvature)), 0.01),
     )
-    out, shift = trilateral_filter(
+    out, shift, _ = trilateral_filter(
         points, modes, segments, idx, widths, normal_bandwidth=0.5, curvature_bandwidth=h_k,
         order=order,
     )  # fmt: skip
