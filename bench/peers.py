@@ -31,7 +31,7 @@ peer's own structure (Open3D's ``PointCloud``, CGAL's ``Point_set_3``), reported
 ``scanclean``             ``core.denoise(points, DenoiseParams())``
 ``scanclean-paper``       ``core.denoise(points, DenoiseParams.paper())``: the paper's settings
 ``scanclean-quadric``     the defaults with ``small_scale.trilateral_order = 2`` (core.trilateral)
-``scanclean-auto``        the defaults with ``small_scale.trilateral_order = null`` (per cloud)
+``scanclean-order1``      the defaults with ``small_scale.trilateral_order = 1`` (Eq. 8 alone)
 ========================  ========================================================================
 """
 
@@ -234,17 +234,18 @@ def scanclean(
     *,
     paper: bool = False,
     quadric: bool = False,
-    auto_order: bool = False,
+    plane: bool = False,
     view: Normals | None = None,
     outliers: bool = True,
 ) -> MethodOutput:
     """``core.denoise`` with the default parameters, the paper's literal ones, or the
-    defaults with ``small_scale.trilateral_order = 2`` or null (chosen from the cloud)."""
+    defaults with ``small_scale.trilateral_order`` forced to 2 (``quadric``) or 1 (``plane``)
+    instead of chosen from the cloud."""
     from scanclean.core import DenoiseParams, denoise
 
     params = DenoiseParams.paper() if paper else DenoiseParams()
-    if quadric or auto_order:
-        small = params.small_scale.model_copy(update={"trilateral_order": 2 if quadric else None})
+    if quadric or plane:
+        small = params.small_scale.model_copy(update={"trilateral_order": 2 if quadric else 1})
         params = params.model_copy(update={"small_scale": small})
     result = denoise(points, params)
     timings = {key: float(value) for key, value in result.timings_ms.items()}
@@ -263,7 +264,7 @@ METHODS: dict[str, Method] = {
     "scanclean": scanclean,
     "scanclean-paper": partial(scanclean, paper=True),
     "scanclean-quadric": partial(scanclean, quadric=True),
-    "scanclean-auto": partial(scanclean, auto_order=True),
+    "scanclean-order1": partial(scanclean, plane=True),
 }
 
 

@@ -63,7 +63,7 @@ SAMPLED_METHODS: dict[str, Method] = {
     "scanclean": METHODS["scanclean"],
     "scanclean-paper": METHODS["scanclean-paper"],
     "scanclean-quadric": METHODS["scanclean-quadric"],
-    "scanclean-auto": METHODS["scanclean-auto"],
+    "scanclean-order1": METHODS["scanclean-order1"],
     "cgal-jet-k24": partial(cgal_jet, k=24),
     "cgal-jet-k24x2": partial(cgal_jet, k=24, iterations=2),
     "cgal-jet-k24x3": partial(cgal_jet, k=24, iterations=3),

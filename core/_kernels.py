@@ -831,13 +831,15 @@ def _quadric_evidence(design, offset, weight, k, mean, den, den2, buf):  # type:
     """(d, v) of one neighbourhood: d = c₀ − m between the intercept c₀ of the weighted
     least-squares quadric fit and the weighted mean m, and v = var(d) on a flat surface.
 
-    ``design`` (k, 6) holds the rows (1, u, v, u², uv, v²), ``offset`` (k,) the offsets h and
+    ``design`` (k, 6) holds the rows (1, u, v) in any tangent frame (the rest is filled here,
+    :func:`_principal_design`), ``offset`` (k,) the offsets h and
     ``weight`` (k,) the weights w; ``mean`` = Σ w h / Σ w, ``den`` = Σ w, ``den2`` = Σ w².
     ``buf`` is (3, 6, 6) scratch. m is the efficient estimate on a flat surface, so
     var(d) = var(c₀) − var(m) there (Hausman 1978); both use the quadric fit's weighted
     residual variance, with Kish's effective count den²/den2 for its degrees of freedom.
     A degenerate fit (too few or too collinear samples) gives (0, 0).
     """
+    _principal_design(design, weight, k)
     gram, chol = buf[0], buf[1]
     rhs, coef, unit, a = buf[2, 0], buf[2, 1], buf[2, 2], buf[2, 3]
     gram[:] = 0.0
@@ -883,12 +885,39 @@ def _tangent_frame(nx, ny, nz):  # type: ignore[no-untyped-def]
 
 @njit(cache=True, inline="always")
 def _design_row(row, dx, dy, dz, frame, inv_unit):  # type: ignore[no-untyped-def]
-    """Fill ``row`` (6,) with (1, u, v, u², uv, v²) of the displacement (dx, dy, dz) in the
-    tangent ``frame`` of :func:`_tangent_frame`, in units of 1 / ``inv_unit``."""
+    """Fill ``row[:3]`` with (1, u, v) of the displacement (dx, dy, dz) in the tangent
+    ``frame`` of :func:`_tangent_frame`, in units of 1 / ``inv_unit`` (the quadratic
+    columns are :func:`_quadric_evidence`'s)."""
     t1x, t1y, t1z, t2x, t2y, t2z = frame
-    u = (dx * t1x + dy * t1y + dz * t1z) * inv_unit
-    v = (dx * t2x + dy * t2y + dz * t2z) * inv_unit
-    row[0], row[1], row[2], row[3], row[4], row[5] = 1.0, u, v, u * u, u * v, v * v
+    row[0] = 1.0
+    row[1] = (dx * t1x + dy * t1y + dz * t1z) * inv_unit
+    row[2] = (dx * t2x + dy * t2y + dz * t2z) * inv_unit
+
+
+@njit(cache=True, inline="always")
+def _principal_design(design, weight, k):  # type: ignore[no-untyped-def]
+    """Turn the (u, v) columns of ``design`` to the principal axes of their weighted scatter
+    (u along the major one) and fill the quadratic columns (u², uv, v²).
+
+    The fit does not depend on the tangent frame, but the Cholesky pivots that decide
+    whether it is degenerate do; in the principal frame they are the same for any rotation
+    of the cloud (an axis turned by π flips signs only, which leaves the pivots as they are).
+    """
+    suu = 0.0
+    suv = 0.0
+    svv = 0.0
+    for t in range(k):
+        w, u, v = weight[t], design[t, 1], design[t, 2]
+        suu += w * u * u
+        suv += w * u * v
+        svv += w * v * v
+    angle = 0.5 * math.atan2(2.0 * suv, suu - svv)
+    c, s = math.cos(angle), math.sin(angle)
+    for t in range(k):
+        u, v = design[t, 1], design[t, 2]
+        u, v = c * u + s * v, c * v - s * u
+        design[t, 1], design[t, 2] = u, v
+        design[t, 3], design[t, 4], design[t, 5] = u * u, u * v, v * v
 
 
 #: Rows per parallel task of the quadric kernels (their scratch is allocated once per task).

@@ -194,20 +194,17 @@ class SmallScaleParams(_Model):
         None, ge=1e-6, le=1, description="σ3: curvature-difference kernel. Unset: max(std κ, 0.01)."
     )
     trilateral_order: int | None = Field(
-        1,
+        None,
         ge=1,
         le=2,
         description="How the trilateral filter moves a point along its normal: 1, by the "
         "weighted mean of its neighbours' offsets (Eq. 8); 2, by that mean corrected towards "
         "a quadric fitted with the same weights, as far as the fit shows curvature above the "
-        "noise (core.trilateral); null, chosen from the cloud: 2 when the median evidence "
-        "z² for a quadric over a plane in the first pass's PCA neighbourhoods is at least 1 "
-        "(sparse for its curvature), else 1. 2 keeps sparse clouds of curved shapes from "
-        "shrinking (bench.sampled, 10K points: mean P2M 0.572 -> 0.466 at 1 % noise) but "
-        "adds noise on dense or flat ones (bench.quality: 30k-point synthetic shapes up to "
-        "25 % worse); null keeps most of the gain without those losses, but on sparse "
-        "curved clouds the residual test then deletes more of the surface (a 5,000-point "
-        "torus: 0.44 -> 0.70 %), so 1 stays the default.",
+        "noise (core.trilateral). Unset: 2 when the cloud is sparse for its curvature (the "
+        "median evidence z² for a quadric over a plane in the PCA neighbourhoods of stage "
+        "1's output is at least 1), else 1. Order 2 keeps sparse clouds of curved shapes "
+        "from shrinking (bench.sampled, raw range scans in bench.quality) but adds noise on "
+        "dense or flat ones, which the rule leaves at 1.",
     )
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
@@ -314,7 +311,8 @@ class DenoiseParams(_Model):
         """The settings of Ni, Gu & Wang (2014) taken literally.
 
         k = 12 neighbours, ``size`` = 6, hard mapping to the cluster centre itself,
-        standard-width windows, no noise-adaptive growth and no residual test.
+        standard-width windows, no noise-adaptive growth, no residual test and Eq. (8)'s
+        first-order filter.
         """
         return cls(
             large_scale=LargeScaleParams(
@@ -325,7 +323,7 @@ class DenoiseParams(_Model):
                 noise_radius_factor=0,
                 residual_threshold=None,
             ),
-            small_scale=SmallScaleParams(k=12, passes=1),
+            small_scale=SmallScaleParams(k=12, passes=1, trilateral_order=1),
         )
 
 

@@ -24,9 +24,8 @@ weights), whose intercept c₀ is unbiased but noisier; the move is the mean m s
 c₀ by the evidence that they differ: m + max(0, 1 − 1/z²)(c₀ − m), z² the Hausman statistic
 (:func:`core._kernels.trilateral_quadric_terms`; positive-part James–Stein). Measured: sparse
 mesh samples gain (``bench.sampled``), dense synthetic shapes lose (``bench.quality``).
-``trilateral_order = null`` makes the choice once per cloud from the same test on the first
-pass's PCA neighbourhoods (:func:`quadric_evidence`, :func:`default_order`); order 1 stays the
-default because with order 2 the residual test deletes more of a sparse curved surface.
+By default (``trilateral_order`` unset) the choice is made once per cloud, from the same test
+on the PCA neighbourhoods of stage 1's output (:func:`quadric_evidence`, :func:`default_order`).
 """
 
 from __future__ import annotations
@@ -123,7 +122,7 @@ def quadric_evidence(
 
 
 def default_order(evidence: Floats) -> int:
-    """``small_scale.trilateral_order`` when null: 2 if the median of the finite
+    """``small_scale.trilateral_order`` when unset: 2 if the median of the finite
     :func:`quadric_evidence` values reaches :data:`ORDER_TWO_EVIDENCE`, else 1.
 
     A cloud-wide rule, because the per-point test is too noisy to decide alone (with

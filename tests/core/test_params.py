@@ -119,6 +119,7 @@ def test_paper_values() -> None:
     assert p.large_scale.noise_radius_factor == 0  # no noise-adaptive growth
     assert p.large_scale.residual_threshold is None  # no extra residual test
     assert p.small_scale.passes == 1
+    assert p.small_scale.trilateral_order == 1  # Eq. (8): the weighted mean offset
     assert p != DenoiseParams()
 
 

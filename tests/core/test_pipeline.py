@@ -284,16 +284,14 @@ def test_the_quadric_filter_keeps_a_sparse_sphere_from_shrinking(rng: np.random.
     [("sphere", 1500, 0.002, 2), ("torus", 5000, 0.005, 2), ("plane", 5000, 0.01, 1),
      ("sphere", 20000, 0.01, 1)],
 )  # fmt: skip
-def test_a_null_trilateral_order_is_chosen_from_the_cloud(
+def test_the_default_trilateral_order_is_chosen_from_the_cloud(
     rng: np.random.Generator, surface: SurfaceName, n_points: int, noise: float, order: int
 ) -> None:
     # Sparse for its curvature (median quadric evidence 4-95 on these draws) -> 2; a noisy
     # plane and a dense noisy sphere (0.47-0.61) -> 1. The result reports the choice and is
     # the run with that order given explicitly.
     scan = make_scan(surface, n_points, noise=noise, rng=rng)
-    auto = denoise(
-        scan.points, DenoiseParams.model_validate({"small_scale": {"trilateral_order": None}})
-    )
+    auto = denoise(scan.points)
     assert auto.params.small_scale.trilateral_order == order
     given = denoise(
         scan.points, DenoiseParams.model_validate({"small_scale": {"trilateral_order": order}})

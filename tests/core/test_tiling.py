@@ -168,13 +168,12 @@ def test_everything_removed_in_tiles_is_an_empty_result(rng: np.random.Generator
     assert result.points.shape == (0, 3)
 
 
-def test_a_null_trilateral_order_is_the_whole_clouds_choice(rng: np.random.Generator) -> None:
+def test_the_default_trilateral_order_is_the_whole_clouds_choice(rng: np.random.Generator) -> None:
     # The evidence of core.trilateral.quadric_evidence is per point, so the tiles gather the
     # untiled values and the cloud-wide median picks the same order (2 on this sparse torus).
     scan = make_scan("torus", 12_000, noise=0.002, outliers=0.01, rng=rng)
-    params = DenoiseParams.model_validate({"small_scale": {"trilateral_order": None}})
-    tiled = denoise_tiled(scan.points, params, tile_points=3_000)
-    untiled = denoise(scan.points, params)
+    tiled = denoise_tiled(scan.points, tile_points=3_000)
+    untiled = denoise(scan.points)
     assert tiled.counts["tiles"] >= 4
     assert tiled.params.small_scale.trilateral_order == 2
     assert untiled.params.small_scale.trilateral_order == 2
