@@ -68,12 +68,15 @@ RUN --mount=type=bind,from=build,source=/wheels,target=/tmp/wheels \
     /opt/venv/bin/python -c "import scanclean.core, scanclean.service"
 
 USER 10001:10001
-# Denoise the bundled example once, as the service user: proves the installed CLI works
-# and compiles the numba kernels into NUMBA_CACHE_DIR, so the first request does not pay
-# for the compilation (about 20 s on 2 cores).
+# Denoise the bundled example as the service user, once with each trilateral order (the
+# default picks one per cloud): proves the installed CLI works and compiles the numba
+# kernels into NUMBA_CACHE_DIR, so the first request does not pay for the compilation
+# (about 20 s on 2 cores).
 RUN cd /tmp \
+ && echo '{"small_scale": {"trilateral_order": 2}}' > /tmp/order-2.json \
  && scanclean denoise --example -o /tmp/warm-up.ply --quiet \
- && rm -f /tmp/warm-up.ply
+ && scanclean denoise --example --params /tmp/order-2.json -o /tmp/warm-up.ply --quiet \
+ && rm -f /tmp/warm-up.ply /tmp/order-2.json
 
 WORKDIR /data
 VOLUME ["/data"]

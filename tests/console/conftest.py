@@ -42,12 +42,14 @@ def compiled_kernels() -> None:
     cores): the first job of a fresh checkout would spend its whole browser wait compiling."""
     import numpy as np
 
+    from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import denoise
     from scanclean.core.synthetic import make_scan
 
-    denoise(
-        make_scan("sphere", 2000, noise=0.005, outliers=0.01, rng=np.random.default_rng(0)).points
-    )
+    scan = make_scan("sphere", 2000, noise=0.005, outliers=0.01, rng=np.random.default_rng(0))
+    for order in (1, 2):  # both trilateral kernels (the default picks one per cloud)
+        params = DenoiseParams.model_validate({"small_scale": {"trilateral_order": order}})
+        denoise(scan.points, params)
 
 
 @pytest.fixture(scope="module")
