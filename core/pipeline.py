@@ -587,13 +587,11 @@ def _stage_two(
             order=ss.trilateral_order,
         )
         # Degenerate neighbourhoods (collinear, coincident) stay where they are.
-        reference = points  # order 2: the plane estimate's positions (see the docstring)
+        valid, before = frames.valid[:, None], points
+        points = np.where(valid, filtered, points)
+        reference = points  # the residual test's surface (see the docstring)
         if ss.trilateral_order == 2:
-            plane_points = points + plane[:, None] * modes.normals
-            reference = np.where(frames.valid[:, None], plane_points, points)
-        points = np.where(frames.valid[:, None], filtered, points)
-        if ss.trilateral_order == 1:
-            reference = points
+            reference = np.where(valid, before + plane[:, None] * modes.normals, before)
         normals = modes.normals
         report("small_scale", step * (p + 1))
     resolved = resolved.model_copy(update={"small_scale": ss})

@@ -88,8 +88,10 @@ def quadric_evidence(
     (:func:`core._kernels.plane_quadric_evidence`). The weights are the filter's defaults
     taken per point (σ1 half the point's k-th neighbour distance, σ2 twice its offset
     spread), so that every point's value depends only on its own neighbourhood and a tiled
-    run computes exactly the untiled values. On a flat or densely sampled surface z² ~ χ²₁
-    (median 0.455); it grows with κ r² / σ.
+    run computes exactly the untiled values. It grows with κ r² / σ. On flat ground truth its
+    median is below 1 but not χ²₁'s 0.455: 0.2 on raw noisy planes, 0.47–0.57 on noisy planes
+    after stage 1, 0.24–0.29 on the 2 %-noise synthetic shapes of ``bench.quality`` (the
+    offset Gaussian down-weights large offsets, which v does not model).
 
     Parameters
     ----------
@@ -131,8 +133,11 @@ def default_order(evidence: Floats) -> int:
     and thin meshes at 10K (woody, alligator), where order 2 hurts; 0.24–0.94 on the 39
     30k-point synthetic shapes and 0.23–0.84 on every mesh at 50K, where it hurts or does not
     pay; 1.2–2.3 on 8 of the 12 meshes at 10K and 1 % noise and 10.2–17.4 on the 12 raw bunny
-    range scans, where it helps (bunny: mean distance 1.3–5.5 % lower). Between 0.66 and 0.96
-    (beetle, cow, teapot at 10K) it helped a little and the rule forgoes it.
+    range scans, where it helps (bunny: mean distance 1.2–4.8 % lower). Between 0.66 and 0.96
+    (beetle, cow, teapot at 10K) it helped a little and the rule forgoes it, and so it does at
+    10K and 3 % noise, where order 2 would lower the mean P2M from 3.07 to 2.21 but the medians
+    are 0.27–1.2: the null level falls with the noise (above), so a rule calibrated against it
+    would be the next step.
     """
     finite = evidence[np.isfinite(evidence)]
     return 2 if len(finite) and float(np.median(finite)) >= ORDER_TWO_EVIDENCE else 1
