@@ -536,7 +536,7 @@ def _stage_two(
     assert ss.passes is not None  # filled by resolve_params
     # Each pass is a 1/passes share of the stage: neighbours (first pass) and normals, mean
     # shift, segmentation and the filter at roughly their share of the time.
-    step = 1.0 / ss.passes
+    step, last = 1.0 / ss.passes, ss.passes - 1
     for p in range(ss.passes):
         report("small_scale", step * (p + 0.05))
         frames = local_frames(points, idx)
@@ -589,8 +589,8 @@ def _stage_two(
         # Degenerate neighbourhoods (collinear, coincident) stay where they are.
         valid, before = frames.valid[:, None], points
         points = np.where(valid, filtered, points)
-        reference = points  # the residual test's surface (see the docstring)
-        if ss.trilateral_order == 2:
+        reference = points  # the residual test's surface (see the docstring): the last pass's
+        if ss.trilateral_order == 2 and p == last:
             reference = np.where(valid, before + plane[:, None] * modes.normals, before)
         normals = modes.normals
         report("small_scale", step * (p + 1))
