@@ -35,6 +35,7 @@ from scanclean.core import _kernels, pipeline
 from scanclean.core import mean_shift as mean_shift_module
 from scanclean.core import trilateral as trilateral_module
 from scanclean.core.mean_shift import Modes, cluster_modes
+from scanclean.core.params import DenoiseParams, SmallScaleParams
 
 
 @njit(parallel=True, cache=True)
@@ -194,18 +195,24 @@ def record(size: int, seed: int = 0) -> dict[str, dict[str, Any]]:
             calls["tri"] = dict(zip(_TRI_ARGS, args, strict=True))
             raise _RecordedError
 
-        saved = (mean_shift_module.mean_shift_modes, pipeline.cluster_modes,
-                 trilateral_module.trilateral_shift)  # fmt: skip
-        mean_shift_module.mean_shift_modes = ms
-        pipeline.cluster_modes = cluster
-        trilateral_module.trilateral_shift = tri
+        # setattr, not assignment: the kernels are numba dispatchers and mypy types them so.
+        patches: dict[tuple[Any, str], Callable[..., Any]] = {
+            (mean_shift_module, "mean_shift_modes"): ms,
+            (pipeline, "cluster_modes"): cluster,
+            (trilateral_module, "trilateral_shift"): tri,
+        }
+        saved = {target: getattr(*target) for target in patches}
+        for (module, name), stand_in in patches.items():
+            setattr(module, name, stand_in)
+        # Order 1: the default picks order 2 on some clouds, which calls the quadric kernel.
+        order_one = DenoiseParams(small_scale=SmallScaleParams(trilateral_order=1))
         try:
-            pipeline.denoise(np.load(input_path(size, seed)))
+            pipeline.denoise(np.load(input_path(size, seed)), order_one)
         except _RecordedError:
             pass
         finally:
-            (mean_shift_module.mean_shift_modes, pipeline.cluster_modes,
-             trilateral_module.trilateral_shift) = saved  # fmt: skip
+            for (module, name), original in saved.items():
+                setattr(module, name, original)
         flat = {f"{call}.{name}": np.asarray(value if value is not None else np.nan)
                 for call, args in calls.items() for name, value in args.items()}  # fmt: skip
         CACHE.mkdir(parents=True, exist_ok=True)

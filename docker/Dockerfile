@@ -71,7 +71,7 @@ USER 10001:10001
 # Denoise the bundled example as the service user, once with each trilateral order (the
 # default picks one per cloud): proves the installed CLI works and compiles the numba
 # kernels into NUMBA_CACHE_DIR, so the first request does not pay for the compilation
-# (about 20 s on 2 cores).
+# (54 s on 2 cores, measured 2026-12-22; see the README).
 RUN cd /tmp \
  && echo '{"small_scale": {"trilateral_order": 2}}' > /tmp/order-2.json \
  && scanclean denoise --example -o /tmp/warm-up.ply --quiet \
