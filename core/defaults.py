@@ -40,6 +40,10 @@ _THIN = 5.0
 #: Share of a neighbourhood off the point's own side from which it counts as holding a facing
 #: sheet (see measure_scale).
 _FACING = 0.15
+#: Default support radius of the residual test, in median k-th neighbour distances: a sheet's
+#: edge (half a neighbourhood, about √2 as far) stays within it; stray points around a surface
+#: at 2 % noise and 30 % outliers lie beyond it (bench.quality, issue 9 §4).
+SUPPORT_FACTOR = 1.5
 
 
 def _no_spacing(points: Points) -> DegenerateInputError:
@@ -264,8 +268,9 @@ def widths_from_statistics(
     """
     update: dict[str, float] = {}
     h_s = ss.spatial_bandwidth
+    median_kth = float(np.median(kth_distance))
     if h_s is None:
-        h_s = ss.spatial_bandwidth_factor * max(float(np.median(kth_distance)), scale.spacing)
+        h_s = ss.spatial_bandwidth_factor * max(median_kth, scale.spacing)
         update["spatial_bandwidth"] = h_s
     spread = float(np.std(curvature))
     if ss.curvature_bandwidth is None:
@@ -274,6 +279,8 @@ def widths_from_statistics(
         update["typical_curvature"] = float(np.median(curvature)) if len(curvature) else 0.0
     if ss.sigma_spatial is None:
         update["sigma_spatial"] = h_s / 2.0
+    if ss.support_radius is None:
+        update["support_radius"] = SUPPORT_FACTOR * max(median_kth, scale.spacing)
     if ss.sigma_offset is None:
         # Twice the typical offset spread, so inliers of the local surface all count and only
         # the far side of a crease is cut off; floor for a perfect plane.

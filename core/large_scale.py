@@ -14,6 +14,13 @@ sphere's own mean, which is pulled towards ``p``) and deletes points whose offse
 (between once and four times their spread over the whole cloud: real scans are noisier in some
 parts than in others).
 
+Among many stray points at high noise (2 % noise, 30 % outliers) the stray points around a
+point outnumber the surface in its neighbourhood, and stage 2 smooths them into a local sheet
+of their own, off which the point lies by little. So only *supporting* points define the
+surface (:func:`surface_support`): those whose neighbourhood after stage 1 is about as dense
+as the cloud's or is flat. A stray point then meets the real surface's plane or, with no
+supporting point near, no plane at all.
+
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
 widens to ``radius_factor`` local spacings (``adaptive_radius``).
 """
@@ -47,6 +54,10 @@ _LOCAL = 8
 #: scatter has about 1/3, a noisy plane well under 0.1).
 _LOCAL_PCA = SPHERE_CAP - 1
 _FLAT = (0.07, 0.13)
+#: Surface variation below which a neighbourhood supports the surface however sparse it is
+#: (the middle of the _FLAT ramp): a sparse flat part of a scan is surface, a sparse
+#: volumetric scatter is not.
+_FLAT_SUPPORT = 0.5 * (_FLAT[0] + _FLAT[1])
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
 #: Mean absolute deviation → σ for a Gaussian (√(π/2)).
@@ -231,6 +242,35 @@ def _flatness(points: Points, idx: NeighborIndex) -> tuple[Floats, Floats]:
     return frames.curvature, offset
 
 
+def surface_support(kth_distance: Floats, curvature: Floats, radius: float) -> Mask:
+    """Points that may define the surface of the residual test.
+
+    Parameters
+    ----------
+    kth_distance : (m,) float64 ndarray
+        Distance of every point to its k-th nearest neighbour after stage 1 (cloud units).
+    curvature : (m,) float64 ndarray
+        Surface variation λ0 / (λ0 + λ1 + λ2) of the same neighbourhoods (Eq. 4).
+    radius : float
+        ``small_scale.support_radius`` (cloud units).
+
+    Returns
+    -------
+    (m,) bool ndarray
+        Within ``radius`` (about as dense as the cloud) or flat (a piece of surface however
+        sparse: the sparse parts of a real scan, whose density varies several-fold).
+
+    Notes
+    -----
+    On ``bench.quality``'s four shapes at 2 % noise with 30 % outliers this raised the
+    recall of far outliers from 0.12-0.68 to 0.77-0.91 and cut the mean distance to the
+    surface by 32-49 %; on the twelve raw bunny cases the surface deleted changed by at most
+    0.003 percentage points. A cloud-wide density test instead (no flatness clause) deleted
+    3.3-5.7 % of those scans, whose density varies several-fold.
+    """
+    return np.asarray((kth_distance <= radius) | (curvature < _FLAT_SUPPORT))
+
+
 def surface_outliers(
     original: Points,
     surface: Points,
@@ -241,6 +281,7 @@ def surface_outliers(
     normals: Normals | None = None,
     normal_tolerance: float = 0.25,
     progress: Callable[[float], None] | None = None,
+    support: Mask | None = None,
 ) -> tuple[Mask, Floats, float]:
     """Points that lie too far off the denoised surface (the residual test).
 
@@ -271,6 +312,12 @@ def surface_outliers(
         See ``normals``.
     progress : callable(fraction), optional
         Called with 0.5 after the first of the two rounds and 1.0 at the end.
+    support : (m,) bool ndarray, optional
+        Rows that may define the planes (:func:`surface_support`; default: every usable
+        row). A row with fewer than three supporting neighbours (see ``normals``) gets no
+        residual in the first round and ``inf`` in the second: no surface is near it. The
+        noise level σ̂ is measured on every usable row with a residual: supporting rows sit
+        nearer the middle of the noise band than the others.
 
     Returns
     -------
@@ -283,8 +330,14 @@ def surface_outliers(
         Cloud-wide σ̂ = 1.4826 · median residual (cloud units).
     """
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
+    planes = ok if support is None else ok & support
     face = (normals, normal_tolerance) if normals is not None else None
-    residual, noise = _residuals(original, surface, idx, ok, min_noise, face)
+    # Without support every usable row defines planes, and a lonely row (fewer than three
+    # usable neighbours) counts as on the surface (residual 0), as it always has; with it,
+    # a row without supporting neighbours has no residual and does not count towards σ̂.
+    residual = _residuals(original, surface, idx, planes, face, 0.0 if support is None else np.nan)
+    noise = _noise(residual, ok, min_noise)
+    residual = np.where(np.isnan(residual), 0.0, residual)
     # The noise level where each point is: real scans are noisier in some parts than in others
     # (a stereo scan's depth noise grows with the square of the distance), so the cloud-wide
     # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
@@ -295,8 +348,8 @@ def surface_outliers(
     # Second round: only surface-like neighbours (residual within the limit) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
     # than three such neighbours has no surface near it.
-    surface_like = ok & (residual <= limit)
-    residual, _ = _residuals(original, surface, idx, surface_like, min_noise, face, np.inf)
+    surface_like = planes & (residual <= limit)
+    residual = _residuals(original, surface, idx, surface_like, face, np.inf)
     # The local noise level again, from the surface-like neighbours alone (their mean
     # residual, see _local_noise): among many stray points the first round's spread counts
     # them too and lets stray points 3-4 σ off the surface through (cube, 0.5 % noise, 30 %
@@ -332,17 +385,24 @@ def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> Floats:
     return local
 
 
+def _noise(residual: Floats, rows: Mask, min_noise: float) -> float:
+    """Cloud-wide σ̂ = 1.4826 · the median finite residual of ``rows``, floored at
+    ``min_noise``."""
+    finite = residual[rows & np.isfinite(residual)]
+    noise = _MAD_TO_SIGMA * float(np.median(finite)) if len(finite) else 0.0
+    return max(noise, min_noise)
+
+
 def _residuals(
     original: Points,
     surface: Points,
     idx: NeighborIndex,
     usable: Mask,
-    min_noise: float,
     face: tuple[Normals, float] | None,
-    lonely: float = 0.0,
-) -> tuple[Floats, float]:
-    """Offsets from the neighbours' plane (see :func:`surface_outliers`) and their σ̂; a row
-    with fewer than three usable neighbours gets ``lonely``."""
+    lonely: float,
+) -> Floats:
+    """Offsets from the usable neighbours' plane (see :func:`surface_outliers`); a row with
+    fewer than three usable neighbours gets ``lonely``."""
     if face is None:
         normals, tolerance, least = np.zeros((0, 3)), 0.0, 3
     else:
@@ -359,6 +419,4 @@ def _residuals(
         int(least),
         float(lonely),
     )
-    finite = residual[usable & np.isfinite(residual)]
-    noise = _MAD_TO_SIGMA * float(np.median(finite)) if len(finite) else 0.0
-    return residual, max(noise, min_noise)
+    return residual

@@ -206,6 +206,17 @@ class SmallScaleParams(_Model):
         "from shrinking (bench.sampled, raw range scans in bench.quality) but adds noise on "
         "dense or flat ones, which the rule leaves at 1.",
     )
+    support_radius: float | None = Field(
+        None,
+        gt=0,
+        description="Residual test (large_scale.residual_threshold): only points whose k-th "
+        "neighbour after stage 1 lies within this distance (absolute), or whose neighbourhood "
+        "is flat, define the surface the test measures offsets from; a point with too few "
+        "such neighbours has no surface near it and is deleted. A clump of stray points is "
+        "sparser than the surface and not flat, so it cannot vouch for itself. Unset: 1.5 · "
+        "(distance to the k-th neighbour, median), which keeps the edge of a sheet (about "
+        "1.4 times as far) and sparse flat parts of a scan.",
+    )
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
     )

@@ -50,7 +50,12 @@ from scanclean.core._types import Counts, Indices, Mask, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import crease_normals, local_frames, orient_outward
-from scanclean.core.large_scale import SPHERE_CAP, remove_large_scale_noise, surface_outliers
+from scanclean.core.large_scale import (
+    SPHERE_CAP,
+    remove_large_scale_noise,
+    surface_outliers,
+    surface_support,
+)
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn, self_knn
 from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
@@ -243,9 +248,9 @@ def denoise(
     stage_two_idx = None
     removed = np.zeros(len(work), dtype=bool)  # by the residual test, of stage 2's points
     if resolved.small_scale.enabled and len(work):
-        work, normals, segments, stage_two_idx, resolved, reference = _stage_two(
-            work, resolved, report
-        )
+        two = _stage_two(work, resolved, report)
+        work, normals, segments, resolved = two.points, two.normals, two.segments, two.resolved
+        stage_two_idx = two.idx
     timings["small_scale"] = _ms(start) if resolved.small_scale.enabled else 0.0
 
     # 5. Residual test against the denoised surface (part of the large-scale stage).
@@ -258,13 +263,14 @@ def denoise(
         if stage_two_idx is not None:
             far, _, _ = surface_outliers(
                 original[kept],
-                reference,
+                two.reference,
                 stage_two_idx,
                 threshold,
                 min_noise=floor,
                 normals=normals,
                 normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
                 progress=rounds,
+                support=two.support,
             )
         else:
             assert stage_one_idx is not None
@@ -374,7 +380,14 @@ def denoise_after_stage_one(
     # kd-tree order, as denoise (the neighbourhood gathers are then cache friendly).
     source = build_tree(mapped).indices.astype(np.int64)
     start_points, work = original[source], mapped[source]
-    work, normals, segments, idx, resolved, reference = _stage_two(work, resolved, report)
+    two = _stage_two(work, resolved, report)
+    work, normals, segments, idx, resolved = (
+        two.points,
+        two.normals,
+        two.segments,
+        two.idx,
+        two.resolved,
+    )
     timings = {"small_scale": _ms(clock)}
     far = np.zeros(len(work), dtype=bool)
     threshold = resolved.large_scale.residual_threshold
@@ -383,13 +396,14 @@ def denoise_after_stage_one(
         report("residual", 0.0)
         far, _, _ = surface_outliers(
             start_points,
-            reference,
+            two.reference,
             idx,
             threshold,
             min_noise=_MIN_NOISE * resolved.scale.spacing,
             normals=normals,
             normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
             progress=functools.partial(report, "residual"),
+            support=two.support,
         )
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
@@ -502,15 +516,28 @@ def _stage_one(
     return result.points, result.outlier, result.neighbors, resolved, result.neighbor_count
 
 
-def _stage_two(
-    points: Points, resolved: ResolvedParams, report: Progress
-) -> tuple[Points, Normals, npt.NDArray[np.int32], NeighborIndex, ResolvedParams, Points]:
+@dataclass(frozen=True)
+class _StageTwo:
+    """What :func:`_stage_two` returns for its ``m`` points (see there)."""
+
+    points: Points
+    normals: Normals
+    segments: npt.NDArray[np.int32]
+    idx: NeighborIndex
+    resolved: ResolvedParams
+    reference: Points
+    support: Mask
+
+
+def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _StageTwo:
     """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept.
 
     Returns the filtered points, their mode normals, segments, the neighbour graph, the
-    parameters with the widths resolved, and the surface the residual test judges against:
-    the last pass with its plane estimate (Eq. 8's mean offset) wherever ``order=2`` moved
-    the points by the quadric's. The quadric fit follows each point's own noise more than
+    parameters with the widths resolved, the surface the residual test judges against, and
+    the rows that support it (:func:`core.large_scale.surface_support`, from the first
+    pass's neighbourhoods, which are stage 1's output). The surface is the last pass with
+    its plane estimate (Eq. 8's mean offset) wherever ``order=2`` moved the points by the
+    quadric's. The quadric fit follows each point's own noise more than
     the mean does (six coefficients from the same ~k_eff weighted neighbours), so it shrinks
     the residuals of well-weighted points, not of the down-weighted ones far off, and the
     residual test's σ̂ with them: on a 5,000-point torus (0.5 % noise) σ̂/σ = 0.83–0.87
@@ -544,6 +571,8 @@ def _stage_two(
             ss = resolve_widths(
                 ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx
             )
+            assert ss.support_radius is not None
+            support = surface_support(dist[:, -1], frames.curvature, ss.support_radius)
         assert ss.spatial_bandwidth is not None
         assert ss.curvature_bandwidth is not None
         report("small_scale", step * (p + 0.15))
@@ -595,7 +624,7 @@ def _stage_two(
         normals = modes.normals
         report("small_scale", step * (p + 1))
     resolved = resolved.model_copy(update={"small_scale": ss})
-    return points, normals, segments, idx, resolved, reference
+    return _StageTwo(points, normals, segments, idx, resolved, reference, support)
 
 
 def _final_normals(

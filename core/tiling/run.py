@@ -192,7 +192,7 @@ def run_tiles(
     assert ss.k is not None
     needed = [ss.spatial_bandwidth, ss.curvature_bandwidth, ss.sigma_spatial,
               ss.sigma_offset, ss.sigma_curvature, ss.typical_curvature,
-              ss.trilateral_order]  # fmt: skip
+              ss.trilateral_order, ss.support_radius]  # fmt: skip
     if any(value is None for value in needed):
         report("small_scale", 0.0)
         total = sum(len(t.owned) for t in tiles)

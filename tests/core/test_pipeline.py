@@ -247,6 +247,40 @@ def test_outliers_injected_into_a_sphere_are_removed(
     assert _surface_loss(scan, r) <= MAX_SURFACE_LOSS
 
 
+def test_stray_points_around_a_noisy_surface_cannot_vouch_for_each_other(
+    rng: np.random.Generator,
+) -> None:
+    # Issue 9 §4: at 2 % noise with 30 % outliers the stray points near a cube outnumber its
+    # surface in their neighbourhoods, and stage 2 smooths them into sheets of their own.
+    # Only supporting points (dense or flat) may define the residual test's planes. Seen over
+    # seeds 0-9: recall 0.74-0.82 and RMS 0.48-0.58 σ; with every point supporting (the
+    # test as it was) 0.22-0.35 and 1.27-1.46 σ.
+    scan = make_scan("cube", 12_000, noise=0.02, outliers=0.3, rng=rng)
+    r = denoise(scan.points)
+    removed = r.labels != Label.KEPT
+    far = scan.is_outlier & (scan.distance(scan.points) > 3 * scan.noise_sigma)
+    recall = float(removed[far].mean())
+    rms = _rms(scan.distance(r.points)) / scan.noise_sigma
+    assert recall >= 0.65, f"recall {recall:.3f} of {far.sum()} far outliers"
+    assert rms <= 0.8, f"RMS distance to the surface {rms:.2f} σ"
+    assert _surface_loss(scan, r) <= MAX_SURFACE_LOSS
+
+
+def test_a_sparse_flat_part_of_a_scan_supports_itself(rng: np.random.Generator) -> None:
+    # Half a plane four times sparser than the other half: its k-th neighbours lie twice as
+    # far as the median, beyond the support radius, yet it is flat, so it defines its own
+    # planes. Without the flatness clause the residual test deleted 83-90 % of it (seeds
+    # 0-4); with it, 0-12 points of the 5000.
+    dense = rng.uniform([0.0, 0.0], [0.5, 1.0], size=(4000, 2))
+    sparse = rng.uniform([0.5, 0.0], [1.0, 1.0], size=(1000, 2))
+    xy = np.concatenate([dense, sparse])
+    spacing = np.sqrt(0.5 / len(dense))
+    points = np.column_stack([xy, rng.normal(0.0, 0.2 * spacing, len(xy))])
+    r = denoise(points)
+    by_residual = r.reasons == Reason.RESIDUAL_TEST
+    assert by_residual[len(dense) :].mean() <= 0.01, f"{by_residual[len(dense) :].mean():.1%}"
+
+
 @pytest.mark.parametrize("surface", ["plane", "sphere", "torus", "cube"])
 def test_clean_noisy_shapes_lose_almost_no_points(
     rng: np.random.Generator, surface: SurfaceName
