@@ -215,7 +215,8 @@ def resolve_widths(
     curvature: npt.NDArray[np.float64],
     idx: NeighborIndex,
 ) -> SmallScaleParams:
-    """Data-derived mean-shift bandwidths, trilateral widths and order (DESIGN §2).
+    """Data-derived mean-shift bandwidths, trilateral widths and order (DESIGN §2), and the
+    residual test's support radius (:func:`core.large_scale.surface_support`).
 
     Lengths are floored at the spacing s̄ (> 0 by construction), so clouds made mostly of
     duplicates still get positive widths. The statistics are per point, so a tiled run
