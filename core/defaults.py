@@ -28,7 +28,7 @@ _LENGTH_RANGE = (1e-6, 1e6)
 #: Noise levels (in spacings) from which stage 2 runs twice, and three times, by default.
 _PASSES = (0.5, 1.4)
 #: Smallest automatic k of stage 2.
-_K_MIN = 24
+K_MIN = 24
 #: Extents (cloud units) within which float64 squared distances between neighbours neither
 #: underflow nor overflow (their limits are near 1e±154; a margin for dense clouds).
 _EXTENT_RANGE = (1e-140, 1e140)
@@ -170,7 +170,7 @@ def resolve_params(
         # neighbourhood thinner than the noise band is noise itself.
         # (the 12-neighbour radius is never below the spacing, even where points coincide)
         growth = (3.0 * scale.noise / max(radius12, scale.spacing)) ** 2
-        k = int(np.clip(round(_K_MIN * max(1.0, growth)), _K_MIN, ss.k_max))
+        k = int(np.clip(round(K_MIN * max(1.0, growth)), K_MIN, ss.k_max))
         ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
     if ss.passes is None:
         ss = ss.model_copy(

@@ -132,7 +132,14 @@ class SmallScaleParams(_Model):
         "estimated noise level, between 24 and k_max (a 12-point plane fit barely smooths "
         "noise of one spacing or more; see bench/quality.py).",
     )
-    k_max: int = Field(64, ge=3, le=256, description="Upper bound of the automatic k.")
+    k_max: int = Field(
+        128,
+        ge=3,
+        le=256,
+        description="Upper bound of the automatic k (64 until 2026-12: at 2 % noise the "
+        "automatic k wants 80-100, and granting it lowers the mean error by 20-30 %; see "
+        "bench.quality and bench.sampled).",
+    )
     spatial_bandwidth: float | None = Field(
         None,
         gt=0,

@@ -139,6 +139,49 @@ class Result:
     output_names: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
+def _working_order(arr: Points, finite: npt.NDArray[np.bool_]) -> tuple[Indices, Points]:
+    """The finite rows in kd-tree order: ``source`` (input row of every working row) and the
+    working points.
+
+    Neighbours then sit close together in memory, which makes the neighbourhood gathers of a
+    million-point cloud several times faster. :func:`denoise` returns everything in input
+    order at the end.
+    """
+    source = np.flatnonzero(finite)
+    source = source[build_tree(arr[source]).indices]
+    return source, arr[source]
+
+
+def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> int | None:
+    """The ``small_scale.k`` that :func:`denoise` will resolve for this cloud.
+
+    For costing a job before it runs (the automatic k grows with the noise level, up to
+    ``k_max``; memory grows with k): the same measurement as :func:`denoise`'s first step,
+    about a second for a million points.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    params : DenoiseParams, optional
+
+    Returns
+    -------
+    int or None
+        ``params.small_scale.k`` when it is given; None when the cloud is too degenerate to
+        measure (then :func:`denoise` raises).
+    """
+    params = params or DenoiseParams()
+    if params.small_scale.k is not None:
+        return params.small_scale.k
+    try:
+        arr, finite = _validate(points)
+        _, work = _working_order(arr, finite)
+        scale, radius12 = measure_scale(work, build_tree(work))
+    except (DegenerateInputError, ValueError):
+        return None
+    return resolve_params(params, scale, radius12, len(work)).small_scale.k
+
+
 def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
     arr = np.asarray(points, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3:
@@ -199,14 +242,9 @@ def denoise(
     clock = time.perf_counter()
     timings: dict[str, float] = {}
 
-    # 1. Convert and validate.
+    # 1. Convert and validate; work in kd-tree order (see _working_order).
     arr, finite = _validate(points)
-    # Work in kd-tree order: neighbours then sit close together in memory, which makes the
-    # neighbourhood gathers of a million-point cloud several times faster. Everything goes
-    # back to input order at the end; `source` maps working rows to input rows.
-    source = np.flatnonzero(finite)
-    source = source[build_tree(arr[source]).indices]
-    work = arr[source]
+    source, work = _working_order(arr, finite)
 
     # 2. Measure; resolve the defaults that depend only on the input. A tile of a tiled run
     # (core.tiling) comes with parameters resolved on the whole cloud, and keeps them.

@@ -23,6 +23,7 @@ from scanclean.core.params import DenoiseParams
 from scanclean.service.budget import (
     estimate_job_bytes,
     estimate_output_bytes,
+    smallest_k,
     tile_points_for_job,
 )
 from scanclean.service.errors import ServiceError
@@ -133,11 +134,13 @@ class Admission:
         budget = self.settings.job_memory_bytes
         need = estimate_job_bytes(points, params, encoding=header.encoding, input_bytes=input_bytes)
         if budget and need > budget:
-            # Over the budget untiled: the worker runs it in tiles, unless even that won't fit.
+            # Over the budget untiled: the worker runs it in tiles, unless even that won't fit
+            # at the smallest k (the worker measures the cloud's own and refuses it then).
             try:
                 tile_points_for_job(
-                    points, params, budget, encoding=header.encoding, input_bytes=input_bytes
-                )
+                    points, smallest_k(params), budget,
+                    encoding=header.encoding, input_bytes=input_bytes,
+                )  # fmt: skip
             except ValueError as exc:
                 self.metrics.jobs_rejected.labels("memory-budget").inc()
                 raise ServiceError(

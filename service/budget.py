@@ -26,15 +26,21 @@ in chunks). The estimate is the core's (:func:`core.tiling.estimate_peak_bytes`,
 for the library, the CLI and the service) over this fixed cost instead of a fresh process's
 (the idle worker has the libraries loaded), plus the cost of the cloud as read and the cloud
 to write, and of reading the file. It lies above every row of the table (an automatic k is
-costed at ``k_max``; the cloud's own k is only known once its noise is measured).
+costed at ``k_max``, 128; the cloud's own k is only known once its noise is measured).
 
 A job over the budget is not refused when it fits in tiles: the worker runs it tiled
 (:func:`tile_points_for_job`), and admission refuses only a job whose tiled run would not fit
-either (``over-memory-budget``).
+either (``over-memory-budget``). Admission has only the header: it refuses a job with an
+automatic k only if it would not fit even at the smallest k (:func:`smallest_k`). The worker
+has the cloud, and costs the k its measured noise gives (:func:`tile_points_for_cloud`):
+most clouds need far less than ``k_max``, and costing them at it would tile them for
+nothing.
 """
 
 from __future__ import annotations
 
+from scanclean.core._types import Points
+from scanclean.core.defaults import K_MIN
 from scanclean.core.params import DenoiseParams
 from scanclean.core.tiling import estimate_peak_bytes, tile_points_for_budget
 
@@ -111,6 +117,55 @@ def tile_points_for_job(
     return tile_points_for_budget(
         vertex_count, budget_bytes - clouds, params, base_bytes=FIXED_BYTES
     )
+
+
+def tile_points_for_cloud(
+    points: Points,
+    params: DenoiseParams,
+    budget_bytes: int,
+    *,
+    encoding: str = "binary_little_endian",
+    input_bytes: int = 0,
+) -> int | None:
+    """:func:`tile_points_for_job` for a cloud in hand, as the worker has it.
+
+    Admission has only the header: its estimate costs an automatic k at ``k_max``. Where that
+    does not fit, the worker costs the k the cloud's measured noise gives instead
+    (:func:`core.pipeline.automatic_k`, about a second per million points). Most clouds need
+    far less than ``k_max``: only those noisy for their spacing grow k that far.
+
+    Raises
+    ------
+    ValueError
+        Not even a tiled run fits at the cloud's own k.
+    """
+    from scanclean.core.pipeline import automatic_k  # the worker's side: numba is loaded
+
+    n = len(points)
+    try:
+        tiles = tile_points_for_job(
+            n, params, budget_bytes, encoding=encoding, input_bytes=input_bytes
+        )
+        if tiles is None:
+            return None
+    except ValueError:
+        pass  # perhaps at the cloud's own k
+    ss = params.small_scale
+    k = automatic_k(points, params) if ss.enabled and ss.k is None else None
+    if k is not None:
+        params = params.model_copy(update={"small_scale": ss.model_copy(update={"k": k})})
+    return tile_points_for_job(n, params, budget_bytes, encoding=encoding, input_bytes=input_bytes)
+
+
+def smallest_k(params: DenoiseParams) -> DenoiseParams:
+    """``params`` with an automatic k at the smallest it resolves to (``core.defaults.K_MIN``,
+    or ``k_max`` below it): admission refuses only what cannot fit whatever the cloud's noise;
+    the worker costs the k it measures (:func:`tile_points_for_cloud`)."""
+    ss = params.small_scale
+    if ss.k is not None or not ss.enabled:
+        return params
+    k = min(K_MIN, ss.k_max)
+    return params.model_copy(update={"small_scale": ss.model_copy(update={"k": k})})
 
 
 def estimate_output_bytes(input_bytes: int, vertex_count: int) -> int:

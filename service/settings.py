@@ -38,7 +38,8 @@ class Settings(BaseSettings):
         1_000_000,
         ge=1,
         description="Cap on the vertex count declared in the PLY header (the default is what "
-        "the default worker_memory_bytes takes with default params).",
+        "the default worker_memory_bytes takes untiled with default params at k up to 64; "
+        "noisier clouds, whose automatic k grows to 128, run tiled).",
     )
     queue_size: int = Field(
         16, ge=0, description="Jobs that may wait for a worker; beyond it new jobs get 503."

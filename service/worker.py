@@ -205,7 +205,7 @@ def process_folder(
 
     The one implementation of a job's work, for the local pool (:func:`run_job`) and the Dask
     back end (:func:`service.executors.dask.run_shipped_job`, in a temporary folder). A job
-    whose estimate exceeds ``budget_bytes`` (:func:`service.budget.tile_points_for_job`) runs
+    whose estimate exceeds ``budget_bytes`` (:func:`service.budget.tile_points_for_cloud`) runs
     in tiles (:func:`core.tiling.denoise_tiled`), its tiles mapped by ``map_tiles``.
 
     Parameters
@@ -239,7 +239,7 @@ def process_folder(
     from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import EverythingRemovedWarning, cloud_output, denoise_cloud
     from scanclean.core.tiling import denoise_tiled
-    from scanclean.service.budget import tile_points_for_job
+    from scanclean.service.budget import tile_points_for_cloud
 
     threads = _numba_threads()  # given by the pool; may drop to one (_share_cores)
     params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
@@ -251,8 +251,8 @@ def process_folder(
     same = input_format if input_format in WRITABLE else None  # E57, read only: PLY
     fmt = output_format(cloud, same if params.output.format == "same" else params.output.format)
     try:
-        tile_points = tile_points_for_job(
-            cloud.vertex_count, params, budget_bytes,
+        tile_points = tile_points_for_cloud(
+            cloud.points(), params, budget_bytes,
             encoding=cloud.encoding, input_bytes=source.stat().st_size,
         )  # fmt: skip
     except ValueError as exc:

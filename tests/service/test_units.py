@@ -247,3 +247,27 @@ def test_numerical_errors_of_kernels_are_recognised() -> None:
     assert isinstance(found, ZeroDivisionError)
     assert _arithmetic_cause(OverflowError("x")) is not None
     assert _arithmetic_cause(RuntimeError("bug")) is None
+
+
+def test_the_worker_costs_a_job_at_the_clouds_own_k() -> None:
+    # Admission has the header only and costs an automatic k at k_max (128); the worker
+    # measures the cloud: a low-noise scan resolves k = 24 and fits untiled where k_max
+    # would have tiled it, while the same budget still tiles an explicit k = 128.
+    import numpy as np
+
+    from scanclean.core.params import DenoiseParams
+    from scanclean.core.pipeline import automatic_k, denoise
+    from scanclean.core.synthetic import make_scan
+    from scanclean.service.budget import smallest_k, tile_points_for_cloud, tile_points_for_job
+
+    points = make_scan("sphere", 40_000, noise=0.002, rng=np.random.default_rng(0)).points
+    params = DenoiseParams()
+    assert automatic_k(points, params) == denoise(points).params.small_scale.k == 24
+    budget = 110 * 2**20
+    assert tile_points_for_job(len(points), smallest_k(params), budget) is None
+    with pytest.raises(ValueError, match="too small"):
+        tile_points_for_job(len(points), params, budget)  # k_max: not even in tiles
+    assert tile_points_for_cloud(points, params, budget) is None
+    explicit = DenoiseParams(small_scale={"k": 128})
+    with pytest.raises(ValueError, match="too small"):
+        tile_points_for_cloud(points, explicit, budget)
