@@ -157,7 +157,7 @@ def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> i
 
     For costing a job before it runs (the automatic k grows with the noise level, up to
     ``k_max``; memory grows with k): the same measurement as :func:`denoise`'s first step,
-    about a second for a million points.
+    1.9–2.1 s for 1.1 million points (two busy cores, 2026-12-22).
 
     Parameters
     ----------

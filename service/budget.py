@@ -131,7 +131,7 @@ def tile_points_for_cloud(
 
     Admission has only the header: its estimate costs an automatic k at ``k_max``. Where that
     does not fit, the worker costs the k the cloud's measured noise gives instead
-    (:func:`core.pipeline.automatic_k`, about a second per million points). Most clouds need
+    (:func:`core.pipeline.automatic_k`, about 2 s per million points). Most clouds need
     far less than ``k_max``: only those noisy for their spacing grow k that far.
 
     Raises
