@@ -41,8 +41,9 @@ _THIN = 5.0
 #: sheet (see measure_scale).
 _FACING = 0.15
 #: Default support radius of the residual test, in median k-th neighbour distances: a sheet's
-#: edge (half a neighbourhood, about √2 as far) stays within it; stray points around a surface
-#: at 2 % noise and 30 % outliers lie beyond it (bench.quality, issue 9 §4).
+#: edge (half a neighbourhood, about √2 as far) stays within it. 1.2 caught more stray points
+#: at 2 % noise and 30 % outliers but let the edges of a thin wall go (bench.quality wall-g3:
+#: surface deleted 0.69 -> 1.06 %; 1.5: 0.66 %).
 SUPPORT_FACTOR = 1.5
 
 

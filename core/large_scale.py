@@ -262,11 +262,11 @@ def surface_support(kth_distance: Floats, curvature: Floats, radius: float) -> M
 
     Notes
     -----
-    On ``bench.quality``'s four shapes at 2 % noise with 30 % outliers this raised the
-    recall of far outliers from 0.12-0.68 to 0.77-0.91 and cut the mean distance to the
-    surface by 32-49 %; on the twelve raw bunny cases the surface deleted changed by at most
-    0.003 percentage points. A cloud-wide density test instead (no flatness clause) deleted
-    3.3-5.7 % of those scans, whose density varies several-fold.
+    On ``bench.quality``'s four shapes at 2 % noise with 30 % outliers this alone (at
+    ``k_max`` 64) raised the recall of far outliers from 0.12-0.68 to 0.77-0.91 and cut the
+    mean distance to the surface by 32-49 %; on the twelve raw bunny cases the surface
+    deleted changed by at most 0.003 percentage points. A cloud-wide density test instead
+    (no flatness clause) deleted 3.3-5.7 % of those scans, whose density varies several-fold.
     """
     return np.asarray((kth_distance <= radius) | (curvature < _FLAT_SUPPORT))
 

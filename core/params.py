@@ -137,8 +137,8 @@ class SmallScaleParams(_Model):
         ge=3,
         le=256,
         description="Upper bound of the automatic k (64 until 2026-12: at 2 % noise the "
-        "automatic k wants 80-100, and granting it lowers the mean error by 20-30 %; see "
-        "bench.quality and bench.sampled).",
+        "automatic k wants 79-93, and granting it lowered the mean error on bench.quality's "
+        "2 %-noise shapes by 6-31 %; see also bench.sampled).",
     )
     spatial_bandwidth: float | None = Field(
         None,
