@@ -752,6 +752,21 @@ def _select(d, j, m, kth):  # type: ignore[no-untyped-def]
             return
 
 
+@njit(cache=True, inline="always")
+def _median(buf, pos, m):  # type: ignore[no-untyped-def]
+    """numpy's median of buf[:m] (m ≥ 1), partially reordering it: the middle order statistic,
+    or the mean of the two middle ones."""
+    half = m // 2
+    _select(buf, pos, m, half)
+    hi = buf[half]
+    if m % 2:
+        return hi
+    lo = buf[0]
+    for t in range(1, half):
+        lo = max(lo, buf[t])
+    return (lo + hi) / 2.0
+
+
 @njit(parallel=True, cache=True)
 def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
     """(n,) median of values[idx[i, start:stop]] for every row i, equal to numpy's median
@@ -773,16 +788,30 @@ def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
         if nan or m == 0:
             out[i] = np.nan
             continue
-        half = m // 2
-        _select(buf, pos, m, half)
-        hi = buf[half]
-        if m % 2:
-            out[i] = hi
-        else:
-            lo = buf[0]
-            for t in range(1, half):
-                lo = max(lo, buf[t])
-            out[i] = (lo + hi) / 2.0
+        out[i] = _median(buf, pos, m)
+    return out
+
+
+@njit(parallel=True, cache=True)
+def masked_row_median(values, idx, usable):  # type: ignore[no-untyped-def]
+    """(n,) median of values[j] over the usable neighbours j = idx[i, 1:] of every row i
+    (column 0, the row itself, is skipped), equal to numpy's median of those values; NaN
+    where no neighbour is usable."""
+    n, k = idx.shape
+    out = np.empty(n)
+    for i in prange(n):
+        buf = np.empty(k)
+        pos = np.empty(k, np.int64)
+        m = 0
+        for t in range(1, k):
+            j = idx[i, t]
+            if usable[j]:
+                buf[m] = values[j]
+                m += 1
+        if m == 0:
+            out[i] = np.nan
+            continue
+        out[i] = _median(buf, pos, m)
     return out
 
 

@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scanclean.core._kernels import face_residuals, row_median
+from scanclean.core._kernels import face_residuals, masked_row_median, row_median
 from scanclean.core._types import Counts, Floats, Mask, Normals, Points
 from scanclean.core.features import local_frames
 from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
@@ -58,6 +58,12 @@ _FLAT = (0.07, 0.13)
 #: (the middle of the _FLAT ramp): a sparse flat part of a scan is surface, a sparse
 #: volumetric scatter is not.
 _FLAT_SUPPORT = 0.5 * (_FLAT[0] + _FLAT[1])
+#: Rounds of the residual test: the first against every supporting neighbour, the others
+#: against the surface-like ones of the round before.
+_ROUNDS = 3
+#: Share of a row's neighbours that are not surface-like over which the residual test's local
+#: σ̂ ramps from the row's own estimate to its neighbours' (see _surface_noise).
+_STRAY = (0.02, 0.10)
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
 #: Mean absolute deviation → σ for a Gaussian (√(π/2)).
@@ -345,27 +351,55 @@ def surface_outliers(
     limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
     if progress is not None:
         progress(0.5)
-    # Second round: only surface-like neighbours (residual within the limit) define the
+    # Later rounds: only surface-like neighbours (residual within the limit) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
-    # than three such neighbours has no surface near it.
-    surface_like = planes & (residual <= limit)
-    residual = _residuals(original, surface, idx, surface_like, face, np.inf)
-    # The local noise level again, from the surface-like neighbours alone (their mean
-    # residual, see _local_noise): among many stray points the first round's spread counts
-    # them too and lets stray points 3-4 σ off the surface through (cube, 0.5 % noise, 30 %
-    # outliers: limit 3.6 σ̂ at the median).
-    limit = np.minimum(
-        limit,
-        threshold * np.clip(_local_noise(residual, idx, surface_like), noise, _LOCAL_NOISE * noise),
-    )
-    if progress is not None:
-        progress(1.0)
-    return residual > limit, residual, noise
+    # than three such neighbours has no surface near it. Each round's stricter limit drops
+    # more stray points from the planes, and a point fails if it fails any round (a plane
+    # through fewer neighbours may pass a point the round before caught).
+    outlier = np.zeros(len(original), dtype=bool)
+    for done in range(1, _ROUNDS):
+        surface_like = planes & (residual <= limit)
+        residual = _residuals(original, surface, idx, surface_like, face, np.inf)
+        # The local noise level again, from the surface-like neighbours alone: among many
+        # stray points the first round's spread counts them too and lets stray points 3-4 σ
+        # off the surface through (cube, 0.5 % noise, 30 % outliers: limit 3.6 σ̂ at the
+        # median).
+        local = _surface_noise(residual, idx, surface_like)
+        limit = np.minimum(limit, threshold * np.clip(local, noise, _LOCAL_NOISE * noise))
+        outlier |= residual > limit
+        if progress is not None:
+            progress(0.5 + 0.5 * done / (_ROUNDS - 1))
+    return outlier, residual, noise
 
 
-def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> Floats:
+def _surface_noise(residual: Floats, idx: NeighborIndex, surface_like: Mask) -> Floats:
+    """The residual test's local σ̂ of every row (cloud units; 0 where none is known).
+
+    First the spread of the row's own surface-like neighbours (:func:`_local_noise`). A
+    stray point's neighbourhood is centred off the surface, so its surface-like neighbours
+    are the far side of the noise band and their residuals overstate σ (sphere, 2 % noise,
+    30 % outliers: 1.58 σ at the median for the stray points 3-6 σ off that passed, against
+    0.78 σ for the surface). Their own estimates are centred on the surface: where stray
+    points are about, the row takes the median of its surface-like neighbours' estimates
+    instead, if lower.
+
+    "About" ramps from 2 % to 10 % of the neighbours not surface-like. Without stray points
+    the row keeps its own estimate, whose overstatement for points far into the noise band
+    is what keeps the surface near creases (fandisk, 2 % noise: the median everywhere
+    deleted 1.19 % of the surface instead of 0.59 %, for a 0.2 % lower mean distance).
+    """
+    own, count = _local_noise(residual, idx, surface_like)
+    centred = masked_row_median(own, np.ascontiguousarray(idx), surface_like & (own > 0))
+    centred = np.where(np.isnan(centred), own, centred)
+    stray = 1.0 - count / max(idx.shape[1] - 1, 1)
+    about = np.clip((stray - _STRAY[0]) / (_STRAY[1] - _STRAY[0]), 0.0, 1.0)
+    return np.asarray(own - about * np.maximum(own - centred, 0.0))
+
+
+def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> tuple[Floats, Counts]:
     """σ̂ from each row's usable neighbours (column 0 skipped): √(π/2) · their mean residual
     (the mean of |N(0, σ²)| is σ·√(2/π)); 0 where none is usable (the caller's floor applies).
+    Also returns how many neighbours of each row are usable with a finite residual.
 
     The mean, not the median: only surface-like neighbours are usable, whose residuals are
     bounded by the first round's limit, so the mean's lack of robustness costs little, while
@@ -376,13 +410,16 @@ def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> Floats:
     at 2 % noise instead of 0.7 %.
     """
     local = np.zeros(len(residual))
+    count = np.zeros(len(residual), dtype=np.int64)
     for part in chunks(len(residual)):
         nb = idx[part, 1:]
         use = usable[nb] & np.isfinite(residual[nb])
         total = np.where(use, residual[nb], 0.0).sum(axis=1)
-        count = use.sum(axis=1)
-        local[part] = np.where(count > 0, _MEAN_TO_SIGMA * total / np.maximum(count, 1), 0.0)
-    return local
+        count[part] = use.sum(axis=1)
+        local[part] = np.where(
+            count[part] > 0, _MEAN_TO_SIGMA * total / np.maximum(count[part], 1), 0.0
+        )
+    return local, count
 
 
 def _noise(residual: Floats, rows: Mask, min_noise: float) -> float:

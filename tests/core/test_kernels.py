@@ -1,4 +1,5 @@
-"""core._kernels: the vectorisable exp and the two SIMD kernels against scalar references.
+"""core._kernels: the vectorisable exp, the two SIMD kernels and the masked row median against
+references.
 
 ``mean_shift_modes`` and ``trilateral_shift`` sum over the neighbours in SIMD lanes
 (reassociated) with a polynomial exp; the references below are the scalar loops they replaced
@@ -20,6 +21,7 @@ from scanclean.core._kernels import (
     _EXP_LO,
     _SIMD,
     _exp,
+    masked_row_median,
     mean_shift_modes,
     trilateral_shift,
 )
@@ -237,3 +239,20 @@ def test_trilateral_shift_equals_the_scalar_reference(
     want = _ref_trilateral(*args)
     assert np.median(np.abs(want)) > 1e-3 * h_s
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * h_s)
+
+
+def test_masked_row_median_equals_numpys_median_of_the_usable_neighbours(
+    rng: np.random.Generator,
+) -> None:
+    """Column 0 (the row itself) never counts; a row without a usable neighbour gets NaN."""
+    n, k = 300, 9
+    values = rng.normal(size=n)
+    idx = rng.integers(0, n, size=(n, k)).astype(np.int32)
+    usable = rng.random(n) < 0.6
+    usable[idx[0, 1:]] = False  # row 0: none usable
+    got = masked_row_median(values, idx, usable)
+    for i in range(n):
+        nb = idx[i, 1:][usable[idx[i, 1:]]]
+        want = np.median(values[nb]) if len(nb) else np.nan
+        np.testing.assert_equal(got[i], want)
+    assert np.isnan(got[0])

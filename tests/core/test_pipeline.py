@@ -247,22 +247,47 @@ def test_outliers_injected_into_a_sphere_are_removed(
     assert _surface_loss(scan, r) <= MAX_SURFACE_LOSS
 
 
+def _heavy_outliers(
+    surface: SurfaceName, rng: np.random.Generator
+) -> tuple[SyntheticScan, Result, np.ndarray, float]:
+    """Issue 9 §4's case at 12,000 points: 2 % noise, 30 % outliers. Returns the scan, the
+    result, every input point's distance to the surface and the output's RMS distance (σ)."""
+    scan = make_scan(surface, 12_000, noise=0.02, outliers=0.3, rng=rng)
+    r = denoise(scan.points)
+    offset = scan.distance(scan.points) / scan.noise_sigma
+    return scan, r, offset, _rms(scan.distance(r.points)) / scan.noise_sigma
+
+
 def test_stray_points_around_a_noisy_surface_cannot_vouch_for_each_other(
     rng: np.random.Generator,
 ) -> None:
     # Issue 9 §4: at 2 % noise with 30 % outliers the stray points near a cube outnumber its
     # surface in their neighbourhoods, and stage 2 smooths them into sheets of their own.
     # Only supporting points (dense or flat) may define the residual test's planes. Seen over
-    # seeds 0-9: recall 0.74-0.82 and RMS 0.48-0.58 σ; with every point supporting (the
-    # test as it was) 0.22-0.35 and 1.27-1.46 σ.
-    scan = make_scan("cube", 12_000, noise=0.02, outliers=0.3, rng=rng)
-    r = denoise(scan.points)
-    removed = r.labels != Label.KEPT
-    far = scan.is_outlier & (scan.distance(scan.points) > 3 * scan.noise_sigma)
-    recall = float(removed[far].mean())
-    rms = _rms(scan.distance(r.points)) / scan.noise_sigma
+    # seeds 0-9: recall 0.78-0.86 and RMS 0.41-0.50 σ (0.73-0.81 and 0.49-0.57 σ before the
+    # residual test centred its noise level, see the next test); with every point supporting
+    # (the test as it was) 0.22-0.35 and 1.27-1.46 σ.
+    scan, r, offset, rms = _heavy_outliers("cube", rng)
+    far = scan.is_outlier & (offset > 3)
+    recall = float((r.labels[far] != Label.KEPT).mean())
     assert recall >= 0.65, f"recall {recall:.3f} of {far.sum()} far outliers"
     assert rms <= 0.8, f"RMS distance to the surface {rms:.2f} σ"
+    assert _surface_loss(scan, r) <= MAX_SURFACE_LOSS
+
+
+def test_the_residual_tests_noise_level_is_measured_on_the_surface_not_off_it(
+    rng: np.random.Generator,
+) -> None:
+    # A stray point's neighbourhood is centred off the surface: its surface-like neighbours
+    # are the near side of the noise band, whose residuals overstate σ and raise its limit.
+    # Among many stray points the test takes the neighbours' own estimates instead. Seen over
+    # seeds 0-9 on this sphere: stray points 3-6 σ off caught 0.81-0.86 (0.71-0.78 with each
+    # point's own estimate), RMS 0.29-0.32 σ (0.40-0.52 σ), surface deleted 0.06-0.11 %.
+    scan, r, offset, rms = _heavy_outliers("sphere", rng)
+    near = scan.is_outlier & (offset > 3) & (offset < 6)
+    recall = float((r.labels[near] != Label.KEPT).mean())
+    assert rms <= 0.36, f"RMS distance to the surface {rms:.2f} σ"
+    assert recall >= 0.78, f"recall {recall:.3f} of {near.sum()} outliers 3-6 σ off"
     assert _surface_loss(scan, r) <= MAX_SURFACE_LOSS
 
 
