@@ -19,7 +19,9 @@ point outnumber the surface in its neighbourhood, and stage 2 smooths them into 
 of their own, off which the point lies by little. So only *supporting* points define the
 surface (:func:`surface_support`): those whose neighbourhood after stage 1 is about as dense
 as the cloud's or is flat. A stray point then meets the real surface's plane or, with no
-supporting point near, no plane at all.
+supporting point near, no plane at all. And since a stray point's neighbourhood is centred
+off the surface, the spread of its own neighbours' offsets overstates the noise there; where
+stray points are about, σ̂ comes from its neighbours' estimates instead (:func:`_surface_noise`).
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
 widens to ``radius_factor`` local spacings (``adaptive_radius``).
@@ -302,8 +304,9 @@ def surface_outliers(
     threshold : float
         Multiple of the local σ̂ beyond which a point is an outlier: σ̂ around a point is
         1.4826 · the median residual of its neighbours, clipped to [1, 4] times the
-        cloud-wide value; the second round may lower it to √(π/2) · the mean residual of the
-        surface-like neighbours (same clip).
+        cloud-wide value; the later rounds may lower it to √(π/2) · the mean residual of the
+        surface-like neighbours, or where stray points are about to the median of those
+        neighbours' own values (:func:`_surface_noise`; same clip).
     usable : (m,) bool ndarray, optional
         Rows that may serve as neighbours (default: all).
     min_noise : float
@@ -317,7 +320,8 @@ def surface_outliers(
     normal_tolerance : float
         See ``normals``.
     progress : callable(fraction), optional
-        Called with 0.5 after the first of the two rounds and 1.0 at the end.
+        Called with 0.5 after the first of the three rounds, 0.75 after the second and 1.0
+        at the end.
     support : (m,) bool ndarray, optional
         Rows that may define the planes (:func:`surface_support`; default: every usable
         row). A row with fewer than three supporting neighbours (see ``normals``) gets no
@@ -330,8 +334,9 @@ def surface_outliers(
     outlier : (m,) bool ndarray
     residual : (m,) float64 ndarray
         Unsigned offset of ``original[i]`` from the plane fitted to its surface-like
-        neighbours' denoised positions (cloud units); inf where too few are surface-like
-        (three, or a quarter of the neighbourhood per face when ``normals`` are given).
+        neighbours' denoised positions in the last round (cloud units); inf where too few are
+        surface-like (three, or a quarter of the neighbourhood per face when ``normals`` are
+        given).
     noise : float
         Cloud-wide σ̂ = 1.4826 · median residual (cloud units).
     """

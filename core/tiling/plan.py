@@ -23,7 +23,12 @@ of hops over a surface uses typical radii):
 * the residual test (:func:`core.large_scale.surface_outliers`): the residual of ``p`` uses
   its neighbours' denoised positions (1 hop), its local noise level the neighbours' residuals
   (2 hops) and the second round the neighbours' limits (3 hops), over the stage-2 graph, or
-  over stage 1's 32-neighbour graph when stage 2 is off;
+  over stage 1's 32-neighbour graph when stage 2 is off. The second round's noise level (the
+  neighbours' residuals and their noise estimates) and the third round reach 8 hops; those
+  5 are left out of the halo (it would grow by 5/12 at P = 3): they act through medians and
+  means of the neighbours' values. On a 40k torus with 1 % noise and 10 % outliers in tiles
+  of 8k, 99.989 % of the labels agree with the untiled run as it is (as before the third
+  round), 100 % with all 8 hops;
 * the output normals (:func:`core.pipeline.denoise`, after the residual test): a plane fit over
   the stage-2 graph without the points that test removed, near creases over a neighbour's
   neighbourhood: 2 hops more, left out of the halo (it would grow by a sixth at P = 3). Within
