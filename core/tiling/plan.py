@@ -27,8 +27,8 @@ of hops over a surface uses typical radii):
   neighbours' residuals and their noise estimates) and the third round reach 8 hops; those
   5 are left out of the halo (it would grow by 5/12 at P = 3): they act through medians and
   means of the neighbours' values. On a 40k torus with 1 % noise and 10 % outliers in tiles
-  of 8k, 99.989 % of the labels agree with the untiled run as it is (as before the third
-  round), 100 % with all 8 hops;
+  of 8k, 99.989 % of the labels agree with the untiled run with the halo as it is (as many
+  as with the two rounds before), 100 % with all 8 hops;
 * the output normals (:func:`core.pipeline.denoise`, after the residual test): a plane fit over
   the stage-2 graph without the points that test removed, near creases over a neighbour's
   neighbourhood: 2 hops more, left out of the halo (it would grow by a sixth at P = 3). Within
