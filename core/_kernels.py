@@ -792,6 +792,10 @@ def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
     return out
 
 
+#: Rows per work item of the masked row kernels: each item allocates its buffers once.
+_ROW_BLOCK = 1024
+
+
 @njit(parallel=True, cache=True)
 def masked_row_median(values, idx, usable):  # type: ignore[no-untyped-def]
     """(n,) median of values[j] over the usable neighbours j = idx[i, 1:] of every row i
@@ -799,20 +803,40 @@ def masked_row_median(values, idx, usable):  # type: ignore[no-untyped-def]
     where no neighbour is usable."""
     n, k = idx.shape
     out = np.empty(n)
-    for i in prange(n):
+    for block in prange((n + _ROW_BLOCK - 1) // _ROW_BLOCK):
         buf = np.empty(k)
         pos = np.empty(k, np.int64)
+        for i in range(block * _ROW_BLOCK, min(n, (block + 1) * _ROW_BLOCK)):
+            m = 0
+            for t in range(1, k):
+                j = idx[i, t]
+                if usable[j]:
+                    buf[m] = values[j]
+                    m += 1
+            out[i] = _median(buf, pos, m) if m else np.nan
+    return out
+
+
+@njit(parallel=True, cache=True)
+def masked_row_mean(values, idx, usable):  # type: ignore[no-untyped-def]
+    """Mean of values[j] over the neighbours j = idx[i, 1:] of every row i that are usable and
+    finite (column 0 skipped), and their count: (n,) float64 (0 where none) and (n,) int64."""
+    n, k = idx.shape
+    mean = np.zeros(n)
+    count = np.zeros(n, np.int64)
+    for i in prange(n):
+        total = 0.0
         m = 0
         for t in range(1, k):
             j = idx[i, t]
-            if usable[j]:
-                buf[m] = values[j]
+            v = values[j]
+            if usable[j] and np.isfinite(v):
+                total += v
                 m += 1
-        if m == 0:
-            out[i] = np.nan
-            continue
-        out[i] = _median(buf, pos, m)
-    return out
+        count[i] = m
+        if m:
+            mean[i] = total / m
+    return mean, count
 
 
 @njit(cache=True, inline="always")

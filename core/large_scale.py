@@ -36,7 +36,12 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scanclean.core._kernels import face_residuals, masked_row_median, row_median
+from scanclean.core._kernels import (
+    face_residuals,
+    masked_row_mean,
+    masked_row_median,
+    row_median,
+)
 from scanclean.core._types import Counts, Floats, Mask, Normals, Points
 from scanclean.core.features import local_frames
 from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
@@ -414,17 +419,8 @@ def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> tuple[Fl
     them but, blurring the higher noise level near creases, deleted 1.8 % of fandisk's surface
     at 2 % noise instead of 0.7 %.
     """
-    local = np.zeros(len(residual))
-    count = np.zeros(len(residual), dtype=np.int64)
-    for part in chunks(len(residual)):
-        nb = idx[part, 1:]
-        use = usable[nb] & np.isfinite(residual[nb])
-        total = np.where(use, residual[nb], 0.0).sum(axis=1)
-        count[part] = use.sum(axis=1)
-        local[part] = np.where(
-            count[part] > 0, _MEAN_TO_SIGMA * total / np.maximum(count[part], 1), 0.0
-        )
-    return local, count
+    mean, count = masked_row_mean(residual, np.ascontiguousarray(idx), usable)
+    return _MEAN_TO_SIGMA * mean, count
 
 
 def _noise(residual: Floats, rows: Mask, min_noise: float) -> float:

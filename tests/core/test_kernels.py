@@ -1,5 +1,5 @@
-"""core._kernels: the vectorisable exp, the two SIMD kernels and the masked row median against
-references.
+"""core._kernels: the vectorisable exp, the two SIMD kernels and the masked row median and mean
+against references.
 
 ``mean_shift_modes`` and ``trilateral_shift`` sum over the neighbours in SIMD lanes
 (reassociated) with a polynomial exp; the references below are the scalar loops they replaced
@@ -21,6 +21,7 @@ from scanclean.core._kernels import (
     _EXP_LO,
     _SIMD,
     _exp,
+    masked_row_mean,
     masked_row_median,
     mean_shift_modes,
     trilateral_shift,
@@ -256,3 +257,18 @@ def test_masked_row_median_equals_numpys_median_of_the_usable_neighbours(
         want = np.median(values[nb]) if len(nb) else np.nan
         np.testing.assert_equal(got[i], want)
     assert np.isnan(got[0])
+
+
+def test_masked_row_mean_counts_only_usable_finite_neighbours(rng: np.random.Generator) -> None:
+    n, k = 300, 9
+    values = rng.normal(size=n)
+    values[rng.random(n) < 0.1] = np.inf
+    idx = rng.integers(0, n, size=(n, k)).astype(np.int32)
+    usable = rng.random(n) < 0.6
+    usable[idx[0, 1:]] = False
+    mean, count = masked_row_mean(values, idx, usable)
+    for i in range(n):
+        nb = idx[i, 1:][usable[idx[i, 1:]] & np.isfinite(values[idx[i, 1:]])]
+        assert count[i] == len(nb)
+        np.testing.assert_allclose(mean[i], values[nb].mean() if len(nb) else 0.0, rtol=1e-12)
+    assert count[0] == 0
