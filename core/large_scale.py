@@ -387,11 +387,11 @@ def _surface_noise(residual: Floats, idx: NeighborIndex, surface_like: Mask) -> 
 
     First the spread of the row's own surface-like neighbours (:func:`_local_noise`). A
     stray point's neighbourhood is centred off the surface, so its surface-like neighbours
-    are the side of the noise band nearest to it and their residuals overstate σ (sphere, 2 % noise,
-    30 % outliers: 1.58 σ at the median for the stray points 3-8 σ off that passed, against
-    0.78 σ for the surface). Their own estimates are centred on the surface: where stray
-    points are about, the row takes the median of its surface-like neighbours' estimates
-    instead, if lower.
+    are the side of the noise band nearest to it and their residuals overstate σ (sphere,
+    2 % noise, 30 % outliers: 1.58 σ at the median for the stray points 3-8 σ off that
+    passed, against 0.78 σ for the surface). Their own estimates are centred on the
+    surface: where stray points are about, the row takes the median of its surface-like
+    neighbours' estimates instead, if lower.
 
     "About" ramps from 2 % to 10 % of the neighbours not surface-like. Without stray points
     the row keeps its own estimate, whose overstatement for points far into the noise band
