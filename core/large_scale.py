@@ -364,8 +364,9 @@ def surface_outliers(
     # Later rounds: only surface-like neighbours (residual within the limit) define the
     # surface, so a clump of stray points cannot vouch for itself; a point left with fewer
     # than three such neighbours has no surface near it. Each round's stricter limit drops
-    # more stray points from the planes, and a point fails if it fails any round (a plane
-    # through fewer neighbours may pass a point the round before caught).
+    # more stray points from the planes, and a point fails if it fails any of these rounds
+    # (a plane through fewer neighbours may pass a point the round before caught; the first
+    # round, whose planes stray points still define, only sets the limits).
     outlier = np.zeros(len(original), dtype=bool)
     for done in range(1, _ROUNDS):
         surface_like = planes & (residual <= limit)
