@@ -68,8 +68,9 @@ _FLAT_SUPPORT = 0.5 * (_FLAT[0] + _FLAT[1])
 #: Rounds of the residual test: the first against every supporting neighbour, the others
 #: against the surface-like ones of the round before.
 _ROUNDS = 3
-#: Share of a row's neighbours that are not surface-like over which the residual test's local
-#: σ̂ ramps from the row's own estimate to its neighbours' (see _surface_noise).
+#: Share of a row's neighbours that are not surface-like (or have no residual in the round)
+#: over which the residual test's local σ̂ ramps from the row's own estimate to its
+#: neighbours' (see _surface_noise).
 _STRAY = (0.02, 0.10)
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
@@ -346,6 +347,7 @@ def surface_outliers(
         Cloud-wide σ̂ = 1.4826 · median residual (cloud units).
     """
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
+    idx = np.ascontiguousarray(idx)  # once, for every kernel below
     planes = ok if support is None else ok & support
     face = (normals, normal_tolerance) if normals is not None else None
     # Without support every usable row defines planes, and a lonely row (fewer than three
@@ -357,7 +359,7 @@ def surface_outliers(
     # The noise level where each point is: real scans are noisier in some parts than in others
     # (a stereo scan's depth noise grows with the square of the distance), so the cloud-wide
     # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
-    local = _MAD_TO_SIGMA * row_median(residual, np.ascontiguousarray(idx), 1, idx.shape[1])
+    local = _MAD_TO_SIGMA * row_median(residual, idx, 1, idx.shape[1])
     limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
     if progress is not None:
         progress(0.5)
@@ -394,13 +396,14 @@ def _surface_noise(residual: Floats, idx: NeighborIndex, surface_like: Mask) -> 
     surface: where stray points are about, the row takes the median of its surface-like
     neighbours' estimates instead, if lower.
 
-    "About" ramps from 2 % to 10 % of the neighbours not surface-like. Without stray points
+    "About" ramps from 2 % to 10 % of the neighbours not surface-like (or without a residual
+    in this round). Without stray points
     the row keeps its own estimate, whose overstatement for points far into the noise band
     is what keeps the surface near creases (fandisk, 2 % noise: the median everywhere
     deleted 1.19 % of the surface instead of 0.59 %, for a 0.2 % lower mean distance).
     """
     own, count = _local_noise(residual, idx, surface_like)
-    centred = masked_row_median(own, np.ascontiguousarray(idx), surface_like & (own > 0))
+    centred = masked_row_median(own, idx, surface_like & (own > 0))
     centred = np.where(np.isnan(centred), own, centred)
     stray = 1.0 - count / max(idx.shape[1] - 1, 1)
     about = np.clip((stray - _STRAY[0]) / (_STRAY[1] - _STRAY[0]), 0.0, 1.0)
@@ -420,7 +423,7 @@ def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> tuple[Fl
     them but, blurring the higher noise level near creases, deleted 1.8 % of fandisk's surface
     at 2 % noise instead of 0.7 %.
     """
-    mean, count = masked_row_mean(residual, np.ascontiguousarray(idx), usable)
+    mean, count = masked_row_mean(residual, idx, usable)
     return _MEAN_TO_SIGMA * mean, count
 
 
