@@ -14,7 +14,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from scanclean.core._kernels import offset_std
-from scanclean.core._types import Floats, Normals, Points
+from scanclean.core._types import Floats, Mask, Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
 from scanclean.core.neighbors import NeighborIndex, build_tree, knn
@@ -29,6 +29,22 @@ _LENGTH_RANGE = (1e-6, 1e6)
 _PASSES = (0.5, 1.4)
 #: Smallest automatic k of stage 2.
 K_MIN = 24
+#: Automatic k of stage 2 where it fits quadrics (see resolve_params): the neighbourhood of
+#: CGAL's jet smoothing at its best on smooth shapes.
+K_QUADRIC = 120
+#: Stage 2 fits quadrics over K_QUADRIC neighbours where the noise level is at least this
+#: many spacings and fewer than _QUADRIC_FACING of the K_QUADRIC-neighbourhoods hold a second
+#: sheet (Scale.facing: the far side of a wall, but also curvature and detail that a plane
+#: over K_QUADRIC neighbours does not fit within the noise, and stray points). Measured: walls
+#: 3 and 5 spacings thick 1.0 and 0.67 (10: 0.001); the raw bunny scans σ̂ = 0.10-0.12 s̄,
+#: facing 0.68-0.83; at k = 120 wall-g3 went from 0.77 to 6.8 ‰ of the diagonal and the
+#: bunny's far-outlier recall from 0.996-0.998 to 0.986-0.990. bench.sampled's meshes at 10K
+#: points and 1 % noise have facing 0.27-0.62 except the smooth or flat three (0.00-0.05), and
+#: there k = 120 raised the mean CD by 5 % (cow, fandisk, bunny: +13-16 %); with the line at
+#: 0.25 every group of bench.sampled and every synthetic shape of bench.quality
+#: (σ̂ ≥ 0.65 s̄, facing ≤ 0.24 but for four cases at 2 % noise, 0.25-0.26) gains.
+_QUADRIC_NOISE = 0.5
+_QUADRIC_FACING = 0.25
 #: Extents (cloud units) within which float64 squared distances between neighbours neither
 #: underflow nor overflow (their limits are near 1e±154; a margin for dense clouds).
 _EXTENT_RANGE = (1e-140, 1e140)
@@ -83,6 +99,8 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         points of sqrt(λ0) of the PCA of the k nearest neighbours (bias-corrected), taking the
         smallest k in (16, 32, 64) whose neighbourhood is at least five times wider than it is
         thick: a neighbourhood inside the noise band would measure the band's width instead.
+        ``facing`` = share of the sampled points whose K_QUADRIC-neighbourhood holds a
+        second sheet (:func:`_facing_sheets`; 1 when the cloud has no more points).
     radius12 : float
         Median distance to the 12th nearest other point.
 
@@ -108,7 +126,7 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
     if core_extent > 0 and not _EXTENT_RANGE[0] <= core_extent <= _EXTENT_RANGE[1]:
         raise _no_spacing(points)
     tree = tree if tree is not None else build_tree(points)
-    dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
+    dist, idx = knn(tree, sample, K_QUADRIC + 1)
     # Distances to a point near the float64 limit overflow, and the tree reports such
     # neighbours as missing (index n): they stand for the query itself (column 0), at inf.
     missing = idx >= len(points)
@@ -123,16 +141,11 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
     for k in _SCALE_K:
         if k + 1 > idx.shape[1]:
             break
+        # Where a facing sheet is in the neighbourhood, the plane is fitted to the point's own
+        # side only; elsewhere the plain fit stays: its noise level is the one every default
+        # was tuned on.
         nb = idx[:, : k + 1]
-        # A facing sheet (the far side of a thin wall) inside the neighbourhood would add the
-        # wall's thickness to λ0: where 15 % of the neighbourhood or more lies off the
-        # point's own side, the plane is fitted to that side only. (A neighbourhood that holds
-        # both sides can tilt its plane, so the sides are told apart twice, the second time
-        # along the normal of the first own-side fit.) Elsewhere the plain fit stays: its
-        # noise level is the one every default was tuned on.
-        own = own_side(points, nb, local_frames(points, nb).normals)
-        own = own_side(points, nb, local_frames(points, nb, own).normals)
-        walled = own.sum(axis=1) < (1.0 - _FACING) * (k + 1)
+        walled, own = _facing_sheets(points, nb)
         own[~walled] = True
         frames = local_frames(points, nb, own)
         # E[λ0] of a c-point plane fit is about σ²·(c−3)/c: undo that shrinkage.
@@ -146,7 +159,23 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
-    return Scale(spacing=spacing, noise=noise), radius12
+    facing = float(np.mean(_facing_sheets(points, idx)[0])) if idx.shape[1] > K_QUADRIC else 1.0
+    return Scale(spacing=spacing, noise=noise, facing=facing), radius12
+
+
+def _facing_sheets(points: Points, nb: NeighborIndex) -> tuple[Mask, Mask]:
+    """Which rows of ``nb`` hold a second sheet, and which neighbours are on the row's own.
+
+    A facing sheet (the far side of a thin wall) inside the neighbourhood would add the
+    wall's thickness to λ0: a row holds one where 15 % of it or more lies off the point's own
+    side (:func:`core.features.own_side`). A neighbourhood that holds both sides can tilt its
+    plane, so the sides are told apart twice, the second time along the normal of the first
+    own-side fit.
+    """
+    own = own_side(points, nb, local_frames(points, nb).normals)
+    own = own_side(points, nb, local_frames(points, nb, own).normals)
+    walled: Mask = own.sum(axis=1) < (1.0 - _FACING) * nb.shape[1]
+    return walled, own
 
 
 def resolve_params(
@@ -155,7 +184,9 @@ def resolve_params(
     """Fill every unset length and count of ``params`` from the cloud's scale.
 
     Lengths that depend on stage 1's output (mean-shift and filter widths) are filled in by
-    :func:`denoise` once known.
+    :func:`denoise` once known. Stage 2's k is a plane fit's (growing with σ̂) or, where the
+    cloud allows, K_QUADRIC with ``trilateral_order`` 2; the residual test and the output
+    normals keep the plane fit's (``residual_k``).
     """
     ls = params.large_scale
     if ls.radius is None:
@@ -166,13 +197,30 @@ def resolve_params(
         )
         ls = ls.model_copy(update={"radius": radius})
     ss = params.small_scale
+    # Grow a plane fit's neighbourhood until it spans about three noise widths: a plane fitted
+    # to a neighbourhood thinner than the noise band is noise itself.
+    # (the 12-neighbour radius is never below the spacing, even where points coincide)
+    growth = (3.0 * scale.noise / max(radius12, scale.spacing)) ** 2
+    plane_k = min(
+        int(np.clip(round(K_MIN * max(1.0, growth)), K_MIN, ss.k_max)), max(n_points - 1, 3)
+    )
     if ss.k is None:
-        # Grow the neighbourhood until it spans about three noise widths: a plane fitted to a
-        # neighbourhood thinner than the noise band is noise itself.
-        # (the 12-neighbour radius is never below the spacing, even where points coincide)
-        growth = (3.0 * scale.noise / max(radius12, scale.spacing)) ** 2
-        k = int(np.clip(round(K_MIN * max(1.0, growth)), K_MIN, ss.k_max))
-        ss = ss.model_copy(update={"k": min(k, max(n_points - 1, 3))})
+        k = plane_k
+        if (
+            scale.noise >= _QUADRIC_NOISE * scale.spacing
+            and scale.facing < _QUADRIC_FACING
+            and ss.trilateral_order in (None, 2)
+        ):
+            # A quadric has six coefficients to a plane's three: it averages the noise as
+            # well only over several times the neighbours, and over so many a plane would
+            # cut the curvature. So where the noise is of the order of the spacing and no
+            # second sheet lies within K_QUADRIC neighbours, fit quadrics over them.
+            k = min(max(plane_k, K_QUADRIC), ss.k_max, max(n_points - 1, 3))
+            if ss.trilateral_order is None:
+                ss = ss.model_copy(update={"trilateral_order": 2})
+        ss = ss.model_copy(update={"k": k})
+    assert ss.k is not None
+    ss = ss.model_copy(update={"residual_k": min(ss.residual_k or plane_k, ss.k)})
     if ss.passes is None:
         ss = ss.model_copy(
             update={"passes": 1 + sum(scale.noise >= f * scale.spacing for f in _PASSES)}
@@ -215,9 +263,12 @@ def resolve_widths(
     normals: Normals,
     curvature: npt.NDArray[np.float64],
     idx: NeighborIndex,
+    plane_distance: Floats | None = None,
 ) -> SmallScaleParams:
     """Data-derived mean-shift bandwidths, trilateral widths and order (DESIGN §2), and the
-    residual test's support radius (:func:`core.large_scale.surface_support`).
+    residual test's support radius (:func:`core.large_scale.surface_support`) from
+    ``plane_distance``, every point's distance to its ``residual_k``-th neighbour (default:
+    the k-th, ``dist[:, -1]``).
 
     Lengths are floored at the spacing s̄ (> 0 by construction), so clouds made mostly of
     duplicates still get positive widths. The statistics are per point, so a tiled run
@@ -229,7 +280,9 @@ def resolve_widths(
     if ss.trilateral_order is None:
         assert spread is not None
         evidence = quadric_evidence(points, normals, idx, dist[:, -1], spread)
-    return widths_from_statistics(ss, scale, dist[:, -1], curvature, spread, evidence)
+    return widths_from_statistics(
+        ss, scale, dist[:, -1], curvature, spread, evidence, plane_distance
+    )
 
 
 def offset_std_per_point(points: Points, normals: Normals, idx: NeighborIndex) -> Floats:
@@ -251,6 +304,7 @@ def widths_from_statistics(
     curvature: Floats,
     offset_spread: Floats | None,
     evidence: Floats | None = None,
+    plane_distance: Floats | None = None,
 ) -> SmallScaleParams:
     """:func:`resolve_widths` from its per-point statistics (any subset of points, any order).
 
@@ -267,6 +321,9 @@ def widths_from_statistics(
     evidence : (n,) float64 ndarray or None
         :func:`core.trilateral.quadric_evidence` of every point (NaN allowed; None when
         ``ss.trilateral_order`` is set).
+    plane_distance : (n,) float64 ndarray or None
+        Distance of every point to its ``residual_k``-th nearest neighbour (default:
+        ``kth_distance``), for the residual test's support radius.
     """
     update: dict[str, float] = {}
     h_s = ss.spatial_bandwidth
@@ -282,7 +339,8 @@ def widths_from_statistics(
     if ss.sigma_spatial is None:
         update["sigma_spatial"] = h_s / 2.0
     if ss.support_radius is None:
-        update["support_radius"] = SUPPORT_FACTOR * max(median_kth, scale.spacing)
+        plane = median_kth if plane_distance is None else float(np.median(plane_distance))
+        update["support_radius"] = SUPPORT_FACTOR * max(plane, scale.spacing)
     if ss.sigma_offset is None:
         # Twice the typical offset spread, so inliers of the local surface all count and only
         # the far side of a crease is cut off; floor for a perfect plane.

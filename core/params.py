@@ -128,9 +128,14 @@ class SmallScaleParams(_Model):
         ge=3,
         le=256,
         description="Nearest neighbours (including the point) for PCA normals and "
-        "curvature (Eq. 2-4) and for the filter. The paper uses 12. Unset: grows with the "
-        "estimated noise level, between 24 and k_max (a 12-point plane fit barely smooths "
-        "noise of one spacing or more; see bench/quality.py).",
+        "curvature (Eq. 2-4), the mean shift and the filter. The paper uses 12. Unset: a "
+        "plane fit's, which grows with the estimated noise level between 24 and k_max (a "
+        "12-point plane fit barely smooths noise of one spacing or more; see "
+        "bench/quality.py); but 120 (at most k_max), with trilateral_order 2 (unless 1 is "
+        "given), where the noise is at least half the spacing and under half of the "
+        "120-neighbourhoods hold a second sheet (scale.facing): a quadric fitted over that "
+        "many neighbours averages the noise without cutting the curvature (bench.quality: "
+        "2-30 % lower mean error on every synthetic shape).",
     )
     k_max: int = Field(
         128,
@@ -207,11 +212,21 @@ class SmallScaleParams(_Model):
         description="How the trilateral filter moves a point along its normal: 1, by the "
         "weighted mean of its neighbours' offsets (Eq. 8); 2, by that mean corrected towards "
         "a quadric fitted with the same weights, as far as the fit shows curvature above the "
-        "noise (core.trilateral). Unset: 2 when the cloud is sparse for its curvature (the "
-        "median evidence z² for a quadric over a plane in the PCA neighbourhoods of stage "
-        "1's output is at least 1), else 1. Order 2 keeps sparse clouds of curved shapes "
-        "from shrinking (bench.sampled, raw range scans in bench.quality) but adds noise on "
-        "dense or flat ones, which the rule leaves at 1.",
+        "noise (core.trilateral). Unset: 2 where the automatic k fits quadrics (see k); else 2 "
+        "when the cloud is sparse for its curvature (the median evidence z² for a quadric "
+        "over a plane in the PCA neighbourhoods of stage 1's output is at least 1), else 1. "
+        "Order 2 keeps sparse clouds of curved shapes from shrinking (bench.sampled, raw "
+        "range scans in bench.quality) but over a plane fit's k adds noise on dense or flat "
+        "ones, which the rule leaves at 1.",
+    )
+    residual_k: int | None = Field(
+        None,
+        ge=3,
+        le=256,
+        description="Residual test (large_scale.residual_threshold): how many of the k nearest "
+        "neighbours define the plane each point is judged against (itself included). Unset: "
+        "the k of a plane fit (24 growing with the noise, see k), at most k. The output "
+        "normals use the same neighbourhoods.",
     )
     support_radius: float | None = Field(
         None,
@@ -221,8 +236,8 @@ class SmallScaleParams(_Model):
         "is flat, define the surface the test measures offsets from; a point with too few "
         "such neighbours has no surface near it and is deleted. A clump of stray points is "
         "sparser than the surface and not flat, so it cannot vouch for itself. Unset: 1.5 · "
-        "(distance to the k-th neighbour, median), which keeps the edge of a sheet (about "
-        "1.4 times as far) and sparse flat parts of a scan.",
+        "(distance to the residual_k-th neighbour, median), which keeps the edge of a sheet "
+        "(about 1.4 times as far) and sparse flat parts of a scan.",
     )
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
@@ -350,6 +365,11 @@ class Scale(_Model):
 
     spacing: float = Field(description="Median nearest-neighbour distance s̄ (cloud units).")
     noise: float = Field(description="Estimated noise level σ̂ along the normal (cloud units).")
+    facing: float = Field(
+        0.0,
+        description="Share of the sampled 120-neighbourhoods that hold a second sheet (the far "
+        "side of a thin wall, or a surface curved more than the noise across them).",
+    )
 
 
 class ResolvedParams(DenoiseParams):

@@ -46,10 +46,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from scanclean.core._types import Counts, Indices, Mask, Normals, Points
+from scanclean.core._types import Counts, Floats, Indices, Mask, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
 from scanclean.core.errors import DegenerateInputError, ParameterError
-from scanclean.core.features import crease_normals, local_frames, orient_outward
+from scanclean.core.features import LocalFrames, crease_normals, local_frames, orient_outward
 from scanclean.core.large_scale import (
     SPHERE_CAP,
     remove_large_scale_noise,
@@ -302,7 +302,7 @@ def denoise(
             far, _, _ = surface_outliers(
                 original[kept],
                 two.reference,
-                stage_two_idx,
+                stage_two_idx[:, : resolved.small_scale.residual_k],
                 threshold,
                 min_noise=floor,
                 normals=normals,
@@ -333,7 +333,8 @@ def denoise(
         # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
         # points it removed. Timed as part of stage 2, whose output they are.
         start = time.perf_counter()
-        normals = _final_normals(work, normals, stage_two_idx, removed, scale.noise)
+        plane_graph = stage_two_idx[:, : resolved.small_scale.residual_k]
+        normals = _final_normals(work, normals, plane_graph, removed, scale.noise)
         timings["small_scale"] += _ms(start)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
@@ -435,7 +436,7 @@ def denoise_after_stage_one(
         far, _, _ = surface_outliers(
             start_points,
             two.reference,
-            idx,
+            idx[:, : resolved.small_scale.residual_k],
             threshold,
             min_noise=_MIN_NOISE * resolved.scale.spacing,
             normals=normals,
@@ -446,7 +447,10 @@ def denoise_after_stage_one(
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
     if len(kept) > idx.shape[1]:  # the output's normals, as denoise
-        normals[kept] = _final_normals(work[kept], normals[kept], idx, far, resolved.scale.noise)
+        plane_graph = idx[:, : resolved.small_scale.residual_k]
+        normals[kept] = _final_normals(
+            work[kept], normals[kept], plane_graph, far, resolved.scale.noise
+        )
     back = np.argsort(source[kept], kind="stable")
     rows = source[kept][back]
     labels = np.full(len(original), Label.KEPT, dtype=np.uint8)
@@ -513,7 +517,11 @@ def resolve_stage_params(
         points = points[order]
         dist, idx = knn(build_tree(points), points[: int(judged.sum())], ss.k)
         frames = local_frames(points, idx)
-        ss = resolve_widths(ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx)
+        assert ss.residual_k is not None
+        ss = resolve_widths(
+            ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx,
+            dist[:, ss.residual_k - 1],
+        )  # fmt: skip
     return resolved.model_copy(update={"small_scale": ss})
 
 
@@ -581,6 +589,11 @@ def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _S
     residual test's σ̂ with them: on a 5,000-point torus (0.5 % noise) σ̂/σ = 0.83–0.87
     against 0.97–1.00 with order 1, and the test deleted points 1.6–2.5 σ off (surface loss
     0.44–0.86 % against 0.30–0.50 %; 0.36–0.68 % judged against the plane estimate).
+    Over K_QUADRIC neighbours (``k`` > ``residual_k``) the quadric does not follow the
+    noise, while the mean offset of so wide a neighbourhood sinks into a curved surface: there
+    the surface is the last pass itself (a 5,000-point sphere, 0.5 % noise, 10 % outliers:
+    far-outlier recall 0.96–0.97 against the plane estimate, 0.995–1.0 against the quadric's,
+    surface loss 0.12–0.18 %).
     """
     ss: SmallScaleParams = resolved.small_scale
     assert ss.k is not None
@@ -606,11 +619,19 @@ def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _S
         report("small_scale", step * (p + 0.05))
         frames = local_frames(points, idx)
         if p == 0:
+            plane_dist, plane_curvature = _plane_statistics(points, idx, frames, ss)
             ss = resolve_widths(
-                ss, resolved.scale, points, dist, frames.normals, frames.curvature, idx
+                ss,
+                resolved.scale,
+                points,
+                dist,
+                frames.normals,
+                frames.curvature,
+                idx,
+                plane_dist,
             )
             assert ss.support_radius is not None
-            support = surface_support(dist[:, -1], frames.curvature, ss.support_radius)
+            support = surface_support(plane_dist, plane_curvature, ss.support_radius)
         assert ss.spatial_bandwidth is not None
         assert ss.curvature_bandwidth is not None
         report("small_scale", step * (p + 0.15))
@@ -657,12 +678,27 @@ def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _S
         valid, before = frames.valid[:, None], points
         points = np.where(valid, filtered, points)
         reference = points  # the residual test's surface (see the docstring): the last pass's
-        if ss.trilateral_order == 2 and p == last:
+        if ss.trilateral_order == 2 and p == last and ss.k == ss.residual_k:  # see above
             reference = np.where(valid, before + plane[:, None] * modes.normals, before)
         normals = modes.normals
         report("small_scale", step * (p + 1))
     resolved = resolved.model_copy(update={"small_scale": ss})
     return _StageTwo(points, normals, segments, idx, resolved, reference, support)
+
+
+def _plane_statistics(
+    points: Points, idx: NeighborIndex, frames: LocalFrames, ss: SmallScaleParams
+) -> tuple[Floats, Floats]:
+    """(n,) distance to the ``residual_k``-th neighbour and PCA curvature of that
+    neighbourhood, for every row of ``idx`` (the residual test's support)."""
+    assert ss.residual_k is not None
+    if ss.residual_k == idx.shape[1]:
+        last = idx[:, -1]
+        curvature = frames.curvature
+    else:
+        last = idx[:, ss.residual_k - 1]
+        curvature = local_frames(points, idx[:, : ss.residual_k]).curvature
+    return np.linalg.norm(points[last] - points[: len(idx)], axis=1), curvature
 
 
 def _final_normals(
@@ -689,13 +725,15 @@ def _final_normals(
     fallback : (n, 3) float64 ndarray
         Normals kept where the neighbourhood is degenerate (the mode normals).
     graph : (m, k) int32 ndarray
-        Stage 2's neighbours (itself first) over the m points it ran on.
+        Stage 2's neighbours (itself first) over the m points it ran on: their nearest
+        ``residual_k``, a plane fit's neighbourhood (over all K_QUADRIC, the error near a
+        cube's creases was 37.3° against raw PCA's 36.4° at that k).
     removed : (m,) bool ndarray
         Which of those the residual test removed; the others are ``points``, in order.
     noise : float
         The cloud's noise level σ̂ (cloud units).
     """
-    neighbors: NeighborIndex = graph
+    neighbors: NeighborIndex = np.ascontiguousarray(graph)
     mask: Mask | None = None
     if removed.any():
         # Renumber into the kept rows; the removed points' slots get weight 0.

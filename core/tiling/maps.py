@@ -60,13 +60,14 @@ class StageOneTile:
 class WidthStatistics:
     """Per-point statistics of :func:`core.defaults.widths_from_statistics` for ``m`` owned
     points (:func:`width_statistics_tile`): the k-th neighbour distance, the PCA curvature,
-    the offset spread and the quadric evidence (:func:`core.trilateral.quadric_evidence`),
-    each (m,) float64."""
+    the offset spread, the quadric evidence (:func:`core.trilateral.quadric_evidence`) and
+    the ``residual_k``-th neighbour distance, each (m,) float64."""
 
     kth_distance: Floats
     curvature: Floats
     offset_spread: Floats
     quadric_evidence: Floats
+    plane_distance: Floats
 
 
 @dataclass(frozen=True)
@@ -150,7 +151,9 @@ def stage_one_tile(
     )
 
 
-def width_statistics_tile(points: npt.ArrayLike, n_owned: int, k: int) -> WidthStatistics:
+def width_statistics_tile(
+    points: npt.ArrayLike, n_owned: int, k: int, residual_k: int
+) -> WidthStatistics:
     """The width statistics of the owned points of one tile of stage 1's output.
 
     Parameters
@@ -159,8 +162,8 @@ def width_statistics_tile(points: npt.ArrayLike, n_owned: int, k: int) -> WidthS
         Stage-1 positions of the tile's kept owned points (first ``n_owned`` rows), then of
         the kept points within the plan's ``width_halo``.
     n_owned : int
-    k : int
-        The resolved ``small_scale.k``.
+    k, residual_k : int
+        The resolved ``small_scale.k`` and ``small_scale.residual_k``.
     """
     arr = np.asarray(points, dtype=np.float64)
     work = arr[_owned_first_kd_order(arr, n_owned)]
@@ -169,7 +172,8 @@ def width_statistics_tile(points: npt.ArrayLike, n_owned: int, k: int) -> WidthS
     spread = offset_std_per_point(work, frames.normals, idx)
     kth = dist[:, -1].copy()
     evidence = quadric_evidence(work, frames.normals, idx, kth, spread)
-    return WidthStatistics(kth, np.asarray(frames.curvature), spread, evidence)
+    plane = dist[:, residual_k - 1].copy()
+    return WidthStatistics(kth, np.asarray(frames.curvature), spread, evidence, plane)
 
 
 def stage_two_tile(

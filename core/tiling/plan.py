@@ -22,8 +22,9 @@ of hops over a surface uses typical radii):
   modes (3 hops); the next pass starts from the filtered points, so P passes are 3P hops;
 * the residual test (:func:`core.large_scale.surface_outliers`): the residual of ``p`` uses
   its neighbours' denoised positions (1 hop), its local noise level the neighbours' residuals
-  (2 hops) and the second round the neighbours' limits (3 hops), over the stage-2 graph, or
-  over stage 1's 32-neighbour graph when stage 2 is off. The second round's noise level (the
+  (2 hops) and the second round the neighbours' limits (3 hops), over the ``residual_k``
+  nearest of the stage-2 graph (hop ρ_k', k' = ``residual_k``), or over stage 1's
+  32-neighbour graph when stage 2 is off. The second round's noise level (the
   neighbours' residuals and their noise estimates) and the third round reach 8 hops; those
   5 are left out of the halo (it would grow by 5/12 at P = 3): they act through medians and
   means of the neighbours' values. On a 40k torus with 1 % noise and 10 % outliers in tiles
@@ -35,7 +36,7 @@ of hops over a surface uses typical radii):
   2 ρ_k of a border a normal may differ from the untiled one: on a 100k torus in tiles of 30k,
   99.996 % of the output normals are within 1° of the untiled ones.
 
-Hence D₂ = ρ_k · (3P + 3) (residual on) over stage 1's output, and for a one-map run
+Hence D₂ = 3P · ρ_k + 3 ρ_k' (residual on) over stage 1's output, and for a one-map run
 D = D₁ + D₂ (each term dropped with its stage; :func:`halo_width`). Two things stay per tile
 and are the documented difference from the untiled run: a segment's size (small segments
 merge into a neighbour, and a segment cut by a border is small in each tile) and the residual
@@ -192,12 +193,14 @@ def plan_tiles(
     nearest, sphere, hop = radii[1], radii[SPHERE_CAP - 1], radii[k - 1]
     ls, ss = resolved.large_scale, resolved.small_scale
     assert ss.passes is not None
+    assert ss.residual_k is not None
+    plane_hop = radii[ss.residual_k - 1]  # the residual test's graph (residual_k nearest)
     residual = ls.enabled and ls.residual_threshold is not None
-    stage_two = hop * (_PASS_HOPS * ss.passes + (_RESIDUAL_HOPS if residual else 0))
+    stage_two = hop * _PASS_HOPS * ss.passes + (plane_hop * _RESIDUAL_HOPS if residual else 0)
     if ss.enabled:
         halo = float(sphere + nearest) if ls.enabled else 0.0
     else:
-        halo = halo_width(resolved, nearest=nearest, sphere=sphere, hop=hop)
+        halo = halo_width(resolved, nearest=nearest, sphere=sphere, hop=hop, plane_hop=plane_hop)
     timings = {"scale": _ms(clock)}
 
     # 2. Tiles: a kd-split of the finite rows, each with its halo.
@@ -215,21 +218,29 @@ def plan_tiles(
     )  # fmt: skip
 
 
-def halo_width(resolved: ResolvedParams, *, nearest: float, sphere: float, hop: float) -> float:
+def halo_width(
+    resolved: ResolvedParams,
+    *,
+    nearest: float,
+    sphere: float,
+    hop: float,
+    plane_hop: float | None = None,
+) -> float:
     """Halo width D of a one-map run (the whole pipeline per tile; module docstring).
 
     Parameters
     ----------
     resolved : ResolvedParams
-    nearest, sphere, hop : float
-        Hop radii ρ₁, ρ₃₂ and ρ_k (cloud units).
+    nearest, sphere, hop, plane_hop : float
+        Hop radii ρ₁, ρ₃₂, ρ_k and ρ_k' (k' = ``residual_k``; default ρ_k) (cloud units).
     """
+    plane_hop = hop if plane_hop is None else plane_hop
     ls, ss = resolved.large_scale, resolved.small_scale
     assert ss.passes is not None
     residual = ls.enabled and ls.residual_threshold is not None
     width = sphere + nearest if ls.enabled else 0.0
     if ss.enabled:
-        width += hop * (_PASS_HOPS * ss.passes + (_RESIDUAL_HOPS if residual else 0))
+        width += hop * _PASS_HOPS * ss.passes + (plane_hop * _RESIDUAL_HOPS if residual else 0)
     elif residual:
         width += sphere * _RESIDUAL_HOPS
     return float(width)

@@ -196,24 +196,25 @@ def run_tiles(
     if any(value is None for value in needed):
         report("small_scale", 0.0)
         total = sum(len(t.owned) for t in tiles)
-        kth, curvature, spread, evidence = (np.empty(total) for _ in range(4))
+        kth, curvature, spread, evidence, plane = (np.empty(total) for _ in range(5))
         done = map_tiles(
             width_statistics_tile,
             (mapped[np.concatenate([t.owned, w])] for t, w in zip(tiles, widths, strict=True)),
             [len(t.owned) for t in tiles],
             [ss.k] * n_tiles,
+            [ss.residual_k] * n_tiles,
         )
         at = 0
         for i, (tile, stat) in enumerate(zip(tiles, done, strict=True), start=1):
             rows = slice(at, at + len(tile.owned))
             kth[rows], curvature[rows] = stat.kth_distance, stat.curvature
             spread[rows] = stat.offset_spread
-            evidence[rows] = stat.quadric_evidence
+            evidence[rows], plane[rows] = stat.quadric_evidence, stat.plane_distance
             at += len(tile.owned)
             report("small_scale", 0.1 * i / n_tiles)
-        ss = widths_from_statistics(ss, params.scale, kth, curvature, spread, evidence)
+        ss = widths_from_statistics(ss, params.scale, kth, curvature, spread, evidence, plane)
         params = params.model_copy(update={"small_scale": ss})
-        del kth, curvature, spread, evidence
+        del kth, curvature, spread, evidence, plane
     timings["widths"] = _ms(start)
     del widths
 

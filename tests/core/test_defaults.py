@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
+from scanclean.core.defaults import K_MIN, K_QUADRIC, check_lengths, measure_scale, resolve_params
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.neighbors import build_tree
 from scanclean.core.params import DenoiseParams, LargeScaleParams, Scale
@@ -118,3 +118,26 @@ def test_a_facing_sheet_does_not_inflate_the_noise_level(
     points, _, _ = make_wall(n, gap=gap_in_spacings * spacing, noise=sigma, rng=rng)
     scale, _ = measure_scale(points, build_tree(points))
     assert 0.8 <= scale.noise / sigma <= 1.25
+
+
+@pytest.mark.parametrize(("gap_in_spacings", "quadric"), [(3, False), (5, False), (10, True)])
+def test_stage_two_fits_quadrics_over_many_neighbours_only_clear_of_a_facing_sheet(
+    rng: np.random.Generator, gap_in_spacings: int, quadric: bool
+) -> None:
+    # Noise of half a grid spacing is enough for K_QUADRIC neighbours with order 2, unless
+    # those neighbourhoods reach the far side of a thin wall (bench.quality wall-g3 at
+    # k = 120: 0.77 -> 6.8 ‰ of the diagonal); walls 3 and 5 spacings thick keep a plane
+    # fit's k, 10 spacings is clear.
+    n = 20_000
+    spacing = np.sqrt(8.0 / n)
+    points, _, _ = make_wall(n, gap=gap_in_spacings * spacing, noise=0.5 * spacing, rng=rng)
+    scale, radius12 = measure_scale(points, build_tree(points))
+    ss = resolve_params(DenoiseParams(), scale, radius12, n).small_scale
+    assert (ss.k == K_QUADRIC) is quadric, scale.facing
+    if quadric:
+        assert (ss.k, ss.trilateral_order) == (K_QUADRIC, 2)
+    else:
+        assert ss.k == ss.residual_k
+        assert ss.trilateral_order is None  # the quadric evidence decides
+    assert ss.residual_k is not None
+    assert K_MIN <= ss.residual_k < K_QUADRIC

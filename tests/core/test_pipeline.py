@@ -20,6 +20,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from scanclean.core.defaults import K_MIN, K_QUADRIC
 from scanclean.core.errors import DegenerateInputError
 from scanclean.core.features import local_frames
 from scanclean.core.neighbors import build_tree, knn
@@ -346,16 +347,43 @@ def test_the_quadric_filter_keeps_a_sparse_sphere_from_shrinking(rng: np.random.
 def test_the_default_trilateral_order_is_chosen_from_the_cloud(
     rng: np.random.Generator, surface: SurfaceName, n_points: int, noise: float, order: int
 ) -> None:
-    # Sparse for its curvature (median quadric evidence 4-95 on these draws) -> 2; a noisy
-    # plane and a dense noisy sphere (0.47-0.61) -> 1. The result reports the choice and is
-    # the run with that order given explicitly.
+    # Where k is a plane fit's (here given: the noisier two would fit quadrics over
+    # K_QUADRIC neighbours, see the next test): sparse for its curvature (median quadric
+    # evidence 4-95 on these draws) -> 2; a noisy plane and a dense noisy sphere (0.47-0.61)
+    # -> 1. The result reports the choice and is the run with that order given explicitly.
     scan = make_scan(surface, n_points, noise=noise, rng=rng)
-    auto = denoise(scan.points)
+    k = {"k": 32}
+    auto = denoise(scan.points, DenoiseParams.model_validate({"small_scale": k}))
     assert auto.params.small_scale.trilateral_order == order
     given = denoise(
-        scan.points, DenoiseParams.model_validate({"small_scale": {"trilateral_order": order}})
+        scan.points,
+        DenoiseParams.model_validate({"small_scale": {**k, "trilateral_order": order}}),
     )
     np.testing.assert_array_equal(auto.points, given.points)
+
+
+@pytest.mark.parametrize(
+    ("surface", "n_points"), [("plane", 5000), ("sphere", 5000), ("sphere", 20000)]
+)
+def test_noise_of_a_spacing_is_filtered_with_quadrics_over_many_neighbours(
+    rng: np.random.Generator, surface: SurfaceName, n_points: int
+) -> None:
+    # Noise of about a spacing or more, no facing sheet: k = K_QUADRIC and order 2, whose
+    # RMS error is below that of the plane fit's k with order 1 (RMS/σ, three draws each:
+    # plane 0.47-0.49 against 0.70-0.72, sphere 5,000 0.63-0.72 against 1.09-1.19, sphere
+    # 20,000 0.61 against 0.70-0.73). The residual test and the output normals keep the plane
+    # fit's neighbourhood.
+    scan = make_scan(surface, n_points, noise=0.01, rng=rng)
+    auto = denoise(scan.points)
+    ss = auto.params.small_scale
+    assert (ss.k, ss.trilateral_order) == (K_QUADRIC, 2)
+    assert ss.residual_k is not None
+    assert K_MIN <= ss.residual_k < K_QUADRIC
+    plane = DenoiseParams.model_validate(
+        {"small_scale": {"k": ss.residual_k, "trilateral_order": 1}}
+    )
+    planar = denoise(scan.points, plane)
+    assert _rms(scan.distance(auto.points)) < 0.95 * _rms(scan.distance(planar.points))
 
 
 @pytest.mark.parametrize("surface", ["plane", "sphere"])
@@ -384,7 +412,7 @@ def test_more_passes_lower_the_noise(rng: np.random.Generator) -> None:
 # ------------------------------------------------------------------------------ thin walls
 
 
-@pytest.mark.parametrize("gap_in_spacings", [3, 5])
+@pytest.mark.parametrize("gap_in_spacings", [3, 5, 7])
 def test_the_two_sides_of_a_thin_wall_stay_apart(
     rng: np.random.Generator, gap_in_spacings: int
 ) -> None:
@@ -392,7 +420,8 @@ def test_the_two_sides_of_a_thin_wall_stay_apart(
     # ignored the facing sheet, the wall three spacings thick collapsed onto its mid-plane
     # (98 % of the points past a quarter of the gap). Each side must come out closer to its
     # own sheet than the input was, and no more points may sit beyond the mid-plane than the
-    # noise put there (0.13 % at three spacings).
+    # noise put there (0.13 % at three spacings). At seven spacings stage 2 fits quadrics over
+    # K_QUADRIC neighbours (scale.facing 0.06-0.08), whose reach the offset kernel must cut.
     n = 12_000
     spacing = np.sqrt(8.0 / n)
     gap = gap_in_spacings * spacing
@@ -436,14 +465,16 @@ def test_a_cubes_faces_are_separate_segments(rng: np.random.Generator) -> None:
 def test_cube_creases_survive_better_than_isotropic_smoothing(rng: np.random.Generator) -> None:
     scan = make_scan("cube", 8000, noise=0.005, rng=rng)
     r = denoise(scan.points)
-    k = r.params.small_scale.k
+    k, plane_k = r.params.small_scale.k, r.params.small_scale.residual_k
     assert k is not None
-    # Plain isotropic smoothing with the same neighbourhood: each point -> its k-NN centroid.
+    assert plane_k is not None
+    # Plain isotropic smoothing with the filter's neighbourhood: each point -> its k-NN
+    # centroid. Normals with the output normals' (plane_k nearest of those k).
     _, idx = knn(build_tree(scan.points), scan.points, k)
     smooth = scan.points[idx].mean(axis=1)
-    _, idx_s = knn(build_tree(smooth), smooth, k)
+    _, idx_s = knn(build_tree(smooth), smooth, plane_k)
     smooth_normals = local_frames(smooth, idx_s).normals
-    raw_normals = local_frames(scan.points, idx).normals  # PCA of the noisy input itself
+    raw_normals = local_frames(scan.points, idx[:, :plane_k]).normals  # PCA of the input
     # Near an edge: the true sample is within 0.1 (≈ 2.5 spacings) of a second face.
     near = np.sort(np.abs(scan.clean), axis=1)[:, 1] > 0.9
     near_kept = near[r.source_index]
