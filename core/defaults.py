@@ -17,7 +17,7 @@ from scanclean.core._kernels import offset_std
 from scanclean.core._types import Floats, Mask, Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
-from scanclean.core.neighbors import NeighborIndex, build_tree, knn
+from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 from scanclean.core.trilateral import default_order, quadric_evidence
 
@@ -56,6 +56,8 @@ _THIN = 5.0
 #: Share of a neighbourhood off the point's own side from which it counts as holding a facing
 #: sheet (see measure_scale).
 _FACING = 0.15
+#: Sample rows per chunk of the facing-sheet measurement (_facing_share).
+_FACING_CHUNK = 2_000
 #: Default support radius of the residual test, in median k-th neighbour distances: a sheet's
 #: edge (half a neighbourhood, about √2 as far) stays within it. 1.2 caught more stray points
 #: at 2 % noise and 30 % outliers but let the edges of a thin wall go (bench.quality wall-g3:
@@ -100,7 +102,7 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         smallest k in (16, 32, 64) whose neighbourhood is at least five times wider than it is
         thick: a neighbourhood inside the noise band would measure the band's width instead.
         ``facing`` = share of the sampled points whose K_QUADRIC-neighbourhood holds a
-        second sheet (:func:`_facing_sheets`; 1 when the cloud has no more points).
+        second sheet (:func:`_facing_share`).
     radius12 : float
         Median distance to the 12th nearest other point.
 
@@ -126,7 +128,7 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
     if core_extent > 0 and not _EXTENT_RANGE[0] <= core_extent <= _EXTENT_RANGE[1]:
         raise _no_spacing(points)
     tree = tree if tree is not None else build_tree(points)
-    dist, idx = knn(tree, sample, K_QUADRIC + 1)
+    dist, idx = knn(tree, sample, _SCALE_K[-1] + 1)
     # Distances to a point near the float64 limit overflow, and the tree reports such
     # neighbours as missing (index n): they stand for the query itself (column 0), at inf.
     missing = idx >= len(points)
@@ -159,8 +161,21 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
-    facing = float(np.mean(_facing_sheets(points, idx)[0])) if idx.shape[1] > K_QUADRIC else 1.0
-    return Scale(spacing=spacing, noise=noise, facing=facing), radius12
+    return Scale(spacing=spacing, noise=noise, facing=_facing_share(points, tree, sample)), radius12
+
+
+def _facing_share(points: Points, tree: cKDTree, sample: Points) -> float:
+    """Share of ``sample`` whose K_QUADRIC-neighbourhood holds a second sheet (1 when the
+    cloud has no more points). Measured in chunks: the 121-column tables of a whole 20k
+    sample and their temporaries (~100 MB) would set the peak of a small tiled job."""
+    if len(points) <= K_QUADRIC:
+        return 1.0
+    walled = 0
+    for part in chunks(len(sample), _FACING_CHUNK):
+        _, idx = knn(tree, sample[part], K_QUADRIC + 1)
+        idx = np.where(idx >= len(points), idx[:, :1], idx)  # missing: see measure_scale
+        walled += int(np.count_nonzero(_facing_sheets(points, idx)[0]))
+    return walled / len(sample)
 
 
 def _facing_sheets(points: Points, nb: NeighborIndex) -> tuple[Mask, Mask]:

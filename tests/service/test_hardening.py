@@ -268,7 +268,7 @@ def test_a_job_over_the_budget_runs_tiled_in_the_local_pool(tmp_path: Path) -> N
                 if body["status"] in ("succeeded", "failed"):
                     break
                 time.sleep(0.05)
-            assert body["status"] == "succeeded", body
+            assert body["status"] == "succeeded", body.get("error", body)
             assert body["stats"]["counts"]["tiles"] >= 2
             # the progress file moved tile by tile
             stage_one = {f for stage, f in seen if stage == "large_scale"} - {0.0, 1.0}

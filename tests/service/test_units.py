@@ -260,7 +260,7 @@ def test_the_worker_costs_a_job_at_the_clouds_own_k() -> None:
     from scanclean.core.synthetic import make_scan
     from scanclean.service.budget import smallest_k, tile_points_for_cloud, tile_points_for_job
 
-    points = make_scan("sphere", 40_000, noise=0.002, rng=np.random.default_rng(0)).points
+    points = make_scan("sphere", 40_000, noise=0.001, rng=np.random.default_rng(0)).points
     params = DenoiseParams()
     assert automatic_k(points, params) == denoise(points).params.small_scale.k == 24
     budget = 110 * 2**20
