@@ -55,8 +55,13 @@ log = logging.getLogger("scanclean.worker")
 #: since the pool already runs one process per core. Numba's pool is sized for the machine,
 #: but a job runs on as many of its threads as the pool gives it (:func:`worker_loop`): one
 #: when other jobs run or wait, every core for a lone job on an idle pool, until another job
-#: arrives (:func:`_share_cores`).
+#: arrives (:func:`_share_cores`). One malloc arena: glibc reserves 64 MiB of address space
+#: for each thread's own arena, which the memory budget (RLIMIT_AS) counts as used; with
+#: them, a 40k-point tiled job under a 100 MiB budget ran in 49-51 s (58 s of it in the
+#: kernel) or crashed (2 of 5 runs, SIGSEGV/SIGABRT), with one arena in 3.9-4.6 s every time
+#: (an unlimited 300k torus: 19-24 s either way).
 WORKER_ENV = {
+    "MALLOC_ARENA_MAX": "1",
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
