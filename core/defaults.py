@@ -35,14 +35,15 @@ K_QUADRIC = 120
 #: Stage 2 fits quadrics over K_QUADRIC neighbours where the noise level is at least this
 #: many spacings and fewer than _QUADRIC_FACING of the K_QUADRIC-neighbourhoods hold a second
 #: sheet (Scale.facing: the far side of a wall, but also curvature and detail that a plane
-#: over K_QUADRIC neighbours does not fit within the noise, and stray points). Measured: walls
+#: over K_QUADRIC neighbours does not fit within the noise; stray points are left out, see
+#: _facing_share). Measured: walls
 #: 3 and 5 spacings thick 1.0 and 0.67 (10: 0.001); the raw bunny scans σ̂ = 0.10-0.12 s̄,
 #: facing 0.68-0.83; at k = 120 wall-g3 went from 0.77 to 6.8 ‰ of the diagonal and the
 #: bunny's far-outlier recall from 0.996-0.998 to 0.986-0.990. bench.sampled's meshes at 10K
 #: points and 1 % noise have facing 0.27-0.62 except the smooth or flat three (0.00-0.05), and
 #: there k = 120 raised the mean CD by 5 % (cow, fandisk, bunny: +13-16 %); with the line at
 #: 0.25 every group of bench.sampled and every synthetic shape of bench.quality
-#: (σ̂ ≥ 0.65 s̄, facing ≤ 0.24 but for four cases at 2 % noise, 0.25-0.26) gains.
+#: (σ̂ ≥ 0.65 s̄, facing ≤ 0.22 but for fandisk at 2 % noise, 0.25) gains.
 _QUADRIC_NOISE = 0.5
 _QUADRIC_FACING = 0.25
 #: Extents (cloud units) within which float64 squared distances between neighbours neither
@@ -58,6 +59,9 @@ _THIN = 5.0
 _FACING = 0.15
 #: Sample rows per chunk of the facing-sheet measurement (_facing_share).
 _FACING_CHUNK = 2_000
+#: A sample row whose K_QUADRIC-th neighbour is this many times the median distance off is a
+#: stray point's, left out of Scale.facing (_facing_share).
+_STRAY_RADIUS = 1.5
 #: Default support radius of the residual test, in median k-th neighbour distances: a sheet's
 #: edge (half a neighbourhood, about √2 as far) stays within it. 1.2 caught more stray points
 #: at 2 % noise and 30 % outliers but let the edges of a thin wall go (bench.quality wall-g3:
@@ -165,17 +169,26 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
 
 
 def _facing_share(points: Points, tree: cKDTree, sample: Points) -> float:
-    """Share of ``sample`` whose K_QUADRIC-neighbourhood holds a second sheet (1 when the
-    cloud has no more points). Measured in chunks: the 121-column tables of a whole 20k
-    sample and their temporaries (~100 MB) would set the peak of a small tiled job."""
+    """Share of the surface rows of ``sample`` whose K_QUADRIC-neighbourhood holds a second
+    sheet (1 when the cloud has no more points).
+
+    A stray point's own neighbourhood is a wide scatter that reads as walled: rows whose
+    K_QUADRIC-th neighbour lies beyond _STRAY_RADIUS times the median are left out, which
+    keeps the share of a shape with 10-30 % outliers near its clean share instead of rising
+    with the outliers. Measured in chunks: the 121-column tables of a whole 20k sample and
+    their temporaries (~100 MB) would set the peak of a small tiled job.
+    """
     if len(points) <= K_QUADRIC:
         return 1.0
-    walled = 0
+    walled = np.empty(len(sample), dtype=bool)
+    reach = np.empty(len(sample))
     for part in chunks(len(sample), _FACING_CHUNK):
-        _, idx = knn(tree, sample[part], K_QUADRIC + 1)
+        dist, idx = knn(tree, sample[part], K_QUADRIC + 1)
         idx = np.where(idx >= len(points), idx[:, :1], idx)  # missing: see measure_scale
-        walled += int(np.count_nonzero(_facing_sheets(points, idx)[0]))
-    return walled / len(sample)
+        walled[part] = _facing_sheets(points, idx)[0]
+        reach[part] = dist[:, -1]
+    surface = reach <= _STRAY_RADIUS * np.median(reach)
+    return float(np.mean(walled[surface] if surface.any() else walled))
 
 
 def _facing_sheets(points: Points, nb: NeighborIndex) -> tuple[Mask, Mask]:

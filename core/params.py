@@ -368,7 +368,8 @@ class Scale(_Model):
     facing: float = Field(
         0.0,
         description="Share of the sampled 120-neighbourhoods that hold a second sheet (the far "
-        "side of a thin wall, or a surface curved more than the noise across them).",
+        "side of a thin wall, or a surface curved more than the noise across them); stray "
+        "points' own neighbourhoods are left out.",
     )
 
 

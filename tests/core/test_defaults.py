@@ -9,7 +9,7 @@ from scanclean.core.defaults import K_MIN, K_QUADRIC, check_lengths, measure_sca
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.neighbors import build_tree
 from scanclean.core.params import DenoiseParams, LargeScaleParams, Scale
-from scanclean.core.synthetic import make_wall
+from scanclean.core.synthetic import make_scan, make_wall
 
 
 def _grid(step: float, n: int = 60) -> np.ndarray:
@@ -118,6 +118,19 @@ def test_a_facing_sheet_does_not_inflate_the_noise_level(
     points, _, _ = make_wall(n, gap=gap_in_spacings * spacing, noise=sigma, rng=rng)
     scale, _ = measure_scale(points, build_tree(points))
     assert 0.8 <= scale.noise / sigma <= 1.25
+
+
+def test_stray_points_do_not_count_as_a_facing_sheet(rng: np.random.Generator) -> None:
+    # A stray point's 120-neighbourhood is a wide scatter that reads as two sheets: counted,
+    # 30 % outliers raised a 2 %-noise sphere's share from 0.05-0.07 to 0.16-0.17 (seeds
+    # 0-5) and kept bench.quality's 2 %-noise shapes with 30 % outliers out of quadric mode.
+    seed = int(rng.integers(2**32))
+    clean, strays = (
+        make_scan("sphere", 5000, noise=0.02, outliers=o, rng=np.random.default_rng(seed)).points
+        for o in (0.0, 0.3)
+    )
+    facing_clean, facing_strays = (measure_scale(p)[0].facing for p in (clean, strays))
+    assert facing_strays - facing_clean < 0.07, (facing_clean, facing_strays)
 
 
 @pytest.mark.parametrize(("gap_in_spacings", "quadric"), [(3, False), (5, False), (10, True)])
