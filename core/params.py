@@ -131,11 +131,11 @@ class SmallScaleParams(_Model):
         "curvature (Eq. 2-4), the mean shift and the filter. The paper uses 12. Unset: a "
         "plane fit's, which grows with the estimated noise level between 24 and k_max (a "
         "12-point plane fit barely smooths noise of one spacing or more; see "
-        "bench/quality.py); but 120 (at most k_max), with trilateral_order 2 (unless 1 is "
-        "given), where the noise is at least half the spacing and under half of the "
-        "120-neighbourhoods hold a second sheet (scale.facing): a quadric fitted over that "
-        "many neighbours averages the noise without cutting the curvature (bench.quality: "
-        "2-30 % lower mean error on every synthetic shape).",
+        "bench/quality.py); but 120 (at most k_max) with trilateral_order 2 where that "
+        "order is unset or 2, the noise is at least half the spacing and fewer than a "
+        "quarter of the 120-neighbourhoods hold a second sheet (scale.facing): a quadric "
+        "fitted over that many neighbours averages the noise without cutting the curvature "
+        "(bench.quality: up to 35 % lower mean error on the synthetic shapes, none worse).",
     )
     k_max: int = Field(
         128,
