@@ -36,14 +36,14 @@ K_QUADRIC = 120
 #: many spacings and fewer than _QUADRIC_FACING of the K_QUADRIC-neighbourhoods hold a second
 #: sheet (Scale.facing: the far side of a wall, but also curvature and detail that a plane
 #: over K_QUADRIC neighbours does not fit within the noise; stray points are left out, see
-#: _facing_share). Measured: walls
-#: 3 and 5 spacings thick 1.0 and 0.67 (10: 0.001); the raw bunny scans σ̂ = 0.10-0.12 s̄,
-#: facing 0.68-0.83; at k = 120 wall-g3 went from 0.77 to 6.8 ‰ of the diagonal and the
-#: bunny's far-outlier recall from 0.996-0.998 to 0.986-0.990. bench.sampled's meshes at 10K
-#: points and 1 % noise have facing 0.27-0.62 except the smooth or flat three (0.00-0.05), and
-#: there k = 120 raised the mean CD by 5 % (cow, fandisk, bunny: +13-16 %); with the line at
-#: 0.25 every group of bench.sampled and every synthetic shape of bench.quality
-#: (σ̂ ≥ 0.65 s̄, facing ≤ 0.22 but for fandisk at 2 % noise, 0.25) gains.
+#: _facing_share). Measured: walls 3 and 5 spacings thick 1.0 and 0.67 (10: under 0.01); the
+#: raw bunny scans σ̂ = 0.10-0.12 s̄, facing 0.65-0.82; at k = 120 wall-g3 went from 0.77 to
+#: 6.8 ‰ of the diagonal and the bunny's far-outlier recall from 0.996-0.998 to 0.986-0.990.
+#: bench.sampled's meshes at 10K points and 1 % noise have facing 0.27-0.62 except the smooth
+#: or flat three (0.00-0.05), and there k = 120 raised the mean CD by 5 % (cow, fandisk,
+#: bunny: +13-16 %); with the line at 0.25 the mean CD of every group of bench.sampled and the
+#: mean error of every synthetic shape of bench.quality (σ̂ ≥ 0.65 s̄, facing ≤ 0.22 but for
+#: fandisk at 2 % noise without outliers, 0.25) went down or stayed.
 _QUADRIC_NOISE = 0.5
 _QUADRIC_FACING = 0.25
 #: Extents (cloud units) within which float64 squared distances between neighbours neither
@@ -55,7 +55,7 @@ _SCALE_SAMPLE = 20_000
 #: exceeds this many noise widths.
 _THIN = 5.0
 #: Share of a neighbourhood off the point's own side from which it counts as holding a facing
-#: sheet (see measure_scale).
+#: sheet (see _facing_sheets).
 _FACING = 0.15
 #: Sample rows per chunk of the facing-sheet measurement (_facing_share).
 _FACING_CHUNK = 2_000
@@ -105,8 +105,8 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         points of sqrt(λ0) of the PCA of the k nearest neighbours (bias-corrected), taking the
         smallest k in (16, 32, 64) whose neighbourhood is at least five times wider than it is
         thick: a neighbourhood inside the noise band would measure the band's width instead.
-        ``facing`` = share of the sampled points whose K_QUADRIC-neighbourhood holds a
-        second sheet (:func:`_facing_share`).
+        ``facing`` = share of the sampled points, stray points left out, whose
+        K_QUADRIC-neighbourhood holds a second sheet (:func:`_facing_share`).
     radius12 : float
         Median distance to the 12th nearest other point.
 

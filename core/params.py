@@ -135,7 +135,7 @@ class SmallScaleParams(_Model):
         "order is unset or 2, the noise is at least half the spacing and fewer than a "
         "quarter of the 120-neighbourhoods hold a second sheet (scale.facing): a quadric "
         "fitted over that many neighbours averages the noise without cutting the curvature "
-        "(bench.quality: up to 35 % lower mean error on the synthetic shapes, none worse).",
+        "(bench.quality: up to 36 % lower mean error on the synthetic shapes, none worse).",
     )
     k_max: int = Field(
         128,
@@ -231,13 +231,13 @@ class SmallScaleParams(_Model):
     support_radius: float | None = Field(
         None,
         gt=0,
-        description="Residual test (large_scale.residual_threshold): only points whose k-th "
-        "neighbour after stage 1 lies within this distance (absolute), or whose neighbourhood "
-        "is flat, define the surface the test measures offsets from; a point with too few "
-        "such neighbours has no surface near it and is deleted. A clump of stray points is "
-        "sparser than the surface and not flat, so it cannot vouch for itself. Unset: 1.5 · "
-        "(distance to the residual_k-th neighbour, median), which keeps the edge of a sheet "
-        "(about 1.4 times as far) and sparse flat parts of a scan.",
+        description="Residual test (large_scale.residual_threshold): only points whose "
+        "residual_k-th neighbour after stage 1 lies within this distance (absolute), or whose "
+        "neighbourhood is flat, define the surface the test measures offsets from; a point "
+        "with too few such neighbours has no surface near it and is deleted. A clump of stray "
+        "points is sparser than the surface and not flat, so it cannot vouch for itself. "
+        "Unset: 1.5 · (distance to the residual_k-th neighbour, median), which keeps the edge "
+        "of a sheet (about 1.4 times as far) and sparse flat parts of a scan.",
     )
     min_segment_size: int = Field(
         5, ge=1, le=10_000, description="Segments smaller than this merge into a neighbour."
