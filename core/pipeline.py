@@ -302,7 +302,7 @@ def denoise(
             far, _, _ = surface_outliers(
                 original[kept],
                 two.reference,
-                stage_two_idx[:, : resolved.small_scale.residual_k],
+                two.plane_graph,
                 threshold,
                 min_noise=floor,
                 normals=normals,
@@ -333,8 +333,7 @@ def denoise(
         # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
         # points it removed. Timed as part of stage 2, whose output they are.
         start = time.perf_counter()
-        plane_graph = stage_two_idx[:, : resolved.small_scale.residual_k]
-        normals = _final_normals(work, normals, plane_graph, removed, scale.noise)
+        normals = _final_normals(work, normals, two.plane_graph, removed, scale.noise)
         timings["small_scale"] += _ms(start)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
@@ -436,7 +435,7 @@ def denoise_after_stage_one(
         far, _, _ = surface_outliers(
             start_points,
             two.reference,
-            idx[:, : resolved.small_scale.residual_k],
+            two.plane_graph,
             threshold,
             min_noise=_MIN_NOISE * resolved.scale.spacing,
             normals=normals,
@@ -447,9 +446,8 @@ def denoise_after_stage_one(
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
     if len(kept) > idx.shape[1]:  # the output's normals, as denoise
-        plane_graph = idx[:, : resolved.small_scale.residual_k]
         normals[kept] = _final_normals(
-            work[kept], normals[kept], plane_graph, far, resolved.scale.noise
+            work[kept], normals[kept], two.plane_graph, far, resolved.scale.noise
         )
     back = np.argsort(source[kept], kind="stable")
     rows = source[kept][back]
@@ -573,17 +571,19 @@ class _StageTwo:
     resolved: ResolvedParams
     reference: Points
     support: Mask
+    plane_graph: NeighborIndex
 
 
 def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _StageTwo:
     """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept.
 
     Returns the filtered points, their mode normals, segments, the neighbour graph, the
-    parameters with the widths resolved, the surface the residual test judges against, and
-    the rows that support it (:func:`core.large_scale.surface_support`, from the first
-    pass's neighbourhoods, which are stage 1's output). The surface is the last pass with
-    its plane estimate (Eq. 8's mean offset) wherever ``order=2`` moved the points by the
-    quadric's. The quadric fit follows each point's own noise more than
+    parameters with the widths resolved, the surface the residual test judges against, the
+    rows that support it (:func:`core.large_scale.surface_support`, from the first pass's
+    neighbourhoods, which are stage 1's output), and the ``residual_k`` nearest of the graph
+    (contiguous, copied once for the residual test and the output normals). The surface is
+    the last pass with its plane estimate (Eq. 8's mean offset) wherever ``order=2`` moved
+    the points by the quadric's. The quadric fit follows each point's own noise more than
     the mean does (six coefficients from the same ~k_eff weighted neighbours), so it shrinks
     the residuals of well-weighted points, not of the down-weighted ones far off, and the
     residual test's σ̂ with them: on a 5,000-point torus (0.5 % noise) σ̂/σ = 0.83–0.87
@@ -683,7 +683,8 @@ def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _S
         normals = modes.normals
         report("small_scale", step * (p + 1))
     resolved = resolved.model_copy(update={"small_scale": ss})
-    return _StageTwo(points, normals, segments, idx, resolved, reference, support)
+    plane_graph = np.ascontiguousarray(idx[:, : ss.residual_k])
+    return _StageTwo(points, normals, segments, idx, resolved, reference, support, plane_graph)
 
 
 def _plane_statistics(
@@ -724,16 +725,16 @@ def _final_normals(
         Filtered positions of the points kept, n > k.
     fallback : (n, 3) float64 ndarray
         Normals kept where the neighbourhood is degenerate (the mode normals).
-    graph : (m, k) int32 ndarray
+    graph : (m, k') int32 ndarray, C-contiguous
         Stage 2's neighbours (itself first) over the m points it ran on: their nearest
-        ``residual_k``, a plane fit's neighbourhood (over all K_QUADRIC, the error near a
+        k' = ``residual_k``, a plane fit's neighbourhood (over all K_QUADRIC, the error near a
         cube's creases was 37.3° against raw PCA's 36.4° at that k).
     removed : (m,) bool ndarray
         Which of those the residual test removed; the others are ``points``, in order.
     noise : float
         The cloud's noise level σ̂ (cloud units).
     """
-    neighbors: NeighborIndex = np.ascontiguousarray(graph)
+    neighbors: NeighborIndex = graph
     mask: Mask | None = None
     if removed.any():
         # Renumber into the kept rows; the removed points' slots get weight 0.
