@@ -59,7 +59,7 @@ log = logging.getLogger("scanclean.worker")
 #: for each thread's own arena, which the memory budget (RLIMIT_AS) counts as used; with
 #: them, a 40k-point tiled job under a 100 MiB budget ran in 49-51 s (58 s of it in the
 #: kernel) or crashed (SIGSEGV in 4 of 7 in-process runs; a server's worker once by SIGABRT),
-#: with one arena in 3.9-4.6 s, 3 runs of 3 (an unlimited 300k torus: 19-24 s either way).
+#: with one arena in 3.9-4.6 s, 3 runs of 3 (an unlimited 300k torus: 19-25 s either way).
 WORKER_ENV = {
     "MALLOC_ARENA_MAX": "1",
     "OMP_NUM_THREADS": "1",
