@@ -648,9 +648,24 @@ def link_components(close, idx):  # type: ignore[no-untyped-def]
     return labels
 
 
+#: A face's PCA plane may lean at most this far from its members' normals (cosine of 25°):
+#: beyond it, stray points among the members have tilted it (see :func:`_plane_offset`).
+_PLANE_TILT_COS = 0.906
+
+
 @njit(cache=True)
-def _plane_offset(query, surface, idx_row, member, count):  # type: ignore[no-untyped-def]
-    """|n·(query − mean)| for the PCA plane of surface[idx_row[t]] over slots with member[t]."""
+def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ignore[no-untyped-def]
+    """Offset of ``query`` from the plane of surface[idx_row[t]] over slots with member[t].
+
+    The PCA plane, |n·(query − mean)|. Given ``normals`` (rows as ``surface``; shape (0, 3)
+    for none) it must agree with the members' normals: where it leans more than 25° from
+    their dominant direction e (the top eigenvector of Σ n nᵀ, sign-free), a few members
+    off the surface (stray points stage 2 left where they were) have tilted it, and the
+    plane is taken through the median of the members' offsets along e instead, which those
+    few neither tilt nor shift. Where the two agree the PCA plane stays: the median plane
+    everywhere deleted more of clean surfaces (six raw bunny scans 0.75-1.35 % against
+    0.53-0.97 % with PCA planes alone, 0.53-1.00 % with this check).
+    """
     mx = my = mz = 0.0
     for t in range(len(idx_row)):
         if member[t]:
@@ -674,8 +689,33 @@ def _plane_offset(query, surface, idx_row, member, count):  # type: ignore[no-un
     v = np.eye(3)
     _jacobi(a, v)
     c = _ascending(a)[0]
-    off = (query[0] - mx) * v[0, c] + (query[1] - my) * v[1, c] + (query[2] - mz) * v[2, c]
-    return abs(off)
+    n0, n1, n2 = v[0, c], v[1, c], v[2, c]
+    off = (query[0] - mx) * n0 + (query[1] - my) * n1 + (query[2] - mz) * n2
+    if normals.shape[0] == 0:
+        return abs(off)
+    a[:, :] = 0.0
+    for t in range(len(idx_row)):
+        if member[t]:
+            j = idx_row[t]
+            for p in range(3):
+                for q in range(p, 3):
+                    a[p, q] += normals[j, p] * normals[j, q]
+    a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
+    v[:, :] = np.eye(3)
+    _jacobi(a, v)
+    c = _ascending(a)[2]
+    e0, e1, e2 = v[0, c], v[1, c], v[2, c]
+    if abs(n0 * e0 + n1 * e1 + n2 * e2) >= _PLANE_TILT_COS:
+        return abs(off)
+    buf = np.empty(count)
+    pos = np.empty(count, np.int64)
+    m = 0
+    for t in range(len(idx_row)):
+        if member[t]:
+            j = idx_row[t]
+            buf[m] = surface[j, 0] * e0 + surface[j, 1] * e1 + surface[j, 2] * e2
+            m += 1
+    return abs(query[0] * e0 + query[1] * e1 + query[2] * e2 - _median(buf, pos, m))
 
 
 @njit(parallel=True, cache=True)
@@ -685,9 +725,10 @@ def face_residuals(  # type: ignore[no-untyped-def]
     """Residual test offsets (see :func:`core.large_scale.surface_outliers`), (m,) float64.
 
     Neighbours (columns 1..) that are usable split by normal agreement with the row
-    (δ ≤ tolerance) into two faces; each face with at least ``least`` members gives a plane and
-    the smaller offset counts. A row whose own face is too small gets ``lonely`` unless the other
-    face fits. With ``normals`` of shape (0, 3) every usable neighbour is one face (least ≥ 3).
+    (δ ≤ tolerance) into two faces; each face with at least ``least`` members gives a plane
+    (:func:`_plane_offset`) and the smaller offset counts. A row whose own face is too small
+    gets ``lonely`` unless the other face fits. With ``normals`` of shape (0, 3) every usable
+    neighbour is one face (least ≥ 3).
     """
     m, k = idx.shape
     out = np.empty(m)
@@ -715,9 +756,10 @@ def face_residuals(  # type: ignore[no-untyped-def]
                 n_other += 1
         best = lonely
         if n_same >= least:
-            best = _plane_offset(original[i], surface, idx[i], same, n_same)
+            best = _plane_offset(original[i], surface, idx[i], same, n_same, normals)
         if n_other >= least:
-            best = min(best, _plane_offset(original[i], surface, idx[i], other, n_other))
+            off = _plane_offset(original[i], surface, idx[i], other, n_other, normals)
+            best = min(best, off)
         out[i] = best
     return out
 

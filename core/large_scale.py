@@ -322,7 +322,13 @@ def surface_outliers(
         Stage 2's filtered normals. Next to a crease the neighbours lie on two faces: the
         point is judged against the plane of the neighbours whose normal is within
         ``normal_tolerance`` (δ units) of its own and against the plane of the others, the
-        better fit counts, so a point on either face passes.
+        better fit counts, so a point on either face passes. A face's PCA plane that leans
+        more than 25° from its members' normals is replaced by a plane along them through the
+        median of their ``surface`` offsets: the stray points stage 2 left where they were
+        (a sixth of a neighbourhood, 3-4 σ off a curved surface) tilt a PCA plane until it
+        stands across the surface and the stray point under test lies in it (2 % noise, 30 %
+        outliers, far-outlier recall with PCA planes alone → with the check: cube 0.858 →
+        0.913, fandisk 0.967 → 0.982, torus 0.940 → 0.951).
     normal_tolerance : float
         See ``normals``.
     progress : callable(fraction), optional

@@ -1,0 +1,41 @@
+"""core.large_scale: the residual test's planes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scanclean.core.large_scale import surface_outliers
+from scanclean.core.neighbors import build_tree, knn
+
+
+def test_stray_points_left_in_place_cannot_tilt_the_plane_they_are_judged_by(
+    rng: np.random.Generator,
+) -> None:
+    # A noisy plane (σ three spacings, as at 2 % noise) that stage 2 has flattened, and stray
+    # points 3-6 σ off it that it left where they were, with random normals: a sixth of the
+    # points. A PCA plane through the neighbours' denoised positions leans towards the other
+    # stray points and the point under test comes to lie in it (recall 0.009-0.035 on seeds
+    # 0-9 with PCA planes alone); a plane that leans from the neighbours' normals is replaced
+    # by one along them through their median offset (0.81-0.90; 0.33-0.72 % of the plane
+    # deleted either way).
+    n = 8000
+    sigma = 3.0 / np.sqrt(n)
+    xy = rng.uniform(0.0, 1.0, size=(n, 2))
+    noisy = np.column_stack([xy, rng.normal(0.0, sigma, n)])
+    flattened = np.column_stack([xy, rng.normal(0.0, 0.1 * sigma, n)])
+    offset = rng.uniform(3.0, 6.0, 1200) * rng.choice([-1.0, 1.0], 1200)
+    stray = np.column_stack([rng.uniform(0.0, 1.0, size=(1200, 2)), sigma * offset])
+    original, surface = np.vstack([noisy, stray]), np.vstack([flattened, stray])
+    normals = np.zeros_like(original)
+    normals[:n, 2] = 1.0
+    normals[n:] = rng.normal(size=(len(stray), 3))
+    normals[n:] /= np.linalg.norm(normals[n:], axis=1, keepdims=True)
+    _, idx = knn(build_tree(surface), surface, 90)
+
+    outlier, _, _ = surface_outliers(original, surface, idx, 3.0, normals=normals)
+
+    inner = np.all((original[:, :2] > 0.1) & (original[:, :2] < 0.9), axis=1)  # off the rim
+    recall = float(outlier[n:][inner[n:]].mean())
+    lost = float(outlier[:n][inner[:n]].mean())
+    assert recall >= 0.6, f"recall {recall:.3f}"
+    assert lost <= 0.01, f"{lost:.2%} of the plane deleted"
