@@ -12,8 +12,8 @@ def test_stray_points_left_in_place_cannot_tilt_the_plane_they_are_judged_by(
     rng: np.random.Generator,
 ) -> None:
     # A noisy plane (σ three spacings, as at 2 % noise) that stage 2 has flattened, and stray
-    # points 3-6 σ off it that it left where they were, with random normals: a sixth of the
-    # points. A PCA plane through the neighbours' denoised positions leans towards the other
+    # points 3-6 σ off it that it left where they were, with random normals (1 200 of 9 200
+    # points). A PCA plane through the neighbours' denoised positions leans towards the other
     # stray points and the point under test comes to lie in it (recall 0.009-0.035 on seeds
     # 0-9 with PCA planes alone); a plane that leans from the neighbours' normals is replaced
     # by one along them through their median offset (0.81-0.90; 0.33-0.72 % of the plane
