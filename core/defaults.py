@@ -106,7 +106,8 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         smallest k in (16, 32, 64) whose neighbourhood is at least five times wider than it is
         thick: a neighbourhood inside the noise band would measure the band's width instead.
         ``facing`` = share of the sampled points, stray points left out, whose
-        K_QUADRIC-neighbourhood holds a second sheet (:func:`_facing_share`).
+        K_QUADRIC-neighbourhood holds a second sheet (:func:`_facing_share`); None where
+        ``noise`` < _QUADRIC_NOISE · ``spacing``, which keeps plane fits whatever it is.
     radius12 : float
         Median distance to the 12th nearest other point.
 
@@ -165,7 +166,11 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         if float(np.median(dist[:, k])) >= _THIN * noise:
             break
     radius12 = float(np.median(dist[:, min(12, dist.shape[1] - 1)]))
-    return Scale(spacing=spacing, noise=noise, facing=_facing_share(points, tree, sample)), radius12
+    # Facing sheets only matter where the noise calls for quadrics over K_QUADRIC neighbours
+    # (resolve_params); below that its 121-neighbour queries of up to _SCALE_SAMPLE rows
+    # would decide nothing.
+    facing = _facing_share(points, tree, sample) if noise >= _QUADRIC_NOISE * spacing else None
+    return Scale(spacing=spacing, noise=noise, facing=facing), radius12
 
 
 def _facing_share(points: Points, tree: cKDTree, sample: Points) -> float:
@@ -236,6 +241,7 @@ def resolve_params(
         k = plane_k
         if (
             scale.noise >= _QUADRIC_NOISE * scale.spacing
+            and scale.facing is not None  # not measured: the plane fit is the safe side
             and scale.facing < _QUADRIC_FACING
             and ss.trilateral_order in (None, 2)
         ):

@@ -365,11 +365,13 @@ class Scale(_Model):
 
     spacing: float = Field(description="Median nearest-neighbour distance s̄ (cloud units).")
     noise: float = Field(description="Estimated noise level σ̂ along the normal (cloud units).")
-    facing: float = Field(
+    facing: float | None = Field(
         0.0,
         description="Share of the sampled 120-neighbourhoods that hold a second sheet (the far "
         "side of a thin wall, or a surface curved more than the noise across them); stray "
-        "points' own neighbourhoods are left out.",
+        "points' own neighbourhoods are left out. null where not measured (noise below half "
+        "the spacing, where stage 2 fits planes whatever it is); null given with more noise "
+        "keeps plane fits too.",
     )
 
 

@@ -154,3 +154,24 @@ def test_stage_two_fits_quadrics_over_many_neighbours_only_clear_of_a_facing_she
         assert ss.trilateral_order is None  # the quadric evidence decides
     assert ss.residual_k is not None
     assert K_MIN <= ss.residual_k < K_QUADRIC
+
+
+def test_the_facing_share_is_measured_only_where_it_can_decide(rng: np.random.Generator) -> None:
+    # Below σ̂ = s̄/2 stage 2 fits planes whatever the share, so its 121-neighbour queries are
+    # skipped (null); a share nobody measured never opens quadric mode.
+    seed = int(rng.integers(2**32))
+    quiet, noisy = (
+        make_scan("sphere", 5000, noise=n, rng=np.random.default_rng(seed)).points
+        for n in (0.002, 0.02)
+    )
+    quiet_scale, quiet_r12 = measure_scale(quiet)
+    assert quiet_scale.noise < 0.5 * quiet_scale.spacing
+    assert quiet_scale.facing is None
+    assert resolve_params(DenoiseParams(), quiet_scale, quiet_r12, 5000).small_scale.k < K_QUADRIC
+    noisy_scale, _ = measure_scale(noisy)
+    assert noisy_scale.noise >= 0.5 * noisy_scale.spacing
+    assert noisy_scale.facing is not None
+    unknown = Scale(spacing=1.0, noise=1.0, facing=None)
+    measured = unknown.model_copy(update={"facing": 0.0})
+    assert resolve_params(DenoiseParams(), unknown, 2.0, 10_000).small_scale.k < K_QUADRIC
+    assert resolve_params(DenoiseParams(), measured, 2.0, 10_000).small_scale.k == K_QUADRIC
