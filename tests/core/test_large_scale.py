@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from scanclean.core._kernels import face_residuals
 from scanclean.core.large_scale import surface_outliers
 from scanclean.core.neighbors import build_tree, knn
 
@@ -39,3 +41,19 @@ def test_stray_points_left_in_place_cannot_tilt_the_plane_they_are_judged_by(
     lost = float(outlier[:n][inner[:n]].mean())
     assert recall >= 0.6, f"recall {recall:.3f}"
     assert lost <= 0.01, f"{lost:.2%} of the plane deleted"
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_zero_normals_leave_the_pca_plane(rng: np.random.Generator, axis: int) -> None:
+    # A degenerate frame's zero normals agree on no direction: they cannot correct a plane,
+    # so every row gets its PCA plane's offset, as without normals (a row with zero normals
+    # has no face of its own: all its neighbours form the other face).
+    n = 3000
+    points = rng.uniform(0.0, 1.0, size=(n, 3))
+    points[:, axis] = rng.normal(0.0, 0.01, n)
+    _, idx = knn(build_tree(points), points, 24)
+    idx = np.ascontiguousarray(idx)
+    usable = np.ones(n, dtype=bool)
+    plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), 0.0, 3, np.inf)
+    zero = face_residuals(points, points, idx, usable, np.zeros((n, 3)), 0.25, 5, np.inf)
+    np.testing.assert_allclose(zero, plain, rtol=1e-12, atol=0.0)
