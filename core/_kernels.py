@@ -660,10 +660,10 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
     The PCA plane, |n·(query − mean)|. Given ``normals`` (rows as ``surface``; shape (0, 3)
     for none) it must agree with the members' normals where those agree on a direction (the
     top eigenvalue of Σ n nᵀ above half the count): where it leans more than 25° from that
-    dominant direction e (its eigenvector, sign-free), a few members
-    off the surface (stray points stage 2 left where they were) have tilted it, and the
-    plane is taken through the median of the members' offsets along e instead, which those
-    few neither tilt nor shift. Where the two agree the PCA plane stays: the median plane
+    dominant direction e (its eigenvector, sign-free), a few members off the surface (stray
+    points stage 2 left where they were) have tilted it, and the plane is taken through the
+    median of the members' offsets along e instead, which those few neither tilt nor shift.
+    Where the two agree the PCA plane stays: the median plane
     everywhere deleted more of clean surfaces (six raw bunny scans 0.75-1.35 % against
     0.53-0.97 % with PCA planes alone, 0.53-1.00 % with this check).
     """
