@@ -663,9 +663,9 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
     dominant direction e (its eigenvector, sign-free), a few members off the surface (stray
     points stage 2 left where they were) have tilted it, and the plane is taken through the
     median of the members' offsets along e instead, which those few neither tilt nor shift.
-    Where the two agree the PCA plane stays: the median plane
-    everywhere deleted more of clean surfaces (six raw bunny scans 0.75-1.35 % against
-    0.53-0.97 % with PCA planes alone, 0.53-1.00 % with this check).
+    Where the two agree the PCA plane stays: the median plane everywhere deleted more of
+    clean surfaces (six raw bunny scans 0.75-1.35 % against 0.53-0.97 % with PCA planes
+    alone, 0.53-1.00 % with this check).
     """
     mx = my = mz = 0.0
     for t in range(len(idx_row)):
