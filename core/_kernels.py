@@ -707,8 +707,8 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
     c = _ascending(a)[2]
     e0, e1, e2 = v[0, c], v[1, c], v[2, c]
     # Normals that agree on no direction (top eigenvalue at most half the count: random or
-    # zero) cannot correct a plane; nor is one that agrees with them tilted.
-    if a[c, c] <= 0.5 * count or abs(n0 * e0 + n1 * e1 + n2 * e2) >= _PLANE_TILT_COS:
+    # zero; or not finite) cannot correct a plane; nor is one that agrees with them tilted.
+    if not a[c, c] > 0.5 * count or abs(n0 * e0 + n1 * e1 + n2 * e2) >= _PLANE_TILT_COS:
         return abs(off)
     buf = np.empty(count)
     pos = np.empty(count, np.int64)

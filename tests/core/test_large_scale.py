@@ -43,11 +43,14 @@ def test_stray_points_left_in_place_cannot_tilt_the_plane_they_are_judged_by(
     assert lost <= 0.01, f"{lost:.2%} of the plane deleted"
 
 
+@pytest.mark.parametrize("fill", [0.0, np.nan])
 @pytest.mark.parametrize("axis", [0, 1, 2])
-def test_zero_normals_leave_the_pca_plane(rng: np.random.Generator, axis: int) -> None:
-    # A degenerate frame's zero normals agree on no direction: they cannot correct a plane,
-    # so every row gets its PCA plane's offset, as without normals (a row with zero normals
-    # has no face of its own: all its neighbours form the other face).
+def test_normals_without_a_direction_leave_the_pca_plane(
+    rng: np.random.Generator, axis: int, fill: float
+) -> None:
+    # Zero (a degenerate frame's) or non-finite normals agree on no direction: they cannot
+    # correct a plane, so every row gets its PCA plane's offset, as without normals (such a
+    # row has no face of its own: all its neighbours form the other face).
     n = 3000
     points = rng.uniform(0.0, 1.0, size=(n, 3))
     points[:, axis] = rng.normal(0.0, 0.01, n)
@@ -55,5 +58,6 @@ def test_zero_normals_leave_the_pca_plane(rng: np.random.Generator, axis: int) -
     idx = np.ascontiguousarray(idx)
     usable = np.ones(n, dtype=bool)
     plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), 0.0, 3, np.inf)
-    zero = face_residuals(points, points, idx, usable, np.zeros((n, 3)), 0.25, 5, np.inf)
-    np.testing.assert_allclose(zero, plain, rtol=1e-12, atol=0.0)
+    normals = np.full((n, 3), fill)
+    residual = face_residuals(points, points, idx, usable, normals, 0.25, 5, np.inf)
+    np.testing.assert_allclose(residual, plain, rtol=1e-12, atol=0.0)
