@@ -36,8 +36,9 @@ K_QUADRIC = 120
 #: many spacings and fewer than _QUADRIC_FACING of the K_QUADRIC-neighbourhoods hold a second
 #: sheet (Scale.facing: the far side of a wall, but also curvature and detail that a plane
 #: over K_QUADRIC neighbours does not fit within the noise; stray points are left out, see
-#: _facing_share). Measured: walls 3 and 5 spacings thick 1.0 and 0.67 (10: under 0.01); the
-#: raw bunny scans σ̂ = 0.10-0.12 s̄, facing 0.65-0.82; at k = 120 wall-g3 went from 0.77 to
+#: _facing_share). Measured (on every cloud, before measure_scale skipped it below
+#: _QUADRIC_NOISE): walls 3 and 5 spacings thick 1.0 and 0.67 (10: under 0.01); the raw
+#: bunny scans σ̂ = 0.10-0.12 s̄, facing 0.65-0.82; at k = 120 wall-g3 went from 0.77 to
 #: 6.8 ‰ of the diagonal and the bunny's far-outlier recall from 0.996-0.998 to 0.986-0.990.
 #: bench.sampled's meshes at 10K points and 1 % noise have facing 0.27-0.62 except the smooth
 #: or flat three (0.00-0.05), and there k = 120 raised the mean CD by 5 % (cow, fandisk,
