@@ -47,6 +47,18 @@ K_QUADRIC = 120
 #: fandisk at 2 % noise without outliers, 0.25) went down or stayed.
 _QUADRIC_NOISE = 0.5
 _QUADRIC_FACING = 0.25
+#: Where less than this share of the K_QUADRIC-neighbourhoods holds a second sheet, the
+#: shape is smooth at that scale and the quadric fits run one pass more. A quadric pass
+#: removes less noise than one of CGAL's jet fits over as many neighbours (its kernels weigh
+#: the far ones down), so on smooth shapes more passes pay: bench.quality, sphere at 0.5 %
+#: noise (facing 0.001), 1.04 / 0.764 / 0.694 ‰ of the diagonal with 1 / 2 / 3 passes,
+#: against 0.758 for jet k = 120. On detailed shapes they wear detail away: one pass more
+#: on every quadric cloud raised bench.sampled's mean CD at 10K points and 2 % noise by 2 %
+#: (teapot +11 %; facing 0.14-0.25) and at 50K and 1 % cost cow and suzanne 5 % (facing
+#: 0.14-0.18); the nearest shape above the line, beetle at 10K and 1 % (facing 0.039-0.045
+#: over three seeds), lost 2 %. Smooth ones stay under it with outliers (sphere and torus
+#: at 0.5 % noise and 30 % outliers: 0.018-0.029).
+_SMOOTH_FACING = 0.03
 #: Extents (cloud units) within which float64 squared distances between neighbours neither
 #: underflow nor overflow (their limits are near 1e±154; a margin for dense clouds).
 _EXTENT_RANGE = (1e-140, 1e140)
@@ -238,6 +250,7 @@ def resolve_params(
     plane_k = min(
         int(np.clip(round(K_MIN * max(1.0, growth)), K_MIN, ss.k_max)), max(n_points - 1, 3)
     )
+    smooth = False  # quadric fits on a shape smooth at their scale: one pass more
     if ss.k is None:
         k = plane_k
         if (
@@ -251,15 +264,15 @@ def resolve_params(
             # cut the curvature. So where the noise is of the order of the spacing and no
             # second sheet lies within K_QUADRIC neighbours, fit quadrics over them.
             k = min(max(plane_k, K_QUADRIC), ss.k_max, max(n_points - 1, 3))
+            smooth = scale.facing < _SMOOTH_FACING
             if ss.trilateral_order is None:
                 ss = ss.model_copy(update={"trilateral_order": 2})
         ss = ss.model_copy(update={"k": k})
     assert ss.k is not None
     ss = ss.model_copy(update={"residual_k": min(ss.residual_k or plane_k, ss.k)})
     if ss.passes is None:
-        ss = ss.model_copy(
-            update={"passes": 1 + sum(scale.noise >= f * scale.spacing for f in _PASSES)}
-        )
+        passes = 1 + sum(scale.noise >= f * scale.spacing for f in _PASSES) + smooth
+        ss = ss.model_copy(update={"passes": passes})
     return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 
 

@@ -249,7 +249,9 @@ class SmallScaleParams(_Model):
         description="Repetitions of stage 2 on its own output (Step 5); the paper runs one. "
         "Unset: 1, 2 from a noise level of half the spacing, 3 from 1.4 spacings (each pass "
         "removes much of the noise left on such clouds, while on a fine real scan a second "
-        "pass only wears away detail; see bench/quality.py).",
+        "pass only wears away detail; see bench/quality.py); one more where the filter fits "
+        "quadrics over 120 neighbours and fewer than 3 % of them hold a second sheet "
+        "(scale.facing): a shape that smooth at that scale loses no detail to it.",
     )
 
 

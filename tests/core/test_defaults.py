@@ -72,7 +72,8 @@ def test_given_values_are_kept() -> None:
 
 def test_low_noise_runs_one_pass_and_high_noise_two() -> None:
     quiet = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
-    noisy = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=1.0), 2.0, 10_000)
+    # Quadric fits on a shape with some detail (smooth ones run a pass more: next test).
+    noisy = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=1.0, facing=0.1), 2.0, 10_000)
     assert (quiet.small_scale.passes, noisy.small_scale.passes) == (1, 2)
     assert quiet.small_scale.k is not None
     assert noisy.small_scale.k is not None
@@ -175,3 +176,22 @@ def test_the_facing_share_is_measured_only_where_it_can_decide(rng: np.random.Ge
     measured = unknown.model_copy(update={"facing": 0.0})
     assert resolve_params(DenoiseParams(), unknown, 2.0, 10_000).small_scale.k < K_QUADRIC
     assert resolve_params(DenoiseParams(), measured, 2.0, 10_000).small_scale.k == K_QUADRIC
+
+
+@pytest.mark.parametrize("noise", [0.5, 1.0, 1.4, 2.0])
+def test_quadric_fits_on_a_smooth_shape_run_one_pass_more(noise: float) -> None:
+    """Where no K_QUADRIC-neighbourhood holds a second sheet, stage 2 runs one pass more
+    (defaults._SMOOTH_FACING); with some detail (facing 0.1) or plane fits (0.5), it does
+    not, and a given number of passes is kept."""
+    passes = {
+        facing: resolve_params(
+            DenoiseParams(), Scale(spacing=1.0, noise=noise, facing=facing), 2.0, 10_000
+        ).small_scale
+        for facing in (0.0, 0.1, 0.5)
+    }
+    assert passes[0.0].trilateral_order == passes[0.1].trilateral_order == 2
+    assert passes[0.5].trilateral_order is None  # plane fits; the order is decided later
+    assert passes[0.0].passes == passes[0.1].passes + 1 == passes[0.5].passes + 1
+    given = DenoiseParams.model_validate({"small_scale": {"passes": 2}})
+    kept = resolve_params(given, Scale(spacing=1.0, noise=noise, facing=0.0), 2.0, 10_000)
+    assert kept.small_scale.passes == 2
