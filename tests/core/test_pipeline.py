@@ -413,6 +413,22 @@ def test_more_passes_lower_the_noise(rng: np.random.Generator) -> None:
     assert rms[1] < rms[0], f"RMS with 1 pass {rms[0]:.4g}, with 3 passes {rms[1]:.4g}"
 
 
+def test_a_smooth_shape_gets_a_pass_more_and_a_creased_one_does_not(
+    rng: np.random.Generator,
+) -> None:
+    """Quadric fits on a sphere (no second sheet in any 120-neighbourhood) run a third pass,
+    which lowers its noise further (RMS 0.90-0.92 times two passes' over seeds 0-9); a cube's
+    creases keep it at two (defaults._SMOOTH_FACING)."""
+    sphere = make_scan("sphere", 12_000, noise=0.005, noise_direction="normal", rng=rng)
+    cube = make_scan("cube", 12_000, noise=0.01, noise_direction="normal", rng=rng)
+    smooth, creased = denoise(sphere.points), denoise(cube.points)
+    assert (smooth.params.small_scale.k, smooth.params.small_scale.passes) == (K_QUADRIC, 3)
+    assert (creased.params.small_scale.k, creased.params.small_scale.passes) == (K_QUADRIC, 2)
+    fewer = denoise(sphere.points, _params(small_scale={"passes": 2}))
+    ratio = _rms(sphere.distance(smooth.points)) / _rms(sphere.distance(fewer.points))
+    assert ratio < 0.95, f"RMS with 3 passes / with 2: {ratio:.3f}"
+
+
 # ------------------------------------------------------------------------------ thin walls
 
 
