@@ -271,7 +271,7 @@ def resolve_params(
     assert ss.k is not None
     ss = ss.model_copy(update={"residual_k": min(ss.residual_k or plane_k, ss.k)})
     if ss.passes is None:
-        passes = 1 + sum(scale.noise >= f * scale.spacing for f in _PASSES) + smooth
+        passes = 1 + sum(scale.noise >= f * scale.spacing for f in _PASSES) + int(smooth)
         ss = ss.model_copy(update={"passes": passes})
     return ResolvedParams(large_scale=ls, small_scale=ss, output=params.output, scale=scale)
 

@@ -251,7 +251,8 @@ class SmallScaleParams(_Model):
         "removes much of the noise left on such clouds, while on a fine real scan a second "
         "pass only wears away detail; see bench/quality.py); one more where the filter fits "
         "quadrics over 120 neighbours and fewer than 3 % of them hold a second sheet "
-        "(scale.facing): a shape that smooth at that scale loses no detail to it.",
+        "(scale.facing): on shapes that smooth it removes noise the quadric passes leave, "
+        "while on detailed ones it wears detail away (bench/sampled.py).",
     )
 
 

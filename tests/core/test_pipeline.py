@@ -416,9 +416,9 @@ def test_more_passes_lower_the_noise(rng: np.random.Generator) -> None:
 def test_a_smooth_shape_gets_a_pass_more_and_a_creased_one_does_not(
     rng: np.random.Generator,
 ) -> None:
-    """Quadric fits on a sphere (no second sheet in any 120-neighbourhood) run a third pass,
-    which lowers its noise further (RMS 0.90-0.92 times two passes' over seeds 0-9); a cube's
-    creases keep it at two (defaults._SMOOTH_FACING)."""
+    """Quadric fits on a sphere (facing 0.0002-0.0022 over suite seeds 0-9) run a third
+    pass, which lowers its noise further (RMS 0.89-0.91 times two passes'); a cube's creases
+    (facing 0.18-0.20) keep it at two (defaults._SMOOTH_FACING)."""
     sphere = make_scan("sphere", 12_000, noise=0.005, noise_direction="normal", rng=rng)
     cube = make_scan("cube", 12_000, noise=0.01, noise_direction="normal", rng=rng)
     smooth, creased = denoise(sphere.points), denoise(cube.points)
