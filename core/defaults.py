@@ -54,10 +54,11 @@ _QUADRIC_FACING = 0.25
 #: noise (facing 0.001), 1.04 / 0.764 / 0.694 ‰ of the diagonal with 1 / 2 / 3 passes,
 #: against 0.758 for jet k = 120. On detailed shapes they wear detail away: one pass more
 #: on every quadric cloud raised bench.sampled's mean CD at 10K points and 2 % noise by 2 %
-#: (teapot +11 %; facing 0.14-0.25) and at 50K and 1 % cost cow and suzanne 5 % (facing
-#: 0.14-0.18); the nearest shape above the line, beetle at 10K and 1 % (facing 0.039-0.045
-#: over three seeds), lost 2 %. Smooth ones stay under it with outliers (sphere and torus
-#: at 0.5 % noise and 30 % outliers: 0.018-0.029).
+#: (teapot +11 %; the shapes it cost over 1 % there and at 3 % have facing 0.14-0.25) and
+#: at 50K and 1 % cost cow and suzanne 5 % (facing 0.14-0.18); the nearest shape above the
+#: line, beetle at 10K and 1 % (facing 0.039-0.045 over seeds 0-2), lost 2 % (seed 0).
+#: Smooth ones stay under it with outliers (sphere and torus at 0.5 % noise and 30 %
+#: outliers: 0.018-0.029 over seeds 0-2).
 _SMOOTH_FACING = 0.03
 #: Extents (cloud units) within which float64 squared distances between neighbours neither
 #: underflow nor overflow (their limits are near 1e±154; a margin for dense clouds).

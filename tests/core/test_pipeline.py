@@ -268,10 +268,9 @@ def test_stray_points_around_a_noisy_surface_cannot_vouch_for_each_other(
     # plane that the stray points stage 2 left in place have tilted gives way to one along
     # the neighbours' normals. Seen over seeds 0-9: recall 0.889-0.929 and RMS 0.22-0.27 σ;
     # 0.830-0.887 and 0.29-0.36 σ with tilted planes (2026-12-24, quadric mode: 9 of the 10
-    # seeds fail these bounds); earlier
-    # 0.78-0.86 and 0.41-0.50 σ, 0.73-0.81 and 0.49-0.57 σ before the residual test centred
-    # its noise level (see the next test), 0.22-0.35 and 1.27-1.46 σ with every point
-    # supporting.
+    # seeds fail these bounds); earlier 0.78-0.86 and 0.41-0.50 σ, 0.73-0.81 and 0.49-0.57 σ
+    # before the residual test centred its noise level (see the next test), 0.22-0.35 and
+    # 1.27-1.46 σ with every point supporting.
     scan, r, offset, rms = _heavy_outliers("cube", rng)
     far = scan.is_outlier & (offset > 3)
     recall = float((r.labels[far] != Label.KEPT).mean())
