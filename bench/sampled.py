@@ -19,7 +19,8 @@ Protocol (Luo & Hu 2021, *Score-Based Point Cloud Denoising*, after Yu et al. 20
 Both are reported ×10⁴, as in the literature. Meshes: ``../shared/data/meshes/*.obj``, fandisk and
 ``bun_zipper``. **drop %** is the share of input points a method deleted. Methods are those of
 :mod:`bench.peers` that fit data without outliers (CGAL bilateral without its outlier step).
-One table per (size, noise) with meshes as rows' groups, then a summary of means per method;
+One table per (size, noise) with meshes as rows' groups, then a summary of means per method
+and, when peers ran, the cases where scanclean is above that shape's best classical row;
 JSON in ``bench/results/sampled[-quick].json``.
 """
 
@@ -252,6 +253,47 @@ def summarise(rows: Sequence[dict[str, Any]], methods: Sequence[str]) -> list[di
     return out
 
 
+PER_SHAPE_COLUMNS = [
+    ("case", "case", ""),
+    ("cd", "scanclean CD", ".3f"),
+    ("best_cd", "best classical CD", ".3f"),
+    ("best_cd_method", "its row", ""),
+    ("p2m", "scanclean P2M", ".3f"),
+    ("best_p2m", "best classical P2M", ".3f"),
+    ("best_p2m_method", "its row", ""),
+]
+
+
+def per_shape(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The cases where scanclean's defaults are above that shape's best classical row on CD
+    or P2M (§2 of the quality issue asks for none; the group means can hide them).
+
+    Classical rows are the peers: every method but ``noisy`` and the ``scanclean*`` ones.
+    """
+    out: list[dict[str, Any]] = []
+    for case in dict.fromkeys(r["case"] for r in rows):
+        mine = {r["method"]: r for r in rows if r["case"] == case and "cd" in r}
+        peers = {m: r for m, r in mine.items() if m != "noisy" and not m.startswith("scanclean")}
+        if "scanclean" not in mine or not peers:
+            continue
+        ours = mine["scanclean"]
+        best_cd = min(peers, key=lambda m: peers[m]["cd"])
+        best_p2m = min(peers, key=lambda m: peers[m]["p2m"])
+        if ours["cd"] > peers[best_cd]["cd"] or ours["p2m"] > peers[best_p2m]["p2m"]:
+            out.append(
+                {
+                    "case": case,
+                    "cd": ours["cd"],
+                    "best_cd": peers[best_cd]["cd"],
+                    "best_cd_method": best_cd,
+                    "p2m": ours["p2m"],
+                    "best_p2m": peers[best_p2m]["p2m"],
+                    "best_p2m_method": best_p2m,
+                }
+            )
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="6 meshes, 10K points, 1 and 2 %%")
@@ -288,6 +330,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     write_json(out_name, payload)
     print("\n### Summary: mean over meshes\n")
     print(table(summary, SUMMARY_COLUMNS))
+    behind = per_shape(rows)
+    payload["behind_best_classical"] = behind
+    write_json(out_name, payload)
+    peers = [m for m in methods if m != "noisy" and not m.startswith("scanclean")]
+    if "scanclean" in methods and peers:
+        cases = {r["case"] for r in rows if r["method"] == "scanclean" and "cd" in r}
+        print("\n### Cases where scanclean is above the shape's best classical row\n")
+        print(table(behind, PER_SHAPE_COLUMNS) if behind else "none")
+        print(f"\n{len(behind)} of {len(cases)} cases above it ({', '.join(peers)})")
     print(f"\nJSON: bench/results/{out_name}.json")
 
 
