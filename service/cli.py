@@ -87,8 +87,11 @@ def serve_main(argv: list[str]) -> int:
 
     # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the
     # handler installed before it runs; with a no-op one the process then exits with status 0
-    # (not 143), as a supervisor expects of a clean stop. Skipped where that is impossible.
+    # (not 143), as a supervisor expects of a clean stop. Ctrl-C (SIGINT) is the same request
+    # from a terminal: re-raised, it became a KeyboardInterrupt that the CLI reported as
+    # "error: interrupted" (exit 130) after a clean shutdown. Skipped where impossible.
     with contextlib.suppress(ValueError):  # not the main thread
-        signal.signal(signal.SIGTERM, lambda signum, frame: None)
+        for stop in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(stop, lambda signum, frame: None)
     DrainingServer(config).run()
     return 0

@@ -272,6 +272,23 @@ def test_concurrent_uploads_none_lost(server: Server) -> None:
     assert created == accepted  # every admitted upload is a job; no refused one left files
 
 
+def test_ctrl_c_stops_scanclean_serve_cleanly(tmp_path: Path) -> None:
+    """Ctrl-C (SIGINT), as the README and `serve --example` tell a user to stop the server:
+    a graceful stop with status 0 and no error line (it printed "scanclean: error:
+    interrupted" and exited 130 after shutting down cleanly)."""
+    srv = start_server(tmp_path, SCRIPT)
+    srv.proc.send_signal(signal.SIGINT)
+    try:
+        status = srv.proc.wait(60)
+    except subprocess.TimeoutExpired:
+        srv.proc.kill()
+        raise
+    log = srv.log.read_text()
+    assert status == 0, log[-3000:]
+    assert '"service stopped"' in log
+    assert "scanclean: error" not in log, log[-3000:]
+
+
 def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
     """`scanclean serve --workers 1` (flag over SCANCLEAN_WORKERS=2); on SIGTERM the running
     job finishes before the process exits."""
