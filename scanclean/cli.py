@@ -183,7 +183,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     try:
         if args_list[:1] == ["serve"]:
-            return _serve(args_list[1:])
+            try:
+                return _serve(args_list[1:])
+            except SystemExit as exc:  # its own --help, a usage error, uvicorn's exit
+                return exc.code if isinstance(exc.code, int) else EXIT_OK
         try:
             args = build_parser().parse_args(args_list)
         except SystemExit as exc:  # --help / --version printed and asked to exit

@@ -25,6 +25,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="bind address (SCANCLEAN_HOST)")
     p.add_argument("--port", type=int, help="TCP port (SCANCLEAN_PORT)")
     p.add_argument("--workers", type=int, help="worker processes (SCANCLEAN_WORKERS)")
+    # Handled by `scanclean serve` before it calls serve_main (scanclean._showcase); listed
+    # here so that --help shows it. Absent from the namespace unless given.
+    p.add_argument(
+        "--example",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="once the server answers, clean the bundled example through it and print the "
+        "console's URL, the job's and a curl to try",
+    )
     return p
 
 

@@ -382,6 +382,14 @@ def test_serve_hands_the_rest_of_argv_to_the_service(monkeypatch: pytest.MonkeyP
     assert seen == [["--port", "8123", "--help"]]
 
 
+def test_serve_help_lists_the_example(capsys: pytest.CaptureFixture[str]) -> None:
+    """`scanclean serve --help` names --example, the README's first command."""
+    code, out, _ = _run(capsys, "serve", "--help")
+    assert code == 0
+    assert "--example" in out
+    assert "--port" in out
+
+
 def test_serve_without_the_service_is_one_line(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
