@@ -86,12 +86,18 @@ def serve_main(argv: list[str]) -> int:
     class DrainingServer(uvicorn.Server):
         """Starts the drain the moment a stop signal arrives (new jobs get 503 draining,
         running ones get the grace period), while uvicorn still finishes the requests in
-        flight."""
+        flight. Ctrl-C once more (a second SIGINT, which uvicorn takes for "force exit" too)
+        ends the grace period at once: the running jobs are stopped and queued again, as
+        when it runs out. A repeated SIGTERM changes nothing: supervisors and scripts repeat
+        it without meaning to cut jobs short."""
 
         def handle_exit(self, sig: int, frame: FrameType | None) -> None:
             store = getattr(app.state, "store", None)
             if store is not None:
-                store.begin_drain()
+                if store.draining and sig == signal.SIGINT:
+                    store.hurry()
+                else:
+                    store.begin_drain()
             super().handle_exit(sig, frame)
 
     # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the

@@ -73,6 +73,7 @@ class JobStore:
         self._lock = threading.Lock()
         self._draining = threading.Event()
         self._drain_thread: threading.Thread | None = None
+        self._hurry = threading.Event()
         self.admission = Admission(settings, metrics, self.jobs_dir, lambda: len(self._futures))
 
     # -- life cycle -------------------------------------------------------------------------
@@ -125,12 +126,20 @@ class JobStore:
                 return
             self._drain_thread = threading.Thread(
                 target=self.executor.shutdown,
-                kwargs={"grace_s": self.settings.shutdown_grace_s},
+                kwargs={"grace_s": self.settings.shutdown_grace_s, "hurry": self._hurry},
                 name="drain",
                 daemon=True,
             )
         log.info("draining", extra={"grace_s": self.settings.shutdown_grace_s})
         self._drain_thread.start()
+
+    def hurry(self) -> None:
+        """End the grace period now (a second stop signal): running jobs are stopped and
+        queued again, as when the grace period runs out (thread-safe, idempotent)."""
+        self.begin_drain()
+        if not self._hurry.is_set():
+            self._hurry.set()
+            log.info("stopping running jobs now")
 
     def close(self) -> None:
         """Drain (see :meth:`begin_drain`) and wait until the executor stopped."""

@@ -14,12 +14,17 @@ The service talks to any object of the :class:`Executor` protocol (``submit`` re
 
 from __future__ import annotations
 
+import threading
+import time
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
 OutcomeKind = Literal["completed", "crashed", "timed-out", "cancelled"]
+#: Seconds between looks at the running jobs while a shutdown waits for them.
+_GRACE_POLL_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -77,9 +82,24 @@ class Executor(Protocol):
         """Stop the job, queued or running (its worker process really stops); ``False`` if
         unknown."""
 
-    def shutdown(self, *, grace_s: float = 0.0) -> None:
-        """Stop admitting; let running jobs finish for up to ``grace_s``; cancel the rest
-        (queued jobs' futures are cancelled); stop the workers."""
+    def shutdown(self, *, grace_s: float = 0.0, hurry: threading.Event | None = None) -> None:
+        """Stop admitting; let running jobs finish for up to ``grace_s``, or until ``hurry``
+        is set (:func:`wait_grace`); cancel the rest (queued jobs' futures are cancelled);
+        stop the workers."""
 
     def stats(self) -> PoolStats:
         """Current counts."""
+
+
+def wait_grace(done: Callable[[], bool], grace_s: float, hurry: threading.Event | None) -> None:
+    """Wait until ``done()``, for at most ``grace_s`` seconds, and not past ``hurry`` being
+    set (a second stop signal: the operator wants out now)."""
+    deadline = time.monotonic() + grace_s
+    while not done():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return
+        if hurry is None:
+            time.sleep(min(left, _GRACE_POLL_S))
+        elif hurry.wait(min(left, _GRACE_POLL_S)):
+            return

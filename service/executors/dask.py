@@ -43,7 +43,13 @@ from typing import TYPE_CHECKING, Any, cast
 from prometheus_client import Counter, Gauge
 
 from scanclean.service import jobfiles
-from scanclean.service.executors import ExecutorClosedError, Outcome, PoolStats, QueueFullError
+from scanclean.service.executors import (
+    ExecutorClosedError,
+    Outcome,
+    PoolStats,
+    QueueFullError,
+    wait_grace,
+)
 from scanclean.service.jobfiles import JobStatus
 from scanclean.service.metrics import Metrics
 
@@ -298,12 +304,13 @@ class DaskExecutor:
             job.cancel_requested = True
             return True
 
-    def shutdown(self, *, grace_s: float = 0.0) -> None:
-        """Stop admitting; wait up to ``grace_s`` for running jobs; cancel the rest."""
+    def shutdown(self, *, grace_s: float = 0.0, hurry: threading.Event | None = None) -> None:
+        """Stop admitting; wait up to ``grace_s`` for running jobs (less once ``hurry`` is
+        set); cancel the rest."""
         with self._lock:
             self._closing = True
             jobs = list(self._jobs.values())
-        concurrent.futures.wait([j.future for j in jobs], timeout=grace_s)
+        wait_grace(lambda: all(j.future.done() for j in jobs), grace_s, hurry)
         for job in jobs:
             job.cancel_requested = True
         concurrent.futures.wait([j.future for j in jobs], timeout=_CONNECT_TIMEOUT_S)

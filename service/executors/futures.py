@@ -8,7 +8,13 @@ import threading
 from concurrent.futures import Future
 from pathlib import Path
 
-from scanclean.service.executors import ExecutorClosedError, Outcome, PoolStats, QueueFullError
+from scanclean.service.executors import (
+    ExecutorClosedError,
+    Outcome,
+    PoolStats,
+    QueueFullError,
+    wait_grace,
+)
 from scanclean.service.worker import run_job
 
 log = logging.getLogger("scanclean.executor")
@@ -71,14 +77,15 @@ class FuturesExecutor:
         inner.cancel()
         return True
 
-    def shutdown(self, *, grace_s: float = 0.0) -> None:
-        """Stop admitting, cancel queued jobs, wait up to ``grace_s`` for running ones."""
+    def shutdown(self, *, grace_s: float = 0.0, hurry: threading.Event | None = None) -> None:
+        """Stop admitting, cancel queued jobs, wait up to ``grace_s`` for running ones (less
+        once ``hurry`` is set)."""
         with self._lock:
             self._closing = True
             pending = list(self._tasks.values())
         for task in pending:
             task.cancel()
-        concurrent.futures.wait(pending, timeout=grace_s)
+        wait_grace(lambda: all(task.done() for task in pending), grace_s, hurry)
         self._inner.shutdown(wait=False, cancel_futures=True)
 
     def stats(self) -> PoolStats:

@@ -30,7 +30,13 @@ from dataclasses import dataclass, field
 from multiprocessing.process import BaseProcess
 from pathlib import Path
 
-from scanclean.service.executors import ExecutorClosedError, Outcome, PoolStats, QueueFullError
+from scanclean.service.executors import (
+    ExecutorClosedError,
+    Outcome,
+    PoolStats,
+    QueueFullError,
+    wait_grace,
+)
 from scanclean.service.worker import WORKER_ENV, worker_loop
 
 log = logging.getLogger("scanclean.executor")
@@ -159,7 +165,7 @@ class ProcessPool:
             task.cancel_requested = True
             return True
 
-    def shutdown(self, *, grace_s: float = 0.0) -> None:
+    def shutdown(self, *, grace_s: float = 0.0, hurry: threading.Event | None = None) -> None:
         """Stop the pool (see :class:`Executor`)."""
         with self._cond:
             self._closing = True
@@ -168,9 +174,7 @@ class ProcessPool:
             self._cond.notify_all()
         for task in pending:
             task.future.cancel()
-        deadline = time.monotonic() + grace_s
-        for t in self._threads:
-            t.join(max(0.0, deadline - time.monotonic()))
+        wait_grace(lambda: not any(t.is_alive() for t in self._threads), grace_s, hurry)
         with self._cond:
             for task in self._tasks.values():
                 task.cancel_requested = True

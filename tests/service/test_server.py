@@ -89,13 +89,18 @@ def start_server(tmp: Path, command: list[str] = MODULE, *extra: str, **env: str
 CLEAN_EXIT = (0,)
 
 
-def stop_server(server: Server) -> int:
-    server.proc.send_signal(signal.SIGTERM)
+def wait_exit(server: Server) -> int:
+    """The server process's exit status, within 60 s (else it is killed and this raises)."""
     try:
         return server.proc.wait(60)
     except subprocess.TimeoutExpired:
         server.proc.kill()
         raise
+
+
+def stop_server(server: Server) -> int:
+    server.proc.send_signal(signal.SIGTERM)
+    return wait_exit(server)
 
 
 @pytest.fixture(scope="module")
@@ -278,15 +283,36 @@ def test_ctrl_c_stops_scanclean_serve_cleanly(tmp_path: Path) -> None:
     interrupted" and exited 130 after shutting down cleanly)."""
     srv = start_server(tmp_path, SCRIPT)
     srv.proc.send_signal(signal.SIGINT)
-    try:
-        status = srv.proc.wait(60)
-    except subprocess.TimeoutExpired:
-        srv.proc.kill()
-        raise
+    status = wait_exit(srv)
     log = srv.log.read_text()
     assert status == 0, log[-3000:]
     assert '"service stopped"' in log
     assert "scanclean: error" not in log, log[-3000:]
+
+
+def test_a_second_ctrl_c_stops_the_running_job_at_once(tmp_path: Path) -> None:
+    """The first Ctrl-C drains (running jobs get SCANCLEAN_SHUTDOWN_GRACE_S, 30 s here); a
+    second one ends the grace period: the running job is stopped and queued again, and the
+    server exits 0 well before the grace period is over (1.5 s; before, the whole 30 s)."""
+    srv = start_server(tmp_path, SCRIPT, "--workers", "1")
+    with srv.client() as client:
+        big = make_ply(1_000_000, outliers=0, encoding="binary_little_endian")
+        job_id = client.post("/v1/jobs", files=files(big)).json()["id"]
+        wait_running_pid(srv, client, job_id)
+    start = time.monotonic()
+    srv.proc.send_signal(signal.SIGINT)
+    deadline = start + 10
+    while '"draining"' not in srv.log.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    srv.proc.send_signal(signal.SIGINT)
+    status = wait_exit(srv)
+    elapsed = time.monotonic() - start
+    log = srv.log.read_text()
+    assert status == 0, log[-3000:]
+    assert elapsed < 20, f"exited {elapsed:.1f} s after the first Ctrl-C"
+    state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
+    assert state is not None
+    assert state.status.value == "queued", log[-3000:]  # runs again at the next start
 
 
 def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from scanclean.core.errors import (
 from scanclean.service import jobfiles
 from scanclean.service.cli import _parser
 from scanclean.service.errors import ServiceError, problem_responses
-from scanclean.service.executors import ExecutorClosedError, QueueFullError
+from scanclean.service.executors import ExecutorClosedError, QueueFullError, wait_grace
 from scanclean.service.executors.local import ProcessPool
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.logs import JsonFormatter, job_id_var, request_id_var
@@ -271,3 +272,19 @@ def test_the_worker_costs_a_job_at_the_clouds_own_k() -> None:
     explicit = DenoiseParams(small_scale={"k": 128})
     with pytest.raises(ValueError, match="too small"):
         tile_points_for_cloud(points, explicit, budget)
+
+
+def test_the_grace_period_ends_when_the_jobs_do_or_a_hurry_is_set() -> None:
+    """wait_grace (every executor's shutdown): it returns when the jobs are done, when the
+    grace period is over, or at once when hurried (a second Ctrl-C)."""
+    hurry = threading.Event()
+    start = time.monotonic()
+    wait_grace(lambda: time.monotonic() - start > 0.3, 30.0, hurry)
+    assert 0.3 < time.monotonic() - start < 5  # done
+    start = time.monotonic()
+    wait_grace(lambda: False, 0.3, None)
+    assert 0.3 <= time.monotonic() - start < 5  # grace over
+    threading.Timer(0.2, hurry.set).start()
+    start = time.monotonic()
+    wait_grace(lambda: False, 30.0, hurry)
+    assert time.monotonic() - start < 5  # hurried
