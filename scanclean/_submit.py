@@ -123,7 +123,19 @@ def run(args: argparse.Namespace) -> int:
                 except OSError as exc:
                     raise CliError(f"cannot write {path}: {exc.strerror}", EXIT_DATA) from exc
     api_key = args.api_key or os.environ.get("SCANCLEAN_API_KEY") or None
-    statuses = asyncio.run(_submit_all(tasks, args, api_key, params))
+    in_flight: dict[Path, str] = {}  # scan → its job, until its result is written
+    try:
+        statuses = asyncio.run(_submit_all(tasks, args, api_key, params, in_flight))
+    except KeyboardInterrupt:
+        # Ctrl-C stops the waiting, not the jobs: say where each one's result will be.
+        base = args.server.rstrip("/")
+        for scan, job_id in in_flight.items():
+            print(
+                f"{PROG}: {scan}: job {job_id} goes on at {base}; its result: "
+                f"{base}/v1/jobs/{job_id}/result",
+                file=sys.stderr,
+            )
+        raise
     return max(statuses, default=EXIT_OK)
 
 
@@ -179,7 +191,11 @@ def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_T
 
 
 async def _submit_all(
-    tasks: list[_Task], args: argparse.Namespace, api_key: str | None, params: str
+    tasks: list[_Task],
+    args: argparse.Namespace,
+    api_key: str | None,
+    params: str,
+    in_flight: dict[Path, str],
 ) -> list[int]:
     from scanclean.client import AsyncClient, RetryPolicy
 
@@ -190,13 +206,18 @@ async def _submit_all(
 
         async def one(task: _Task) -> int:
             async with gate:
-                return await _submit_one(c, task, params, args.quiet, many)
+                return await _submit_one(c, task, params, args.quiet, many, in_flight)
 
         return list(await asyncio.gather(*(one(task) for task in tasks)))
 
 
 async def _submit_one(
-    client: AsyncClient, task: _Task, params: str, quiet: bool, many: bool
+    client: AsyncClient,
+    task: _Task,
+    params: str,
+    quiet: bool,
+    many: bool,
+    in_flight: dict[Path, str],
 ) -> int:
     from scanclean.client import RemoteError
 
@@ -206,6 +227,7 @@ async def _submit_one(
     )
 
     def on_job(job: JobDocument) -> None:
+        in_flight[task.scan] = job["id"]
         progress = job.get("progress") or {}
         display(str(progress.get("stage", job["status"])), float(progress.get("fraction", 0)))
 
@@ -218,6 +240,7 @@ async def _submit_one(
     except OSError as exc:
         return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)
     except RemoteError as exc:
+        in_flight.pop(task.scan, None)  # the job ended (failed) or never was
         return _report(task, str(exc), exit_status(exc))
     finally:
         display.close()
@@ -229,6 +252,8 @@ async def _submit_one(
             write_output(task.labels, buffer.getvalue())
     except OSError as exc:
         return _report(task, f"cannot write: {exc.strerror or exc}", EXIT_DATA)
+    finally:
+        in_flight.pop(task.scan, None)
     counts = (outcome.job.get("stats") or {}).get("counts", {})
     print(
         f"{task.scan} -> {task.output}: {counts.get('kept', 0):,} of {counts.get('input', 0):,} "

@@ -8,6 +8,7 @@ import io
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -395,3 +396,27 @@ def test_the_readme_http_examples_run(which: str, open_server: LiveServer, tmp_p
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     assert read_ply(tmp_path / "clean.ply").vertex_count > 500
+
+
+def test_ctrl_c_in_submit_names_the_job_that_goes_on(tmp_path: Path) -> None:
+    """Ctrl-C stops `scanclean submit` waiting (exit 130), not the job: it says which job goes
+    on and where its result will be (it only said "interrupted"), and the job still ends."""
+    scan = tmp_path / "big.ply"
+    scan.write_bytes(make_ply(300_000, outliers=0, encoding="binary_little_endian"))
+    env = {"SCANCLEAN_WORKERS": "1", "SCANCLEAN_SHUTDOWN_GRACE_S": "0"}
+    with live_server(tmp_path / "srv", **env) as server:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "scanclean", "submit", str(scan), "--server", server.url,
+             "-o", str(tmp_path / "out.ply"), "-q"],
+            cwd=REPO, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        _wait_for(lambda: "running" in _statuses(server), "a running job")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 130, err
+        (job_dir,) = _jobs(server)
+        job_id = job_dir.name
+        assert f"job {job_id} goes on at {server.url}" in err, err
+        assert f"{server.url}/v1/jobs/{job_id}/result" in err
+        with Client(server.url, policy=FAST) as client:
+            assert client.wait(job_id)["status"] == "succeeded"
