@@ -264,16 +264,19 @@ PER_SHAPE_COLUMNS = [
 ]
 
 
-def per_shape(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The cases where scanclean's defaults are above that shape's best classical row on CD
-    or P2M (§2 of the quality issue asks for none; the group means can hide them).
+def is_classical(method: str) -> bool:
+    """Whether ``method`` is a peer: every method but ``noisy`` and the ``scanclean*`` ones."""
+    return method != "noisy" and not method.startswith("scanclean")
 
-    Classical rows are the peers: every method but ``noisy`` and the ``scanclean*`` ones.
-    """
+
+def per_shape(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The cases where scanclean's defaults are above that shape's best classical row
+    (:func:`is_classical`) on CD or P2M (§2 of the quality issue asks for none; the group
+    means can hide them)."""
     out: list[dict[str, Any]] = []
     for case in dict.fromkeys(r["case"] for r in rows):
         mine = {r["method"]: r for r in rows if r["case"] == case and "cd" in r}
-        peers = {m: r for m, r in mine.items() if m != "noisy" and not m.startswith("scanclean")}
+        peers = {m: r for m, r in mine.items() if is_classical(m)}
         if "scanclean" not in mine or not peers:
             continue
         ours = mine["scanclean"]
@@ -326,14 +329,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         payload["rows"] = rows
         write_json(out_name, payload)
     summary = summarise(rows, methods)
+    behind = per_shape(rows)
     payload["summary"] = summary
+    payload["behind_best_classical"] = behind
     write_json(out_name, payload)
     print("\n### Summary: mean over meshes\n")
     print(table(summary, SUMMARY_COLUMNS))
-    behind = per_shape(rows)
-    payload["behind_best_classical"] = behind
-    write_json(out_name, payload)
-    peers = [m for m in methods if m != "noisy" and not m.startswith("scanclean")]
+    peers = [m for m in methods if is_classical(m)]
     if "scanclean" in methods and peers:
         cases = {r["case"] for r in rows if r["method"] == "scanclean" and "cd" in r}
         print("\n### Cases where scanclean is above the shape's best classical row\n")

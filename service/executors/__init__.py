@@ -94,12 +94,9 @@ class Executor(Protocol):
 def wait_grace(done: Callable[[], bool], grace_s: float, hurry: threading.Event | None) -> None:
     """Wait until ``done()``, for at most ``grace_s`` seconds, and not past ``hurry`` being
     set (a second stop signal: the operator wants out now)."""
+    hurry = hurry if hurry is not None else threading.Event()
     deadline = time.monotonic() + grace_s
     while not done():
         left = deadline - time.monotonic()
-        if left <= 0:
-            return
-        if hurry is None:
-            time.sleep(min(left, _GRACE_POLL_S))
-        elif hurry.wait(min(left, _GRACE_POLL_S)):
+        if left <= 0 or hurry.wait(min(left, _GRACE_POLL_S)):
             return
