@@ -527,6 +527,12 @@ class AsyncClient(_Base):
                 try:
                     response = await self._http.send(step)
                 except httpx.TransportError as exc:
+                    # httpx may report the cancellation of a request in flight (Ctrl-C) as a
+                    # transport error (encode/httpx#2381): retrying it would swallow the
+                    # cancellation, so a cancelled task stops here.
+                    task = asyncio.current_task()
+                    if task is not None and task.cancelling():
+                        raise asyncio.CancelledError from exc
                     step = flow.throw(exc)
                 else:
                     step = flow.send(response)

@@ -420,3 +420,38 @@ def test_ctrl_c_in_submit_names_the_job_that_goes_on(tmp_path: Path) -> None:
         assert f"{server.url}/v1/jobs/{job_id}/result" in err
         with Client(server.url, policy=FAST) as client:
             assert client.wait(job_id)["status"] == "succeeded"
+
+
+def test_a_cancelled_request_is_not_retried() -> None:
+    """httpx may report the cancellation of a request in flight as a transport error
+    (encode/httpx#2381); the retry loop then swallowed Ctrl-C and `submit` ran its job to the
+    end (seen once in a full suite run). A cancelled task must end cancelled, at once."""
+    import asyncio
+
+    from scanclean.client import AsyncClient
+
+    calls = 0
+
+    async def handler(request: httpx.Request) -> httpx.Response:
+        nonlocal calls
+        calls += 1
+        if calls == 1:  # the request in flight when Ctrl-C comes
+            try:
+                await asyncio.sleep(30)
+            except asyncio.CancelledError:
+                raise httpx.ConnectError("cancelled mid-request", request=request) from None
+        return httpx.Response(200, json={"id": "some-job", "status": "succeeded"})
+
+    async def main() -> float:
+        policy = RetryPolicy(max_wait_s=5, backoff_s=0.05, poll_s=0.05, max_poll_s=0.1)
+        transport = httpx.MockTransport(handler)
+        async with AsyncClient("http://station.test", policy=policy, transport=transport) as c:
+            task = asyncio.create_task(c.wait("some-job"))
+            await asyncio.sleep(0.1)
+            start = time.monotonic()
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            return time.monotonic() - start
+
+    assert asyncio.run(main()) < 1.0
