@@ -411,6 +411,10 @@ def test_ctrl_c_in_submit_names_the_job_that_goes_on(tmp_path: Path) -> None:
             cwd=REPO, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         _wait_for(lambda: "running" in _statuses(server), "a running job")
+        # The server may start the job before its answer to the upload reaches the client;
+        # wait until the client polls its job (before that it has no job id to name).
+        polled = '"method": "GET", "path": "/v1/jobs/'
+        _wait_for(lambda: polled in server.log.read_text(), "a poll of the job")
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 130, err
