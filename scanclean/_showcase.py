@@ -22,7 +22,7 @@ from scanclean import core
 READY_TIMEOUT_S = 300.0
 
 
-def serve_with_example(argv: list[str], serve_main: Callable[[list[str]], int | None]) -> int:
+def serve_with_example(argv: list[str], serve_main: Callable[..., int | None]) -> int:
     """Run ``serve_main(argv)`` and, once it answers, clean the bundled example through it.
 
     Parameters
@@ -31,7 +31,8 @@ def serve_with_example(argv: list[str], serve_main: Callable[[list[str]], int | 
         ``scanclean serve`` arguments without ``--example`` (``--host``/``--port`` are read
         here too, to know where the server listens; else ``SCANCLEAN_HOST``/``PORT``).
     serve_main : callable
-        The service's entry point (blocks until the server stops).
+        The service's entry point, ``serve_main(argv, on_listen=...)`` (blocks until the
+        server stops).
     """
     from scanclean.service.settings import Settings
 
@@ -40,8 +41,10 @@ def serve_with_example(argv: list[str], serve_main: Callable[[list[str]], int | 
     host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
     base = f"http://{host}:{settings.port}"
     key = settings.api_keys[0] if settings.api_keys else None
-    threading.Thread(target=_showcase, args=(base, key), name="example", daemon=True).start()
-    return serve_main(argv) or 0
+    client = threading.Thread(target=_showcase, args=(base, key), name="example", daemon=True)
+    # Only once this server holds its port: started before, it could find another server
+    # there and clean the example through that one while this one fails to start.
+    return serve_main(argv, on_listen=client.start) or 0
 
 
 def _where(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:

@@ -305,7 +305,7 @@ def _serve(argv: list[str]) -> int:
         module = importlib.import_module("scanclean.service.cli")
     except ImportError as exc:
         raise CliError(f"the HTTP service is not available: {exc}", EXIT_DATA) from exc
-    serve_main = cast(Callable[[list[str]], int | None], module.serve_main)
+    serve_main = cast(Callable[..., int | None], module.serve_main)
     if "--example" in argv:
         from scanclean._showcase import serve_with_example
 

@@ -11,6 +11,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from scanclean.service import jobfiles
 from scanclean.service.errors import install_error_handlers
 from scanclean.service.executors import Executor
 from scanclean.service.executors.local import ProcessPool
@@ -81,30 +82,32 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        executor = executor_factory(settings, metrics)
-        store = JobStore(settings, executor, metrics)
-        await asyncio.to_thread(executor.start)
-        await asyncio.to_thread(store.open)
-        metrics.bind_pool(
-            lambda: float(executor.stats().queued), lambda: float(executor.stats().running)
-        )
-        app.state.store = store
-        if not settings.api_keys:
-            log.warning("no API keys configured (SCANCLEAN_API_KEYS): the service runs open")
-        log.info(
-            "service started",
-            extra={"workers": settings.workers, "data_dir": str(settings.data_dir)},
-        )
-        sweeper = asyncio.create_task(_sweep_forever(store))
-        try:
-            yield
-        finally:
-            store.begin_drain()
-            sweeper.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sweeper
-            await asyncio.to_thread(store.close)
-            log.info("service stopped")
+        # The data folder first, before any worker starts: a second server on it stops here.
+        with jobfiles.exclusive_data_dir(settings.data_dir):
+            executor = executor_factory(settings, metrics)
+            store = JobStore(settings, executor, metrics)
+            await asyncio.to_thread(executor.start)
+            await asyncio.to_thread(store.open)
+            metrics.bind_pool(
+                lambda: float(executor.stats().queued), lambda: float(executor.stats().running)
+            )
+            app.state.store = store
+            if not settings.api_keys:
+                log.warning("no API keys configured (SCANCLEAN_API_KEYS): the service runs open")
+            log.info(
+                "service started",
+                extra={"workers": settings.workers, "data_dir": str(settings.data_dir)},
+            )
+            sweeper = asyncio.create_task(_sweep_forever(store))
+            try:
+                yield
+            finally:
+                store.begin_drain()
+                sweeper.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await sweeper
+                await asyncio.to_thread(store.close)
+                log.info("service stopped")
 
     app = FastAPI(
         title="scanclean",

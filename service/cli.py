@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import signal
+import socket
 import sys
+from collections.abc import Callable
 from types import FrameType
 
 from pydantic import ValidationError
@@ -37,16 +39,26 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def serve_main(argv: list[str]) -> int:
+def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> int:
     """Parse ``--host --port --workers``, build the app and serve it until stopped.
+
+    Parameters
+    ----------
+    argv : list of str
+    on_listen : callable, optional
+        Called once the port is bound and the data folder is free, before the app starts
+        (``serve --example`` then starts its client, which must not find another server).
 
     Returns
     -------
     int
-        Exit status: 0 after a clean shutdown, 2 for invalid settings (each named on stderr).
+        Exit status: 0 after a clean shutdown, 1 when it cannot start (port in use, data
+        folder held by another server or not writable: said on stderr, before anything
+        started), 2 for invalid settings (each named on stderr).
     """
     import uvicorn
 
+    from scanclean.service import jobfiles
     from scanclean.service.app import create_app
     from scanclean.service.connections import LISTEN_BACKLOG, connection_cap, limited_protocol
     from scanclean.service.logs import configure_logging, uvicorn_log_config
@@ -60,6 +72,29 @@ def serve_main(argv: list[str]) -> int:
             name = "SCANCLEAN_" + "_".join(str(p) for p in err["loc"]).upper()
             print(f"scanclean serve: {name}: {err['msg']}", file=sys.stderr)
         return 2
+    # Both checked before uvicorn starts the app: it binds the port only after the app's
+    # start-up, which takes the data folder and starts the workers (the folder's hold is
+    # taken again there, for good; a race in between fails that start-up instead).
+    try:
+        with jobfiles.exclusive_data_dir(settings.data_dir):
+            pass
+    except jobfiles.DataDirInUseError as exc:
+        print(f"scanclean serve: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(
+            f"scanclean serve: cannot use the data folder {settings.data_dir} "
+            f"(SCANCLEAN_DATA_DIR): {exc.strerror or exc}",
+            file=sys.stderr,
+        )
+        return 1
+    try:
+        listener = _listen(settings.host, settings.port)
+    except OSError as exc:
+        print(f"scanclean serve: {exc.strerror}", file=sys.stderr)
+        return 1
+    if on_listen is not None:
+        on_listen()
     configure_logging(settings.log_level)
     app = create_app(settings)
     max_connections = connection_cap(settings.max_connections, settings.workers)
@@ -108,5 +143,27 @@ def serve_main(argv: list[str]) -> int:
     with contextlib.suppress(ValueError):  # not the main thread
         for stop in (signal.SIGTERM, signal.SIGINT):
             signal.signal(stop, lambda signum, frame: None)
-    DrainingServer(config).run()
+    with listener:
+        DrainingServer(config).run(sockets=[listener])
     return 0
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port``, as uvicorn would bind it (IPv6 for a host with a
+    colon; ``SO_REUSEADDR``, so a restart does not wait for old connections to time out).
+
+    Raises
+    ------
+    OSError
+        With ``strerror`` naming the address (in use, not available, not permitted).
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        where = f"[{host}]:{port}" if family == socket.AF_INET6 else f"{host}:{port}"
+        raise OSError(exc.errno, f"cannot listen on {where}: {exc.strerror or exc}") from exc
+    return sock

@@ -67,6 +67,17 @@ class DamagedStateError(Exception):
         self.reason = reason
 
 
+class DataDirInUseError(Exception):
+    """Another server (process or app) holds the data folder."""
+
+    def __init__(self, data_dir: Path) -> None:
+        super().__init__(
+            f"{data_dir} is in use by another scanclean server: one server per data folder "
+            "(stop the other one, or give this one its own SCANCLEAN_DATA_DIR)"
+        )
+        self.data_dir = data_dir
+
+
 class JobStatus(StrEnum):
     """Life cycle: queued → running → succeeded | failed | cancelled."""
 
@@ -172,6 +183,35 @@ def _locked(job_dir: Path) -> Iterator[None]:
     fd = os.open(job_dir, os.O_RDONLY | os.O_DIRECTORY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def exclusive_data_dir(data_dir: Path) -> Iterator[None]:
+    """Hold the data folder (created if missing) while the block runs: one server per folder.
+
+    A second server on the same folder would take the first one's running jobs for jobs
+    left by a crash and fail them (``server-restarted``), run its queued jobs a second time
+    and delete its half-received uploads (:meth:`service.jobs.JobStore.open`). An exclusive,
+    non-blocking ``flock`` on the folder itself (no lock file: it works on a full disk, and
+    the kernel drops it when the process dies, however it dies).
+
+    Raises
+    ------
+    DataDirInUseError
+        Another holder has it: another process, or another app in this one.
+    OSError
+        The folder cannot be created or opened.
+    """
+    data_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(data_dir, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DataDirInUseError(data_dir) from None
         yield
     finally:
         os.close(fd)

@@ -130,3 +130,22 @@ async def test_half_received_upload_leaves_nothing(tmp_path: Path) -> None:
     assert sent[0]["status"] == 422
     assert list((tmp_path / "jobs").iterdir()) == []
     assert list((tmp_path / "tmp").iterdir()) == []
+
+
+async def test_a_second_app_on_the_same_data_folder_does_not_start(tmp_path: Path) -> None:
+    """One server per data folder: a second app's start-up stops before it touches the
+    folder. Without the hold it took the first one's running job for one left by a crash
+    (failed, `server-restarted`), queued its queued job a second time and deleted its
+    half-received uploads."""
+    was_queued = plant_job(tmp_path, JobStatus.QUEUED, ply=make_ply(10_000))
+    async with running_app(settings_for(tmp_path)) as (_app, client):
+        (tmp_path / "tmp" / "upload-in-progress").write_bytes(b"ply\n")
+        second = create_app(settings_for(tmp_path))
+        with pytest.raises(jobfiles.DataDirInUseError, match="one server per data folder"):
+            async with second.router.lifespan_context(second):
+                pass
+        assert (tmp_path / "tmp" / "upload-in-progress").exists()
+        done = await wait_finished(client, was_queued)
+        assert done["status"] == "succeeded", done["error"]
+    async with running_app(settings_for(tmp_path)) as (_app, client):  # released at the stop
+        assert (await client.get(f"/v1/jobs/{was_queued}")).json()["status"] == "succeeded"

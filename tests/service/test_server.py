@@ -315,6 +315,55 @@ def test_a_second_ctrl_c_stops_the_running_job_at_once(tmp_path: Path) -> None:
     assert state.status.value == "queued", log[-3000:]  # runs again at the next start
 
 
+def test_a_second_server_on_the_same_data_folder_refuses_to_start(tmp_path: Path) -> None:
+    """`scanclean serve` twice on one SCANCLEAN_DATA_DIR (another port): the second exits 1
+    at once, saying why, and the first server's running job goes on to succeed. Before, the
+    second one started, failed that job (`server-restarted`, "stopped abruptly") while it was
+    running and went on serving the same folder."""
+    srv = start_server(tmp_path, SCRIPT, "--workers", "1")
+    with srv.client() as client:
+        big = make_ply(300_000, outliers=0, encoding="binary_little_endian")
+        job_id = client.post("/v1/jobs", files=files(big)).json()["id"]
+        wait_running_pid(srv, client, job_id)
+        second = subprocess.run(
+            [*SCRIPT, "--host", "127.0.0.1", "--port", str(free_port())],
+            env=os.environ | {"SCANCLEAN_DATA_DIR": str(srv.data_dir)},
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert second.returncode == 1, second.stderr[-3000:]
+        assert f"{srv.data_dir} is in use by another scanclean server" in second.stderr
+        assert poll(client, job_id)["status"] == "succeeded"
+    assert stop_server(srv) in CLEAN_EXIT
+
+
+def test_a_port_in_use_is_said_before_the_data_folder_is_touched(tmp_path: Path) -> None:
+    """The port is bound before the app starts: a port in use is one line on stderr and exit
+    status 1, and the data folder's half-received uploads (which start-up clears) are left
+    alone. Before, the app started first (workers, recovery) and uvicorn then logged the
+    bind error and exited 3."""
+    partial = tmp_path / "data" / "tmp" / "upload-in-progress"
+    partial.parent.mkdir(parents=True)
+    partial.write_bytes(b"ply\n")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = subprocess.run(
+            [*SCRIPT, "--host", "127.0.0.1", "--port", str(port)],
+            env=os.environ | {"SCANCLEAN_DATA_DIR": str(tmp_path / "data")},
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert result.stderr.strip() == (
+        f"scanclean serve: cannot listen on 127.0.0.1:{port}: Address already in use"
+    )
+    assert partial.exists()
+
+
 def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
     """`scanclean serve --workers 1` (flag over SCANCLEAN_WORKERS=2); on SIGTERM the running
     job finishes before the process exits."""
