@@ -62,6 +62,7 @@ _STATUS_OF_KIND = {
     "unavailable": EXIT_UNAVAILABLE,
     "overloaded": EXIT_UNAVAILABLE,
     "draining": EXIT_UNAVAILABLE,
+    "storage-unavailable": EXIT_UNAVAILABLE,
 }
 
 

@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from scanclean.core.params import DenoiseParams
+from scanclean.service import jobfiles
 from scanclean.service.budget import (
     estimate_job_bytes,
     estimate_output_bytes,
@@ -91,13 +92,22 @@ class Admission:
                 self._reserved -= 1
 
     def check_disk(self, needed: int) -> None:
-        """Refuse when the data disk would keep less than ``min_free_bytes`` after ``needed``.
+        """Refuse when the data folder cannot be written, or when its disk would keep less than
+        ``min_free_bytes`` after ``needed``.
 
         Raises
         ------
         ServiceError
-            ``insufficient-storage``.
+            ``storage-unavailable`` (the folder cannot be written), ``insufficient-storage``.
         """
+        reason = jobfiles.unwritable_reason(self._disk)
+        if reason is not None:
+            self.metrics.jobs_rejected.labels("disk-unwritable").inc()
+            raise ServiceError(
+                "storage-unavailable",
+                f"the data folder cannot be written ({reason}); nothing was kept",
+                headers={"Retry-After": "60"},
+            )
         free = shutil.disk_usage(self._disk).free
         floor = self.settings.min_free_bytes
         if free < floor + needed:

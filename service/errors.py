@@ -68,6 +68,18 @@ class ServiceError(Exception):
         return problem(self.slug, self.detail, job_id=self.job_id, instance=instance, **self.extra)
 
 
+def storage_unavailable(cause: OSError, what: str, *, job_id: str | None = None) -> ServiceError:
+    """The ``storage-unavailable`` problem: ``what`` happened because the data folder cannot be
+    written (``cause``: a read-only mount, lost permissions)."""
+    return ServiceError(
+        "storage-unavailable",
+        f"{what}: the data folder cannot be written ({cause.strerror or cause}); nothing was "
+        "changed",
+        job_id=job_id,
+        headers={"Retry-After": "60"},
+    )
+
+
 def problem_response(
     doc: Mapping[str, Any], headers: Mapping[str, str] | None = None
 ) -> JSONResponse:

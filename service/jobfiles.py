@@ -56,6 +56,9 @@ REASONS = "reasons.npy"
 OUTPUTS = (RESULT, LABELS, REASONS, STATS)
 #: ``errno`` values meaning "the disk (or quota) is full".
 DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+#: ``errno`` values meaning "the data folder cannot be written": a read-only mount (an
+#: operator's remount, or the kernel's after disk errors) or permissions taken away.
+UNWRITABLE = frozenset({errno.EROFS, errno.EACCES, errno.EPERM})
 
 
 class DamagedStateError(Exception):
@@ -269,14 +272,39 @@ def quarantine(job_dir: Path, quarantine_dir: Path) -> Path | None:
 
 def is_disk_full(exc: BaseException) -> bool:
     """Whether ``exc`` (or what it was raised from) is an out-of-space ``OSError``."""
+    return _raised_from(exc, DISK_FULL) is not None
+
+
+def unwritable(exc: BaseException) -> OSError | None:
+    """The ``OSError`` behind ``exc`` (itself or what it was raised from) that says the data
+    folder cannot be written (:data:`UNWRITABLE`), if any."""
+    return _raised_from(exc, UNWRITABLE)
+
+
+def unwritable_reason(folder: Path) -> str | None:
+    """Why ``folder`` cannot be written, or None when it can.
+
+    ``access(2)`` answers ``EROFS`` on a read-only mount for root too (whom the permission
+    bits would not stop), so this holds for the service however it runs.
+    """
+    if os.access(folder, os.W_OK):
+        return None
+    try:
+        read_only = bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return "Read-only file system" if read_only else "Permission denied"
+
+
+def _raised_from(exc: BaseException, errnos: frozenset[int]) -> OSError | None:
     seen: BaseException | None = exc
     for _ in range(10):
         if seen is None:
-            return False
-        if isinstance(seen, OSError) and seen.errno in DISK_FULL:
-            return True
+            return None
+        if isinstance(seen, OSError) and seen.errno in errnos:
+            return seen
         seen = seen.__cause__ or seen.__context__
-    return False
+    return None
 
 
 def now() -> float:

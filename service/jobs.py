@@ -29,7 +29,7 @@ from pathlib import Path
 from scanclean.core.params import DenoiseParams
 from scanclean.service import jobfiles, transitions
 from scanclean.service.admission import Admission
-from scanclean.service.errors import ServiceError
+from scanclean.service.errors import ServiceError, storage_unavailable
 from scanclean.service.executors import Executor, ExecutorClosedError, Outcome, QueueFullError
 from scanclean.service.jobfiles import DamagedStateError, JobState, JobStatus
 from scanclean.service.metrics import Metrics
@@ -224,6 +224,10 @@ class JobStore:
         try:
             return self._admit(upload, owner, params, idempotency_key)
         except OSError as exc:
+            cause = jobfiles.unwritable(exc)
+            if cause is not None:
+                self.metrics.jobs_rejected.labels("disk-unwritable").inc()
+                raise storage_unavailable(cause, "the job could not be stored") from None
             if not jobfiles.is_disk_full(exc):
                 raise
             self.metrics.jobs_rejected.labels("disk-full").inc()
@@ -466,6 +470,21 @@ class JobStore:
             self._quarantine(exc)
             raise self._damaged_error(job_id) from None
 
+    def _remove_folder(self, job_id: str) -> None:
+        """Delete the job's folder; raise ``storage-unavailable`` if it is still there (a
+        read-only data disk: reporting the job deleted would be a lie)."""
+        failures: list[OSError] = []
+
+        def failed(_function: object, _path: str, info: tuple[type, BaseException, object]) -> None:
+            if isinstance(info[1], OSError):
+                failures.append(info[1])
+
+        job_dir = self.job_dir(job_id)
+        shutil.rmtree(job_dir, onerror=failed)
+        if job_dir.exists() and failures:
+            cause = next((e for e in failures if jobfiles.unwritable(e)), failures[0])
+            raise storage_unavailable(cause, "the job could not be deleted", job_id=job_id)
+
     async def delete(self, owner: str, job_id: str) -> None:
         """Cancel the job if it is queued or running (its worker process is killed), then
         delete its folder.
@@ -473,7 +492,8 @@ class JobStore:
         Raises
         ------
         ServiceError
-            ``unknown-job``, ``job-damaged``.
+            ``unknown-job``, ``job-damaged``, ``storage-unavailable`` (the folder could not
+            be removed).
         """
         state = self.get(owner, job_id)
         with self._lock:
@@ -490,7 +510,7 @@ class JobStore:
                 except asyncio.CancelledError:
                     if not future.cancelled():
                         raise
-            await asyncio.to_thread(shutil.rmtree, self.job_dir(job_id), True)
+            await asyncio.to_thread(self._remove_folder, job_id)
             self._forget_key(state)
             with self._lock:
                 self._unwritten.pop(job_id, None)

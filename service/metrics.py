@@ -96,7 +96,8 @@ class Metrics:
             self.jobs_finished.labels(outcome)
         for reason in ("crashed", "timed-out", "cancelled"):
             self.pool_restarts.labels(reason)
-        for reason in ("queue-full", "disk-full", "memory-budget", "too-many-points"):
+        rejected = ("queue-full", "disk-full", "disk-unwritable", "memory-budget")
+        for reason in (*rejected, "too-many-points"):
             self.jobs_rejected.labels(reason)
         self.background_errors.labels("sweeper")
         for reason in ("header-timeout", "body-timeout", "idle-evicted", "over-limit"):

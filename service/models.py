@@ -175,3 +175,6 @@ class Readiness(BaseModel):
     running: int = Field(description="Jobs being processed.")
     disk_free_bytes: int = Field(description="Free space on the data dir's file system.")
     min_free_bytes: int = Field(description="Free space below which the service is not ready.")
+    data_writable: bool = Field(
+        description="The data folder can be written (false on a read-only mount)."
+    )

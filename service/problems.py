@@ -102,6 +102,10 @@ _TYPES = [
     ProblemType("insufficient-storage", "Not enough disk space", 507,
                 "The data disk has less free space than the upload and its outputs need (or "
                 "filled up while the job wrote them). Nothing was kept; retry later."),
+    ProblemType("storage-unavailable", "Data folder not writable", 503,
+                "The service cannot write its data folder (a read-only mount or lost "
+                "permissions; /readyz says so too). Nothing was kept or changed; retry after "
+                "Retry-After, once the operator has fixed the disk."),
     ProblemType("over-memory-budget", "Job needs too much memory", 413,
                 "The memory this scan and these params need, estimated from its header, "
                 "exceeds a worker's budget (worker_memory_bytes; memory_budget_bytes on Dask) "

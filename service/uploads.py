@@ -27,8 +27,8 @@ from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
 
-from scanclean.service.errors import ServiceError
-from scanclean.service.jobfiles import INPUT, is_disk_full
+from scanclean.service.errors import ServiceError, storage_unavailable
+from scanclean.service.jobfiles import INPUT, is_disk_full, unwritable
 
 #: Form fields of an upload.
 SCAN_FIELD = "scan"
@@ -269,11 +269,14 @@ async def receive_upload(
 
 
 def _disk_error(exc: OSError) -> Exception:
-    """A full disk as a problem; any other OSError unchanged."""
-    if not is_disk_full(exc):
-        return exc
-    return ServiceError(
-        "insufficient-storage",
-        "the data disk filled up while receiving the upload; nothing was kept",
-        headers={"Retry-After": "60"},
-    )
+    """A full or unwritable data disk as a problem; any other OSError unchanged."""
+    if is_disk_full(exc):
+        return ServiceError(
+            "insufficient-storage",
+            "the data disk filled up while receiving the upload; nothing was kept",
+            headers={"Retry-After": "60"},
+        )
+    cause = unwritable(exc)
+    if cause is not None:
+        return storage_unavailable(cause, "the upload could not be stored")
+    return exc

@@ -150,6 +150,15 @@ def _unexpected_error(exc: BaseException, state: JobState) -> dict[str, Any]:
             "Submit it again once there is free space.",
             job_id=state.id,
         )
+    unwritable = jobfiles.unwritable(exc)
+    if unwritable is not None:
+        log.warning("data folder not writable", extra={"job_id": state.id})
+        return problem(
+            "storage-unavailable",
+            f"the job could not write its outputs: the data folder cannot be written "
+            f"({unwritable.strerror or unwritable}). Submit it again once the disk is fixed.",
+            job_id=state.id,
+        )
     numeric = _arithmetic_cause(exc)
     if numeric is not None:  # overflow / division by zero from extreme parameter values
         log.warning("numerical error %r", numeric, extra={"job_id": state.id})

@@ -88,7 +88,7 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
             "unsupported-format", "format-not-installed", "idempotency-key-reused",
             "unsupported-media-type", "upload-too-large",
             "too-many-points", "over-memory-budget", "overloaded", "draining",
-            "insufficient-storage", "request-timeout",
+            "insufficient-storage", "storage-unavailable", "request-timeout",
         ),
     },
 )  # fmt: skip
@@ -238,7 +238,7 @@ async def _read_job_file(path: Path, job_id: str) -> bytes:
     operation_id="deleteJob",
     status_code=204,
     summary="Cancel and delete a job",
-    responses=problem_responses(*_LOOKUP),
+    responses=problem_responses(*_LOOKUP, "storage-unavailable"),
 )
 async def delete_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Response:
     """Cancel a queued or running job (its worker process is stopped) and delete its files.

@@ -145,6 +145,49 @@ def test_free_space_below_threshold_refuses_uploads(tmp_path: Path) -> None:
             srv.proc.wait()
 
 
+def test_a_read_only_data_disk_is_a_clear_503_and_delete_does_not_pretend(tmp_path: Path) -> None:
+    """The data disk remounted read-only under a running server (as an operator, or the
+    kernel after disk errors, would): uploads get 503 `storage-unavailable` (they were 500
+    `internal-error`), /readyz fails with `data_writable: false` (it said ready), and a
+    DELETE that cannot remove the job's folder says so (it answered 204 and the job stayed).
+    Once the disk is writable again everything works as before."""
+    with small_tmpfs(tmp_path / "data", "64m") as data:
+        srv = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MIN_FREE_BYTES="0")
+        try:
+            with srv.client() as client:
+                job_id = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
+                assert poll(client, job_id)["status"] == "succeeded"
+                remount = ["mount", "-o", "remount,ro", str(data)]
+                subprocess.run(remount, check=True)
+                try:
+                    for path in ("/v1/jobs", "/v1/denoise"):
+                        r = client.post(path, files=files(make_ply(2000)))
+                        body = problem_of(r, 503, "storage-unavailable")
+                        assert "Read-only file system" in body["detail"], body
+                        assert r.headers["retry-after"] == "60"
+                    ready = client.get("/readyz")
+                    assert ready.status_code == 503
+                    assert ready.json()["data_writable"] is False
+                    r = client.delete(f"/v1/jobs/{job_id}")
+                    problem_of(r, 503, "storage-unavailable")
+                    assert client.get(f"/v1/jobs/{job_id}").status_code == 200
+                    assert client.get(f"/v1/jobs/{job_id}/result").status_code == 200
+                finally:
+                    subprocess.run(["mount", "-o", "remount,rw", str(data)], check=True)
+                assert client.get("/readyz").status_code == 200
+                assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
+                assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+                again = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
+                assert poll(client, again)["status"] == "succeeded"
+                text = client.get("/metrics").text
+                assert 'scanclean_jobs_rejected_total{reason="disk-unwritable"} 2.0' in text
+            assert stop_server(srv) == 0
+        finally:
+            if srv.proc.poll() is None:
+                srv.proc.kill()
+                srv.proc.wait()
+
+
 # -- 2. damaged state files --------------------------------------------------------------------
 
 
