@@ -7,6 +7,7 @@ import contextlib
 import signal
 import socket
 import sys
+import threading
 from collections.abc import Callable
 from types import FrameType
 
@@ -61,6 +62,7 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
     from scanclean.service import jobfiles
     from scanclean.service.app import create_app
     from scanclean.service.connections import LISTEN_BACKLOG, connection_cap, limited_protocol
+    from scanclean.service.jobs import JobStore
     from scanclean.service.logs import configure_logging, uvicorn_log_config
 
     args = _parser().parse_args(argv)
@@ -111,29 +113,40 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
         ),
         timeout_keep_alive=max(1, round(settings.keep_alive_timeout_s)),
         backlog=LISTEN_BACKLOG,
-        # The store's drain ends within the grace period (running jobs are then stopped and
-        # re-queued, waiting clients answered); uvicorn only needs a margin on top to send
-        # those answers.
-        timeout_graceful_shutdown=int(settings.shutdown_grace_s) + _ANSWER_MARGIN_S,
+        # uvicorn stops only once the store's drain is over (DrainingServer): the requests
+        # still open then (answers to waiting clients, downloads) get this margin, so the
+        # process exits within the grace period + the margin.
+        timeout_graceful_shutdown=_ANSWER_MARGIN_S,
         lifespan="on",
     )
 
     class DrainingServer(uvicorn.Server):
-        """Starts the drain the moment a stop signal arrives (new jobs get 503 draining,
-        running ones get the grace period), while uvicorn still finishes the requests in
-        flight. Ctrl-C once more (a second SIGINT, which uvicorn takes for "force exit" too)
-        ends the grace period at once: the running jobs are stopped and queued again, as
-        when it runs out. A repeated SIGTERM changes nothing: supervisors and scripts repeat
-        it without meaning to cut jobs short."""
+        """Drains on a stop signal before uvicorn stops: while the running jobs get the
+        grace period the server keeps listening, so new jobs get 503 ``draining`` and
+        ``/readyz`` says so (a load balancer takes the instance out instead of meeting
+        refused connections), and waiting clients get their answers; uvicorn's own stop
+        follows once the drain is over. Ctrl-C once more (a second SIGINT) ends the grace
+        period at once: the running jobs are stopped and queued again, as when it runs out.
+        A repeated SIGTERM changes nothing: supervisors and scripts repeat it without
+        meaning to cut jobs short."""
 
         def handle_exit(self, sig: int, frame: FrameType | None) -> None:
             store = getattr(app.state, "store", None)
-            if store is not None:
-                if store.draining and sig == signal.SIGINT:
+            if store is None:  # not started yet (or gone): nothing to drain
+                super().handle_exit(sig, frame)
+            elif store.draining:
+                if sig == signal.SIGINT:
                     store.hurry()
-                else:
-                    store.begin_drain()
-            super().handle_exit(sig, frame)
+            else:
+                store.begin_drain()
+                threading.Thread(
+                    target=self._stop_when_drained, args=(store,), name="stop", daemon=True
+                ).start()
+
+        def _stop_when_drained(self, store: JobStore) -> None:
+            # Bounded, so that a drain that hangs cannot keep the process up for ever.
+            store.wait_drained(settings.shutdown_grace_s + _ANSWER_MARGIN_S)
+            self.should_exit = True  # read by uvicorn's main loop every 0.1 s
 
     # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the
     # handler installed before it runs; with a no-op one the process then exits with status 0

@@ -141,11 +141,20 @@ class JobStore:
             self._hurry.set()
             log.info("stopping running jobs now")
 
+    def wait_drained(self, timeout: float | None = None) -> bool:
+        """Wait until the drain :meth:`begin_drain` started is over (the executor stopped),
+        at most ``timeout`` seconds; whether it is."""
+        with self._lock:
+            thread = self._drain_thread
+        if thread is None:
+            return False
+        thread.join(timeout)
+        return not thread.is_alive()
+
     def close(self) -> None:
         """Drain (see :meth:`begin_drain`) and wait until the executor stopped."""
         self.begin_drain()
-        assert self._drain_thread is not None
-        self._drain_thread.join()
+        self.wait_drained()
         self.flush_unwritten()
 
     def sweep(self) -> int:

@@ -366,7 +366,9 @@ def test_a_port_in_use_is_said_before_the_data_folder_is_touched(tmp_path: Path)
 
 def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
     """`scanclean serve --workers 1` (flag over SCANCLEAN_WORKERS=2); on SIGTERM the running
-    job finishes before the process exits."""
+    job finishes before the process exits, and until then the server still answers: new
+    jobs get 503 `draining` and /readyz says so, on new connections too (before, uvicorn
+    closed the listener at the signal, so they were refused while the job ran on)."""
     srv = start_server(tmp_path, SCRIPT, "--workers", "1")
     with srv.client() as client:
         assert client.get("/readyz").json()["workers"] == 1
@@ -374,13 +376,14 @@ def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
         wait_running_pid(srv, client, job_id)
         srv.proc.send_signal(signal.SIGTERM)
         for _ in range(10):  # nothing is admitted once the signal arrived
-            try:
-                r = client.post("/v1/jobs", files=files(make_ply(100)))
-            except httpx.TransportError:
-                continue  # listener closed: refused, which is also not admitted
-            assert r.status_code == 503, r.text
-            assert r.json()["type"] == "/problems/draining"
+            with srv.client() as fresh:  # a new connection each time
+                r = fresh.post("/v1/jobs", files=files(make_ply(100)))
+                assert r.status_code == 503, r.text
+                assert r.json()["type"] == "/problems/draining"
+                ready = fresh.get("/readyz")
+                assert (ready.status_code, ready.json()["draining"]) == (503, True)
             time.sleep(0.05)
+        assert client.get(f"/v1/jobs/{job_id}").json()["status"] == "running"
     assert stop_server(srv) in CLEAN_EXIT
     assert [p.name for p in (srv.data_dir / "jobs").iterdir()] == [job_id]
     state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
