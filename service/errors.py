@@ -104,6 +104,13 @@ def field_errors(errors: Sequence[Any], *, drop_prefix: int = 0) -> list[dict[st
     return out
 
 
+def describe(errors: Sequence[Mapping[str, str]]) -> str:
+    """``field: message`` of each entry of :func:`field_errors`, for a problem's ``detail``
+    (the field alone did not say what to change: ``small_scale.k`` rather than
+    ``small_scale.k: Input should be greater than or equal to 3``)."""
+    return "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+
+
 async def _service_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ServiceError)
     return problem_response(exc.document(request.url.path), exc.headers)
@@ -119,10 +126,9 @@ async def _core_error(request: Request, exc: Exception) -> JSONResponse:
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     errors = field_errors(exc.errors())
-    fields = ", ".join(e["field"] for e in errors)
     doc = problem(
         "invalid-request",
-        f"invalid request: {fields}" if fields else "invalid request",
+        f"invalid request: {describe(errors)}" if errors else "invalid request",
         instance=request.url.path,
         errors=errors,
     )

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 from scanclean.core.formats import EXTENSIONS, MEDIA_TYPES, SUFFIXES, WRITABLE
 from scanclean.core.params import DenoiseParams, ResolvedParams
 from scanclean.service import jobfiles
-from scanclean.service.errors import ServiceError, field_errors
+from scanclean.service.errors import ServiceError, describe, field_errors
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import JobStore
 from scanclean.service.models import InputInfo, Job, Links, Problem, Progress, Stats
@@ -80,8 +80,8 @@ def parse_params(raw: bytes | None) -> DenoiseParams:
         return DenoiseParams.model_validate_json(raw)
     except ValidationError as exc:
         errors = field_errors(exc.errors())
-        fields = ", ".join(e["field"] for e in errors)
-        raise ServiceError("invalid-params", f"invalid params: {fields}", errors=errors) from None
+        detail = f"invalid params: {describe(errors)}"
+        raise ServiceError("invalid-params", detail, errors=errors) from None
 
 
 async def admit_job_request(

@@ -165,7 +165,9 @@ async def test_invalid_params_name_the_field(
     body = assert_problem(r, 422, "invalid-params")
     assert [e["field"] for e in body["errors"]] == [field]
     assert all(e["message"] and e["type"] for e in body["errors"])
-    assert field in body["detail"]
+    # the detail says what is wrong, not only where (it was "invalid params: (root)")
+    error = body["errors"][0]
+    assert f"{field}: {error['message']}" in body["detail"]
     assert job_folders(data_dir) == before
     assert list((data_dir / "tmp").iterdir()) == []
 
