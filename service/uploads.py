@@ -163,8 +163,17 @@ def multipart_boundary(request: Request) -> bytes:
     Raises
     ------
     ServiceError
-        ``unsupported-media-type`` for anything else.
+        ``unsupported-media-type`` for anything else, and for a compressed body
+        (``Content-Encoding``: the parts are read as sent, so a gzipped body read as a
+        multipart one only said "no boundary found").
     """
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding not in ("", "identity"):
+        raise ServiceError(
+            "unsupported-media-type",
+            f"Content-Encoding {encoding!r} is not supported: send the multipart body "
+            "uncompressed (a compressed scan format such as LAZ is fine as the file)",
+        )
     ctype, options = parse_options_header(request.headers.get("content-type"))
     boundary = options.get(b"boundary")
     if ctype != b"multipart/form-data" or not boundary:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import io
 import json
 from collections.abc import AsyncIterator
@@ -284,6 +285,25 @@ async def test_too_large_while_reading_chunked(client: httpx.AsyncClient, data_d
 async def test_not_multipart_is_415(client: httpx.AsyncClient) -> None:
     r = await client.post("/v1/jobs", json={"scan": "x"})
     assert_problem(r, 415, "unsupported-media-type")
+
+
+async def test_a_compressed_body_is_415_naming_the_encoding(
+    client: httpx.AsyncClient, data_dir: Path
+) -> None:
+    """A gzipped multipart body (``Content-Encoding: gzip``) was read as it came and refused
+    as "malformed multipart body: No boundary found" (422)."""
+    plain = httpx.Request("POST", "http://test/v1/jobs", files=upload(make_ply()))
+    r = await client.post(
+        "/v1/jobs",
+        content=gzip.compress(plain.read()),
+        headers={
+            "Content-Type": plain.headers["content-type"],
+            "Content-Encoding": "gzip",
+        },
+    )
+    body = assert_problem(r, 415, "unsupported-media-type")
+    assert "Content-Encoding 'gzip' is not supported" in body["detail"]
+    assert list((data_dir / "tmp").iterdir()) == []
 
 
 async def test_missing_scan_field(client: httpx.AsyncClient) -> None:
