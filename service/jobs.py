@@ -84,7 +84,8 @@ class JobStore:
         return self._draining.is_set()
 
     def open(self) -> None:
-        """Create the folders, drop half-received uploads, recover jobs of a previous run."""
+        """Create the folders, drop half-received uploads, recover jobs of a previous run
+        (and remember the ones it quarantined)."""
         self.jobs_dir.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(self.settings.tmp_dir, ignore_errors=True)
         self.settings.tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -95,6 +96,11 @@ class JobStore:
                 self._quarantine(exc)
             except Exception:  # one folder must not stop the start-up
                 log.exception("could not recover job folder", extra={"job_id": job_dir.name})
+        # Jobs quarantined by an earlier run answer job-damaged (410), not unknown-job: their
+        # folders are named <id>.<time> (jobfiles.quarantine).
+        quarantined = self.settings.quarantine_dir
+        if quarantined.is_dir():
+            self._damaged.update(p.name.split(".")[0] for p in quarantined.iterdir())
         self.sweep()
 
     def _recover(self, job_dir: Path) -> None:

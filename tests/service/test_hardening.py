@@ -248,6 +248,12 @@ def test_damaged_state_files_are_quarantined_and_the_service_carries_on(tmp_path
     state = jobfiles.read_state(data / "jobs" / running)
     assert state is not None
     assert state.status is JobStatus.SUCCEEDED
+    # after a restart the quarantined jobs still answer 410, as the README says (was 404)
+    srv = start_server(tmp_path, SCANCLEAN_WORKERS="1")
+    with srv.client() as client:
+        for damaged in (empty, garbage, job_id, late_damaged):
+            problem_of(client.get(f"/v1/jobs/{damaged}"), 410, "job-damaged")
+    assert stop_server(srv) == 0
     assert '"service stopped"' in srv.log.read_text()
 
 
