@@ -122,7 +122,12 @@ class Settings(BaseSettings):
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):
-            return tuple(k.strip() for k in value.split(",") if k.strip())
+            keys = tuple(k.strip() for k in value.split(",") if k.strip())
+            # Something that names no key (",,", " , ") is a mistake, not a wish to run open:
+            # only an empty value does that.
+            if value.strip() and not keys:
+                raise ValueError(f"{value!r} names no key (leave it empty to run open)")
+            return keys
         return value
 
     @field_validator("log_level", mode="before")

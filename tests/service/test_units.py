@@ -130,6 +130,17 @@ def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
         Settings()
 
 
+@pytest.mark.parametrize("value", [",,,", " , "])
+def test_api_keys_that_name_no_key_are_refused(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
+    """A typo that names no key must not start an open service (it did, with a warning);
+    only an empty value runs open."""
+    monkeypatch.setenv("SCANCLEAN_API_KEYS", value)
+    with pytest.raises(ValueError, match="names no key"):
+        Settings()
+    monkeypatch.setenv("SCANCLEAN_API_KEYS", "")
+    assert Settings().api_keys == ()
+
+
 def test_defaults() -> None:
     s = Settings(_env_file=None)  # type: ignore[call-arg]
     assert (s.port, s.workers, s.api_keys) == (8000, 2, ())
