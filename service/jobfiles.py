@@ -208,6 +208,8 @@ def exclusive_data_dir(data_dir: Path) -> Iterator[None]:
     OSError
         The folder cannot be created or opened.
     """
+    if data_dir.exists() and not data_dir.is_dir():  # mkdir would only say "File exists"
+        raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(data_dir))
     data_dir.mkdir(parents=True, exist_ok=True)
     fd = os.open(data_dir, os.O_RDONLY | os.O_DIRECTORY)
     try:

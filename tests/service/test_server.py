@@ -364,6 +364,30 @@ def test_a_port_in_use_is_said_before_the_data_folder_is_touched(tmp_path: Path)
     assert partial.exists()
 
 
+@pytest.mark.parametrize("kind", ["a file", "uncreatable"])
+def test_a_data_folder_that_cannot_be_used_is_one_line_and_status_1(
+    tmp_path: Path, kind: str
+) -> None:
+    """SCANCLEAN_DATA_DIR naming a file, or a folder that cannot be created: one line on
+    stderr (it was a traceback inside a JSON log line and exit status 3)."""
+    if kind == "a file":
+        data, reason = tmp_path / "data", "Not a directory"
+        data.write_text("not a folder")
+    else:
+        data, reason = Path("/proc/scanclean-nope"), "No such file or directory"
+    result = subprocess.run(
+        [*SCRIPT, "--host", "127.0.0.1", "--port", str(free_port())],
+        env=os.environ | {"SCANCLEAN_DATA_DIR": str(data)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert result.stderr.strip() == (
+        f"scanclean serve: cannot use the data folder {data} (SCANCLEAN_DATA_DIR): {reason}"
+    )
+
+
 def test_scanclean_serve_drains_on_sigterm(tmp_path: Path) -> None:
     """`scanclean serve --workers 1` (flag over SCANCLEAN_WORKERS=2); on SIGTERM the running
     job finishes before the process exits, and until then the server still answers: new
