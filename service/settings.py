@@ -13,6 +13,9 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+#: The smallest memory budget a job fits in: its fixed share beyond the points
+#: (``service.budget.FIXED_BYTES``).
+_MIN_BUDGET_BYTES = 64 * 2**20
 #: Values of ``SCANCLEAN_TEST_FAULT``. Test-only fault injection, never set it in production.
 TestFault = Literal["", "crash-worker", "hang-worker", "exhaust-memory"]
 
@@ -66,7 +69,8 @@ class Settings(BaseSettings):
     worker_memory_bytes: int = Field(
         2560 * 1024 * 1024,
         ge=0,
-        description="Memory budget of one worker's job (bytes; 0 = unlimited). A job whose "
+        description="Memory budget of one worker's job (bytes; 0 = unlimited, else at least "
+        "64 MiB, a job's fixed share). A job whose "
         "estimate exceeds it runs in tiles (core.tiling); one that would not fit even in "
         "tiles is refused (413 over-memory-budget). Each worker's address space is capped "
         "at its start-up size plus this, so an overrun fails the job (out-of-memory). Size "
@@ -105,7 +109,7 @@ class Settings(BaseSettings):
     )
     memory_budget_bytes: int = Field(
         3 * 1024**3,
-        ge=64 * 1024**2,
+        ge=_MIN_BUDGET_BYTES,
         description="Memory a job may use on one Dask worker: a scan estimated above it is "
         "processed in tiles (core.tiling), one that would not fit even in tiles is refused "
         "(413 over-memory-budget). Used by the Dask back end (worker_memory_bytes is the "
@@ -128,6 +132,14 @@ class Settings(BaseSettings):
             if value.strip() and not keys:
                 raise ValueError(f"{value!r} names no key (leave it empty to run open)")
             return keys
+        return value
+
+    @field_validator("worker_memory_bytes")
+    @classmethod
+    def _a_budget_a_job_fits_in(cls, value: int) -> int:
+        # Below a job's fixed share every job would be refused, with budgets of "-1 MiB".
+        if 0 < value < _MIN_BUDGET_BYTES:
+            raise ValueError(f"must be 0 (unlimited) or at least {_MIN_BUDGET_BYTES} (64 MiB)")
         return value
 
     @field_validator("log_level", mode="before")

@@ -18,6 +18,7 @@ from scanclean.core.errors import (
     ScancleanError,
 )
 from scanclean.service import jobfiles
+from scanclean.service.budget import FIXED_BYTES
 from scanclean.service.cli import _parser
 from scanclean.service.errors import ServiceError, problem_responses
 from scanclean.service.executors import ExecutorClosedError, QueueFullError, wait_grace
@@ -139,6 +140,14 @@ def test_api_keys_that_name_no_key_are_refused(monkeypatch: pytest.MonkeyPatch, 
         Settings()
     monkeypatch.setenv("SCANCLEAN_API_KEYS", "")
     assert Settings().api_keys == ()
+
+
+def test_a_worker_memory_budget_no_job_fits_in_is_refused() -> None:
+    """1 byte started a service that refused every job with "a memory budget of -1 MiB"."""
+    with pytest.raises(ValueError, match="at least 67108864"):
+        Settings(worker_memory_bytes=1)
+    assert Settings(worker_memory_bytes=0).worker_memory_bytes == 0  # unlimited
+    assert Settings(worker_memory_bytes=FIXED_BYTES).worker_memory_bytes == FIXED_BYTES
 
 
 def test_defaults() -> None:
