@@ -196,7 +196,7 @@ def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
         )
     if n_finite < MIN_POINTS:
         raise DegenerateInputError(
-            f"the cloud has {n_finite} finite points; at least {MIN_POINTS} are needed",
+            f"too few finite points ({n_finite}); at least {MIN_POINTS} are needed",
             n_points=n_finite,
             required=MIN_POINTS,
         )

@@ -169,7 +169,7 @@ def plan_tiles(
     finite = np.flatnonzero(np.isfinite(arr).all(axis=1))
     if len(finite) < MIN_POINTS:
         raise DegenerateInputError(
-            f"the cloud has {len(finite)} finite points; at least {MIN_POINTS} are needed",
+            f"too few finite points ({len(finite)}); at least {MIN_POINTS} are needed",
             n_points=len(finite),
             required=MIN_POINTS,
         )
