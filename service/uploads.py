@@ -97,7 +97,10 @@ class _PartState:
         if name == SCAN_FIELD:
             raw = options.get(b"filename")
             if raw is not None:
-                self.upload.filename = Path(raw.decode("utf-8", errors="replace")).name[:255]
+                # The last path component, without the dots and blanks at its ends: ".."
+                # became the download "...clean.ply"; what is left of a name of dots is none.
+                name = Path(raw.decode("utf-8", errors="replace")).name.strip(". ")
+                self.upload.filename = name[:255] or None
             self.upload.content_type = self.headers.get("content-type")
             self.file = self.upload.scan_path.open("wb")
 

@@ -306,6 +306,18 @@ async def test_a_compressed_body_is_415_naming_the_encoding(
     assert list((data_dir / "tmp").iterdir()) == []
 
 
+@pytest.mark.parametrize(
+    ("sent", "kept"), [("..", None), (" . ", None), ("a/b/.scan.ply.", "scan.ply")]
+)
+async def test_an_upload_name_loses_its_path_and_end_dots(
+    client: httpx.AsyncClient, sent: str, kept: str | None
+) -> None:
+    """The name becomes the download's (``<stem>.clean.ply``): ".." gave "...clean.ply"."""
+    r = await client.post("/v1/jobs", files=upload(make_ply(), name=sent))
+    assert r.status_code == 202, r.text
+    assert r.json()["input"]["filename"] == kept
+
+
 async def test_missing_scan_field(client: httpx.AsyncClient) -> None:
     r = await client.post("/v1/jobs", files={"params": (None, "{}", "application/json")})
     body = assert_problem(r, 422, "invalid-request")
