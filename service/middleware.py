@@ -1,4 +1,4 @@
-"""Pure-ASGI middleware: request id, access log and request metrics.
+"""Pure-ASGI middleware: request id, access log and request metrics; HEAD as GET.
 
 Pure ASGI (not ``BaseHTTPMiddleware``) so streamed request and response bodies pass through
 untouched.
@@ -68,3 +68,31 @@ class RequestContextMiddleware:
             )
             job_id_var.reset(job_token)
             request_id_var.reset(token)
+
+
+class HeadAsGet:
+    """Answer ``HEAD`` wherever ``GET`` is served (RFC 9110 §9.3.2): the GET's status and
+    headers, no body. FastAPI routes declare GET only, so ``curl -I`` and monitors that probe
+    with HEAD got 405."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_headers_only(message: Message) -> None:
+            if message["type"] == "http.response.body":
+                if message.get("more_body", False):
+                    return  # the body is dropped; its Content-Length header stays
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        as_get = {**scope, "method": "GET"}
+        try:
+            await self.app(as_get, receive, send_headers_only)
+        finally:  # the route the router matched, for the access log and metrics outside
+            if "route" in as_get:
+                scope["route"] = as_get["route"]

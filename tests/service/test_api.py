@@ -95,6 +95,23 @@ async def test_succeeded_job_reports_stats_and_resolved_params(done_job: dict[st
     assert done_job["error"] is None
 
 
+async def test_head_answers_like_get_without_a_body(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    """HEAD wherever GET is served (it was 405 everywhere, `curl -I` included)."""
+    for path in ("/healthz", f"/v1/jobs/{done_job['id']}", f"/v1/jobs/{done_job['id']}/result"):
+        get, head = await client.get(path), await client.head(path)
+        assert (head.status_code, head.content) == (200, b""), path
+        assert head.headers["content-type"] == get.headers["content-type"]
+        assert int(head.headers["content-length"]) == len(get.content), path
+    missing = await client.head("/v1/jobs/nope")
+    assert (missing.status_code, missing.content) == (404, b"")
+    assert missing.headers["content-type"].startswith("application/problem+json")
+    assert (await client.head("/metrics")).status_code == 200
+    text = (await client.get("/metrics")).text
+    assert 'method="HEAD",route="/v1/jobs/{job_id}/result",status="200"' in text
+
+
 async def test_result_keeps_properties_and_matches_labels(
     client: httpx.AsyncClient, done_job: dict[str, Any]
 ) -> None:
