@@ -342,6 +342,11 @@ def _parse_header(data: bytes, *, partial: bool) -> Header | None:
     comments: list[str] = []
     obj_info: list[str] = []
     elements: list[tuple[str, int, list[PropSpec], int]] = []
+    # The names so far, kept as lines are read: matching each new name against the list would
+    # make a header of n elements (or of one element with n properties) cost O(n²), a cheap
+    # denial of service on the service, which parses every upload's header.
+    element_names: set[str] = set()
+    prop_names: set[str] = set()  # of the last element
     pos, lineno = data.find(b"\n") + 1 or len(data), 1
     while True:
         end = data.find(b"\n", pos)
@@ -368,11 +373,15 @@ def _parse_header(data: bytes, *, partial: bool) -> Header | None:
                 raise PlyFormatError("duplicate 'format' line", line=lineno)
             encoding = _parse_format(words, lineno)
         elif keyword == "element":
-            elements.append(_parse_element(words, lineno, {e[0] for e in elements}))
+            elements.append(_parse_element(words, lineno, element_names))
+            element_names.add(elements[-1][0])
+            prop_names = set()
         elif keyword == "property":
             if not elements:
                 raise PlyFormatError("'property' line before any 'element' line", line=lineno)
-            elements[-1][2].append(_parse_property(words, lineno, elements[-1]))
+            prop = _parse_property(words, lineno, elements[-1][0], prop_names)
+            elements[-1][2].append(prop)
+            prop_names.add(prop.name)
         elif keyword == "end_header":
             break
         elif keyword and b"end_header" not in data:
@@ -409,6 +418,7 @@ def _parse_format(words: list[str], lineno: int) -> Encoding:
 def _parse_element(
     words: list[str], lineno: int, seen: set[str]
 ) -> tuple[str, int, list[PropSpec], int]:
+    """An ``element`` line; ``seen`` holds the names of the elements before it."""
     if len(words) != 3:
         raise PlyFormatError(
             "malformed 'element' line: expected 'element <name> <count>'", line=lineno
@@ -428,9 +438,9 @@ def _parse_element(
     return words[1], int(words[2]), [], lineno
 
 
-def _parse_property(
-    words: list[str], lineno: int, element: tuple[str, int, list[PropSpec], int]
-) -> PropSpec:
+def _parse_property(words: list[str], lineno: int, element: str, seen: set[str]) -> PropSpec:
+    """A ``property`` line of ``element``; ``seen`` holds the names of its properties before
+    it."""
     if len(words) == 5 and words[1] == "list":
         types, count_type = words[2:4], words[2]
     elif len(words) == 3 and words[1] != "list":
@@ -440,28 +450,26 @@ def _parse_property(
             "malformed 'property' line: expected 'property <type> <name>' or "
             "'property list <count type> <value type> <name>'",
             line=lineno,
-            element=element[0],
+            element=element,
         )
     name = words[-1]
     if not valid_name(name):
-        raise PlyFormatError(
-            f"bad property name '{shorten(name)}'", line=lineno, element=element[0]
-        )
+        raise PlyFormatError(f"bad property name '{shorten(name)}'", line=lineno, element=element)
     for t in types:
         if t not in PLY_TYPES:
             raise PlyFormatError(
-                f"unknown property type '{shorten(t)}'", line=lineno, element=element[0], prop=name
+                f"unknown property type '{shorten(t)}'", line=lineno, element=element, prop=name
             )
     if count_type is not None and dtype_of(count_type).kind == "f":
         raise PlyFormatError(
             f"list count type must be an integer type, got '{count_type}'",
             line=lineno,
-            element=element[0],
+            element=element,
             prop=name,
         )
-    if any(p.name == name for p in element[2]):
+    if name in seen:
         raise PlyFormatError(
-            f"duplicate property '{shorten(name)}'", line=lineno, element=element[0], prop=name
+            f"duplicate property '{shorten(name)}'", line=lineno, element=element, prop=name
         )
     return PropSpec(name, words[-2], count_type, lineno)
 

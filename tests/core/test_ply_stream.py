@@ -171,6 +171,43 @@ def test_long_header_is_found_past_the_first_prefix(tmp_path: Path) -> None:
     assert read_header(data) == parse_header(data)
 
 
+def test_header_of_many_elements() -> None:
+    # Duplicate names are looked up in a set of the names so far: matching them against the
+    # elements so far was quadratic (5 s for this header; bench/io.py --headers times it).
+    n = 20_000
+    others = "".join(f"element e{i} {i % 2}\nproperty uchar a\n" for i in range(n))
+    data = _ascii("element vertex 1\n" + XYZ + others, "1 2 3\n" + "7\n" * (n // 2))
+    header = parse_header(data)
+    assert [e.name for e in header.elements] == ["vertex", *(f"e{i}" for i in range(n))]
+    assert [e.count for e in header.elements[1:]] == [i % 2 for i in range(n)]
+    assert {tuple(p.name for p in e.props) for e in header.elements[1:]} == {("a",)}
+    assert header.elements[-1].line == 7 + 2 * (n - 1)  # after ply, format, vertex, x y z
+    assert header.n_lines == 7 + 2 * n
+    assert read_header(data) == header
+    cloud = read_ply(data)
+    assert cloud.points().tolist() == [[1, 2, 3]]
+    assert [e.properties[0].values.tolist() for e in cloud.elements[-2:]] == [[], [7]]
+    # A repeated name is still refused, however far from the first.
+    with pytest.raises(PlyFormatError, match="duplicate element 'e0'") as info:
+        parse_header(_ascii("element vertex 0\n" + XYZ + others + "element e0 0\n"))
+    assert info.value.line == 7 + 2 * n
+
+
+def test_header_of_many_properties() -> None:
+    n = 20_000
+    props = "".join(f"property uchar p{i}\n" for i in range(n))
+    data = _ascii("element vertex 1\n" + XYZ + props, "1 2 3" + " 9" * n + "\n")
+    header = parse_header(data)
+    assert [p.name for p in header.elements[0].props] == ["x", "y", "z"] + [
+        f"p{i}" for i in range(n)
+    ]
+    cloud = read_ply(data)
+    assert cloud.vertex_property(f"p{n - 1}").tolist() == [9]
+    with pytest.raises(PlyFormatError, match="duplicate property 'p0'") as info:
+        parse_header(_ascii("element vertex 0\n" + XYZ + props + "property uchar p0\n"))
+    assert (info.value.line, info.value.element, info.value.prop) == (7 + n, "vertex", "p0")
+
+
 # --------------------------------------------------------------------------- absurd counts
 
 
