@@ -8,7 +8,9 @@ keep one neighbourhood in registers and run the points in parallel (``bench/spee
 
 Each kernel transcribes the numpy-level description in :mod:`core.fuzzy`,
 :mod:`core.mean_shift`, :mod:`core.features` and :mod:`core.trilateral`, which hold the
-documentation. Kernels are compiled on first use and cached on disk (``cache=True``).
+documentation. Kernels are compiled on first use and cached on disk (``cache=True``) where
+numba finds a writable folder, else in a private one under the temp dir, else not at all
+(:func:`_kernel_cache`).
 
 The mean shift and the trilateral filter, the hottest two, vectorise their loop over the k
 neighbours (four float64 lanes with AVX2): the loop has no branch (a neighbour that must not
@@ -24,7 +26,10 @@ import contextlib
 import ctypes
 import math
 import os
+import stat
 import sys
+import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -57,7 +62,89 @@ def _choose_threading_layer() -> None:
 _choose_threading_layer()
 
 
-@njit(parallel=True, cache=True)
+def _kernel_cache() -> bool:
+    """Whether the kernels can be cached on disk; finds them a folder when numba has none.
+
+    With ``cache=True`` numba looks for a writable cache folder as each kernel is defined (at
+    import): ``NUMBA_CACHE_DIR`` if set, else the ``__pycache__`` next to this file, else the
+    user-wide cache (``~/.cache/numba``), and raises ``RuntimeError`` ("no locator available")
+    when none is writable: a user whose home is read-only running a root-owned install (the
+    Docker image sets ``NUMBA_CACHE_DIR``; a plain ``pip install`` does not). Then, unless the
+    user chose a ``NUMBA_CACHE_DIR``, the kernels are cached in :func:`_private_cache_dir`;
+    failing that they are compiled anew in every process, with a ``RuntimeWarning``.
+    """
+    problem = _cache_problem()
+    if problem is None:
+        return True
+    if not numba.config.CACHE_DIR:  # type: ignore[attr-defined]
+        folder = _private_cache_dir()
+        if folder is not None:
+            # The config attribute, not the environment variable: numba re-reads its whole
+            # config whenever a NUMBA_* variable has changed (reload_config(), run by every
+            # compilation), which would also undo the THREADING_LAYER chosen above. The
+            # kernels' cache folders are fixed as they are defined, so a later reload cannot
+            # move them.
+            numba.config.CACHE_DIR = str(folder)  # type: ignore[attr-defined]
+            problem = _cache_problem()
+            if problem is None:
+                return True
+            numba.config.CACHE_DIR = ""  # type: ignore[attr-defined]
+    warnings.warn(
+        f"{problem}; scanclean's kernels are compiled in every process (tens of seconds), "
+        "not cached: set NUMBA_CACHE_DIR to a writable folder",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+    return False
+
+
+def _cache_problem() -> str | None:
+    """Why numba cannot cache a function of this file, or ``None`` if it can.
+
+    The search is numba's own (its locators, in its order, honouring ``NUMBA_CACHE_DIR`` and
+    ``NUMBA_CACHE_LOCATOR_CLASSES``), run by defining a cached function that is never
+    compiled: the kernels below are defined the same way, so they get the same answer.
+    """
+    try:
+        njit(cache=True)(_cache_probe)
+    except RuntimeError as exc:  # "cannot cache function ...: no locator available ..."
+        return str(exc)
+    return None
+
+
+def _cache_probe() -> None:
+    """Never compiled: :func:`_cache_problem` only defines it as a cached kernel."""
+
+
+def _private_cache_dir() -> Path | None:
+    """``<temp dir>/scanclean-numba-<uid>``, made if missing, or ``None`` if it cannot be made
+    or is not a folder of this user's that no one else may write to.
+
+    numba's cache holds pickles and machine code that every later process loads and runs, and
+    anyone may create a folder of that name in a shared temp dir first: a folder that someone
+    else owns or may write to (or a symlink) is not used. In a sticky temp dir no one else can
+    then rename or replace it. POSIX only (the check needs owners; Windows' temp dir is the
+    user's own anyway, and so is its user-wide cache).
+    """
+    if sys.platform == "win32":
+        return None
+    uid = os.getuid()
+    try:
+        folder = Path(tempfile.gettempdir()) / f"scanclean-numba-{uid}"
+        folder.mkdir(mode=0o700, exist_ok=True)
+        info = folder.lstat()
+    except OSError:  # no usable temp dir, or no right to make the folder
+        return None
+    if not stat.S_ISDIR(info.st_mode) or info.st_uid != uid or info.st_mode & 0o022:
+        return None
+    return folder
+
+
+#: ``cache=`` of every kernel below.
+_CACHE = _kernel_cache()
+
+
+@njit(parallel=True, cache=_CACHE)
 def fcm_sets(nb, mask, init, m, gamma, max_iter, tol, floor):  # type: ignore[no-untyped-def]
     """Improved FCM on padded sets; returns (centres (b,C,3), memberships (b,K,C), iters (b,))."""
     b, k, _ = nb.shape
@@ -125,7 +212,7 @@ def fcm_sets(nb, mask, init, m, gamma, max_iter, tol, floor):  # type: ignore[no
     return centres, u_out, iters
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _pow(x, e):  # type: ignore[no-untyped-def]
     """x**e with the common exponents (m = 2 → p = 2, γ = 1) as plain products: pow() is
     the kernel's hot spot otherwise."""
@@ -136,7 +223,7 @@ def _pow(x, e):  # type: ignore[no-untyped-def]
     return x**e
 
 
-@njit(cache=True)
+@njit(cache=_CACHE)
 def _memberships(d, mask, p, u):  # type: ignore[no-untyped-def]
     """u_ij = (d_min/d_ij)^p / Σ_l (d_min/d_il)^p on real slots (Eq. 1 minimiser)."""
     k, c = d.shape
@@ -215,7 +302,7 @@ _EXP_LO = -708.3964185322641  # ln(2^−1022): below, exp(x) is subnormal
 _EXP_HI = 709.782712893384  # ln(DBL_MAX): above, exp(x) overflows
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _exp(x):  # type: ignore[no-untyped-def]
     """exp(x) for float64 x, in arithmetic that LLVM vectorises (``math.exp`` is a libm call).
 
@@ -261,7 +348,7 @@ def _exp(x):  # type: ignore[no-untyped-def]
     return math.inf if x > _EXP_HI else y
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _shift_weights(  # type: ignore[no-untyped-def]
     nb, w, yx, yy, yz, nx, ny, nz, yk, h_s2, inv_n2, inv_k2, gaussian
 ):
@@ -286,7 +373,7 @@ def _shift_weights(  # type: ignore[no-untyped-def]
         w[1, s] = ws if dot >= 0.0 else -ws
 
 
-@njit(parallel=True, cache=True, fastmath=_SIMD)
+@njit(parallel=True, cache=_CACHE, fastmath=_SIMD)
 def mean_shift_modes(  # type: ignore[no-untyped-def]
     points, normals, curvature, idx, h_s, h_n, h_k, gaussian, max_iter, step
 ):
@@ -362,7 +449,7 @@ def mean_shift_modes(  # type: ignore[no-untyped-def]
     return pos, nrm, cur
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _trilateral_weight(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, i, j, s1, s2, s3, inv_n2, inv_k2, gaussian
 ):
@@ -383,7 +470,7 @@ def _trilateral_weight(  # type: ignore[no-untyped-def]
     return big_g * g, h, dx, dy, dz
 
 
-@njit(parallel=True, cache=True, fastmath=_SIMD)
+@njit(parallel=True, cache=_CACHE, fastmath=_SIMD)
 def trilateral_shift(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
 ):
@@ -412,7 +499,7 @@ def trilateral_shift(  # type: ignore[no-untyped-def]
     return shift
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def agreeing_edges(positions, normals, curvature, idx, h_s, h_n, h_k):  # type: ignore[no-untyped-def]
     """(n,k) bool: does mode i agree with mode idx[i,t] within h_s, h_n (δ units) and h_k?"""
     n, k = idx.shape
@@ -437,7 +524,7 @@ def agreeing_edges(positions, normals, curvature, idx, h_s, h_n, h_k):  # type: 
     return close
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _rotate(a, v, p, q):  # type: ignore[no-untyped-def]
     """One Jacobi rotation zeroing a[p, q] of the symmetric 3×3 ``a``; accumulates into v."""
     apq = a[p, q]
@@ -463,7 +550,7 @@ def _rotate(a, v, p, q):  # type: ignore[no-untyped-def]
         v[k, q] = s * vkp + c * vkq
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _jacobi(a, v):  # type: ignore[no-untyped-def]
     """Diagonalise the symmetric 3×3 ``a`` in place by cyclic Jacobi sweeps, v ← v·J."""
     scale = a[0, 0] + a[1, 1] + a[2, 2]
@@ -476,7 +563,7 @@ def _jacobi(a, v):  # type: ignore[no-untyped-def]
         _rotate(a, v, 1, 2)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _ascending(a):  # type: ignore[no-untyped-def]
     """Indices of the diagonal of ``a`` in ascending order (a three-element sorting network)."""
     order = np.array([0, 1, 2])
@@ -489,7 +576,7 @@ def _ascending(a):  # type: ignore[no-untyped-def]
     return order
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
     """Weighted PCA of every neighbourhood: mean (b,3), eigenvalues (b,3) ascending and
     eigenvectors (b,3,3) as columns, by cyclic Jacobi on the 3×3 covariance (Eq. 2–3).
@@ -547,7 +634,7 @@ def pca_frames(points, idx, weights):  # type: ignore[no-untyped-def]
     return mean, evals, evecs
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def fcm_start(nb, mask, axes, clusters):  # type: ignore[no-untyped-def]
     """Initial centres (b,C,3): extremes along ``axes`` (C ≥ 2), then farthest points;
     C = 1 starts at the mean (see :func:`core.fuzzy.initial_centres`)."""
@@ -596,7 +683,7 @@ def fcm_start(nb, mask, axes, clusters):  # type: ignore[no-untyped-def]
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def offset_std(points, normals, idx):  # type: ignore[no-untyped-def]
     """(n,) standard deviation over each row of idx of h_ij = normals[i]·(points[j] − points[i])."""
     n, k = idx.shape
@@ -616,7 +703,7 @@ def offset_std(points, normals, idx):  # type: ignore[no-untyped-def]
     return out
 
 
-@njit(cache=True)
+@njit(cache=_CACHE)
 def _find(parent, i):  # type: ignore[no-untyped-def]
     """Root of i, halving the path on the way."""
     while parent[i] != i:
@@ -625,7 +712,7 @@ def _find(parent, i):  # type: ignore[no-untyped-def]
     return i
 
 
-@njit(cache=True)
+@njit(cache=_CACHE)
 def link_components(close, idx):  # type: ignore[no-untyped-def]
     """Connected components (union–find) of the graph with an edge i–idx[i,t] where
     close[i,t]; returns (n,) int64 labels numbered by each component's smallest point."""
@@ -653,7 +740,7 @@ def link_components(close, idx):  # type: ignore[no-untyped-def]
 _PLANE_TILT_COS = 0.906
 
 
-@njit(cache=True)
+@njit(cache=_CACHE)
 def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ignore[no-untyped-def]
     """Offset of ``query`` from the plane of surface[idx_row[t]] over slots with member[t].
 
@@ -721,7 +808,7 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
     return abs(query[0] * e0 + query[1] * e1 + query[2] * e2 - _median(buf, pos, m))
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def face_residuals(  # type: ignore[no-untyped-def]
     original, surface, idx, usable, normals, tolerance, least, lonely
 ):
@@ -767,7 +854,7 @@ def face_residuals(  # type: ignore[no-untyped-def]
     return out
 
 
-@njit(cache=True)
+@njit(cache=_CACHE)
 def _select(d, j, m, kth):  # type: ignore[no-untyped-def]
     """Quickselect in place over the first m entries (Hoare partition, median-of-three pivot):
     afterwards d[kth] is the (kth+1)-th smallest, d[:kth] ≤ d[kth] ≤ d[kth+1:m]; j follows d.
@@ -797,7 +884,7 @@ def _select(d, j, m, kth):  # type: ignore[no-untyped-def]
             return
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _median(buf, pos, m):  # type: ignore[no-untyped-def]
     """numpy's median of buf[:m] (m ≥ 1), partially reordering it: the middle order statistic,
     or the mean of the two middle ones."""
@@ -812,7 +899,7 @@ def _median(buf, pos, m):  # type: ignore[no-untyped-def]
     return (lo + hi) / 2.0
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
     """(n,) median of values[idx[i, start:stop]] for every row i, equal to numpy's median
     (the middle order statistic, or the mean of the two middle ones; NaN if any is NaN).
@@ -841,7 +928,7 @@ def row_median(values, idx, start, stop):  # type: ignore[no-untyped-def]
 _ROW_BLOCK = 1024
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def masked_row_median(values, idx, usable):  # type: ignore[no-untyped-def]
     """(n,) median of values[j] over the usable neighbours j = idx[i, 1:] of every row i
     (column 0, the row itself, is skipped), equal to numpy's median of those values; NaN
@@ -862,7 +949,7 @@ def masked_row_median(values, idx, usable):  # type: ignore[no-untyped-def]
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def masked_row_mean(values, idx, usable):  # type: ignore[no-untyped-def]
     """Mean of values[j] over the neighbours j = idx[i, 1:] of every row i that are usable and
     finite (column 0 skipped), and their count: (n,) float64 (0 where none) and (n,) int64."""
@@ -884,7 +971,7 @@ def masked_row_mean(values, idx, usable):  # type: ignore[no-untyped-def]
     return mean, count
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _cholesky6(m, chol):  # type: ignore[no-untyped-def]
     """Upper Cholesky factor ``chol`` (Uᵀ U = m) of a 6×6 symmetric positive definite ``m``.
 
@@ -909,7 +996,7 @@ def _cholesky6(m, chol):  # type: ignore[no-untyped-def]
     return True
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _cholesky_solve6(chol, rhs, out):  # type: ignore[no-untyped-def]
     """``out`` = m⁻¹ rhs, from the factor of :func:`_cholesky6`."""
     for r in range(6):  # Uᵀ y = rhs
@@ -924,7 +1011,7 @@ def _cholesky_solve6(chol, rhs, out):  # type: ignore[no-untyped-def]
         out[r] = s / chol[r, r]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _quadric_evidence(design, offset, weight, k, mean, den, den2, buf):  # type: ignore[no-untyped-def]
     """(d, v) of one neighbourhood: d = c₀ − m between the intercept c₀ of the weighted
     least-squares quadric fit and the weighted mean m, and v = var(d) on a flat surface.
@@ -971,7 +1058,7 @@ def _quadric_evidence(design, offset, weight, k, mean, den, den2, buf):  # type:
     return coef[0] - mean, max(variance * (spread - den2 / (den * den)), 0.0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _tangent_frame(nx, ny, nz):  # type: ignore[no-untyped-def]
     """An orthonormal (t1, t2) ⟂ n: t1 = n × (the axis least aligned with n), t2 = n × t1."""
     ax, ay = (1.0, 0.0) if abs(nx) < 0.9 else (0.0, 1.0)
@@ -981,7 +1068,7 @@ def _tangent_frame(nx, ny, nz):  # type: ignore[no-untyped-def]
     return t1x, t1y, t1z, ny * t1z - nz * t1y, nz * t1x - nx * t1z, nx * t1y - ny * t1x
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _design_row(row, dx, dy, dz, frame, inv_unit):  # type: ignore[no-untyped-def]
     """Fill ``row[:3]`` with (1, u, v) of the displacement (dx, dy, dz) in the tangent
     ``frame`` of :func:`_tangent_frame`, in units of 1 / ``inv_unit`` (the quadratic
@@ -992,7 +1079,7 @@ def _design_row(row, dx, dy, dz, frame, inv_unit):  # type: ignore[no-untyped-de
     row[2] = (dx * t2x + dy * t2y + dz * t2z) * inv_unit
 
 
-@njit(cache=True, inline="always")
+@njit(cache=_CACHE, inline="always")
 def _principal_design(design, weight, k):  # type: ignore[no-untyped-def]
     """Turn the (u, v) columns of ``design`` to the principal axes of their weighted scatter
     (u along the major one) and fill the quadratic columns (u², uv, v²).
@@ -1022,7 +1109,7 @@ def _principal_design(design, weight, k):  # type: ignore[no-untyped-def]
 _QUADRIC_CHUNK = 256
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def trilateral_quadric_terms(  # type: ignore[no-untyped-def]
     points, normals, curvature, segments, idx, s1, s2, s3, h_n, h_k, gaussian
 ):
@@ -1066,7 +1153,7 @@ def trilateral_quadric_terms(  # type: ignore[no-untyped-def]
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=_CACHE)
 def plane_quadric_evidence(points, normals, idx, kth, spread):  # type: ignore[no-untyped-def]
     """(d, v) of :func:`_quadric_evidence` for every row of ``idx`` ((q, 2) float64), with
     PCA normals and each point's own widths: spatial Gaussian σ1 = kth[i] / 2, offset
