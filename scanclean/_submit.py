@@ -28,8 +28,10 @@ import argparse
 import asyncio
 import glob
 import io
+import math
 import os
 import sys
+import urllib.parse
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,7 +87,9 @@ def add_parser(sub: Any) -> None:
     p = sub.add_parser("submit", help="denoise scans on a scanclean service", description=_HELP)
     p.set_defaults(command=run)
     p.add_argument("scans", nargs="+", metavar="SCAN", help="PLY files, globs or folders")
-    p.add_argument("--server", required=True, metavar="URL", help="e.g. http://host:8000")
+    p.add_argument(
+        "--server", required=True, type=_server_url, metavar="URL", help="e.g. http://host:8000"
+    )
     p.add_argument("--api-key", metavar="KEY", help="bearer key (default: $SCANCLEAN_API_KEY)")
     p.add_argument("-o", "--output", metavar="OUT", help="cleaned PLY (a folder for many scans)")
     p.add_argument("--labels", metavar="L.npy", help="labels as .npy (a folder for many scans)")
@@ -93,12 +97,48 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--jobs", type=int, default=4, metavar="N", help="scans in flight (4)")
     p.add_argument(
         "--max-wait",
-        type=float,
+        type=_max_wait,
         default=300.0,
         metavar="S",
         help="seconds to keep retrying an unavailable service, per request (300)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress")
+
+
+def _server_url(text: str) -> str:
+    """``--server``: an ``http://`` or ``https://`` URL with a host (and maybe a path prefix).
+
+    Anything else would reach httpx only at the first request, whose ``UnsupportedProtocol``
+    is a transport error: retried, as for a service that is down, for ``--max-wait``.
+    """
+    parts = urllib.parse.urlsplit(text)
+    try:
+        port = parts.port
+    except ValueError:  # a port that is no number, or out of range
+        port = 0
+    web = parts.scheme.lower() in ("http", "https") and bool(parts.hostname) and port != 0
+    if web and not (parts.query or parts.fragment):  # the API's paths are appended to it
+        return text
+    hint = f"; did you mean http://{text}?" if "://" not in text else ""
+    raise argparse.ArgumentTypeError(
+        f"{text!r} is not a service URL: it needs http:// or https:// and a host, "
+        f"e.g. http://host:8000{hint}"
+    )
+
+
+def _max_wait(text: str) -> float:
+    """``--max-wait``: seconds, finite and not negative.
+
+    NaN would never compare greater than the time waited (retrying for ever), a negative
+    limit would mean nothing.
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0, got {text}")
+    return value
 
 
 @dataclass(frozen=True)

@@ -309,6 +309,46 @@ def test_errors_are_one_line_with_the_right_status(
 
 
 @pytest.mark.parametrize(
+    ("option", "value", "needle"),
+    [
+        ("--server", "127.0.0.1:18518", "'127.0.0.1:18518' is not a service URL: it needs "
+         "http:// or https:// and a host, e.g. http://host:8000; did you mean "
+         "http://127.0.0.1:18518?"),
+        ("--server", "not-a-url", "'not-a-url' is not a service URL: it needs http://"),
+        ("--server", "ftp://x", "'ftp://x' is not a service URL: it needs http://"),
+        ("--server", "http://", "'http://' is not a service URL"),
+        ("--server", "http://host:port", "'http://host:port' is not a service URL"),
+        ("--max-wait", "-1", "argument --max-wait: must be a finite number of seconds >= 0, "
+         "got -1"),
+        ("--max-wait", "nan", "must be a finite number of seconds >= 0, got nan"),
+        ("--max-wait", "soon", "argument --max-wait: not a number: 'soon'"),
+    ],
+)  # fmt: skip
+def test_submit_refuses_a_bad_server_or_max_wait_before_any_request(
+    option: str,
+    value: str,
+    needle: str,
+    scan_file: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """httpx reports a URL it cannot send to as a transport error, which submit retried as if
+    the service were down (for --max-wait seconds; a NaN limit for ever): usage errors now."""
+
+    def no_client(*args: object, **kwargs: object) -> None:
+        raise AssertionError("submit made a client")
+
+    monkeypatch.setattr("scanclean.client.AsyncClient", no_client)
+    options = {"--server": "http://127.0.0.1:1", "--max-wait": "0", option: value}
+    code, out, err = _run(
+        capsys, "submit", str(scan_file), *(a for pair in options.items() for a in pair), "-q"
+    )
+    assert code == 2
+    assert needle in _one_error_line(err)
+    assert out == ""
+
+
+@pytest.mark.parametrize(
     ("rows", "needle"),
     [
         (0, "no points"),
