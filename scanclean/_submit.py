@@ -6,7 +6,8 @@
     ``--labels``, one label per input point as ``.npy``.
 ``scanclean submit A.ply B.ply 'scans/*.ply' folder/ --server URL [-o DIR] [--labels DIR]``
     Many scans (files, quoted globs, folders of ``*.ply``), at most ``--jobs`` in flight;
-    ``-o`` and ``--labels`` then name folders.
+    ``-o`` and ``--labels`` then name folders. A path that ends with ``/`` names a folder
+    whatever the number of scans, and is created (parents too) if missing.
 
 One line per finished scan on stdout; progress on stderr.
 
@@ -91,8 +92,14 @@ def add_parser(sub: Any) -> None:
         "--server", required=True, type=_server_url, metavar="URL", help="e.g. http://host:8000"
     )
     p.add_argument("--api-key", metavar="KEY", help="bearer key (default: $SCANCLEAN_API_KEY)")
-    p.add_argument("-o", "--output", metavar="OUT", help="cleaned PLY (a folder for many scans)")
-    p.add_argument("--labels", metavar="L.npy", help="labels as .npy (a folder for many scans)")
+    p.add_argument(
+        "-o", "--output", metavar="OUT",
+        help="cleaned scan, or a folder (for many scans; ending with '/': created if missing)",
+    )  # fmt: skip
+    p.add_argument(
+        "--labels", metavar="L.npy",
+        help="labels as .npy, or a folder (for many scans; ending with '/': created if missing)",
+    )  # fmt: skip
     add_params_arguments(p)
     p.add_argument("--jobs", type=int, default=4, metavar="N", help="scans in flight (4)")
     p.add_argument(
@@ -209,26 +216,61 @@ def _clean_name(scan: Path) -> str:
 
 
 def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_Task]:
+    """Where each scan's result and labels go; the folders ``-o`` and ``--labels`` name are
+    created (see :func:`_folder`) once the command line is known to be right."""
     from scanclean.cli import CliError
 
-    if len(scans) == 1 and not (output and Path(output).is_dir()):
-        scan = scans[0]
-        out = Path(output) if output else scan.with_name(_clean_name(scan))
-        return [_Task(scan, out, Path(labels) if labels else None)]
-    for name, folder in (("-o", output), ("--labels", labels)):
-        if folder is not None and not Path(folder).is_dir():
-            raise CliError(f"with several scans {name} must be an existing folder", EXIT_USAGE)
+    many = len(scans) > 1
+    out_dir, labels_dir = _folder("-o", output, many), _folder("--labels", labels, many)
     stems = [scan.stem for scan in scans]
-    if len(set(stems)) < len(stems):
+    if many and len(set(stems)) < len(stems):
         raise CliError("two scans have the same name; their outputs would clash", EXIT_USAGE)
-    return [
-        _Task(
-            scan,
-            (Path(output) if output else scan.parent) / _clean_name(scan),
-            Path(labels) / f"{scan.stem}.labels.npy" if labels else None,
+    for folder, given in ((out_dir, output), (labels_dir, labels)):
+        if folder is not None:
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise CliError(f"cannot create folder {given}: {exc.strerror}", EXIT_DATA) from exc
+    tasks = []
+    for scan in scans:
+        if out_dir is not None:
+            out = out_dir / _clean_name(scan)
+        else:
+            out = Path(output) if output else scan.with_name(_clean_name(scan))
+        if labels_dir is not None:
+            label: Path | None = labels_dir / f"{scan.stem}.labels.npy"
+        else:
+            label = Path(labels) if labels else None
+        tasks.append(_Task(scan, out, label))
+    return tasks
+
+
+def _folder(name: str, path: str | None, many: bool) -> Path | None:
+    """The folder that ``-o`` or ``--labels`` (``name``) names, or None when it names a file.
+
+    ``path`` names a folder when it is one or ends with a separator (``cleaned/``: created
+    with its parents if missing); with several scans it must. The separator, not the number
+    of scans, asks for a new folder: a glob that matches one file more than meant must not
+    turn ``-o clean.ply`` into a folder.
+
+    Raises
+    ------
+    CliError
+        Several scans and ``path`` names no folder (exit status 2).
+    """
+    from scanclean.cli import CliError
+
+    if path is None:
+        return None
+    if Path(path).is_dir() or path.endswith(("/", os.sep)):
+        return Path(path)
+    if many:
+        raise CliError(
+            f"with several scans {name} must be a folder: an existing one, or one to create "
+            f"ending with '/' (got {path})",
+            EXIT_USAGE,
         )
-        for scan in scans
-    ]
+    return None
 
 
 async def _submit_all(

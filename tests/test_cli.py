@@ -348,6 +348,27 @@ def test_submit_refuses_a_bad_server_or_max_wait_before_any_request(
     assert out == ""
 
 
+def test_submit_of_several_scans_to_a_missing_folder_needs_the_slash(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Only a trailing '/' asks for a new folder: with a glob that matched one scan more than
+    meant, `-o clean.ply` must not become a folder."""
+    second = tmp_path / "second.ply"
+    second.write_bytes(scan_file.read_bytes())
+    target = tmp_path / "clean.ply"
+    code, out, err = _run(
+        capsys, "submit", str(scan_file), str(second), "--server", "http://127.0.0.1:1",
+        "-o", str(target), "-q",
+    )  # fmt: skip
+    assert code == 2
+    assert _one_error_line(err) == (
+        "scanclean: error: with several scans -o must be a folder: an existing one, or one to "
+        f"create ending with '/' (got {target})"
+    )
+    assert out == ""
+    assert not target.exists()
+
+
 @pytest.mark.parametrize(
     ("rows", "needle"),
     [

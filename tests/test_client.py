@@ -239,6 +239,29 @@ def test_an_unreachable_server_gives_up_within_max_wait(
     assert f"unavailable: POST {url}/v1/jobs gave up after waiting" in err
 
 
+# ------------------------------------------------------------------------------- outputs
+
+
+def test_output_folders_ending_with_a_slash_are_created(
+    open_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The README's `-o cleaned/ --jobs 4` into folders that do not exist yet (it was "with
+    several scans -o must be an existing folder")."""
+    sizes = [300, 350]
+    scans = _scans(tmp_path / "in", sizes)
+    out, labels = tmp_path / "new" / "cleaned", tmp_path / "new" / "labels"
+    code, stdout, err = _run(
+        capsys, "submit", str(tmp_path / "in" / "*.ply"), "--server", open_server.url,
+        "-o", f"{out}/", "--labels", f"{labels}/", "--jobs", "4", "-q",
+    )  # fmt: skip
+    assert code == 0, err
+    assert len(stdout.splitlines()) == len(scans)
+    for scan, n in zip(scans, sizes, strict=True):
+        label = np.load(labels / f"{scan.stem}.labels.npy")
+        assert label.shape == (n + 10,)
+        assert read_ply(out / f"{scan.stem}.clean.ply").vertex_count == int((label == 0).sum())
+
+
 # ------------------------------------------------------------------------------- restart
 
 
