@@ -7,7 +7,9 @@
 ``scanclean submit A.ply B.ply 'scans/*.ply' folder/ --server URL [-o DIR] [--labels DIR]``
     Many scans (files, quoted globs, folders of ``*.ply``), at most ``--jobs`` in flight;
     ``-o`` and ``--labels`` then name folders. A path that ends with ``/`` names a folder
-    whatever the number of scans, and is created (parents too) if missing.
+    whatever the number of scans, and is created (parents too) if missing. A scan that is
+    the output of another one in the same run (``s1.clean.ply`` beside ``s1.ply``, left by an
+    earlier run) is skipped, with a line on stderr.
 
 One line per finished scan on stdout; progress on stderr.
 
@@ -162,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     params = build_params(args).model_dump_json(exclude_unset=True)
     if args.jobs < 1:
         raise CliError("--jobs must be at least 1", EXIT_USAGE)
-    tasks = _tasks(expand_scans(args.scans), args.output, args.labels)
+    tasks = _skip_outputs(_tasks(expand_scans(args.scans), args.output, args.labels))
     for task in tasks:
         for path in (task.output, task.labels):
             if path is not None:
@@ -271,6 +273,31 @@ def _folder(name: str, path: str | None, many: bool) -> Path | None:
             EXIT_USAGE,
         )
     return None
+
+
+def _skip_outputs(tasks: list[_Task]) -> list[_Task]:
+    """``tasks`` but those whose scan another task writes, each skipped with a line on stderr.
+
+    ``'scans/*.ply'`` run again matches the last run's ``s1.clean.ply`` beside ``s1.ply``:
+    submitted, it would come back as ``s1.clean.clean.ply``, and be read while the job of
+    ``s1.ply`` replaces it. Paths are compared resolved (``./a.ply`` is ``a.ply``).
+    """
+    writers: dict[str, _Task] = {}
+    for task in tasks:
+        for path in (task.output, task.labels):
+            if path is not None and not is_stdio(path):
+                writers.setdefault(os.path.realpath(path), task)
+    kept = []
+    for task in tasks:
+        writer = writers.get(os.path.realpath(task.scan), task)
+        if writer is task:
+            kept.append(task)
+        else:
+            print(
+                f"{PROG}: {task.scan}: skipped, it is an output of {writer.scan} in this run",
+                file=sys.stderr,
+            )
+    return kept
 
 
 async def _submit_all(

@@ -262,6 +262,33 @@ def test_output_folders_ending_with_a_slash_are_created(
         assert read_ply(out / f"{scan.stem}.clean.ply").vertex_count == int((label == 0).sum())
 
 
+def test_a_scan_that_is_another_scans_output_is_skipped(
+    open_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`submit 'in/*.ply'` run again matched the first run's NAME.clean.ply beside each scan
+    and submitted it too (NAME.clean.clean.ply), while the job of NAME.ply replaced it."""
+    scans = _scans(tmp_path / "in", [300, 350])
+    earlier = [scan.with_name(f"{scan.stem}.clean.ply") for scan in scans]
+    for scan, left in zip(scans, earlier, strict=True):  # what the first run left
+        left.write_bytes(scan.read_bytes())
+    before = set(_jobs(open_server))
+    code, stdout, err = _run(
+        capsys, "submit", str(tmp_path / "in" / "*.ply"), "--server", open_server.url, "-q"
+    )
+    assert code == 0, err
+    assert err.splitlines() == [
+        f"scanclean: {left}: skipped, it is an output of {scan} in this run"
+        for scan, left in zip(scans, earlier, strict=True)
+    ]
+    assert len(set(_jobs(open_server)) - before) == len(scans)
+    assert sorted(path.name for path in (tmp_path / "in").iterdir()) == [
+        "scan0.clean.ply", "scan0.ply", "scan1.clean.ply", "scan1.ply",
+    ]  # fmt: skip
+    for scan, left in zip(scans, earlier, strict=True):
+        assert f"{scan} -> {left}: " in stdout
+        assert read_ply(left).vertex_count < read_ply(scan).vertex_count  # cleaned again
+
+
 # ------------------------------------------------------------------------------- restart
 
 
