@@ -6,7 +6,9 @@ Commands
     Read, denoise, write. Parameters come from, in increasing priority: the defaults (or the
     paper's literal settings with ``--paper``), the JSON file, then the flags. Everything is
     validated by :class:`core.params.DenoiseParams`, so errors name the field. ``-`` reads
-    standard input / writes standard output. Progress goes to stderr (a one-line bar with an
+    standard input / writes standard output. The output format: ``--format``, else
+    ``output.format``, else OUT's extension (one naming no format is a usage error), else the
+    input's format. Progress goes to stderr (a one-line bar with an
     ETA on a terminal, plain lines otherwise, nothing with ``--quiet``); the summary (a screen
     of text, or one JSON document with ``--json``) goes to stdout, or to stderr when the cloud
     itself goes to stdout.
@@ -39,6 +41,7 @@ import importlib
 import io
 import json
 import os
+import stat
 import sys
 import time
 import warnings
@@ -61,9 +64,11 @@ from scanclean.core.errors import (
     ScancleanError,
 )
 from scanclean.core.formats import (
+    EXTENSIONS,
     WRITABLE,
     CloudFormatError,
     MissingExtraError,
+    format_of_path,
     output_format,
     read_cloud,
     write_cloud,
@@ -234,7 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     den.add_argument(
         "-o", "--output", required=True, metavar="OUT",
-        help="output file ('-': stdout); its extension picks the format unless --format",
+        help="output file ('-': stdout); its extension picks the format unless --format "
+        "(one naming no format is an error)",
     )  # fmt: skip
     den.add_argument(
         "--format", choices=WRITABLE, help="output format (default: OUT's extension, else "
@@ -320,6 +326,10 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     source = _source(args)
     params = build_params(args)
     target = str(args.output)
+    # The flags win over the parameters (output.format, output.las_noise_class), as everywhere.
+    asked = args.format or (None if params.output.format == "same" else params.output.format)
+    if asked is None:
+        _check_extension(target)
     try:  # fail before the work, not after it, when OUT.ply cannot be written
         check_writable(target)
     except OSError as exc:
@@ -333,8 +343,6 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     cloud, _ = _read(source)
     read_ms = _ms(clock)
 
-    # The flags win over the parameters (output.format, output.las_noise_class), as everywhere.
-    asked = args.format or (None if params.output.format == "same" else params.output.format)
     noise_class = params.output.las_noise_class if args.noise_class is None else args.noise_class
     try:
         fmt = output_format(cloud, asked, path=None if is_stdio(target) else target)
@@ -379,6 +387,30 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     elif not args.quiet:
         print(denoise_summary(run), file=report)
     return EXIT_OK
+
+
+def _check_extension(target: str) -> None:
+    """Refuse an output whose extension names no format (no format asked for otherwise).
+
+    ``output_format`` falls back to the input's format for such a path, as a service writing
+    to a fixed file name needs; on the command line ``-o scan.obj`` would silently get PLY.
+    Without an extension (``-``, ``/dev/stdout``, ``out``) the input's format is still right,
+    and so it is for a FIFO or a device, whose name says nothing about a format.
+    """
+    suffix = Path(target).suffix
+    if is_stdio(target) or not suffix or format_of_path(target) is not None:
+        return
+    try:
+        if not stat.S_ISREG(os.stat(target).st_mode):
+            return
+    except OSError:  # a new file (or one check_writable will explain)
+        pass
+    known = " ".join(ext for ext, fmt in EXTENSIONS.items() if fmt in WRITABLE)
+    raise CliError(
+        f"{target}: no format has the extension {suffix!r}; known: {known} (or choose one "
+        f"with --format)",
+        EXIT_USAGE,
+    )
 
 
 def _denoise_big(

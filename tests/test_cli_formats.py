@@ -1,5 +1,6 @@
 """``scanclean denoise`` on other formats: detection by content, output by extension or
-``--format``, the LAS noise class, unknown content, and "everything removed" (exit 3)."""
+``--format`` (an unknown extension is refused), the LAS noise class, unknown content, and
+"everything removed" (exit 3)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import laspy
 import numpy as np
 import pytest
 
-from scanclean.cli import EXIT_DATA, EXIT_EMPTY, EXIT_OK, main
+from scanclean.cli import EXIT_DATA, EXIT_EMPTY, EXIT_OK, EXIT_USAGE, main
 from scanclean.core.formats import read_cloud
 from scanclean.core.plyio import PlyCloud, write_ply
 from scanclean.core.synthetic import make_scan
@@ -51,6 +52,24 @@ def test_format_flag_overrides_the_extension(
     assert main(["denoise", str(source), "-o", str(target), "--format", "pcd", "-q"]) == EXIT_OK
     assert target.read_bytes().startswith(b"# .PCD")
     assert read_cloud(target).vertex_count > 2500
+
+
+def test_an_extension_naming_no_format_is_a_usage_error(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`-o clean.obj` silently got the input's format, though the help says the extension
+    picks it; without an extension the input's format is still what the user expects."""
+    _las(source := tmp_path / "scan.las", rng)
+    target = tmp_path / "clean.obj"
+    assert main(["denoise", str(source), "-o", str(target), "-q"]) == EXIT_USAGE
+    assert capsys.readouterr().err == (
+        f"scanclean: error: {target}: no format has the extension '.obj'; known: .ply .las "
+        ".laz .pcd .xyz .txt .csv .pts .asc (or choose one with --format)\n"
+    )
+    assert not target.exists()
+    bare = tmp_path / "clean"
+    assert main(["denoise", str(source), "-o", str(bare), "-q"]) == EXIT_OK
+    assert bare.read_bytes().startswith(b"LASF")
 
 
 def test_unknown_content_is_one_clear_error(
