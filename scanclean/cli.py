@@ -231,7 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
 
-    den = sub.add_parser("denoise", help="denoise a PLY file", description=_DENOISE_HELP)
+    den = sub.add_parser(
+        "denoise", help="denoise a scan (PLY, LAS/LAZ, E57, PCD, XYZ)", description=_DENOISE_HELP
+    )
     den.set_defaults(command=_cmd_denoise)
     den.add_argument(
         "input", nargs="?", metavar="IN", help="input scan: PLY, LAS/LAZ, E57, PCD or XYZ, "
@@ -267,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     den.add_argument("--dask", metavar="ADDR", help="run the tiles on a Dask scheduler (tcp://…)")
 
-    info = sub.add_parser("info", help="describe a PLY file", description=_INFO_HELP)
+    info = sub.add_parser("info", help="describe a scan", description=_INFO_HELP)
     info.set_defaults(command=_cmd_info)
     info.add_argument("input", nargs="?", metavar="IN", help="input scan ('-': stdin)")
     info.add_argument("--example", action="store_true", help="describe the bundled example")
