@@ -87,7 +87,8 @@ class RetryPolicy:
         First interval between polls of a running job; grows by half up to ``max_poll_s``.
     max_poll_s : float
     jitter : float
-        A ``Retry-After`` of t seconds is honoured as a wait drawn from [t, t · (1 + jitter)].
+        A ``Retry-After`` of t seconds is honoured as a wait drawn from [t, t · (1 + jitter)]
+        (t at least ``backoff_s``).
     resubmits : int
         Times a scan is submitted again after a failure in :data:`RESUBMITTABLE`.
     """
@@ -229,6 +230,10 @@ class _Flows:
                     delay = self.rng.uniform(0.0, backoff)
                     backoff = min(2 * backoff, self.policy.max_backoff_s)
                 else:
+                    # At least the first back-off: a server answering "Retry-After: 0" (or a
+                    # date in the past) over and over was retried at once, without end, since
+                    # only pauses count towards max_wait_s.
+                    after = max(after, self.policy.backoff_s)
                     delay = after * self.rng.uniform(1.0, 1.0 + self.policy.jitter)
             if waited + delay > self.policy.max_wait_s:
                 raise RemoteError(

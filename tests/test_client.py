@@ -509,3 +509,24 @@ def test_a_cancelled_request_is_not_retried() -> None:
             return time.monotonic() - start
 
     assert asyncio.run(main()) < 1.0
+
+
+def test_retry_after_zero_is_not_retried_at_once_for_ever() -> None:
+    """A service answering 503 with "Retry-After: 0" every time: each retry waits at least
+    the first back-off, so max_wait_s ends it (the pauses were 0 and the loop never did)."""
+    calls = 0
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        nonlocal calls
+        calls += 1
+        if calls > 1000:  # the old loop: end the test instead of spinning for ever
+            return httpx.Response(418)
+        return httpx.Response(503, headers={"Retry-After": "0"}, json={"type": "/problems/x"})
+
+    policy = RetryPolicy(max_wait_s=0.3, backoff_s=0.05)
+    with (
+        Client("http://station.test", policy=policy, transport=httpx.MockTransport(handler)) as c,
+        pytest.raises(RemoteError, match="gave up after waiting"),
+    ):
+        c.submit(make_ply(100))
+    assert calls <= 0.3 / 0.05 + 1
