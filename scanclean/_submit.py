@@ -34,7 +34,6 @@ import io
 import math
 import os
 import sys
-import urllib.parse
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,24 +114,13 @@ def add_parser(sub: Any) -> None:
 
 
 def _server_url(text: str) -> str:
-    """``--server``: an ``http://`` or ``https://`` URL with a host (and maybe a path prefix).
+    """``--server``: a service URL (:func:`scanclean.client.service_url`)."""
+    from scanclean.client import service_url
 
-    Anything else would reach httpx only at the first request, whose ``UnsupportedProtocol``
-    is a transport error: retried, as for a service that is down, for ``--max-wait``.
-    """
-    parts = urllib.parse.urlsplit(text)
     try:
-        port = parts.port
-    except ValueError:  # a port that is no number, or out of range
-        port = 0
-    web = parts.scheme.lower() in ("http", "https") and bool(parts.hostname) and port != 0
-    if web and not (parts.query or parts.fragment):  # the API's paths are appended to it
-        return text
-    hint = f"; did you mean http://{text}?" if "://" not in text else ""
-    raise argparse.ArgumentTypeError(
-        f"{text!r} is not a service URL: it needs http:// or https:// and a host, "
-        f"e.g. http://host:8000{hint}"
-    )
+        return service_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _max_wait(text: str) -> float:

@@ -35,6 +35,7 @@ import json
 import os
 import random
 import time
+import urllib.parse
 import uuid
 from collections.abc import Callable, Generator, Mapping
 from dataclasses import dataclass, field
@@ -182,6 +183,33 @@ class _Pause:
 
 
 #: What a flow yields: a request to send, or a pause.
+def service_url(text: str) -> str:
+    """``text`` if it is a service's base URL: ``http://`` or ``https://``, a host, maybe a
+    port and a path prefix, no query or fragment (the API's paths are appended to it).
+
+    Anything else would reach httpx only at the first request, whose ``UnsupportedProtocol``
+    is a transport error: retried, as for a service that is down, for ``max_wait_s``.
+
+    Raises
+    ------
+    ValueError
+        Naming what is wrong, with a guess when the scheme is missing.
+    """
+    parts = urllib.parse.urlsplit(text)
+    try:
+        port = parts.port
+    except ValueError:  # a port that is no number, or out of range
+        port = 0
+    web = parts.scheme.lower() in ("http", "https") and bool(parts.hostname) and port != 0
+    if web and not (parts.query or parts.fragment):
+        return text
+    hint = f"; did you mean http://{text}?" if "://" not in text else ""
+    raise ValueError(
+        f"{text!r} is not a service URL: it needs http:// or https:// and a host, "
+        f"e.g. http://host:8000{hint}"
+    )
+
+
 _Step = httpx.Request | _Pause
 #: A flow: yields steps, receives the response to each request (None after a pause) or has
 #: the transport error thrown into it, returns its result.
@@ -196,6 +224,9 @@ class _Flows:
     api_key: str | None
     policy: RetryPolicy
     rng: random.Random = field(default_factory=random.Random)
+
+    def __post_init__(self) -> None:
+        service_url(self.base_url)  # a bad one fails here, not after max_wait_s of retries
 
     def headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {}

@@ -530,3 +530,11 @@ def test_retry_after_zero_is_not_retried_at_once_for_ever() -> None:
     ):
         c.submit(make_ply(100))
     assert calls <= 0.3 / 0.05 + 1
+
+
+@pytest.mark.parametrize("url", ["127.0.0.1:8000", "not-a-url", "ftp://x", "http://h:8000/?q=1"])
+def test_a_client_for_a_url_that_is_no_service_fails_at_once(url: str) -> None:
+    """httpx reports a scheme it cannot speak at the first request, as a transport error the
+    client retried for max_wait_s (5 minutes by default) before it said anything."""
+    with pytest.raises(ValueError, match="is not a service URL"):
+        Client(url)
