@@ -58,7 +58,13 @@ from scanclean.core.large_scale import (
 )
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn, self_knn
-from scanclean.core.params import DenoiseParams, OutputParams, ResolvedParams, SmallScaleParams
+from scanclean.core.params import (
+    DenoiseParams,
+    OutputParams,
+    ResolvedParams,
+    Scale,
+    SmallScaleParams,
+)
 from scanclean.core.plyio import PlyCloud
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
@@ -150,6 +156,25 @@ def _working_order(arr: Points, finite: npt.NDArray[np.bool_]) -> tuple[Indices,
     source = np.flatnonzero(finite)
     source = source[build_tree(arr[source]).indices]
     return source, arr[source]
+
+
+def measure(points: npt.ArrayLike) -> Scale:
+    """The cloud's spacing and noise level as :func:`denoise` measures them first (in its
+    working order, on which the sampled noise estimate depends: ``scanclean info`` measured
+    in input order and printed figures ~0.5 % off those of the run).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Raises
+    ------
+    DegenerateInputError
+        Too few finite points, or none spread out.
+    """
+    arr, finite = _validate(points)
+    _, work = _working_order(arr, finite)
+    return measure_scale(work, build_tree(work))[0]
 
 
 def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> int | None:

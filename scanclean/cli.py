@@ -698,14 +698,12 @@ def info_text(doc: dict[str, Any]) -> str:
 
 
 def _scale(points: Points) -> dict[str, Any]:
-    from scanclean.core.defaults import measure_scale
-    from scanclean.core.neighbors import build_tree
-    from scanclean.core.pipeline import MIN_POINTS
+    from scanclean.core.pipeline import MIN_POINTS, measure
 
     if len(points) < MIN_POINTS:
         return {"unavailable": f"fewer than {MIN_POINTS} finite points"}
     try:
-        scale, _ = measure_scale(points, build_tree(points))
+        scale = measure(points)  # as `denoise` measures it, so the two print the same
     except ScancleanError as exc:
         return {"unavailable": str(exc)}
     return {"spacing": scale.spacing, "noise": scale.noise}

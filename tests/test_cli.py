@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import scanclean.core as core
 from scanclean.cli import ProgressDisplay, main
 from scanclean.core.plyio import PlyCloud, read_ply, write_ply
 from scanclean.core.synthetic import make_scan
@@ -247,6 +248,15 @@ def test_info_example(capsys: pytest.CaptureFixture[str]) -> None:
     assert code == 0
     assert "binary_little_endian" in out
     assert "element   vertex 21,000" in out
+
+
+def test_info_measures_the_scale_as_denoise_does(capsys: pytest.CaptureFixture[str]) -> None:
+    """The same spacing and noise as the run reports (info measured in input order, denoise
+    in its kd-tree order, and the sampled noise estimate differed: 0.03451 against 0.03447)."""
+    code, out, _ = _run(capsys, "info", "--example", "--json")
+    assert code == 0
+    run = core.denoise(read_ply(core.example_path()).points()).params.scale
+    assert json.loads(out)["scale"] == {"spacing": run.spacing, "noise": run.noise}
 
 
 # --------------------------------------------------------------------------------- errors
