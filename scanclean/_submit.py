@@ -31,6 +31,7 @@ import argparse
 import asyncio
 import glob
 import io
+import json
 import math
 import os
 import sys
@@ -147,12 +148,16 @@ class _Task:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``scanclean submit`` (parsed ``args``); the exit status."""
-    from scanclean.cli import EXIT_OK, CliError, build_params
+    from scanclean.cli import EXIT_OK, CliError, build_params, check_extension
 
-    params = build_params(args).model_dump_json(exclude_unset=True)
+    chosen = build_params(args)
+    params = chosen.model_dump_json(exclude_unset=True)
     if args.jobs < 1:
         raise CliError("--jobs must be at least 1", EXIT_USAGE)
     tasks = _skip_outputs(_tasks(expand_scans(args.scans), args.output, args.labels))
+    if chosen.output.format == "same":  # else the result is in that format (_asking_for)
+        for task in tasks:
+            check_extension(str(task.output), "output.format in --params")
     for task in tasks:
         for path in (task.output, task.labels):
             if path is not None:
@@ -288,6 +293,22 @@ def _skip_outputs(tasks: list[_Task]) -> list[_Task]:
     return kept
 
 
+def _asking_for(params: str, output: Path) -> str:
+    """``params`` (JSON) asking for the format ``output``'s extension names, when they leave
+    the format to the scan (``output.format`` "same"): the service answers in the scan's own
+    format, so ``-o x.ply`` for a LAS scan was LAS bytes under a PLY name. An output with no
+    writable format's extension, and ``-o -``, leave ``params`` as they are."""
+    from scanclean.core.formats import WRITABLE, format_of_path
+
+    fmt = None if is_stdio(output) else format_of_path(output)
+    doc = json.loads(params or "{}")
+    asked = doc.setdefault("output", {})
+    if fmt not in WRITABLE or asked.get("format", "same") != "same":
+        return params
+    asked["format"] = fmt
+    return json.dumps(doc)
+
+
 async def _submit_all(
     tasks: list[_Task],
     args: argparse.Namespace,
@@ -332,8 +353,8 @@ async def _submit_one(
     try:
         scan = await asyncio.to_thread(task.scan.read_bytes)
         outcome: Outcome = await client.denoise(
-            scan, filename=task.scan.name, params=params, labels=task.labels is not None,
-            on_job=on_job,
+            scan, filename=task.scan.name, params=_asking_for(params, task.output),
+            labels=task.labels is not None, on_job=on_job,
         )  # fmt: skip
     except OSError as exc:
         return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)

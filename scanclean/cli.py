@@ -331,7 +331,7 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     # The flags win over the parameters (output.format, output.las_noise_class), as everywhere.
     asked = args.format or (None if params.output.format == "same" else params.output.format)
     if asked is None:
-        _check_extension(target)
+        check_extension(target)
     try:  # fail before the work, not after it, when OUT.ply cannot be written
         check_writable(target)
     except OSError as exc:
@@ -391,8 +391,9 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _check_extension(target: str) -> None:
-    """Refuse an output whose extension names no format (no format asked for otherwise).
+def check_extension(target: str, choose: str = "--format") -> None:
+    """Refuse an output whose extension names no format (no format asked for otherwise);
+    ``choose`` says how the command asks for one instead.
 
     ``output_format`` falls back to the input's format for such a path, as a service writing
     to a fixed file name needs; on the command line ``-o scan.obj`` would silently get PLY.
@@ -410,7 +411,7 @@ def _check_extension(target: str) -> None:
     known = " ".join(ext for ext, fmt in EXTENSIONS.items() if fmt in WRITABLE)
     raise CliError(
         f"{target}: no format has the extension {suffix!r}; known: {known} (or choose one "
-        f"with --format)",
+        f"with {choose})",
         EXIT_USAGE,
     )
 

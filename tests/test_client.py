@@ -289,6 +289,32 @@ def test_a_scan_that_is_another_scans_output_is_skipped(
         assert read_ply(left).vertex_count < read_ply(scan).vertex_count  # cleaned again
 
 
+def test_the_output_extension_picks_the_format_the_service_writes(
+    open_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`submit scan.las -o clean.ply` wrote the service's LAS answer into clean.ply; it now
+    asks for the format the extension names (as `denoise -o` does). An extension that names
+    no format is a usage error, before anything is sent."""
+    from scanclean.core.formats import detect_format, write_cloud
+
+    scan = tmp_path / "site.las"
+    write_cloud(scan, read_ply(make_ply(400, outliers=10)), format="las")
+    for name, fmt in (("clean.ply", "ply"), ("clean.pcd", "pcd"), ("site.clean.las", "las")):
+        code, _, err = _run(
+            capsys, "submit", str(scan), "--server", open_server.url, "-o", str(tmp_path / name)
+        )
+        assert code == 0, err
+        assert detect_format((tmp_path / name).read_bytes()[:4096]) == fmt, name
+    before = set(_jobs(open_server))
+    code, _, err = _run(
+        capsys, "submit", str(scan), "--server", open_server.url, "-o", str(tmp_path / "x.obj")
+    )
+    assert code == 2
+    assert "no format has the extension '.obj'" in err
+    assert "output.format in --params" in err
+    assert set(_jobs(open_server)) == before
+
+
 # ------------------------------------------------------------------------------- restart
 
 
