@@ -217,15 +217,6 @@ def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_T
 
     many = len(scans) > 1
     out_dir, labels_dir = _folder("-o", output, many), _folder("--labels", labels, many)
-    stems = [scan.stem for scan in scans]
-    if many and len(set(stems)) < len(stems):
-        raise CliError("two scans have the same name; their outputs would clash", EXIT_USAGE)
-    for folder, given in ((out_dir, output), (labels_dir, labels)):
-        if folder is not None:
-            try:
-                folder.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                raise CliError(f"cannot create folder {given}: {exc.strerror}", EXIT_DATA) from exc
     tasks = []
     for scan in scans:
         if out_dir is not None:
@@ -237,6 +228,22 @@ def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_T
         else:
             label = Path(labels) if labels else None
         tasks.append(_Task(scan, out, label))
+    # The paths written, not the scans' names: a/s.ply and b/s.ply beside themselves do not
+    # clash, s.ply and s.las into one --labels folder do.
+    writer: dict[Path, Path] = {}
+    for task in tasks:
+        for path in (task.output, task.labels):
+            if path is None or is_stdio(path):
+                continue
+            other = writer.setdefault(path.resolve(), task.scan)
+            if other != task.scan:
+                raise CliError(f"{other} and {task.scan} would both write {path}", EXIT_USAGE)
+    for folder, given in ((out_dir, output), (labels_dir, labels)):
+        if folder is not None:
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise CliError(f"cannot create folder {given}: {exc.strerror}", EXIT_DATA) from exc
     return tasks
 
 

@@ -379,6 +379,39 @@ def test_submit_of_several_scans_to_a_missing_folder_needs_the_slash(
     assert not target.exists()
 
 
+def test_submit_refuses_scans_that_would_write_the_same_file(
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The check is on the paths written: s.ply and s.las into one --labels folder clash (they
+    passed: the stems' check saw different names); a/s.ply and b/s.ply, each written beside
+    itself, do not (they were refused as "the same name")."""
+    ply, las = tmp_path / "scan.ply", tmp_path / "scan.las"
+    ply.write_bytes(scan_file.read_bytes())
+    las.write_bytes(b"LASF")  # never read: the clash is found first
+    labels = tmp_path / "labels"
+    code, _, err = _run(
+        capsys, "submit", str(ply), str(las), "--server", "http://127.0.0.1:1",
+        "-o", f"{tmp_path}/out/", "--labels", f"{labels}/", "-q", "--max-wait", "0",
+    )  # fmt: skip
+    assert code == 2
+    assert _one_error_line(err) == (
+        f"scanclean: error: {ply} and {las} would both write {labels}/scan.labels.npy"
+    )
+    assert not labels.exists()  # nothing created
+    assert not (tmp_path / "out").exists()
+    twins = []
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        twins.append(tmp_path / folder / "scan.ply")
+        twins[-1].write_bytes(scan_file.read_bytes())
+    code, _, err = _run(
+        capsys, "submit", *map(str, twins), "--server", "http://127.0.0.1:1", "--max-wait", "0"
+    )
+    assert "would both write" not in err
+    assert "same name" not in err
+    assert code == 4  # they went as far as the (absent) service
+
+
 @pytest.mark.parametrize(
     ("rows", "needle"),
     [
