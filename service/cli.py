@@ -59,7 +59,6 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
     """
     import uvicorn
 
-    from scanclean.service import jobfiles
     from scanclean.service.app import create_app
     from scanclean.service.connections import LISTEN_BACKLOG, connection_cap, limited_protocol
     from scanclean.service.jobs import JobStore
@@ -74,26 +73,10 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
             name = "SCANCLEAN_" + "_".join(str(p) for p in err["loc"]).upper()
             print(f"scanclean serve: {name}: {err['msg']}", file=sys.stderr)
         return 2
-    # Both checked before uvicorn starts the app: it binds the port only after the app's
-    # start-up, which takes the data folder and starts the workers (the folder's hold is
-    # taken again there, for good; a race in between fails that start-up instead).
     try:
-        with jobfiles.exclusive_data_dir(settings.data_dir):
-            pass
-    except jobfiles.DataDirInUseError as exc:
+        listener = _claim(settings)
+    except _CannotStartError as exc:
         print(f"scanclean serve: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:
-        print(
-            f"scanclean serve: cannot use the data folder {settings.data_dir} "
-            f"(SCANCLEAN_DATA_DIR): {exc.strerror or exc}",
-            file=sys.stderr,
-        )
-        return 1
-    try:
-        listener = _listen(settings.host, settings.port)
-    except OSError as exc:
-        print(f"scanclean serve: {exc.strerror}", file=sys.stderr)
         return 1
     if on_listen is not None:
         on_listen()
@@ -159,6 +142,40 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
     with listener:
         DrainingServer(config).run(sockets=[listener])
     return 0
+
+
+class _CannotStartError(Exception):
+    """What keeps the server from starting, for one line on stderr."""
+
+
+def _claim(settings: Settings) -> socket.socket:
+    """Check that the data folder is free and bind the port, before anything starts.
+
+    uvicorn would bind the port only after the app's start-up, which takes the data folder
+    (:func:`service.jobfiles.exclusive_data_dir`: taken again there, for good; a race in
+    between fails that start-up instead) and starts the workers.
+
+    Raises
+    ------
+    _CannotStartError
+        The folder is another server's or cannot be used, or the port cannot be bound.
+    """
+    from scanclean.service import jobfiles
+
+    try:
+        with jobfiles.exclusive_data_dir(settings.data_dir):
+            pass
+    except jobfiles.DataDirInUseError as exc:
+        raise _CannotStartError(str(exc)) from None
+    except OSError as exc:
+        raise _CannotStartError(
+            f"cannot use the data folder {settings.data_dir} (SCANCLEAN_DATA_DIR): "
+            f"{exc.strerror or exc}"
+        ) from None
+    try:
+        return _listen(settings.host, settings.port)
+    except OSError as exc:
+        raise _CannotStartError(str(exc.strerror)) from None
 
 
 def _listen(host: str, port: int) -> socket.socket:
