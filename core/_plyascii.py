@@ -64,8 +64,12 @@ def decode_ascii(data: Buffer, header: Header) -> tuple[PlyElement, ...]:
             index = int(np.searchsorted(starts, bad, side="right")) - 1
             element, row = _place(builders, current, index)
             token = shorten(chunk.split()[bad].decode("utf-8", "replace"))
+            # A file cut off in the middle of a number ("… 0.25 -") is a truncated file, not
+            # a bad value: its last token, with no line end after it.
+            cut = end == len(data) and bad == n_tokens - 1 and not chunk.endswith(b"\n")
+            what = "truncated body: the file ends inside a value" if cut else "non-numeric value"
             raise PlyFormatError(
-                f"non-numeric value '{token}'", line=int(lines[index]), element=element, row=row
+                f"{what} '{token}'", line=int(lines[index]), element=element, row=row
             )
         done = 0
         while done < starts.size:

@@ -479,6 +479,10 @@ MALFORMED = [
         line=9, element="vertex", row=1,
     ),
     _case("underscore", _ascii(V2, "0 0 0\n1 1_0 1\n"), "non-numeric value '1_0'", line=9),
+    _case(  # cut off inside a number: said as a truncation (was "non-numeric value '-'")
+        "cut in a value", _ascii(V2, "0 0 0\n1 1 -"),
+        "truncated body: the file ends inside a value '-'", line=9, element="vertex", row=1,
+    ),
     _case(
         "count past line", _ascii(V2 + FACE, BODY + "4 0 1 0\n"),
         r"list count 4 runs past the end of the line \(4 values\)",
