@@ -57,7 +57,10 @@ def read_e57(source: bytes | str | os.PathLike[str]) -> PlyCloud:
     try:
         e57 = pye57.E57(os.fspath(source))
     except Exception as exc:  # libE57Format raises its own E57Exception
-        raise CloudFormatError(f"cannot read the file: {exc}", format="e57") from None
+        # Its first line says what is wrong; the rest is a debug dump (the file's path on
+        # this machine, libE57's source lines) that a client must not see.
+        said = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CloudFormatError(f"cannot read the file: {said}", format="e57") from None
     try:
         scans = [_read_scan(pye57, e57, i) for i in range(e57.scan_count)]
     finally:

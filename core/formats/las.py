@@ -81,11 +81,13 @@ def read_las(data: bytes) -> PlyCloud:
         laspy cannot parse the file.
     """
     laspy = _laspy()
+    unreadable: tuple[type[Exception], ...] = (laspy.errors.LaspyException, ValueError, EOFError)
     if is_compressed(data):
-        require("lazrs", extra="las", format="LAZ")
+        # A truncated or corrupt LAZ fails in the decompressor, with lazrs's own error.
+        unreadable += (require("lazrs", extra="las", format="LAZ").LazrsError,)
     try:
         las = laspy.read(io.BytesIO(data))
-    except (laspy.errors.LaspyException, ValueError, EOFError) as exc:
+    except unreadable as exc:
         raise CloudFormatError(f"cannot read the file: {exc}", format="las") from None
     header = las.header
     if len(las.points) != header.point_count:

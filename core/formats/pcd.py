@@ -63,8 +63,10 @@ def _fail(message: str) -> CloudFormatError:
 
 
 def looks_like_pcd(head: bytes) -> bool:
-    """Whether ``head`` starts like a PCD header (``#`` lines, then a PCD keyword)."""
-    for raw in head.split(b"\n")[:12]:
+    """Whether ``head`` starts like a PCD header (``#`` lines, then a PCD keyword): the first
+    line that is neither a comment nor blank decides, however many comments come first (a
+    cap of 12 lines refused a PCL file with a long comment block as no known format)."""
+    for raw in head.split(b"\n"):
         line = raw.strip()
         if line.startswith(b"#") or not line:
             continue
@@ -201,6 +203,11 @@ def _binary(body: bytes, fields: list[_Field], n: int) -> dict[int, npt.NDArray[
     dt = _record_dtype(fields)
     if len(body) < n * dt.itemsize:
         raise _fail(f"binary data is truncated: {len(body)} bytes for {n} points of {dt.itemsize}")
+    if len(body) >= (n + 1) * dt.itemsize:  # less than a record more: padding, not points
+        raise _fail(
+            f"binary data holds {len(body) // dt.itemsize} points of {dt.itemsize} bytes; "
+            f"POINTS says {n}"
+        )
     table = np.frombuffer(body, dt, count=n)
     return {j: table[f"f{j}"].astype(f.dtype.newbyteorder("=")) for j, f in enumerate(fields)}
 

@@ -72,7 +72,7 @@ def looks_like_xyz(head: bytes) -> bool:
     or more numbers."""
     if b"\x00" in head:
         return False
-    text = head.decode("utf-8", "replace")
+    text = head.decode("utf-8-sig", "replace")
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if len(lines) > 2 and not head.endswith(b"\n"):
         lines = lines[:-1]  # the head may end inside a line
@@ -94,7 +94,9 @@ def read_xyz(data: bytes) -> PlyCloud:
         line whose number of columns differs (with the line number).
     """
     try:
-        text = data.decode("utf-8")
+        # utf-8-sig: spreadsheets start their CSV exports with a byte-order mark, which made
+        # the header's first name '\ufeffx'.
+        text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise _fail(f"not UTF-8 text (byte {exc.start})") from None
     first = data_line(text)

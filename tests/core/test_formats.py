@@ -174,11 +174,26 @@ def test_a_malformed_pcd_is_a_clear_error(change: tuple[bytes, bytes], message: 
         read_cloud(ASCII_PCD.replace(*change))
 
 
+def test_a_pcd_with_a_long_comment_block_is_a_pcd() -> None:
+    """The first line that is no comment decides (only 12 lines were looked at: a longer
+    comment block was "no known format", 415 on the service)."""
+    comments = b"".join(b"# note %d\n" % i for i in range(40))
+    cloud = read_cloud(comments + ASCII_PCD)
+    assert cloud.vertex_count == read_cloud(ASCII_PCD).vertex_count
+
+
 def test_a_truncated_binary_pcd_is_a_clear_error() -> None:
     buffer = io.BytesIO()
     write_cloud(buffer, read_cloud(ASCII_PCD), format="pcd", pcd_data="binary")
     with pytest.raises(CloudFormatError, match=r"binary data is truncated"):
         read_cloud(buffer.getvalue()[:-5])
+    # a POINTS smaller than the body: refused (20,900 of 21,000 points were dropped in silence)
+    text = buffer.getvalue()
+    n = read_cloud(ASCII_PCD).vertex_count
+    fewer = text.replace(f"POINTS {n}\n".encode(), f"POINTS {n - 2}\n".encode())
+    fewer = fewer.replace(f"WIDTH {n}\n".encode(), f"WIDTH {n - 2}\n".encode())
+    with pytest.raises(CloudFormatError, match=rf"binary data holds {n} points .*POINTS says"):
+        read_cloud(fewer)
     write_cloud(
         buffer := io.BytesIO(), read_cloud(ASCII_PCD), format="pcd", pcd_data="binary_compressed"
     )
@@ -250,15 +265,19 @@ def test_e57_scans_come_out_in_the_world_frame_with_every_field(
 def test_e57_from_bytes_and_a_corrupt_one(tmp_path: Path) -> None:
     data = _e57_bytes(tmp_path)
     assert read_cloud(data).vertex_count == 50
-    with pytest.raises(CloudFormatError, match=r"^E57: cannot read the file"):
+    with pytest.raises(CloudFormatError, match=r"^E57: cannot read the file") as info:
         read_cloud(data[:2000])
+    # libE57's first line only: its debug dump named the file's path on the server
+    assert "\n" not in str(info.value)
+    assert "fileName" not in str(info.value)
 
 
 # --------------------------------------------------------------------------------------- XYZ
 
 
-def test_csv_with_a_header_names_its_columns() -> None:
-    text = b"X,Y,Z,R,G,B,Intensity\n1.5,2,3,255,0,7,0.25\n-1,0.1,1e-3,0,128,255,1\n"
+@pytest.mark.parametrize("bom", [b"", b"\xef\xbb\xbf"])  # a spreadsheet's export has one
+def test_csv_with_a_header_names_its_columns(bom: bytes) -> None:
+    text = bom + b"X,Y,Z,R,G,B,Intensity\n1.5,2,3,255,0,7,0.25\n-1,0.1,1e-3,0,128,255,1\n"
     cloud = read_cloud(text)
     assert cloud.vertex_property_names == ("x", "y", "z", "red", "green", "blue", "intensity")
     assert cloud.vertex_property("red").dtype == np.uint8

@@ -101,6 +101,14 @@ def test_laz_is_detected_and_round_trips(rng: np.random.Generator, tmp_path: Pat
     _assert_same_points(original, back)
 
 
+def test_a_truncated_laz_is_a_format_error(rng: np.random.Generator) -> None:
+    """lazrs's own error (it was an internal error: 500 on the service, a "crashed" worker on
+    Dask)."""
+    data = _bytes(_las(rng, point_format=7, version="1.4"), compress=True)
+    with pytest.raises(CloudFormatError, match=r"^LAS: cannot read the file: "):
+        read_cloud(data[: len(data) // 2])
+
+
 def test_a_las_cloud_goes_through_ply_and_back_losslessly(
     rng: np.random.Generator, tmp_path: Path
 ) -> None:
