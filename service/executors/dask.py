@@ -343,8 +343,19 @@ class DaskExecutor:
 
     def _watch(self) -> None:
         while not self._stop.wait(_MONITOR_S):
-            if self._client is None:
+            client = self._client
+            if client is None:
                 self._connect()
+                continue
+            if client.status in ("closing", "closed"):
+                # The client gave up on a scheduler that went away (after its own reconnect
+                # timeout) and closed itself: its scheduler_info() then answers from its last
+                # view without raising, so the service stayed unready for good after the
+                # scheduler restarted. Drop it: the next round connects anew.
+                log.error("lost the Dask scheduler %s: its client closed", self.address)
+                self._workers, self._client = 0, None
+                with contextlib.suppress(Exception):
+                    client.close(timeout=_CONNECT_TIMEOUT_S)
                 continue
             try:
                 self._look()

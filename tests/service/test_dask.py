@@ -9,6 +9,7 @@ import socket
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from _svc import assert_problem, make_ply, running_app, settings_for, upload, wait_finished
@@ -197,3 +198,40 @@ def test_cli_runs_the_tiles_of_one_file_on_the_cluster(
     refused = main([*args, "-o", str(tmp_path / "x.ply"), "--dask", "tcp://127.0.0.1:9"])
     assert refused == 2
     assert "unreachable" in capsys.readouterr().err
+
+
+def _loopback_cluster(port: int) -> distributed.LocalCluster:
+    return distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+        scheduler_port=port, dashboard_address="127.0.0.1:0",
+    )  # fmt: skip
+
+
+async def _ready_becomes(client: httpx.AsyncClient, status: int, within_s: float) -> None:
+    deadline = asyncio.get_running_loop().time() + within_s
+    while (await client.get("/readyz")).status_code != status:
+        assert asyncio.get_running_loop().time() < deadline, f"/readyz never {status}"
+        await asyncio.sleep(0.2)
+
+
+async def test_the_service_comes_back_when_its_scheduler_does(tmp_path: Path) -> None:
+    """A scheduler that stops and starts again on its address: the service is unready while
+    it is gone and ready again, running jobs, once it is back. Its Dask client closes itself
+    after failing to reconnect, and the service kept that closed client: unready for good
+    (seen for minutes) until the service itself was restarted."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    first = await asyncio.to_thread(_loopback_cluster, port)
+    settings = settings_for(tmp_path, dask_scheduler=first.scheduler_address)
+    async with running_app(settings) as (_, client):
+        await _ready_becomes(client, 200, 30)
+        await asyncio.to_thread(first.close)
+        await _ready_becomes(client, 503, 30)
+        second = await asyncio.to_thread(_loopback_cluster, port)
+        try:
+            await _ready_becomes(client, 200, 60)
+            job = (await client.post("/v1/jobs", files=upload(make_ply(2000)))).json()
+            assert (await wait_finished(client, job["id"]))["status"] == "succeeded"
+        finally:
+            await asyncio.to_thread(second.close)
