@@ -223,6 +223,27 @@ def test_files_can_be_dropped(page: Page, server: Server) -> None:
     assert page.evaluate("document.getElementById('scan-file').files[0].name") == "dropped.ply"
 
 
+def test_a_las_scan_is_cleaned_and_shown(page: Page, server: Server, tmp_path: Path) -> None:
+    """The page asks for the result as PLY, which it reads and offers: the service answered a
+    LAS scan in LAS, and the page said its result was "not a PLY file"."""
+    from scanclean.core.formats import write_cloud
+
+    scan = tmp_path / "site.las"
+    write_cloud(scan, read_ply(BUNNY), format="las")
+    open_console(page, server)
+    pick(page, scan)
+    page.click("#submit")
+    expect(page.locator("#job-status")).to_have_attribute(
+        "data-status", "succeeded", timeout=90_000
+    )
+    page.wait_for_selector("#viewer[data-state=result]")
+    job_id = page.get_attribute("#job", "data-job-id")
+    with server.client() as client:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+    assert job["params"]["output"]["format"] == "ply"
+    assert int(viewer_data(page)["resultDrawn"]) == job["stats"]["counts"]["kept"]
+
+
 def test_invalid_parameter_is_shown_next_to_its_field(
     page: Page, server: Server, artefacts: Path
 ) -> None:
@@ -371,7 +392,7 @@ def test_accessibility_smoke(page: Page, server: Server) -> None:
 
     page.focus("#submit")
     page.keyboard.press("Enter")  # nothing picked yet: said next to the file control
-    expect(page.locator("#scan-error")).to_have_text("Choose a PLY file first.")
+    expect(page.locator("#scan-error")).to_have_text("Choose a scan first.")
     expect(page.locator("#scan-file")).to_be_focused()
     page.keyboard.press("Space")
     for _ in range(100):

@@ -233,7 +233,7 @@ async function submit(event) {
   event.preventDefault();
   clearErrors();
   if (!state.file) {
-    $("scan-error").textContent = "Choose a PLY file first.";
+    $("scan-error").textContent = "Choose a scan first.";
     $("scan-file").setAttribute("aria-invalid", "true");
     $("scan-file").focus();
     return;
@@ -242,7 +242,7 @@ async function submit(event) {
   $("job-status").textContent = "Uploading…";
   let job;
   try {
-    job = await submitJob(state.file, form.params(), (f) => { $("upload-progress").value = f; });
+    job = await submitJob(state.file, viewable(form.params()), (f) => { $("upload-progress").value = f; });
   } catch (error) {
     $("job-status").textContent = "Not submitted.";
     return showError(error);
@@ -254,6 +254,16 @@ async function submit(event) {
   if (state.inputs.size > KEEP_INPUTS) state.inputs.delete(state.inputs.keys().next().value);
   recent.remember(job);
   await follow(job.id).catch((error) => showError(error, `Job ${job.id.slice(0, 8)}…`));
+}
+
+/**
+ * The params with the result asked for as PLY, unless they choose a format: the page reads
+ * and offers the result as PLY, and the service answers in the scan's own format (a LAS scan
+ * succeeded, and the page then said its result was "not a PLY file").
+ */
+function viewable(params) {
+  if (params.output?.format) return params;
+  return { ...params, output: { ...params.output, format: "ply" } };
 }
 
 const STAGES = {
@@ -333,7 +343,7 @@ async function showResult(job) {
   recolour();
   viewer.frame();
   if (!state.input) {
-    message("The input of this job was picked in another page: only the cleaned cloud is shown.", "info");
+    message("This page has no preview of the job's input (picked in another page, or not a PLY): only the cleaned cloud is shown.", "info");
     if ($("view-mode").value === "input") setMode("result");
   }
   showStats(job);
