@@ -817,7 +817,7 @@ def denoise_cloud(
         two added properties share a name.
     """
     params = params or DenoiseParams()
-    names = _output_names(cloud, params.output)  # a name clash fails before the work
+    names = output_names(cloud, params.output)  # a name clash fails before the work
     result = denoise(cloud.points(), params, progress=progress)
     return cloud_output(cloud, result, params.output), replace(result, output_names=names)
 
@@ -825,7 +825,7 @@ def denoise_cloud(
 def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> PlyCloud:
     """The cloud to write for ``result`` (see :func:`denoise_cloud`), from :func:`denoise` or a
     tiled run (:func:`core.tiling.denoise_tiled`) of ``cloud.points()``."""
-    names = _output_names(cloud, out_params)
+    names = output_names(cloud, out_params)
     n = cloud.vertex_count
     if out_params.removed == "drop":
         out = cloud.take_vertices(result.source_index).with_points(result.points)
@@ -868,7 +868,7 @@ def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> P
     return out
 
 
-def _output_names(cloud: PlyCloud, output: OutputParams) -> dict[str, tuple[str, ...]]:
+def output_names(cloud: PlyCloud, output: OutputParams) -> dict[str, tuple[str, ...]]:
     """The vertex properties :func:`denoise_cloud` adds, by role, none of them the input's.
 
     A requested name that the input already has becomes ``<name>_1`` (``_2`` ...; the three

@@ -95,6 +95,12 @@ class Stats(BaseModel):
     timings_ms: Timings
     output_points: int = Field(description="Points in the result.")
     output_format: str = Field("ply", description="Format of the result: ply, las, laz, pcd, xyz.")
+    output_names: dict[str, list[str]] = Field(
+        default_factory=dict,
+        description="The properties the result adds, by role (label, reason, source_index, "
+        "segment, normals), as written: a requested name the scan already uses becomes "
+        "<name>_1 (output.on_clash).",
+    )
     peak_rss_bytes: int = Field(
         description="Peak resident memory of the worker process (since it started; a worker "
         "runs one job at a time, so this bounds the job's own peak)."

@@ -251,7 +251,12 @@ def process_folder(
 
     from scanclean.core.formats import WRITABLE, output_format, read_cloud, write_cloud
     from scanclean.core.params import DenoiseParams
-    from scanclean.core.pipeline import EverythingRemovedWarning, cloud_output, denoise_cloud
+    from scanclean.core.pipeline import (
+        EverythingRemovedWarning,
+        cloud_output,
+        denoise_cloud,
+        output_names,
+    )
     from scanclean.core.tiling import denoise_tiled
     from scanclean.service.budget import tile_points_for_cloud
 
@@ -301,6 +306,9 @@ def process_folder(
         "peak_rss_bytes": _peak_rss_bytes(),
         "output_points": int(out.vertex_count),
         "output_format": fmt,
+        # What each added property is called in the result: a requested name the scan
+        # already uses is renamed (<name>_1), and the station must learn it from here.
+        "output_names": {k: list(v) for k, v in output_names(cloud, params.output).items()},
         "resolved_params": result.params.model_dump(mode="json"),
         "backend": backend,
         "numba_threads": threads,

@@ -112,6 +112,20 @@ async def test_head_answers_like_get_without_a_body(
     assert 'method="HEAD",route="/v1/jobs/{job_id}/result",status="200"' in text
 
 
+async def test_a_renamed_output_property_is_named_in_the_job(client: httpx.AsyncClient) -> None:
+    """A requested name the scan already has is written as <name>_1; the job says so (the
+    station could not learn it: only the library's Result.output_names had it)."""
+    params = {"output": {"label_name": "intensity"}}  # the test scan's own property
+    r = await client.post("/v1/jobs", files=upload(make_ply(), params))
+    job = await wait_finished(client, r.json()["id"])
+    names = job["stats"]["output_names"]
+    assert names["label"] == ["intensity_1"]
+    assert names["reason"] == ["scalar_reason"]
+    result = read_ply((await client.get(f"/v1/jobs/{job['id']}/result")).content)
+    added = set(result.vertex_property_names) - {"x", "y", "z", "intensity"}
+    assert added == {name for role in names.values() for name in role}
+
+
 async def test_result_keeps_properties_and_matches_labels(
     client: httpx.AsyncClient, done_job: dict[str, Any]
 ) -> None:
