@@ -71,6 +71,7 @@ from scanclean.core.formats import (
     format_of_path,
     output_format,
     read_cloud,
+    source_format,
     write_cloud,
 )
 from scanclean.core.formats.las import HIGH_NOISE, LOW_NOISE
@@ -664,10 +665,13 @@ def info_document(source: str, size: int, cloud: PlyCloud) -> dict[str, Any]:
     points = cloud.points()
     finite = np.isfinite(points).all(axis=1)
     n_finite = int(finite.sum())
+    fmt = source_format(cloud)
     return {
         "file": source,
         "bytes": size,
-        "format": cloud.encoding,
+        # A PLY's encoding; any other format's name (the cloud read from a LAS carries the
+        # encoding of a PLY it could be written as, which info printed as the file's).
+        "format": cloud.encoding if fmt == "ply" else fmt,
         "elements": elements,
         "comments": list(cloud.comments),
         "obj_info": list(cloud.obj_info),
@@ -678,7 +682,13 @@ def info_document(source: str, size: int, cloud: PlyCloud) -> dict[str, Any]:
 
 def info_text(doc: dict[str, Any]) -> str:
     """The text form of :func:`info_document`."""
-    lines = [f"file      {doc['file']} ({doc['bytes']:,} bytes)", f"format    {doc['format']} 1.0"]
+    version = (
+        " 1.0" if doc["format"] in ("ascii", "binary_little_endian", "binary_big_endian") else ""
+    )
+    lines = [
+        f"file      {doc['file']} ({doc['bytes']:,} bytes)",
+        f"format    {doc['format']}{version}",
+    ]
     for element in doc["elements"]:
         props = ", ".join(f"{p['type']} {p['name']}" for p in element["properties"])
         lines.append(

@@ -72,6 +72,15 @@ def test_an_extension_naming_no_format_is_a_usage_error(
     assert bare.read_bytes().startswith(b"LASF")
 
 
+def test_info_names_a_las_files_format(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Not the PLY encoding its cloud would be written in ("binary_little_endian 1.0")."""
+    _las(tmp_path / "site.las", rng)
+    assert main(["info", str(tmp_path / "site.las")]) == EXIT_OK
+    assert capsys.readouterr().out.splitlines()[1] == "format    las"
+
+
 def test_unknown_content_is_one_clear_error(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
