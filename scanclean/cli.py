@@ -28,7 +28,8 @@ permissions, a symlink is written through, a FIFO or a device is written directl
 
 Exit status: 0 success; 1 the data or the file system failed (malformed PLY, degenerate cloud,
 unreadable input, unwritable output); 2 the command line or the parameters are wrong; 3 to 6
-for ``submit`` (see :mod:`scanclean._submit`); 130 interrupted. Every error is one line
+for ``submit`` (see :mod:`scanclean._submit`); 130 interrupted; 141, quietly, when the reader
+of stdout went away (``scanclean info … | head``). Every error is one line
 ``scanclean: error: ...`` on stderr, never a traceback (set ``SCANCLEAN_DEBUG=1`` to get one for
 an unexpected error).
 """
@@ -95,6 +96,8 @@ __all__ = [
 EXIT_OK, EXIT_DATA, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 #: ``denoise`` removed every point: nothing worth writing (the output file is not written).
 EXIT_EMPTY = 3
+#: stdout's reader went away: 128 + SIGPIPE, what a shell reports for a tool the pipe killed.
+EXIT_BROKEN_PIPE = 141
 ENCODINGS: tuple[str, ...] = get_args(OutputParams.model_fields["encoding"].annotation)
 
 
@@ -207,6 +210,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(f"invalid parameters: {exc}", EXIT_USAGE)
     except ScancleanError as exc:
         return _fail(str(exc), EXIT_DATA)
+    except BrokenPipeError:
+        # The reader of stdout went away (`scanclean info … | head`): stop quietly, as Unix
+        # tools do, instead of "error: Broken pipe". Python would report the pipe again when
+        # it flushes stdout at exit, so stdout goes to /dev/null first.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except OSError as exc:
         return _fail(_os_text(exc), EXIT_DATA)
     except KeyboardInterrupt:

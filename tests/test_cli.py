@@ -777,3 +777,18 @@ def test_the_readme_library_example_runs_as_written(tmp_path: Path) -> None:
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     assert "'input': 21000" in run.stdout
+
+
+def test_a_closed_stdout_ends_quietly_with_status_141() -> None:
+    """`scanclean info … | head -1`: the reader leaves, the command stops as Unix tools do
+    (it said "scanclean: error: Broken pipe" and exited 1, on some runs)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scanclean", "info", "--example"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None
+    proc.stdout.close()  # before it writes: its first write meets a pipe without a reader
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 141, err
+    assert err == b""
