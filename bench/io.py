@@ -125,15 +125,21 @@ def make_header(path: Path, n: int, shape: str) -> None:
     path.write_bytes(("\n".join(lines) + "\nend_header\n").encode())
 
 
-def measure_header(codes: Sequence[Path], path: Path, repeat: int) -> list[dict[str, Any]]:
-    """Parse and read the header file ``path`` ``repeat`` times with each checkout, in turns,
-    each time in a fresh interpreter; the best times."""
+def _take_turns(
+    codes: Sequence[Path], child: list[str], repeat: int
+) -> tuple[dict[Path, list[dict[str, Any]]], dict[Path, str]]:
+    """Run ``python -c child[0] child[1:]`` ``repeat`` times with each checkout, in turns
+    (A B A B ..., so a change of machine load hits them alike), each in a fresh interpreter.
+
+    Returns the JSON record each run printed last, per checkout, and the last error line of
+    the checkouts whose run failed.
+    """
     runs: dict[Path, list[dict[str, Any]]] = {code: [] for code in codes}
     errors: dict[Path, str] = {}
     for _ in range(repeat):
         for code in codes:
             proc = subprocess.run(
-                [sys.executable, "-c", HEADER_CHILD, str(path)],
+                [sys.executable, "-c", *child],
                 cwd=code, env={**os.environ, "PYTHONPATH": str(code)},
                 capture_output=True, text=True, check=False,
             )  # fmt: skip
@@ -141,6 +147,13 @@ def measure_header(codes: Sequence[Path], path: Path, repeat: int) -> list[dict[
                 errors[code] = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
             else:
                 runs[code].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    return runs, errors
+
+
+def measure_header(codes: Sequence[Path], path: Path, repeat: int) -> list[dict[str, Any]]:
+    """Parse and read the header file ``path`` ``repeat`` times with each checkout, in turns,
+    each time in a fresh interpreter; the best times."""
+    runs, errors = _take_turns(codes, [HEADER_CHILD, str(path)], repeat)
     records: list[dict[str, Any]] = []
     for code, done in runs.items():
         if code in errors or not done:
@@ -163,19 +176,7 @@ def measure(codes: Sequence[Path], path: Path, out: Path, repeat: int) -> list[d
 
     The checkouts take turns (A B A B ...), so a change of machine load hits them alike.
     """
-    runs: dict[Path, list[dict[str, Any]]] = {code: [] for code in codes}
-    errors: dict[Path, str] = {}
-    for _ in range(repeat):
-        for code in codes:
-            proc = subprocess.run(
-                [sys.executable, "-c", CHILD, str(path), str(out)],
-                cwd=code, env={**os.environ, "PYTHONPATH": str(code)},
-                capture_output=True, text=True, check=False,
-            )  # fmt: skip
-            if proc.returncode != 0:
-                errors[code] = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
-            else:
-                runs[code].append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    runs, errors = _take_turns(codes, [CHILD, str(path), str(out)], repeat)
     size_mb = path.stat().st_size / 2**20
     records: list[dict[str, Any]] = []
     for code, done in runs.items():

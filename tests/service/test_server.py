@@ -315,6 +315,20 @@ def test_a_second_ctrl_c_stops_the_running_job_at_once(tmp_path: Path) -> None:
     assert state.status.value == "queued", log[-3000:]  # runs again at the next start
 
 
+def serve_that_cannot_start(
+    data_dir: Path, port: int | None = None
+) -> subprocess.CompletedProcess[str]:
+    """`scanclean serve` on ``data_dir`` and ``port`` (default: a free one), which is expected
+    to exit at once (a minute at most, else this raises)."""
+    return subprocess.run(
+        [*SCRIPT, "--host", "127.0.0.1", "--port", str(port or free_port())],
+        env=os.environ | {"SCANCLEAN_DATA_DIR": str(data_dir)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
 def test_a_second_server_on_the_same_data_folder_refuses_to_start(tmp_path: Path) -> None:
     """`scanclean serve` twice on one SCANCLEAN_DATA_DIR (another port): the second exits 1
     at once, saying why, and the first server's running job goes on to succeed. Before, the
@@ -325,13 +339,7 @@ def test_a_second_server_on_the_same_data_folder_refuses_to_start(tmp_path: Path
         big = make_ply(300_000, outliers=0, encoding="binary_little_endian")
         job_id = client.post("/v1/jobs", files=files(big)).json()["id"]
         wait_running_pid(srv, client, job_id)
-        second = subprocess.run(
-            [*SCRIPT, "--host", "127.0.0.1", "--port", str(free_port())],
-            env=os.environ | {"SCANCLEAN_DATA_DIR": str(srv.data_dir)},
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        second = serve_that_cannot_start(srv.data_dir)
         assert second.returncode == 1, second.stderr[-3000:]
         assert f"{srv.data_dir} is in use by another scanclean server" in second.stderr
         assert poll(client, job_id)["status"] == "succeeded"
@@ -350,13 +358,7 @@ def test_a_port_in_use_is_said_before_the_data_folder_is_touched(tmp_path: Path)
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        result = subprocess.run(
-            [*SCRIPT, "--host", "127.0.0.1", "--port", str(port)],
-            env=os.environ | {"SCANCLEAN_DATA_DIR": str(tmp_path / "data")},
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        result = serve_that_cannot_start(tmp_path / "data", port)
     assert result.returncode == 1, result.stderr[-3000:]
     assert result.stderr.strip() == (
         f"scanclean serve: cannot listen on 127.0.0.1:{port}: Address already in use"
@@ -375,13 +377,7 @@ def test_a_data_folder_that_cannot_be_used_is_one_line_and_status_1(
         data.write_text("not a folder")
     else:
         data, reason = Path("/proc/scanclean-nope"), "No such file or directory"
-    result = subprocess.run(
-        [*SCRIPT, "--host", "127.0.0.1", "--port", str(free_port())],
-        env=os.environ | {"SCANCLEAN_DATA_DIR": str(data)},
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    result = serve_that_cannot_start(data)
     assert result.returncode == 1, result.stderr[-3000:]
     assert result.stderr.strip() == (
         f"scanclean serve: cannot use the data folder {data} (SCANCLEAN_DATA_DIR): {reason}"
