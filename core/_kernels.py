@@ -810,19 +810,26 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
 
 @njit(parallel=True, cache=_CACHE)
 def face_residuals(  # type: ignore[no-untyped-def]
-    original, surface, idx, usable, normals, tolerance, least, lonely
+    original, surface, idx, usable, normals, tolerance, least, lonely, nearest
 ):
     """Residual test offsets (see :func:`core.large_scale.surface_outliers`), (m,) float64.
 
     Neighbours (columns 1..) that are usable split by normal agreement with the row
     (δ ≤ tolerance) into two faces; each face with at least ``least`` members gives a plane
     (:func:`_plane_offset`) and the smaller offset counts. A row whose own face is too small
-    gets ``lonely`` unless the other face fits. With ``normals`` of shape (0, 3) every usable
+    gets ``lonely`` unless the other face fits with a smaller offset (so a NaN ``lonely``, a
+    row without a residual, stays NaN). With ``normals`` of shape (0, 3) every usable
     neighbour is one face (least ≥ 3).
+
+    With normals and ``nearest`` > 0 each face also gives the median distance of the row
+    from the tangent planes of its ``nearest`` nearest members (:func:`_tangent_offset`), and
+    the offset is the larger of the best plane's and the best tangent median: a point must lie
+    near the surface by both measures.
     """
     m, k = idx.shape
     out = np.empty(m)
     split = normals.shape[0] > 0
+    tangents = split and nearest > 0
     tol2 = tolerance * tolerance
     for i in prange(m):
         same = np.zeros(k, np.bool_)
@@ -844,14 +851,40 @@ def face_residuals(  # type: ignore[no-untyped-def]
             else:
                 other[t] = True
                 n_other += 1
-        best = lonely
+        # min() and max() keep their first argument when it is NaN: a NaN ``lonely`` stays.
+        plane = tangent = lonely
         if n_same >= least:
-            best = _plane_offset(original[i], surface, idx[i], same, n_same, normals)
+            plane = _plane_offset(original[i], surface, idx[i], same, n_same, normals)
+            if tangents:
+                tangent = _tangent_offset(original[i], surface, normals, idx[i], same, nearest)
         if n_other >= least:
             off = _plane_offset(original[i], surface, idx[i], other, n_other, normals)
-            best = min(best, off)
-        out[i] = best
+            plane = min(plane, off)
+            if tangents:
+                off = _tangent_offset(original[i], surface, normals, idx[i], other, nearest)
+                tangent = min(tangent, off)
+        out[i] = max(plane, tangent) if tangents else plane
     return out
+
+
+@njit(cache=_CACHE)
+def _tangent_offset(query, surface, normals, idx_row, member, nearest):  # type: ignore[no-untyped-def]
+    """Median of |n_j · (query − surface_j)| over the first ``nearest`` slots with member[t]
+    (the nearest members: ``idx_row`` is in distance order), float64."""
+    buf = np.empty(nearest)
+    pos = np.empty(nearest, np.int64)
+    m = 0
+    for t in range(len(idx_row)):
+        if m == nearest:
+            break
+        if member[t]:
+            j = idx_row[t]
+            off = (query[0] - surface[j, 0]) * normals[j, 0]
+            off += (query[1] - surface[j, 1]) * normals[j, 1]
+            off += (query[2] - surface[j, 2]) * normals[j, 2]
+            buf[m] = abs(off)
+            m += 1
+    return _median(buf, pos, m)
 
 
 @njit(cache=_CACHE)

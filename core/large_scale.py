@@ -20,8 +20,10 @@ of their own, off which the point lies by little. So only *supporting* points de
 surface (:func:`surface_support`): those whose neighbourhood after stage 1 is about as dense
 as the cloud's or is flat. A stray point then meets the real surface's plane or, with no
 supporting point near, no plane at all. And since a stray point's neighbourhood is centred
-off the surface, the spread of its own neighbours' offsets overstates the noise there; where
-stray points are about, σ̂ comes from its neighbours' estimates instead (:func:`_surface_noise`).
+off the surface, the spread of its own neighbours' offsets overstates the noise there: σ̂
+comes from its neighbours' estimates instead (:func:`_surface_noise`). Where the plane of a
+whole neighbourhood cuts a curved surface (inside a thin tube it passes near the axis), the
+tangent planes of the nearest neighbours also judge the point.
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
 widens to ``radius_factor`` local spacings (``adaptive_radius``).
@@ -68,10 +70,19 @@ _FLAT_SUPPORT = 0.5 * (_FLAT[0] + _FLAT[1])
 #: Rounds of the residual test: the first against every supporting neighbour, the others
 #: against the surface-like ones of the round before.
 _ROUNDS = 3
-#: Share of a row's neighbours that are not surface-like (or have no residual in the round)
-#: over which the residual test's local σ̂ ramps from the row's own estimate to its
-#: neighbours' (see _surface_noise).
-_STRAY = (0.02, 0.10)
+#: Nearest members of a face whose tangent planes also judge a point (face_residuals), in
+#: graphs of at least _TANGENT_GRAPH neighbours. Only wide neighbourhoods (~2 % noise: 82-93
+#: neighbours) reach across a curved surface, while in narrow ones (0.5-1 % noise: 24-70) the
+#: tangent planes' own errors (the normals' tilt times the members' lateral distance) raised
+#: σ̂ more than the stray points' residuals (far-outlier recall, cube at 1 % noise and 10 %
+#: outliers, 0.981 → 0.970).
+_TANGENT = 16
+_TANGENT_GRAPH = 72
+#: Share of a row's neighbours that may be not surface-like for its residual to count
+#: towards the second round's cloud-wide σ̂ (see surface_outliers).
+_STRAY_FREE = 0.02
+#: Fewest such rows for that σ̂ to replace the first round's.
+_STRAY_FREE_ROWS = 1000
 #: MAD → σ for a Gaussian.
 _MAD_TO_SIGMA = 1.4826
 #: Mean absolute deviation → σ for a Gaussian (√(π/2)).
@@ -310,9 +321,10 @@ def surface_outliers(
     threshold : float
         Multiple of the local σ̂ beyond which a point is an outlier: σ̂ around a point is
         1.4826 · the median residual of its neighbours, clipped to [1, 4] times the
-        cloud-wide value; the later rounds may lower it to √(π/2) · the mean residual of the
-        surface-like neighbours, or where stray points are about to the median of those
-        neighbours' own values (:func:`_surface_noise`; same clip).
+        cloud-wide value; the later rounds may lower it to the median of the surface-like
+        neighbours' own estimates (√(π/2) · the mean residual of their surface-like
+        neighbours, :func:`_surface_noise`), clipped to [1, 4] times a cloud-wide value that
+        the second round measures again away from stray points (:func:`_stray_free_noise`).
     usable : (m,) bool ndarray, optional
         Rows that may serve as neighbours (default: all).
     min_noise : float
@@ -328,7 +340,11 @@ def surface_outliers(
         (a sixth of a neighbourhood, 3-4 σ off a curved surface) tilt a PCA plane until it
         stands across the surface and the stray point under test lies in it (2 % noise, 30 %
         outliers, far-outlier recall with PCA planes alone → with the check: cube 0.858 →
-        0.913, fandisk 0.967 → 0.982, torus 0.940 → 0.951).
+        0.913, fandisk 0.967 → 0.982, torus 0.940 → 0.951). The residual is the larger of
+        that plane's offset and the median offset from the tangent planes (denoised position,
+        normal) of the face's ``_TANGENT`` nearest members: inside a tube whose radius is a
+        few σ (torus, 2 % noise) the plane of a whole neighbourhood runs near the axis, and a
+        stray point 3.35 σ off the wall was 2.57 σ off that plane at the median.
     normal_tolerance : float
         See ``normals``.
     progress : callable(fraction), optional
@@ -350,7 +366,8 @@ def surface_outliers(
         surface-like (three, or a quarter of the neighbourhood per face when ``normals`` are
         given).
     noise : float
-        Cloud-wide σ̂ = 1.4826 · median residual (cloud units).
+        Cloud-wide σ̂ = 1.4826 · median residual (cloud units): of the first round, or
+        lower, of the second round's rows away from stray points.
     """
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
     idx = np.ascontiguousarray(idx)  # once, for every kernel below
@@ -383,6 +400,8 @@ def surface_outliers(
         # stray points the first round's spread counts them too and lets stray points 3-4 σ
         # off the surface through (cube, 0.5 % noise, 30 % outliers: limit 3.6 σ̂ at the
         # median).
+        if done == 1:
+            noise = min(noise, _stray_free_noise(residual, idx, surface_like, min_noise))
         local = _surface_noise(residual, idx, surface_like)
         limit = np.minimum(limit, threshold * np.clip(local, noise, _LOCAL_NOISE * noise))
         outlier |= residual > limit
@@ -394,26 +413,45 @@ def surface_outliers(
 def _surface_noise(residual: Floats, idx: NeighborIndex, surface_like: Mask) -> Floats:
     """The residual test's local σ̂ of every row (cloud units; 0 where none is known).
 
-    First the spread of the row's own surface-like neighbours (:func:`_local_noise`). A
-    stray point's neighbourhood is centred off the surface, so its surface-like neighbours
-    are the side of the noise band nearest to it and their residuals overstate σ (sphere,
-    2 % noise, 30 % outliers: 1.58 σ at the median for the stray points 3-8 σ off that
-    passed, against 0.78 σ for the surface). Their own estimates are centred on the
-    surface: where stray points are about, the row takes the median of its surface-like
-    neighbours' estimates instead, if lower.
+    The median of the row's surface-like neighbours' own estimates (:func:`_local_noise`),
+    or the row's own where none has one. The row's own estimate is not used where its
+    neighbours have theirs: a stray point's neighbourhood is centred off the surface, so its
+    surface-like neighbours are the side of the noise band nearest to it and their residuals
+    overstate σ (sphere, 2 % noise, 30 % outliers: 1.58 σ at the median for the stray points
+    3-8 σ off that passed, against 0.78 σ for the surface), while their own estimates are
+    centred on the surface. The median of ~k estimates of overlapping neighbourhoods also
+    varies less from row to row than one estimate does, and every row whose estimate chance
+    put high was a gap for stray points.
 
-    "About" ramps from 2 % to 10 % of the neighbours not surface-like (or without a residual
-    in this round). Without stray points
-    the row keeps its own estimate, whose overstatement for points far into the noise band
-    is what keeps the surface near creases (fandisk, 2 % noise: the median everywhere
-    deleted 1.19 % of the surface instead of 0.59 %, for a 0.2 % lower mean distance).
+    A row used to keep its own estimate where its neighbours were all surface-like, whose
+    overstatement far into the noise band keeps more of fandisk's surface near creases: at
+    2 % noise without outliers ``bench.quality`` deletes 0.79 % of it now, 0.59 % before,
+    for far-outlier recall (2 % noise, 10 % / 30 % outliers) of 0.998 / 0.993 against
+    0.986 / 0.982, and of 0.986-0.996 against 0.951-0.964 on the sphere and the torus.
     """
-    own, count = _local_noise(residual, idx, surface_like)
+    own, _ = _local_noise(residual, idx, surface_like)
     centred = masked_row_median(own, idx, surface_like & (own > 0))
-    centred = np.where(np.isnan(centred), own, centred)
-    stray = 1.0 - count / max(idx.shape[1] - 1, 1)
-    about = np.clip((stray - _STRAY[0]) / (_STRAY[1] - _STRAY[0]), 0.0, 1.0)
-    return np.asarray(own - about * np.maximum(own - centred, 0.0))
+    return np.asarray(np.where(np.isnan(centred), own, centred))
+
+
+def _stray_free_noise(
+    residual: Floats, idx: NeighborIndex, surface_like: Mask, min_noise: float
+) -> float:
+    """Cloud-wide σ̂ from the rows whose neighbourhoods hold (almost) no stray points; inf if
+    fewer than ``_STRAY_FREE_ROWS`` rows qualify.
+
+    The first round's σ̂ counts every row, and the stray points within the noise band are
+    rows too: at 30 % outliers they raised σ̂ by 9-13 % on bench.quality's 2 % noise cases
+    (sphere 1.078 σ against 0.990 σ for its surface rows alone), which raised every limit
+    by as much. Rows that are surface-like and whose neighbours are too (all but
+    ``_STRAY_FREE`` of them) are the surface away from stray points: 79-88 % of the rows
+    in those cases, 97 % of a raw bunny scan's.
+    """
+    stray = 1.0 - np.mean(surface_like[idx[:, 1:]], axis=1)
+    rows = surface_like & (stray <= _STRAY_FREE) & np.isfinite(residual)
+    if np.count_nonzero(rows) < _STRAY_FREE_ROWS:
+        return np.inf
+    return _noise(residual, rows, min_noise)
 
 
 def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> tuple[Floats, Counts]:
@@ -466,5 +504,6 @@ def _residuals(
         float(tolerance),
         int(least),
         float(lonely),
+        _TANGENT if idx.shape[1] >= _TANGENT_GRAPH else 0,
     )
     return residual

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from scanclean.core._kernels import face_residuals
@@ -57,7 +58,38 @@ def test_normals_without_a_direction_leave_the_pca_plane(
     _, idx = knn(build_tree(points), points, 24)
     idx = np.ascontiguousarray(idx)
     usable = np.ones(n, dtype=bool)
-    plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), 0.0, 3, np.inf)
+    plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), 0.0, 3, np.inf, 0)
     normals = np.full((n, 3), fill)
-    residual = face_residuals(points, points, idx, usable, normals, 0.25, 5, np.inf)
+    residual = face_residuals(points, points, idx, usable, normals, 0.25, 5, np.inf, 0)
     np.testing.assert_allclose(residual, plain, rtol=1e-12, atol=0.0)
+
+
+def test_a_point_inside_a_thin_tube_is_judged_by_the_wall_nearest_to_it(
+    rng: np.random.Generator,
+) -> None:
+    # A sparse noise-free tube of radius 1 and points 0.6 inside its wall (as stray points
+    # inside a torus whose tube radius is 4.5 σ): the 92 neighbours of such a point cover a
+    # good part of the tube, whose PCA plane runs towards the axis and passes the point too
+    # near (0.559 at the median here; on bench.quality's torus at 2 % noise, 2.57 σ for 3.35 σ).
+    # The nearest neighbours' tangent planes put it where it is.
+    n, inside, depth = 2000, 200, 0.6
+    phi = rng.uniform(0.0, 2.0 * np.pi, n)
+    wall = np.column_stack([np.cos(phi), np.sin(phi), rng.uniform(-3.0, 3.0, n)])
+    angle = rng.uniform(0.0, 2.0 * np.pi, inside)
+    radial = np.column_stack([np.cos(angle), np.sin(angle), np.zeros(inside)])
+    strays = (1.0 - depth) * radial + np.column_stack(
+        [np.zeros((inside, 2)), rng.uniform(-1, 1, inside)]
+    )
+    points = np.vstack([wall, strays])
+    normals = np.vstack([wall * [1.0, 1.0, 0.0], radial])
+    _, idx = knn(build_tree(points), points, 93)
+    idx = np.ascontiguousarray(idx)
+    usable = np.arange(len(points)) < n  # only the wall defines the surface
+
+    def residuals(nearest: int) -> npt.NDArray[np.float64]:
+        out = face_residuals(points, points, idx, usable, normals, 1.0, 10, np.inf, nearest)
+        return np.asarray(out[n:])
+
+    assert np.median(residuals(0)) < 0.95 * depth  # the plane alone
+    # The tangent planes of a concave wall lie a little beyond the point (by up to 4 % here).
+    np.testing.assert_allclose(residuals(16), depth, rtol=0.05)
