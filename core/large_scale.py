@@ -72,10 +72,9 @@ _FLAT_SUPPORT = 0.5 * (_FLAT[0] + _FLAT[1])
 _ROUNDS = 3
 #: Nearest members of a face whose tangent planes also judge a point (face_residuals), in
 #: graphs of at least _TANGENT_GRAPH neighbours. Only wide neighbourhoods (~2 % noise: 82-93
-#: neighbours) reach across a curved surface, while in narrow ones (0.5-1 % noise: 24-70) the
-#: tangent planes' own errors (the normals' tilt times the members' lateral distance) raised
-#: σ̂ more than the stray points' residuals (far-outlier recall, cube at 1 % noise and 10 %
-#: outliers, 0.981 → 0.970).
+#: neighbours) reach across a curved surface; in narrow ones (0.5-1 % noise: 24-70) tangent
+#: planes cost recall (cube, 10 % outliers: at 1 % noise 0.981 → 0.970, at 0.5 % 0.985 →
+#: 0.974), perhaps through the normals' tilt times the members' lateral distance.
 _TANGENT = 16
 _TANGENT_GRAPH = 72
 #: Share of a row's neighbours that may be not surface-like for its residual to count
@@ -396,12 +395,12 @@ def surface_outliers(
     for done in range(1, _ROUNDS):
         surface_like = planes & (residual <= limit)
         residual = _residuals(original, surface, idx, surface_like, face, np.inf)
+        if done == 1:  # the floor again, away from the stray points in the noise band
+            noise = min(noise, _stray_free_noise(residual, idx, surface_like, min_noise))
         # The local noise level again, from the surface-like neighbours alone: among many
         # stray points the first round's spread counts them too and lets stray points 3-4 σ
         # off the surface through (cube, 0.5 % noise, 30 % outliers: limit 3.6 σ̂ at the
         # median).
-        if done == 1:
-            noise = min(noise, _stray_free_noise(residual, idx, surface_like, min_noise))
         local = _surface_noise(residual, idx, surface_like)
         limit = np.minimum(limit, threshold * np.clip(local, noise, _LOCAL_NOISE * noise))
         outlier |= residual > limit
@@ -424,12 +423,14 @@ def _surface_noise(residual: Floats, idx: NeighborIndex, surface_like: Mask) -> 
     put high was a gap for stray points.
 
     A row used to keep its own estimate where its neighbours were all surface-like, whose
-    overstatement far into the noise band keeps more of fandisk's surface near creases: at
-    2 % noise without outliers ``bench.quality`` deletes 0.79 % of it now, 0.59 % before,
-    for far-outlier recall (2 % noise, 10 % / 30 % outliers) of 0.998 / 0.993 against
-    0.986 / 0.982, and of 0.986-0.996 against 0.951-0.964 on the sphere and the torus.
+    overstatement far into the noise band keeps more of fandisk's surface near creases. With
+    the median everywhere, the tangent planes and the second round's floor together,
+    ``bench.quality`` deletes 0.79 % of fandisk's surface at 2 % noise without outliers
+    (0.59 % before) and raises far-outlier recall at 2 % noise with 10 % / 30 % outliers to
+    0.998 / 0.993 on fandisk (0.986 / 0.982 before) and to 0.986-0.996 on the sphere and the
+    torus (0.951-0.969 before).
     """
-    own, _ = _local_noise(residual, idx, surface_like)
+    own = _local_noise(residual, idx, surface_like)
     centred = masked_row_median(own, idx, surface_like & (own > 0))
     return np.asarray(np.where(np.isnan(centred), own, centred))
 
@@ -454,10 +455,9 @@ def _stray_free_noise(
     return _noise(residual, rows, min_noise)
 
 
-def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> tuple[Floats, Counts]:
+def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> Floats:
     """σ̂ from each row's usable neighbours (column 0 skipped): √(π/2) · their mean residual
     (the mean of |N(0, σ²)| is σ·√(2/π)); 0 where none is usable (the caller's floor applies).
-    Also returns how many neighbours of each row are usable with a finite residual.
 
     The mean, not the median: only surface-like neighbours are usable, whose residuals are
     bounded by the first round's limit, so the mean's lack of robustness costs little, while
@@ -467,8 +467,8 @@ def _local_noise(residual: Floats, idx: NeighborIndex, usable: Mask) -> tuple[Fl
     them but, blurring the higher noise level near creases, deleted 1.8 % of fandisk's surface
     at 2 % noise instead of 0.7 %.
     """
-    mean, count = masked_row_mean(residual, idx, usable)
-    return _MEAN_TO_SIGMA * mean, count
+    mean, _ = masked_row_mean(residual, idx, usable)
+    return np.asarray(_MEAN_TO_SIGMA * mean)
 
 
 def _noise(residual: Floats, rows: Mask, min_noise: float) -> float:

@@ -22,7 +22,7 @@ from typing import Any
 import httpx
 import pytest
 from _svc import SCANS, make_ply
-from test_server import files, pid_alive, poll, start_server, stop_server
+from test_server import MODULE, Server, files, pid_alive, poll, start_server, stop_server
 
 from scanclean.service import jobfiles
 from scanclean.service.jobfiles import JobState, JobStatus
@@ -76,6 +76,18 @@ def small_tmpfs(path: Path, size: str) -> Iterator[Path]:
         subprocess.run(["umount", "-l", str(path)], check=False)
 
 
+@contextlib.contextmanager
+def served(tmp_path: Path, **env: str) -> Iterator[Server]:
+    """A started ``scanclean serve``, killed on the way out if the test left it running."""
+    srv = start_server(tmp_path, MODULE, **env)
+    try:
+        yield srv
+    finally:
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+            srv.proc.wait()
+
+
 def fill(path: Path, leave: int = 0) -> None:
     """Write zeros into ``path`` until at most ``leave`` bytes stay free."""
     with path.open("wb") as f:
@@ -92,57 +104,50 @@ def fill(path: Path, leave: int = 0) -> None:
 
 def test_full_disk_refuses_early_and_never_leaves_a_job_running(tmp_path: Path) -> None:
     raw = BUNNY.read_bytes()
-    with small_tmpfs(tmp_path / "data", "12m") as data:
-        srv = start_server(
+    with (
+        small_tmpfs(tmp_path / "data", "12m") as data,
+        served(
             tmp_path,
             SCANCLEAN_WORKERS="1",
             SCANCLEAN_MIN_FREE_BYTES="0",
             SCANCLEAN_JOB_TTL_S="6",
-        )
+        ) as srv,
+    ):
         assert srv.data_dir == data
-        try:
-            with srv.client() as client:
-                # outputs cannot fit: the worker's writes hit ENOSPC
-                job_id = client.post("/v1/jobs", files=files(raw)).json()["id"]
-                filler = data / "filler"
-                fill(filler)
-                job = poll(client, job_id)
-                assert job["status"] == "failed", job
-                assert job["error"]["type"] == "/problems/insufficient-storage"
-                assert not (data / "jobs" / job_id / jobfiles.RESULT).exists()
-                # disk full: refused before the body is read, with a problem (no 500, no reset)
-                r = client.post("/v1/jobs", files=files(raw))
-                body = problem_of(r, 507, "insufficient-storage")
-                assert body["needed_bytes"] > body["free_bytes"]
-                assert client.get("/healthz").status_code == 200
-                # once space is back the final state reaches the disk and the job expires
-                filler.unlink()
-                wait_for(
-                    lambda: not (data / "jobs" / job_id).exists(), 20, "failed job never expired"
-                )
-                text = client.get("/metrics").text
-                assert 'scanclean_jobs_rejected_total{reason="disk-full"} 1.0' in text
-            assert stop_server(srv) == 0
-        finally:
-            if srv.proc.poll() is None:
-                srv.proc.kill()
-                srv.proc.wait()
+        with srv.client() as client:
+            # outputs cannot fit: the worker's writes hit ENOSPC
+            job_id = client.post("/v1/jobs", files=files(raw)).json()["id"]
+            filler = data / "filler"
+            fill(filler)
+            job = poll(client, job_id)
+            assert job["status"] == "failed", job
+            assert job["error"]["type"] == "/problems/insufficient-storage"
+            assert not (data / "jobs" / job_id / jobfiles.RESULT).exists()
+            # disk full: refused before the body is read, with a problem (no 500, no reset)
+            r = client.post("/v1/jobs", files=files(raw))
+            body = problem_of(r, 507, "insufficient-storage")
+            assert body["needed_bytes"] > body["free_bytes"]
+            assert client.get("/healthz").status_code == 200
+            # once space is back the final state reaches the disk and the job expires
+            filler.unlink()
+            wait_for(lambda: not (data / "jobs" / job_id).exists(), 20, "failed job never expired")
+            text = client.get("/metrics").text
+            assert 'scanclean_jobs_rejected_total{reason="disk-full"} 1.0' in text
+        assert stop_server(srv) == 0
 
 
 def test_free_space_below_threshold_refuses_uploads(tmp_path: Path) -> None:
-    with small_tmpfs(tmp_path / "data", "4m"):
-        srv = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MIN_FREE_BYTES="0")
-        try:
-            with srv.client() as client:
-                fill(srv.data_dir / "filler", leave=256 * 1024)
-                assert client.get("/readyz").status_code == 200
-                r = client.post("/v1/jobs", files=files(make_ply(20_000)))  # ~1 MB + outputs
-                problem_of(r, 507, "insufficient-storage")
-                assert list((srv.data_dir / "jobs").iterdir()) == []
-                assert list((srv.data_dir / "tmp").iterdir()) == []
-        finally:
-            srv.proc.kill()
-            srv.proc.wait()
+    with (
+        small_tmpfs(tmp_path / "data", "4m"),
+        served(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MIN_FREE_BYTES="0") as srv,
+        srv.client() as client,
+    ):
+        fill(srv.data_dir / "filler", leave=256 * 1024)
+        assert client.get("/readyz").status_code == 200
+        r = client.post("/v1/jobs", files=files(make_ply(20_000)))  # ~1 MB + outputs
+        problem_of(r, 507, "insufficient-storage")
+        assert list((srv.data_dir / "jobs").iterdir()) == []
+        assert list((srv.data_dir / "tmp").iterdir()) == []
 
 
 def test_a_read_only_data_disk_is_a_clear_503_and_delete_does_not_pretend(tmp_path: Path) -> None:
@@ -151,41 +156,38 @@ def test_a_read_only_data_disk_is_a_clear_503_and_delete_does_not_pretend(tmp_pa
     `internal-error`), /readyz fails with `data_writable: false` (it said ready), and a
     DELETE that cannot remove the job's folder says so (it answered 204 and the job stayed).
     Once the disk is writable again everything works as before."""
-    with small_tmpfs(tmp_path / "data", "64m") as data:
-        srv = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MIN_FREE_BYTES="0")
-        try:
-            with srv.client() as client:
-                job_id = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
-                assert poll(client, job_id)["status"] == "succeeded"
-                remount = ["mount", "-o", "remount,ro", str(data)]
-                subprocess.run(remount, check=True)
-                try:
-                    for path in ("/v1/jobs", "/v1/denoise"):
-                        r = client.post(path, files=files(make_ply(2000)))
-                        body = problem_of(r, 503, "storage-unavailable")
-                        assert "Read-only file system" in body["detail"], body
-                        assert r.headers["retry-after"] == "60"
-                    ready = client.get("/readyz")
-                    assert ready.status_code == 503
-                    assert ready.json()["data_writable"] is False
-                    r = client.delete(f"/v1/jobs/{job_id}")
-                    problem_of(r, 503, "storage-unavailable")
-                    assert client.get(f"/v1/jobs/{job_id}").status_code == 200
-                    assert client.get(f"/v1/jobs/{job_id}/result").status_code == 200
-                finally:
-                    subprocess.run(["mount", "-o", "remount,rw", str(data)], check=True)
-                assert client.get("/readyz").status_code == 200
-                assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
-                assert client.get(f"/v1/jobs/{job_id}").status_code == 404
-                again = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
-                assert poll(client, again)["status"] == "succeeded"
-                text = client.get("/metrics").text
-                assert 'scanclean_jobs_rejected_total{reason="disk-unwritable"} 2.0' in text
-            assert stop_server(srv) == 0
-        finally:
-            if srv.proc.poll() is None:
-                srv.proc.kill()
-                srv.proc.wait()
+    with (
+        small_tmpfs(tmp_path / "data", "64m") as data,
+        served(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MIN_FREE_BYTES="0") as srv,
+    ):
+        with srv.client() as client:
+            job_id = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
+            assert poll(client, job_id)["status"] == "succeeded"
+            remount = ["mount", "-o", "remount,ro", str(data)]
+            subprocess.run(remount, check=True)
+            try:
+                for path in ("/v1/jobs", "/v1/denoise"):
+                    r = client.post(path, files=files(make_ply(2000)))
+                    body = problem_of(r, 503, "storage-unavailable")
+                    assert "Read-only file system" in body["detail"], body
+                    assert r.headers["retry-after"] == "60"
+                ready = client.get("/readyz")
+                assert ready.status_code == 503
+                assert ready.json()["data_writable"] is False
+                r = client.delete(f"/v1/jobs/{job_id}")
+                problem_of(r, 503, "storage-unavailable")
+                assert client.get(f"/v1/jobs/{job_id}").status_code == 200
+                assert client.get(f"/v1/jobs/{job_id}/result").status_code == 200
+            finally:
+                subprocess.run(["mount", "-o", "remount,rw", str(data)], check=True)
+            assert client.get("/readyz").status_code == 200
+            assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
+            assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+            again = client.post("/v1/jobs", files=files(make_ply(2000))).json()["id"]
+            assert poll(client, again)["status"] == "succeeded"
+            text = client.get("/metrics").text
+            assert 'scanclean_jobs_rejected_total{reason="disk-unwritable"} 2.0' in text
+        assert stop_server(srv) == 0
 
 
 # -- 2. damaged state files --------------------------------------------------------------------
