@@ -145,6 +145,10 @@ class _Task:
     output: Path
     labels: Path | None
 
+    def writes(self) -> list[Path]:
+        """The files this task writes (``-`` for stdout is none)."""
+        return [p for p in (self.output, self.labels) if p is not None and not is_stdio(p)]
+
 
 def run(args: argparse.Namespace) -> int:
     """Run ``scanclean submit`` (parsed ``args``); the exit status."""
@@ -232,9 +236,7 @@ def _tasks(scans: list[Path], output: str | None, labels: str | None) -> list[_T
     # clash, s.ply and s.las into one --labels folder do.
     writer: dict[Path, Path] = {}
     for task in tasks:
-        for path in (task.output, task.labels):
-            if path is None or is_stdio(path):
-                continue
+        for path in task.writes():
             other = writer.setdefault(path.resolve(), task.scan)
             if other != task.scan:
                 raise CliError(f"{other} and {task.scan} would both write {path}", EXIT_USAGE)
@@ -282,14 +284,13 @@ def _skip_outputs(tasks: list[_Task]) -> list[_Task]:
     submitted, it would come back as ``s1.clean.clean.ply``, and be read while the job of
     ``s1.ply`` replaces it. Paths are compared resolved (``./a.ply`` is ``a.ply``).
     """
-    writers: dict[str, _Task] = {}
+    writers: dict[Path, _Task] = {}
     for task in tasks:
-        for path in (task.output, task.labels):
-            if path is not None and not is_stdio(path):
-                writers.setdefault(os.path.realpath(path), task)
+        for path in task.writes():
+            writers.setdefault(path.resolve(), task)
     kept = []
     for task in tasks:
-        writer = writers.get(os.path.realpath(task.scan), task)
+        writer = writers.get(task.scan.resolve(), task)
         if writer is task:
             kept.append(task)
         else:
