@@ -481,11 +481,19 @@ def test_ctrl_c_in_submit_names_the_job_that_goes_on(tmp_path: Path) -> None:
     scan.write_bytes(make_ply(300_000, outliers=0, encoding="binary_little_endian"))
     env = {"SCANCLEAN_WORKERS": "1", "SCANCLEAN_SHUTDOWN_GRACE_S": "0"}
     with live_server(tmp_path / "srv", **env) as server:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "scanclean", "submit", str(scan), "--server", server.url,
-             "-o", str(tmp_path / "out.ply"), "-q"],
-            cwd=REPO, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        # Ctrl-C as a terminal sends it: to a process that takes SIGINT. A suite run with
+        # SIGINT ignored (a background job of a non-interactive shell, nohup) hands that on to
+        # its children, and an ignored SIGINT rightly stays ignored (the job ran to its end,
+        # exit 0). A handled one is reset to the default by exec.
+        ignored = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "scanclean", "submit", str(scan), "--server", server.url,
+                 "-o", str(tmp_path / "out.ply"), "-q"],
+                cwd=REPO, stderr=subprocess.PIPE, text=True,
+            )  # fmt: skip
+        finally:
+            signal.signal(signal.SIGINT, ignored)
         _wait_for(lambda: "running" in _statuses(server), "a running job")
         # The server may start the job before its answer to the upload reaches the client;
         # wait until the client polls its job (before that it has no job id to name).
