@@ -256,16 +256,19 @@ class JobStore:
     def _admit(
         self, upload: Upload, owner: str, params: DenoiseParams, key: str | None
     ) -> tuple[JobState, bool]:
-        if self.draining:
-            raise self.admission.draining()
-        header = inspect_scan(upload.scan_path, upload.content_type)
-        self.admission.check_job(header, params, upload.scan_bytes)
         params_json = params.model_dump_json()
         fingerprint = hashlib.sha256((upload.scan_sha256 + "\n" + params_json).encode()).hexdigest()
+        # A retry of an admitted request replays its job first: that job was checked when it
+        # was admitted, and a draining server still owns it (a station whose answer was lost
+        # during a shutdown learns its job id instead of a 503).
         if key is not None:
             replay = self._replay(owner, key, fingerprint)
             if replay is not None:
                 return replay, True
+        if self.draining:
+            raise self.admission.draining()
+        header = inspect_scan(upload.scan_path, upload.content_type)
+        self.admission.check_job(header, params, upload.scan_bytes)
         job_id = new_job_id()
         state = JobState(
             id=job_id,

@@ -69,6 +69,25 @@ async def test_draining_refuses_new_jobs_and_is_not_ready(tmp_path: Path) -> Non
         assert list((tmp_path / "jobs").iterdir()) == []
 
 
+async def test_a_draining_server_replays_an_admitted_job_to_its_retry(tmp_path: Path) -> None:
+    """A station whose answer was lost during a shutdown retries with its Idempotency-Key and
+    learns its job (it was 503 ``draining``, as for a new job)."""
+    async with running_app(settings_for(tmp_path)) as (app, client):
+        ply, key = make_ply(seed=3), {"Idempotency-Key": "station-1-scan-9"}
+        first = await client.post("/v1/jobs", files=upload(ply), headers=key)
+        assert first.status_code == 202
+        await wait_finished(client, first.json()["id"])
+        app.state.store.begin_drain()
+        again = await client.post("/v1/jobs", files=upload(ply), headers=key)
+        assert again.status_code == 202, again.text
+        assert again.json()["id"] == first.json()["id"]
+        assert again.headers["idempotent-replayed"] == "true"
+        other = {"Idempotency-Key": "station-1-scan-10"}
+        refused = await client.post("/v1/jobs", files=upload(ply), headers=other)
+        assert_problem(refused, 503, "draining")
+        assert len(list((tmp_path / "jobs").iterdir())) == 1
+
+
 async def test_shutdown_requeues_running_jobs_after_grace_and_keeps_queued(tmp_path: Path) -> None:
     settings = settings_for(tmp_path, test_fault="hang-worker", shutdown_grace_s=0.5)
     async with running_app(settings) as (_app, client):
