@@ -1,12 +1,13 @@
 """Admission control: what a job must pass before the service accepts it.
 
-In order: not draining, a free slot (workers + queue, counting uploads still being received),
-room on the data disk for the declared upload — all *before* the body is read — then, once the
-header is on disk, the point cap, the memory budget (:mod:`service.budget`) and room for the
-outputs. Formats whose header declares no count (E57, XYZ) are costed at
-:data:`BYTES_PER_UNDECLARED_POINT` and capped by the worker once it has read them. Refusals
-are problems with the reason counted in ``scanclean_jobs_rejected_total{reason}``;
-``overloaded`` carries a ``Retry-After`` computed from the backlog and the measured job time.
+In order: not draining, a back end that can run jobs (a Dask cluster in reach), a free slot
+(workers + queue, counting uploads still being received), room on the data disk for the
+declared upload — all *before* the body is read — then, once the header is on disk, the point
+cap, the memory budget (:mod:`service.budget`) and room for the outputs. Formats whose header
+declares no count (E57, XYZ) are costed at :data:`BYTES_PER_UNDECLARED_POINT` and capped by
+the worker once it has read them. Refusals are problems with the reason counted in
+``scanclean_jobs_rejected_total{reason}``; ``overloaded`` carries a ``Retry-After`` computed
+from the backlog and the measured job time.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ DISK_PER_UPLOAD_BYTE = 2.5
 BYTES_PER_UNDECLARED_POINT = 12
 #: Refused clients are spread over at least this many slots (or the queue's length).
 _MIN_HORIZON_SLOTS = 8
+#: Retry-After (s) while the Dask cluster is out of reach (its monitor looks every second).
+_CLUSTER_RETRY_S = 10
 
 
 class Admission:
@@ -170,6 +173,15 @@ class Admission:
             "overloaded",
             "the job queue is full; retry after Retry-After seconds",
             headers={"Retry-After": str(self.retry_after_s())},
+        )
+
+    def cluster_unavailable(self, reason: str) -> ServiceError:
+        """The ``cluster-unavailable`` problem (counted)."""
+        self.metrics.jobs_rejected.labels("cluster-unavailable").inc()
+        return ServiceError(
+            "cluster-unavailable",
+            f"{reason}; nothing was kept, retry after Retry-After seconds",
+            headers={"Retry-After": str(_CLUSTER_RETRY_S)},
         )
 
     def draining(self) -> ServiceError:

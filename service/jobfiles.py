@@ -259,6 +259,40 @@ def remove_outputs(job_dir: Path) -> None:
             path.unlink(missing_ok=True)
 
 
+def record_expiry(expired_dir: Path, state: JobState) -> None:
+    """Note that the TTL deleted ``state``'s job (best effort: a full or read-only disk
+    costs only the record, and the job then answers 404 instead of 410)."""
+    record = {"owner": state.owner, "finished_at": state.finished_at}
+    try:
+        expired_dir.mkdir(exist_ok=True)
+        atomic_write_bytes(expired_dir / state.id, json.dumps(record).encode())
+    except OSError:
+        pass
+
+
+def expiry_of(expired_dir: Path, job_id: str) -> tuple[str, float] | None:
+    """The owner and finish time of a job the TTL deleted, if its record is still kept."""
+    record = read_json(expired_dir / job_id)
+    if not isinstance(record, dict):
+        return None
+    owner, finished_at = record.get("owner"), record.get("finished_at")
+    if not isinstance(owner, str) or not isinstance(finished_at, (int, float)):
+        return None
+    return owner, float(finished_at)
+
+
+def sweep_expiries(expired_dir: Path, cutoff: float) -> None:
+    """Delete the expiry records older than ``cutoff`` (a Unix time)."""
+    if not expired_dir.is_dir():
+        return
+    for path in expired_dir.iterdir():
+        try:
+            if path.stat().st_mtime < cutoff:
+                path.unlink()
+        except OSError:
+            pass
+
+
 def quarantine(job_dir: Path, quarantine_dir: Path) -> Path | None:
     """Move a damaged job folder out of the way (kept for inspection); its new path, or
     ``None`` when it could not be moved (then it is deleted)."""

@@ -24,13 +24,20 @@ import re
 import secrets
 import shutil
 import threading
+from datetime import UTC, datetime
 from pathlib import Path
 
 from scanclean.core.params import DenoiseParams
 from scanclean.service import jobfiles, transitions
 from scanclean.service.admission import Admission
 from scanclean.service.errors import ServiceError, storage_unavailable
-from scanclean.service.executors import Executor, ExecutorClosedError, Outcome, QueueFullError
+from scanclean.service.executors import (
+    BackendUnavailableError,
+    Executor,
+    ExecutorClosedError,
+    Outcome,
+    QueueFullError,
+)
 from scanclean.service.jobfiles import DamagedStateError, JobState, JobStatus
 from scanclean.service.metrics import Metrics
 from scanclean.service.plyheader import inspect_scan
@@ -177,12 +184,15 @@ class JobStore:
                 state = jobfiles.read_state(job_dir)
                 if state is not None and self._expired(state, cutoff):
                     shutil.rmtree(job_dir, ignore_errors=True)
+                    jobfiles.record_expiry(self.settings.expired_dir, state)
                     self._forget_key(state)
                     removed += 1
             except DamagedStateError as exc:
                 self._quarantine(exc)
             except Exception:
                 log.exception("sweep failed on a job folder", extra={"job_id": job_dir.name})
+        # A deleted job answers job-expired (410) for one more TTL, then unknown-job.
+        jobfiles.sweep_expiries(self.settings.expired_dir, cutoff)
         return removed
 
     def _quarantine(self, exc: DamagedStateError) -> None:
@@ -207,10 +217,13 @@ class JobStore:
         Raises
         ------
         ServiceError
-            ``draining``, ``overloaded``, ``insufficient-storage``.
+            ``draining``, ``cluster-unavailable``, ``overloaded``, ``insufficient-storage``.
         """
         if self.draining:
             raise self.admission.draining()
+        reason = self.executor.unavailable()
+        if reason is not None:
+            raise self.admission.cluster_unavailable(reason)
         return self.admission.reserve(declared_bytes)
 
     def admit(
@@ -234,7 +247,8 @@ class JobStore:
             The upload is of no known format, or of one whose extra is not installed.
         ServiceError
             ``draining``, ``too-many-points``, ``over-memory-budget``,
-            ``insufficient-storage``, ``idempotency-key-reused``, ``overloaded``.
+            ``insufficient-storage``, ``idempotency-key-reused``, ``overloaded``,
+            ``cluster-unavailable``.
         """
         try:
             return self._admit(upload, owner, params, idempotency_key)
@@ -290,6 +304,9 @@ class JobStore:
         except QueueFullError:
             shutil.rmtree(job_dir, ignore_errors=True)
             raise self.admission.overloaded() from None
+        except BackendUnavailableError as exc:  # lost since the upload began
+            shutil.rmtree(job_dir, ignore_errors=True)
+            raise self.admission.cluster_unavailable(str(exc)) from None
         except ExecutorClosedError:
             shutil.rmtree(job_dir, ignore_errors=True)
             raise self.admission.draining() from None
@@ -433,10 +450,13 @@ class JobStore:
         Raises
         ------
         ServiceError
-            ``unknown-job``: malformed id, no such job, expired, or another key's job;
+            ``unknown-job``: malformed id, no such job, or another key's job;
+            ``job-expired``: it finished more than the TTL ago (its files are, or are about to
+            be, deleted);
             ``job-damaged``: its state file was unreadable (the folder is now quarantined).
         """
         state = None
+        finished_at: float | None = None  # of an expired job of this owner
         if _ID_RE.match(job_id):
             with self._lock:
                 state = self._unwritten.get(job_id)
@@ -448,10 +468,27 @@ class JobStore:
             except DamagedStateError as exc:
                 self._quarantine(exc)
                 raise self._damaged_error(job_id) from None
+            if state is None:
+                expiry = jobfiles.expiry_of(self.settings.expired_dir, job_id)
+                if expiry is not None and expiry[0] == owner:
+                    finished_at = expiry[1]
         cutoff = jobfiles.now() - self.settings.job_ttl_s
-        if state is None or state.owner != owner or self._expired(state, cutoff):
+        if state is not None and state.owner == owner and self._expired(state, cutoff):
+            finished_at = state.finished_at
+        if finished_at is not None:
+            raise self._expired_error(job_id, finished_at)
+        if state is None or state.owner != owner:
             raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id)
         return state
+
+    def _expired_error(self, job_id: str, finished_at: float) -> ServiceError:
+        when = datetime.fromtimestamp(finished_at, tz=UTC).isoformat(timespec="seconds")
+        return ServiceError(
+            "job-expired",
+            f"job {job_id} finished at {when} and its files were deleted after the service's "
+            f"job TTL of {self.settings.job_ttl_s:g} s; submit the scan again",
+            job_id=job_id,
+        )
 
     @staticmethod
     def _damaged_error(job_id: str) -> ServiceError:

@@ -97,7 +97,7 @@ class Metrics:
         for reason in ("crashed", "timed-out", "cancelled"):
             self.pool_restarts.labels(reason)
         rejected = ("queue-full", "disk-full", "disk-unwritable", "memory-budget")
-        for reason in (*rejected, "too-many-points"):
+        for reason in (*rejected, "too-many-points", "cluster-unavailable"):
             self.jobs_rejected.labels(reason)
         self.background_errors.labels("sweeper")
         for reason in ("header-timeout", "body-timeout", "idle-evicted", "over-limit"):

@@ -95,6 +95,10 @@ _TYPES = [
                 "and XYZ."),
     ProblemType("overloaded", "Service overloaded", 503,
                 "The job queue is full; retry after the number of seconds in Retry-After."),
+    ProblemType("cluster-unavailable", "Compute cluster unavailable", 503,
+                "The service's Dask scheduler cannot be reached or has no workers (/readyz "
+                "says so too). Nothing was kept; retry after Retry-After. A job running when "
+                "the cluster was lost fails with this type."),
     ProblemType("draining", "Service shutting down", 503,
                 "The service is shutting down and admits no new jobs (retry after "
                 "Retry-After, elsewhere or later); a job it stopped stays queued and runs "
@@ -115,6 +119,9 @@ _TYPES = [
     ProblemType("out-of-memory", "Job ran out of memory", 507,
                 "The job needed more memory than the worker's hard limit and was stopped; "
                 "other jobs are unaffected."),
+    ProblemType("job-expired", "Job expired", 410,
+                "The job finished longer ago than the service keeps jobs (job_ttl_s) and its "
+                "files were deleted. Submit the scan again."),
     ProblemType("job-damaged", "Job files damaged", 410,
                 "The job's state file on the server was unreadable; the folder was moved to "
                 "quarantine for the operator. Submit the scan again."),

@@ -163,6 +163,12 @@ class Settings(BaseSettings):
         return self.data_dir / "quarantine"
 
     @property
+    def expired_dir(self) -> Path:
+        """Folder of the small records of jobs the TTL deleted (they answer 410
+        ``job-expired`` for one more TTL)."""
+        return self.data_dir / "expired"
+
+    @property
     def tmp_dir(self) -> Path:
         """Folder for uploads still being received (same file system as :attr:`jobs_dir`)."""
         return self.data_dir / "tmp"

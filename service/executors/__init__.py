@@ -51,6 +51,11 @@ class ExecutorClosedError(Exception):
     """The executor is shutting down and takes no new jobs."""
 
 
+class BackendUnavailableError(Exception):
+    """The executor's back end cannot run jobs now (a Dask scheduler out of reach, or one
+    without workers); the message says which."""
+
+
 @dataclass(frozen=True)
 class PoolStats:
     """Counts for health checks and metrics."""
@@ -74,9 +79,15 @@ class Executor(Protocol):
         ------
         QueueFullError
             No room for another job.
+        BackendUnavailableError
+            The back end cannot run jobs now (see :meth:`unavailable`).
         ExecutorClosedError
             After :meth:`shutdown` started.
         """
+
+    def unavailable(self) -> str | None:
+        """Why the back end cannot run jobs now (never blocks), or ``None`` when it can. A
+        local pool always can: it replaces a dead worker itself."""
 
     def cancel(self, job_id: str) -> bool:
         """Stop the job, queued or running (its worker process really stops); ``False`` if

@@ -22,8 +22,11 @@ Where this back end differs from the local pool (README, "Dask")
 * Progress: the job task publishes it in a Dask ``Variable`` (the workers have no path to
   ``progress.json``) and the service copies it five times a second; a tiled run moves
   with each tile.
+* A lost scheduler: the jobs it was running fail ``cluster-unavailable`` (their client
+  cancels their tasks, or raises).
 * Readiness: ``workers_alive`` is the number of Dask workers the scheduler knows, 0 when the
-  scheduler cannot be reached (``/readyz`` then answers 503); jobs submitted meanwhile get 503.
+  scheduler cannot be reached (``/readyz`` then answers 503); jobs submitted meanwhile get 503
+  ``cluster-unavailable`` before their body is read.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from prometheus_client import Counter, Gauge
 
 from scanclean.service import jobfiles
 from scanclean.service.executors import (
+    BackendUnavailableError,
     ExecutorClosedError,
     Outcome,
     PoolStats,
@@ -278,15 +282,18 @@ class DaskExecutor:
         Raises
         ------
         QueueFullError
-            No room, or the scheduler is unreachable (the service answers 503).
+            No room (the service answers 503 ``overloaded``).
+        BackendUnavailableError
+            The scheduler is out of reach or has no workers (503 ``cluster-unavailable``).
         ExecutorClosedError
             After :meth:`shutdown` started.
         """
         with self._lock:
             if self._closing:
                 raise ExecutorClosedError("the executor is shutting down")
-            if self._client is None or self._workers == 0:
-                raise QueueFullError(f"the Dask cluster at {self.address} is unreachable")
+            reason = self.unavailable()
+            if reason is not None:
+                raise BackendUnavailableError(reason)
             if len(self._jobs) >= self._queue_size + max(self._threads, 1):
                 raise QueueFullError(f"{len(self._jobs)} jobs queued or running on Dask")
             job = _Job(job_id, Path(job_dir))
@@ -317,6 +324,14 @@ class DaskExecutor:
         self._stop.set()
         if self._client is not None:
             self._client.close(timeout=_CONNECT_TIMEOUT_S)
+
+    def unavailable(self) -> str | None:
+        """Why no job can run, from the last look at the cluster (never blocks on it)."""
+        if self._client is None:
+            return f"the Dask scheduler at {self.address} is unreachable"
+        if self._workers == 0:
+            return f"the Dask scheduler at {self.address} has no workers (or is unreachable)"
+        return None
 
     def stats(self) -> PoolStats:
         """Counts from the last look at the cluster (never blocks on the scheduler)."""
@@ -369,13 +384,30 @@ class DaskExecutor:
             outcome = self._run(job)
         except Exception as exc:  # the service must hear of every job
             log.exception("job %s failed on Dask", job.job_id)
-            outcome = Outcome("crashed")
-            _log_crash(job.job_dir, f"{type(exc).__name__}: {exc}")
+            outcome = self._lost(job, exc)
         with self._lock:
             self._jobs.pop(job.job_id, None)
         if self._outcomes is not None:
             self._outcomes.labels(outcome.status or outcome.kind).inc()
         job.future.set_result(outcome)
+
+    def _lost(self, job: _Job, exc: Exception) -> Outcome:
+        """The outcome of a job whose supervision raised: the cluster was lost (the scheduler
+        went away while the job ran, so its client raised), or the job crashed."""
+        client = self._client
+        if self.unavailable() or client is None or client.status in ("closing", "closed"):
+            return self._cluster_lost(f"{type(exc).__name__}: {exc}")
+        _log_crash(job.job_dir, f"{type(exc).__name__}: {exc}")
+        return Outcome("crashed")
+
+    def _cluster_lost(self, why: str) -> Outcome:
+        from scanclean.service.problems import problem
+
+        detail = (
+            f"the Dask cluster at {self.address} was lost while the job ran ({why}); nothing "
+            "was kept: submit the scan again once /readyz answers 200"
+        )
+        return Outcome("completed", error=problem("cluster-unavailable", detail))
 
     def _run(self, job: _Job) -> Outcome:
         import dask
@@ -409,8 +441,12 @@ class DaskExecutor:
                     return Outcome("timed-out")
                 progress.poll()
                 time.sleep(min(_POLL_S, max(deadline - time.monotonic(), 0.0) + 0.01))
+            if task.status not in ("finished", "error"):
+                # Dropped by the cluster, not failed by the job: its client cancels the tasks
+                # of a scheduler it lost (a lost worker's task is re-run or ends "error").
+                return self._cluster_lost(f"its task was {task.status}")
             if task.status != "finished":
-                reason = task.exception() if task.status == "error" else task.status
+                reason = task.exception()
                 _log_crash(job.job_dir, repr(reason))
                 return Outcome("crashed")
             answer: dict[str, Any] = task.result()

@@ -88,6 +88,10 @@ class FuturesExecutor:
         wait_grace(lambda: all(task.done() for task in pending), grace_s, hurry)
         self._inner.shutdown(wait=False, cancel_futures=True)
 
+    def unavailable(self) -> str | None:
+        """Never: a dead worker is replaced (see :class:`~service.executors.Executor`)."""
+        return None
+
     def stats(self) -> PoolStats:
         """Counts (a running task is one the back end has started)."""
         with self._lock:

@@ -183,6 +183,10 @@ class ProcessPool:
         for slot in self._slots:
             self._stop_process(slot, graceful=True)
 
+    def unavailable(self) -> str | None:
+        """Never: a dead worker is replaced (see :class:`~service.executors.Executor`)."""
+        return None
+
     def stats(self) -> PoolStats:
         """Current counts."""
         with self._cond:

@@ -58,9 +58,9 @@ _HEADERS: dict[str, Any] = {
             "malformed-scan", "unsupported-format", "format-not-installed", "everything-removed",
             "degenerate-input", "idempotency-key-reused", "unsupported-media-type",
             "upload-too-large", "too-many-points", "over-memory-budget", "overloaded",
-            "draining", "insufficient-storage", "storage-unavailable", "out-of-memory",
-            "cancelled",
-            "worker-crashed", "timed-out", "request-timeout", "job-damaged",
+            "cluster-unavailable", "draining", "insufficient-storage", "storage-unavailable",
+            "out-of-memory", "cancelled", "worker-crashed", "timed-out", "request-timeout",
+            "job-damaged",
         ),
     },
 )  # fmt: skip

@@ -31,7 +31,7 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 NPY_MEDIA_TYPE = "application/x-npy"
 _AUTH = ("unauthorized",)
-_LOOKUP = (*_AUTH, "unknown-job", "job-damaged", "invalid-request")
+_LOOKUP = (*_AUTH, "unknown-job", "job-expired", "job-damaged", "invalid-request")
 LABEL_LEGEND = {"kept": 0, "outlier": 1, "invalid": 2}
 REASON_LEGEND = {"none": 0, "count_test": 1, "residual_test": 2, "invalid": 3}
 
@@ -87,8 +87,8 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
             *_AUTH, "invalid-request", "invalid-params", "malformed-ply",
             "unsupported-format", "format-not-installed", "idempotency-key-reused",
             "unsupported-media-type", "upload-too-large",
-            "too-many-points", "over-memory-budget", "overloaded", "draining",
-            "insufficient-storage", "storage-unavailable", "request-timeout",
+            "too-many-points", "over-memory-budget", "overloaded", "cluster-unavailable",
+            "draining", "insufficient-storage", "storage-unavailable", "request-timeout",
         ),
     },
 )  # fmt: skip

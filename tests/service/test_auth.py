@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from pathlib import Path
 
@@ -50,6 +51,20 @@ async def test_keys_guard_the_job_endpoints(tmp_path: Path) -> None:
         assert (await client.get("/healthz")).status_code == 200
         assert (await client.get("/v1/params/schema")).status_code == 200
         assert (await client.delete(f"/v1/jobs/{job_id}", headers=ALPHA)).status_code == 204
+
+
+async def test_an_expired_job_of_another_key_stays_unknown(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path, api_keys=("alpha-key", "beta-key"), job_ttl_s=1.0)
+    async with running_app(settings) as (app, client):
+        client.headers.update(ALPHA)
+        job_id = (await client.post("/v1/jobs", files=upload(make_ply()))).json()["id"]
+        await wait_finished(client, job_id)
+        await asyncio.sleep(1.1)
+        app.state.store.sweep()  # unless the service's own sweeper was first
+        assert not (tmp_path / "jobs" / job_id).exists()
+        assert_problem(await client.get(f"/v1/jobs/{job_id}"), 410, "job-expired")
+        other = await client.get(f"/v1/jobs/{job_id}", headers=BETA)
+        assert_problem(other, 404, "unknown-job")
 
 
 async def test_open_service_warns_at_start(

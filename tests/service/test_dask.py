@@ -170,7 +170,7 @@ async def test_an_unreachable_scheduler_is_not_ready(tmp_path: Path) -> None:
         assert ready.status_code == 503
         assert ready.json()["workers_alive"] == 0
         refused = await client.post("/v1/jobs", files=upload(make_ply()))
-        assert refused.status_code == 503, refused.text
+        assert_problem(refused, 503, "cluster-unavailable")
 
 
 def test_tiles_on_the_cluster_equal_a_serial_run(cluster: str, rng: np.random.Generator) -> None:
@@ -235,3 +235,35 @@ async def test_the_service_comes_back_when_its_scheduler_does(tmp_path: Path) ->
             assert (await wait_finished(client, job["id"]))["status"] == "succeeded"
         finally:
             await asyncio.to_thread(second.close)
+
+
+async def test_a_lost_cluster_is_named_to_its_running_job_and_to_new_ones(tmp_path: Path) -> None:
+    """The scheduler goes away while a job runs: that job fails ``cluster-unavailable`` and a
+    new one is refused with it, nothing kept (both were ``worker-crashed`` and ``overloaded``,
+    "the queue is full")."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    first = await asyncio.to_thread(_loopback_cluster, port)
+    settings = settings_for(
+        tmp_path, dask_scheduler=first.scheduler_address, max_upload_bytes=10**7,
+        max_points=10**6,
+    )  # fmt: skip
+    try:
+        async with running_app(settings) as (_, client):
+            await _ready_becomes(client, 200, 30)
+            job = (await client.post("/v1/jobs", files=upload(big_ply(200_000, seed=8)))).json()
+            while (await client.get(f"/v1/jobs/{job['id']}")).json()["status"] != "running":
+                await asyncio.sleep(0.05)
+            await asyncio.to_thread(first.close)
+            lost = await wait_finished(client, job["id"])
+            assert lost["status"] == "failed"
+            assert lost["error"]["type"] == "/problems/cluster-unavailable", lost["error"]
+            await _ready_becomes(client, 503, 30)
+            refused = await client.post("/v1/jobs", files=upload(make_ply()))
+            body = assert_problem(refused, 503, "cluster-unavailable")
+            assert "unreachable" in body["detail"] or "no workers" in body["detail"]
+            assert refused.headers["retry-after"]
+            assert [p.name for p in (tmp_path / "jobs").iterdir()] == [job["id"]]
+    finally:
+        await asyncio.to_thread(first.close)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,17 @@ async def test_finished_jobs_expire_after_ttl(tmp_path: Path) -> None:
         while (tmp_path / "jobs" / job_id).exists():  # the sweeper deletes the folder
             assert time.monotonic() < deadline, "job folder not swept"
             await asyncio.sleep(0.1)
+        body = assert_problem(await client.get(f"/v1/jobs/{job_id}"), 410, "job-expired")
+        assert body["job_id"] == job_id
+        assert "TTL of 1 s" in body["detail"]
+        assert_problem(await client.get(f"/v1/jobs/{job_id}/result"), 410, "job-expired")
+    # After a restart too, for one more TTL; then the job is unknown.
+    async with running_app(settings_for(tmp_path, job_ttl_s=60.0)) as (app, client):
+        assert_problem(await client.get(f"/v1/jobs/{job_id}"), 410, "job-expired")
+        record = tmp_path / "expired" / job_id
+        os.utime(record, (time.time() - 61, time.time() - 61))
+        app.state.store.sweep()
+        assert not record.exists()
         assert_problem(await client.get(f"/v1/jobs/{job_id}"), 404, "unknown-job")
 
 
