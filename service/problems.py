@@ -85,6 +85,9 @@ _TYPES = [
                 "The job has not finished yet; poll GET /v1/jobs/{id} until it has."),
     ProblemType("job-failed", "Job did not succeed", 409,
                 "The job failed or was cancelled, so it has no result; see its `error`."),
+    ProblemType("range-not-satisfiable", "Range not satisfiable", 416,
+                "The Range header asks for bytes past the end of the file; Content-Range "
+                "gives its size."),
     ProblemType("upload-too-large", "Upload too large", 413,
                 "The request body exceeds the service's byte cap (max_upload_bytes)."),
     ProblemType("request-timeout", "Request timed out", 408,

@@ -127,11 +127,15 @@ def result_file(state: JobState) -> tuple[str, str]:
     """The download name and media type of a job's result: ``<input stem>.clean<suffix>``,
     the suffix and type of the format written (``scan.las`` → ``scan.clean.las``)."""
     fmt = state.output_format or "ply"
+    return f"{download_stem(state)}.clean{SUFFIXES[fmt]}", MEDIA_TYPES[fmt]
+
+
+def download_stem(state: JobState) -> str:
+    """The upload's name without its format's extension (``scan.las`` → ``scan``), the stem
+    of every download's name."""
     name = state.filename or "scan"
     stem, dot, suffix = name.rpartition(".")
-    if dot and stem and f".{suffix.lower()}" in EXTENSIONS:
-        name = stem
-    return f"{name}.clean{SUFFIXES[fmt]}", MEDIA_TYPES[fmt]
+    return stem if dot and stem and f".{suffix.lower()}" in EXTENSIONS else name
 
 
 def _ts(value: float | None) -> datetime | None:

@@ -13,7 +13,7 @@ from fastapi.responses import FileResponse, StreamingResponse
 
 from scanclean.service import jobfiles
 from scanclean.service.deps import OwnerDep, StoreDep
-from scanclean.service.downloads import open_download
+from scanclean.service.downloads import content_disposition, open_download
 from scanclean.service.errors import ServiceError, problem_responses
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import JobStore
@@ -23,6 +23,7 @@ from scanclean.service.views import (
     BINARY_CONTENT,
     UPLOAD_REQUEST_BODY,
     admit_job_request,
+    download_stem,
     job_view,
     result_file,
 )
@@ -144,16 +145,28 @@ async def get_job(job_id: str, store: StoreDep, owner: OwnerDep) -> Job:
             "application/vnd.laszip for LAZ, text/plain for XYZ, application/octet-stream "
             "for PLY and PCD).",
         },
-        **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
+        206: {
+            "content": BINARY_CONTENT,
+            "description": "The byte range that `Range: bytes=a-b` (or `a-`, `-n`) asked "
+            "for, with Content-Range; several ranges, or an `If-Range` other than the "
+            "result's ETag, get the whole file (200).",
+        },
+        **problem_responses(*_LOOKUP, "result-not-ready", "job-failed", "range-not-satisfiable"),
     },
 )  # fmt: skip
-async def get_result(job_id: str, store: StoreDep, owner: OwnerDep) -> StreamingResponse:
-    """The result of a succeeded job (409 `result-not-ready` before, `job-failed` if failed)."""
+async def get_result(
+    job_id: str, request: Request, store: StoreDep, owner: OwnerDep
+) -> StreamingResponse:
+    """The result of a succeeded job (409 `result-not-ready` before, `job-failed` if failed);
+    one byte range of it with `Range` (206), to resume a download."""
     state = _finished_job(store, owner, job_id)
     filename, media_type = result_file(state)
     try:
         return await open_download(
-            store.job_dir(job_id) / jobfiles.RESULT, filename=filename, media_type=media_type
+            store.job_dir(job_id) / jobfiles.RESULT,
+            filename=filename,
+            media_type=media_type,
+            request_headers=request.headers,
         )
     except FileNotFoundError:  # deleted between the lookup and the open
         raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
@@ -192,14 +205,19 @@ async def get_labels(
 ) -> Response:
     """One label per input point, in input order (0 kept, 1 outlier, 2 invalid), and which
     test removed it (0 none, 1 count test, 2 residual test, 3 invalid)."""
-    _finished_job(store, owner, job_id)
+    state = _finished_job(store, owner, job_id)
     job_dir = store.job_dir(job_id)
     wants_npy = format == "npy" or (
         format is None and NPY_MEDIA_TYPE in request.headers.get("accept", "")
     )
     if wants_npy:
         name = jobfiles.REASONS if field == "reasons" else jobfiles.LABELS
-        return Response(await _read_job_file(job_dir / name, job_id), media_type=NPY_MEDIA_TYPE)
+        download = f"{download_stem(state)}.{field}.npy"
+        return Response(
+            await _read_job_file(job_dir / name, job_id),
+            media_type=NPY_MEDIA_TYPE,
+            headers={"content-disposition": content_disposition(download)},
+        )
     labels = np.load(io.BytesIO(await _read_job_file(job_dir / jobfiles.LABELS, job_id)))
     try:
         raw_reasons = await _read_job_file(job_dir / jobfiles.REASONS, job_id)

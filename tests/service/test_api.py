@@ -163,6 +163,38 @@ async def test_labels_as_npy_by_accept_and_by_query(
         arr = np.load(io.BytesIO(r.content))
         assert arr.dtype == np.uint8
         assert arr.tolist() == as_json
+        assert r.headers["content-disposition"] == 'attachment; filename="sphere.labels.npy"'
+
+
+async def test_result_serves_one_byte_range_to_resume_a_download(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    url = f"/v1/jobs/{done_job['id']}/result"
+    whole = await client.get(url)
+    body, size, etag = whole.content, len(whole.content), whole.headers["etag"]
+    assert (whole.status_code, whole.headers["accept-ranges"]) == (200, "bytes")
+    asked_for = {
+        "bytes=0-99": (0, 99),
+        "bytes=100-": (100, size - 1),
+        "bytes=-50": (size - 50, size - 1),
+        f"bytes=10-{10 * size}": (10, size - 1),
+    }
+    for asked, (first, last) in asked_for.items():
+        r = await client.get(url, headers={"Range": asked})
+        assert (r.status_code, r.content) == (206, body[first : last + 1]), asked
+        assert r.headers["content-range"] == f"bytes {first}-{last}/{size}"
+        assert int(r.headers["content-length"]) == last + 1 - first
+    for ignored in ("bytes=0-1,5-6", "bytes=9-3", "lines=1-2", "bytes=-"):
+        r = await client.get(url, headers={"Range": ignored})
+        assert (r.status_code, r.content) == (200, body), ignored
+    resumed = await client.get(url, headers={"Range": "bytes=7-", "If-Range": etag})
+    assert (resumed.status_code, resumed.content) == (206, body[7:])
+    changed = await client.get(url, headers={"Range": "bytes=7-", "If-Range": '"other"'})
+    assert (changed.status_code, changed.content) == (200, body)
+    for beyond in (f"bytes={size}-", "bytes=-0"):
+        r = await client.get(url, headers={"Range": beyond})
+        assert_problem(r, 416, "range-not-satisfiable")
+        assert r.headers["content-range"] == f"bytes */{size}"
 
 
 async def test_params_are_used(client: httpx.AsyncClient) -> None:
