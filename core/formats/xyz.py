@@ -9,7 +9,10 @@ Reading
   (CloudCompare writes ``//X,Y,Z,R,G,B``). Names are lower-cased; ``r g b`` become
   ``red green blue``.
 * Without names: ``x y z``, then ``red green blue`` for three more integer columns in 0–255
-  (the common ``x y z r g b``), else ``intensity`` for one more column, else ``field_3 ...``.
+  (the common ``x y z r g b``), else ``intensity`` for one more column, ``intensity red green
+  blue`` for four (Leica PTS), else ``field_3 ...``.
+* Leica PTS: a file whose first data line is one integer has a count line before the points
+  of each scan it holds; the counts must add up to the points read.
 * Every column is read as ``double``; colour columns as ``uchar``.
 
 Writing
@@ -40,6 +43,8 @@ from scanclean.core.formats._common import (
 from scanclean.core.plyio import PlyCloud
 
 _SPLIT = re.compile(r"[\s,;]+")
+#: A line holding one integer: a Leica PTS count line.
+_COUNT_LINE = re.compile(r"^[ \t]*(\d+)[ \t]*$", re.MULTILINE)
 _ALIASES = {"r": "red", "g": "green", "b": "blue", "//x": "x"}
 _COLOURS = ("red", "green", "blue")
 #: Separators a written file may use (the ones the reader recognises).
@@ -91,7 +96,8 @@ def read_xyz(data: bytes) -> PlyCloud:
     ------
     CloudFormatError
         Not UTF-8 text, no data line, fewer than three columns, a non-numeric value or a
-        line whose number of columns differs (with the line number).
+        line whose number of columns differs (with the line number), or PTS counts that do
+        not add up.
     """
     try:
         # utf-8-sig: spreadsheets start their CSV exports with a byte-order mark, which made
@@ -100,6 +106,12 @@ def read_xyz(data: bytes) -> PlyCloud:
     except UnicodeDecodeError as exc:
         raise _fail(f"not UTF-8 text (byte {exc.start})") from None
     first = data_line(text)
+    declared: int | None = None
+    if first is not None and len(first[1]) == 1 and first[1][0].isdigit():
+        # Leica PTS. The count lines become blank lines, so errors keep their line numbers.
+        declared = sum(int(count) for count in _COUNT_LINE.findall(text))
+        text = _COUNT_LINE.sub("", text)
+        first = data_line(text)
     if first is None:
         raise _fail("no data line (only blank or comment lines)")
     lines = text.splitlines()
@@ -126,6 +138,10 @@ def read_xyz(data: bytes) -> PlyCloud:
         raise _fail("no data line after the header")
     if table.shape[1] < 3:
         raise _fail(f"a point needs x y z; the lines have {table.shape[1]} columns")
+    if declared is not None and declared != table.shape[0]:
+        raise _fail(
+            f"the PTS count lines declare {declared} points, the file holds {table.shape[0]}"
+        )
     names = names or _default_names(table)
     if (
         len(names) != table.shape[1]
@@ -170,6 +186,8 @@ def _default_names(table: npt.NDArray[np.float64]) -> list[str]:
         return ["x", "y", "z", *_COLOURS]
     if k == 4:
         return ["x", "y", "z", "intensity"]
+    if k == 7 and all(_bytes(table[:, j]) for j in range(4, 7)):
+        return ["x", "y", "z", "intensity", *_COLOURS]
     return ["x", "y", "z", *(f"field_{j}" for j in range(3, k))]
 
 

@@ -320,6 +320,19 @@ def test_xyz_round_trips_values_exactly(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(back.vertex_property("label"), cloud.vertex_property("label"))
 
 
+def test_a_leica_pts_file_skips_its_count_lines() -> None:
+    """PTS: a count line before each scan's points, then ``x y z intensity r g b`` (was
+    refused: the count line made the first row one column wide)."""
+    scan = b"2\n1 2 3 -1200 10 20 30\n4 5 6 310 0 255 9\n1\n7 8 9 0 1 2 3\n"
+    cloud = read_cloud(scan)
+    assert cloud.vertex_property_names == ("x", "y", "z", "intensity", *("red", "green", "blue"))
+    np.testing.assert_array_equal(cloud.points(), [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+    np.testing.assert_array_equal(cloud.vertex_property("intensity"), [-1200, 310, 0])
+    assert read_cloud(b"1\n1 2 3\n").vertex_count == 1
+    with pytest.raises(CloudFormatError, match="count lines declare 3 points, the file holds 2"):
+        read_cloud(b"3\n1 2 3 0\n4 5 6 0\n")
+
+
 def test_a_ragged_xyz_file_names_the_line() -> None:
     with pytest.raises(CloudFormatError, match=r"XYZ: .*columns.* \(counting from line 2\)"):
         read_cloud(b"x y z\n1 2 3\n4 5 6 7\n")
