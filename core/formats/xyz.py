@@ -20,7 +20,8 @@ Writing
 A ``# x y z ...`` header line, then one line per point, each value in the shortest form that
 reads back exactly. Values are separated as in the file the cloud was read from (its
 ``scanclean.xyz`` record keeps the separator: a station's CSV comes back as CSV), else by one
-space. Other elements (faces) are not written.
+space. A cloud read from a PTS file is written as one: a count line instead of the header.
+Other elements (faces) are not written.
 """
 
 from __future__ import annotations
@@ -158,7 +159,10 @@ def read_xyz(data: bytes) -> PlyCloud:
             columns[name] = column.astype(np.uint8)
         else:
             columns[name] = column.copy()
-    return with_record(cloud_from_columns(columns), "xyz", {"separator": delimiter or " "})
+    record: dict[str, Any] = {"separator": delimiter or " "}
+    if declared is not None:
+        record["pts"] = True
+    return with_record(cloud_from_columns(columns), "xyz", record)
 
 
 def _last_comment(lines: list[str]) -> list[str] | None:
@@ -198,7 +202,10 @@ def write_xyz(target: IO[bytes], cloud: PlyCloud) -> None:
     if separator not in _SEPARATORS:
         separator = " "  # a hand-edited record must not corrupt the file
     columns = scalar_columns(cloud, format="xyz")
-    target.write(("# " + separator.join(columns) + "\n").encode("utf-8"))
+    if record.get("pts") is True:
+        target.write(f"{cloud.vertex_count}\n".encode())
+    else:
+        target.write(("# " + separator.join(columns) + "\n").encode("utf-8"))
     target.write(text_rows(list(columns.values()), separator).encode("ascii"))
 
 

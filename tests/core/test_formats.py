@@ -329,6 +329,10 @@ def test_a_leica_pts_file_skips_its_count_lines() -> None:
     np.testing.assert_array_equal(cloud.points(), [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
     np.testing.assert_array_equal(cloud.vertex_property("intensity"), [-1200, 310, 0])
     assert read_cloud(b"1\n1 2 3\n").vertex_count == 1
+    written = io.BytesIO()
+    write_cloud(written, cloud, format="xyz")  # as a PTS file again: a count line, no header
+    assert written.getvalue().splitlines()[:2] == [b"3", b"1.0 2.0 3.0 -1200.0 10 20 30"]
+    assert read_cloud(written.getvalue()).vertex_property_names == cloud.vertex_property_names
     with pytest.raises(CloudFormatError, match="count lines declare 3 points, the file holds 2"):
         read_cloud(b"3\n1 2 3 0\n4 5 6 0\n")
 
