@@ -275,7 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--memory-budget",
         type=_size,
         metavar="SIZE",
-        help="tile when the estimated peak exceeds SIZE (bytes, or 512M, 3G)",
+        help="tile when the estimated peak exceeds SIZE (bytes, or 512M, 3G; 0: no limit, as "
+        "the service's SCANCLEAN_WORKER_MEMORY_BYTES=0)",
     )
     den.add_argument("--dask", metavar="ADDR", help="run the tiles on a Dask scheduler (tcp://…)")
 
@@ -437,7 +438,7 @@ def _denoise_big(
 
     n = cloud.vertex_count
     tile: int | None = args.tile_points
-    if tile is None and args.memory_budget is not None:
+    if tile is None and args.memory_budget:  # 0: no limit
         try:
             tile = tile_points_for_budget(n, args.memory_budget, params)
         except ValueError as exc:  # a budget below what holding the cloud takes
@@ -478,13 +479,17 @@ def _tile_points(text: str) -> int:
 
 
 def _size(text: str) -> int:
-    """``--memory-budget``: bytes, or a number with K, M, G or T (binary multiples)."""
+    """``--memory-budget``: bytes, or a number with K, M, G or T (binary multiples); 0 for no
+    limit."""
     units = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
     scale = units.get(text[-1:].upper(), 1)
     try:
-        return int(float(text[:-1] if scale > 1 else text) * scale)
-    except ValueError:
+        size = int(float(text[:-1] if scale > 1 else text) * scale)
+    except (ValueError, OverflowError):  # OverflowError: 'inf'
         raise argparse.ArgumentTypeError(f"not a size: {text!r} (e.g. 3G)") from None
+    if size < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {text!r}")
+    return size
 
 
 def build_params(args: argparse.Namespace) -> DenoiseParams:

@@ -42,13 +42,12 @@ def test_tiled_output_matches_untiled(scan_file: Path, tmp_path: Path) -> None:
     assert tiled.vertex_property_names == untiled.vertex_property_names
 
 
+@pytest.mark.parametrize("budget", ["4G", "0"])  # 0: no limit, as in the service
 def test_a_budget_the_scan_fits_in_runs_untiled(
-    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    scan_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], budget: str
 ) -> None:
-    assert (
-        main(["denoise", str(scan_file), "-o", str(tmp_path / "c.ply"), "--memory-budget", "4G"])
-        == 0
-    )
+    out = tmp_path / "c.ply"
+    assert main(["denoise", str(scan_file), "-o", str(out), "--memory-budget", budget]) == 0
     assert "points" in capsys.readouterr().out
 
 
@@ -57,6 +56,8 @@ def test_a_budget_the_scan_fits_in_runs_untiled(
     [
         (["--memory-budget", "lots"], "not a size"),
         (["--memory-budget", "300M"], "too small"),
+        (["--memory-budget=-1G"], "must not be negative"),
+        (["--memory-budget", "inf"], "not a size"),
         (["--tile-points", "10"], "at least 1000"),
     ],
 )
