@@ -60,6 +60,19 @@ def configure_logging(level: str) -> None:
     logging.getLogger("uvicorn.access").disabled = True  # the middleware logs each request
 
 
+def adopt_loggers(*names: str) -> None:
+    """Send the loggers ``names`` of a library that set up its own handlers (``distributed``
+    writes plain text) to the JSON lines, once :func:`configure_logging` has run (else leave
+    them: a command-line run keeps the library's own)."""
+    ours = logging.getLogger("scanclean").handlers
+    if not any(isinstance(h.formatter, JsonFormatter) for h in ours):
+        return
+    for name in names:
+        logger = logging.getLogger(name)
+        logger.handlers = list(ours)
+        logger.propagate = False
+
+
 def uvicorn_log_config(level: str) -> dict[str, Any]:
     """A ``logging.config`` dict for uvicorn that uses :class:`JsonFormatter`."""
     return {

@@ -55,6 +55,7 @@ from scanclean.service.executors import (
     wait_grace,
 )
 from scanclean.service.jobfiles import JobStatus
+from scanclean.service.logs import adopt_loggers
 from scanclean.service.metrics import Metrics
 
 if TYPE_CHECKING:
@@ -197,6 +198,8 @@ def connect(address: str, timeout_s: float = 5.0) -> Client:
     """
     from distributed import Client
 
+    # distributed gave its loggers their own plain-text handlers when it was imported
+    adopt_loggers("distributed", "distributed.client")
     try:
         return Client(address, timeout=timeout_s, set_as_default=False)
     except (OSError, TimeoutError) as exc:  # distributed raises OSError("Timed out ...")
@@ -249,6 +252,7 @@ class DaskExecutor:
         self._stop = threading.Event()
         self._workers = 0
         self._threads = 0
+        self._unreachable_said = False
         self._monitor: threading.Thread | None = None
         self._outcomes: Counter | None = None
         if metrics is not None:
@@ -347,7 +351,14 @@ class DaskExecutor:
             self._client = connect(self.address, _CONNECT_TIMEOUT_S)
             self._look()
         except OSError as exc:
-            log.error("Dask scheduler %s unreachable: %s", self.address, exc)
+            # Once per outage, not at every retry (each second: the log filled with copies).
+            if not self._unreachable_said:
+                log.error("Dask scheduler %s unreachable: %s", self.address, exc)
+            self._unreachable_said = True
+            return
+        if self._unreachable_said:
+            log.info("Dask scheduler %s reachable again", self.address)
+        self._unreachable_said = False
 
     def _look(self) -> None:
         assert self._client is not None

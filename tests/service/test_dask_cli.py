@@ -5,6 +5,7 @@ the Dask worker running a job is killed (SIGKILL) mid-job, and every job must st
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -33,26 +34,27 @@ def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
 
 @pytest.fixture
 def dask_cluster(tmp_path: Path) -> Iterator[tuple[str, dict[str, subprocess.Popen[bytes]]]]:
-    """A scheduler and two one-thread workers (no nanny: a killed worker stays dead)."""
+    """A scheduler and two one-thread workers (no nanny: a killed worker stays dead): its
+    address and the processes by name (``scheduler``, ``w0``, ``w1``)."""
     address = f"tcp://127.0.0.1:{free_port()}"
     port = address.rsplit(":", 1)[1]
-    procs = [spawn([*DASK, "scheduler", "--host", "127.0.0.1", "--port", port,
-                    "--no-dashboard"], tmp_path / "scheduler.log")]  # fmt: skip
+    scheduler = spawn([*DASK, "scheduler", "--host", "127.0.0.1", "--port", port,
+                       "--no-dashboard"], tmp_path / "scheduler.log")  # fmt: skip
     workers = {
         name: spawn([*DASK, "worker", address, "--nthreads", "1", "--no-nanny", "--name", name,
                      "--no-dashboard", "--host", "127.0.0.1"], tmp_path / f"{name}.log")
         for name in ("w0", "w1")
     }  # fmt: skip
-    procs += workers.values()
+    procs = {"scheduler": scheduler, **workers}
     try:
         with distributed.Client(address, timeout=30, set_as_default=False) as client:
             client.wait_for_workers(2, timeout=60)
-        yield address, workers
+        yield address, procs
     finally:
-        for proc in procs:
+        for proc in procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        for proc in procs:
+        for proc in procs.values():
             try:
                 proc.wait(3)
             except subprocess.TimeoutExpired:
@@ -93,3 +95,30 @@ def test_jobs_survive_a_killed_dask_worker(
             assert ready["workers_alive"] == 1, ready
     finally:
         assert stop_server(server) == 0, server.log.read_text()[-3000:]
+    assert [line for line in server.log.read_text().splitlines() if line[:1] != "{"] == []
+
+
+def test_a_lost_scheduler_is_logged_once_as_json_lines(
+    tmp_path: Path, dask_cluster: tuple[str, dict[str, subprocess.Popen[bytes]]]
+) -> None:
+    """distributed's own complaint ("Failed to reconnect to scheduler") was a plain-text line
+    in the JSON-lines log, and the service's "unreachable" came once per second."""
+    address, procs = dask_cluster
+    server = start_server(tmp_path, SCANCLEAN_DASK_SCHEDULER=address)
+    try:
+        with server.client() as http:
+            procs["scheduler"].send_signal(signal.SIGKILL)
+            procs["scheduler"].wait(10)
+            deadline = time.monotonic() + 60
+            while "unreachable" not in server.log.read_text():
+                assert time.monotonic() < deadline, server.log.read_text()[-3000:]
+                time.sleep(0.2)
+            time.sleep(5)  # several more looks at the scheduler
+            assert http.get("/readyz").status_code == 503
+    finally:
+        assert stop_server(server) == 0, server.log.read_text()[-3000:]
+    lines = server.log.read_text().splitlines()
+    assert [line for line in lines if line[:1] != "{"] == []
+    records = [json.loads(line) for line in lines]
+    assert any(r["logger"].startswith("distributed") for r in records)
+    assert sum("unreachable" in r["msg"] for r in records) == 1
