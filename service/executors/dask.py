@@ -19,6 +19,8 @@ Where this back end differs from the local pool (README, "Dask")
   and its task is released as on cancel.
 * A lost Dask worker: the scheduler re-runs its tasks elsewhere (up to Dask's
   ``allowed-failures``); beyond that the job fails ``worker-crashed`` naming Dask's reason.
+* Status: a job is ``queued`` until its task starts on a worker (its first progress report),
+  not while it waits for a worker thread.
 * Progress: the job task publishes it in a Dask ``Variable`` (the workers have no path to
   ``progress.json``) and the service copies it five times a second; a tiled run moves
   with each tile.
@@ -107,6 +109,7 @@ def run_shipped_job(
     from scanclean.service.worker import JobRefusedError, process_folder
 
     report = _progress_reporter(progress_key)
+    report("starting", 0.0)  # the service shows the job running from here (it was queued)
     with tempfile.TemporaryDirectory(prefix="scanclean-") as tmp:
         folder = Path(tmp)
         (folder / jobfiles.INPUT).write_bytes(data)
@@ -430,11 +433,7 @@ class DaskExecutor:
         params = (job.job_dir / jobfiles.PARAMS).read_bytes()
         assert self._client is not None
         client = self._client
-        start = time.monotonic()
-        jobfiles.write_state(
-            job.job_dir,
-            state.model_copy(update={"status": JobStatus.RUNNING, "started_at": jobfiles.now()}),
-        )
+        start, submitted_at = time.monotonic(), jobfiles.now()
         # The upload travels inside the task (see dask_tile_map: a task survives its worker).
         key = f"scanclean-job-{job.job_id}"
         progress = _ProgressCopier(client, f"{key}-progress", job.job_dir)  # before the task
@@ -450,7 +449,10 @@ class DaskExecutor:
                     return Outcome("cancelled")
                 if time.monotonic() > deadline:
                     return Outcome("timed-out")
-                progress.poll()
+                if progress.poll() == "started":  # not while it waits for a worker thread
+                    running = {"status": JobStatus.RUNNING, "started_at": jobfiles.now()}
+                    with contextlib.suppress(FileNotFoundError):  # deleted meanwhile
+                        jobfiles.write_state(job.job_dir, state.model_copy(update=running))
                 time.sleep(min(_POLL_S, max(deadline - time.monotonic(), 0.0) + 0.01))
             if task.status not in ("finished", "error"):
                 # Dropped by the cluster, not failed by the job: its client cancels the tasks
@@ -477,6 +479,7 @@ class DaskExecutor:
         final = final.model_copy(
             update={
                 **answer.get("updates", {}),
+                "started_at": final.started_at or submitted_at,  # too quick to be seen running
                 "status": JobStatus(answer["status"]),
                 "finished_at": jobfiles.now(),
                 "error": answer["error"],
@@ -499,19 +502,25 @@ class _ProgressCopier:
         # Set before the task is submitted, so that a look never waits for it: the scheduler
         # logs every get that times out on an unset Variable as an ERROR with a traceback
         # (300 of them in one bench.dask run, while tasks waited for a worker).
-        self._seen: Any = {"stage": "starting", "fraction": 0.0}  # what the API shows anyway
+        self._waiting: Any = {"stage": "queued", "fraction": 0.0}
+        self._seen = self._waiting
         with contextlib.suppress(Exception):
             self._variable.set(self._seen)
 
-    def poll(self) -> None:
+    def poll(self) -> str | None:
+        """Copy the progress if it moved; ``"started"`` the first time the task reported
+        (it then runs on a worker; before, it waited for a worker thread)."""
         try:
             value = self._variable.get(timeout=0.05)
         except Exception:  # not set yet (TimeoutError), or the scheduler is busy
-            return
-        if value != self._seen and isinstance(value, dict):
-            self._seen = value
-            with contextlib.suppress(OSError):
-                jobfiles.atomic_write_json(self._job_dir / jobfiles.PROGRESS, value)
+            return None
+        if value == self._seen or not isinstance(value, dict):
+            return None
+        first = self._seen is self._waiting
+        self._seen = value
+        with contextlib.suppress(OSError):
+            jobfiles.atomic_write_json(self._job_dir / jobfiles.PROGRESS, value)
+        return "started" if first else None
 
     def close(self) -> None:
         with contextlib.suppress(Exception):

@@ -267,3 +267,28 @@ async def test_a_lost_cluster_is_named_to_its_running_job_and_to_new_ones(tmp_pa
             assert [p.name for p in (tmp_path / "jobs").iterdir()] == [job["id"]]
     finally:
         await asyncio.to_thread(first.close)
+
+
+async def test_a_job_waiting_for_a_worker_thread_is_queued(cluster: str, tmp_path: Path) -> None:
+    """Two worker threads, three jobs: the third shows ``queued`` until a thread takes it (it
+    showed ``running``, with progress ``starting``, while its task waited)."""
+    settings = settings_for(
+        tmp_path, dask_scheduler=cluster, max_upload_bytes=10**7, max_points=10**5
+    )
+    async with running_app(settings) as (_, client):
+        ids = [
+            (await client.post("/v1/jobs", files=upload(big_ply(60_000, seed=s)))).json()["id"]
+            for s in range(3)
+        ]
+        seen: set[tuple[str, ...]] = set()
+        while True:
+            states = [(await client.get(f"/v1/jobs/{i}")).json()["status"] for i in ids]
+            seen.add(tuple(sorted(states)))
+            if all(s in ("succeeded", "failed") for s in states):
+                break
+            await asyncio.sleep(0.05)
+        assert ("queued", "running", "running") in seen, seen
+        for job_id in ids:
+            done = (await client.get(f"/v1/jobs/{job_id}")).json()
+            assert done["status"] == "succeeded"
+            assert done["created_at"] <= done["started_at"] <= done["finished_at"]
