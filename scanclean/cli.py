@@ -70,6 +70,7 @@ from scanclean.core.formats import (
     CloudFormatError,
     MissingExtraError,
     format_of_path,
+    kept_rows_conflict,
     output_format,
     read_cloud,
     source_format,
@@ -361,6 +362,9 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
         fmt = output_format(cloud, asked, path=None if is_stdio(target) else target)
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from exc
+    conflict = kept_rows_conflict(cloud, fmt, params.output.removed)
+    if conflict is not None:  # before the work, not when writing its result
+        raise CliError(f"{source}: {conflict}", EXIT_USAGE)
 
     # 2. Denoise (``out`` carries the output encoding asked for).
     from scanclean.core.pipeline import EverythingRemovedWarning

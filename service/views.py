@@ -154,6 +154,22 @@ def _progress(store: JobStore, state: JobState) -> Progress:
     return Progress(stage=str(raw.get("stage", "starting")), fraction=fraction)
 
 
+def _problem(state: JobState) -> Problem:
+    """A job's recorded error; only its standard members if the rest does not validate (an
+    error recorded by another version must not make the job unreadable: that was a 500)."""
+    try:
+        return Problem.model_validate(state.error)
+    except ValidationError:
+        log.warning("job error does not validate; shown in part", extra={"job_id": state.id})
+        raw = state.error or {}
+        fallback = {"type": "/problems/internal-error", "title": "Internal error", "status": 500}
+        standard = {k: raw[k] for k in ("type", "title", "status", "detail") if k in raw}
+        try:
+            return Problem.model_validate(fallback | standard | {"job_id": state.id})
+        except ValidationError:
+            return Problem.model_validate(fallback | {"job_id": state.id})
+
+
 def job_links(job_id: str) -> Links:
     """Links of a job."""
     base = f"/v1/jobs/{job_id}"
@@ -193,6 +209,6 @@ def job_view(store: JobStore, state: JobState) -> Job:
         params=DenoiseParams.model_validate(raw_params or {}),
         resolved_params=resolved,
         stats=stats,
-        error=Problem.model_validate(state.error) if state.error else None,
+        error=_problem(state) if state.error else None,
         links=job_links(state.id),
     )

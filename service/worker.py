@@ -249,7 +249,13 @@ def process_folder(
 
     import numpy as np
 
-    from scanclean.core.formats import WRITABLE, output_format, read_cloud, write_cloud
+    from scanclean.core.formats import (
+        WRITABLE,
+        kept_rows_conflict,
+        output_format,
+        read_cloud,
+        write_cloud,
+    )
     from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import (
         EverythingRemovedWarning,
@@ -269,6 +275,12 @@ def process_folder(
         raise JobRefusedError(_too_many_points(cloud.vertex_count, limit, job_id))
     same = input_format if input_format in WRITABLE else None  # E57, read only: PLY
     fmt = output_format(cloud, same if params.output.format == "same" else params.output.format)
+    conflict = kept_rows_conflict(cloud, fmt, params.output.removed)
+    if conflict is not None:  # before the work, not when writing its result
+        errors = [{"field": "output.removed", "message": conflict, "type": "value_error"}]
+        raise JobRefusedError(
+            problem("invalid-params", f"invalid params: {conflict}", job_id=job_id, errors=errors)
+        )
     try:
         tile_points = tile_points_for_cloud(
             cloud.points(), params, budget_bytes,

@@ -119,3 +119,20 @@ def test_the_output_parameters_choose_format_and_noise_class_too(
     back = laspy.read(str(target))
     assert back.header.are_points_compressed
     assert set(np.unique(np.asarray(back.classification))) == {2, 18}
+
+
+def test_las_output_of_kept_nan_points_is_refused_before_the_work(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    points = make_scan("sphere", 2000, noise=0.01, outliers=0.0, rng=rng).points
+    points[::100] = np.nan
+    source = tmp_path / "holes.ply"
+    write_ply(source, PlyCloud.from_points(points))
+    out = tmp_path / "holes.las"
+    code = main(["denoise", str(source), "-o", str(out), "--keep-removed", "-q"])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE
+    assert "20 points have NaN/Inf coordinates" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    assert main(["denoise", str(source), "-o", str(out), "-q"]) == EXIT_OK  # dropped: fine

@@ -30,6 +30,8 @@ import struct
 from pathlib import Path
 from typing import BinaryIO, Literal, get_args
 
+import numpy as np
+
 from scanclean.core.formats._common import (
     CloudFormatError,
     MissingExtraError,
@@ -48,6 +50,7 @@ __all__ = [
     "detect_format",
     "format_of_media_type",
     "format_of_path",
+    "kept_rows_conflict",
     "output_format",
     "read_cloud",
     "source_format",
@@ -245,6 +248,22 @@ def output_format(
     if fmt not in WRITABLE:
         raise ValueError(f"cannot write {fmt!r}; writable formats: {', '.join(WRITABLE)}")
     return fmt
+
+
+def kept_rows_conflict(cloud: PlyCloud, fmt: Format, removed: str) -> str | None:
+    """Why ``cloud`` cannot be written as ``fmt`` with ``output.removed = removed``, known
+    before the work: LAS/LAZ hold no NaN/Inf coordinate, and ``keep`` writes the input's
+    invalid points as they are. ``None`` when it can (the writer may still refuse values
+    beyond the format's range)."""
+    if fmt not in ("las", "laz") or removed != "keep":
+        return None
+    bad = int(np.count_nonzero(~np.isfinite(cloud.points()).all(axis=1)))
+    if not bad:
+        return None
+    return (
+        f"{bad} points have NaN/Inf coordinates, which {fmt.upper()} cannot store, and "
+        "output.removed='keep' would write them; use output.removed='drop' or another format"
+    )
 
 
 def write_cloud(

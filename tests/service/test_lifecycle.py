@@ -46,6 +46,23 @@ async def test_restart_fails_running_requeues_queued_and_cleans_debris(tmp_path:
         assert list((tmp_path / "tmp").iterdir()) == []
 
 
+async def test_a_recorded_error_that_does_not_validate_still_reads(tmp_path: Path) -> None:
+    """A job error whose extra members do not validate (another version wrote it) was a 500
+    on every GET of its job; now its standard members show."""
+    job_id = plant_job(tmp_path, JobStatus.FAILED)
+    state = jobfiles.read_state(tmp_path / "jobs" / job_id)
+    assert state is not None
+    error = {"type": "/problems/invalid-params", "title": "Invalid params", "status": 422,
+             "detail": "invalid params: x", "errors": [{"field": "x"}]}  # fmt: skip
+    done = {"error": error, "finished_at": time.time()}
+    jobfiles.write_state(tmp_path / "jobs" / job_id, state.model_copy(update=done))
+    async with running_app(settings_for(tmp_path)) as (_app, client):
+        r = await client.get(f"/v1/jobs/{job_id}")
+        assert r.status_code == 200, r.text
+        assert r.json()["error"]["type"] == "/problems/invalid-params"
+        assert r.json()["error"]["detail"] == "invalid params: x"
+
+
 async def test_finished_jobs_expire_after_ttl(tmp_path: Path) -> None:
     async with running_app(settings_for(tmp_path, job_ttl_s=1.0)) as (_app, client):
         job_id = (await client.post("/v1/jobs", files=upload(make_ply()))).json()["id"]

@@ -153,6 +153,22 @@ def test_pcd_scene_in_and_out(client: httpx.Client, scene_pcd: bytes) -> None:
     assert np.all(np.isfinite(out.points()))
 
 
+def test_las_output_keeping_nan_points_is_refused_before_the_work(
+    client: httpx.Client, scene_pcd: bytes
+) -> None:
+    """LAS holds no NaN, and ``removed: keep`` writes the scene's NaN pixels: the job fails
+    ``invalid-params`` naming the conflict, before denoising (it failed ``malformed-scan``
+    after the whole run, when its result was written)."""
+    params = {"output": {"format": "las", "removed": "keep"}}
+    body = _run(client, scene_pcd, params, "mug.pcd")
+    assert body["status"] == "failed"
+    assert body["error"]["type"] == "/problems/invalid-params"
+    assert "output.removed='drop'" in body["error"]["detail"]
+    assert body["error"]["errors"][0]["field"] == "output.removed"
+    dropped = _succeeded(client, scene_pcd, {"output": {"format": "las"}}, "mug.pcd")
+    assert dropped["stats"]["output_format"] == "las"
+
+
 def test_labels_carry_the_reason_of_every_removed_point(client: httpx.Client) -> None:
     body = _succeeded(client, make_ply(400, outliers=10))
     counts = body["stats"]["counts"]
