@@ -7,7 +7,7 @@ Reading
 * Comment lines start with ``#`` or ``//``. Column names come from a header: a first line that
   is not numeric, or the last comment line before the data when it has one name per column
   (CloudCompare writes ``//X,Y,Z,R,G,B``). Names are lower-cased; ``r g b`` become
-  ``red green blue``.
+  ``red green blue``; the header's own spelling is kept for writing the file back.
 * Without names: ``x y z``, then ``red green blue`` for three more integer columns in 0–255
   (the common ``x y z r g b``), else ``intensity`` for one more column, ``intensity red green
   blue`` for four (Leica PTS), else ``field_3 ...``.
@@ -117,13 +117,14 @@ def read_xyz(data: bytes) -> PlyCloud:
         raise _fail("no data line (only blank or comment lines)")
     lines = text.splitlines()
     at, tokens = first
-    names: list[str] | None = None
+    header: list[str] | None = None
     if not all(_numeric(t) for t in tokens):
-        names, at = [_name(t) for t in tokens], at + 1
+        header, at = tokens, at + 1
     else:
         comment = _last_comment(lines[:at])
         if comment is not None and len(comment) == len(tokens):
-            names = [_name(t) for t in comment]
+            header = comment
+    names = [_name(t) for t in header] if header is not None else None
     body = "\n".join(lines[at:])
     delimiter = "," if "," in body else ";" if ";" in body else None
     with warnings.catch_warnings():
@@ -162,6 +163,10 @@ def read_xyz(data: bytes) -> PlyCloud:
     record: dict[str, Any] = {"separator": delimiter or " "}
     if declared is not None:
         record["pts"] = True
+    spelled = {n: t.strip().strip("\"'") for n, t in zip(names, header or [], strict=False)}
+    spelled = {n: t for n, t in spelled.items() if t and not _SPLIT.search(t)}  # one token
+    if any(n != t for n, t in spelled.items()):  # X,Y,Z,Intensity comes back as written
+        record["names"] = spelled
     return with_record(cloud_from_columns(columns), "xyz", record)
 
 
@@ -202,10 +207,13 @@ def write_xyz(target: IO[bytes], cloud: PlyCloud) -> None:
     if separator not in _SEPARATORS:
         separator = " "  # a hand-edited record must not corrupt the file
     columns = scalar_columns(cloud, format="xyz")
+    spelled = record.get("names")
+    spelled = spelled if isinstance(spelled, dict) else {}
+    names = [str(spelled.get(name, name)) for name in columns]
     if record.get("pts") is True:
         target.write(f"{cloud.vertex_count}\n".encode())
     else:
-        target.write(("# " + separator.join(columns) + "\n").encode("utf-8"))
+        target.write(("# " + separator.join(names) + "\n").encode("utf-8"))
     target.write(text_rows(list(columns.values()), separator).encode("ascii"))
 
 

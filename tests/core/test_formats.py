@@ -282,6 +282,11 @@ def test_csv_with_a_header_names_its_columns(bom: bytes) -> None:
     assert cloud.vertex_property_names == ("x", "y", "z", "red", "green", "blue", "intensity")
     assert cloud.vertex_property("red").dtype == np.uint8
     np.testing.assert_array_equal(cloud.points(), [[1.5, 2, 3], [-1, 0.1, 1e-3]])
+    written = io.BytesIO()
+    write_cloud(written, cloud.with_vertex_properties({"label": np.zeros(2, np.uint8)}))
+    assert written.getvalue().startswith(b"# X,Y,Z,R,G,B,Intensity,label\n")  # as it came
+    again = read_cloud(written.getvalue())
+    assert again.vertex_property_names == (*cloud.vertex_property_names, "label")
 
 
 @pytest.mark.parametrize(
