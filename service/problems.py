@@ -79,8 +79,8 @@ _TYPES = [
     ProblemType("method-not-allowed", "Method not allowed", 405,
                 "The resource exists but does not support this method; see Allow."),
     ProblemType("unknown-job", "Unknown job", 404,
-                "No job with this id is visible to the caller (never existed, expired, "
-                "deleted, or owned by another key)."),
+                "No job with this id is visible to the caller (never existed, deleted, "
+                "expired more than a TTL ago, or owned by another key)."),
     ProblemType("result-not-ready", "Result not ready", 409,
                 "The job has not finished yet; poll GET /v1/jobs/{id} until it has."),
     ProblemType("job-failed", "Job did not succeed", 409,
