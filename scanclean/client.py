@@ -18,9 +18,11 @@ What the client does for you
 * One ``Idempotency-Key`` per scan, reused by every retry of its upload, so a retry after a
   lost response returns the job that was created instead of creating a second one.
 * Polls ``GET /v1/jobs/{id}`` with a growing interval and reports the job's progress.
-* Retries a download that breaks off (and one whose length does not match).
-* A job that failed because the service restarted or its worker crashed is submitted again
-  (:attr:`RetryPolicy.resubmits` times, with a new key).
+* Retries a download that breaks off (and one whose length does not match); a result that
+  breaks off mid-body is resumed where it stopped (``Range``, checked by ``If-Range`` against
+  its ``ETag``), not fetched again from its first byte.
+* A job that failed because the service restarted, its worker crashed or its Dask cluster was
+  lost is submitted again (:attr:`RetryPolicy.resubmits` times, with a new key).
 * Every other problem document raises :class:`RemoteError`, one line naming its type.
 
 The request logic is written once, as generators that yield the requests to send and the
@@ -34,6 +36,7 @@ import io
 import json
 import os
 import random
+import re
 import time
 import urllib.parse
 import uuid
@@ -62,7 +65,9 @@ Params = Mapping[str, Any] | str | BaseModel | None
 
 FINISHED = frozenset({"succeeded", "failed", "cancelled"})
 #: Failures after which the same scan may well succeed when submitted again.
-RESUBMITTABLE = frozenset({"/problems/server-restarted", "/problems/worker-crashed"})
+RESUBMITTABLE = frozenset(
+    {"/problems/server-restarted", "/problems/worker-crashed", "/problems/cluster-unavailable"}
+)
 #: Statuses that mean "not now": retried after Retry-After or a back-off.
 _TRANSIENT = frozenset({502, 503, 504})
 #: Downloads tried before a body that keeps disagreeing with its Content-Length is an error
@@ -182,6 +187,88 @@ class _Pause:
     seconds: float
 
 
+class _BrokenBody(httpx.TransportError):
+    """A body cut off after its status line and headers: that response and the (raw) bytes of
+    its body that came. A transport error like any other, so every flow retries it."""
+
+    def __init__(self, cause: httpx.TransportError, response: httpx.Response, received: bytes):
+        super().__init__(f"{cause} (after {len(received)} bytes of the body)")
+        self.response, self.received = response, received
+
+
+def _buffered(response: httpx.Response, raw: bytes) -> httpx.Response:
+    """``response`` with its body ``raw`` read (decoded as its Content-Encoding says).
+
+    Raises
+    ------
+    _BrokenBody
+        ``raw`` is shorter or longer than the Content-Length (which counts the bytes as sent,
+        before any Content-Encoding is undone): a broken download, retried like any other.
+    """
+    declared = response.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) != len(raw):
+        cause = httpx.RemoteProtocolError(f"{len(raw)} bytes of a {declared}-byte body")
+        raise _BrokenBody(cause, response, raw[: int(declared)])
+    whole = httpx.Response(
+        response.status_code, headers=response.headers, content=raw, request=response.request
+    )
+    whole.read()
+    return whole
+
+
+@dataclass
+class _Resume:
+    """What a download has received so far, to ask only for the rest (RFC 9110 §14).
+
+    A server that offers ranges (``Accept-Ranges: bytes``, an ``ETag``, no Content-Encoding)
+    is asked for ``bytes=<received>-`` with ``If-Range: <ETag>``: a 206 continues the bytes
+    received, a 200 (the file changed, or ranges are ignored) replaces them."""
+
+    received: bytes = b""
+    etag: str | None = None
+
+    def headers(self) -> dict[str, str]:
+        if not self.received or self.etag is None:
+            return {}
+        return {"Range": f"bytes={len(self.received)}-", "If-Range": self.etag}
+
+    def absorb(self, exc: httpx.TransportError) -> None:
+        """Keep what a broken body brought, when it can be continued."""
+        if not isinstance(exc, _BrokenBody):
+            return
+        response = exc.response
+        if response.status_code == 206 and self._continues(response):
+            self.received += exc.received
+        elif response.status_code == 200 and _offers_ranges(response):
+            self.received, self.etag = exc.received, response.headers["etag"]
+        else:
+            self.received, self.etag = b"", None
+
+    def whole(self, response: httpx.Response) -> bytes | None:
+        """The whole file, given the answer to :meth:`headers`; ``None`` if it is not."""
+        if response.status_code != 206:
+            return response.content
+        match = re.fullmatch(r"bytes \d+-\d+/(\d+)", response.headers.get("content-range", ""))
+        data = self.received + response.content
+        if not self._continues(response) or match is None or int(match.group(1)) != len(data):
+            self.received, self.etag = b"", None
+            return None
+        return data
+
+    def _continues(self, response: httpx.Response) -> bool:
+        start = re.match(r"bytes (\d+)-", response.headers.get("content-range", ""))
+        same = response.headers.get("etag") == self.etag
+        return start is not None and int(start.group(1)) == len(self.received) and same
+
+
+def _offers_ranges(response: httpx.Response) -> bool:
+    return (
+        response.headers.get("accept-ranges") == "bytes"
+        and "etag" in response.headers
+        and response.headers.get("content-encoding", "identity") == "identity"
+    )
+
+
 #: What a flow yields: a request to send, or a pause.
 def service_url(text: str) -> str:
     """``text`` if it is a service's base URL: ``http://`` or ``https://``, a host, maybe a
@@ -236,11 +323,16 @@ class _Flows:
 
     # -- building blocks --------------------------------------------------------------------
 
-    def exchange(self, build: Callable[[], httpx.Request]) -> _Flow[httpx.Response]:
+    def exchange(
+        self,
+        build: Callable[[], httpx.Request],
+        on_error: Callable[[httpx.TransportError], None] | None = None,
+    ) -> _Flow[httpx.Response]:
         """Send the request ``build`` makes until the answer is not transient; return it.
 
         Connection failures and 502/503/504 are retried (``Retry-After`` honoured) while the
         time waited stays within ``policy.max_wait_s``; any other answer is returned as is.
+        ``on_error`` sees each transport error before the retry.
         """
         waited, backoff = 0.0, self.policy.backoff_s
         while True:
@@ -248,6 +340,8 @@ class _Flows:
             try:
                 response = yield request
             except httpx.TransportError as exc:
+                if on_error is not None:
+                    on_error(exc)
                 reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 delay = self.rng.uniform(0.0, backoff)  # full jitter
                 backoff = min(2 * backoff, self.policy.max_backoff_s)
@@ -278,22 +372,38 @@ class _Flows:
 
     def fetch(self, path: str, accept: str | None = None) -> _Flow[httpx.Response]:
         """GET ``path``; a success, else :class:`RemoteError`. A body shorter or longer
-        than its ``Content-Length`` counts as a broken download and is fetched again."""
+        than its ``Content-Length`` is a transport error (:func:`_buffered`): fetched again."""
         headers = self.headers() | ({"Accept": accept} if accept else {})
+        response = yield from self.exchange(
+            lambda: httpx.Request("GET", self.url(path), headers=headers)
+        )
+        if not response.is_success:
+            raise RemoteError.from_response(response)
+        return response
+
+    def download(self, path: str) -> _Flow[bytes]:
+        """GET a file (a job's result): its bytes. Like :meth:`fetch`, but a body that breaks
+        off is resumed from where it stopped where the server allows (:class:`_Resume`)."""
+        resume = _Resume()
         for _ in range(_DOWNLOAD_ATTEMPTS):
             response = yield from self.exchange(
-                lambda: httpx.Request("GET", self.url(path), headers=headers)
+                lambda: httpx.Request(
+                    "GET", self.url(path), headers=self.headers() | resume.headers()
+                ),
+                on_error=resume.absorb,
             )
+            if response.status_code == 416 and resume.received:  # had it all: ask again
+                resume.received, resume.etag = b"", None
+                continue
             if not response.is_success:
                 raise RemoteError.from_response(response)
-            declared = response.headers.get("content-length")
-            # Bytes as sent (before any Content-Encoding is undone), as Content-Length counts.
-            if declared is None or int(declared) == response.num_bytes_downloaded:
-                return response
+            data = resume.whole(response)
+            if data is not None:
+                return data
         raise RemoteError(
             "unavailable",
-            f"unavailable: GET {self.url(path)}: {_DOWNLOAD_ATTEMPTS} downloads in a row came "
-            "back with a length other than their Content-Length",
+            f"unavailable: GET {self.url(path)}: {_DOWNLOAD_ATTEMPTS} answers in a row did not "
+            "continue the bytes received",
         )
 
     # -- operations -------------------------------------------------------------------------
@@ -348,7 +458,7 @@ class _Flows:
             submitted = yield from self.submit(scan, filename, params, f"{key}-{attempt}")
             job = yield from self.wait(submitted["id"], on_job)
             if job["status"] == "succeeded":
-                result = (yield from self.fetch(f"/v1/jobs/{job['id']}/result")).content
+                result = yield from self.download(f"/v1/jobs/{job['id']}/result")
                 labels = (yield from self.labels(job["id"])) if with_labels else None
                 return Outcome(job, result, labels, attempt + 1)
             error = job.get("error") or {}
@@ -453,6 +563,21 @@ class Client(_Base):
         super().__init__(server, api_key, policy, seed)
         self._http = httpx.Client(timeout=timeout, transport=transport)
 
+    def _send(self, request: httpx.Request) -> httpx.Response:
+        """The answer to ``request``, its body read (:class:`_BrokenBody` if it breaks off)."""
+        response = self._http.send(request, stream=True)
+        if response.is_stream_consumed:  # a transport that read it already (tests, mocks)
+            return response
+        chunks: list[bytes] = []
+        try:
+            for chunk in response.iter_raw():
+                chunks.append(chunk)
+        except httpx.TransportError as exc:
+            raise _BrokenBody(exc, response, b"".join(chunks)) from exc
+        finally:
+            response.close()
+        return _buffered(response, b"".join(chunks))
+
     def _run(self, flow: _Flow[T]) -> T:
         try:
             step = next(flow)
@@ -462,7 +587,7 @@ class Client(_Base):
                     step = flow.send(None)
                     continue
                 try:
-                    response = self._http.send(step)
+                    response = self._send(step)
                 except httpx.TransportError as exc:
                     step = flow.throw(exc)
                 else:
@@ -493,7 +618,7 @@ class Client(_Base):
 
     def result(self, job_id: str) -> bytes:
         """The cleaned PLY of a succeeded job."""
-        return self._run(self._flows.fetch(f"/v1/jobs/{job_id}/result")).content
+        return self._run(self._flows.download(f"/v1/jobs/{job_id}/result"))
 
     def labels(self, job_id: str) -> npt.NDArray[np.uint8]:
         """One label per input point of a succeeded job."""
@@ -552,6 +677,21 @@ class AsyncClient(_Base):
         limits = httpx.Limits(max_connections=max_connections)
         self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=limits)
 
+    async def _send(self, request: httpx.Request) -> httpx.Response:
+        """The answer to ``request``, its body read (:class:`_BrokenBody` if it breaks off)."""
+        response = await self._http.send(request, stream=True)
+        if response.is_stream_consumed:  # a transport that read it already (tests, mocks)
+            return response
+        chunks: list[bytes] = []
+        try:
+            async for chunk in response.aiter_raw():
+                chunks.append(chunk)
+        except httpx.TransportError as exc:
+            raise _BrokenBody(exc, response, b"".join(chunks)) from exc
+        finally:
+            await response.aclose()
+        return _buffered(response, b"".join(chunks))
+
     async def _run(self, flow: _Flow[T]) -> T:
         try:
             step = next(flow)
@@ -561,7 +701,7 @@ class AsyncClient(_Base):
                     step = flow.send(None)
                     continue
                 try:
-                    response = await self._http.send(step)
+                    response = await self._send(step)
                 except httpx.TransportError as exc:
                     # httpx may report the cancellation of a request in flight (Ctrl-C) as a
                     # transport error (encode/httpx#2381): retrying it would swallow the
@@ -589,6 +729,19 @@ class AsyncClient(_Base):
     async def wait(self, job_id: str, *, on_job: OnJob | None = None) -> JobDocument:
         """See :meth:`Client.wait`."""
         return await self._run(self._flows.wait(job_id, on_job))
+
+    async def get_job(self, job_id: str) -> JobDocument:
+        """See :meth:`Client.get_job`."""
+        job: JobDocument = (await self._run(self._flows.fetch(f"/v1/jobs/{job_id}"))).json()
+        return job
+
+    async def result(self, job_id: str) -> bytes:
+        """See :meth:`Client.result`."""
+        return await self._run(self._flows.download(f"/v1/jobs/{job_id}/result"))
+
+    async def labels(self, job_id: str) -> npt.NDArray[np.uint8]:
+        """See :meth:`Client.labels`."""
+        return await self._run(self._flows.labels(job_id))
 
     async def denoise(
         self,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import importlib
 import inspect
 import io
@@ -13,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "service"))
 from _svc import LiveServer, free_port, live_server, make_ply
 
 from scanclean.cli import main
-from scanclean.client import Client, RemoteError, RetryPolicy
+from scanclean.client import AsyncClient, Client, RemoteError, RetryPolicy
 from scanclean.core.plyio import read_ply
 from scanclean.service import jobfiles
 
@@ -170,6 +171,96 @@ def test_broken_downloads_are_fetched_again(busy_server: LiveServer) -> None:
     assert outcome.labels is not None
     assert outcome.labels.shape == (460,)
     assert read_ply(outcome.result).vertex_count == int((outcome.labels == 0).sum())
+
+
+class _CutOff(httpx.SyncByteStream):
+    """A body that breaks off after ``keep`` bytes."""
+
+    def __init__(self, inner: httpx.SyncByteStream, keep: int) -> None:
+        self.inner, self.keep = inner, keep
+
+    def __iter__(self) -> Iterator[bytes]:
+        left = self.keep
+        for chunk in self.inner:
+            if len(chunk) >= left:
+                yield chunk[:left]
+                raise httpx.ReadError("connection reset mid-body (injected)")
+            left -= len(chunk)
+            yield chunk
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_a_result_cut_off_mid_body_is_resumed_where_it_stopped(busy_server: LiveServer) -> None:
+    """The second request asks only for the rest (it fetched the whole file again)."""
+    asked: list[tuple[str | None, int, int]] = []  # Range sent, status, body bytes sent
+
+    class CutsTheResultOnce(httpx.HTTPTransport):
+        def handle_request(self, request: httpx.Request) -> httpx.Response:
+            response = super().handle_request(request)
+            if request.url.path.endswith("/result"):
+                size = int(response.headers["content-length"])
+                asked.append((request.headers.get("range"), response.status_code, size))
+                if len(asked) == 1:
+                    assert isinstance(response.stream, httpx.SyncByteStream)
+                    response.stream = _CutOff(response.stream, size // 3)
+            return response
+
+    with Client(busy_server.url, KEY, policy=FAST, transport=CutsTheResultOnce()) as c:
+        outcome = c.denoise(make_ply(450, seed=12))
+        whole = c.result(outcome.job["id"])
+    size = asked[0][2]
+    assert asked[:2] == [(None, 200, size), (f"bytes={size // 3}-", 206, size - size // 3)]
+    assert outcome.result == whole
+    assert read_ply(outcome.result).vertex_count == outcome.job["stats"]["counts"]["kept"]
+
+
+def test_a_job_lost_with_its_dask_cluster_is_submitted_again() -> None:
+    jobs: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        path = request.url.path
+        if request.method == "POST":
+            jobs.append(f"job{len(jobs)}")
+            return httpx.Response(202, json={"id": jobs[-1], "status": "queued"})
+        if path.endswith("/result"):
+            return httpx.Response(200, content=b"ply")
+        if path == "/v1/jobs/job0":
+            lost = {"type": "/problems/cluster-unavailable", "detail": "lost (injected)"}
+            return httpx.Response(200, json={"id": "job0", "status": "failed", "error": lost})
+        return httpx.Response(200, json={"id": jobs[-1], "status": "succeeded"})
+
+    with Client("http://station.test", policy=FAST, transport=httpx.MockTransport(handler)) as c:
+        outcome = c.denoise(make_ply(100), labels=False)
+    assert (jobs, outcome.submissions, outcome.result) == (["job0", "job1"], 2, b"ply")
+
+
+def test_the_async_client_resumes_a_result_too() -> None:
+    """The same through AsyncClient (``scanclean submit``), on a mock service: cut after 7 of
+    20 bytes, then a 206 of the 13 left."""
+    body, etag, asked = bytes(range(20)), '"v1"', []
+
+    class CutAfterSeven(httpx.AsyncByteStream):
+        async def __aiter__(self) -> AsyncIterator[bytes]:
+            yield body[:7]
+            raise httpx.ReadError("connection reset mid-body (injected)")
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        asked.append((request.headers.get("range"), request.headers.get("if-range")))
+        headers = {"accept-ranges": "bytes", "etag": etag, "content-length": "20"}
+        if len(asked) == 1:
+            return httpx.Response(200, headers=headers, stream=CutAfterSeven())
+        rest = {**headers, "content-length": "13", "content-range": "bytes 7-19/20"}
+        return httpx.Response(206, headers=rest, content=body[7:])
+
+    async def main() -> bytes:
+        transport = httpx.MockTransport(handler)
+        async with AsyncClient("http://station.test", policy=FAST, transport=transport) as c:
+            return await c.result("some-job")
+
+    assert asyncio.run(main()) == body
+    assert asked == [(None, None), ("bytes=7-", etag)]
 
 
 # --------------------------------------------------------------------------- bad requests
@@ -514,10 +605,6 @@ def test_a_cancelled_request_is_not_retried() -> None:
     """httpx may report the cancellation of a request in flight as a transport error
     (encode/httpx#2381); the retry loop then swallowed Ctrl-C and `submit` ran its job to the
     end (seen once in a full suite run). A cancelled task must end cancelled, at once."""
-    import asyncio
-
-    from scanclean.client import AsyncClient
-
     calls = 0
 
     async def handler(request: httpx.Request) -> httpx.Response:
