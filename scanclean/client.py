@@ -70,8 +70,9 @@ RESUBMITTABLE = frozenset(
 )
 #: Statuses that mean "not now": retried after Retry-After or a back-off.
 _TRANSIENT = frozenset({502, 503, 504})
-#: Downloads tried before a body that keeps disagreeing with its Content-Length is an error
-#: (a body cut short by a dropped connection is a transport error, retried in ``exchange``).
+#: Answers tried before a download whose 206 answers do not continue its bytes is an error (a
+#: body cut short, or of another length than its Content-Length, is a transport error: retried
+#: in ``exchange``).
 _DOWNLOAD_ATTEMPTS = 5
 
 T = TypeVar("T")
