@@ -228,6 +228,10 @@ class _Resume:
     received: bytes = b""
     etag: str | None = None
 
+    def reset(self) -> None:
+        """Forget what was received: the next request asks for the whole file."""
+        self.received, self.etag = b"", None
+
     def headers(self) -> dict[str, str]:
         if not self.received or self.etag is None:
             return {}
@@ -243,7 +247,7 @@ class _Resume:
         elif response.status_code == 200 and _offers_ranges(response):
             self.received, self.etag = exc.received, response.headers["etag"]
         else:
-            self.received, self.etag = b"", None
+            self.reset()
 
     def whole(self, response: httpx.Response) -> bytes | None:
         """The whole file, given the answer to :meth:`headers`; ``None`` if it is not."""
@@ -252,7 +256,7 @@ class _Resume:
         match = re.fullmatch(r"bytes \d+-\d+/(\d+)", response.headers.get("content-range", ""))
         data = self.received + response.content
         if not self._continues(response) or match is None or int(match.group(1)) != len(data):
-            self.received, self.etag = b"", None
+            self.reset()
             return None
         return data
 
@@ -394,7 +398,7 @@ class _Flows:
                 on_error=resume.absorb,
             )
             if response.status_code == 416 and resume.received:  # had it all: ask again
-                resume.received, resume.etag = b"", None
+                resume.reset()
                 continue
             if not response.is_success:
                 raise RemoteError.from_response(response)

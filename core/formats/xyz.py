@@ -163,7 +163,8 @@ def read_xyz(data: bytes) -> PlyCloud:
     record: dict[str, Any] = {"separator": delimiter or " "}
     if declared is not None:
         record["pts"] = True
-    spelled = {n: t.strip().strip("\"'") for n, t in zip(names, header or [], strict=False)}
+    pairs = zip(names, header, strict=True) if header is not None else ()
+    spelled = {n: t.strip().strip("\"'") for n, t in pairs}
     spelled = {n: t for n, t in spelled.items() if t and not _SPLIT.search(t)}  # one token
     if any(n != t for n, t in spelled.items()):  # X,Y,Z,Intensity comes back as written
         record["names"] = spelled

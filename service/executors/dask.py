@@ -449,7 +449,7 @@ class DaskExecutor:
                     return Outcome("cancelled")
                 if time.monotonic() > deadline:
                     return Outcome("timed-out")
-                if progress.poll() == "started":  # not while it waits for a worker thread
+                if progress.poll():  # its first report: not while it waits for a worker thread
                     running = {"status": JobStatus.RUNNING, "started_at": jobfiles.now()}
                     with contextlib.suppress(FileNotFoundError):  # deleted meanwhile
                         jobfiles.write_state(job.job_dir, state.model_copy(update=running))
@@ -507,20 +507,20 @@ class _ProgressCopier:
         with contextlib.suppress(Exception):
             self._variable.set(self._seen)
 
-    def poll(self) -> str | None:
-        """Copy the progress if it moved; ``"started"`` the first time the task reported
-        (it then runs on a worker; before, it waited for a worker thread)."""
+    def poll(self) -> bool:
+        """Copy the progress if it moved; whether this was the task's first report (it then
+        runs on a worker; before, it waited for a worker thread)."""
         try:
             value = self._variable.get(timeout=0.05)
         except Exception:  # not set yet (TimeoutError), or the scheduler is busy
-            return None
+            return False
         if value == self._seen or not isinstance(value, dict):
-            return None
+            return False
         first = self._seen is self._waiting
         self._seen = value
         with contextlib.suppress(OSError):
             jobfiles.atomic_write_json(self._job_dir / jobfiles.PROGRESS, value)
-        return "started" if first else None
+        return first
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
