@@ -1,4 +1,5 @@
-"""Pure-ASGI middleware: request id, access log and request metrics; HEAD as GET.
+"""Pure-ASGI middleware: request id, access log and request metrics; HEAD as GET; one trailing
+slash ignored.
 
 Pure ASGI (not ``BaseHTTPMiddleware``) so streamed request and response bodies pass through
 untouched.
@@ -96,3 +97,28 @@ class HeadAsGet:
         finally:  # the route the router matched, for the access log and metrics outside
             if "route" in as_get:
                 scope["route"] = as_get["route"]
+
+
+class IgnoreTrailingSlash:
+    """Serve ``/v1/jobs/`` as ``/v1/jobs``: every route answers with or without one trailing
+    slash.
+
+    Starlette answered a trailing slash with a 307 to the path without it, and
+    ``curl -fsS -F scan=@scan.ply -o clean.ply http://host/v1/denoise/`` took that bodiless
+    redirect as a success (curl follows redirects only with ``-L``): exit 0 and an empty
+    ``clean.ply``, the upload sent for nothing.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] == "http" and len(path) > 1 and path.endswith("/"):
+            raw = scope.get("raw_path")
+            scope = {
+                **scope,
+                "path": path[:-1],
+                "raw_path": raw[:-1] if raw and raw.endswith(b"/") else raw,
+            }
+        await self.app(scope, receive, send)

@@ -112,6 +112,24 @@ async def test_head_answers_like_get_without_a_body(
     assert 'method="HEAD",route="/v1/jobs/{job_id}/result",status="200"' in text
 
 
+async def test_a_trailing_slash_reaches_the_same_route(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    """`/v1/jobs/` is `/v1/jobs` (it was a bodiless 307, which `curl -fsS -o` without `-L`
+    took for success: exit 0 and an empty output file)."""
+    r = await client.post("/v1/jobs/", files=upload(make_ply(), name="slash.ply"))
+    assert r.status_code == 202, r.text
+    assert (await wait_finished(client, r.json()["id"]))["status"] == "succeeded"
+    job = await client.get(f"/v1/jobs/{done_job['id']}/")
+    assert (job.status_code, job.json()["id"]) == (200, done_job["id"])
+    result = await client.get(f"/v1/jobs/{done_job['id']}/result/")
+    assert result.content == (await client.get(f"/v1/jobs/{done_job['id']}/result")).content
+    missing = await client.get("/v1/jobs/nope/")
+    assert_problem(missing, 404, "unknown-job")
+    text = (await client.get("/metrics")).text
+    assert 'route="/v1/jobs/{job_id}/result",status="200"' in text
+
+
 async def test_a_renamed_output_property_is_named_in_the_job(client: httpx.AsyncClient) -> None:
     """A requested name the scan already has is written as <name>_1; the job says so (the
     station could not learn it: only the library's Result.output_names had it)."""
