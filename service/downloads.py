@@ -38,9 +38,10 @@ def _chunks(f: BinaryIO, length: int) -> Iterator[bytes]:
         f.close()
 
 
-def byte_range(header: str | None, size: int) -> tuple[int, int] | None:
+def byte_range(header: str | None, size: int, job_id: str | None = None) -> tuple[int, int] | None:
     """The first and last byte (inclusive) that a ``Range`` header asks of a ``size``-byte
     file; ``None`` for the whole file (no header, several ranges, or one malformed).
+    ``job_id`` names the job in the problem.
 
     Raises
     ------
@@ -63,6 +64,7 @@ def byte_range(header: str | None, size: int) -> tuple[int, int] | None:
         raise ServiceError(
             "range-not-satisfiable",
             f"the range {header!r} lies outside the {size}-byte file",
+            job_id=job_id,
             headers={"Content-Range": f"bytes */{size}"},
         )
     return start, end
@@ -83,9 +85,11 @@ async def open_download(
     media_type: str = "application/octet-stream",
     headers: Mapping[str, str] | None = None,
     request_headers: Mapping[str, str] | None = None,
+    job_id: str | None = None,
 ) -> StreamingResponse:
     """A response streaming ``path`` from a file opened now: all of it (200), or the byte
-    range that ``request_headers`` ask for (206; see the module docstring).
+    range that ``request_headers`` ask for (206; see the module docstring). ``job_id``
+    names the job in a problem.
 
     Raises
     ------
@@ -101,7 +105,7 @@ async def open_download(
         etag = f'"{stat.st_mtime_ns:x}-{size:x}"'
         asked = request_headers or {}
         if_range = asked.get("if-range")
-        span = byte_range(asked.get("range"), size) if if_range in (None, etag) else None
+        span = byte_range(asked.get("range"), size, job_id) if if_range in (None, etag) else None
         start, end = span or (0, size - 1)
         if start:
             f.seek(start)

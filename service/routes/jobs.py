@@ -167,6 +167,7 @@ async def get_result(
             filename=filename,
             media_type=media_type,
             request_headers=request.headers,
+            job_id=job_id,
         )
     except FileNotFoundError:  # deleted between the lookup and the open
         raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None

@@ -211,7 +211,8 @@ async def test_result_serves_one_byte_range_to_resume_a_download(
     assert (changed.status_code, changed.content) == (200, body)
     for beyond in (f"bytes={size}-", "bytes=-0"):
         r = await client.get(url, headers={"Range": beyond})
-        assert_problem(r, 416, "range-not-satisfiable")
+        problem = assert_problem(r, 416, "range-not-satisfiable")
+        assert problem["job_id"] == done_job["id"]
         assert r.headers["content-range"] == f"bytes */{size}"
 
 
