@@ -142,6 +142,8 @@ def _private_cache_dir() -> Path | None:
 
 #: ``cache=`` of every kernel below.
 _CACHE = _kernel_cache()
+#: Floor of dimensionless sums (fuzzy-membership weights) that must not be zero.
+_TINY = 1e-300
 
 
 @njit(parallel=True, cache=_CACHE)
@@ -178,7 +180,10 @@ def fcm_sets(nb, mask, init, m, gamma, max_iter, tol, floor):  # type: ignore[no
                             w = _pow(u[i, j], m)
                             num += w * d[i, j] * d[i, j]
                             den += w
-                    rho = max(math.sqrt(num / max(den, floor)), floor)
+                    # (The weight sums are dimensionless: floored by a tiny number, not by
+                    # the distance floor, which is a length and from 1e7 units on exceeded
+                    # them, pulling every centre towards the origin.)
+                    rho = max(math.sqrt(num / max(den, _TINY)), floor)
                     for i in range(k):
                         if mask[s, i]:
                             d[i, j] = d[i, j] * _pow(d[i, j] / rho, gamma)
@@ -197,7 +202,7 @@ def fcm_sets(nb, mask, init, m, gamma, max_iter, tol, floor):  # type: ignore[no
                         sx += w * nb[s, i, 0]
                         sy += w * nb[s, i, 1]
                         sz += w * nb[s, i, 2]
-                sw = max(sw, floor)
+                sw = max(sw, _TINY)
                 nx, ny, nz = sx / sw, sy / sw, sz / sw
                 mv = math.sqrt(
                     (nx - cen[j, 0]) ** 2 + (ny - cen[j, 1]) ** 2 + (nz - cen[j, 2]) ** 2

@@ -141,11 +141,19 @@ def _transforms(rng: np.random.Generator) -> dict[str, tuple[_Transform, float]]
         "translation": (lambda p: p + shift, 1.0),
         "rotation": (lambda p: p @ rot.T, 1.0),
         "scale_x1000": (lambda p: p * 1000.0, 1000.0),
+        # Powers of two scale exactly, so only a constant with a unit inside the code can
+        # make these differ (stage 1's fuzzy c-means floored its weight sums, which have
+        # none, by a length: from 1e7 units on, its centres were pulled towards the origin).
+        "scale_x2^30": (lambda p: p * 2.0**30, 2.0**30),
+        "scale_x2^-30": (lambda p: p * 2.0**-30, 2.0**-30),
         "rigid_and_scale": (lambda p: (p @ rot.T) * 0.001 + shift, 0.001),
     }
 
 
-@pytest.mark.parametrize("name", ["translation", "rotation", "scale_x1000", "rigid_and_scale"])
+@pytest.mark.parametrize(
+    "name",
+    ["translation", "rotation", "scale_x1000", "scale_x2^30", "scale_x2^-30", "rigid_and_scale"],
+)
 def test_equivariance_under_similarity_transforms(
     base_scan: SyntheticScan, rng: np.random.Generator, name: str
 ) -> None:
