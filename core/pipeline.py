@@ -277,6 +277,7 @@ def denoise(
     # One kd-tree serves the measurement and stage 1.
     tree = build_tree(work)
     report("scale", 0.3)
+    auto_k = not isinstance(params, ResolvedParams) and params.small_scale.k is None
     if isinstance(params, ResolvedParams):
         resolved = params
     else:
@@ -305,6 +306,8 @@ def denoise(
     kept = np.flatnonzero(~outlier)
     residual = np.zeros(len(original), dtype=bool)
     work = work[kept]
+    if auto_k:
+        resolved = _fit_k(resolved, len(work))
     start = time.perf_counter()
     segments = np.zeros(len(work), dtype=np.int32)
     normals = np.zeros_like(work)
@@ -553,6 +556,23 @@ def _scatter(values: Points, rows: Indices, like: Points) -> Points:
     out = like.copy()
     out[rows] = values
     return out
+
+
+def _fit_k(resolved: ResolvedParams, n_points: int) -> ResolvedParams:
+    """``resolved`` with an automatic stage-2 k lowered to ``n_points - 1`` where stage 1 left
+    fewer points than it needs.
+
+    resolve_params caps the automatic k at the input's size, and stage 1 may delete a few
+    points after that: an 80-point cloud got k = 79, lost two points to the count test and
+    was refused ("stage 2 needs at least k + 1 = 80 points, 78 remain").
+    """
+    ss = resolved.small_scale
+    assert ss.k is not None
+    if ss.k + 1 <= n_points or n_points - 1 < 3:
+        return resolved  # enough points, or too few for any k (stage 2 says so)
+    k = n_points - 1
+    ss = ss.model_copy(update={"k": k, "residual_k": min(ss.residual_k or k, k)})
+    return resolved.model_copy(update={"small_scale": ss})
 
 
 def _stage_one(

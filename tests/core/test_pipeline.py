@@ -579,6 +579,18 @@ def test_too_few_points_for_an_explicit_k(rng: np.random.Generator) -> None:
     assert np.all(np.isfinite(r.points))
 
 
+@pytest.mark.parametrize("n", [16, 30, 49, 80])
+def test_an_automatic_k_fits_the_points_stage_one_leaves(n: int) -> None:
+    """Most of these clouds were refused ("stage 2 needs at least k + 1 = 80 points, 78
+    remain"): k was capped at the input's size before stage 1 deleted a few points."""
+    for seed in range(3):
+        points = np.random.default_rng([seed, n]).normal(size=(n, 3))
+        r = denoise(points)
+        assert r.params.small_scale.k is not None
+        assert r.params.small_scale.k + 1 <= n - r.counts["count_test"]
+        assert np.all(np.isfinite(r.points))
+
+
 def test_wrong_shape_is_a_value_error() -> None:
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         denoise(np.zeros((10, 2)))
