@@ -249,13 +249,3 @@ def sign_free_distance(a: Normals, b: Normals) -> Floats:
     dot: Floats = np.abs(np.einsum("...d,...d->...", a, b))
     distance: Floats = np.sqrt(np.maximum(2.0 - 2.0 * dot, 0.0))
     return distance
-
-
-def orient_outward(points: Points, normals: Normals) -> Normals:
-    """Flip normals to point away from the cloud's centroid (a simple consistent orientation).
-
-    Used only where normals are written out: the filters themselves are sign-free.
-    """
-    outward = points - points.mean(axis=0) if len(points) else points
-    flip = np.einsum("nd,nd->n", normals, outward) < 0
-    return np.where(flip[:, None], -normals, normals)

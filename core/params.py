@@ -266,7 +266,9 @@ class OutputParams(_Model):
     )
     normals: bool = Field(
         True,
-        description="Write the normals (consistently oriented): into the input's own normal "
+        description="Write the normals, consistently oriented (neighbours agree, each "
+        "connected part outwards: towards the scanner on a single-view scan): into the "
+        "input's own normal "
         "properties when it has them (nx…, normal_x…, NX…), else as `normal_names`.",
     )
     segments: bool = Field(True, description="Add the segment id of each kept point.")

@@ -48,8 +48,9 @@ from scipy.spatial import cKDTree
 
 from scanclean.core._types import Counts, Floats, Indices, Mask, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
+from scanclean.core.duplicates import Distinct, distinct
 from scanclean.core.errors import DegenerateInputError, ParameterError
-from scanclean.core.features import LocalFrames, crease_normals, local_frames, orient_outward
+from scanclean.core.features import LocalFrames, crease_normals, local_frames
 from scanclean.core.large_scale import (
     SPHERE_CAP,
     remove_large_scale_noise,
@@ -58,6 +59,7 @@ from scanclean.core.large_scale import (
 )
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn, self_knn
+from scanclean.core.orientation import orient_consistently
 from scanclean.core.params import (
     DenoiseParams,
     OutputParams,
@@ -119,12 +121,15 @@ class Result:
     segments : (m,) int32 ndarray
         Segment id of each kept point (0..S−1); all 0 when stage 2 is off.
     normals : (m, 3) float64 ndarray
-        Unit normals of the kept points, oriented away from the centroid.
+        Unit normals of the kept points, consistently oriented (neighbours agree; each
+        connected part outwards on the whole, :mod:`core.orientation`).
     params : ResolvedParams
         Every parameter with its absolute value.
     counts : dict[str, int]
-        ``input``, ``kept``, ``outlier``, ``invalid``, ``segments``, and the outliers split
-        by test: ``count_test`` + ``residual_test`` = ``outlier``.
+        ``input``, ``kept``, ``outlier``, ``invalid``, ``segments``, the outliers split
+        by test: ``count_test`` + ``residual_test`` = ``outlier``, and ``duplicates``: the
+        input rows that repeat another row's position (each treated as the row it repeats,
+        :mod:`core.duplicates`).
     timings_ms : dict[str, float]
         Wall time of ``scale``, ``large_scale``, ``small_scale`` and ``total`` (ms).
     output_names : dict[str, tuple[str, ...]]
@@ -143,6 +148,37 @@ class Result:
     counts: dict[str, int] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
     output_names: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+
+def restore_repeats(result: Result, rows: Distinct) -> Result:
+    """A result over the distinct rows of a cloud (:func:`core.duplicates.distinct`) as one
+    over all its rows: every row as the distinct row it repeats, in input order (and
+    ``counts["duplicates"]``)."""
+    labels, reasons = result.labels[rows.of_row], result.reasons[rows.of_row]
+    kept = np.flatnonzero(labels == Label.KEPT)
+    slot = np.empty(len(rows.rows), dtype=np.int64)
+    slot[result.source_index] = np.arange(len(result.source_index))
+    take = slot[rows.of_row[kept]]
+    counts = {
+        **result.counts,
+        "input": len(labels),
+        "kept": len(kept),
+        "outlier": int(np.count_nonzero(labels == Label.OUTLIER)),
+        "invalid": int(np.count_nonzero(labels == Label.INVALID)),
+        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
+        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
+        "duplicates": rows.repeats,
+    }
+    return replace(
+        result,
+        points=result.points[take],
+        source_index=kept.astype(np.int64),
+        labels=labels,
+        reasons=reasons,
+        segments=renumber(result.segments[take]),
+        normals=result.normals[take],
+        counts=counts,
+    )
 
 
 def _working_order(arr: Points, finite: npt.NDArray[np.bool_]) -> tuple[Indices, Points]:
@@ -172,8 +208,9 @@ def measure(points: npt.ArrayLike) -> Scale:
     DegenerateInputError
         Too few finite points, or none spread out.
     """
-    arr, finite = _validate(points)
-    _, work = _working_order(arr, finite)
+    arr, _ = _validate(points)
+    rows = distinct(arr).points
+    _, work = _working_order(rows, np.asarray(np.isfinite(rows).all(axis=1)))
     return measure_scale(work, build_tree(work))[0]
 
 
@@ -239,7 +276,9 @@ def denoise(
     Parameters
     ----------
     points : (n, 3) array_like of float
-        Coordinates in any unit; rows with NaN/Inf are labelled ``invalid``.
+        Coordinates in any unit; rows with NaN/Inf are labelled ``invalid``. Rows that
+        repeat a position are denoised as one point, and the order of the rows does not
+        change the result (:mod:`core.duplicates`).
     params : DenoiseParams, optional
         Defaults derived from the cloud's own spacing when omitted. A
         :class:`~core.params.ResolvedParams` is used as it is, scale included, without
@@ -262,6 +301,35 @@ def denoise(
     DegenerateInputError
         See the module docstring.
     """
+    arr, finite = _validate(points)
+    # Repeats of a position are one point to the denoiser (core.duplicates).
+    rows = distinct(arr)
+    n_finite, n_distinct = int(finite.sum()), len(rows.rows) - int((~finite).sum())
+    if n_distinct < MIN_POINTS:
+        raise DegenerateInputError(
+            f"the {n_finite} finite points coincide at {n_distinct} position(s); at least "
+            f"{MIN_POINTS} distinct positions are needed",
+            n_points=n_finite,
+            required=MIN_POINTS,
+        )
+    result = restore_repeats(_denoise_distinct(rows.points, params, progress), rows)
+    if not result.counts["kept"]:
+        counts = result.counts
+        warnings.warn(
+            EverythingRemovedWarning(
+                f"every one of the {len(arr)} points was removed ({counts['count_test']} by "
+                f"the count test, {counts['residual_test']} by the residual test, "
+                f"{counts['invalid']} invalid): the result is empty"
+            ),
+            stacklevel=2,
+        )
+    return result
+
+
+def _denoise_distinct(
+    points: Points, params: DenoiseParams | None, progress: Progress | None
+) -> Result:
+    """:func:`denoise` of a cloud without repeated positions, in its rows' order."""
     params = params or DenoiseParams()
     report: Progress = progress or (lambda stage, fraction: None)
     clock = time.perf_counter()
@@ -356,15 +424,17 @@ def denoise(
         kept, work, normals = kept[~far], work[~far], normals[~far]
         segments = segments[~far]
         timings["large_scale"] += _ms(start)
+    graph: NeighborIndex | None = None  # the output normals' neighbourhoods, when fitted
     if stage_two_idx is not None and len(work) > stage_two_idx.shape[1]:
         # After the residual test, which judges faces by the mode normals (with these it
         # deleted 3 % of fandisk's surface at 2 % noise instead of 0.7 %), and without the
         # points it removed. Timed as part of stage 2, whose output they are.
         start = time.perf_counter()
-        normals = _final_normals(work, normals, two.plane_graph, removed, scale.noise)
+        normals, graph = _final_normals(work, normals, two.plane_graph, removed, scale.noise)
         timings["small_scale"] += _ms(start)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
+    normals = orient_consistently(work, normals, graph)
     timings["total"] = _ms(clock)
 
     # Back to input order.
@@ -387,22 +457,13 @@ def denoise(
         "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
         "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
     }
-    if not len(kept):
-        warnings.warn(
-            EverythingRemovedWarning(
-                f"every one of the {len(arr)} points was removed ({counts['count_test']} by "
-                f"the count test, {counts['residual_test']} by the residual test, "
-                f"{counts['invalid']} invalid): the result is empty"
-            ),
-            stacklevel=2,
-        )
     return Result(
         points=work,
         source_index=kept_source,
         labels=labels,
         reasons=reasons,
         segments=segments,
-        normals=orient_outward(work, normals),
+        normals=normals,
         params=resolved,
         counts=counts,
         timings_ms=timings,
@@ -476,7 +537,7 @@ def denoise_after_stage_one(
     if len(kept) > idx.shape[1]:  # the output's normals, as denoise
         normals[kept] = _final_normals(
             work[kept], normals[kept], two.plane_graph, far, resolved.scale.noise
-        )
+        )[0]  # (oriented once for the whole cloud, when the tiles are stitched)
     back = np.argsort(source[kept], kind="stable")
     rows = source[kept][back]
     labels = np.full(len(original), Label.KEPT, dtype=np.uint8)
@@ -749,8 +810,10 @@ def _plane_statistics(
 
 def _final_normals(
     points: Points, fallback: Normals, graph: NeighborIndex, removed: Mask, noise: float
-) -> Normals:
-    """Normals of the filtered points: PCA over their k nearest, crease-aware (the output's).
+) -> tuple[Normals, NeighborIndex]:
+    """Normals of the filtered points: PCA over their k nearest, crease-aware (the output's);
+    and the neighbours they were fitted over (-1 where removed; without the point itself),
+    along which :func:`core.orientation.orient_consistently` orients them.
 
     The last pass's mode normals describe the surface before its filter moved the points, and
     near a crease they average both faces (measured on a noisy cube: 35° mean error within 2.5
@@ -798,7 +861,8 @@ def _final_normals(
         return knn(tree, points[rows], min(2 * k, len(points)))[1]
 
     normals, valid = crease_normals(points, neighbors, candidates, noise, mask=mask)
-    return np.where(valid[:, None], normals, fallback)
+    others = neighbors[:, 1:] if mask is None else np.where(mask[:, 1:], neighbors[:, 1:], -1)
+    return np.where(valid[:, None], normals, fallback), others
 
 
 def denoise_cloud(

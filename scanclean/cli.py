@@ -598,7 +598,8 @@ def denoise_summary(run: DenoiseRun) -> str:
     lines = [
         f"{PROG} denoise: {source} -> {target}",
         f"points    {c['input']:,} input   {c['kept']:,} kept ({100 * c['kept'] / n:.1f} %)   "
-        f"{c['outlier']:,} outlier   {c['invalid']:,} invalid",
+        f"{c['outlier']:,} outlier   {c['invalid']:,} invalid"
+        + (f"   {c['duplicates']:,} repeats" if c.get("duplicates") else ""),
         f"segments  {c['segments']:,}",
         f"scale     spacing {p.scale.spacing:.4g}   noise {p.scale.noise:.4g}",
     ]

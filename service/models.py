@@ -71,6 +71,11 @@ class Counts(BaseModel):
         0, description="Outliers removed by the residual test after stage 2 (reason 2)."
     )
     segments: int = Field(description="Segments found by stage 2.")
+    duplicates: int = Field(
+        0,
+        description="Input points that repeat another point's position exactly: each is "
+        "denoised as the point it repeats (same label, position, normal and segment).",
+    )
     tiles: int = Field(
         1,
         description="Spatial tiles the scan was processed in: 1 untiled; more when its "

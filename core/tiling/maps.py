@@ -19,6 +19,7 @@ from scanclean.core.defaults import offset_std_per_point
 from scanclean.core.features import local_frames
 from scanclean.core.large_scale import SPHERE_CAP
 from scanclean.core.neighbors import build_tree, knn
+from scanclean.core.orientation import propagate_orientation
 from scanclean.core.params import ResolvedParams
 from scanclean.core.pipeline import (
     Result,
@@ -83,13 +84,19 @@ class TileResult:
     kept : (q,) int64 ndarray
         Owned rows (0..m−1, ascending) that are kept.
     points, normals : (q, 3) float64 ndarray
-        Their denoised positions and (unoriented) normals.
+        Their denoised positions and normals, oriented to agree within each of the tile's
+        connected parts (:func:`core.orientation.propagate_orientation`; the stitch
+        chooses each part's sign).
     segments : (q,) int32 ndarray
         Their segment ids, local to the tile.
+    parts : (q,) int64 ndarray
+        Their connected part, local to the tile.
     link_rows : (l,) int64 ndarray
         Halo rows (0..h−1, into :attr:`Tile.halo`) near the border and kept in this tile.
     link_segments : (l,) int32 ndarray
         This tile's segment of each of them.
+    link_parts : (l,) int64 ndarray, link_normals : (l, 3) float64 ndarray
+        This tile's part and normal of each of them.
     timings_ms : dict[str, float]
         Per stage, as :attr:`core.pipeline.Result.timings_ms`.
     """
@@ -100,8 +107,11 @@ class TileResult:
     points: Points
     normals: Normals
     segments: npt.NDArray[np.int32]
+    parts: Indices
     link_rows: Indices
     link_segments: npt.NDArray[np.int32]
+    link_parts: Indices
+    link_normals: Normals
     timings_ms: dict[str, float]
 
 
@@ -223,21 +233,28 @@ def process_tile(
 
 
 def _tile_result(arr: Points, n_owned: int, result: Result, link_depth: float) -> TileResult:
-    """The owned points' share of a tile's ``result`` and its segment links."""
+    """The owned points' share of a tile's ``result`` and its segment and orientation links."""
     rows = result.source_index
     own = rows < n_owned
     low, high = arr[:n_owned].min(axis=0), arr[:n_owned].max(axis=0)
     outside = np.maximum(np.maximum(low - arr[rows], arr[rows] - high), 0.0)
     link = ~own & (np.linalg.norm(outside, axis=1) <= link_depth)
+    # The signs agree within the tile's parts; across tiles they are matched at the stitch
+    # through the links (orienting the whole cloud at once would need ~400 B a point more
+    # than the driver holds).
+    normals, parts = propagate_orientation(result.points, result.normals)
     return TileResult(
         labels=result.labels[:n_owned],
         reasons=result.reasons[:n_owned],
         kept=rows[own],
         points=result.points[own],
-        normals=result.normals[own],
+        normals=normals[own],
         segments=result.segments[own],
+        parts=parts[own],
         link_rows=rows[link] - n_owned,
         link_segments=result.segments[link],
+        link_parts=parts[link],
+        link_normals=normals[link],
         timings_ms=result.timings_ms,
     )
 

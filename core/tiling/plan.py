@@ -54,6 +54,7 @@ import numpy.typing as npt
 
 from scanclean.core._types import Floats, Indices, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
+from scanclean.core.duplicates import canonical_order
 from scanclean.core.errors import DegenerateInputError
 from scanclean.core.large_scale import SPHERE_CAP
 from scanclean.core.neighbors import build_tree, knn
@@ -176,7 +177,9 @@ def plan_tiles(
     clock = time.perf_counter()
 
     # 1. Scale and input-derived parameters, measured against the whole cloud, in kd-tree
-    # order as core.pipeline.denoise does (so the scale sample is the same points).
+    # order of the canonical order as core.pipeline.denoise does (so the scale sample is
+    # the same points).
+    finite = finite[canonical_order(arr[finite])]
     finite = finite[build_tree(arr[finite]).indices]
     work = arr[finite]
     tree = build_tree(work)

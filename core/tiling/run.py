@@ -11,8 +11,9 @@ import numpy.typing as npt
 
 from scanclean.core._types import Points
 from scanclean.core.defaults import widths_from_statistics
+from scanclean.core.duplicates import distinct
 from scanclean.core.params import DenoiseParams
-from scanclean.core.pipeline import Label, Reason, Result
+from scanclean.core.pipeline import Label, Reason, Result, restore_repeats
 from scanclean.core.tiling._common import _ms
 from scanclean.core.tiling.maps import (
     _LEAST_THRESHOLD,
@@ -67,9 +68,10 @@ def denoise_tiled(
     report: Progress = progress or (lambda stage, fraction: None)
     arr = np.asarray(points, dtype=np.float64)
     report("scale", 0.0)
-    plan = plan_tiles(arr, params, tile_points=tile_points)
+    rows = distinct(arr)  # repeats are one point, as untiled
+    plan = plan_tiles(rows.points, params, tile_points=tile_points)
     report("scale", 1.0)
-    result = run_tiles(arr, plan, map_tiles, progress=report)
+    result = restore_repeats(run_tiles(rows.points, plan, map_tiles, progress=report), rows)
     result.timings_ms["total"] = _ms(clock)
     return result
 
@@ -181,8 +183,9 @@ def run_tiles(
         nothing = TileResult(
             labels=np.zeros(0, np.uint8), reasons=np.zeros(0, np.uint8),
             kept=np.zeros(0, np.int64), points=np.zeros((0, 3)), normals=np.zeros((0, 3)),
-            segments=np.zeros(0, np.int32), link_rows=np.zeros(0, np.int64),
-            link_segments=np.zeros(0, np.int32), timings_ms={},
+            segments=np.zeros(0, np.int32), parts=np.zeros(0, np.int64),
+            link_rows=np.zeros(0, np.int64), link_segments=np.zeros(0, np.int32),
+            link_parts=np.zeros(0, np.int64), link_normals=np.zeros((0, 3)), timings_ms={},
         )  # fmt: skip
         return stitch(plan, [nothing], tiles=[empty], labels=labels, reasons=reasons,
                       params=params, timings_ms=timings)  # fmt: skip

@@ -10,8 +10,9 @@ import numpy.typing as npt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from scanclean.core.features import orient_outward
+from scanclean.core._types import Floats, Indices, Normals, Points
 from scanclean.core.mean_shift import renumber
+from scanclean.core.orientation import face_outwards, signs_along_tree
 from scanclean.core.params import ResolvedParams
 from scanclean.core.pipeline import Label, Reason, Result
 from scanclean.core.tiling._common import _ms
@@ -83,6 +84,7 @@ def stitch(
         at = np.searchsorted(kept, tile.owned[res.kept])
         points[at], normals[at] = res.points, res.normals
     segments = renumber(component[segment_of[kept]])
+    normals = _orient(plan, tiles, results, kept, points, normals)
     timings = dict(plan.timings_ms if timings_ms is None else timings_ms)
     for stage in ("large_scale", "small_scale"):
         summed = sum(r.timings_ms.get(stage, 0.0) for r in results)
@@ -104,11 +106,62 @@ def stitch(
         labels=labels,
         reasons=reasons,
         segments=segments,
-        normals=orient_outward(points, normals),
+        normals=normals,
         params=plan.params if params is None else params,
         counts=counts,
         timings_ms=timings,
     )
+
+
+def _orient(
+    plan: TilePlan,
+    tiles: Sequence[Tile],
+    results: Sequence[TileResult],
+    kept: Indices,
+    points: Points,
+    normals: Normals,
+) -> Normals:
+    """The tiles' normals with one sign per (tile, connected part), as untiled.
+
+    Each tile's parts agree within themselves (``core.tiling.maps._tile_result``); a halo
+    point's normal in one tile against the same point's in its owner is a vote on the two
+    parts' relative sign. The signs travel along the maximum-vote spanning tree of the
+    parts (:func:`core.orientation.signs_along_tree`), and each connected group of parts
+    then faces outwards on the whole (:func:`core.orientation.face_outwards`).
+    """
+    offsets = np.cumsum([0, *(int(r.parts.max(initial=-1)) + 1 for r in results)])
+    n_nodes = int(offsets[-1])
+    node_of = np.full(plan.n_points, -1, dtype=np.int64)  # (tile, part) node of each kept row
+    for tile, res, offset in zip(tiles, results, offsets, strict=False):
+        node_of[tile.owned[res.kept]] = res.parts + offset
+    here, there, vote = [], [], []
+    for tile, res, offset in zip(tiles, results, offsets, strict=False):
+        rows = tile.halo[res.link_rows]
+        owner = node_of[rows]
+        ok = owner >= 0  # kept by its owner too
+        at = np.searchsorted(kept, rows[ok])
+        agree = np.einsum("nd,nd->n", res.link_normals[ok], normals[at])
+        here.append(res.link_parts[ok] + offset)
+        there.append(owner[ok])
+        vote.append(np.where(agree < 0, -1.0, 1.0))
+    a, b, v = np.concatenate(here), np.concatenate(there), np.concatenate(vote)
+    # Both directions summed: the net vote of every pair of parts that share points.
+    votes = coo_matrix(
+        (np.concatenate([v, v]), (np.concatenate([a, b]), np.concatenate([b, a]))),
+        shape=(n_nodes, n_nodes),
+    ).tocsr()
+    votes.sum_duplicates()
+    votes.data[votes.indices == np.repeat(np.arange(n_nodes), np.diff(votes.indptr))] = 0.0
+    votes.eliminate_zeros()  # self-pairs, and pairs whose votes cancel, say nothing
+    weights = votes.copy()
+    weights.data = 1.0 / (1.0 + np.abs(weights.data))  # the most shared points first
+
+    def relation(child: Indices, parent: Indices) -> Floats:
+        return np.where(np.asarray(votes[child, parent]).ravel() < 0, -1.0, 1.0)
+
+    sign, group = signs_along_tree(weights, relation)
+    node = node_of[kept]
+    return face_outwards(points, normals * sign[node][:, None], group[node])
 
 
 __all__ = ["stitch"]

@@ -12,7 +12,6 @@ from scanclean.core.features import (
     crease_normals,
     local_frames,
     neighborhood_pca,
-    orient_outward,
     own_side,
     sign_free_distance,
 )
@@ -152,14 +151,6 @@ def test_neighborhood_pca_of_an_empty_or_single_point_row() -> None:
     np.testing.assert_array_equal(evecs[0], np.eye(3))
     np.testing.assert_allclose(mean[1], points[1])
     np.testing.assert_allclose(evals[1], 0.0, atol=1e-300)
-
-
-def test_orient_outward_points_normals_away_from_the_centroid(rng: np.random.Generator) -> None:
-    g = rng.normal(size=(500, 3))
-    points = g / np.linalg.norm(g, axis=1, keepdims=True)
-    signs = rng.choice([-1.0, 1.0], size=(500, 1))
-    oriented = orient_outward(points, points * signs)
-    np.testing.assert_allclose(oriented, points)
 
 
 _unit = (

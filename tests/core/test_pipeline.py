@@ -106,6 +106,7 @@ def test_result_is_complete_and_consistent(rng: np.random.Generator) -> None:
         "segments": int(r.segments.max()) + 1,
         "count_test": int(np.sum(r.reasons == Reason.COUNT_TEST)),
         "residual_test": int(np.sum(r.reasons == Reason.RESIDUAL_TEST)),
+        "duplicates": 0,
     }
     assert set(np.unique(r.segments).tolist()) == set(range(r.counts["segments"]))
     assert np.all(np.isfinite(r.points))
@@ -606,17 +607,47 @@ def test_collinear_points_stay_on_their_line(rng: np.random.Generator) -> None:
     assert np.max(np.linalg.norm(off_line, axis=1)) < 1e-9
 
 
-def test_duplicated_points_are_handled(rng: np.random.Generator) -> None:
-    scan = make_scan("sphere", 2000, noise=0.005, rng=rng)
-    points = np.vstack([scan.points, scan.points])
-    r = denoise(points)
-    assert np.all(np.isfinite(r.points))
-    # Both copies of a point are treated alike ...
-    labels = r.labels.reshape(2, -1)
-    np.testing.assert_array_equal(labels[0], labels[1])
-    # ... and duplication does not cost surface points (budget as for a clean shape).
-    lost = len(points) - r.counts["kept"]
-    assert lost <= MAX_SURFACE_LOSS * len(points), f"{lost} of {len(points)} points deleted"
+@pytest.mark.parametrize("repeats", [2, 8])
+def test_repeated_points_are_denoised_as_one(rng: np.random.Generator, repeats: int) -> None:
+    """Every repeat gets its position's label, output position, normal and segment, exactly
+    as without the repeats. Repeats used to count as neighbours at distance 0: doubling a
+    raw bunny scan lowered σ̂ by 32 % and changed 0.74 % of its labels, and eight copies of
+    every point gave σ̂ = 0."""
+    points = make_scan("sphere", 2000, noise=0.005, outliers=0.02, rng=rng).points
+    once = denoise(points)
+    # Each row repeated, the copies spread through the cloud (not next to each other).
+    order = rng.permutation(repeats * len(points))
+    many = np.tile(points, (repeats, 1))[order]
+    r = denoise(many)
+    original_row = np.tile(np.arange(len(points)), repeats)[order]
+    np.testing.assert_array_equal(r.labels, once.labels[original_row])
+    assert r.params.scale.noise == once.params.scale.noise
+    assert r.counts["duplicates"] == (repeats - 1) * len(points)
+    assert r.counts["kept"] == repeats * once.counts["kept"]
+    at = np.full(len(points), -1)
+    at[once.source_index] = np.arange(len(once.source_index))
+    same = at[original_row[r.source_index]]
+    np.testing.assert_array_equal(r.points, once.points[same])
+    np.testing.assert_array_equal(r.normals, once.normals[same])
+    assert _same_partition(r.segments, once.segments[same])
+
+
+def test_the_order_of_a_big_clouds_rows_does_not_change_the_result(
+    rng: np.random.Generator,
+) -> None:
+    """Above 20,000 points the noise level is measured on a sample taken in kd-tree order,
+    and a kd-tree of the same points in another row order is another tree: σ̂ moved by
+    0.3-0.6 % and labels flipped when the rows were shuffled."""
+    points = make_scan("torus", 24_000, noise=0.005, outliers=0.02, rng=rng).points
+    perm = rng.permutation(len(points))
+    a, b = denoise(points), denoise(points[perm])
+    assert b.params.scale == a.params.scale
+    np.testing.assert_array_equal(b.labels, a.labels[perm])
+    pos_a = np.full((len(perm), 3), np.nan)
+    pos_a[a.source_index] = a.points
+    pos_b = np.full((len(perm), 3), np.nan)
+    pos_b[b.source_index] = b.points
+    np.testing.assert_array_equal(pos_b, pos_a[perm])
 
 
 @pytest.mark.parametrize(

@@ -46,6 +46,11 @@ def test_tiled_run_agrees_with_untiled(rng: np.random.Generator) -> None:
     for name in widths:
         assert getattr(mine, name) == pytest.approx(getattr(theirs, name), rel=1e-3), name
     assert tiled.counts["kept"] + tiled.counts["outlier"] == len(scan.points)
+    # The normals are oriented as untiled: one sign per tile part, matched across the
+    # borders through the halo links, then the whole torus outwards.
+    _, here, there = np.intersect1d(tiled.source_index, untiled.source_index, return_indices=True)
+    agree = np.einsum("nd,nd->n", tiled.normals[here], untiled.normals[there])
+    assert np.mean(agree > 0) >= 0.999, np.mean(agree > 0)
 
 
 def test_plan_partitions_the_finite_rows_and_halos_cover_the_margin(
@@ -125,7 +130,10 @@ def test_stitch_links_segments_seen_only_in_a_halo() -> None:
             labels=np.zeros(2, np.uint8), reasons=np.zeros(2, np.uint8), kept=np.arange(2),
             points=np.zeros((2, 3)),
             normals=np.tile([0.0, 0.0, 1.0], (2, 1)), segments=np.array(segments, np.int32),
+            parts=np.zeros(2, np.int64),
             link_rows=np.array(link_rows, np.int64), link_segments=np.array(links, np.int32),
+            link_parts=np.zeros(len(links), np.int64),
+            link_normals=np.tile([0.0, 0.0, 1.0], (len(links), 1)),
             timings_ms={},
         )  # fmt: skip
 

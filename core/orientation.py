@@ -1,0 +1,137 @@
+"""A consistent orientation of output normals (Hoppe et al. 1992).
+
+The filters are sign-free: PCA gives each normal up to its sign. Pointing every normal away
+from the centroid is right on a convex closed surface and wrong wherever the surface faces
+its own centroid: 28.5 % of the bundled torus's output normals pointed into the solid (92 %
+on the inner rim), and 17.5 % of a raw single-view bunny scan's pointed away from the
+scanner. Instead the sign is propagated along the minimum spanning tree of the k-nearest-
+neighbour graph weighted by 1 − |n_i · n_j| (Hoppe, DeRose, Duchamp, McDonald & Stuetzle,
+"Surface reconstruction from unorganized points", SIGGRAPH 1992, §3.3; CGAL's
+``mst_orient_normals``), so that neighbours agree across smooth parts, and each connected
+part of the graph then takes the sign for which most of its normals point away from its
+centroid: outwards on a closed surface, towards the scanner on a single-view scan (the
+surface seen bulges towards it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+
+from scanclean.core._types import Floats, Indices, Normals, Points
+from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn
+
+#: Neighbours per point in the graph the sign travels along (CGAL's default is 18; 8 keeps
+#: the tree's memory at ~130 B a point and links every point of a scan's raster).
+GRAPH_K = 8
+#: Added to every edge weight: scipy's graphs read a weight of 0 as no edge.
+_EPSILON = 1e-9
+
+
+def orient_consistently(
+    points: Points, normals: Normals, neighbors: NeighborIndex | None = None
+) -> Normals:
+    """Flip normals so that neighbours agree, each connected part outwards on the whole.
+
+    Parameters
+    ----------
+    points : (m, 3) float64 ndarray
+    normals : (m, 3) float64 ndarray
+        Unit normals of unknown sign.
+    neighbors : (m, j) int32 ndarray, optional
+        Each point's nearest others, nearest first (no column for the point itself; -1
+        where a neighbour is gone): a graph the caller already has. Default: the
+        :data:`GRAPH_K` nearest.
+
+    Returns
+    -------
+    (m, 3) float64 ndarray
+        The same normals, some of them negated.
+    """
+    oriented, part = propagate_orientation(points, normals, neighbors)
+    return face_outwards(points, oriented, part)
+
+
+def propagate_orientation(
+    points: Points, normals: Normals, neighbors: NeighborIndex | None = None
+) -> tuple[Normals, Indices]:
+    """Normals flipped to agree with their neighbours along the tree, and each point's
+    connected part; a part's overall sign is still arbitrary (see :func:`face_outwards`).
+
+    Parameters and ``normals`` returned as :func:`orient_consistently`; ``part`` (m,) int64.
+    """
+    m = len(points)
+    if m < 2:
+        return normals.copy(), np.zeros(m, dtype=np.int64)
+    if neighbors is None:
+        _, idx = knn(build_tree(points), points, min(GRAPH_K + 1, m))
+        neighbors = idx[:, 1:]
+    cols = np.ascontiguousarray(neighbors[:, :GRAPH_K], dtype=np.int32)
+    weight = np.zeros(cols.shape)
+    for block in chunks(m):  # the (rows, k, 3) gather of neighbour normals, a block at a time
+        agree = np.einsum("nd,nkd->nk", normals[block], normals[cols[block]])
+        weight[block] = 1.0 - np.abs(agree) + _EPSILON
+    present = cols >= 0
+    # CSR directly: row i's edges are its present neighbours, in order.
+    indptr = np.concatenate([[0], np.cumsum(present.sum(axis=1))])
+    graph = csr_matrix((weight[present], cols[present], indptr), shape=(m, m))
+    del weight, cols, present
+
+    def relation(child: Indices, parent: Indices) -> Floats:
+        agree = np.einsum("nd,nd->n", normals[child], normals[parent])
+        return np.where(agree < 0, -1.0, 1.0)
+
+    sign, part = signs_along_tree(graph, relation)
+    return normals * sign[:, None], part
+
+
+def signs_along_tree(
+    graph: csr_matrix, relation: Callable[[Indices, Indices], Floats]
+) -> tuple[Floats, Indices]:
+    """±1 per node of ``graph`` (n × n, positive weights), relative to its connected part's
+    root along the graph's minimum spanning tree, and each node's part.
+
+    ``relation(child, parent)`` gives the sign between tree neighbours (arrays of node ids).
+    """
+    n = graph.shape[0]
+    tree = minimum_spanning_tree(graph).tocoo()
+    n_parts, part = connected_components(tree, directed=False)
+    # One breadth-first search from an extra node n linked to a root of every connected
+    # part gives every node its parent in the tree (the roots' parent is n).
+    roots = np.full(n_parts, -1)
+    roots[part[::-1]] = np.arange(n)[::-1]  # the first node of each part
+    links = coo_matrix(
+        (
+            np.concatenate([tree.data, np.ones(n_parts)]),
+            (np.concatenate([tree.row, np.full(n_parts, n)]), np.concatenate([tree.col, roots])),
+        ),
+        shape=(n + 1, n + 1),
+    ).tocsr()
+    _, predecessors = breadth_first_order(links, n, directed=False)
+    parent = predecessors.astype(np.int64)
+    parent[n] = n
+    sign = np.ones(n + 1)
+    child = np.flatnonzero(parent[:n] != n)
+    if len(child):
+        sign[child] = relation(child, parent[child])
+    # Pointer jumping turns each node's relation to its parent into its relation to its
+    # part's root in log2(depth) vectorised steps.
+    up = parent
+    while np.any(up != up[up]):
+        sign, up = sign * sign[up], up[up]
+    return sign[:n], part.astype(np.int64)
+
+
+def face_outwards(points: Points, normals: Normals, part: Indices) -> Normals:
+    """``normals`` with each part's sign chosen so that most of its normals point away from
+    the part's centroid (``part``: (m,) ids 0..P-1)."""
+    n_parts = int(part.max(initial=-1)) + 1
+    centre = np.zeros((n_parts, 3))
+    np.add.at(centre, part, points)
+    centre /= np.maximum(np.bincount(part, minlength=n_parts), 1)[:, None]
+    outward = np.sign(np.einsum("nd,nd->n", normals, points - centre[part]))
+    vote = np.bincount(part, weights=outward, minlength=n_parts)
+    return np.asarray(np.where((vote < 0)[part, None], -normals, normals))
