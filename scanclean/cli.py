@@ -70,6 +70,7 @@ from scanclean.core.formats import (
     CloudFormatError,
     MissingExtraError,
     format_of_path,
+    is_pts_path,
     kept_rows_conflict,
     output_format,
     read_cloud,
@@ -390,7 +391,9 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     clock = time.perf_counter()
     try:
         buffer = io.BytesIO()
-        write_cloud(buffer, out, format=fmt, noise_class=noise_class)
+        # Written into a buffer first, so the path's .pts must be passed on.
+        pts = not is_stdio(target) and is_pts_path(target)
+        write_cloud(buffer, out, format=fmt, noise_class=noise_class, pts=pts)
         write_output(target, buffer.getvalue())
     except (CloudFormatError, MissingExtraError) as exc:
         raise CliError(f"cannot write {target}: {exc}", EXIT_DATA) from exc

@@ -136,3 +136,27 @@ def test_las_output_of_kept_nan_points_is_refused_before_the_work(
     assert len(err.strip().splitlines()) == 1
     assert not out.exists()
     assert main(["denoise", str(source), "-o", str(out), "-q"]) == EXIT_OK  # dropped: fine
+
+
+def test_a_pts_scan_denoised_keeps_its_column_names(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``denoise in.pts -o out.pts`` wrote every added column after the count line, and the
+    result read back as ``field_3 …``: a ``.pts`` output is PTS's own columns, any other text
+    output names every column, and denoising either again finds its colours and normals."""
+    points = make_scan("sphere", 2000, noise=0.01, outliers=0.02, rng=rng).points
+    rows = [f"{x:.6f} {y:.6f} {z:.6f} {i % 2000 - 1000} {i % 256} 7 {255 - i % 256}"
+            for i, (x, y, z) in enumerate(points)]  # fmt: skip
+    source = tmp_path / "scan.pts"
+    source.write_text(f"{len(rows)}\n" + "\n".join(rows) + "\n")
+    own = ("x", "y", "z", "intensity", "red", "green", "blue")
+    pts, xyz = tmp_path / "clean.pts", tmp_path / "clean.xyz"
+    assert main(["denoise", str(source), "-o", str(pts), "-q"]) == EXIT_OK, capsys.readouterr()
+    assert read_cloud(pts).vertex_property_names == own
+    assert main(["denoise", str(source), "-o", str(xyz), "-q"]) == EXIT_OK, capsys.readouterr()
+    names = read_cloud(xyz).vertex_property_names
+    assert names[:7] == own
+    assert {"nx", "ny", "nz"} <= set(names)
+    again = tmp_path / "again.xyz"
+    assert main(["denoise", str(xyz), "-o", str(again), "-q"]) == EXIT_OK, capsys.readouterr()
+    assert "nx_1" not in read_cloud(again).vertex_property_names  # its normals were found

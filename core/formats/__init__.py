@@ -50,6 +50,7 @@ __all__ = [
     "detect_format",
     "format_of_media_type",
     "format_of_path",
+    "is_pts_path",
     "kept_rows_conflict",
     "output_format",
     "read_cloud",
@@ -165,6 +166,11 @@ def format_of_path(path: str | os.PathLike[str]) -> Format | None:
     return EXTENSIONS.get(Path(path).suffix.lower())
 
 
+def is_pts_path(path: str | os.PathLike[str]) -> bool:
+    """Whether an output path asks for Leica PTS (``.pts``), XYZ text's header-less variant."""
+    return Path(path).suffix.lower() == ".pts"
+
+
 def source_format(cloud: PlyCloud) -> Format:
     """The format ``cloud`` was read from (from its format record; ``"ply"`` if none)."""
     las = get_record(cloud, "las")
@@ -273,6 +279,7 @@ def write_cloud(
     format: Format | None = None,
     noise_class: int = 7,
     pcd_data: str | None = None,
+    pts: bool | None = None,
 ) -> Format:
     """Write ``cloud`` in ``format``; returns the format written.
 
@@ -289,6 +296,10 @@ def write_cloud(
         18 high noise needs point format 6+).
     pcd_data : {"ascii", "binary", "binary_compressed"}, optional
         PCD: the data encoding (default: the source's, else binary).
+    pts : bool, optional
+        XYZ: write Leica PTS (a count line, then only ``x y z``, ``intensity`` and ``red green
+        blue``: the columns PTS can name). Default: when the target path ends in ``.pts``;
+        a caller writing into a buffer for a ``.pts`` file says so.
 
     Raises
     ------
@@ -314,7 +325,9 @@ def write_cloud(
     else:
         from scanclean.core.formats.xyz import write_xyz
 
-        write_xyz(buffer, cloud)
+        if pts is None:
+            pts = path is not None and is_pts_path(path)
+        write_xyz(buffer, cloud, pts=pts)
     if isinstance(target, str | os.PathLike):
         Path(target).write_bytes(buffer.getvalue())
     else:

@@ -17,11 +17,15 @@ Reading
 
 Writing
 -------
-A ``# x y z ...`` header line, then one line per point, each value in the shortest form that
-reads back exactly. Values are separated as in the file the cloud was read from (its
-``scanclean.xyz`` record keeps the separator: a station's CSV comes back as CSV), else by one
-space. A cloud read from a PTS file is written as one: a count line instead of the header.
-Other elements (faces) are not written.
+A ``# x y z ...`` header line naming every column, then one line per point, each value in the
+shortest form that reads back exactly. Values are separated as in the file the cloud was read
+from (its ``scanclean.xyz`` record keeps the separator: a station's CSV comes back as CSV), else
+by one space. Other elements (faces) are not written.
+
+Leica PTS output (``pts=True``; :func:`core.formats.write_cloud` asks for it for a ``.pts``
+path) is a count line, then ``x y z``, ``intensity`` and ``r g b`` where the cloud has them,
+and no other column: PTS has no header, so only the layouts a reader recognises by their
+width name their columns (see *Reading*); any other column would come back as ``field_k``.
 """
 
 from __future__ import annotations
@@ -161,8 +165,6 @@ def read_xyz(data: bytes) -> PlyCloud:
         else:
             columns[name] = column.copy()
     record: dict[str, Any] = {"separator": delimiter or " "}
-    if declared is not None:
-        record["pts"] = True
     pairs = zip(names, header, strict=True) if header is not None else ()
     spelled = {n: t.strip().strip("\"'") for n, t in pairs}
     spelled = {n: t for n, t in spelled.items() if t and not _SPLIT.search(t)}  # one token
@@ -201,8 +203,27 @@ def _default_names(table: npt.NDArray[np.float64]) -> list[str]:
     return ["x", "y", "z", *(f"field_{j}" for j in range(3, k))]
 
 
-def write_xyz(target: IO[bytes], cloud: PlyCloud) -> None:
-    """Write ``cloud`` as text with a ``# names`` header line, separated as it was read."""
+def write_xyz(target: IO[bytes], cloud: PlyCloud, *, pts: bool = False) -> None:
+    """Write ``cloud`` as text with a ``# names`` header line, separated as it was read.
+
+    Parameters
+    ----------
+    target : binary file object
+    cloud : PlyCloud
+    pts : bool
+        Leica PTS instead: a count line, then only ``x y z``, ``intensity`` and ``red green
+        blue`` (those the cloud has), separated by one space.
+
+    Raises
+    ------
+    CloudFormatError
+        A vertex list property; for PTS, colours that are not 8- or 16-bit integers.
+    """
+    if pts:
+        columns = _pts_columns(cloud)
+        target.write(f"{cloud.vertex_count}\n".encode())
+        target.write(text_rows(list(columns.values())).encode("ascii"))
+        return
     record = get_record(cloud, "xyz") or {}
     separator = record.get("separator", " ")
     if separator not in _SEPARATORS:
@@ -211,11 +232,30 @@ def write_xyz(target: IO[bytes], cloud: PlyCloud) -> None:
     spelled = record.get("names")
     spelled = spelled if isinstance(spelled, dict) else {}
     names = [str(spelled.get(name, name)) for name in columns]
-    if record.get("pts") is True:
-        target.write(f"{cloud.vertex_count}\n".encode())
-    else:
-        target.write(("# " + separator.join(names) + "\n").encode("utf-8"))
+    target.write(("# " + separator.join(names) + "\n").encode("utf-8"))
     target.write(text_rows(list(columns.values()), separator).encode("ascii"))
+
+
+def _pts_columns(cloud: PlyCloud) -> dict[str, npt.NDArray[Any]]:
+    """The columns a PTS file holds: ``x y z``, then ``intensity`` and ``red green blue`` when
+    the cloud has them, colours as 0-255 (PTS colours are bytes; 16-bit ones, as LAS has, are
+    scaled down), so that the reader's guess by width names them again."""
+    names = set(cloud.vertex_property_names)
+    columns = {axis: cloud.vertex_property(axis) for axis in ("x", "y", "z")}
+    if "intensity" in names:
+        columns["intensity"] = cloud.vertex_property("intensity")
+    if set(_COLOURS) <= names:
+        for name in _COLOURS:
+            values = cloud.vertex_property(name)
+            if values.dtype == np.uint16:
+                values = np.round(values / 257.0).astype(np.uint8)
+            elif not _bytes(values.astype(np.float64)):
+                raise _fail(
+                    f"PTS colours are integers 0-255; {name!r} holds {values.dtype} values "
+                    "beyond them"
+                )
+            columns[name] = values.astype(np.uint8)
+    return columns
 
 
 def text_rows(values: list[npt.NDArray[Any]], separator: str = " ") -> str:

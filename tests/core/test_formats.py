@@ -335,11 +335,60 @@ def test_a_leica_pts_file_skips_its_count_lines() -> None:
     np.testing.assert_array_equal(cloud.vertex_property("intensity"), [-1200, 310, 0])
     assert read_cloud(b"1\n1 2 3\n").vertex_count == 1
     written = io.BytesIO()
-    write_cloud(written, cloud, format="xyz")  # as a PTS file again: a count line, no header
+    write_cloud(written, cloud, format="xyz", pts=True)  # a count line, no header
     assert written.getvalue().splitlines()[:2] == [b"3", b"1.0 2.0 3.0 -1200.0 10 20 30"]
     assert read_cloud(written.getvalue()).vertex_property_names == cloud.vertex_property_names
     with pytest.raises(CloudFormatError, match="count lines declare 3 points, the file holds 2"):
         read_cloud(b"3\n1 2 3 0\n4 5 6 0\n")
+
+
+#: A PTS scan as the pipeline leaves it: its own columns, then the added ones PTS cannot name.
+_PTS = b"2\n1 2 3 -1200 10 20 30\n4 5 6 310 0 255 9\n"
+_ADDED = {
+    "label": np.array([0, 1], np.uint8),
+    "reason": np.array([0, 2], np.uint8),
+    "nx": np.array([0.0, 0.6]),
+}
+
+
+def test_a_pts_output_holds_only_the_columns_pts_names(tmp_path: Path) -> None:
+    """A ``.pts`` output held every column after a count line (label, normals ...), and read
+    back as ``field_3 ... field_k``: now only ``x y z intensity r g b``, which read back named."""
+    cloud = read_cloud(_PTS).with_vertex_properties(_ADDED)
+    assert write_cloud(tmp_path / "out.pts", cloud) == "xyz"
+    assert (tmp_path / "out.pts").read_bytes().splitlines() == [
+        b"2", b"1.0 2.0 3.0 -1200.0 10 20 30", b"4.0 5.0 6.0 310.0 0 255 9"
+    ]  # fmt: skip
+    _assert_same_properties(read_cloud(tmp_path / "out.pts"), read_cloud(_PTS))
+    # Without intensity or colours: just x y z; LAS's 16-bit colours come back as bytes.
+    plain = PlyCloud.from_points(np.eye(3))
+    write_cloud(tmp_path / "plain.PTS", plain.with_vertex_properties({"nx": np.ones(3)}))
+    assert read_cloud(tmp_path / "plain.PTS").vertex_property_names == ("x", "y", "z")
+    wide = {c: np.array([0, 257 * 200, 65535], np.uint16) for c in ("red", "green", "blue")}
+    write_cloud(tmp_path / "las.pts", plain.with_vertex_properties(wide))
+    np.testing.assert_array_equal(read_cloud(tmp_path / "las.pts").vertex_property("red"),
+                                  [0, 200, 255])  # fmt: skip
+
+
+@pytest.mark.parametrize("suffix", [".xyz", ".csv", ".txt"])
+def test_text_output_of_a_pts_source_names_every_column(tmp_path: Path, suffix: str) -> None:
+    """An XYZ output of a PTS source was a PTS file (a count line, no names): now it has the
+    ``# names`` header of any XYZ output, and reads back exactly, every name kept."""
+    cloud = read_cloud(_PTS).with_vertex_properties(_ADDED)
+    target = tmp_path / f"out{suffix}"
+    write_cloud(target, cloud)
+    assert target.read_bytes().startswith(b"# x y z intensity red green blue label reason nx\n")
+    _assert_same_properties(read_cloud(target), _as_text_reads(cloud))
+    buffer = io.BytesIO()  # a buffer, with no path to say .pts: the same
+    write_cloud(buffer, cloud)
+    assert buffer.getvalue() == target.read_bytes()
+
+
+def _as_text_reads(cloud: PlyCloud) -> PlyCloud:
+    """``cloud`` as XYZ text reads it: every column double, colours uchar."""
+    return cloud.with_vertex_properties(
+        {n: cloud.vertex_property(n).astype(np.float64) for n in ("label", "reason")}
+    )
 
 
 def test_a_ragged_xyz_file_names_the_line() -> None:
