@@ -38,6 +38,7 @@ from typing import IO, Any
 import numpy as np
 import numpy.typing as npt
 
+from scanclean.core.errors import shorten
 from scanclean.core.formats._common import (
     CloudFormatError,
     cloud_from_columns,
@@ -48,6 +49,8 @@ from scanclean.core.formats._common import (
 from scanclean.core.plyio import PlyCloud
 
 _SPLIT = re.compile(r"[\s,;]+")
+#: Where a comment starts (numpy's ``comments=("#", "//")``: anywhere in a line).
+_COMMENT = re.compile(r"#|//")
 #: A line holding one integer: a Leica PTS count line.
 _COUNT_LINE = re.compile(r"^[ \t]*(\d+)[ \t]*$", re.MULTILINE)
 _ALIASES = {"r": "red", "g": "green", "b": "blue", "//x": "x"}
@@ -138,8 +141,10 @@ def read_xyz(data: bytes) -> PlyCloud:
                 io.StringIO(body), dtype=np.float64, delimiter=delimiter,
                 comments=("#", "//"), ndmin=2,
             )  # fmt: skip
-        except ValueError as exc:
-            raise _fail(f"{exc} (counting from line {at + 1})") from None
+        except ValueError:
+            # numpy's message counts data rows from the body's start, not file lines, and
+            # advises on its own arguments (usecols): find the line ourselves.
+            raise _bad_line(lines, at, delimiter) from None
     if table.shape[0] == 0:
         raise _fail("no data line after the header")
     if table.shape[1] < 3:
@@ -171,6 +176,33 @@ def read_xyz(data: bytes) -> PlyCloud:
     if any(n != t for n, t in spelled.items()):  # X,Y,Z,Intensity comes back as written
         record["names"] = spelled
     return with_record(cloud_from_columns(columns), "xyz", record)
+
+
+def _bad_line(lines: list[str], start: int, delimiter: str | None) -> CloudFormatError:
+    """The error for the first of ``lines[start:]`` that numpy could not read: a value that is
+    not a number, or a number of values other than the first row's, named by its 1-based
+    line in the file (as PLY errors are; PTS count lines were blanked, so the count holds)."""
+    width: int | None = None
+    for index in range(start, len(lines)):
+        text = _COMMENT.split(lines[index], maxsplit=1)[0]  # numpy drops comments the same way
+        if not text.strip():
+            continue
+        values = text.split(delimiter)
+        for column, value in enumerate(values, start=1):
+            # numpy's parser takes no digit separators ("1_000"), which float() does.
+            if "_" in value or not _numeric(value):
+                token, where = value.strip(), f"line {index + 1}, column {column}"
+                if delimiter is not None and _SPLIT.search(token):  # "1 2 3" in a CSV
+                    where += f"; the values are separated by {delimiter!r}"
+                what = f"non-numeric value {shorten(token)!r}" if token else "empty value"
+                return _fail(f"{what} ({where})")
+        if width is None:
+            width = len(values)
+        elif len(values) != width:
+            return _fail(
+                f"{len(values)} values where the rows before have {width} (line {index + 1})"
+            )
+    return _fail(f"the rows from line {start + 1} on cannot be read as numbers")
 
 
 def _last_comment(lines: list[str]) -> list[str] | None:

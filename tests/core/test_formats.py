@@ -391,9 +391,33 @@ def _as_text_reads(cloud: PlyCloud) -> PlyCloud:
     )
 
 
-def test_a_ragged_xyz_file_names_the_line() -> None:
-    with pytest.raises(CloudFormatError, match=r"XYZ: .*columns.* \(counting from line 2\)"):
-        read_cloud(b"x y z\n1 2 3\n4 5 6 7\n")
+_ROWS = b"".join(b"%d 0.5 -1\n" % i for i in range(1499))
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (b"x y z\n1 2 3\n4 5 6 7\n", "4 values where the rows before have 3 (line 3)"),
+        # The audit's cases: the file line, not numpy's row "counting from line 1".
+        (b"x y z\n" + _ROWS + b"1 2 3 4 5\n", "5 values where the rows before have 3 (line 1501)"),
+        (b"x y z\n" + _ROWS + b"hello\n", "non-numeric value 'hello' (line 1501, column 1)"),
+        # Comment lines, blank lines, an inline comment and PTS count lines are lines too.
+        (b"# a\n\n//b\n1 2 3 # c\n4 5 six\n", "non-numeric value 'six' (line 5, column 3)"),
+        (b"2\n1 2 3\n4 5 6\n1\n7 8\n", "2 values where the rows before have 3 (line 5)"),
+        (b"x,y,z\n1,2,3\n4,,6\n", "empty value (line 3, column 2)"),
+        (
+            b"1,2,3\n4 5 6\n",
+            "non-numeric value '4 5 6' (line 2, column 1; the values are separated by ',')",
+        ),
+        (b"1 2 3\n4 5 1_0\n", "non-numeric value '1_0' (line 2, column 3)"),
+    ],
+)
+def test_an_unreadable_xyz_line_is_named_by_its_file_line(text: bytes, message: str) -> None:
+    """numpy's own messages came through: its 0-based row from the body's start "counting
+    from line N", its advice to use ``usecols``; now our message names the 1-based file line."""
+    with pytest.raises(CloudFormatError) as info:
+        read_cloud(text, format="xyz")
+    assert str(info.value) == f"XYZ: {message}"
 
 
 # ---------------------------------------------------------------------------- missing extras
