@@ -160,3 +160,14 @@ def test_a_pts_scan_denoised_keeps_its_column_names(
     again = tmp_path / "again.xyz"
     assert main(["denoise", str(xyz), "-o", str(again), "-q"]) == EXIT_OK, capsys.readouterr()
     assert "nx_1" not in read_cloud(again).vertex_property_names  # its normals were found
+
+
+def test_a_header_only_xyz_file_is_an_empty_scan(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A header and no row said "unrecognised point-cloud file": it is a scan of no points."""
+    source = tmp_path / "empty.csv"
+    source.write_bytes(b"x,y,z\n")
+    assert main(["denoise", str(source), "-o", str(tmp_path / "out.ply"), "-q"]) == EXIT_DATA
+    err = capsys.readouterr().err
+    assert err == f"scanclean: error: {source}: the cloud has no points\n"

@@ -14,6 +14,8 @@ Reading
 * Leica PTS: a file whose first data line is one integer has a count line before the points
   of each scan it holds; the counts must add up to the points read.
 * Every column is read as ``double``; colour columns as ``uchar``.
+* A header (or a last comment line) naming ``x y z`` first and no point is a cloud of no
+  points, as an empty PLY is: the pipeline's "no points" error, not an unknown format.
 
 Writing
 -------
@@ -94,7 +96,20 @@ def looks_like_xyz(head: bytes) -> bool:
         for ln in lines
         if not ln.lstrip().startswith(("#", "//"))
     ]
-    return any(len(row) >= 3 and all(_numeric(t) for t in row) for row in rows[:2])
+    if any(len(row) >= 3 and all(_numeric(t) for t in row) for row in rows[:2]):
+        return True
+    # No point at all, only names: the header of an empty scan (ours too: an empty cloud is
+    # written as "# x y z"). The reader makes it a cloud of no points, which the pipeline
+    # refuses as it refuses any empty scan; unknown content would be the wrong error.
+    if len(rows) > 1:
+        return False
+    names = rows[0] if rows else _last_comment(lines)
+    return names is not None and _names_xyz([_name(t) for t in names])
+
+
+def _names_xyz(names: list[str]) -> bool:
+    """Whether ``names`` can be an XYZ header: three or more, each once, ``x y z`` first."""
+    return names[:3] == ["x", "y", "z"] and len(set(names)) == len(names)
 
 
 def read_xyz(data: bytes) -> PlyCloud:
@@ -120,19 +135,25 @@ def read_xyz(data: bytes) -> PlyCloud:
         declared = sum(int(count) for count in _COUNT_LINE.findall(text))
         text = _COUNT_LINE.sub("", text)
         first = data_line(text)
-    if first is None:
-        raise _fail("no data line (only blank or comment lines)")
     lines = text.splitlines()
-    at, tokens = first
     header: list[str] | None = None
-    if not all(_numeric(t) for t in tokens):
-        header, at = tokens, at + 1
+    if first is None:  # only comments: the "# x y z" header of an empty scan, perhaps
+        header, at = _last_comment(lines), len(lines)
+        if header is None or not _names_xyz([_name(t) for t in header]):
+            raise _fail("no data line (only blank or comment lines)")
+    elif not all(_numeric(t) for t in first[1]):
+        header, at = first[1], first[0] + 1
     else:
+        at, tokens = first
         comment = _last_comment(lines[:at])
         if comment is not None and len(comment) == len(tokens):
             header = comment
     names = [_name(t) for t in header] if header is not None else None
     body = "\n".join(lines[at:])
+    # A header and no point is a cloud of no points with the header's columns, as an empty
+    # PLY is (the pipeline then says "the cloud has no points"), when the names can be ours.
+    if names is not None and data_line(body) is None and not _names_xyz(names):
+        raise _fail(f"no data line after the header {names}")
     delimiter = "," if "," in body else ";" if ";" in body else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # numpy warns on empty input
@@ -146,7 +167,9 @@ def read_xyz(data: bytes) -> PlyCloud:
             # advises on its own arguments (usecols): find the line ourselves.
             raise _bad_line(lines, at, delimiter) from None
     if table.shape[0] == 0:
-        raise _fail("no data line after the header")
+        if names is None:
+            raise _fail("no data line")
+        table = np.zeros((0, len(names)))
     if table.shape[1] < 3:
         raise _fail(f"a point needs x y z; the lines have {table.shape[1]} columns")
     if declared is not None and declared != table.shape[0]:

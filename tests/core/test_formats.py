@@ -391,6 +391,40 @@ def _as_text_reads(cloud: PlyCloud) -> PlyCloud:
     )
 
 
+@pytest.mark.parametrize(
+    ("text", "names"),
+    [
+        (b"x y z\n", ("x", "y", "z")),
+        (b"X,Y,Z,Intensity\r\n\n", ("x", "y", "z", "intensity")),
+        (b"# x y z\n", ("x", "y", "z")),  # what write_cloud makes of a cloud of no points
+        (b"//X Y Z R G B\n", ("x", "y", "z", "red", "green", "blue")),
+    ],
+)
+def test_a_header_only_xyz_file_is_a_cloud_of_no_points(
+    text: bytes, names: tuple[str, ...]
+) -> None:
+    """A header and no row was an ``UnknownFormatError`` ("unrecognised point-cloud file"):
+    now it reads as no points with the header's columns, as an empty PLY does, and denoising
+    it is the ``DegenerateInputError`` of every empty scan."""
+    from scanclean.core.errors import DegenerateInputError
+    from scanclean.core.pipeline import denoise_cloud
+
+    assert detect_format(text) == "xyz"
+    cloud = read_cloud(text)
+    assert (cloud.vertex_count, cloud.vertex_property_names) == (0, names)
+    with pytest.raises(DegenerateInputError, match="the cloud has no points"):
+        denoise_cloud(cloud)
+    empty = io.BytesIO()
+    write_cloud(empty, PlyCloud.from_points(np.zeros((0, 3))), format="xyz")
+    assert read_cloud(empty.getvalue()).vertex_count == 0  # an empty output reads back
+
+
+@pytest.mark.parametrize("text", [b"hello world foo\n", b"# exported\n", b"x y\n", b"x x z\n"])
+def test_text_without_points_or_an_xyz_header_is_still_unknown(text: bytes) -> None:
+    with pytest.raises(UnknownFormatError):
+        read_cloud(text)
+
+
 _ROWS = b"".join(b"%d 0.5 -1\n" % i for i in range(1499))
 
 

@@ -223,6 +223,14 @@ def test_a_content_type_naming_a_format_helps_but_never_overrides_the_content(
     assert "PLY" in doc["detail"]
 
 
+def test_a_header_only_xyz_scan_has_no_points(client: httpx.Client) -> None:
+    """A CSV with its header and no row was refused at upload as an unknown format (415):
+    it is a text scan of no points, answered as any empty scan is."""
+    r = client.post("/v1/denoise", files=upload(b"X,Y,Z,Intensity\n", name="empty.csv"))
+    doc = assert_problem(r, 422, "degenerate-input")
+    assert "no points" in doc["detail"]
+
+
 ALL_REMOVED = {"large_scale": {"min_neighbors": 10_000}}
 
 
