@@ -69,6 +69,8 @@ from scanclean.core.formats import (
     WRITABLE,
     CloudFormatError,
     MissingExtraError,
+    OutputFormatError,
+    format_conflict,
     format_of_path,
     is_pts_path,
     kept_rows_conflict,
@@ -363,7 +365,11 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
         fmt = output_format(cloud, asked, path=None if is_stdio(target) else target)
     except ValueError as exc:
         raise CliError(str(exc), EXIT_USAGE) from exc
+    # Written into a buffer first, so the path's .pts must be passed on. PTS writes only its
+    # own columns: a list property is left out, as the pipeline's columns are.
+    pts = not is_stdio(target) and is_pts_path(target)
     conflict = kept_rows_conflict(cloud, fmt, params.output.removed)
+    conflict = conflict or (None if pts else format_conflict(cloud, fmt))
     if conflict is not None:  # before the work, not when writing its result
         raise CliError(f"{source}: {conflict}", EXIT_USAGE)
 
@@ -391,10 +397,10 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     clock = time.perf_counter()
     try:
         buffer = io.BytesIO()
-        # Written into a buffer first, so the path's .pts must be passed on.
-        pts = not is_stdio(target) and is_pts_path(target)
         write_cloud(buffer, out, format=fmt, noise_class=noise_class, pts=pts)
         write_output(target, buffer.getvalue())
+    except OutputFormatError as exc:  # the output asked for, not the data, is at fault
+        raise CliError(f"cannot write {target}: {exc}", EXIT_USAGE) from exc
     except (CloudFormatError, MissingExtraError) as exc:
         raise CliError(f"cannot write {target}: {exc}", EXIT_DATA) from exc
     except OSError as exc:

@@ -189,6 +189,13 @@ def _too_many_points(points: int, limit: int, job_id: str) -> dict[str, Any]:
     return problem("too-many-points", detail, job_id=job_id, points=points, limit=limit)
 
 
+def _invalid_output(field: str, message: str, job_id: str) -> dict[str, Any]:
+    """The ``invalid-params`` problem of an output the scan cannot be written to: the scan is
+    valid, the parameter ``field`` asked for what its format cannot hold."""
+    errors = [{"field": field, "message": message, "type": "value_error"}]
+    return problem("invalid-params", f"invalid params: {message}", job_id=job_id, errors=errors)
+
+
 class JobRefusedError(Exception):
     """The worker refuses a job that read correctly (too many points, every point removed);
     ``document`` is its problem."""
@@ -251,6 +258,8 @@ def process_folder(
 
     from scanclean.core.formats import (
         WRITABLE,
+        OutputFormatError,
+        format_conflict,
         kept_rows_conflict,
         output_format,
         read_cloud,
@@ -275,12 +284,13 @@ def process_folder(
         raise JobRefusedError(_too_many_points(cloud.vertex_count, limit, job_id))
     same = input_format if input_format in WRITABLE else None  # E57, read only: PLY
     fmt = output_format(cloud, same if params.output.format == "same" else params.output.format)
-    conflict = kept_rows_conflict(cloud, fmt, params.output.removed)
-    if conflict is not None:  # before the work, not when writing its result
-        errors = [{"field": "output.removed", "message": conflict, "type": "value_error"}]
-        raise JobRefusedError(
-            problem("invalid-params", f"invalid params: {conflict}", job_id=job_id, errors=errors)
-        )
+    # Before the work, not when writing its result (and not as a malformed scan: it is not).
+    for field, conflict in (
+        ("output.removed", kept_rows_conflict(cloud, fmt, params.output.removed)),
+        ("output.format", format_conflict(cloud, fmt)),
+    ):
+        if conflict is not None:
+            raise JobRefusedError(_invalid_output(field, conflict, job_id))
     try:
         tile_points = tile_points_for_cloud(
             cloud.points(), params, budget_bytes,
@@ -309,7 +319,11 @@ def process_folder(
     jobfiles.atomic_write_with(job_dir / jobfiles.LABELS, lambda f: np.save(f, labels))
     jobfiles.atomic_write_with(job_dir / jobfiles.REASONS, lambda f: np.save(f, reasons))
     tmp_result = job_dir / ".result.tmp"
-    write_cloud(tmp_result, out, format=fmt, noise_class=params.output.las_noise_class)
+    try:
+        write_cloud(tmp_result, out, format=fmt, noise_class=params.output.las_noise_class)
+    except OutputFormatError as exc:  # what no check before the work foresaw (a value's range)
+        jobfiles.remove_outputs(job_dir)
+        raise JobRefusedError(_invalid_output(exc.field, str(exc), job_id)) from exc
     os.replace(tmp_result, job_dir / jobfiles.RESULT)
     stats: dict[str, Any] = {
         "counts": counts,

@@ -171,3 +171,44 @@ def test_a_header_only_xyz_file_is_an_empty_scan(
     assert main(["denoise", str(source), "-o", str(tmp_path / "out.ply"), "-q"]) == EXIT_DATA
     err = capsys.readouterr().err
     assert err == f"scanclean: error: {source}: the cloud has no points\n"
+
+
+@pytest.mark.parametrize("suffix", [".las", ".pcd", ".xyz"])
+def test_an_output_format_that_cannot_hold_the_scan_is_a_usage_error(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str], suffix: str
+) -> None:
+    """A vertex list property cannot go to LAS, PCD or XYZ: that was "cannot write" after the
+    whole run, exit 1 as for bad data; it is the output asked for, refused before the work
+    (exit 2, one line), as LAS output of kept NaN points is. PTS keeps only its columns."""
+    points = make_scan("sphere", 2000, noise=0.01, outliers=0.0, rng=rng).points
+    rows = "".join(f"{x:.6f} {y:.6f} {z:.6f} 1 {i}\n" for i, (x, y, z) in enumerate(points))
+    source = tmp_path / "lists.ply"
+    source.write_text(
+        f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty float x\n"
+        "property float y\nproperty float z\nproperty list uchar int idx\nend_header\n" + rows
+    )
+    out = tmp_path / f"clean{suffix}"
+    code = main(["denoise", str(source), "-o", str(out), "-q"])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE
+    assert f"{source}: vertex list properties ['idx'] cannot be written" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    pts = tmp_path / "clean.pts"
+    assert main(["denoise", str(source), "-o", str(pts), "-q"]) == EXIT_OK
+    assert read_cloud(pts).vertex_property_names == ("x", "y", "z")
+
+
+def test_a_noise_class_the_las_output_cannot_hold_is_a_usage_error(
+    tmp_path: Path, rng: np.random.Generator, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The writer's own refusal (classification 40 in point format 1's 5 bits) is the output's
+    parameters at fault too: exit 2, not 1."""
+    _las(source := tmp_path / "scan.las", rng)
+    out = tmp_path / "clean.las"
+    code = main(["denoise", str(source), "-o", str(out), "-q", "--keep-removed",
+                 "--noise-class", "40"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE, err
+    assert "noise class 40 does not fit LAS point format 1" in err
+    assert not out.exists()

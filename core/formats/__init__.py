@@ -35,8 +35,11 @@ import numpy as np
 from scanclean.core.formats._common import (
     CloudFormatError,
     MissingExtraError,
+    OutputFormatError,
     UnknownFormatError,
     get_record,
+    list_properties,
+    list_properties_text,
 )
 from scanclean.core.plyio import PlyCloud, read_ply, write_ply
 
@@ -45,9 +48,11 @@ __all__ = [
     "CloudFormatError",
     "Format",
     "MissingExtraError",
+    "OutputFormatError",
     "UnknownFormatError",
     "declared_points",
     "detect_format",
+    "format_conflict",
     "format_of_media_type",
     "format_of_path",
     "is_pts_path",
@@ -272,6 +277,16 @@ def kept_rows_conflict(cloud: PlyCloud, fmt: Format, removed: str) -> str | None
     )
 
 
+def format_conflict(cloud: PlyCloud, fmt: Format) -> str | None:
+    """Why ``cloud`` cannot be written as ``fmt`` whatever the parameters, known before the
+    work (the writer would raise :class:`OutputFormatError` only after it): LAS/LAZ, PCD and
+    XYZ hold no vertex list property. ``None`` when it can (as with
+    :func:`kept_rows_conflict`, the writer may still refuse values beyond the format's range).
+    The request's ``output.format`` is at fault, not the scan."""
+    lists = list_properties(cloud) if fmt != "ply" else []
+    return list_properties_text(lists, fmt) if lists else None
+
+
 def write_cloud(
     target: str | os.PathLike[str] | BinaryIO,
     cloud: PlyCloud,
@@ -305,6 +320,8 @@ def write_cloud(
     ------
     ValueError
         A format that cannot be written.
+    OutputFormatError
+        ``format`` cannot hold ``cloud`` (see :func:`format_conflict`, :func:`kept_rows_conflict`).
     MissingExtraError, CloudFormatError, PlyFormatError
         See the format modules.
     """

@@ -44,6 +44,26 @@ class CloudFormatError(ScancleanError, ValueError):
         super().__init__(f"{format.upper()}: {message}")
 
 
+class OutputFormatError(CloudFormatError):
+    """A valid cloud that the output format asked for cannot hold: the request is at fault,
+    not the input (a CLI usage error, the service's ``invalid-params``).
+
+    Parameters
+    ----------
+    message : str
+        What the format cannot hold, and what would.
+    format : str
+        The output format.
+    field : str
+        Dotted path of the parameter that chose the impossible output (``"output.format"``,
+        ``"output.removed"``, ``"output.las_noise_class"``).
+    """
+
+    def __init__(self, message: str, *, format: str, field: str = "output.format") -> None:
+        super().__init__(message, format=format)
+        self.field = field
+
+
 class UnknownFormatError(CloudFormatError):
     """The content matches no supported format; the message names what was seen."""
 
@@ -147,20 +167,28 @@ def _ply_dtype(values: npt.NDArray[Any]) -> npt.NDArray[Any]:
     return values
 
 
+def list_properties(cloud: PlyCloud) -> list[str]:
+    """Names of the vertex list properties of ``cloud`` (only PLY can write them)."""
+    return [p.name for p in cloud.element("vertex").properties if isinstance(p, ListProperty)]
+
+
+def list_properties_text(names: list[str], format: str) -> str:
+    """Why ``format`` cannot hold the vertex list properties ``names``."""
+    return (
+        f"vertex list properties {names} cannot be written; {format.upper()} holds one value "
+        "per attribute and point (PLY holds lists)"
+    )
+
+
 def scalar_columns(cloud: PlyCloud, *, format: str) -> dict[str, npt.NDArray[Any]]:
     """Every vertex property of ``cloud`` as ``name -> (n,)`` array, in file order.
 
     Raises
     ------
-    CloudFormatError
+    OutputFormatError
         A vertex list property (``format`` holds one value per attribute and point).
     """
-    vertex = cloud.element("vertex")
-    lists = [p.name for p in vertex.properties if isinstance(p, ListProperty)]
+    lists = list_properties(cloud)
     if lists:
-        raise CloudFormatError(
-            f"vertex list properties {lists} cannot be written; {format.upper()} holds one "
-            "value per attribute and point",
-            format=format,
-        )
+        raise OutputFormatError(list_properties_text(lists, format), format=format)
     return {name: cloud.vertex_property(name) for name in cloud.vertex_property_names}

@@ -39,6 +39,7 @@ import numpy.typing as npt
 
 from scanclean.core.formats._common import (
     CloudFormatError,
+    OutputFormatError,
     cloud_from_columns,
     foreign_obj_info,
     get_record,
@@ -197,9 +198,10 @@ def write_las(
     ------
     MissingExtraError
         laspy, or lazrs for LAZ, is not installed.
-    CloudFormatError
+    OutputFormatError
         NaN/Inf coordinates, coordinates beyond the 32-bit range of the scale and offset, a
-        value a dimension cannot hold, or a ``noise_class`` the point format cannot hold.
+        value a dimension cannot hold, a vertex list property, or a ``noise_class`` the point
+        format cannot hold (its ``field`` names the parameter to change).
     """
     laspy = _laspy()
     if compress:
@@ -208,10 +210,11 @@ def write_las(
     points = cloud.points()
     bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
     if bad:
-        raise CloudFormatError(
+        raise OutputFormatError(
             f"{bad} points have NaN/Inf coordinates, which LAS cannot store; drop them "
             "(output.removed='drop') or write PLY",
             format="las",
+            field="output.removed",
         )
     record = get_record(cloud, "las")
     header = _header(laspy, record, points, _point_format(columns))
@@ -243,7 +246,7 @@ def write_las(
     try:
         las.write(target, do_compress=compress)
     except (laspy.errors.LaspyException, ValueError) as exc:
-        raise CloudFormatError(f"cannot write the file: {exc}", format="las") from None
+        raise OutputFormatError(f"cannot write the file: {exc}", format="las") from None
 
 
 def _header(
@@ -318,7 +321,7 @@ def _extras(
     for name, values in columns.items():
         if name not in taken:
             if len(name) > 32:
-                raise CloudFormatError(
+                raise OutputFormatError(
                     f"property name {name!r} is longer than the 32 characters of a LAS "
                     "extra-bytes name",
                     format="las",
@@ -344,10 +347,11 @@ def _extra_params(laspy: Any, e: dict[str, Any]) -> Any:
 def _check_noise_class(noise_class: int, point_format: int, has_labels: bool) -> None:
     limit = 255 if point_format >= 6 else 31
     if has_labels and not 0 <= noise_class <= limit:
-        raise CloudFormatError(
+        raise OutputFormatError(
             f"noise class {noise_class} does not fit LAS point format {point_format} "
             f"(classification 0-{limit}; 18 'high noise' needs point format 6 or later)",
             format="las",
+            field="output.las_noise_class",
         )
 
 
@@ -356,7 +360,7 @@ def _check_range(points: npt.NDArray[np.float64], header: Any) -> None:
     info = np.iinfo(np.int32)
     for j, axis in enumerate("xyz"):
         if raw.size and (raw[:, j].min() < info.min or raw[:, j].max() > info.max):
-            raise CloudFormatError(
+            raise OutputFormatError(
                 f"{axis} coordinates do not fit 32-bit integers with scale {header.scales[j]} "
                 f"and offset {header.offsets[j]}",
                 format="las",
@@ -374,4 +378,4 @@ def _assign(las: Any, name: str, values: npt.NDArray[Any]) -> None:
     try:
         las[name] = values
     except (OverflowError, ValueError, TypeError) as exc:
-        raise CloudFormatError(f"cannot store property {name!r}: {exc}", format="las") from None
+        raise OutputFormatError(f"cannot store property {name!r}: {exc}", format="las") from None

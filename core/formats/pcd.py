@@ -272,7 +272,7 @@ def write_pcd(target: IO[bytes], cloud: PlyCloud, *, data: str | None = None) ->
     Raises
     ------
     CloudFormatError
-        Unknown ``data``, or a vertex list property.
+        Unknown ``data``; :class:`OutputFormatError` for a vertex list property.
     MissingExtraError
         ``binary_compressed`` without ``python-lzf``.
     """

@@ -43,6 +43,7 @@ import numpy.typing as npt
 from scanclean.core.errors import shorten
 from scanclean.core.formats._common import (
     CloudFormatError,
+    OutputFormatError,
     cloud_from_columns,
     get_record,
     scalar_columns,
@@ -271,7 +272,7 @@ def write_xyz(target: IO[bytes], cloud: PlyCloud, *, pts: bool = False) -> None:
 
     Raises
     ------
-    CloudFormatError
+    OutputFormatError
         A vertex list property; for PTS, colours that are not 8- or 16-bit integers.
     """
     if pts:
@@ -305,9 +306,10 @@ def _pts_columns(cloud: PlyCloud) -> dict[str, npt.NDArray[Any]]:
             if values.dtype == np.uint16:
                 values = np.round(values / 257.0).astype(np.uint8)
             elif not _bytes(values.astype(np.float64)):
-                raise _fail(
+                raise OutputFormatError(
                     f"PTS colours are integers 0-255; {name!r} holds {values.dtype} values "
-                    "beyond them"
+                    "beyond them",
+                    format="xyz",
                 )
             columns[name] = values.astype(np.uint8)
     return columns

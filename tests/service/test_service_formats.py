@@ -169,6 +169,46 @@ def test_las_output_keeping_nan_points_is_refused_before_the_work(
     assert dropped["stats"]["output_format"] == "las"
 
 
+def _list_property_ply() -> bytes:
+    """The test sphere with a vertex list property ``idx`` (one index per point)."""
+    header, body = make_ply(400, outliers=10).split(b"end_header\n")
+    header += b"property list uchar int idx\nend_header\n"
+    return header + b"".join(b"%s 1 %d\n" % (row, i) for i, row in enumerate(body.splitlines()))
+
+
+@pytest.mark.parametrize("fmt", ["las", "pcd", "xyz"])
+def test_an_output_format_that_cannot_hold_the_scan_is_an_invalid_param(
+    client: httpx.Client, fmt: str
+) -> None:
+    """A PLY with a vertex list property, asked for as LAS, PCD or XYZ: the writer's refusal
+    came after the whole run, as ``malformed-scan`` ("Malformed scan file"), though the scan is
+    fine; it is ``invalid-params`` naming ``output.format``, before the work."""
+    scan = _list_property_ply()
+    r = client.post("/v1/denoise", files=upload(scan, {"output": {"format": fmt}}))
+    doc = assert_problem(r, 422, "invalid-params")
+    assert doc["errors"][0]["field"] == "output.format"
+    assert "vertex list properties ['idx']" in doc["detail"]
+    body = _run(client, scan, {"output": {"format": fmt}})
+    assert body["status"] == "failed"
+    assert body["error"]["type"] == "/problems/invalid-params"
+    assert body["error"]["errors"][0]["field"] == "output.format"
+    assert body["progress"]["stage"] == "starting"  # refused before the work
+    assert (
+        _succeeded(client, scan, {"output": {"format": "ply"}})["stats"]["output_format"] == "ply"
+    )
+
+
+def test_a_writer_refusing_the_output_names_the_parameter(client: httpx.Client) -> None:
+    """What no check before the work sees, the writer's refusal, is the request's fault too:
+    noise class 40 does not fit the input's LAS point format 3 (5-bit classes)."""
+    params = {"output": {"removed": "keep", "las_noise_class": 40}}
+    body = _run(client, _las_bytes(), params)
+    assert body["status"] == "failed"
+    assert body["error"]["type"] == "/problems/invalid-params"
+    assert body["error"]["errors"][0]["field"] == "output.las_noise_class"
+    assert "noise class 40 does not fit LAS point format 3" in body["error"]["detail"]
+
+
 def test_labels_carry_the_reason_of_every_removed_point(client: httpx.Client) -> None:
     body = _succeeded(client, make_ply(400, outliers=10))
     counts = body["stats"]["counts"]
