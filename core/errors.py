@@ -5,6 +5,8 @@ One small hierarchy, so callers (the CLI, the HTTP service) map whole families a
 * :class:`ScancleanError` — base of everything raised on purpose.
 * :class:`PlyFormatError` — the input is not a PLY file we can read; carries the element, the
   line (ASCII or header) or byte offset (binary) and the property where known.
+* :class:`InvalidPointsError` — an array given to :func:`core.pipeline.denoise` is not
+  ``(n, 3)`` real numbers (another shape, ragged rows, strings, complex values).
 * :class:`DegenerateInputError` — the file is fine but the cloud cannot be denoised as asked
   (no finite point, fewer points than a stage needs).
 * :class:`ParameterError` — parameters that are valid one by one but not together, or that the
@@ -81,6 +83,30 @@ class PlyFormatError(ScancleanError, ValueError):
             if value is not None
         ]
         return f"{self.message} ({', '.join(where)})" if where else self.message
+
+
+class InvalidPointsError(ScancleanError, ValueError):
+    """Points that are not an ``(n, 3)`` array of real numbers.
+
+    A ``ValueError`` too, as :func:`core.pipeline.denoise` has always documented.
+
+    Parameters
+    ----------
+    message : str
+        What was given and what is needed.
+    shape : tuple of int, optional
+        The shape given, where there is one (a ragged sequence has none).
+    dtype : str, optional
+        The dtype given, where there is one.
+    """
+
+    def __init__(
+        self, message: str, *, shape: tuple[int, ...] | None = None, dtype: str | None = None
+    ) -> None:
+        self.message = message
+        self.shape = shape
+        self.dtype = dtype
+        super().__init__(message)
 
 
 class DegenerateInputError(ScancleanError, ValueError):

@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 
 from scanclean.core._types import Counts, Floats, Indices, Mask, Normals, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
-from scanclean.core.errors import DegenerateInputError, ParameterError
+from scanclean.core.errors import DegenerateInputError, InvalidPointsError, ParameterError
 from scanclean.core.features import LocalFrames, crease_normals, local_frames, orient_outward
 from scanclean.core.large_scale import (
     SPHERE_CAP,
@@ -208,9 +208,48 @@ def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> i
 
 
 def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"points must have shape (n, 3), got {arr.shape}")
+    """``points`` as ``(n, 3)`` float64 and its finite rows.
+
+    Raises
+    ------
+    InvalidPointsError
+        Not ``(n, 3)`` real numbers. Converting straight to float64 let numpy's own messages
+        through (a ragged list, strings) and dropped the imaginary part of complex values
+        after a bare ComplexWarning, so the dtype is checked before converting.
+    DegenerateInputError
+        No points (``[]`` too), no finite point, fewer than ``MIN_POINTS``.
+    """
+    try:
+        given = np.asarray(points)
+    except ValueError:  # numpy refuses nested sequences of unequal lengths
+        raise InvalidPointsError(
+            "points must be an (n, 3) array of numbers; got a ragged sequence (rows of "
+            "different lengths)"
+        ) from None
+    kind: str = given.dtype.kind
+    dtype, shape = str(given.dtype), tuple(given.shape)
+    if kind == "O":  # Python objects: real numbers convert, complex ones and text do not
+        try:
+            given = given.astype(np.float64)
+        except (TypeError, ValueError):
+            kind = "?"
+    if kind not in "biufO":
+        what = {"c": f"complex dtype {dtype}", "?": "dtype object holding other values"}.get(
+            kind, f"non-numeric dtype {dtype}"
+        )
+        raise InvalidPointsError(
+            f"points must be real numbers; got {what} (shape {shape})",
+            shape=shape,
+            dtype=dtype,
+        )
+    # [] is an empty cloud, as a (0, 3) array is: "no points" below, not a shape error.
+    if shape != (0,) and (len(shape) != 2 or shape[1] != 3):
+        raise InvalidPointsError(
+            f"points must have shape (n, 3): one row of x y z per point; got shape {shape}",
+            shape=shape,
+            dtype=dtype,
+        )
+    arr = np.asarray(given, dtype=np.float64)  # no copy of a float64 array
     if len(arr) == 0:
         raise DegenerateInputError("the cloud has no points", n_points=0, required=MIN_POINTS)
     finite = np.asarray(np.isfinite(arr).all(axis=1))
@@ -257,8 +296,8 @@ def denoise(
 
     Raises
     ------
-    ValueError
-        ``points`` is not (n, 3).
+    InvalidPointsError
+        ``points`` is not (n, 3) real numbers (a ``ValueError`` too).
     DegenerateInputError
         See the module docstring.
     """

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -574,6 +575,45 @@ def test_too_few_points_for_an_explicit_k(rng: np.random.Generator) -> None:
 def test_wrong_shape_is_a_value_error() -> None:
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         denoise(np.zeros((10, 2)))
+
+
+@pytest.mark.parametrize(
+    ("points", "message"),
+    [
+        (np.zeros((10, 2)), r"must have shape \(n, 3\).*; got shape \(10, 2\)$"),
+        (np.zeros((5, 3, 1)), r"got shape \(5, 3, 1\)$"),
+        (np.zeros(3), r"got shape \(3,\)$"),
+        ([[1, 2, 3], [1, 2]], r"^points must be an \(n, 3\) array of numbers; got a ragged"),
+        (
+            np.array([["a", "b", "c"]] * 4),
+            r"real numbers; got non-numeric dtype <U1 \(shape \(4, 3\)\)",
+        ),
+        (np.array([["1", "2", "3"]] * 4), r"non-numeric dtype <U1"),  # not parsed either
+        (np.ones((20, 3)) + 1j, r"real numbers; got complex dtype complex128 \(shape \(20, 3\)\)"),
+        (np.array([[1, 2, 3j]] * 4, dtype=object), r"dtype object holding other values"),
+    ],
+)
+def test_points_that_are_not_n_by_3_real_numbers_are_a_library_error(
+    points: npt.ArrayLike, message: str
+) -> None:
+    """A wrong shape was a bare ValueError, a ragged list and strings gave numpy's messages,
+    complex values lost their imaginary part after a ComplexWarning: each is now an
+    InvalidPointsError (a ScancleanError, still a ValueError) saying what was given."""
+    from scanclean.core.errors import InvalidPointsError, ScancleanError
+
+    with pytest.raises(InvalidPointsError, match=message) as info:
+        denoise(points)
+    assert isinstance(info.value, ScancleanError)
+    assert isinstance(info.value, ValueError)
+
+
+def test_an_empty_list_is_a_cloud_of_no_points() -> None:
+    """``denoise([])`` was "points must have shape (n, 3), got (0,)": it has no points, as
+    an empty (0, 3) array has."""
+    empty: list[npt.ArrayLike] = [[], np.empty((0, 3))]
+    for points in empty:
+        with pytest.raises(DegenerateInputError, match="the cloud has no points"):
+            denoise(points)
 
 
 def test_collinear_points_stay_on_their_line(rng: np.random.Generator) -> None:
