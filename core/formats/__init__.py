@@ -35,8 +35,11 @@ import numpy as np
 from scanclean.core.formats._common import (
     CloudFormatError,
     MissingExtraError,
+    OutputFormatError,
     UnknownFormatError,
     get_record,
+    list_properties,
+    list_properties_text,
 )
 from scanclean.core.plyio import PlyCloud, read_ply, write_ply
 
@@ -45,11 +48,14 @@ __all__ = [
     "CloudFormatError",
     "Format",
     "MissingExtraError",
+    "OutputFormatError",
     "UnknownFormatError",
     "declared_points",
     "detect_format",
+    "format_conflict",
     "format_of_media_type",
     "format_of_path",
+    "is_pts_path",
     "kept_rows_conflict",
     "output_format",
     "read_cloud",
@@ -165,6 +171,11 @@ def format_of_path(path: str | os.PathLike[str]) -> Format | None:
     return EXTENSIONS.get(Path(path).suffix.lower())
 
 
+def is_pts_path(path: str | os.PathLike[str]) -> bool:
+    """Whether an output path asks for Leica PTS (``.pts``), XYZ text's header-less variant."""
+    return Path(path).suffix.lower() == ".pts"
+
+
 def source_format(cloud: PlyCloud) -> Format:
     """The format ``cloud`` was read from (from its format record; ``"ply"`` if none)."""
     las = get_record(cloud, "las")
@@ -266,6 +277,16 @@ def kept_rows_conflict(cloud: PlyCloud, fmt: Format, removed: str) -> str | None
     )
 
 
+def format_conflict(cloud: PlyCloud, fmt: Format) -> str | None:
+    """Why ``cloud`` cannot be written as ``fmt`` whatever the parameters, known before the
+    work (the writer would raise :class:`OutputFormatError` only after it): LAS/LAZ, PCD and
+    XYZ hold no vertex list property. ``None`` when it can (as with
+    :func:`kept_rows_conflict`, the writer may still refuse values beyond the format's range).
+    The request's ``output.format`` is at fault, not the scan."""
+    lists = list_properties(cloud) if fmt != "ply" else []
+    return list_properties_text(lists, fmt) if lists else None
+
+
 def write_cloud(
     target: str | os.PathLike[str] | BinaryIO,
     cloud: PlyCloud,
@@ -273,6 +294,7 @@ def write_cloud(
     format: Format | None = None,
     noise_class: int = 7,
     pcd_data: str | None = None,
+    pts: bool | None = None,
 ) -> Format:
     """Write ``cloud`` in ``format``; returns the format written.
 
@@ -289,11 +311,17 @@ def write_cloud(
         18 high noise needs point format 6+).
     pcd_data : {"ascii", "binary", "binary_compressed"}, optional
         PCD: the data encoding (default: the source's, else binary).
+    pts : bool, optional
+        XYZ: write Leica PTS (a count line, then only ``x y z``, ``intensity`` and ``red green
+        blue``: the columns PTS can name). Default: when the target path ends in ``.pts``;
+        a caller writing into a buffer for a ``.pts`` file says so.
 
     Raises
     ------
     ValueError
         A format that cannot be written.
+    OutputFormatError
+        ``format`` cannot hold ``cloud`` (see :func:`format_conflict`, :func:`kept_rows_conflict`).
     MissingExtraError, CloudFormatError, PlyFormatError
         See the format modules.
     """
@@ -314,7 +342,9 @@ def write_cloud(
     else:
         from scanclean.core.formats.xyz import write_xyz
 
-        write_xyz(buffer, cloud)
+        if pts is None:
+            pts = path is not None and is_pts_path(path)
+        write_xyz(buffer, cloud, pts=pts)
     if isinstance(target, str | os.PathLike):
         Path(target).write_bytes(buffer.getvalue())
     else:

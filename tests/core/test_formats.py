@@ -335,16 +335,123 @@ def test_a_leica_pts_file_skips_its_count_lines() -> None:
     np.testing.assert_array_equal(cloud.vertex_property("intensity"), [-1200, 310, 0])
     assert read_cloud(b"1\n1 2 3\n").vertex_count == 1
     written = io.BytesIO()
-    write_cloud(written, cloud, format="xyz")  # as a PTS file again: a count line, no header
+    write_cloud(written, cloud, format="xyz", pts=True)  # a count line, no header
     assert written.getvalue().splitlines()[:2] == [b"3", b"1.0 2.0 3.0 -1200.0 10 20 30"]
     assert read_cloud(written.getvalue()).vertex_property_names == cloud.vertex_property_names
     with pytest.raises(CloudFormatError, match="count lines declare 3 points, the file holds 2"):
         read_cloud(b"3\n1 2 3 0\n4 5 6 0\n")
 
 
-def test_a_ragged_xyz_file_names_the_line() -> None:
-    with pytest.raises(CloudFormatError, match=r"XYZ: .*columns.* \(counting from line 2\)"):
-        read_cloud(b"x y z\n1 2 3\n4 5 6 7\n")
+#: A PTS scan as the pipeline leaves it: its own columns, then the added ones PTS cannot name.
+_PTS = b"2\n1 2 3 -1200 10 20 30\n4 5 6 310 0 255 9\n"
+_ADDED = {
+    "label": np.array([0, 1], np.uint8),
+    "reason": np.array([0, 2], np.uint8),
+    "nx": np.array([0.0, 0.6]),
+}
+
+
+def test_a_pts_output_holds_only_the_columns_pts_names(tmp_path: Path) -> None:
+    """A ``.pts`` output held every column after a count line (label, normals ...), and read
+    back as ``field_3 ... field_k``: now only ``x y z intensity r g b``, which read back named."""
+    cloud = read_cloud(_PTS).with_vertex_properties(_ADDED)
+    assert write_cloud(tmp_path / "out.pts", cloud) == "xyz"
+    assert (tmp_path / "out.pts").read_bytes().splitlines() == [
+        b"2", b"1.0 2.0 3.0 -1200.0 10 20 30", b"4.0 5.0 6.0 310.0 0 255 9"
+    ]  # fmt: skip
+    _assert_same_properties(read_cloud(tmp_path / "out.pts"), read_cloud(_PTS))
+    # Without intensity or colours: just x y z; LAS's 16-bit colours come back as bytes.
+    plain = PlyCloud.from_points(np.eye(3))
+    write_cloud(tmp_path / "plain.PTS", plain.with_vertex_properties({"nx": np.ones(3)}))
+    assert read_cloud(tmp_path / "plain.PTS").vertex_property_names == ("x", "y", "z")
+    wide = {c: np.array([0, 257 * 200, 65535], np.uint16) for c in ("red", "green", "blue")}
+    write_cloud(tmp_path / "las.pts", plain.with_vertex_properties(wide))
+    np.testing.assert_array_equal(read_cloud(tmp_path / "las.pts").vertex_property("red"),
+                                  [0, 200, 255])  # fmt: skip
+
+
+@pytest.mark.parametrize("suffix", [".xyz", ".csv", ".txt"])
+def test_text_output_of_a_pts_source_names_every_column(tmp_path: Path, suffix: str) -> None:
+    """An XYZ output of a PTS source was a PTS file (a count line, no names): now it has the
+    ``# names`` header of any XYZ output, and reads back exactly, every name kept."""
+    cloud = read_cloud(_PTS).with_vertex_properties(_ADDED)
+    target = tmp_path / f"out{suffix}"
+    write_cloud(target, cloud)
+    assert target.read_bytes().startswith(b"# x y z intensity red green blue label reason nx\n")
+    _assert_same_properties(read_cloud(target), _as_text_reads(cloud))
+    buffer = io.BytesIO()  # a buffer, with no path to say .pts: the same
+    write_cloud(buffer, cloud)
+    assert buffer.getvalue() == target.read_bytes()
+
+
+def _as_text_reads(cloud: PlyCloud) -> PlyCloud:
+    """``cloud`` as XYZ text reads it: every column double, colours uchar."""
+    return cloud.with_vertex_properties(
+        {n: cloud.vertex_property(n).astype(np.float64) for n in ("label", "reason")}
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "names"),
+    [
+        (b"x y z\n", ("x", "y", "z")),
+        (b"X,Y,Z,Intensity\r\n\n", ("x", "y", "z", "intensity")),
+        (b"# x y z\n", ("x", "y", "z")),  # what write_cloud makes of a cloud of no points
+        (b"//X Y Z R G B\n", ("x", "y", "z", "red", "green", "blue")),
+    ],
+)
+def test_a_header_only_xyz_file_is_a_cloud_of_no_points(
+    text: bytes, names: tuple[str, ...]
+) -> None:
+    """A header and no row was an ``UnknownFormatError`` ("unrecognised point-cloud file"):
+    now it reads as no points with the header's columns, as an empty PLY does, and denoising
+    it is the ``DegenerateInputError`` of every empty scan."""
+    from scanclean.core.errors import DegenerateInputError
+    from scanclean.core.pipeline import denoise_cloud
+
+    assert detect_format(text) == "xyz"
+    cloud = read_cloud(text)
+    assert (cloud.vertex_count, cloud.vertex_property_names) == (0, names)
+    with pytest.raises(DegenerateInputError, match="the cloud has no points"):
+        denoise_cloud(cloud)
+    empty = io.BytesIO()
+    write_cloud(empty, PlyCloud.from_points(np.zeros((0, 3))), format="xyz")
+    assert read_cloud(empty.getvalue()).vertex_count == 0  # an empty output reads back
+
+
+@pytest.mark.parametrize("text", [b"hello world foo\n", b"# exported\n", b"x y\n", b"x x z\n"])
+def test_text_without_points_or_an_xyz_header_is_still_unknown(text: bytes) -> None:
+    with pytest.raises(UnknownFormatError):
+        read_cloud(text)
+
+
+_ROWS = b"".join(b"%d 0.5 -1\n" % i for i in range(1499))
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (b"x y z\n1 2 3\n4 5 6 7\n", "4 values where the rows before have 3 (line 3)"),
+        # The audit's cases: the file line, not numpy's row "counting from line 1".
+        (b"x y z\n" + _ROWS + b"1 2 3 4 5\n", "5 values where the rows before have 3 (line 1501)"),
+        (b"x y z\n" + _ROWS + b"hello\n", "non-numeric value 'hello' (line 1501, column 1)"),
+        # Comment lines, blank lines, an inline comment and PTS count lines are lines too.
+        (b"# a\n\n//b\n1 2 3 # c\n4 5 six\n", "non-numeric value 'six' (line 5, column 3)"),
+        (b"2\n1 2 3\n4 5 6\n1\n7 8\n", "2 values where the rows before have 3 (line 5)"),
+        (b"x,y,z\n1,2,3\n4,,6\n", "empty value (line 3, column 2)"),
+        (
+            b"1,2,3\n4 5 6\n",
+            "non-numeric value '4 5 6' (line 2, column 1; the values are separated by ',')",
+        ),
+        (b"1 2 3\n4 5 1_0\n", "non-numeric value '1_0' (line 2, column 3)"),
+    ],
+)
+def test_an_unreadable_xyz_line_is_named_by_its_file_line(text: bytes, message: str) -> None:
+    """numpy's own messages came through: its 0-based row from the body's start "counting
+    from line N", its advice to use ``usecols``; now our message names the 1-based file line."""
+    with pytest.raises(CloudFormatError) as info:
+        read_cloud(text, format="xyz")
+    assert str(info.value) == f"XYZ: {message}"
 
 
 # ---------------------------------------------------------------------------- missing extras
