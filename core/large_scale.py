@@ -121,6 +121,7 @@ def remove_large_scale_noise(
     min_neighbors: int | None,
     min_neighbors_fraction: float = 0.25,
     local_factor: float = 0.0,
+    spacing: float = 0.0,
     clusters: int,
     fuzziness: float,
     gamma: float,
@@ -146,6 +147,10 @@ def remove_large_scale_noise(
     local_factor : float
         When positive, the sphere of a point on a flat neighbourhood is at least this many
         *local* spacings wide (see the code comment); 0 keeps one radius for all.
+    spacing : float
+        The cloud's median spacing s̄ (cloud units). When positive, with ``local_factor``,
+        the sphere of a point on a flat neighbourhood is also at least r · (local spacing /
+        s̄) wide: as many points as r holds where the density is the median's.
     clusters, fuzziness, gamma, max_iterations : see :func:`core.fuzzy.fuzzy_c_means`.
     mapping : {"soft", "hard"}
         "soft": the membership-weighted mean of the centres (weights u^m of ``p``);
@@ -200,6 +205,13 @@ def remove_large_scale_noise(
         flat *= np.clip(3.0 - sparser, 0.0, 1.0)
         flat *= np.clip(2.0 - offset / np.maximum(radius, local), 0.0, 1.0)
         wide = np.maximum(radius, local_factor * local)
+        if spacing > 0:
+            # local_factor spacings hold fewer points than r does wherever r is set by the
+            # 12-neighbour radius (randomly sampled surfaces): a plane of a tenth of the
+            # cloud's density, 100 units from the rest, lost 31 % of its points to the
+            # count test (alone, 0.2 %). Scaled with the local spacing, r holds as many
+            # points there as at the median density.
+            wide = np.maximum(wide, radius * local / spacing)
         inside = dist <= (radius + flat * (wide - radius))[:, None]
     else:
         inside = dist <= radius

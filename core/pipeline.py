@@ -691,6 +691,7 @@ def _stage_one(
         min_neighbors=ls.min_neighbors,
         min_neighbors_fraction=ls.min_neighbors_fraction,
         local_factor=ls.radius_factor if ls.adaptive_radius else 0.0,
+        spacing=resolved.scale.spacing,
         clusters=ls.clusters,
         fuzziness=ls.fuzziness,
         gamma=ls.gamma,

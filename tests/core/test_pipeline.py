@@ -320,6 +320,22 @@ def test_a_sparse_flat_part_of_a_scan_supports_itself(rng: np.random.Generator) 
     assert by_residual[len(dense) :].mean() <= 0.01, f"{by_residual[len(dense) :].mean():.1%}"
 
 
+def test_a_far_sparser_flat_object_in_the_scan_keeps_its_points(
+    rng: np.random.Generator,
+) -> None:
+    """A plane of a tenth of the scan's density, 100 units from the rest: the count test
+    deleted 31 % of it (alone, 0.2 %). Its sphere widened to 2.5 local spacings, which hold
+    fewer points than the cloud's radius (the 12-neighbour radius of a random sample)
+    holds at the median density."""
+    dense = np.column_stack([rng.uniform(0, 1, (10_000, 2)), np.zeros(10_000)])
+    sparse = np.column_stack(
+        [rng.uniform(100, 101, 1_000), rng.uniform(0, 1, 1_000), np.zeros(1_000)]
+    )
+    r = denoise(np.vstack([dense, sparse]))
+    lost = r.labels[len(dense) :] != Label.KEPT
+    assert lost.mean() <= 0.08, f"{lost.mean():.1%} of the sparse plane deleted"
+
+
 @pytest.mark.parametrize("surface", ["plane", "sphere", "torus", "cube"])
 def test_clean_noisy_shapes_lose_almost_no_points(
     rng: np.random.Generator, surface: SurfaceName
