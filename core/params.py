@@ -51,8 +51,9 @@ class LargeScaleParams(_Model):
         True,
         description="Where a point's neighbourhood is flat, widen its sphere to at least "
         "radius_factor local spacings (the median nearest-neighbour distance of its 8 nearest "
-        "neighbours), so sparsely sampled parts of a scan (far from a stereo or ToF sensor) "
-        "are not taken for outliers. false: one radius r for every point, as in the paper.",
+        "neighbours) and to r · local spacing / s̄, so sparsely sampled parts of a scan (far "
+        "from a stereo or ToF sensor, a sparser object beside a dense one) are not taken for "
+        "outliers. false: one radius r for every point, as in the paper.",
     )
     noise_radius_factor: float = Field(
         3.0,

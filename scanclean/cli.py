@@ -27,8 +27,9 @@ Outputs (:mod:`scanclean._files`): a regular file is replaced atomically with th
 permissions, a symlink is written through, a FIFO or a device is written directly.
 
 Exit status: 0 success; 1 the data or the file system failed (malformed PLY, degenerate cloud,
-unreadable input, unwritable output); 2 the command line or the parameters are wrong; 3 to 6
-for ``submit`` (see :mod:`scanclean._submit`); 130 interrupted; 141, quietly, when the reader
+unreadable input, unwritable output); 2 the command line or the parameters are wrong; 3 for
+``denoise``: every point was removed, nothing written; 3 to 6 for ``submit`` (see
+:mod:`scanclean._submit`); 130 interrupted; 141, quietly, when the reader
 of stdout went away (``scanclean info … | head``). Every error is one line
 ``scanclean: error: ...`` on stderr, never a traceback (set ``SCANCLEAN_DEBUG=1`` to get one for
 an unexpected error).
