@@ -13,9 +13,9 @@ The paper's literal settings (k = 12 neighbours, ``size`` = 6, hard mapping, one
 from __future__ import annotations
 
 import json
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
 
 #: Largest ``user_data`` accepted, in bytes of compact JSON.
 USER_DATA_MAX_BYTES = 4096
@@ -318,6 +318,20 @@ class OutputParams(_Model):
         "(removed='keep'); 7 low noise, 18 high noise (point formats 6+). Kept points keep "
         "their own.",
     )
+
+    @model_validator(mode="after")
+    def _distinct_names(self) -> Self:
+        """The properties added are named apart: checked here, with the parameters, so a
+        job naming two alike is refused when submitted (it was accepted and failed in its
+        worker). Whether the default normal names meet a name depends on the scan, and is
+        checked when the output is built."""
+        names = [self.label_name, self.reason_name, self.source_index_name]
+        names += [self.segment_name] if self.segments else []
+        names += list(self.normal_names) if self.normals and self.normal_names else []
+        twice = sorted({name for name in names if names.count(name) > 1})
+        if twice:
+            raise ValueError(f"the added properties need distinct names; {twice} named twice")
+        return self
 
 
 class DenoiseParams(_Model):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from scanclean.core.errors import ParameterError, PlyFormatError
 from scanclean.core.params import DenoiseParams
@@ -207,9 +208,15 @@ def test_a_clash_can_be_an_error(scan: np.ndarray) -> None:
     with pytest.raises(ParameterError, match="already has a vertex property 'label'") as info:
         denoise_cloud(cloud, params)
     assert info.value.field == "output.label_name"
-    same = DenoiseParams.model_validate({"output": {"segment_name": "scalar_label"}})
+    # Two added properties named alike are refused with the parameters (a job, when it is
+    # submitted); the default normal names meet another only on a scan without normals.
+    with pytest.raises(ValidationError, match="distinct names; \\['scalar_label'\\] named twice"):
+        DenoiseParams.model_validate({"output": {"segment_name": "scalar_label"}})
+    with pytest.raises(ValidationError, match="distinct names"):
+        DenoiseParams.model_validate({"output": {"normal_names": ["a", "b", "a"]}})
+    meets_normals = DenoiseParams.model_validate({"output": {"label_name": "nx"}})
     with pytest.raises(ParameterError, match="distinct names"):
-        denoise_cloud(_input(scan), same)
+        denoise_cloud(_input(scan), meets_normals)
 
 
 def test_normals_go_into_the_inputs_own_normal_properties(scan: np.ndarray) -> None:

@@ -236,6 +236,8 @@ async def test_params_are_used(client: httpx.AsyncClient) -> None:
         ({"small_scale": {"k": 1}}, "small_scale.k"),
         ({"nope": 1}, "nope"),
         ({"output": {"encoding": "utf8"}}, "output.encoding"),
+        # Named alike: refused here, not by the job's worker after the queue (it was 202).
+        ({"output": {"label_name": "foo", "reason_name": "foo"}}, "output"),
         ("{not json", "(root)"),
         ("[1, 2]", "(root)"),
     ],
