@@ -11,14 +11,16 @@
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match, Mount
+from starlette.types import Scope
 
 from scanclean.core.errors import ScancleanError
 from scanclean.service.problems import PROBLEM_TYPES, clip, problem, problem_from_core
@@ -154,15 +156,46 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(doc, headers)
 
 
+#: The methods :func:`_allowed_methods` asks the routes about (``HEAD`` follows ``GET``).
+_PROBED_METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
 def _allowed_methods(request: Request) -> str:
-    """Every method the API documents at this path (Starlette reports only the first matching
-    route's)."""
-    methods: set[str] = set()
-    for template, ops in request.app.openapi()["paths"].items():
-        pattern = re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template))
-        if re.fullmatch(pattern, request.url.path):
-            methods |= {m.upper() for m in ops}
+    """Every method served at this path, asked of the app's routes themselves.
+
+    Starlette reports only the first matching route's methods, and the OpenAPI schema leaves
+    out the console's ``/`` and ``/static/``, so each route is asked whether it would take the
+    path with each method (through ``matches``, which also covers the routers FastAPI includes
+    lazily). ``HEAD`` is listed wherever ``GET`` is: :class:`HeadAsGet` serves it there.
+    """
+    # The path as routed from the app's root: a Mount on the way in moved its prefix into
+    # root_path and kept the app's own in app_root_path.
+    root_path = request.scope.get("app_root_path", request.scope.get("root_path", ""))
+    methods = _methods_at(request.app.router.routes, request.scope["path"], root_path)
+    if "GET" in methods:
+        methods.add("HEAD")
     return ", ".join(sorted(methods))
+
+
+def _methods_at(routes: Sequence[BaseRoute], path: str, root_path: str) -> set[str]:
+    """The methods of :data:`_PROBED_METHODS` that some route of ``routes`` serves at
+    ``path``."""
+    methods: set[str] = set()
+    for route in routes:
+        if isinstance(route, Mount):  # a Mount matches its prefix whatever the method
+            match, child = route.matches({"type": "http", "path": path, "root_path": root_path})
+            if match is Match.NONE:
+                continue
+            if isinstance(route.app, StaticFiles):
+                methods |= {"GET", "HEAD"}  # all StaticFiles serves
+            else:
+                methods |= _methods_at(route.routes, path, str(child.get("root_path", "")))
+            continue
+        for method in _PROBED_METHODS:
+            scope: Scope = {"type": "http", "path": path, "root_path": root_path, "method": method}
+            if route.matches(scope)[0] is Match.FULL:
+                methods.add(method)
+    return methods
 
 
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -439,7 +439,29 @@ async def test_routing_errors_are_problems(client: httpx.AsyncClient) -> None:
     assert r.headers["allow"] == "POST"
     r = await client.patch("/v1/jobs/" + "A" * 22)
     assert_problem(r, 405, "method-not-allowed")
-    assert r.headers["allow"] == "DELETE, GET"  # every route at the path, not the first
+    assert r.headers["allow"] == "DELETE, GET, HEAD"  # every route at the path, not the first
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "allow"),
+    [
+        ("OPTIONS", "/", "GET, HEAD"),
+        ("POST", "/static/console.css", "GET, HEAD"),
+        ("POST", "/healthz", "GET, HEAD"),
+        ("DELETE", "/problems/unknown-job", "GET, HEAD"),
+        ("PUT", "/v1/jobs/", "POST"),
+    ],
+)
+async def test_a_405_allows_what_the_routes_serve(
+    client: httpx.AsyncClient, method: str, path: str, allow: str
+) -> None:
+    """Allow lists the methods the routes serve, HEAD with GET (it was read from the OpenAPI
+    schema, which leaves out the console: ``Allow:`` was empty at ``/`` and ``/static/``, and
+    HEAD, served wherever GET is, was never listed)."""
+    r = await client.request(method, path)
+    body = assert_problem(r, 405, "method-not-allowed")
+    assert r.headers["allow"] == allow
+    assert body["detail"] == f"{method} is not allowed here; allowed: {allow}"
 
 
 async def test_query_validation_is_a_problem(
