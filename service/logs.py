@@ -49,7 +49,16 @@ class JsonFormatter(logging.Formatter):
 
 
 def configure_logging(level: str) -> None:
-    """Send the ``scanclean`` and ``uvicorn`` loggers to stderr as JSON lines."""
+    """Send the ``scanclean`` and ``uvicorn`` loggers to stderr as JSON lines, and every other
+    logger's warnings and errors too.
+
+    The root logger gets the same handler because a library logging to a logger nobody set up
+    (python-multipart's ``No boundary found in multipart body`` on a malformed upload) reached
+    Python's last-resort handler, which writes the bare message: a plain-text line among the
+    JSON ones. Such a line is kept, not silenced: the client's 422 says what was wrong, but the
+    access log gives the operator only the status, and this line, now carrying the request id,
+    gives the why.
+    """
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
     for name in ("scanclean", "uvicorn", "uvicorn.error"):
@@ -57,7 +66,16 @@ def configure_logging(level: str) -> None:
         logger.handlers = [handler]
         logger.setLevel(level.upper())
         logger.propagate = False
+    root = logging.getLogger()
+    root.handlers = [handler]
+    root.setLevel(_root_level(level))
     logging.getLogger("uvicorn.access").disabled = True  # the middleware logs each request
+
+
+def _root_level(level: str) -> int:
+    """The root logger's level: libraries' info and debug lines stay out (the root's own
+    default), unless the service's ``level`` is stricter still."""
+    return max(logging.WARNING, logging.getLevelNamesMapping()[level.upper()])
 
 
 def adopt_loggers(*names: str) -> None:
@@ -91,4 +109,6 @@ def uvicorn_log_config(level: str) -> dict[str, Any]:
             for name in ("scanclean", "uvicorn", "uvicorn.error")
         }
         | {"uvicorn.access": {"handlers": [], "level": "WARNING", "propagate": False}},
+        # as configure_logging does: other libraries' lines are JSON too
+        "root": {"handlers": ["stderr"], "level": _root_level(level)},
     }

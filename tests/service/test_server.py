@@ -4,6 +4,7 @@ loopback port, driven over HTTP with the raw Stanford bunny scans."""
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import socket
@@ -197,6 +198,27 @@ def test_one_shot_denoise_of_a_bunny_scan(server: Server) -> None:
         assert read_ply(r.content).vertex_count == int(counts["kept"])
         job = client.get(f"/v1/jobs/{r.headers['scanclean-job-id']}").json()
         assert job["stats"]["counts"]["kept"] == int(counts["kept"])
+
+
+def test_a_librarys_own_log_line_is_json_too(server: Server) -> None:
+    """python-multipart's warning on a body without its boundary is a JSON log line with the
+    request id (it went to Python's last-resort handler: the bare text ``No boundary found in
+    multipart body`` among the JSON lines)."""
+    before = server.log.stat().st_size
+    with server.client() as client:
+        r = client.post(
+            "/v1/jobs",
+            content=b"hello",
+            headers={"Content-Type": "multipart/form-data; boundary=XYZ", "X-Request-ID": "nb-1"},
+        )
+    assert r.status_code == 422, r.text
+    with server.log.open("rb") as log:
+        log.seek(before)
+        lines = log.read().decode().splitlines()
+    docs = [json.loads(line) for line in lines]  # every line, not only ours, is one object
+    warning = next(d for d in docs if d["msg"] == "No boundary found in multipart body")
+    assert warning["level"] == "warning"
+    assert warning["request_id"] == "nb-1"
 
 
 def test_cancelling_a_running_job_stops_its_process(server: Server) -> None:
