@@ -10,7 +10,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from scanclean.service.errors import ServiceError
-from scanclean.service.jobs import JobStore
+from scanclean.service.jobs import OPEN_OWNER, JobStore
 from scanclean.service.metrics import Metrics
 from scanclean.service.settings import Settings
 
@@ -52,7 +52,8 @@ def get_owner(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> str:
-    """The caller's owner id: ``""`` when the service runs open, else the key's hash.
+    """The caller's owner id: :data:`~service.jobs.OPEN_OWNER` (``""``) when the service runs
+    open, else the key's hash.
 
     Raises
     ------
@@ -60,7 +61,7 @@ def get_owner(
         ``unauthorized`` when keys are configured and no valid one was sent.
     """
     if not settings.api_keys:
-        return ""
+        return OPEN_OWNER
     if credentials is not None and credentials.scheme.lower() == "bearer":
         token = credentials.credentials.encode()
         for key in settings.api_keys:

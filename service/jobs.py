@@ -48,6 +48,22 @@ log = logging.getLogger("scanclean.service")
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]{22}$")
 
+#: The owner of a job submitted while the service ran open (no API keys).
+OPEN_OWNER = ""
+
+
+def visible_to(job_owner: str, caller: str) -> bool:
+    """Whether a job of ``job_owner`` is visible to the caller ``caller`` (see
+    :func:`service.deps.get_owner`).
+
+    A key sees its own jobs and the ownerless ones, submitted while the service ran open:
+    anyone could read those then, and after a restart with keys they are still queued or
+    holding results that no key could reach, so they would run and fill the disk for nothing
+    until the TTL. A job made with a key stays hidden from other keys and from an open
+    service.
+    """
+    return job_owner in (caller, OPEN_OWNER)
+
 
 def new_job_id() -> str:
     """An unguessable id (128 random bits, URL-safe)."""
@@ -96,9 +112,11 @@ class JobStore:
         self.jobs_dir.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(self.settings.tmp_dir, ignore_errors=True)
         self.settings.tmp_dir.mkdir(parents=True, exist_ok=True)
+        ownerless = 0
         for job_dir in sorted(self.jobs_dir.iterdir()):
             try:
-                self._recover(job_dir)
+                state = self._recover(job_dir)
+                ownerless += state is not None and state.owner == OPEN_OWNER
             except DamagedStateError as exc:
                 self._quarantine(exc)
             except Exception:  # one folder must not stop the start-up
@@ -108,13 +126,21 @@ class JobStore:
         quarantined = self.settings.quarantine_dir
         if quarantined.is_dir():
             self._damaged.update(p.name.split(".")[0] for p in quarantined.iterdir())
+        if ownerless and self.settings.api_keys:
+            # The operator who just turned keys on should know that these stay shared.
+            log.warning(
+                "jobs submitted while the service ran open are reachable with every API key",
+                extra={"count": ownerless},
+            )
         self.sweep()
 
-    def _recover(self, job_dir: Path) -> None:
+    def _recover(self, job_dir: Path) -> JobState | None:
+        """Bring one job folder of a previous run back; its state (``None``: the folder was
+        removed)."""
         state = jobfiles.read_state(job_dir)
         if state is None:
             shutil.rmtree(job_dir, ignore_errors=True)
-            return
+            return None
         new = transitions.at_start_up(state)
         if new is not None:
             state = jobfiles.commit_state(job_dir, new)
@@ -125,9 +151,10 @@ class JobStore:
                 self._submit(state.id)
             except (QueueFullError, ExecutorClosedError):
                 detail = "The service restarted with more queued jobs than its queue holds."
-                jobfiles.commit_state(
+                state = jobfiles.commit_state(
                     job_dir, transitions.failed(state, "server-restarted", detail)
                 )
+        return state
 
     def begin_drain(self) -> None:
         """Stop admitting now and start stopping the executor: running jobs get the grace
@@ -445,7 +472,7 @@ class JobStore:
         return self.jobs_dir / job_id
 
     def get(self, owner: str, job_id: str) -> JobState:
-        """The state of a job visible to ``owner``.
+        """The state of a job visible to ``owner`` (:func:`visible_to`).
 
         Raises
         ------
@@ -456,7 +483,7 @@ class JobStore:
             ``job-damaged``: its state file was unreadable (the folder is now quarantined).
         """
         state = None
-        finished_at: float | None = None  # of an expired job of this owner
+        finished_at: float | None = None  # of an expired job visible to this owner
         if _ID_RE.match(job_id):
             with self._lock:
                 state = self._unwritten.get(job_id)
@@ -470,14 +497,15 @@ class JobStore:
                 raise self._damaged_error(job_id) from None
             if state is None:
                 expiry = jobfiles.expiry_of(self.settings.expired_dir, job_id)
-                if expiry is not None and expiry[0] == owner:
+                if expiry is not None and visible_to(expiry[0], owner):
                     finished_at = expiry[1]
         cutoff = jobfiles.now() - self.settings.job_ttl_s
-        if state is not None and state.owner == owner and self._expired(state, cutoff):
+        visible = state is not None and visible_to(state.owner, owner)
+        if state is not None and visible and self._expired(state, cutoff):
             finished_at = state.finished_at
         if finished_at is not None:
             raise self._expired_error(job_id, finished_at)
-        if state is None or state.owner != owner:
+        if state is None or not visible:
             raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id)
         return state
 

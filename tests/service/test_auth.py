@@ -76,3 +76,37 @@ async def test_open_service_warns_at_start(
             assert r.status_code == 202  # no key needed
             await wait_finished(client, r.json()["id"])
     assert any("runs open" in rec.getMessage() for rec in caplog.records)
+
+
+async def test_jobs_of_an_open_service_stay_reachable_once_keys_are_set(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A job submitted while the service ran open is reachable with every key after a restart
+    with keys, and the start-up log counts such jobs (it was 404 ``unknown-job`` for every
+    key: queued ones ran and all of them held the disk until the TTL, out of anyone's reach);
+    a job made with a key stays its own."""
+    async with running_app(settings_for(tmp_path)) as (_app, client):
+        open_id = (await client.post("/v1/jobs", files=upload(make_ply()))).json()["id"]
+        await wait_finished(client, open_id)
+    keyed = settings_for(tmp_path, api_keys=("alpha-key", "beta-key"))
+    with caplog.at_level(logging.WARNING, logger="scanclean.service"):
+        async with running_app(keyed) as (_app, client):
+            assert_problem(await client.get(f"/v1/jobs/{open_id}"), 401, "unauthorized")
+            for headers in (ALPHA, BETA):
+                for suffix in ("", "/result", "/labels"):
+                    r = await client.get(f"/v1/jobs/{open_id}{suffix}", headers=headers)
+                    assert r.status_code == 200, r.text
+            alpha_id = (
+                await client.post("/v1/jobs", files=upload(make_ply(seed=2)), headers=ALPHA)
+            ).json()["id"]
+            client.headers.update(ALPHA)
+            await wait_finished(client, alpha_id)
+            client.headers.clear()
+            other = await client.get(f"/v1/jobs/{alpha_id}", headers=BETA)
+            assert_problem(other, 404, "unknown-job")
+            assert (await client.delete(f"/v1/jobs/{open_id}", headers=BETA)).status_code == 204
+    counts = [rec.__dict__.get("count") for rec in caplog.records if "ran open" in rec.msg]
+    assert counts == [1]
+    # back to open: the keyed job is not handed to everyone
+    async with running_app(settings_for(tmp_path)) as (_app, client):
+        assert_problem(await client.get(f"/v1/jobs/{alpha_id}"), 404, "unknown-job")
