@@ -19,6 +19,7 @@ from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import JobStore
 from scanclean.service.logs import job_id_var
 from scanclean.service.models import Job, Labels
+from scanclean.service.negotiation import preferred
 from scanclean.service.views import (
     BINARY_CONTENT,
     UPLOAD_REQUEST_BODY,
@@ -31,6 +32,7 @@ from scanclean.service.views import (
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 NPY_MEDIA_TYPE = "application/x-npy"
+JSON_MEDIA_TYPE = "application/json"
 _AUTH = ("unauthorized",)
 _LOOKUP = (*_AUTH, "unknown-job", "job-expired", "job-damaged", "invalid-request")
 LABEL_LEGEND = {"kept": 0, "outlier": 1, "invalid": 2}
@@ -184,8 +186,9 @@ async def get_result(
                 NPY_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
             },
             "description": "JSON by default (labels and reasons); a `(n,) uint8` .npy file "
-            f"with `format=npy` or `Accept: {NPY_MEDIA_TYPE}`: the labels, or the reasons "
-            "with `field=reasons`.",
+            f"with `format=npy` or an Accept that prefers `{NPY_MEDIA_TYPE}` (by q-value, "
+            "then by the more specific range; a tie or an Accept taking neither gets JSON): "
+            "the labels, or the reasons with `field=reasons`.",
         },
         **problem_responses(*_LOOKUP, "result-not-ready", "job-failed"),
     },
@@ -208,8 +211,12 @@ async def get_labels(
     test removed it (0 none, 1 count test, 2 residual test, 3 invalid)."""
     state = _finished_job(store, owner, job_id)
     job_dir = store.job_dir(job_id)
+    # JSON unless asked for npy, or unless Accept prefers npy by its q-values (an Accept
+    # that takes neither still gets JSON, the default, rather than a 406).
     wants_npy = format == "npy" or (
-        format is None and NPY_MEDIA_TYPE in request.headers.get("accept", "")
+        format is None
+        and preferred(request.headers.get("accept"), (JSON_MEDIA_TYPE, NPY_MEDIA_TYPE))
+        == NPY_MEDIA_TYPE
     )
     if wants_npy:
         name = jobfiles.REASONS if field == "reasons" else jobfiles.LABELS
@@ -235,7 +242,7 @@ async def get_labels(
         reason_legend=REASON_LEGEND,
         reasons=reasons,
     )
-    return Response(body.model_dump_json(), media_type="application/json")
+    return Response(body.model_dump_json(), media_type=JSON_MEDIA_TYPE)
 
 
 async def _read_job_file(path: Path, job_id: str) -> bytes:

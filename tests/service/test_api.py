@@ -184,6 +184,33 @@ async def test_labels_as_npy_by_accept_and_by_query(
         assert r.headers["content-disposition"] == 'attachment; filename="sphere.labels.npy"'
 
 
+@pytest.mark.parametrize(
+    ("accept", "media_type"),
+    [
+        ("application/x-npy;q=0, application/json", "application/json"),
+        ("application/x-npy; q=0", "application/json"),  # refused: JSON as for any miss
+        ("application/json;q=0.5, application/x-npy", "application/x-npy"),
+        ("application/x-npy;q=0.5, application/json;q=0.4", "application/x-npy"),
+        ("application/*;q=0.2, application/x-npy;q=0.9", "application/x-npy"),
+        ("application/x-npy, */*;q=0.1", "application/x-npy"),
+        ("APPLICATION/X-NPY", "application/x-npy"),
+        ("application/x-npy, application/json", "application/json"),  # a tie: the default
+        ("*/*", "application/json"),
+        ("text/html", "application/json"),
+        ("application/json;q=0, */*", "application/x-npy"),
+        ("application/x-npy;q=nope, application/json;q=0.1", "application/json"),
+    ],
+)
+async def test_labels_honour_the_q_values_of_accept(
+    client: httpx.AsyncClient, done_job: dict[str, Any], accept: str, media_type: str
+) -> None:
+    """Accept is parsed with its q-values, ``*/*`` and ``type/*`` (npy was served whenever
+    the header contained ``application/x-npy``, even at ``q=0``)."""
+    r = await client.get(f"/v1/jobs/{done_job['id']}/labels", headers={"Accept": accept})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == media_type
+
+
 async def test_result_serves_one_byte_range_to_resume_a_download(
     client: httpx.AsyncClient, done_job: dict[str, Any]
 ) -> None:

@@ -25,6 +25,7 @@ from scanclean.service.executors import ExecutorClosedError, QueueFullError, wai
 from scanclean.service.executors.local import ProcessPool
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.logs import JsonFormatter, job_id_var, request_id_var
+from scanclean.service.negotiation import preferred
 from scanclean.service.plyheader import read_header
 from scanclean.service.problems import PROBLEM_TYPES, problem, problem_from_core
 from scanclean.service.settings import Settings
@@ -176,6 +177,20 @@ def test_json_log_lines_carry_ids() -> None:
     assert line["level"] == "info"
     assert (line["request_id"], line["job_id"], line["outcome"]) == ("req-1", "job-1", "succeeded")
     assert line["ts"].endswith("Z")
+
+
+def test_accept_negotiation_weighs_q_values() -> None:
+    """The offer Accept prefers, by q-value then specificity then the offers' order (npy was
+    chosen by a substring test, ``q=0`` included)."""
+    offers = ("application/json", "application/x-npy")
+    assert preferred(None, offers) == preferred("", offers) == "application/json"
+    assert preferred(" , garbage", offers) == "application/json"  # no valid range: no limit
+    assert preferred("text/html", offers) is None
+    assert preferred("*/*", ()) is None
+    assert preferred("application/x-npy;q=0", offers) is None
+    assert preferred("application/x-npy;q=0, application/json", offers) == "application/json"
+    assert preferred("application/*;q=0.3, application/x-npy;q=0.4", offers) == offers[1]
+    assert preferred("application/x-npy;q=1.5, application/json;q=0.1", offers) == offers[0]
 
 
 def test_atomic_writes_leave_no_temporaries(tmp_path: Path) -> None:
