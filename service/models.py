@@ -110,7 +110,11 @@ class Stats(BaseModel):
 class InputInfo(BaseModel):
     """The uploaded scan."""
 
-    filename: str | None = Field(description="Filename the client gave the `scan` part.")
+    filename: str | None = Field(
+        description="Filename the client gave the `scan` part: its last component ('/' and "
+        "'\\' both separate), without control characters or dots and blanks at its ends, at "
+        "most 255 bytes of UTF-8. Downloads are named after it."
+    )
     bytes: int = Field(description="Size of the upload.")
     format: str = Field(
         description="Its format, detected from the content (or the part's "

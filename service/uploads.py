@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import re
 import secrets
 import shutil
+import unicodedata
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +39,45 @@ PARAMS_FIELD = "params"
 MAX_PARAMS_BYTES = 64 * 1024
 #: Bytes handed to the parser thread at a time.
 _BATCH_BYTES = 1024 * 1024
+
+
+#: Longest file name most file systems take (bytes of UTF-8); a download's name, suffix
+#: included, is kept within it.
+MAX_NAME_BYTES = 255
+#: Characters dropped from a file name: control and format characters (NUL, newlines, the
+#: bidirectional overrides that make "scan\u202eylp.exe" look like "scanexe.ply"), lone
+#: surrogates (no UTF-8 for them) and line and paragraph separators. None belongs in a name a
+#: browser or a shell saves a file under.
+_DROPPED_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
+#: Longest part after a name's last dot that a cut to MAX_NAME_BYTES keeps as an extension.
+_MAX_EXTENSION_CHARS = 8
+
+
+def clean_filename(raw: str) -> str | None:
+    """The name a client gave its upload, made safe to echo and to name downloads after.
+
+    The last path component, ``/`` and ``\\`` both taken as separators (a Windows client
+    sends ``C:\\scans\\a.ply``; ``..\\..\\x.ply`` kept its ``\\..\\``), without control
+    and format characters, without the dots and blanks at its ends (".." became the download
+    "...clean.ply"), and at most :data:`MAX_NAME_BYTES` bytes of UTF-8, cut at a character
+    before its extension (which names the format). ``None`` when nothing is left.
+    """
+    name = "".join(c for c in raw if unicodedata.category(c) not in _DROPPED_CATEGORIES)
+    name = re.split(r"[/\\]", name)[-1].strip(". ")
+    stem, dot, extension = name.rpartition(".")
+    if not (dot and stem and len(extension) <= _MAX_EXTENSION_CHARS):
+        stem, dot, extension = name, "", ""
+    room = MAX_NAME_BYTES - len(f"{dot}{extension}".encode())
+    return (fit_bytes(stem, room).rstrip(". ") + dot + extension).strip(". ") or None
+
+
+def fit_bytes(text: str, limit: int) -> str:
+    """The longest prefix of ``text`` whose UTF-8 encoding has at most ``limit`` bytes."""
+    encoded = text.encode()
+    if len(encoded) <= limit:
+        return text
+    # errors="ignore" drops the partial character a byte cut may leave at the end
+    return encoded[:limit].decode(errors="ignore")
 
 
 @dataclass
@@ -97,10 +138,7 @@ class _PartState:
         if name == SCAN_FIELD:
             raw = options.get(b"filename")
             if raw is not None:
-                # The last path component, without the dots and blanks at its ends: ".."
-                # became the download "...clean.ply"; what is left of a name of dots is none.
-                name = Path(raw.decode("utf-8", errors="replace")).name.strip(". ")
-                self.upload.filename = name[:255] or None
+                self.upload.filename = clean_filename(raw.decode("utf-8", errors="replace"))
             self.upload.content_type = self.headers.get("content-type")
             self.file = self.upload.scan_path.open("wb")
 

@@ -19,7 +19,13 @@ from scanclean.service.errors import ServiceError, describe, field_errors
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import JobStore
 from scanclean.service.models import InputInfo, Job, Links, Problem, Progress, Stats
-from scanclean.service.uploads import check_content_length, receive_upload
+from scanclean.service.uploads import (
+    MAX_NAME_BYTES,
+    check_content_length,
+    clean_filename,
+    fit_bytes,
+    receive_upload,
+)
 
 log = logging.getLogger("scanclean.service")
 
@@ -127,13 +133,21 @@ def result_file(state: JobState) -> tuple[str, str]:
     """The download name and media type of a job's result: ``<input stem>.clean<suffix>``,
     the suffix and type of the format written (``scan.las`` → ``scan.clean.las``)."""
     fmt = state.output_format or "ply"
-    return f"{download_stem(state)}.clean{SUFFIXES[fmt]}", MEDIA_TYPES[fmt]
+    return download_name(state, f".clean{SUFFIXES[fmt]}"), MEDIA_TYPES[fmt]
 
 
-def download_stem(state: JobState) -> str:
-    """The upload's name without its format's extension (``scan.las`` → ``scan``), the stem
-    of every download's name."""
-    name = state.filename or "scan"
+def download_name(state: JobState, suffix: str) -> str:
+    """``<input stem><suffix>``, the name of a download of this job, at most
+    :data:`~service.uploads.MAX_NAME_BYTES` bytes of UTF-8: the stem is shortened, not the
+    suffix that tells what the file is (a 255-byte upload name made a 265-byte one)."""
+    stem = fit_bytes(_download_stem(state), MAX_NAME_BYTES - len(suffix.encode()))
+    return (stem.rstrip(". ") or "scan") + suffix
+
+
+def _download_stem(state: JobState) -> str:
+    """The upload's name without its format's extension (``scan.las`` → ``scan``)."""
+    # Cleaned again: a job stored by an older version may hold a name that was not.
+    name = clean_filename(state.filename or "") or "scan"
     stem, dot, suffix = name.rpartition(".")
     return stem if dot and stem and f".{suffix.lower()}" in EXTENSIONS else name
 

@@ -24,7 +24,7 @@ from scanclean.service.views import (
     BINARY_CONTENT,
     UPLOAD_REQUEST_BODY,
     admit_job_request,
-    download_stem,
+    download_name,
     job_view,
     result_file,
 )
@@ -220,7 +220,7 @@ async def get_labels(
     )
     if wants_npy:
         name = jobfiles.REASONS if field == "reasons" else jobfiles.LABELS
-        download = f"{download_stem(state)}.{field}.npy"
+        download = download_name(state, f".{field}.npy")
         return Response(
             await _read_job_file(job_dir / name, job_id),
             media_type=NPY_MEDIA_TYPE,

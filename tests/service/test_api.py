@@ -8,6 +8,7 @@ import json
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote
 
 import httpx
 import numpy as np
@@ -425,6 +426,60 @@ async def test_an_upload_name_loses_its_path_and_end_dots(
     r = await client.post("/v1/jobs", files=upload(make_ply(), name=sent))
     assert r.status_code == 202, r.text
     assert r.json()["input"]["filename"] == kept
+
+
+def raw_upload(filename: bytes, ply: bytes) -> tuple[bytes, dict[str, str]]:
+    """A multipart body whose scan part names ``filename`` byte for byte (httpx escapes some
+    characters of a name), and its headers."""
+    boundary = b"n4me-b0undary"
+    body = (
+        b"--" + boundary + b'\r\nContent-Disposition: form-data; name="scan"; filename="'
+        + filename + b'"\r\nContent-Type: application/octet-stream\r\n\r\n' + ply
+        + b"\r\n--" + boundary + b"--\r\n"
+    )  # fmt: skip
+    return body, {"Content-Type": f"multipart/form-data; boundary={boundary.decode()}"}
+
+
+@pytest.mark.parametrize(
+    ("sent", "kept"),
+    [
+        (b"..\\..\\win.ply", "win.ply"),
+        (b"C:\\scans\\site 4.ply", "site 4.ply"),
+        (b"a/b\\..", None),
+        (b"nul\x00byte\x07\x7f.ply", "nulbyte.ply"),
+        ("tab\tline\u2028bidi\u202e.ply".encode(), "tablinebidi.ply"),
+        (b"A" * 1000 + b".ply", "A" * 251 + ".ply"),  # cut before the extension
+        ("é".encode() * 200, "é" * 127),  # 254 bytes: a character is not cut in two
+        ("é".encode() * 200 + b".las", "é" * 125 + ".las"),
+    ],
+)
+async def test_an_upload_name_loses_separators_controls_and_excess_bytes(
+    client: httpx.AsyncClient, sent: bytes, kept: str | None
+) -> None:
+    """Backslashes are separators too, control and format characters are dropped and the name
+    is cut to 255 bytes of UTF-8 (``..\\..\\win.ply`` was kept as ``\\..\\win.ply``, a NUL
+    stayed in the name and a 1000-character name was cut at 255 characters)."""
+    body, headers = raw_upload(sent, make_ply())
+    r = await client.post("/v1/jobs", content=body, headers=headers)
+    assert r.status_code == 202, r.text
+    assert r.json()["input"]["filename"] == kept
+    await client.delete(f"/v1/jobs/{r.json()['id']}")  # the queue is short
+
+
+async def test_a_download_name_fits_255_bytes_with_its_suffix(client: httpx.AsyncClient) -> None:
+    """The result's and the labels' names keep their suffix within 255 bytes of UTF-8 (the
+    stem of a 255-character upload name got ``.clean.ply`` on top: 265 characters)."""
+    body, headers = raw_upload("ö".encode() * 300 + b".ply", make_ply())
+    job_id = (await client.post("/v1/jobs", content=body, headers=headers)).json()["id"]
+    assert (await wait_finished(client, job_id))["status"] == "succeeded"
+    for path, suffix in (("/result", ".clean.ply"), ("/labels?format=npy", ".labels.npy")):
+        r = await client.get(f"/v1/jobs/{job_id}{path}")
+        disposition = r.headers["content-disposition"]
+        assert disposition.startswith("attachment; filename*=utf-8''")
+        name = unquote(disposition.split("''", 1)[1])
+        assert name.endswith(suffix)
+        assert name.removesuffix(suffix).strip("ö") == ""
+        assert 250 < len(name.encode()) <= 255
 
 
 async def test_missing_scan_field(client: httpx.AsyncClient) -> None:
