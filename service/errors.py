@@ -23,7 +23,13 @@ from starlette.routing import BaseRoute, Match, Mount
 from starlette.types import Scope
 
 from scanclean.core.errors import ScancleanError
-from scanclean.service.problems import PROBLEM_TYPES, clip, problem, problem_from_core
+from scanclean.service.problems import (
+    PROBLEM_TYPES,
+    clip,
+    clip_members,
+    problem,
+    problem_from_core,
+)
 
 log = logging.getLogger("scanclean.service")
 
@@ -85,9 +91,14 @@ def storage_unavailable(cause: OSError, what: str, *, job_id: str | None = None)
 def problem_response(
     doc: Mapping[str, Any], headers: Mapping[str, str] | None = None
 ) -> JSONResponse:
-    """A response carrying the problem document ``doc`` with its status."""
+    """A response carrying the problem document ``doc`` with its status, every string in it
+    cut to :data:`~service.problems.MAX_DETAIL_CHARS` (members set after :func:`problem`, such
+    as the ``instance`` of routing errors, included)."""
     return JSONResponse(
-        dict(doc), status_code=int(doc["status"]), headers=headers, media_type=PROBLEM_MEDIA_TYPE
+        clip_members(dict(doc)),
+        status_code=int(doc["status"]),
+        headers=headers,
+        media_type=PROBLEM_MEDIA_TYPE,
     )
 
 

@@ -21,8 +21,9 @@ from scanclean.core.formats import CloudFormatError, MissingExtraError, UnknownF
 
 #: Prefix of every problem ``type``.
 TYPE_PREFIX = "/problems/"
-#: Longest ``detail`` (and string member) kept: a message quoting a 20 MB token must not make
-#: a 20 MB state file and answer. Longer text is cut to a prefix ending in "…".
+#: Longest string kept in a problem document (``detail`` and every other member, however
+#: deep): a message quoting a 20 MB token, or a job id of 5000 characters echoed back, must not
+#: make a 20 MB state file and answer. Longer text is cut to a prefix ending in "…".
 MAX_DETAIL_CHARS = 400
 
 
@@ -165,19 +166,40 @@ def problem(
         "type": kind.uri,
         "title": kind.title,
         "status": kind.status,
-        "detail": clip(detail),
+        "detail": detail,
     }
     if instance is not None:
-        doc["instance"] = clip(instance)
+        doc["instance"] = instance
     if job_id is not None:
         doc["job_id"] = job_id
-    doc.update({k: clip(v) if isinstance(v, str) else v for k, v in extra.items() if v is not None})
-    return doc
+    doc.update({k: v for k, v in extra.items() if v is not None})
+    return clip_members(doc)
 
 
 def clip(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
     """``text``, or its first ``limit - 1`` characters and "…" when longer."""
     return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def clip_members(doc: dict[str, Any]) -> dict[str, Any]:
+    """``doc`` with every string in it, however deep in lists and objects, cut by
+    :func:`clip`.
+
+    Every member, not only ``detail``: ``job_id`` echoed a 5000-character path segment in
+    full, and any member may quote what a client sent.
+    """
+    clipped: dict[str, Any] = _clip_value(doc)
+    return clipped
+
+
+def _clip_value(value: Any) -> Any:
+    if isinstance(value, str):
+        return clip(value)
+    if isinstance(value, dict):
+        return {k: _clip_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clip_value(v) for v in value]
+    return value
 
 
 def problem_from_core(exc: ScancleanError, *, job_id: str | None = None) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from fastapi import FastAPI
 
 from scanclean.core.params import DenoiseParams
 from scanclean.core.plyio import read_ply
+from scanclean.service.problems import MAX_DETAIL_CHARS
 
 pytestmark = pytest.mark.anyio
 
@@ -511,6 +512,42 @@ async def test_unknown_job(client: httpx.AsyncClient, job_id: str) -> None:
             assert_problem(r, 404, "not-found")
         else:
             assert assert_problem(r, 404, "unknown-job")["job_id"] == job_id
+
+
+def strings_in(value: Any) -> list[str]:
+    """Every string in a JSON value, however deep."""
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in strings_in(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in strings_in(v)]
+    return []
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "status"),
+    [
+        ("GET", "/v1/jobs/{long}", 404),
+        ("GET", "/v1/jobs/{long}/result", 404),
+        ("DELETE", "/v1/jobs/{long}", 404),
+        ("GET", "/nowhere/{long}", 404),
+        ("PATCH", "/v1/jobs/{long}", 405),
+    ],
+)
+async def test_every_string_of_a_problem_is_capped(
+    client: httpx.AsyncClient, method: str, path: str, status: int
+) -> None:
+    """Every string member of a problem is cut to MAX_DETAIL_CHARS, as detail is (job_id
+    echoed a 5000-character id in full, and a routing error's instance the whole path)."""
+    long = "A" * 5000
+    r = await client.request(method, path.format(long=long))
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert max(len(s) for s in strings_in(body)) <= MAX_DETAIL_CHARS
+    if "job_id" in body:
+        assert body["job_id"] == "A" * (MAX_DETAIL_CHARS - 1) + "…"
+    assert len(r.content) < 5 * MAX_DETAIL_CHARS  # a few capped members, not the 5000
 
 
 async def test_routing_errors_are_problems(client: httpx.AsyncClient) -> None:
