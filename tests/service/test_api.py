@@ -8,6 +8,7 @@ import json
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote
 
 import httpx
 import numpy as np
@@ -24,6 +25,7 @@ from fastapi import FastAPI
 
 from scanclean.core.params import DenoiseParams
 from scanclean.core.plyio import read_ply
+from scanclean.service.problems import MAX_DETAIL_CHARS
 
 pytestmark = pytest.mark.anyio
 
@@ -182,6 +184,33 @@ async def test_labels_as_npy_by_accept_and_by_query(
         assert arr.dtype == np.uint8
         assert arr.tolist() == as_json
         assert r.headers["content-disposition"] == 'attachment; filename="sphere.labels.npy"'
+
+
+@pytest.mark.parametrize(
+    ("accept", "media_type"),
+    [
+        ("application/x-npy;q=0, application/json", "application/json"),
+        ("application/x-npy; q=0", "application/json"),  # refused: JSON as for any miss
+        ("application/json;q=0.5, application/x-npy", "application/x-npy"),
+        ("application/x-npy;q=0.5, application/json;q=0.4", "application/x-npy"),
+        ("application/*;q=0.2, application/x-npy;q=0.9", "application/x-npy"),
+        ("application/x-npy, */*;q=0.1", "application/x-npy"),
+        ("APPLICATION/X-NPY", "application/x-npy"),
+        ("application/x-npy, application/json", "application/json"),  # a tie: the default
+        ("*/*", "application/json"),
+        ("text/html", "application/json"),
+        ("application/json;q=0, */*", "application/x-npy"),
+        ("application/x-npy;q=nope, application/json;q=0.1", "application/json"),
+    ],
+)
+async def test_labels_honour_the_q_values_of_accept(
+    client: httpx.AsyncClient, done_job: dict[str, Any], accept: str, media_type: str
+) -> None:
+    """Accept is parsed with its q-values, ``*/*`` and ``type/*`` (npy was served whenever
+    the header contained ``application/x-npy``, even at ``q=0``)."""
+    r = await client.get(f"/v1/jobs/{done_job['id']}/labels", headers={"Accept": accept})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == media_type
 
 
 async def test_result_serves_one_byte_range_to_resume_a_download(
@@ -402,6 +431,60 @@ async def test_an_upload_name_loses_its_path_and_end_dots(
     assert r.json()["input"]["filename"] == kept
 
 
+def raw_upload(filename: bytes, ply: bytes) -> tuple[bytes, dict[str, str]]:
+    """A multipart body whose scan part names ``filename`` byte for byte (httpx escapes some
+    characters of a name), and its headers."""
+    boundary = b"n4me-b0undary"
+    body = (
+        b"--" + boundary + b'\r\nContent-Disposition: form-data; name="scan"; filename="'
+        + filename + b'"\r\nContent-Type: application/octet-stream\r\n\r\n' + ply
+        + b"\r\n--" + boundary + b"--\r\n"
+    )  # fmt: skip
+    return body, {"Content-Type": f"multipart/form-data; boundary={boundary.decode()}"}
+
+
+@pytest.mark.parametrize(
+    ("sent", "kept"),
+    [
+        (b"..\\..\\win.ply", "win.ply"),
+        (b"C:\\scans\\site 4.ply", "site 4.ply"),
+        (b"a/b\\..", None),
+        (b"nul\x00byte\x07\x7f.ply", "nulbyte.ply"),
+        ("tab\tline\u2028bidi\u202e.ply".encode(), "tablinebidi.ply"),
+        (b"A" * 1000 + b".ply", "A" * 251 + ".ply"),  # cut before the extension
+        ("é".encode() * 200, "é" * 127),  # 254 bytes: a character is not cut in two
+        ("é".encode() * 200 + b".las", "é" * 125 + ".las"),
+    ],
+)
+async def test_an_upload_name_loses_separators_controls_and_excess_bytes(
+    client: httpx.AsyncClient, sent: bytes, kept: str | None
+) -> None:
+    """Backslashes are separators too, control and format characters are dropped and the name
+    is cut to 255 bytes of UTF-8 (``..\\..\\win.ply`` was kept as ``\\..\\win.ply``, a NUL
+    stayed in the name and a 1000-character name was cut at 255 characters)."""
+    body, headers = raw_upload(sent, make_ply())
+    r = await client.post("/v1/jobs", content=body, headers=headers)
+    assert r.status_code == 202, r.text
+    assert r.json()["input"]["filename"] == kept
+    await client.delete(f"/v1/jobs/{r.json()['id']}")  # the queue is short
+
+
+async def test_a_download_name_fits_255_bytes_with_its_suffix(client: httpx.AsyncClient) -> None:
+    """The result's and the labels' names keep their suffix within 255 bytes of UTF-8 (the
+    stem of a 255-character upload name got ``.clean.ply`` on top: 265 characters)."""
+    body, headers = raw_upload("ö".encode() * 300 + b".ply", make_ply())
+    job_id = (await client.post("/v1/jobs", content=body, headers=headers)).json()["id"]
+    assert (await wait_finished(client, job_id))["status"] == "succeeded"
+    for path, suffix in (("/result", ".clean.ply"), ("/labels?format=npy", ".labels.npy")):
+        r = await client.get(f"/v1/jobs/{job_id}{path}")
+        disposition = r.headers["content-disposition"]
+        assert disposition.startswith("attachment; filename*=utf-8''")
+        name = unquote(disposition.split("''", 1)[1])
+        assert name.endswith(suffix)
+        assert name.removesuffix(suffix).strip("ö") == ""
+        assert 250 < len(name.encode()) <= 255
+
+
 async def test_missing_scan_field(client: httpx.AsyncClient) -> None:
     r = await client.post("/v1/jobs", files={"params": (None, "{}", "application/json")})
     body = assert_problem(r, 422, "invalid-request")
@@ -433,6 +516,42 @@ async def test_unknown_job(client: httpx.AsyncClient, job_id: str) -> None:
             assert assert_problem(r, 404, "unknown-job")["job_id"] == job_id
 
 
+def strings_in(value: Any) -> list[str]:
+    """Every string in a JSON value, however deep."""
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in strings_in(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in strings_in(v)]
+    return []
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "status"),
+    [
+        ("GET", "/v1/jobs/{long}", 404),
+        ("GET", "/v1/jobs/{long}/result", 404),
+        ("DELETE", "/v1/jobs/{long}", 404),
+        ("GET", "/nowhere/{long}", 404),
+        ("PATCH", "/v1/jobs/{long}", 405),
+    ],
+)
+async def test_every_string_of_a_problem_is_capped(
+    client: httpx.AsyncClient, method: str, path: str, status: int
+) -> None:
+    """Every string member of a problem is cut to MAX_DETAIL_CHARS, as detail is (job_id
+    echoed a 5000-character id in full, and a routing error's instance the whole path)."""
+    long = "A" * 5000
+    r = await client.request(method, path.format(long=long))
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert max(len(s) for s in strings_in(body)) <= MAX_DETAIL_CHARS
+    if "job_id" in body:
+        assert body["job_id"] == "A" * (MAX_DETAIL_CHARS - 1) + "…"
+    assert len(r.content) < 5 * MAX_DETAIL_CHARS  # a few capped members, not the 5000
+
+
 async def test_routing_errors_are_problems(client: httpx.AsyncClient) -> None:
     body = assert_problem(await client.get("/nowhere"), 404, "not-found")
     assert body["instance"] == "/nowhere"
@@ -441,7 +560,29 @@ async def test_routing_errors_are_problems(client: httpx.AsyncClient) -> None:
     assert r.headers["allow"] == "POST"
     r = await client.patch("/v1/jobs/" + "A" * 22)
     assert_problem(r, 405, "method-not-allowed")
-    assert r.headers["allow"] == "DELETE, GET"  # every route at the path, not the first
+    assert r.headers["allow"] == "DELETE, GET, HEAD"  # every route at the path, not the first
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "allow"),
+    [
+        ("OPTIONS", "/", "GET, HEAD"),
+        ("POST", "/static/console.css", "GET, HEAD"),
+        ("POST", "/healthz", "GET, HEAD"),
+        ("DELETE", "/problems/unknown-job", "GET, HEAD"),
+        ("PUT", "/v1/jobs/", "POST"),
+    ],
+)
+async def test_a_405_allows_what_the_routes_serve(
+    client: httpx.AsyncClient, method: str, path: str, allow: str
+) -> None:
+    """Allow lists the methods the routes serve, HEAD with GET (it was read from the OpenAPI
+    schema, which leaves out the console: ``Allow:`` was empty at ``/`` and ``/static/``, and
+    HEAD, served wherever GET is, was never listed)."""
+    r = await client.request(method, path)
+    body = assert_problem(r, 405, "method-not-allowed")
+    assert r.headers["allow"] == allow
+    assert body["detail"] == f"{method} is not allowed here; allowed: {allow}"
 
 
 async def test_query_validation_is_a_problem(
