@@ -340,9 +340,11 @@ def denoise(
     DegenerateInputError
         See the module docstring.
     """
+    clock = time.perf_counter()
     arr, finite = _validate(points)
     # Repeats of a position are one point to the denoiser (core.duplicates).
     rows = distinct(arr)
+    collapsed = _ms(clock)
     n_finite, n_distinct = int(finite.sum()), len(rows.rows) - int((~finite).sum())
     if n_distinct < MIN_POINTS:
         raise DegenerateInputError(
@@ -352,6 +354,9 @@ def denoise(
             required=MIN_POINTS,
         )
     result = restore_repeats(_denoise_distinct(rows.points, params, progress), rows)
+    # The collapse is part of measuring the cloud; the total is the whole call's.
+    result.timings_ms["scale"] = round(result.timings_ms.get("scale", 0.0) + collapsed, 3)
+    result.timings_ms["total"] = _ms(clock)
     if not result.counts["kept"]:
         counts = result.counts
         warnings.warn(
@@ -473,7 +478,10 @@ def _denoise_distinct(
         timings["small_scale"] += _ms(start)
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
+    start = time.perf_counter()
     normals = orient_consistently(work, normals, graph)
+    if resolved.small_scale.enabled:  # the output normals are stage 2's
+        timings["small_scale"] += _ms(start)
     timings["total"] = _ms(clock)
 
     # Back to input order.
