@@ -15,7 +15,7 @@ surface seen bulges towards it).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
@@ -27,12 +27,18 @@ from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn
 #: Neighbours per point in the graph the sign travels along (CGAL's default is 18; 8 keeps
 #: the tree's memory at ~130 B a point and links every point of a scan's raster).
 GRAPH_K = 8
+#: Net share of a part's normals on one side of its centroid below which the part counts as
+#: flat (:func:`face_outwards`).
+_CLEAR_VOTE = 0.1
 #: Added to every edge weight: scipy's graphs read a weight of 0 as no edge.
 _EPSILON = 1e-9
 
 
 def orient_consistently(
-    points: Points, normals: Normals, neighbors: NeighborIndex | None = None
+    points: Points,
+    normals: Normals,
+    neighbors: NeighborIndex | None = None,
+    viewpoint: Sequence[float] | None = None,
 ) -> Normals:
     """Flip normals so that neighbours agree, each connected part outwards on the whole.
 
@@ -45,6 +51,8 @@ def orient_consistently(
         Each point's nearest others, nearest first (no column for the point itself; -1
         where a neighbour is gone): a graph the caller already has. Default: the
         :data:`GRAPH_K` nearest.
+    viewpoint : (3,) sequence of float, optional
+        The sensor's position: each part faces it (see :func:`face_outwards`).
 
     Returns
     -------
@@ -52,7 +60,7 @@ def orient_consistently(
         The same normals, some of them negated.
     """
     oriented, part = propagate_orientation(points, normals, neighbors)
-    return face_outwards(points, oriented, part)
+    return face_outwards(points, oriented, part, viewpoint)
 
 
 def propagate_orientation(
@@ -125,13 +133,32 @@ def signs_along_tree(
     return sign[:n], part.astype(np.int64)
 
 
-def face_outwards(points: Points, normals: Normals, part: Indices) -> Normals:
-    """``normals`` with each part's sign chosen so that most of its normals point away from
-    the part's centroid (``part``: (m,) ids 0..P-1)."""
+def face_outwards(
+    points: Points, normals: Normals, part: Indices, viewpoint: Sequence[float] | None = None
+) -> Normals:
+    """``normals`` with each part's sign chosen so that most of its normals face the
+    ``viewpoint`` when given, else point away from the part's centroid (``part``: (m,) ids
+    0..P-1).
+
+    A part whose normals split almost evenly about its own centroid (under
+    :data:`_CLEAR_VOTE` of them net) is flat: a sheet's normals stand across the plane that
+    holds its centroid. It takes the side away from the whole cloud's centroid instead, so
+    the two sides of a thin wall face apart (with their own centroids they faced the same way).
+    """
+    if not len(points):
+        return normals.copy()
     n_parts = int(part.max(initial=-1)) + 1
-    centre = np.zeros((n_parts, 3))
-    np.add.at(centre, part, points)
-    centre /= np.maximum(np.bincount(part, minlength=n_parts), 1)[:, None]
-    outward = np.sign(np.einsum("nd,nd->n", normals, points - centre[part]))
-    vote = np.bincount(part, weights=outward, minlength=n_parts)
+    size = np.maximum(np.bincount(part, minlength=n_parts), 1)
+    if viewpoint is not None:
+        towards = np.sign(np.einsum("nd,nd->n", normals, np.asarray(viewpoint) - points))
+        vote = np.bincount(part, weights=towards, minlength=n_parts)
+    else:
+        centre = np.zeros((n_parts, 3))
+        np.add.at(centre, part, points)
+        centre /= size[:, None]
+        outward = np.sign(np.einsum("nd,nd->n", normals, points - centre[part]))
+        vote = np.bincount(part, weights=outward, minlength=n_parts)
+        whole = np.sign(np.einsum("nd,nd->n", normals, points - points.mean(axis=0)))
+        flat = np.abs(vote) < _CLEAR_VOTE * size
+        vote = np.where(flat, np.bincount(part, weights=whole, minlength=n_parts), vote)
     return np.asarray(np.where((vote < 0)[part, None], -normals, normals))

@@ -13,6 +13,7 @@ The paper's literal settings (k = 12 neighbours, ``size`` = 6, hard mapping, one
 from __future__ import annotations
 
 import json
+import math
 from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
@@ -272,6 +273,14 @@ class OutputParams(_Model):
         "input's own normal "
         "properties when it has them (nx…, normal_x…, NX…), else as `normal_names`.",
     )
+    viewpoint: tuple[float, float, float] | None = Field(
+        None,
+        strict=False,  # a JSON array or a Python list of three numbers
+        description="Orient the output normals towards this point (the sensor's position, "
+        "in the cloud's units), as a single-view scan needs: the rule without it (each "
+        "connected part outwards) can get a scene backwards. Unset: the sensor position the "
+        "scan records (a PCD's VIEWPOINT), else outwards.",
+    )
     segments: bool = Field(True, description="Add the segment id of each kept point.")
     label_name: PlyName = Field(
         "scalar_label",
@@ -331,6 +340,8 @@ class OutputParams(_Model):
         twice = sorted({name for name in names if names.count(name) > 1})
         if twice:
             raise ValueError(f"the added properties need distinct names; {twice} named twice")
+        if self.viewpoint is not None and not all(math.isfinite(v) for v in self.viewpoint):
+            raise ValueError(f"viewpoint must be three finite numbers, got {self.viewpoint}")
         return self
 
 

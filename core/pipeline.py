@@ -51,6 +51,7 @@ from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
 from scanclean.core.duplicates import Distinct, distinct
 from scanclean.core.errors import DegenerateInputError, InvalidPointsError, ParameterError
 from scanclean.core.features import LocalFrames, crease_normals, local_frames
+from scanclean.core.formats._common import get_record
 from scanclean.core.large_scale import (
     SPHERE_CAP,
     remove_large_scale_noise,
@@ -479,7 +480,7 @@ def _denoise_distinct(
     if not resolved.small_scale.enabled and len(work) >= MIN_POINTS:
         normals = local_frames(work, knn(build_tree(work), work, 12)[1]).normals
     start = time.perf_counter()
-    normals = orient_consistently(work, normals, graph)
+    normals = orient_consistently(work, normals, graph, resolved.output.viewpoint)
     if resolved.small_scale.enabled:  # the output normals are stage 2's
         timings["small_scale"] += _ms(start)
     timings["total"] = _ms(clock)
@@ -948,10 +949,21 @@ def denoise_cloud(
         ``output.on_clash`` is "error" and an added property's name is an input property, or
         two added properties share a name.
     """
-    params = params or DenoiseParams()
+    params = with_scan_viewpoint(cloud, params or DenoiseParams())
     names = output_names(cloud, params.output)  # a name clash fails before the work
     result = denoise(cloud.points(), params, progress=progress)
     return cloud_output(cloud, result, params.output), replace(result, output_names=names)
+
+
+def with_scan_viewpoint(cloud: PlyCloud, params: DenoiseParams) -> DenoiseParams:
+    """``params`` with ``output.viewpoint`` set to the sensor position the scan records (a
+    PCD's ``VIEWPOINT``), unless it is set already or the scan records none."""
+    record = get_record(cloud, "pcd")
+    if params.output.viewpoint is not None or record is None or "viewpoint" not in record:
+        return params
+    origin = tuple(float(v) for v in record["viewpoint"][:3])
+    output = params.output.model_copy(update={"viewpoint": origin})
+    return params.model_copy(update={"output": output})
 
 
 def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> PlyCloud:

@@ -447,7 +447,7 @@ def _denoise_big(
     """``denoise_cloud``, or in tiles when ``--tile-points`` is given, the estimated peak
     exceeds ``--memory-budget``, or ``--dask`` is given (then at least one tile per Dask worker
     thread), the tiles run here one after the other or on the cluster."""
-    from scanclean.core.pipeline import cloud_output
+    from scanclean.core.pipeline import cloud_output, with_scan_viewpoint
     from scanclean.core.tiling import TileMap, denoise_tiled, tile_points_for_budget
 
     n = cloud.vertex_count
@@ -475,6 +475,7 @@ def _denoise_big(
             tile = tile or max(-(-n // max(sum(client.nthreads().values()), 1)), 1000)
             map_tiles = dask_tile_map(client)
         assert tile is not None
+        params = with_scan_viewpoint(cloud, params)  # as denoise_cloud does
         result = denoise_tiled(
             cloud.points(), params, tile_points=tile, map_tiles=map_tiles, progress=display
         )

@@ -271,6 +271,7 @@ def process_folder(
         cloud_output,
         denoise_cloud,
         output_names,
+        with_scan_viewpoint,
     )
     from scanclean.core.tiling import denoise_tiled
     from scanclean.service.budget import tile_points_for_cloud
@@ -306,6 +307,7 @@ def process_folder(
         if tile_points is None:
             out, result = denoise_cloud(cloud, params, progress=progress)
         else:
+            params = with_scan_viewpoint(cloud, params)  # as denoise_cloud does
             result = denoise_tiled(
                 cloud.points(), params, tile_points=tile_points, map_tiles=map_tiles,
                 progress=progress,

@@ -84,7 +84,8 @@ def stitch(
         at = np.searchsorted(kept, tile.owned[res.kept])
         points[at], normals[at] = res.points, res.normals
     segments = renumber(component[segment_of[kept]])
-    normals = _orient(plan, tiles, results, kept, points, normals)
+    resolved = plan.params if params is None else params
+    normals = _orient(plan, tiles, results, kept, points, normals, resolved.output.viewpoint)
     timings = dict(plan.timings_ms if timings_ms is None else timings_ms)
     for stage in ("large_scale", "small_scale"):
         summed = sum(r.timings_ms.get(stage, 0.0) for r in results)
@@ -120,6 +121,7 @@ def _orient(
     kept: Indices,
     points: Points,
     normals: Normals,
+    viewpoint: Sequence[float] | None,
 ) -> Normals:
     """The tiles' normals with one sign per (tile, connected part), as untiled.
 
@@ -161,7 +163,7 @@ def _orient(
 
     sign, group = signs_along_tree(weights, relation)
     node = node_of[kept]
-    return face_outwards(points, normals * sign[node][:, None], group[node])
+    return face_outwards(points, normals * sign[node][:, None], group[node], viewpoint)
 
 
 __all__ = ["stitch"]

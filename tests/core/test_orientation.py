@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from scanclean.core.formats import read_cloud
 from scanclean.core.orientation import orient_consistently
-from scanclean.core.pipeline import denoise
-from scanclean.core.synthetic import TORUS_MAJOR, make_scan
+from scanclean.core.params import DenoiseParams
+from scanclean.core.pipeline import denoise, denoise_cloud
+from scanclean.core.synthetic import TORUS_MAJOR, make_scan, make_wall
 
 
 def _torus_outward(points: np.ndarray) -> np.ndarray:
@@ -59,3 +62,49 @@ def test_the_denoisers_output_normals_point_out_of_a_torus(rng: np.random.Genera
     r = denoise(scan.points)
     agree = np.einsum("nd,nd->n", r.normals, _torus_outward(r.points))
     assert np.mean(agree > 0) >= 0.999
+
+
+def test_the_two_sides_of_a_thin_wall_face_apart(rng: np.random.Generator) -> None:
+    """Each flat side is a part of its own whose normals split evenly about its centroid:
+    it faces away from the whole cloud's centroid (with its own, both sides faced one way)."""
+    n = 20_000
+    spacing = np.sqrt(8 / n)
+    points, _, _ = make_wall(n, gap=5 * spacing, noise=0.1 * spacing, rng=rng)
+    r = denoise(points)
+    top = r.points[:, 2] > 2.5 * spacing
+    assert np.mean(r.normals[top, 2] > 0) >= 0.99
+    assert np.mean(r.normals[~top, 2] < 0) >= 0.99
+
+
+def test_a_scan_faces_the_viewpoint_it_records(rng: np.random.Generator) -> None:
+    """A single-view scene seen from the origin, whose parts the outward rule gets backwards
+    (a table under an object): with output.viewpoint every normal faces the sensor."""
+    xy = rng.uniform(-1, 1, size=(6000, 2))
+    table = np.column_stack([xy, np.full(len(xy), 3.0)])  # the sensor at 0 looks along +z
+    g = rng.normal(size=(3000, 3))
+    cap = g / np.linalg.norm(g, axis=1, keepdims=True) * 0.3
+    cap = cap[cap[:, 2] < 0] + [0.0, 0.0, 2.9]  # the visible half of a ball on the table
+    points = np.vstack([table, cap])
+    params = DenoiseParams.model_validate({"output": {"viewpoint": [0, 0, 0]}})
+    r = denoise(points, params)
+    facing = np.einsum("nd,nd->n", r.normals, -r.points) > 0
+    assert facing.mean() >= 0.99, facing.mean()
+
+
+@pytest.mark.parametrize("sensor_z", [0.0, 10.0])
+def test_a_pcd_scans_viewpoint_orients_its_normals(
+    rng: np.random.Generator, sensor_z: float
+) -> None:
+    """The PCD header's VIEWPOINT is the sensor's position: the normals face it."""
+    xy = rng.uniform(-1, 1, size=(4000, 2))
+    points = np.column_stack([xy, 3.0 + 0.3 * np.sin(2 * xy[:, 0])])
+    header = (
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 {sensor_z} 1 0 0 0\n"
+        f"POINTS {len(points)}\nDATA ascii\n"
+    )
+    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in points)
+    _, result = denoise_cloud(read_cloud((header + body + "\n").encode()))
+    assert result.params.output.viewpoint == (0.0, 0.0, sensor_z)
+    facing = np.einsum("nd,nd->n", result.normals, [0.0, 0.0, sensor_z] - result.points) > 0
+    assert facing.mean() >= 0.99, facing.mean()
