@@ -7,10 +7,13 @@ on the inner rim), and 17.5 % of a raw single-view bunny scan's pointed away fro
 scanner. Instead the sign is propagated along the minimum spanning tree of the k-nearest-
 neighbour graph weighted by 1 − |n_i · n_j| (Hoppe, DeRose, Duchamp, McDonald & Stuetzle,
 "Surface reconstruction from unorganized points", SIGGRAPH 1992, §3.3; CGAL's
-``mst_orient_normals``), so that neighbours agree across smooth parts, and each connected
-part of the graph then takes the sign for which most of its normals point away from its
-centroid: outwards on a closed surface, towards the scanner on a single-view scan (the
-surface seen bulges towards it).
+``mst_orient_normals``), so that neighbours agree across smooth parts. Each connected part
+of the graph then takes the sign for which most of its normals face the sensor, when its
+position is known (``output.viewpoint``, a PCD's ``VIEWPOINT``), else point away from the
+part's centroid: outwards on a closed surface, towards the scanner on a single-view scan whose
+surface bulges towards it (the raw bunny scans; a table scene does not, and needs the
+viewpoint). A flat part, whose normals split evenly about its own centroid, faces away from
+the whole cloud's centroid instead (the two sides of a thin wall).
 """
 
 from __future__ import annotations
@@ -24,8 +27,8 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scanclean.core._types import Floats, Indices, Normals, Points
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn
 
-#: Neighbours per point in the graph the sign travels along (CGAL's default is 18; 8 keeps
-#: the tree's memory at ~130 B a point and links every point of a scan's raster).
+#: Neighbours per point in the graph the sign travels along (CGAL's default is 18; with 8
+#: and its own neighbour query the orientation peaks at 385 B a point, measured at 10⁶).
 GRAPH_K = 8
 #: Net share of a part's normals on one side of its centroid below which the part counts as
 #: flat (:func:`face_outwards`).
@@ -40,7 +43,8 @@ def orient_consistently(
     neighbors: NeighborIndex | None = None,
     viewpoint: Sequence[float] | None = None,
 ) -> Normals:
-    """Flip normals so that neighbours agree, each connected part outwards on the whole.
+    """Flip normals so that neighbours agree, each connected part facing ``viewpoint`` or
+    outwards on the whole.
 
     Parameters
     ----------
