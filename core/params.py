@@ -279,7 +279,8 @@ class OutputParams(_Model):
         description="Orient the output normals towards this point (the sensor's position, "
         "in the cloud's units), as a single-view scan needs: the rule without it (each "
         "connected part outwards) can get a scene backwards. Unset: the sensor position the "
-        "scan records (a PCD's VIEWPOINT), else outwards.",
+        "scan records (a PCD's VIEWPOINT, when outside the cloud's bounding box), else "
+        "outwards.",
     )
     segments: bool = Field(True, description="Add the segment id of each kept point.")
     label_name: PlyName = Field(

@@ -957,12 +957,22 @@ def denoise_cloud(
 
 def with_scan_viewpoint(cloud: PlyCloud, params: DenoiseParams) -> DenoiseParams:
     """``params`` with ``output.viewpoint`` set to the sensor position the scan records (a
-    PCD's ``VIEWPOINT``), unless it is set already or the scan records none."""
+    PCD's ``VIEWPOINT``), unless it is set already, the scan records none, or it lies inside
+    the cloud's bounding box.
+
+    A sensor sees its scene from outside. Every PCD has a viewpoint (the format's default is
+    the origin), and a model saved in its own frame has the origin inside it: facing that
+    point would turn a closed surface's normals inwards.
+    """
     record = get_record(cloud, "pcd")
     if params.output.viewpoint is not None or record is None or "viewpoint" not in record:
         return params
-    origin = tuple(float(v) for v in record["viewpoint"][:3])
-    output = params.output.model_copy(update={"viewpoint": origin})
+    origin = np.asarray([float(v) for v in record["viewpoint"][:3]])
+    points = cloud.points()
+    points = points[np.isfinite(points).all(axis=1)]
+    if not len(points) or np.all((points.min(axis=0) <= origin) & (origin <= points.max(axis=0))):
+        return params
+    output = params.output.model_copy(update={"viewpoint": tuple(origin.tolist())})
     return params.model_copy(update={"output": output})
 
 
