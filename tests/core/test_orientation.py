@@ -91,6 +91,17 @@ def test_a_scan_faces_the_viewpoint_it_records(rng: np.random.Generator) -> None
     assert facing.mean() >= 0.99, facing.mean()
 
 
+def _pcd(points: np.ndarray, viewpoint: str) -> bytes:
+    """An ASCII PCD of ``points`` whose header records ``viewpoint`` (``tx ty tz qw qx qy qz``)."""
+    header = (
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT {viewpoint}\n"
+        f"POINTS {len(points)}\nDATA ascii\n"
+    )
+    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in points)
+    return (header + body + "\n").encode()
+
+
 @pytest.mark.parametrize("sensor_z", [0.0, 10.0])
 def test_a_pcd_scans_viewpoint_orients_its_normals(
     rng: np.random.Generator, sensor_z: float
@@ -99,13 +110,7 @@ def test_a_pcd_scans_viewpoint_orients_its_normals(
     the cloud's box is a model's own origin, and is not used)."""
     xy = rng.uniform(-1, 1, size=(4000, 2))
     points = np.column_stack([xy, 3.0 + 0.3 * np.sin(2 * xy[:, 0])])
-    header = (
-        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
-        f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 {sensor_z} 1 0 0 0\n"
-        f"POINTS {len(points)}\nDATA ascii\n"
-    )
-    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in points)
-    _, result = denoise_cloud(read_cloud((header + body + "\n").encode()))
+    _, result = denoise_cloud(read_cloud(_pcd(points, f"0 0 {sensor_z} 1 0 0 0")))
     assert result.params.output.viewpoint == (0.0, 0.0, sensor_z)
     facing = np.einsum("nd,nd->n", result.normals, [0.0, 0.0, sensor_z] - result.points) > 0
     assert facing.mean() >= 0.99, facing.mean()
@@ -116,13 +121,7 @@ def test_a_pcd_viewpoint_inside_the_cloud_is_not_a_sensor(rng: np.random.Generat
     keeps its normals outwards."""
     g = rng.normal(size=(4000, 3))
     points = g / np.linalg.norm(g, axis=1, keepdims=True)
-    header = (
-        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
-        f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-        f"POINTS {len(points)}\nDATA ascii\n"
-    )
-    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in points)
-    _, result = denoise_cloud(read_cloud((header + body + "\n").encode()))
+    _, result = denoise_cloud(read_cloud(_pcd(points, "0 0 0 1 0 0 0")))
     assert result.params.output.viewpoint is None
     outward = np.einsum("nd,nd->n", result.normals, result.points) > 0
     assert outward.mean() >= 0.99, outward.mean()
