@@ -42,11 +42,19 @@ class Distinct:
         An input row holding each of ``points``.
     of_row : (n,) int64 ndarray
         The row of ``points`` that each input row maps to.
+    n_finite : int
+        How many of ``points`` are finite (they come first).
     """
 
     points: Points
     rows: Indices
     of_row: Indices
+    n_finite: int
+
+    @property
+    def finite(self) -> npt.NDArray[np.bool_]:
+        """(u,) bool: which of ``points`` are finite."""
+        return np.arange(len(self.rows)) < self.n_finite
 
     @property
     def repeats(self) -> int:
@@ -80,7 +88,8 @@ def distinct(points: Points) -> Distinct:
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {points.shape}")
-    finite = np.flatnonzero(np.isfinite(points).all(axis=1))
+    ok = np.isfinite(points).all(axis=1)
+    finite, invalid = np.flatnonzero(ok), np.flatnonzero(~ok)
     bits, key = _row_hash(points[finite])
     order = np.argsort(key)
     sorted_key = key[order]
@@ -91,12 +100,12 @@ def distinct(points: Points) -> Distinct:
     same = (bits[order[candidate]] == bits[order[candidate - 1]]).all(axis=1)
     first[candidate[same]] = False
     group = np.cumsum(first) - 1
-    invalid = np.flatnonzero(~np.isfinite(points).all(axis=1))
     rows = np.concatenate([finite[order[first]], invalid]).astype(np.int64)
     of_row = np.empty(len(points), dtype=np.int64)
     of_row[finite[order]] = group
-    of_row[invalid] = int(np.count_nonzero(first)) + np.arange(len(invalid))
-    return Distinct(points[rows], rows, of_row)
+    n_finite = int(np.count_nonzero(first))
+    of_row[invalid] = n_finite + np.arange(len(invalid))
+    return Distinct(points[rows], rows, of_row, n_finite)
 
 
 def canonical_order(points: Points) -> Indices:

@@ -210,8 +210,8 @@ def measure(points: npt.ArrayLike) -> Scale:
         Too few finite points, or none spread out.
     """
     arr, _ = _validate(points)
-    rows = distinct(arr).points
-    _, work = _working_order(rows, np.asarray(np.isfinite(rows).all(axis=1)))
+    rows = distinct(arr)
+    _, work = _working_order(rows.points, rows.finite)
     return measure_scale(work, build_tree(work))[0]
 
 
@@ -346,7 +346,7 @@ def denoise(
     # Repeats of a position are one point to the denoiser (core.duplicates).
     rows = distinct(arr)
     collapsed = _ms(clock)
-    n_finite, n_distinct = int(finite.sum()), len(rows.rows) - int((~finite).sum())
+    n_finite, n_distinct = int(finite.sum()), rows.n_finite
     if n_distinct < MIN_POINTS:
         raise DegenerateInputError(
             f"the {n_finite} finite points coincide at {n_distinct} position(s); at least "
@@ -354,7 +354,7 @@ def denoise(
             n_points=n_finite,
             required=MIN_POINTS,
         )
-    result = restore_repeats(_denoise_distinct(rows.points, params, progress), rows)
+    result = restore_repeats(_denoise_distinct(rows, params, progress), rows)
     # The collapse is part of measuring the cloud; the total is the whole call's.
     result.timings_ms["scale"] = round(result.timings_ms.get("scale", 0.0) + collapsed, 3)
     result.timings_ms["total"] = _ms(clock)
@@ -372,16 +372,17 @@ def denoise(
 
 
 def _denoise_distinct(
-    points: Points, params: DenoiseParams | None, progress: Progress | None
+    rows: Distinct, params: DenoiseParams | None, progress: Progress | None
 ) -> Result:
-    """:func:`denoise` of a cloud without repeated positions, in its rows' order."""
+    """:func:`denoise` of a cloud's distinct rows (``rows.points``, already validated), in
+    their order."""
     params = params or DenoiseParams()
     report: Progress = progress or (lambda stage, fraction: None)
     clock = time.perf_counter()
     timings: dict[str, float] = {}
 
-    # 1. Convert and validate; work in kd-tree order (see _working_order).
-    arr, finite = _validate(points)
+    # 1. Work in kd-tree order (see _working_order); denoise validated the input.
+    arr, finite = rows.points, rows.finite
     source, work = _working_order(arr, finite)
 
     # 2. Measure; resolve the defaults that depend only on the input. A tile of a tiled run
