@@ -819,11 +819,11 @@ def face_residuals(  # type: ignore[no-untyped-def]
 ):
     """Residual test offsets (see :func:`core.large_scale.surface_outliers`), (m,) float64.
 
-    Neighbours (columns 1..) that are usable split by normal agreement with the row
-    (δ ≤ tolerance) into two faces; each face with at least ``least`` members gives a plane
-    (:func:`_plane_offset`) and the smaller offset counts. A row whose own face is too small
-    gets ``lonely`` unless the other face fits with a smaller offset (so a NaN ``lonely``, a
-    row without a residual, stays NaN). With ``normals`` of shape (0, 3) every usable
+    Neighbours (columns 1..) that are usable split by normal agreement with the row (δ ≤
+    tolerance[i], an (m,) array) into two faces; each face with at least ``least`` members gives
+    a plane (:func:`_plane_offset`) and the smaller offset counts. A row whose own face is too
+    small gets ``lonely`` unless the other face fits with a smaller offset (so a NaN ``lonely``,
+    a row without a residual, stays NaN). With ``normals`` of shape (0, 3) every usable
     neighbour is one face (least ≥ 3).
 
     With normals and ``nearest`` > 0 each face also gives the median distance of the row
@@ -835,8 +835,8 @@ def face_residuals(  # type: ignore[no-untyped-def]
     out = np.empty(m)
     split = normals.shape[0] > 0
     tangents = split and nearest > 0
-    tol2 = tolerance * tolerance
     for i in prange(m):
+        tol2 = tolerance[i] * tolerance[i] if split else 0.0
         same = np.zeros(k, np.bool_)
         other = np.zeros(k, np.bool_)
         n_same = 0

@@ -318,6 +318,7 @@ def surface_outliers(
     normal_tolerance: float = 0.25,
     progress: Callable[[float], None] | None = None,
     support: Mask | None = None,
+    sparseness: Floats | None = None,
 ) -> tuple[Mask, Floats, float]:
     """Points that lie too far off the denoised surface (the residual test).
 
@@ -367,6 +368,14 @@ def surface_outliers(
         residual in the first round and ``inf`` in the second: no surface is near it. The
         noise level σ̂ is measured on every usable row with a residual: supporting rows sit
         nearer the middle of the noise band than the others.
+    sparseness : (m,) float64 ndarray, optional
+        How many times more sparsely each row's neighbourhood is sampled than the cloud
+        (:func:`sampling_sparseness`; default 1). Where it is q, the local σ̂ may reach 4 q²
+        times the cloud-wide one: a plane through a curved surface's neighbourhood is off it
+        by the square of the neighbourhood's radius, so a part sampled q times more sparsely
+        than the rest looks q² times as noisy. With the cap at 4 everywhere, a 300-point
+        sphere 100 units from a 3,000-point one lost 55-66 % of its points to this test
+        (alone, none).
 
     Returns
     -------
@@ -383,18 +392,22 @@ def surface_outliers(
     ok = np.ones(len(original), dtype=bool) if usable is None else usable
     idx = np.ascontiguousarray(idx)  # once, for every kernel below
     planes = ok if support is None else ok & support
-    face = (normals, normal_tolerance) if normals is not None else None
+    # A sparser part's neighbours reach farther round a curved surface, and their normals turn
+    # by as much more (the angle grows with the distance): its faces take that much more.
+    tolerance = normal_tolerance * (np.ones(len(original)) if sparseness is None else sparseness)
+    face = (normals, tolerance) if normals is not None else None
     # Without support every usable row defines planes, and a lonely row (fewer than three
     # usable neighbours) counts as on the surface (residual 0), as it always has; with it,
     # a row without supporting neighbours has no residual and does not count towards σ̂.
     residual = _residuals(original, surface, idx, planes, face, 0.0 if support is None else np.nan)
     noise = _noise(residual, ok, min_noise)
     residual = np.where(np.isnan(residual), 0.0, residual)
+    cap = _LOCAL_NOISE * (1.0 if sparseness is None else sparseness**2)
     # The noise level where each point is: real scans are noisier in some parts than in others
     # (a stereo scan's depth noise grows with the square of the distance), so the cloud-wide
     # σ̂ is only a floor; the local one is the robust spread of the neighbours' residuals.
     local = _MAD_TO_SIGMA * row_median(residual, idx, 1, idx.shape[1])
-    limit = threshold * np.clip(local, noise, _LOCAL_NOISE * noise)
+    limit = threshold * np.clip(local, noise, cap * noise)
     if progress is not None:
         progress(0.5)
     # Later rounds: only surface-like neighbours (residual within the limit) define the
@@ -414,11 +427,37 @@ def surface_outliers(
         # off the surface through (cube, 0.5 % noise, 30 % outliers: limit 3.6 σ̂ at the
         # median).
         local = _surface_noise(residual, idx, surface_like)
-        limit = np.minimum(limit, threshold * np.clip(local, noise, _LOCAL_NOISE * noise))
+        limit = np.minimum(limit, threshold * np.clip(local, noise, cap * noise))
         outlier |= residual > limit
         if progress is not None:
             progress(0.5 + 0.5 * done / (_ROUNDS - 1))
     return outlier, residual, noise
+
+
+def sampling_sparseness(kth_distance: Floats, idx: NeighborIndex, typical: float) -> Floats:
+    """(m,) how many times more sparsely each row's neighbourhood is sampled than the cloud,
+    at least 1 (see :func:`surface_outliers`).
+
+    Parameters
+    ----------
+    kth_distance : (m,) float64 ndarray
+        Distance of every row to its last neighbour in ``idx`` (cloud units).
+    idx : (m, k) int32 ndarray
+        Neighbours of every row, itself first.
+    typical : float
+        The cloud's typical ``kth_distance`` (cloud units; a tiled run passes the whole
+        cloud's, so every tile measures against the same value).
+
+    Notes
+    -----
+    The median over the row and its neighbours, not the row's own distance: a stray point
+    off the surface has a long k-th distance of its own, while its neighbours are the
+    surface's.
+    """
+    if typical <= 0.0:
+        return np.ones(len(kth_distance))
+    median = row_median(kth_distance, np.ascontiguousarray(idx), 0, idx.shape[1])
+    return np.asarray(np.maximum(1.0, median / typical))
 
 
 def _surface_noise(residual: Floats, idx: NeighborIndex, surface_like: Mask) -> Floats:
@@ -496,13 +535,13 @@ def _residuals(
     surface: Points,
     idx: NeighborIndex,
     usable: Mask,
-    face: tuple[Normals, float] | None,
+    face: tuple[Normals, Floats] | None,
     lonely: float,
 ) -> Floats:
     """Offsets from the usable neighbours' plane (see :func:`surface_outliers`); a row with
     fewer than three usable neighbours gets ``lonely``."""
     if face is None:
-        normals, tolerance, least = np.zeros((0, 3)), 0.0, 3
+        normals, tolerance, least = np.zeros((0, 3)), np.zeros(0), 3
     else:
         # A face needs a quarter of the neighbourhood: a plane through a handful of points
         # can pass through anything.
@@ -513,7 +552,7 @@ def _residuals(
         np.ascontiguousarray(idx),
         np.ascontiguousarray(usable),
         np.ascontiguousarray(normals),
-        float(tolerance),
+        np.ascontiguousarray(tolerance, dtype=np.float64),
         int(least),
         float(lonely),
         _TANGENT if idx.shape[1] >= _TANGENT_GRAPH else 0,

@@ -47,7 +47,13 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from scanclean.core._types import Counts, Floats, Indices, Mask, Normals, Points
-from scanclean.core.defaults import check_lengths, measure_scale, resolve_params, resolve_widths
+from scanclean.core.defaults import (
+    SUPPORT_FACTOR,
+    check_lengths,
+    measure_scale,
+    resolve_params,
+    resolve_widths,
+)
 from scanclean.core.duplicates import Distinct, distinct
 from scanclean.core.errors import DegenerateInputError, InvalidPointsError, ParameterError
 from scanclean.core.features import LocalFrames, crease_normals, local_frames
@@ -55,6 +61,7 @@ from scanclean.core.formats._common import get_record
 from scanclean.core.large_scale import (
     SPHERE_CAP,
     remove_large_scale_noise,
+    sampling_sparseness,
     surface_outliers,
     surface_support,
 )
@@ -451,6 +458,7 @@ def _denoise_distinct(
                 normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
                 progress=rounds,
                 support=two.support,
+                sparseness=two.sparseness,
             )
         else:
             assert stage_one_idx is not None
@@ -580,6 +588,7 @@ def denoise_after_stage_one(
             normal_tolerance=0.5 * resolved.small_scale.normal_bandwidth,
             progress=functools.partial(report, "residual"),
             support=two.support,
+            sparseness=two.sparseness,
         )
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
@@ -728,21 +737,23 @@ class _StageTwo:
     reference: Points
     support: Mask
     plane_graph: NeighborIndex
+    sparseness: Floats
 
 
 def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _StageTwo:
     """Run stage 2 ``passes`` times; widths are resolved on the first pass and then kept.
 
     Returns the filtered points, their mode normals, segments, the neighbour graph, the
-    parameters with the widths resolved, the surface the residual test judges against, the
-    rows that support it (:func:`core.large_scale.surface_support`, from the first pass's
-    neighbourhoods, which are stage 1's output), and the ``residual_k`` nearest of the graph
-    (contiguous, copied once for the residual test and the output normals). The surface is
-    the last pass with its plane estimate (Eq. 8's mean offset) wherever ``order=2`` moved
-    the points by the quadric's. The quadric fit follows each point's own noise more than
-    the mean does (six coefficients from the same ~k_eff weighted neighbours), so it shrinks
-    the residuals of well-weighted points, not of the down-weighted ones far off, and the
-    residual test's σ̂ with them: on a 5,000-point torus (0.5 % noise) σ̂/σ = 0.83–0.87
+    parameters with the widths resolved, the surface the residual test judges against, the rows
+    that support it (:func:`core.large_scale.surface_support`, from the first pass's
+    neighbourhoods, which are stage 1's output), the ``residual_k`` nearest of the graph
+    (contiguous, copied once for the residual test and the output normals), and how sparsely
+    each row is sampled (:func:`core.large_scale.sampling_sparseness`, for the residual test).
+    The surface is the last pass with its plane estimate (Eq. 8's mean offset) wherever
+    ``order=2`` moved the points by the quadric's. The quadric fit follows each point's own
+    noise more than the mean does (six coefficients from the same ~k_eff weighted neighbours),
+    so it shrinks the residuals of well-weighted points, not of the down-weighted ones far off,
+    and the residual test's σ̂ with them: on a 5,000-point torus (0.5 % noise) σ̂/σ = 0.83–0.87
     against 0.97–1.00 with order 1, and the test deleted points 1.6–2.5 σ off (surface loss
     0.44–0.86 % against 0.30–0.50 %; 0.36–0.68 % judged against the plane estimate).
     Over K_QUADRIC neighbours (``k`` > ``residual_k``) the quadric does not follow the
@@ -840,7 +851,13 @@ def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _S
         report("small_scale", step * (p + 1))
     resolved = resolved.model_copy(update={"small_scale": ss})
     plane_graph = np.ascontiguousarray(idx[:, : ss.residual_k])
-    return _StageTwo(points, normals, segments, idx, resolved, reference, support, plane_graph)
+    # Against the support radius's median k-th distance, which a tiled run measures once on
+    # the whole cloud, so every tile's sparseness is the untiled run's.
+    assert ss.support_radius is not None
+    sparseness = sampling_sparseness(plane_dist, plane_graph, ss.support_radius / SUPPORT_FACTOR)
+    return _StageTwo(
+        points, normals, segments, idx, resolved, reference, support, plane_graph, sparseness
+    )
 
 
 def _plane_statistics(

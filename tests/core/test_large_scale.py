@@ -58,9 +58,9 @@ def test_normals_without_a_direction_leave_the_pca_plane(
     _, idx = knn(build_tree(points), points, 24)
     idx = np.ascontiguousarray(idx)
     usable = np.ones(n, dtype=bool)
-    plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), 0.0, 3, np.inf, 0)
+    plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), np.zeros(0), 3, np.inf, 0)
     normals = np.full((n, 3), fill)
-    residual = face_residuals(points, points, idx, usable, normals, 0.25, 5, np.inf, 0)
+    residual = face_residuals(points, points, idx, usable, normals, np.full(n, 0.25), 5, np.inf, 0)
     np.testing.assert_allclose(residual, plain, rtol=1e-12, atol=0.0)
 
 
@@ -87,7 +87,8 @@ def test_a_point_inside_a_thin_tube_is_judged_by_the_wall_nearest_to_it(
     usable = np.arange(len(points)) < n  # only the wall defines the surface
 
     def residuals(nearest: int) -> npt.NDArray[np.float64]:
-        out = face_residuals(points, points, idx, usable, normals, 1.0, 10, np.inf, nearest)
+        tolerance = np.ones(len(points))
+        out = face_residuals(points, points, idx, usable, normals, tolerance, 10, np.inf, nearest)
         return np.asarray(out[n:])
 
     assert np.median(residuals(0)) < 0.95 * depth  # the plane alone

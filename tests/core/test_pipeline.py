@@ -336,6 +336,26 @@ def test_a_far_sparser_flat_object_in_the_scan_keeps_its_points(
     assert lost.mean() <= 0.08, f"{lost.mean():.1%} of the sparse plane deleted"
 
 
+def test_a_far_sparser_curved_object_in_the_scan_keeps_its_points(
+    rng: np.random.Generator,
+) -> None:
+    """A sphere of 300 points 100 units from one of 3,000 (both of radius 1): the residual
+    test deleted 52-66 % of it (alone, none). Its neighbourhoods reach three times as far
+    round the sphere as the dense one's, so their normals turn three times as much and a
+    plane through them lies three times as far off: the test's faces and noise cap now
+    widen with the sampling (core.large_scale.sampling_sparseness)."""
+
+    def sphere(n: int, centre: float) -> npt.NDArray[np.float64]:
+        v = rng.normal(size=(n, 3))
+        return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True) + [centre, 0.0, 0.0])
+
+    dense, sparse = sphere(3_000, 0.0), sphere(300, 100.0)
+    r = denoise(np.vstack([dense, sparse]))
+    lost = r.labels[len(dense) :] != Label.KEPT
+    assert lost.mean() <= 0.10, f"{lost.mean():.1%} of the sparse sphere deleted"
+    assert np.all(r.labels[: len(dense)] == Label.KEPT)
+
+
 @pytest.mark.parametrize("surface", ["plane", "sphere", "torus", "cube"])
 def test_clean_noisy_shapes_lose_almost_no_points(
     rng: np.random.Generator, surface: SurfaceName
