@@ -555,6 +555,7 @@ print(json.dumps({"points": len(pts), "delta": peak - base}))
 CALIBRATION_RUNS = [
     (50_000, "{}"),
     (200_000, "{}"),
+    (200_000, '{"small_scale":{"k":24}}'),
     (50_000, '{"small_scale":{"k":256}}'),
     (50_000, '{"small_scale":{"k":64,"passes":5}}'),
     (50_000, '{"large_scale":{"radius_factor":10}}'),

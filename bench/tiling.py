@@ -4,7 +4,7 @@ Commands (each prints a table; children run in their own processes so peak RSS i
 
     python -m bench.tiling agree  [--points 1000000] [--tile-points 250000] [--noise 0.0005]
     python -m bench.tiling big    [--points 10000000] [--budget 3G]
-    python -m bench.tiling memory [--points 100000 400000] [--k 24 64]
+    python -m bench.tiling memory [--points 100000 400000 1000000] [--k 24 64 256]
 
 ``agree``: untiled vs tiled on a torus with 1 % outliers (σ = 0.05 % of the diagonal): time
 per point, peak RSS, and the agreement of core.tiling.agreement (labels, positions within
@@ -161,9 +161,10 @@ def memory(sizes: Sequence[int], ks: Sequence[int]) -> str:
             rec = _run_child("untiled", str(n), "0", str(k))
             est = estimate_peak_bytes(n, DenoiseParams.model_validate({"small_scale": {"k": k}}))
             rows.append({"points": n, "k": k, "peak_mb": rec["peak_rss"] / 2**20,
-                         "estimate_mb": est / 2**20})  # fmt: skip
-    cols = [("points", "points", ",d"), ("k", "k", "d"), ("peak_mb", "peak RSS MB", ".0f"),
-            ("estimate_mb", "estimate MB", ".0f")]  # fmt: skip
+                         "estimate_mb": est / 2**20, "ratio": est / rec["peak_rss"]})  # fmt: skip
+    cols = [("points", "points", ",d"), ("k", "k", "d"), ("peak_mb", "peak RSS MiB", ".0f"),
+            ("estimate_mb", "estimate MiB", ".0f"),
+            ("ratio", "estimate / peak", ".2f")]  # fmt: skip
     return table(rows, cols)
 
 
@@ -178,8 +179,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     b.add_argument("--points", type=int, default=10_000_000)
     b.add_argument("--budget", default="3G")
     m = sub.add_parser("memory")
-    m.add_argument("--points", type=int, nargs="+", default=[100_000, 400_000])
-    m.add_argument("--k", type=int, nargs="+", default=[24, 64])
+    m.add_argument("--points", type=int, nargs="+", default=[100_000, 400_000, 1_000_000])
+    m.add_argument("--k", type=int, nargs="+", default=[24, 64, 256])
     c = sub.add_parser("child")
     for name in ("mode", "n", "tile_points", "k", "out"):
         c.add_argument(name)

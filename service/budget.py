@@ -10,23 +10,27 @@ Calibration (``python bench/service.py --calibrate-memory`` prints the table): p
 ``denoise`` on noisy tori with 10 % outliers, one BLAS thread, minus the process's RSS before
 the job, on this project's CI machine:
 
-==========  ============================  ==========  ===============
-points      params                        peak MiB    bytes per point
-==========  ============================  ==========  ===============
-55,000      defaults (k auto, ≤ 64)       122         2,329
-220,000     defaults                      372         1,771
-55,000      small_scale.k = 256           397         7,575
-55,000      k = 64, passes = 5            120         2,291
-55,000      large_scale.radius_factor=10  128         2,443
-==========  ============================  ==========  ===============
+==========  ============================  ==========  ===============  ==========
+points      params                        peak MiB    bytes per point  estimate
+==========  ============================  ==========  ===============  ==========
+55,000      defaults (k auto, ≤ 128)      195         3,718            1.62 ×
+220,000     defaults                      483         2,302            1.28 ×
+220,000     small_scale.k = 24            317         1,511            1.11 ×
+55,000      small_scale.k = 256           381         7,264            1.34 ×
+55,000      k = 64, passes = 5            128         2,440            1.70 ×
+55,000      large_scale.radius_factor=10  205         3,908            1.54 ×
+==========  ============================  ==========  ===============  ==========
 
-So memory grows with ``n · k`` (the neighbour tables of stage 2), not with the number of
-passes (each pass frees the previous one's tables) nor with the sphere radius (stage 1 works
-in chunks). The estimate is the core's (:func:`core.tiling.estimate_peak_bytes`, one model
-for the library, the CLI and the service) over this fixed cost instead of a fresh process's
-(the idle worker has the libraries loaded), plus the cost of the cloud as read and the cloud
-to write, and of reading the file. It lies above every row of the table (an automatic k is
-costed at ``k_max``, 128; the cloud's own k is only known once its noise is measured).
+(measured 2026-12-24; "estimate" is this module's estimate over the measured peak; the model
+before then, 280 + 27 k bytes a point, put the k = 24 row at 0.90 ×).
+So memory grows with ``n · k`` (the neighbour tables of stage 2, and below 65,536 points the
+gathers of a whole chunk), not with the number of passes (each pass frees the previous one's
+tables) nor with the sphere radius (stage 1 works in chunks). The estimate is the core's
+(:func:`core.tiling.estimate_peak_bytes`, one model for the library, the CLI and the service)
+over this fixed cost instead of a fresh process's (the idle worker has the libraries loaded),
+plus the cost of the cloud as read and the cloud to write, and of reading the file. It lies
+above every row of the table (an automatic k is costed at ``k_max``, 128; the cloud's own k is
+only known once its noise is measured).
 
 A job over the budget is not refused when it fits in tiles: the worker runs it tiled
 (:func:`tile_points_for_job`), and admission refuses only a job whose tiled run would not fit

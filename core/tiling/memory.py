@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+from scanclean.core.neighbors import CHUNK
 from scanclean.core.params import DenoiseParams
 
-#: Peak bytes of an untiled job: BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k), fitted to the
-#: peak RSS of whole processes (numpy, scipy, numba loaded; a torus with 1 % outliers) by
-#: ``python -m bench.tiling memory``: 100k points at k 24: 405 MB; 400k at k 24: 640 MB,
-#: at k 64: 979 MB; and to the service's calibration (service.budget: 55k points at k 256,
-#: 397 MiB above the idle worker), so that it bounds both from above.
+#: Peak bytes of an untiled job: BASE + n · (_PER_POINT + _PER_NEIGHBOUR · k) + min(n, CHUNK)
+#: · k · _GATHER, fitted by ``python -m bench.tiling memory`` to the peak RSS of whole
+#: processes (numpy, scipy, numba loaded; a torus with 1 % outliers) at 0.1M-4M points and
+#: k = 24-256, above every one of them (4M points at k 24: 4,374 MiB; at k 64: 5,223 MiB;
+#: 1M at k 256: 2,561 MiB), and to the service's calibration (:mod:`service.budget`: 55k
+#: points at k 256, 382 MiB above the idle worker), whose clouds fit in one chunk.
 BASE_BYTES = 330 * 2**20
-_PER_POINT_BYTES = 280
-_PER_NEIGHBOUR_BYTES = 27
+_PER_POINT_BYTES = 960
+_PER_NEIGHBOUR_BYTES = 5
+#: One gathered (rows, k, 3) float64 array of a chunk of rows (:data:`core.neighbors.CHUNK`):
+#: the transient that does not grow with n.
+_GATHER_BYTES = 24
 #: Bytes per point the driver of a tiled run holds for the whole cloud: the input and stage
 #: 1's positions (24 + 24), counts, flags and tile rows (~30), the width statistics (24), the
 #: stitched positions, normals and segments (52, and as much again while concatenating).
@@ -23,11 +28,12 @@ def estimate_peak_bytes(
 ) -> int:
     """Peak memory of an untiled :func:`core.pipeline.denoise` of ``n_points`` points (bytes).
 
-    A linear model of the process's peak RSS fitted by ``python -m bench.tiling memory``:
-    the kd-trees, the ``(n, k)`` neighbour graphs and their batched gathers dominate, so the
-    cost per point grows with k (the automatic k is at most ``k_max``, which is used when k
-    is unset: the estimate is then an upper bound; k counts 0 with stage 2 off). Measured:
-    about 280 + 27 · k bytes per point over a base of 330 MiB (2 KB per point at k 64).
+    A model of the process's peak RSS fitted by ``python -m bench.tiling memory``: 960 + 5 k
+    bytes a point (the input, its copies in the working orders, the kd-trees, stage 1's
+    32-neighbour tables, the ``(n, k)`` graph of stage 2, the orientation tree) and one
+    chunk's gather of ``min(n, 65,536) · k · 24`` bytes, over a base of 330 MiB. k is
+    ``small_scale.k``, or ``k_max`` when it is automatic (the estimate is then an upper
+    bound); it counts 0 with stage 2 off. At k 64: 1.3 KB a point.
 
     Parameters
     ----------
@@ -39,9 +45,20 @@ def estimate_peak_bytes(
         workers, :mod:`service.budget`).
     """
     params = params or DenoiseParams()
+    k = _neighbours(params)
+    return int(base_bytes + _job_bytes(n_points, k))
+
+
+def _job_bytes(n_points: int, k: int) -> int:
+    """Peak bytes of an untiled job of ``n_points`` points above the base (see above)."""
+    gather = min(n_points, CHUNK) * k * _GATHER_BYTES
+    return n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k) + gather
+
+
+def _neighbours(params: DenoiseParams) -> int:
+    """The k the model costs: ``small_scale.k``, ``k_max`` when automatic, 0 without stage 2."""
     ss = params.small_scale
-    k = (ss.k or ss.k_max) if ss.enabled else 0
-    return int(base_bytes + n_points * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k))
+    return (ss.k or ss.k_max) if ss.enabled else 0
 
 
 def tile_points_for_budget(
@@ -55,7 +72,7 @@ def tile_points_for_budget(
     """Tile size that keeps a job within ``budget_bytes``, or None when it fits untiled.
 
     The driver holds ``driver_bytes`` per point of the whole cloud; a tile (with its halo,
-    taken as doubling it at worst) must fit in what is left.
+    taken as doubling it at worst) and one chunk's gather must fit in what is left.
 
     Parameters
     ----------
@@ -75,9 +92,15 @@ def tile_points_for_budget(
     """
     if estimate_peak_bytes(n_points, params, base_bytes=base_bytes) <= budget_bytes:
         return None
+    k = _neighbours(params or DenoiseParams())
     free = budget_bytes - base_bytes - driver_bytes * n_points
-    per_point = estimate_peak_bytes(1, params, base_bytes=0)
-    tile = free // (2 * per_point)
+    # The largest tile whose doubled job fits (_job_bytes grows with n): within one chunk
+    # every point gathers, beyond it only one chunk does.
+    tile = free // (2 * (_PER_POINT_BYTES + (_PER_NEIGHBOUR_BYTES + _GATHER_BYTES) * k))
+    if 2 * tile > CHUNK:
+        tile = (free - CHUNK * k * _GATHER_BYTES) // (
+            2 * (_PER_POINT_BYTES + _PER_NEIGHBOUR_BYTES * k)
+        )
     if tile < 10_000:
         raise ValueError(
             f"a memory budget of {budget_bytes / 2**20:.0f} MiB is too small for "

@@ -68,11 +68,11 @@ async def test_jobs_run_on_the_cluster_and_match_the_library(cluster: str, tmp_p
 
 
 async def test_a_big_scan_is_tiled_over_the_workers(cluster: str, tmp_path: Path) -> None:
-    # 100 MiB is below the estimate for 40k points at their own k (105 MiB at k = 24,
+    # 120 MiB is below the estimate for 40k points at their own k (131 MiB at k = 24,
     # service.budget), so the job runs in tiles of ~13k.
     ply = big_ply(40_000, seed=4)
     settings = settings_for(
-        tmp_path, dask_scheduler=cluster, memory_budget_bytes=100 * 2**20, max_upload_bytes=10**7,
+        tmp_path, dask_scheduler=cluster, memory_budget_bytes=120 * 2**20, max_upload_bytes=10**7,
         max_points=10**5,
     )  # fmt: skip
     async with running_app(settings) as (_, client):

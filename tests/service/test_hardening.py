@@ -295,9 +295,9 @@ def test_memory_budget_refuses_big_jobs_and_caps_workers(tmp_path: Path) -> None
 
 
 def test_a_job_over_the_budget_runs_tiled_in_the_local_pool(tmp_path: Path) -> None:
-    # 40k points at their own k (24: the worker measures it) need ~105 MiB untiled
-    # (service.budget); a 100 MiB budget tiles them in the worker (core.tiling) instead of
-    # refusing them, and the result is the untiled one.
+    # 40k points at their own k (24: the worker measures it) are estimated at 131 MiB untiled
+    # (service.budget; measured: 98 MiB); a 120 MiB budget tiles them in the worker
+    # (core.tiling) instead of refusing them, and the result is the untiled one.
     import numpy as np
 
     from scanclean.core.pipeline import denoise
@@ -305,7 +305,7 @@ def test_a_job_over_the_budget_runs_tiled_in_the_local_pool(tmp_path: Path) -> N
 
     ply = make_ply(40_000, seed=4, outliers=400, encoding="binary_little_endian")
     srv = start_server(
-        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_WORKER_MEMORY_BYTES=str(100 * 2**20),
+        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_WORKER_MEMORY_BYTES=str(120 * 2**20),
         SCANCLEAN_MAX_UPLOAD_BYTES=str(10**7),
     )  # fmt: skip
     try:
