@@ -67,7 +67,7 @@ from scanclean.core.large_scale import (
 )
 from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn, self_knn
-from scanclean.core.orientation import orient_consistently
+from scanclean.core.orientation import orient_consistently, propagate_orientation
 from scanclean.core.params import (
     DenoiseParams,
     OutputParams,
@@ -533,7 +533,7 @@ def denoise_after_stage_one(
     params: ResolvedParams,
     *,
     progress: Progress | None = None,
-) -> Result:
+) -> tuple[Result, Indices]:
     """Stage 2 and the residual test of :func:`denoise` on points stage 1 already kept.
 
     The second phase of a tiled run (:mod:`core.tiling`): stage 1 runs tile by tile first,
@@ -554,9 +554,13 @@ def denoise_after_stage_one(
 
     Returns
     -------
-    Result
+    result : Result
         Over the m rows: ``labels`` KEPT or OUTLIER (``reasons`` RESIDUAL_TEST), the kept
-        rows' ``points``, ``segments`` and ``normals`` (unoriented; those of :func:`denoise`).
+        rows' ``points``, ``segments`` and ``normals``: those of :func:`denoise`, their signs
+        agreeing within each connected part of the normals' graph, as :func:`denoise`'s do
+        before each part is turned to face outwards (the caller chooses the parts' signs).
+    parts : (q,) int64 ndarray
+        The connected part of each kept row (:func:`core.orientation.propagate_orientation`).
     """
     report: Progress = progress or (lambda stage, fraction: None)
     clock = time.perf_counter()
@@ -592,26 +596,33 @@ def denoise_after_stage_one(
         )
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
+    start = time.perf_counter()
+    graph: NeighborIndex | None = None
     if len(kept) > idx.shape[1]:  # the output's normals, as denoise
-        normals[kept] = _final_normals(
+        normals[kept], graph = _final_normals(
             work[kept], normals[kept], two.plane_graph, far, resolved.scale.noise
-        )[0]  # (oriented once for the whole cloud, when the tiles are stitched)
+        )
+    # Along the normals' own graph, as denoise orients them, not a fresh 8-neighbour query's
+    # (2.6 µs a point of a 300,000-point tile).
+    oriented, parts = propagate_orientation(work[kept], normals[kept], graph)
+    timings["small_scale"] += _ms(start)
     back = np.argsort(source[kept], kind="stable")
     rows = source[kept][back]
     labels = np.full(len(original), Label.KEPT, dtype=np.uint8)
     labels[source[far]] = Label.OUTLIER
     reasons = np.where(labels == Label.OUTLIER, Reason.RESIDUAL_TEST, Reason.NONE)
-    return Result(
+    result = Result(
         points=work[kept][back],
         source_index=rows,
         labels=labels,
         reasons=reasons.astype(np.uint8),
         segments=segments[kept][back],
-        normals=normals[kept][back],
+        normals=oriented[back],
         params=resolved,
         counts={"input": len(original), "kept": len(rows), "residual_test": int(far.sum())},
         timings_ms=timings,
     )
+    return result, parts[back]
 
 
 def resolve_stage_params(

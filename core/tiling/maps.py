@@ -209,7 +209,8 @@ def stage_two_tile(
     """
     start = np.asarray(original, dtype=np.float64)
     arr = np.asarray(mapped, dtype=np.float64)
-    return _tile_result(arr, n_owned, denoise_after_stage_one(start, arr, params), link_depth)
+    result, parts = denoise_after_stage_one(start, arr, params)
+    return _tile_result(arr, n_owned, result, link_depth, parts)
 
 
 def process_tile(
@@ -232,8 +233,12 @@ def process_tile(
     return _tile_result(arr, n_owned, denoise(arr, params), link_depth)
 
 
-def _tile_result(arr: Points, n_owned: int, result: Result, link_depth: float) -> TileResult:
-    """The owned points' share of a tile's ``result`` and its segment and orientation links."""
+def _tile_result(
+    arr: Points, n_owned: int, result: Result, link_depth: float, parts: Indices | None = None
+) -> TileResult:
+    """The owned points' share of a tile's ``result`` and its segment and orientation links;
+    ``parts``: the connected part of each kept row when ``result.normals`` already agree
+    within them (:func:`core.pipeline.denoise_after_stage_one`)."""
     rows = result.source_index
     own = rows < n_owned
     low, high = arr[:n_owned].min(axis=0), arr[:n_owned].max(axis=0)
@@ -242,7 +247,9 @@ def _tile_result(arr: Points, n_owned: int, result: Result, link_depth: float) -
     # The signs agree within the tile's parts; across tiles they are matched at the stitch
     # through the links (orienting the whole cloud at once would need ~400 B a point more
     # than the driver holds).
-    normals, parts = propagate_orientation(result.points, result.normals)
+    normals = result.normals
+    if parts is None:
+        normals, parts = propagate_orientation(result.points, result.normals)
     return TileResult(
         labels=result.labels[:n_owned],
         reasons=result.reasons[:n_owned],
