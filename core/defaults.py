@@ -18,7 +18,7 @@ from scanclean.core._types import Floats, Mask, Normals, Points
 from scanclean.core.errors import DegenerateInputError, ParameterError
 from scanclean.core.features import local_frames, own_side
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn
-from scanclean.core.params import DenoiseParams, ResolvedParams, Scale, SmallScaleParams
+from scanclean.core.params import MIN_K, DenoiseParams, ResolvedParams, Scale, SmallScaleParams
 from scanclean.core.trilateral import default_order, quadric_evidence
 
 #: Neighbourhood sizes tried when measuring the noise level (see measure_scale).
@@ -249,7 +249,7 @@ def resolve_params(
     # (the 12-neighbour radius is never below the spacing, even where points coincide)
     growth = (3.0 * scale.noise / max(radius12, scale.spacing)) ** 2
     plane_k = min(
-        int(np.clip(round(K_MIN * max(1.0, growth)), K_MIN, ss.k_max)), max(n_points - 1, 3)
+        int(np.clip(round(K_MIN * max(1.0, growth)), K_MIN, ss.k_max)), max(n_points - 1, MIN_K)
     )
     smooth = False  # quadric fits on a shape smooth at their scale: one pass more
     if ss.k is None:
@@ -264,7 +264,7 @@ def resolve_params(
             # well only over several times the neighbours, and over so many a plane would
             # cut the curvature. So where the noise is of the order of the spacing and no
             # second sheet lies within K_QUADRIC neighbours, fit quadrics over them.
-            k = min(max(plane_k, K_QUADRIC), ss.k_max, max(n_points - 1, 3))
+            k = min(max(plane_k, K_QUADRIC), ss.k_max, max(n_points - 1, MIN_K))
             smooth = scale.facing < _SMOOTH_FACING
             if ss.trilateral_order is None:
                 ss = ss.model_copy(update={"trilateral_order": 2})
@@ -294,6 +294,7 @@ def check_lengths(params: DenoiseParams, scale: Scale, diagonal: float) -> None:
         "small_scale.spatial_bandwidth": params.small_scale.spatial_bandwidth,
         "small_scale.sigma_spatial": params.small_scale.sigma_spatial,
         "small_scale.sigma_offset": params.small_scale.sigma_offset,
+        "small_scale.support_radius": params.small_scale.support_radius,
     }
     for name, value in given.items():
         if value is not None and not low <= value <= high:

@@ -25,6 +25,12 @@ USER_DATA_MAX_BYTES = 4096
 PlyName = Annotated[str, Field(pattern=r"^[!-~]+$", max_length=64)]
 
 
+#: Fewest neighbours (the point included) of k, k_max and residual_k: the residual test
+#: judges a point against a plane through at least three others, and with k = 3 it found no
+#: surface anywhere and deleted every point.
+MIN_K = 4
+
+
 class _Model(BaseModel):
     # strict: a JSON `true` or "1.5" is not a number (lax mode read them as 1.0 and 1.5)
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
@@ -127,7 +133,7 @@ class SmallScaleParams(_Model):
     enabled: bool = Field(True, description="Run stage 2 (small-scale noise).")
     k: int | None = Field(
         None,
-        ge=3,
+        ge=MIN_K,
         le=256,
         description="Nearest neighbours (including the point) for PCA normals and "
         "curvature (Eq. 2-4), the mean shift and the filter. The paper uses 12. Unset: a "
@@ -141,7 +147,7 @@ class SmallScaleParams(_Model):
     )
     k_max: int = Field(
         128,
-        ge=3,
+        ge=MIN_K,
         le=256,
         description="Upper bound of the automatic k (64 until 2026-12: at 2 % noise the "
         "automatic k wants 79-93, and granting it lowered the mean error on bench.quality's "
@@ -223,7 +229,7 @@ class SmallScaleParams(_Model):
     )
     residual_k: int | None = Field(
         None,
-        ge=3,
+        ge=MIN_K,
         le=256,
         description="Residual test (large_scale.residual_threshold): how many of the k nearest "
         "neighbours define the plane each point is judged against (itself included). Unset: "

@@ -69,6 +69,7 @@ from scanclean.core.mean_shift import cluster_modes, mean_shift, renumber
 from scanclean.core.neighbors import NeighborIndex, build_tree, chunks, knn, self_knn
 from scanclean.core.orientation import orient_consistently, propagate_orientation
 from scanclean.core.params import (
+    MIN_K,
     DenoiseParams,
     OutputParams,
     ResolvedParams,
@@ -216,7 +217,7 @@ def measure(points: npt.ArrayLike) -> Scale:
     DegenerateInputError
         Too few finite points, or none spread out.
     """
-    arr, _ = _validate(points)
+    arr, _ = validate_points(points)
     rows = distinct(arr)
     _, work = _working_order(rows.points, rows.finite)
     return measure_scale(work, build_tree(work))[0]
@@ -244,7 +245,7 @@ def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> i
     if params.small_scale.k is not None:
         return params.small_scale.k
     try:
-        arr, finite = _validate(points)
+        arr, finite = validate_points(points)
         _, work = _working_order(arr, finite)
         scale, radius12 = measure_scale(work, build_tree(work))
     except (DegenerateInputError, ValueError):
@@ -252,7 +253,7 @@ def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> i
     return resolve_params(params, scale, radius12, len(work)).small_scale.k
 
 
-def _validate(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
+def validate_points(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
     """``points`` as ``(n, 3)`` float64 and its finite rows.
 
     Raises
@@ -349,7 +350,7 @@ def denoise(
         See the module docstring.
     """
     clock = time.perf_counter()
-    arr, finite = _validate(points)
+    arr, finite = validate_points(points)
     # Repeats of a position are one point to the denoiser (core.duplicates).
     rows = distinct(arr)
     collapsed = _ms(clock)
@@ -698,7 +699,7 @@ def _fit_k(resolved: ResolvedParams, n_points: int) -> ResolvedParams:
     """
     ss = resolved.small_scale
     assert ss.k is not None
-    if ss.k + 1 <= n_points or n_points - 1 < 3:
+    if ss.k + 1 <= n_points or n_points - 1 < MIN_K:
         return resolved  # enough points, or too few for any k (stage 2 says so)
     k = n_points - 1
     ss = ss.model_copy(update={"k": k, "residual_k": min(ss.residual_k or k, k)})

@@ -55,11 +55,11 @@ import numpy.typing as npt
 from scanclean.core._types import Floats, Indices, Points
 from scanclean.core.defaults import check_lengths, measure_scale, resolve_params
 from scanclean.core.duplicates import canonical_order
-from scanclean.core.errors import DegenerateInputError
+from scanclean.core.errors import ParameterError
 from scanclean.core.large_scale import SPHERE_CAP
 from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.params import DenoiseParams, ResolvedParams
-from scanclean.core.pipeline import MIN_POINTS
+from scanclean.core.pipeline import validate_points
 from scanclean.core.tiling._common import _ms
 
 #: Points the hop radii are measured at (queried against the whole cloud).
@@ -136,6 +136,28 @@ class TilePlan:
         return bool(self.params.small_scale.enabled)
 
 
+#: Fewest points a tile may own: below it the halo outweighs the tile.
+MIN_TILE_POINTS = 1000
+
+
+def check_tile_points(tile_points: object) -> None:
+    """Refuse a ``tile_points`` that is not an integer of at least 1000 (``bool`` is not one).
+
+    Raises
+    ------
+    ParameterError
+        With ``field="tile_points"``. A float reached numpy's partition ("Partition index
+        must be integer").
+    """
+    if isinstance(tile_points, bool) or not isinstance(tile_points, int | np.integer):
+        raise ParameterError(f"must be an integer, got {tile_points!r}", field="tile_points")
+    if tile_points < MIN_TILE_POINTS:
+        raise ParameterError(
+            f"must be at least {MIN_TILE_POINTS}, got {tile_points}",
+            field="tile_points",
+        )
+
+
 def plan_tiles(
     points: npt.ArrayLike, params: DenoiseParams | None = None, *, tile_points: int
 ) -> TilePlan:
@@ -155,25 +177,16 @@ def plan_tiles(
 
     Raises
     ------
-    ValueError
-        ``points`` is not (n, 3) or ``tile_points`` < 1000.
-    DegenerateInputError, ParameterError
+    ParameterError
+        ``tile_points`` is not an integer of at least 1000 (:func:`check_tile_points`), or as
+        :func:`core.pipeline.denoise`.
+    InvalidPointsError, DegenerateInputError
         As :func:`core.pipeline.denoise`.
     """
-    # Convert and validate.
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"points must have shape (n, 3), got {arr.shape}")
-    if tile_points < 1000:
-        raise ValueError(f"tile_points must be at least 1000, got {tile_points}")
+    check_tile_points(tile_points)
+    arr, finite_rows = validate_points(points)
     params = params or DenoiseParams()
-    finite = np.flatnonzero(np.isfinite(arr).all(axis=1))
-    if len(finite) < MIN_POINTS:
-        raise DegenerateInputError(
-            f"too few finite points ({len(finite)}); at least {MIN_POINTS} are needed",
-            n_points=len(finite),
-            required=MIN_POINTS,
-        )
+    finite = np.flatnonzero(finite_rows)
     clock = time.perf_counter()
 
     # 1. Scale and input-derived parameters, measured against the whole cloud, in kd-tree

@@ -13,7 +13,7 @@ from scanclean.core._types import Points
 from scanclean.core.defaults import widths_from_statistics
 from scanclean.core.duplicates import distinct
 from scanclean.core.params import DenoiseParams
-from scanclean.core.pipeline import Label, Reason, Result, restore_repeats
+from scanclean.core.pipeline import Label, Reason, Result, restore_repeats, validate_points
 from scanclean.core.tiling._common import _ms
 from scanclean.core.tiling.maps import (
     _LEAST_THRESHOLD,
@@ -23,7 +23,7 @@ from scanclean.core.tiling.maps import (
     stage_two_tile,
     width_statistics_tile,
 )
-from scanclean.core.tiling.plan import Tile, TilePlan, _box_gap, plan_tiles
+from scanclean.core.tiling.plan import Tile, TilePlan, _box_gap, check_tile_points, plan_tiles
 from scanclean.core.tiling.stitch import stitch
 
 Progress = Callable[[str, float], None]
@@ -66,7 +66,8 @@ def denoise_tiled(
     """
     clock = time.perf_counter()
     report: Progress = progress or (lambda stage, fraction: None)
-    arr = np.asarray(points, dtype=np.float64)
+    check_tile_points(tile_points)
+    arr, _ = validate_points(points)  # denoise's errors, before any work
     report("scale", 0.0)
     rows = distinct(arr)  # repeats are one point, as untiled
     plan = plan_tiles(rows.points, params, tile_points=tile_points)

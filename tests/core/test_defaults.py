@@ -88,6 +88,15 @@ def test_lengths_that_do_not_fit_the_cloud_are_rejected(radius: float) -> None:
     assert info.value.field == "large_scale.radius"
 
 
+@pytest.mark.parametrize("radius", [1e-200, 1e200])
+def test_a_support_radius_that_does_not_fit_the_cloud_is_rejected(radius: float) -> None:
+    # It was not checked: 1e-200 overflowed a square in the residual test (a RuntimeWarning).
+    params = DenoiseParams.model_validate({"small_scale": {"support_radius": radius}})
+    with pytest.raises(ParameterError, match="outside") as info:
+        check_lengths(params, Scale(spacing=0.01, noise=0.001), diagonal=10.0)
+    assert info.value.field == "small_scale.support_radius"
+
+
 def test_lengths_that_fit_pass() -> None:
     params = DenoiseParams(large_scale=LargeScaleParams(radius=0.05))
     check_lengths(params, Scale(spacing=0.01, noise=0.001), diagonal=10.0)

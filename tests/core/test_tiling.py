@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from scanclean.core.errors import InvalidPointsError, ParameterError
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, denoise
 from scanclean.core.synthetic import make_scan
@@ -111,10 +112,15 @@ def test_memory_estimate_and_budget() -> None:
 
 
 def test_bad_arguments() -> None:
-    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+    with pytest.raises(InvalidPointsError, match=r"shape \(n, 3\)"):
         plan_tiles(np.zeros((10, 2)), tile_points=1000)
-    with pytest.raises(ValueError, match="at least 1000"):
+    with pytest.raises(ParameterError, match="at least 1000") as info:
         plan_tiles(np.zeros((10, 3)), tile_points=10)
+    assert info.value.field == "tile_points"
+    # A float reached numpy's partition: "TypeError: Partition index must be integer".
+    for value in (2000.0, np.float64(2000), float("nan"), True):
+        with pytest.raises(ParameterError, match="must be an integer"):
+            denoise_tiled(np.zeros((10, 3)), tile_points=value)  # type: ignore[arg-type]
 
 
 def test_stitch_links_segments_seen_only_in_a_halo() -> None:
