@@ -358,7 +358,11 @@ def surface_outliers(
         few σ (torus, 2 % noise) the plane of a whole neighbourhood runs near the axis, and a
         stray point 3.35 σ off the wall was 2.57 σ off that plane at the median.
     normal_tolerance : float
-        See ``normals``.
+        See ``normals``. The pipeline keeps the default, 0.25 (half the default
+        ``small_scale.normal_bandwidth``): a crease's faces are the surface's, whatever
+        bandwidth the mean shift is given. Tied to the bandwidth, a bandwidth of 0.1 made
+        the test delete 7.9 % of a torus's 3,000 surface points (5 % outliers), and 0.01
+        36 % of them; now 1.2 % and 0.9 % (0.4 % at 0.5).
     progress : callable(fraction), optional
         Called with 0.5 after the first of the three rounds, 0.75 after the second and 1.0
         at the end.
