@@ -1,19 +1,20 @@
 """A consistent orientation of output normals (Hoppe et al. 1992).
 
 The filters are sign-free: PCA gives each normal up to its sign. Pointing every normal away
-from the centroid is right on a convex closed surface and wrong wherever the surface faces
-its own centroid: 28.5 % of the bundled torus's output normals pointed into the solid (92 %
-on the inner rim), and 17.5 % of a raw single-view bunny scan's pointed away from the
-scanner. Instead the sign is propagated along the minimum spanning tree of the k-nearest-
-neighbour graph weighted by 1 − |n_i · n_j| (Hoppe, DeRose, Duchamp, McDonald & Stuetzle,
-"Surface reconstruction from unorganized points", SIGGRAPH 1992, §3.3; CGAL's
-``mst_orient_normals``), so that neighbours agree across smooth parts. Each connected part
-of the graph then takes the sign for which most of its normals face the sensor, when its
+from the centroid is right on a convex closed surface and wrong wherever the surface faces its
+own centroid: 28.5 % of the bundled torus's output normals pointed into the solid (92 % on the
+inner rim), and 17.5 % of a raw single-view bunny scan's pointed away from the scanner. Instead
+the sign is propagated along the minimum spanning tree of the k-nearest-neighbour graph
+weighted by 1 − |n_i · n_j| (Hoppe, DeRose, Duchamp, McDonald & Stuetzle, "Surface
+reconstruction from unorganized points", SIGGRAPH 1992, §3.3; CGAL's ``mst_orient_normals``),
+so that neighbours agree across smooth parts. Parts of the graph that continue one surface
+across a gap in the sampling (the rings of a LiDAR scan) are joined (:func:`_join_parts`). Each
+connected part then takes the sign for which most of its normals face the sensor, when its
 position is known (``output.viewpoint``, a PCD's ``VIEWPOINT``), else point away from the
 part's centroid: outwards on a closed surface, towards the scanner on a single-view scan whose
 surface bulges towards it (the raw bunny scans; a table scene does not, and needs the
-viewpoint). A flat part, whose normals split evenly about its own centroid, faces away from
-the whole cloud's centroid instead (the two sides of a thin wall).
+viewpoint). A flat part, whose normals split evenly about its own centroid, faces away from the
+whole cloud's centroid instead (the two sides of a thin wall).
 """
 
 from __future__ import annotations
@@ -35,6 +36,18 @@ GRAPH_K = 8
 _CLEAR_VOTE = 0.1
 #: Added to every edge weight: scipy's graphs read a weight of 0 as no edge.
 _EPSILON = 1e-9
+#: Joining parts of one surface (:func:`_join_parts`): points sampled per part, neighbours
+#: each sample looks through for another part's point, and how parallel their normals and
+#: how tangent the step between them must be (|cos| of the normals at least, |sin| of the
+#: step's angle to the tangent plane at most).
+_JOIN_SAMPLES = 32
+_JOIN_K = 256
+_JOIN_PARALLEL = 0.87
+_JOIN_TANGENT = 0.26
+#: Samples per neighbour query: bounds its (rows, _JOIN_K, 3) gathers to ~25 MB.
+_JOIN_CHUNK = 4096
+#: Samples over all parts (~0.5 s of neighbour queries at _JOIN_K).
+_JOIN_BUDGET = 20_000
 
 
 def orient_consistently(
@@ -97,7 +110,73 @@ def propagate_orientation(
         return np.where(agree < 0, -1.0, 1.0)
 
     sign, part = signs_along_tree(graph, relation)
-    return normals * sign[:, None], part
+    oriented = normals * sign[:, None]
+    if part.max(initial=0) > 0:
+        flip, part = _join_parts(points, oriented, part)
+        oriented *= flip[:, None]
+    return oriented, part
+
+
+def _join_parts(points: Points, normals: Normals, part: Indices) -> tuple[Floats, Indices]:
+    """Parts of the graph that are pieces of one surface, joined: ±1 per point and the
+    joined parts (ids 0..Q-1).
+
+    A k-nearest-neighbour graph falls apart where the sampling is far denser along some
+    lines than across them: each ring of a LiDAR scan of flat ground was a part of its own,
+    and each took its sign by itself (15.6 % of the ground faced down, ring by ring). Two
+    parts are one surface where a point of one has, among its nearest, a point of the other
+    with a parallel normal (|n_i · n_j| ≥ 0.87) that lies in its tangent plane (the step at
+    most 15° off it); two separate objects, or the two sides of a wall, face each other
+    across their normals and stay apart. Each such pair is a vote for the parts' relative
+    sign (n_i · n_j); the signs travel along the tree of strongest votes
+    (:func:`signs_along_tree`). Up to ``_JOIN_SAMPLES`` points of each part (fewer when
+    there are more than ``_JOIN_BUDGET / _JOIN_SAMPLES`` parts) look through their
+    ``_JOIN_K`` nearest: a ring's nearest points are its own for up to ~170 neighbours.
+    """
+    m, n_parts = len(points), int(part.max()) + 1
+    order = np.argsort(part, kind="stable")
+    start = np.searchsorted(part[order], np.arange(n_parts))
+    size = np.bincount(part, minlength=n_parts)
+    # Evenly spaced members of each part (all of a small one), fewer per part where there
+    # are many parts, so the queries stay ~_JOIN_BUDGET whatever the scene.
+    per_part = max(1, min(_JOIN_SAMPLES, _JOIN_BUDGET // n_parts))
+    step = np.maximum(size // per_part, 1)
+    count = np.minimum(size, per_part)
+    owner = np.repeat(np.arange(n_parts), count)
+    within = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+    sample = order[start[owner] + within * step[owner]]
+    tree, k = build_tree(points), min(_JOIN_K, m)
+    pairs = []
+    for block in chunks(len(sample), _JOIN_CHUNK):  # (rows, k, 3) gathers a block at a time
+        rows = sample[block]
+        _, idx = knn(tree, points[rows], k)
+        found = idx < m  # knn pads missing slots with m
+        idx = np.where(found, idx, 0)
+        step_vec = points[idx] - points[rows][:, None, :]
+        across = np.abs(np.einsum("sd,skd->sk", normals[rows], step_vec))
+        agree = np.einsum("sd,skd->sk", normals[rows], normals[idx])
+        joins = (
+            found
+            & (part[idx] != part[rows][:, None])
+            & (np.abs(agree) >= _JOIN_PARALLEL)
+            & (across <= _JOIN_TANGENT * np.linalg.norm(step_vec, axis=2))
+        )
+        r, c = np.nonzero(joins)
+        pairs.append((part[rows[r]], part[idx[r, c]], np.sign(agree[r, c])))
+    a, b, vote = (np.concatenate(x) for x in zip(*pairs, strict=True))
+    if not len(a):
+        return np.ones(m), part
+    votes = coo_matrix((vote, (a, b)), shape=(n_parts, n_parts)).tocsr()
+    votes = (votes + votes.T).tocsr()  # symmetric; duplicates summed
+    votes.eliminate_zeros()
+    strength = votes.copy()
+    strength.data = 1.0 / (1.0 + np.abs(strength.data))  # the strongest votes are the tree's
+
+    def relation(child: Indices, parent: Indices) -> Floats:
+        return np.where(np.asarray(votes[child, parent]).ravel() < 0, -1.0, 1.0)
+
+    flip, joined = signs_along_tree(strength, relation)
+    return flip[part], joined[part]
 
 
 def signs_along_tree(

@@ -125,3 +125,37 @@ def test_a_pcd_viewpoint_inside_the_cloud_is_not_a_sensor(rng: np.random.Generat
     assert result.params.output.viewpoint is None
     outward = np.einsum("nd,nd->n", result.normals, result.points) > 0
     assert outward.mean() >= 0.99, outward.mean()
+
+
+def _scan_rings(rng: np.random.Generator, rings: int, per_ring: int) -> np.ndarray:
+    """A spinning LiDAR 1.8 above flat ground (z = 0): ``rings`` cones of elevation -25° to
+    -2°, ``per_ring`` beams each, 1 cm of range noise."""
+    elevation = np.deg2rad(np.linspace(-25.0, -2.0, rings))[:, None]
+    azimuth = np.linspace(0.0, 2 * np.pi, per_ring, endpoint=False)[None, :]
+    beam = np.stack(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+         np.sin(elevation) * np.ones_like(azimuth)], axis=-1,
+    ).reshape(-1, 3)  # fmt: skip
+    reach = -1.8 / beam[:, 2] + rng.normal(0.0, 0.01, len(beam))
+    return np.asarray([0.0, 0.0, 1.8] + reach[:, None] * beam)
+
+
+def test_the_rings_of_a_lidar_scan_of_flat_ground_agree(rng: np.random.Generator) -> None:
+    # Each ring is far denser along itself than across: the neighbour graph falls apart into
+    # one part per ring, and each ring took its sign on its own (15.6 % of the ground faced
+    # down, ring by ring). Joined as pieces of one surface, every ring faces the same way.
+    points = _scan_rings(rng, 32, 1800)
+    normals = denoise(points).normals
+    up = np.mean(normals[:, 2] > 0)
+    assert max(up, 1 - up) >= 0.999, f"{up:.1%} of the ground faces up"
+
+
+def test_separate_parts_facing_each_other_are_not_joined(rng: np.random.Generator) -> None:
+    # Two parallel sheets 20 spacings apart face each other across their normals, not along a
+    # tangent plane: they stay two parts and face apart (core.orientation._join_parts).
+    grid = rng.uniform(0.0, 1.0, (4000, 2))
+    sheet = np.column_stack([grid, np.zeros(4000)])
+    points = np.vstack([sheet[:2000], sheet[2000:] + np.array([0.0, 0.0, 0.4])])
+    truth = np.vstack([np.tile([0.0, 0.0, -1.0], (2000, 1)), np.tile([0.0, 0.0, 1.0], (2000, 1))])
+    signs = rng.choice([-1.0, 1.0], size=(len(points), 1))
+    np.testing.assert_allclose(orient_consistently(points, truth * signs), truth)
