@@ -3,7 +3,7 @@
 Commands (each prints a table; children run in their own processes so peak RSS is theirs)::
 
     python -m bench.tiling agree  [--points 1000000] [--tile-points 250000] [--noise 0.0005]
-    python -m bench.tiling big    [--points 10000000] [--budget 3G]
+    python -m bench.tiling big    [--points 10000000] [--budget 4G]
     python -m bench.tiling memory [--points 100000 400000 1000000] [--k 24 64 256]
 
 ``agree``: untiled vs tiled on a torus with 1 % outliers (σ = 0.05 % of the diagonal): time
@@ -177,7 +177,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     a.add_argument("--noise", type=float, default=NOISE, help="σ / diagonal (default 0.0005)")
     b = sub.add_parser("big")
     b.add_argument("--points", type=int, default=10_000_000)
-    b.add_argument("--budget", default="3G")
+    b.add_argument("--budget", default="4G")
     m = sub.add_parser("memory")
     m.add_argument("--points", type=int, nargs="+", default=[100_000, 400_000, 1_000_000])
     m.add_argument("--k", type=int, nargs="+", default=[24, 64, 256])

@@ -448,13 +448,21 @@ def _denoise_big(
     exceeds ``--memory-budget``, or ``--dask`` is given (then at least one tile per Dask worker
     thread), the tiles run here one after the other or on the cluster."""
     from scanclean.core.pipeline import cloud_output, with_scan_viewpoint
-    from scanclean.core.tiling import TileMap, denoise_tiled, tile_points_for_budget
+    from scanclean.core.tiling import (
+        CLOUD_BYTES,
+        DRIVER_BYTES,
+        TileMap,
+        denoise_tiled,
+        tile_points_for_budget,
+    )
 
     n = cloud.vertex_count
     tile: int | None = args.tile_points
     if tile is None and args.memory_budget:  # 0: no limit
         try:
-            tile = tile_points_for_budget(n, args.memory_budget, params)
+            # This process also holds the cloud as read and the cloud to write.
+            driver = DRIVER_BYTES + CLOUD_BYTES
+            tile = tile_points_for_budget(n, args.memory_budget, params, driver_bytes=driver)
         except ValueError as exc:  # a budget below what holding the cloud takes
             raise CliError(str(exc), EXIT_USAGE) from exc
     if args.dask is None and tile is None:

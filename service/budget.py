@@ -46,13 +46,13 @@ from __future__ import annotations
 from scanclean.core._types import Points
 from scanclean.core.defaults import K_MIN
 from scanclean.core.params import DenoiseParams
-from scanclean.core.tiling import estimate_peak_bytes, tile_points_for_budget
+from scanclean.core.tiling import CLOUD_BYTES, estimate_peak_bytes, tile_points_for_budget
 
 #: Fixed cost of a job beyond the idle worker (kd-trees' overhead, kernels' buffers).
 FIXED_BYTES = 64 * 2**20
 #: Per point, beyond the core's estimate: the cloud as read (all its properties) and the
 #: cloud to write (the kept points and the added properties).
-CLOUD_BYTES_PER_POINT = 120
+CLOUD_BYTES_PER_POINT = CLOUD_BYTES
 #: Peak memory of reading the input, per byte of the file: a binary body is memory-mapped
 #: and copied once into the cloud; an ASCII body is parsed in a stream (the core's target
 #: is at most 3x the file).

@@ -58,6 +58,7 @@ from scanclean.core.tiling.maps import (
 )
 from scanclean.core.tiling.memory import (
     BASE_BYTES,
+    CLOUD_BYTES,
     DRIVER_BYTES,
     estimate_peak_bytes,
     tile_points_for_budget,
@@ -68,6 +69,7 @@ from scanclean.core.tiling.stitch import stitch
 
 __all__ = [
     "BASE_BYTES",
+    "CLOUD_BYTES",
     "DRIVER_BYTES",
     "StageOneTile",
     "Tile",

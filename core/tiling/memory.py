@@ -21,6 +21,11 @@ _GATHER_BYTES = 24
 #: 1's positions (24 + 24), counts, flags and tile rows (~30), the width statistics (24), the
 #: stitched positions, normals and segments (52, and as much again while concatenating).
 DRIVER_BYTES = 200
+#: Per point, what a program that reads a scan file and writes the result holds besides the
+#: driver: the cloud as read (all its properties) and the cloud to write (the kept points
+#: and the added properties). The CLI and the service add it to DRIVER_BYTES: without it a
+#: 10.1M-point scan under ``--memory-budget 3G`` peaked at 3,782 MiB (bench.tiling big).
+CLOUD_BYTES = 120
 
 
 def estimate_peak_bytes(
@@ -110,4 +115,10 @@ def tile_points_for_budget(
     return int(tile)
 
 
-__all__ = ["BASE_BYTES", "DRIVER_BYTES", "estimate_peak_bytes", "tile_points_for_budget"]
+__all__ = [
+    "BASE_BYTES",
+    "CLOUD_BYTES",
+    "DRIVER_BYTES",
+    "estimate_peak_bytes",
+    "tile_points_for_budget",
+]
