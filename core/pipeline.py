@@ -1019,6 +1019,10 @@ def cloud_output(cloud: PlyCloud, result: Result, out_params: OutputParams) -> P
     else:
         positions = cloud.points()
         positions[result.source_index] = result.points
+        if len(cloud.elements) > 1:
+            # Every vertex stays, but references past the last vertex go as they do when the
+            # removed points are dropped: written as read, they made an invalid file.
+            cloud = cloud.take_vertices(np.arange(n))
         out = cloud.with_points(positions)
         rows = np.arange(n)
         labels = result.labels

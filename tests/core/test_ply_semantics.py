@@ -103,6 +103,25 @@ def test_faces_and_edges_in_one_file() -> None:
     assert faces.values.tolist() == [0, 2, 1]
 
 
+@pytest.mark.parametrize("removed", ["drop", "keep"])
+def test_a_face_past_the_last_vertex_is_not_written(scan: np.ndarray, removed: str) -> None:
+    # Dropped with the removed points, it was written as read when they were kept: an
+    # invalid file (a face naming vertex 10,000 of 1,575).
+    n = len(scan)
+    xyz = tuple(ScalarProperty(a, "float", scan[:, i].astype(np.float32)) for i, a in
+                enumerate("xyz"))  # fmt: skip
+    corners = np.array([0, 1, 2, 0, 1, 10_000], np.int32)
+    faces = ListProperty("vertex_indices", "uchar", "int", np.array([3, 3]), corners)
+    cloud = PlyCloud("ascii", (), (), (PlyElement("vertex", n, xyz),
+                                       PlyElement("face", 2, (faces,))))  # fmt: skip
+    params = DenoiseParams.model_validate({"output": {"removed": removed}})
+    out, _ = denoise_cloud(cloud, params)
+    written = out.element("face").property("vertex_indices")
+    assert written is not None
+    assert written.values.max(initial=-1) < out.vertex_count
+    assert len(written.counts) <= 1
+
+
 # ------------------------------------------------------------------------------- synonyms
 
 
