@@ -299,7 +299,7 @@ def test_the_worker_costs_a_job_at_the_clouds_own_k() -> None:
     points = make_scan("sphere", 40_000, noise=0.001, rng=np.random.default_rng(0)).points
     params = DenoiseParams()
     assert automatic_k(points, params) == denoise(points).params.small_scale.k == 24
-    budget = 110 * 2**20
+    budget = 150 * 2**20  # k 24: 132 MiB untiled; k 128: 247 MiB, tiles under 10,000 points
     assert tile_points_for_job(len(points), smallest_k(params), budget) is None
     with pytest.raises(ValueError, match="too small"):
         tile_points_for_job(len(points), params, budget)  # k_max: not even in tiles
