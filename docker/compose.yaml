@@ -49,10 +49,12 @@ services:
       SCANCLEAN_MIN_FREE_BYTES: ${SCANCLEAN_MIN_FREE_BYTES:-268435456}
       # open client connections at most (lowered below the open-file limit); idle ones are
       # evicted first. A request head must arrive within HEADER_TIMEOUT_S, a body may pause
-      # at most BODY_TIMEOUT_S, an idle keep-alive connection lives KEEP_ALIVE_TIMEOUT_S
+      # at most BODY_TIMEOUT_S and bring MIN_BODY_BYTES_PER_S over each last BODY_TIMEOUT_S,
+      # an idle keep-alive connection lives KEEP_ALIVE_TIMEOUT_S
       SCANCLEAN_MAX_CONNECTIONS: ${SCANCLEAN_MAX_CONNECTIONS:-256}
       SCANCLEAN_HEADER_TIMEOUT_S: ${SCANCLEAN_HEADER_TIMEOUT_S:-10}
       SCANCLEAN_BODY_TIMEOUT_S: ${SCANCLEAN_BODY_TIMEOUT_S:-30}
+      SCANCLEAN_MIN_BODY_BYTES_PER_S: ${SCANCLEAN_MIN_BODY_BYTES_PER_S:-8192}
       SCANCLEAN_KEEP_ALIVE_TIMEOUT_S: ${SCANCLEAN_KEEP_ALIVE_TIMEOUT_S:-5}
       # comma-separated bearer keys (Authorization: Bearer KEY); empty = open service
       SCANCLEAN_API_KEYS: ${SCANCLEAN_API_KEYS:-}

@@ -94,6 +94,13 @@ class Admission:
             with self._lock:
                 self._reserved -= 1
 
+    @property
+    def uploading(self) -> int:
+        """Uploads being received, each holding a slot (shown by ``/readyz``: they fill the
+        queue before any job is queued)."""
+        with self._lock:
+            return self._reserved
+
     def check_disk(self, needed: int) -> None:
         """Refuse when the data folder cannot be written, or when its disk would keep less than
         ``min_free_bytes`` after ``needed``.

@@ -188,6 +188,11 @@ class Readiness(BaseModel):
     workers_alive: int = Field(description="Worker processes currently alive.")
     queued: int = Field(description="Jobs waiting for a worker.")
     running: int = Field(description="Jobs being processed.")
+    uploading: int = Field(
+        description="Uploads being received. Each holds a slot of the queue until its job is "
+        "queued or refused, so queued + running + uploading at workers + queue_size means new "
+        "jobs get 503 overloaded."
+    )
     disk_free_bytes: int = Field(description="Free space on the data dir's file system.")
     min_free_bytes: int = Field(description="Free space below which the service is not ready.")
     data_writable: bool = Field(

@@ -92,7 +92,8 @@ _TYPES = [
     ProblemType("upload-too-large", "Upload too large", 413,
                 "The request body exceeds the service's byte cap (max_upload_bytes)."),
     ProblemType("request-timeout", "Request timed out", 408,
-                "The client sent nothing for longer than the body timeout; nothing was kept."),
+                "The client sent nothing for longer than the body timeout, or sent its body "
+                "slower than the minimum rate (min_body_bytes_per_s); nothing was kept."),
     ProblemType("too-many-points", "Too many points", 413,
                 "The scan holds more points than the service accepts (max_points): declared "
                 "by its PLY, LAS/LAZ or PCD header at upload, counted by the worker for E57 "

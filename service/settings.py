@@ -92,6 +92,14 @@ class Settings(BaseSettings):
     body_timeout_s: float = Field(
         30.0, gt=0, description="A request body that sends nothing for this long is cut off."
     )
+    min_body_bytes_per_s: float = Field(
+        8192.0,
+        ge=0,
+        description="Once a request body has been arriving for body_timeout_s, it must bring at "
+        "least this many bytes a second over each last body_timeout_s, else it is cut off "
+        "(408): a trickling upload would hold its admission slot for ever. 8 KiB/s is a poor "
+        "mobile link; a 100 MB scan over 1 MB/s is 128 times above it. 0 = no floor.",
+    )
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         (), description="Comma-separated bearer keys. Empty: the service runs open."
     )

@@ -4,9 +4,10 @@ The body is read chunk by chunk from ``request.stream()`` and fed to python-mult
 streaming parser; the ``scan`` part goes to ``input.ply`` in a fresh folder under
 ``DATA_DIR/tmp/`` and never sits in memory whole. The cap is checked against
 ``Content-Length`` before reading and against the bytes received while reading (chunked
-bodies). On any failure — too large, malformed, client gone or silent for longer than the
-body timeout, disk full — the folder is removed, so a half-received upload leaves nothing
-behind. The caller moves a complete folder into ``DATA_DIR/jobs/`` with one rename.
+bodies). On any failure — too large, malformed, client gone, silent for longer than the
+body timeout or trickling below the minimum rate, disk full — the folder is removed, so a
+half-received upload leaves nothing behind. The caller moves a complete folder into
+``DATA_DIR/jobs/`` with one rename.
 
 Parsing, hashing and writing run in a worker thread, a megabyte at a time, so a few large
 uploads never stall the event loop (``/healthz`` stays fast).
@@ -19,7 +20,9 @@ import hashlib
 import re
 import secrets
 import shutil
+import time
 import unicodedata
+from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,13 +229,65 @@ def multipart_boundary(request: Request) -> bytes:
     return boundary
 
 
-async def _batches(request: Request, max_bytes: int, idle_timeout_s: float) -> AsyncIterator[bytes]:
-    """The body in batches of about :data:`_BATCH_BYTES`, enforcing the cap and the idle
-    timeout between chunks."""
+class _RateFloor:
+    """Cut off a body that keeps trickling: after a grace period of ``window_s``, the bytes
+    received over the last ``window_s`` (at least) must average ``min_bytes_per_s``.
+
+    The idle timeout alone only bounds the gap between chunks, so a client sending one byte
+    every few seconds held its admission slot for ever (17 of them filled a default queue).
+    A sliding window, not the average since the start: a fast first megabyte then a trickle
+    would otherwise buy an hour. Time counts only while the body is awaited (``wait``), not
+    while a batch is parsed and written, so a slow disk is never blamed on the client.
+    """
+
+    def __init__(self, min_bytes_per_s: float, window_s: float) -> None:
+        self.min_bytes_per_s = min_bytes_per_s
+        self.window_s = window_s
+        self.clock = 0.0  # seconds spent waiting for the client
+        # (clock, bytes received), one each sixteenth of a window at most: about 17 of them
+        self._spacing = window_s / 16
+        self._marks: deque[tuple[float, int]] = deque([(0.0, 0)])
+
+    def wait(self, seconds: float) -> None:
+        """Count ``seconds`` spent waiting for the body."""
+        self.clock += seconds
+
+    def check(self, received: int) -> None:
+        """Raise ``request-timeout`` when the window's rate is below the floor."""
+        if self.min_bytes_per_s <= 0:
+            return
+        now = self.clock
+        if now - self._marks[-1][0] >= self._spacing:
+            self._marks.append((now, received))
+        # the newest mark at least a window old is the start of the window measured
+        while len(self._marks) > 1 and self._marks[1][0] <= now - self.window_s:
+            self._marks.popleft()
+        since, base = self._marks[0]
+        span = now - since
+        if span < self.window_s:  # still in the grace period
+            return
+        rate = (received - base) / span
+        if rate < self.min_bytes_per_s:
+            raise ServiceError(
+                "request-timeout",
+                f"the request body arrived at {rate:.0f} bytes/s over the last {span:.0f} s, "
+                f"below the service's minimum of {self.min_bytes_per_s:g} bytes/s; the upload "
+                "was dropped",
+            )
+
+
+async def _batches(
+    request: Request, max_bytes: int, idle_timeout_s: float, min_bytes_per_s: float = 0.0
+) -> AsyncIterator[bytes]:
+    """The body in batches of about :data:`_BATCH_BYTES`, enforcing the cap, the idle timeout
+    between chunks and the minimum rate over a window of ``idle_timeout_s``
+    (:class:`_RateFloor`)."""
     stream = request.stream().__aiter__()
+    floor = _RateFloor(min_bytes_per_s, idle_timeout_s)
     received = 0
     batch = bytearray()
     while True:
+        t0 = time.monotonic()
         try:
             chunk = await asyncio.wait_for(anext(stream), idle_timeout_s)
         except StopAsyncIteration:
@@ -242,9 +297,11 @@ async def _batches(request: Request, max_bytes: int, idle_timeout_s: float) -> A
                 "request-timeout",
                 f"the request body sent nothing for {idle_timeout_s:g} s; the upload was dropped",
             ) from None
+        floor.wait(time.monotonic() - t0)
         received += len(chunk)
         if received > max_bytes:
             raise _too_large(max_bytes)
+        floor.check(received)
         batch += chunk
         if len(batch) >= _BATCH_BYTES:
             yield bytes(batch)
@@ -254,7 +311,12 @@ async def _batches(request: Request, max_bytes: int, idle_timeout_s: float) -> A
 
 
 async def receive_upload(
-    request: Request, *, tmp_root: Path, max_bytes: int, idle_timeout_s: float = 30.0
+    request: Request,
+    *,
+    tmp_root: Path,
+    max_bytes: int,
+    idle_timeout_s: float = 30.0,
+    min_bytes_per_s: float = 0.0,
 ) -> Upload:
     """Stream the multipart body of ``request`` into a new folder under ``tmp_root``.
 
@@ -262,7 +324,9 @@ async def receive_upload(
     ------
     ServiceError
         ``unsupported-media-type``, ``upload-too-large`` (declared or received),
-        ``request-timeout`` (no body bytes for ``idle_timeout_s``), ``insufficient-storage``
+        ``request-timeout`` (no body bytes for ``idle_timeout_s``, or fewer than
+        ``min_bytes_per_s`` a second over the last ``idle_timeout_s`` once that long has
+        passed), ``insufficient-storage``
         (the disk filled up), or ``invalid-request`` (malformed multipart, missing ``scan``,
         unknown field, client disconnected). The folder is removed in every case.
     """
@@ -289,7 +353,7 @@ async def receive_upload(
             },
         )
         try:
-            async for batch in _batches(request, max_bytes, idle_timeout_s):
+            async for batch in _batches(request, max_bytes, idle_timeout_s, min_bytes_per_s):
                 await asyncio.to_thread(parser.write, batch)
             await asyncio.to_thread(parser.finalize)
         except FormParserError as exc:

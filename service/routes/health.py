@@ -46,6 +46,7 @@ async def readyz(store: StoreDep, settings: SettingsDep) -> JSONResponse:
         workers_alive=stats.alive,
         queued=stats.queued,
         running=stats.running,
+        uploading=store.admission.uploading,
         disk_free_bytes=free,
         min_free_bytes=settings.min_free_bytes,
         data_writable=writable,

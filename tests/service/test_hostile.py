@@ -262,6 +262,66 @@ def test_a_full_queue_refuses_before_the_body_and_spreads_retries(tmp_path: Path
         srv.proc.wait()
 
 
+def test_trickling_uploads_are_cut_off_and_readyz_counts_them(tmp_path: Path) -> None:
+    """Bodies sending a byte every 0.25 s were never silent for the body timeout, so they
+    held every admission slot (503 overloaded for everyone) for as long as they liked while
+    /readyz said queued 0. Now a body below the minimum rate over the last body timeout
+    gets 408 once that long has passed, and /readyz shows the uploads holding slots."""
+    srv = start_server(
+        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_QUEUE_SIZE="1",
+        SCANCLEAN_BODY_TIMEOUT_S="1.5", SCANCLEAN_MIN_BODY_BYTES_PER_S="200",
+    )  # fmt: skip
+    host, port = srv.url.removeprefix("http://").split(":")
+    body = b'--b\r\ncontent-disposition: form-data; name="scan"; filename="a.ply"\r\n\r\n'
+    body += b"ply\nformat ascii 1.0\n" * 100
+    slow = [socket.create_connection((host, int(port)), timeout=5) for _ in range(2)]
+    try:
+        for s in slow:
+            s.sendall(
+                b"POST /v1/jobs HTTP/1.1\r\nhost: x\r\ncontent-type: multipart/form-data; "
+                b"boundary=b\r\ncontent-length: %d\r\n\r\n" % (len(body) + 100)
+            )
+        answers: dict[int, bytes] = {}
+        t0 = time.monotonic()
+        sent = 0
+        seen_full = False
+        while len(answers) < len(slow) and time.monotonic() - t0 < 10:
+            for i, s in enumerate(slow):
+                if i not in answers:
+                    s.sendall(body[sent : sent + 1])
+            sent += 1
+            time.sleep(0.25)
+            if not seen_full and time.monotonic() - t0 > 0.5:
+                ready = httpx.get(srv.url + "/readyz", timeout=5).json()
+                assert ready["uploading"] == 2, ready
+                refused = httpx.post(srv.url + "/v1/jobs", files=files(make_ply(300)), timeout=5)
+                assert refused.status_code == 503  # the trickles hold both slots
+                seen_full = True
+            for i, s in enumerate(slow):
+                s.settimeout(0.01)
+                try:
+                    if i not in answers and (chunk := s.recv(65536)):
+                        answers[i] = chunk
+                except TimeoutError:
+                    pass
+                s.settimeout(5)
+        elapsed = time.monotonic() - t0
+        assert len(answers) == 2, f"still open after {elapsed:.1f} s"
+        for answer in answers.values():
+            assert answer.startswith(b"HTTP/1.1 408"), answer[:200]
+            assert b"/problems/request-timeout" in answer
+            assert b"bytes/s over the last" in answer
+        assert elapsed < 5
+        with srv.client() as client:
+            assert client.get("/readyz").json()["uploading"] == 0
+            assert client.post("/v1/jobs", files=files(make_ply(300))).status_code == 202
+    finally:
+        for s in slow:
+            s.close()
+        srv.proc.kill()
+        srv.proc.wait()
+
+
 # -- 9. connection limits ----------------------------------------------------------------------
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import threading
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from _svc import make_ply
+from starlette.requests import Request
 
 from scanclean.core.errors import (
     DegenerateInputError,
@@ -17,7 +19,7 @@ from scanclean.core.errors import (
     PlyFormatError,
     ScancleanError,
 )
-from scanclean.service import jobfiles
+from scanclean.service import jobfiles, uploads
 from scanclean.service.budget import FIXED_BYTES
 from scanclean.service.cli import _parser
 from scanclean.service.errors import ServiceError, problem_responses
@@ -323,3 +325,45 @@ def test_the_grace_period_ends_when_the_jobs_do_or_a_hurry_is_set() -> None:
     start = time.monotonic()
     wait_grace(lambda: False, 30.0, hurry)
     assert time.monotonic() - start < 5  # hurried
+
+
+def _body_of(chunks: list[tuple[float, bytes]]) -> Request:
+    """A request whose body arrives as ``chunks``: (seconds to wait first, bytes)."""
+    parts = iter(chunks)
+
+    async def receive() -> dict[str, object]:
+        try:
+            pause, data = next(parts)
+        except StopIteration:
+            return {"type": "http.request", "body": b"", "more_body": False}
+        await asyncio.sleep(pause)
+        return {"type": "http.request", "body": data, "more_body": True}
+
+    return Request({"type": "http", "method": "POST", "headers": []}, receive)
+
+
+async def _drain(request: Request, window_s: float, min_rate: float) -> int:
+    return sum([len(b) async for b in uploads._batches(request, 1 << 30, window_s, min_rate)])
+
+
+def test_a_trickling_body_is_cut_off_after_the_window() -> None:
+    """A byte every 0.05 s was never silent for the idle timeout and was read for ever; now
+    it is cut once a window's rate is below the floor."""
+    trickle = [(0.05, b"x")] * 40  # 20 bytes/s for 2 s
+    t0 = time.monotonic()
+    with pytest.raises(ServiceError) as info:
+        asyncio.run(_drain(_body_of(trickle), 0.5, 1000))
+    assert info.value.slug == "request-timeout"
+    assert "below the service's minimum of 1000 bytes/s" in info.value.detail
+    assert time.monotonic() - t0 < 1.0  # at the end of the first window, not of the body
+
+
+def test_a_burst_then_a_trickle_is_cut_and_a_steady_slow_body_is_not() -> None:
+    """The window slides: a fast start does not buy time for a trickle after it; a body
+    steadily above the floor is read whole however long it takes."""
+    burst = [(0.0, b"x" * 100_000)] + [(0.05, b"x")] * 40
+    with pytest.raises(ServiceError):
+        asyncio.run(_drain(_body_of(burst), 0.5, 1000))
+    steady = [(0.05, b"x" * 100)] * 30  # 2000 bytes/s for 1.5 s, three windows
+    assert asyncio.run(_drain(_body_of(steady), 0.5, 1000)) == 3000
+    assert asyncio.run(_drain(_body_of(steady), 0.5, 0)) == 3000
