@@ -11,7 +11,8 @@ labels, over a network and a service that may be busy, restarting or briefly unr
 
 What the client does for you
 ----------------------------
-* ``503`` (queue full, draining) and ``502``/``504``: waits ``Retry-After`` seconds (never
+* ``503`` (queue full, draining), ``502``/``504`` and ``409 idempotency-key-in-use`` (an
+  earlier attempt of this upload is still being admitted): waits ``Retry-After`` seconds (never
   less, plus up to ``jitter`` more so that stations do not return in lock-step) and retries;
   connection failures and timeouts back off exponentially with full jitter. Time spent
   waiting is bounded per call by :attr:`RetryPolicy.max_wait_s`.
@@ -70,6 +71,9 @@ RESUBMITTABLE = frozenset(
 )
 #: Statuses that mean "not now": retried after Retry-After or a back-off.
 _TRANSIENT = frozenset({502, 503, 504})
+#: Problems that mean "not now" under another status: another request with this upload's
+#: Idempotency-Key (an earlier attempt of ours the server is still admitting) holds it (409).
+_TRANSIENT_PROBLEMS = frozenset({"/problems/idempotency-key-in-use"})
 #: Answers tried before a download whose 206 answers do not continue its bytes is an error (a
 #: body cut short, or of another length than its Content-Length, is a transport error: retried
 #: in ``exchange``).
@@ -335,7 +339,8 @@ class _Flows:
     ) -> _Flow[httpx.Response]:
         """Send the request ``build`` makes until the answer is not transient; return it.
 
-        Connection failures and 502/503/504 are retried (``Retry-After`` honoured) while the
+        Connection failures, 502/503/504 and the problems of :data:`_TRANSIENT_PROBLEMS` are
+        retried (``Retry-After`` honoured) while the
         time waited stays within ``policy.max_wait_s``; any other answer is returned as is.
         ``on_error`` sees each transport error before the retry.
         """
@@ -352,7 +357,7 @@ class _Flows:
                 backoff = min(2 * backoff, self.policy.max_backoff_s)
             else:
                 assert response is not None
-                if response.status_code not in _TRANSIENT:
+                if not _transient(response):
                     return response
                 reason = str(RemoteError.from_response(response))
                 after = _retry_after(response)
@@ -482,6 +487,20 @@ def _job_failed(job: JobDocument) -> RemoteError:
         status=problem.status if problem else None,
         problem=error or None,
     )
+
+
+def _transient(response: httpx.Response) -> bool:
+    """Whether ``response`` means "not now, retry" (:data:`_TRANSIENT`,
+    :data:`_TRANSIENT_PROBLEMS`)."""
+    if response.status_code in _TRANSIENT:
+        return True
+    if response.status_code != 409:  # only a conflict's body needs reading
+        return False
+    try:
+        doc = response.json()
+    except ValueError:
+        return False
+    return isinstance(doc, dict) and doc.get("type") in _TRANSIENT_PROBLEMS
 
 
 def _retry_after(response: httpx.Response) -> float | None:

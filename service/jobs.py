@@ -24,6 +24,7 @@ import re
 import secrets
 import shutil
 import threading
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -50,6 +51,8 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_-]{22}$")
 
 #: The owner of a job submitted while the service ran open (no API keys).
 OPEN_OWNER = ""
+#: Retry-After (s) of a request whose Idempotency-Key another request is still using.
+_KEY_IN_USE_RETRY_S = 2
 
 
 def visible_to(job_owner: str, caller: str) -> bool:
@@ -90,6 +93,7 @@ class JobStore:
         self.jobs_dir = settings.jobs_dir
         self._futures: dict[str, concurrent.futures.Future[Outcome]] = {}
         self._idempotency: dict[tuple[str, str], str] = {}
+        self._claimed: set[tuple[str, str]] = set()  # keys of uploads being admitted
         self._deleting: set[str] = set()
         self._damaged: set[str] = set()
         self._unwritten: dict[str, JobState] = {}
@@ -340,6 +344,41 @@ class JobStore:
         self._remember(state)
         self.metrics.jobs_submitted.inc()
         return state, False
+
+    @contextlib.contextmanager
+    def claim_key(self, owner: str, key: str | None) -> Iterator[None]:
+        """Hold ``key`` for the upload of one request until its admission is over.
+
+        The index only learns a key once its job is written and submitted, so concurrent
+        requests with one key each found it free and each made a job (6 at once: 2 jobs).
+        While a request holds its key, another with the same key is refused with 409, as the
+        IETF Idempotency-Key draft asks for a request still being processed; its retry then
+        replays the job (or, if the first failed, makes it).
+
+        Raises
+        ------
+        ServiceError
+            ``idempotency-key-in-use`` (with ``Retry-After``).
+        """
+        if key is None:
+            yield
+            return
+        with self._lock:
+            busy = (owner, key) in self._claimed
+            if not busy:
+                self._claimed.add((owner, key))
+        if busy:
+            raise ServiceError(
+                "idempotency-key-in-use",
+                f"a request with Idempotency-Key {key!r} is still being processed; retry after "
+                "Retry-After seconds to get its job",
+                headers={"Retry-After": str(_KEY_IN_USE_RETRY_S)},
+            )
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._claimed.discard((owner, key))
 
     def has_idempotency_key(self, owner: str, key: str | None) -> bool:
         """Whether a job was admitted under ``key`` for ``owner`` (a retry of that request

@@ -70,6 +70,9 @@ _TYPES = [
                 "bad query parameter); `errors` lists what."),
     ProblemType("idempotency-key-reused", "Idempotency-Key reused", 422,
                 "This Idempotency-Key was already used with a different request body."),
+    ProblemType("idempotency-key-in-use", "Idempotency-Key in use", 409,
+                "A request with this Idempotency-Key is still being received or admitted; "
+                "retry after Retry-After seconds to get its job."),
     ProblemType("unsupported-media-type", "Unsupported media type", 415,
                 "Uploads must be multipart/form-data with a `scan` file part."),
     ProblemType("not-acceptable", "Not acceptable", 406,

@@ -99,17 +99,21 @@ async def admit_job_request(
     Back-pressure comes first: a request is refused (draining, queue full, disk full, body
     too large) *before* its body is read, so a refused client sends no more than its headers
     (a client sending ``Expect: 100-continue`` not even those). The upload then streams to
-    disk, and the header and budget checks and the hand-off run off the event loop.
+    disk, and the header and budget checks and the hand-off run off the event loop. A
+    request whose Idempotency-Key another request is still using is refused (409) first.
     """
     check_content_length(request, store.settings.max_upload_bytes)
     declared = request.headers.get("content-length")
-    # A retry of an admitted request (its answer was lost) replays that job: no slot needed.
+    # A retry of an admitted request (its answer was lost) replays that job: no slot needed,
+    # and no claim on its key (concurrent replays are harmless).
+    admitted = store.has_idempotency_key(owner, idempotency_key)
+    claim = contextlib.nullcontext() if admitted else store.claim_key(owner, idempotency_key)
     slot = (
         contextlib.nullcontext()
-        if store.has_idempotency_key(owner, idempotency_key)
+        if admitted
         else store.reserve(int(declared) if declared and declared.isdigit() else None)
     )
-    with slot:
+    with claim, slot:
         t0 = time.perf_counter()
         upload = await receive_upload(
             request,

@@ -659,3 +659,26 @@ def test_a_client_for_a_url_that_is_no_service_fails_at_once(url: str) -> None:
     client retried for max_wait_s (5 minutes by default) before it said anything."""
     with pytest.raises(ValueError, match="is not a service URL"):
         Client(url)
+
+
+def test_an_idempotency_key_still_in_use_is_retried() -> None:
+    """The service answers 409 idempotency-key-in-use while an earlier attempt with the same
+    key is still being admitted (a retry after a response timeout can overtake it); the
+    client raised it as a failure instead of waiting Retry-After and getting the job."""
+    keys: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        keys.append(request.headers["idempotency-key"])
+        if len(keys) == 1:
+            return httpx.Response(
+                409,
+                headers={"Retry-After": "0", "Content-Type": "application/problem+json"},
+                json={"type": "/problems/idempotency-key-in-use", "status": 409},
+            )
+        return httpx.Response(202, json={"id": "the-job", "status": "queued"})
+
+    policy = RetryPolicy(max_wait_s=5, backoff_s=0.01)
+    with Client("http://station.test", policy=policy, transport=httpx.MockTransport(handler)) as c:
+        assert c.submit(make_ply(100))["id"] == "the-job"
+    assert len(keys) == 2
+    assert keys[0] == keys[1]

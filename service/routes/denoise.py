@@ -56,7 +56,8 @@ _HEADERS: dict[str, Any] = {
         **problem_responses(
             "unauthorized", "invalid-request", "invalid-params", "malformed-ply",
             "malformed-scan", "unsupported-format", "format-not-installed", "everything-removed",
-            "degenerate-input", "idempotency-key-reused", "unsupported-media-type",
+            "degenerate-input", "idempotency-key-reused", "idempotency-key-in-use",
+            "unsupported-media-type",
             "upload-too-large", "too-many-points", "over-memory-budget", "overloaded",
             "cluster-unavailable", "draining", "insufficient-storage", "storage-unavailable",
             "out-of-memory", "cancelled", "worker-crashed", "timed-out", "request-timeout",

@@ -89,6 +89,7 @@ def _finished_job(store: JobStore, owner: str, job_id: str) -> JobState:
         **problem_responses(
             *_AUTH, "invalid-request", "invalid-params", "malformed-ply",
             "unsupported-format", "format-not-installed", "idempotency-key-reused",
+            "idempotency-key-in-use",
             "unsupported-media-type", "upload-too-large",
             "too-many-points", "over-memory-budget", "overloaded", "cluster-unavailable",
             "draining", "insufficient-storage", "storage-unavailable", "request-timeout",

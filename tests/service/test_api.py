@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import gzip
 import io
 import json
@@ -610,6 +611,47 @@ async def test_idempotency_key_replays_and_detects_reuse(
     body = assert_problem(other, 422, "idempotency-key-reused")
     assert body["job_id"] == first.json()["id"]
     await wait_finished(client, first.json()["id"])
+
+
+async def test_concurrent_requests_with_one_idempotency_key_make_one_job(tmp_path: Path) -> None:
+    """Six simultaneous POSTs with one key each found the key free (it was recorded only once
+    its job was submitted) and made 2-6 jobs. Now the first holds the key while it is
+    admitted; the others get 409 idempotency-key-in-use with Retry-After, and their retry
+    replays the one job."""
+    async with running_app(settings_for(tmp_path, queue_size=16)) as (_, client):
+        await _one_job_for_one_key(client, tmp_path)
+
+
+async def _one_job_for_one_key(client: httpx.AsyncClient, data_dir: Path) -> None:
+    key = {"Idempotency-Key": "station-7-burst"}
+    ply = make_ply(seed=11, n=3000)
+    answers = await asyncio.gather(
+        *(client.post("/v1/jobs", files=upload(ply), headers=key) for _ in range(6))
+    )
+    made = job_folders(data_dir)
+    ids = {r.json()["id"] for r in answers if r.status_code == 202}
+    assert len(made) == 1, [r.status_code for r in answers]
+    assert ids == made
+    for r in answers:
+        if r.status_code != 202:
+            assert_problem(r, 409, "idempotency-key-in-use")
+            assert int(r.headers["retry-after"]) >= 1
+    retry = await client.post("/v1/jobs", files=upload(ply), headers=key)
+    assert retry.status_code == 202
+    assert retry.headers["idempotent-replayed"] == "true"
+    assert {retry.json()["id"]} == ids
+    await wait_finished(client, retry.json()["id"])
+
+
+async def test_a_refused_upload_releases_its_idempotency_key(client: httpx.AsyncClient) -> None:
+    key = {"Idempotency-Key": "station-7-refused"}
+    bad = await client.post(
+        "/v1/jobs", files=upload(make_ply(seed=12), params={"small_scale": {"k": 1}}), headers=key
+    )
+    assert bad.status_code == 422
+    good = await client.post("/v1/jobs", files=upload(make_ply(seed=12)), headers=key)
+    assert good.status_code == 202
+    await wait_finished(client, good.json()["id"])
 
 
 async def test_delete_finished_job_removes_files(client: httpx.AsyncClient, data_dir: Path) -> None:
