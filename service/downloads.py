@@ -26,7 +26,7 @@ from fastapi.responses import StreamingResponse
 from scanclean.service.errors import ServiceError
 
 _CHUNK = 256 * 1024
-_RANGE = re.compile(r"bytes=(\d*)-(\d*)")
+_RANGE = re.compile(r"bytes=([0-9]*)-([0-9]*)")  # ASCII digits only: \d matches any script's
 
 
 def _chunks(f: BinaryIO, length: int) -> Iterator[bytes]:
@@ -54,12 +54,13 @@ def byte_range(header: str | None, size: int, job_id: str | None = None) -> tupl
         return None
     first, last = match.group(1), match.group(2)
     if first == "":  # the last n bytes ("-0" asks for none: unsatisfiable)
-        start = max(size - int(last), 0) if int(last) else size
-    elif last and int(last) < int(first):
+        n = _position(last, size)
+        start = size - n if n else size
+    elif last and _magnitude(last) < _magnitude(first):
         return None  # a last byte before the first: malformed, so ignored
     else:
-        start = int(first)
-    end = min(int(last), size - 1) if first and last else size - 1
+        start = _position(first, size)
+    end = min(_position(last, size), size - 1) if first and last else size - 1
     if start >= size:
         raise ServiceError(
             "range-not-satisfiable",
@@ -68,6 +69,24 @@ def byte_range(header: str | None, size: int, job_id: str | None = None) -> tupl
             headers={"Content-Range": f"bytes */{size}"},
         )
     return start, end
+
+
+def _magnitude(digits: str) -> tuple[int, str]:
+    """A key that orders decimal digit strings by value, of any length (no ``int``)."""
+    significant = digits.lstrip("0")
+    return len(significant), significant
+
+
+def _position(digits: str, size: int) -> int:
+    """The byte position ``digits`` names, capped at ``size``.
+
+    The cap comes before ``int``: a number of more than 4,300 digits raised ValueError
+    (Python's limit on converting long strings to int), a 500 for ``Range: bytes=0-999…``.
+    Any number longer than ``size``'s is past the end anyway.
+    """
+    if _magnitude(digits)[0] > len(str(size)):
+        return size
+    return min(int(digits), size)
 
 
 def content_disposition(filename: str) -> str:

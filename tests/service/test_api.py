@@ -246,6 +246,27 @@ async def test_result_serves_one_byte_range_to_resume_a_download(
         assert r.headers["content-range"] == f"bytes */{size}"
 
 
+async def test_a_range_with_a_huge_number_is_no_server_error(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    """Numbers of more than 4,300 digits made int() raise (Python's digit limit): 500
+    internal-error. Such a position lies past any file's end: a last byte is capped at the
+    end, a first byte is unsatisfiable (416), and a last byte before the first is ignored."""
+    url = f"/v1/jobs/{done_job['id']}/result"
+    body = (await client.get(url)).content
+    size = len(body)
+    huge, huger = "9" * 4301, "1" * 5000
+    for whole in (f"bytes=0-{huge}", f"bytes=-{huger}", f"bytes=000-{huge}"):
+        r = await client.get(url, headers={"Range": whole})
+        assert (r.status_code, r.content) == (206, body), whole
+        assert r.headers["content-range"] == f"bytes 0-{size - 1}/{size}"
+    for beyond in (f"bytes={huger}-", f"bytes={huge}-{huger}"):
+        r = await client.get(url, headers={"Range": beyond})
+        assert_problem(r, 416, "range-not-satisfiable")
+    r = await client.get(url, headers={"Range": f"bytes={huger}-{huge}"})
+    assert (r.status_code, r.content) == (200, body)
+
+
 async def test_params_are_used(client: httpx.AsyncClient) -> None:
     params = {"output": {"removed": "keep", "encoding": "binary_little_endian"}}
     r = await client.post("/v1/jobs", files=upload(make_ply(seed=2), params))
