@@ -32,6 +32,7 @@ import errno
 import fcntl
 import json
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -306,15 +307,30 @@ def quarantine(job_dir: Path, quarantine_dir: Path) -> Path | None:
         return None
 
 
+#: numpy's message for a short write to a file (``ndarray.tofile``, hence ``np.save`` to a real
+#: file): "80000 requested and 3968 written", an ``OSError`` without ``errno``.
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+
+
 def is_disk_full(exc: BaseException) -> bool:
-    """Whether ``exc`` (or what it was raised from) is an out-of-space ``OSError``."""
-    return _raised_from(exc, DISK_FULL) is not None
+    """Whether ``exc`` (or what it was raised from) is an out-of-space ``OSError``.
+
+    That includes numpy's short write (:data:`_SHORT_WRITE`): ``fwrite`` reports no errno
+    there, and a regular file written short on the data disk means the disk (or the quota)
+    is full; read as anything else the job ended ``internal-error`` instead of
+    ``insufficient-storage``.
+    """
+    return _raised_from(exc, _out_of_space) is not None
+
+
+def _out_of_space(exc: OSError) -> bool:
+    return exc.errno in DISK_FULL or (exc.errno is None and bool(_SHORT_WRITE.search(str(exc))))
 
 
 def unwritable(exc: BaseException) -> OSError | None:
     """The ``OSError`` behind ``exc`` (itself or what it was raised from) that says the data
     folder cannot be written (:data:`UNWRITABLE`), if any."""
-    return _raised_from(exc, UNWRITABLE)
+    return _raised_from(exc, lambda e: e.errno in UNWRITABLE)
 
 
 def unwritable_reason(folder: Path) -> str | None:
@@ -332,12 +348,13 @@ def unwritable_reason(folder: Path) -> str | None:
     return "Read-only file system" if read_only else "Permission denied"
 
 
-def _raised_from(exc: BaseException, errnos: frozenset[int]) -> OSError | None:
+def _raised_from(exc: BaseException, matches: Callable[[OSError], bool]) -> OSError | None:
+    """The first ``OSError`` that ``matches`` in ``exc``'s chain of causes, if any."""
     seen: BaseException | None = exc
     for _ in range(10):
         if seen is None:
             return None
-        if isinstance(seen, OSError) and seen.errno in errnos:
+        if isinstance(seen, OSError) and matches(seen):
             return seen
         seen = seen.__cause__ or seen.__context__
     return None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -20,11 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from _svc import SCANS, make_ply
 from test_server import MODULE, Server, files, pid_alive, poll, start_server, stop_server
 
-from scanclean.service import jobfiles
+from scanclean.service import jobfiles, worker
 from scanclean.service.jobfiles import JobState, JobStatus
 from scanclean.service.jobs import new_job_id
 
@@ -447,3 +449,25 @@ def test_sigterm_answers_waiting_clients_and_requeues_within_grace(tmp_path: Pat
     with again.client() as client:
         assert poll(client, job_id)["status"] == "succeeded"
     assert stop_server(again) == 0
+
+
+def test_numpy_short_writes_on_a_full_disk_are_disk_full(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """np.save to a file the disk cannot hold raises OSError("80000 requested and 3968
+    written") without an errno; is_disk_full did not know it, so a job whose labels hit a
+    full disk ended internal-error instead of insufficient-storage."""
+    with small_tmpfs(tmp_path / "data", "1m") as data:
+        fill(data / "filler", leave=8192)
+        labels = np.zeros(1_000_000, np.uint8)
+        with pytest.raises(OSError, match="requested and") as info:
+            jobfiles.atomic_write_with(data / jobfiles.LABELS, lambda f: np.save(f, labels))
+        assert info.value.errno is None
+        assert [p.name for p in data.iterdir()] == ["filler"]  # no temporary left
+    assert jobfiles.is_disk_full(info.value)
+    assert not jobfiles.is_disk_full(OSError("a read error without errno"))
+    state = JobState(id=new_job_id(), owner="", created_at=jobfiles.now())
+    with caplog.at_level(logging.WARNING, logger="scanclean.worker"):
+        doc = worker._unexpected_error(info.value, state)
+    assert doc["type"] == "/problems/insufficient-storage"
+    assert "disk full while writing outputs" in caplog.messages
