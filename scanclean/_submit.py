@@ -20,10 +20,10 @@ Exit status: 0 every scan done; 1 a scan or a local file is bad (``malformed-ply
 ``malformed-scan``, ``unsupported-format``, ``format-not-installed``, ``degenerate-input``,
 ``everything-removed``, ``too-many-points``, ``upload-too-large``, unreadable input, unwritable
 output); 2 usage or parameters (``invalid-params``); 3 the API key was refused
-(``unauthorized``); 4 the service stayed unavailable (overloaded, draining, unreachable, its
-Dask cluster lost) past ``--max-wait``, or lost its cluster while the job ran; 5 the job failed
-on the service (worker crash, timeout, internal error). With several scans the status is the
-largest of theirs, and every scan is attempted.
+(``unauthorized``); 4 the service stayed unavailable (overloaded, draining, its data disk full,
+unreachable, its Dask cluster lost) past ``--max-wait``, or lost its cluster while the job ran;
+5 the job failed on the service (worker crash, timeout, internal error). With several scans
+the status is the largest of theirs, and every scan is attempted.
 """
 
 from __future__ import annotations

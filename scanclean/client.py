@@ -11,8 +11,9 @@ labels, over a network and a service that may be busy, restarting or briefly unr
 
 What the client does for you
 ----------------------------
-* ``503`` (queue full, draining), ``502``/``504`` and ``409 idempotency-key-in-use`` (an
-  earlier attempt of this upload is still being admitted): waits ``Retry-After`` seconds (never
+* ``503`` (queue full, draining), ``502``/``504``, ``507`` with ``Retry-After`` (the data disk
+  is full, nothing was kept) and ``409 idempotency-key-in-use`` (an earlier attempt of this
+  upload is still being admitted): waits ``Retry-After`` seconds (never
   less, plus up to ``jitter`` more so that stations do not return in lock-step) and retries;
   connection failures and timeouts back off exponentially with full jitter. Time spent
   waiting is bounded per call by :attr:`RetryPolicy.max_wait_s`.
@@ -339,8 +340,8 @@ class _Flows:
     ) -> _Flow[httpx.Response]:
         """Send the request ``build`` makes until the answer is not transient; return it.
 
-        Connection failures, 502/503/504 and the problems of :data:`_TRANSIENT_PROBLEMS` are
-        retried (``Retry-After`` honoured) while the
+        Connection failures, 502/503/504, a 507 with ``Retry-After`` and the problems of
+        :data:`_TRANSIENT_PROBLEMS` are retried (``Retry-After`` honoured) while the
         time waited stays within ``policy.max_wait_s``; any other answer is returned as is.
         ``on_error`` sees each transport error before the retry.
         """
@@ -491,9 +492,13 @@ def _job_failed(job: JobDocument) -> RemoteError:
 
 def _transient(response: httpx.Response) -> bool:
     """Whether ``response`` means "not now, retry" (:data:`_TRANSIENT`,
-    :data:`_TRANSIENT_PROBLEMS`)."""
+    :data:`_TRANSIENT_PROBLEMS`, a 507 with ``Retry-After``)."""
     if response.status_code in _TRANSIENT:
         return True
+    if response.status_code == 507:
+        # A full data disk refusing an upload (insufficient-storage): no job exists and the
+        # server names a time to come back. Without Retry-After it is a final answer.
+        return "retry-after" in response.headers
     if response.status_code != 409:  # only a conflict's body needs reading
         return False
     try:

@@ -661,6 +661,15 @@ def test_a_client_for_a_url_that_is_no_service_fails_at_once(url: str) -> None:
         Client(url)
 
 
+def _refusal(status: int, slug: str) -> httpx.Response:
+    """A problem answer asking to come back at once (``Retry-After: 0``)."""
+    return httpx.Response(
+        status,
+        headers={"Retry-After": "0", "Content-Type": "application/problem+json"},
+        json={"type": f"/problems/{slug}", "status": status},
+    )
+
+
 def test_an_idempotency_key_still_in_use_is_retried() -> None:
     """The service answers 409 idempotency-key-in-use while an earlier attempt with the same
     key is still being admitted (a retry after a response timeout can overtake it); the
@@ -670,11 +679,7 @@ def test_an_idempotency_key_still_in_use_is_retried() -> None:
     def handler(request: httpx.Request) -> httpx.Response:
         keys.append(request.headers["idempotency-key"])
         if len(keys) == 1:
-            return httpx.Response(
-                409,
-                headers={"Retry-After": "0", "Content-Type": "application/problem+json"},
-                json={"type": "/problems/idempotency-key-in-use", "status": 409},
-            )
+            return _refusal(409, "idempotency-key-in-use")
         return httpx.Response(202, json={"id": "the-job", "status": "queued"})
 
     policy = RetryPolicy(max_wait_s=5, backoff_s=0.01)
@@ -682,3 +687,31 @@ def test_an_idempotency_key_still_in_use_is_retried() -> None:
         assert c.submit(make_ply(100))["id"] == "the-job"
     assert len(keys) == 2
     assert keys[0] == keys[1]
+
+
+def test_a_full_disk_at_submission_is_waited_out_then_unavailable() -> None:
+    """507 insufficient-storage with Retry-After refuses an upload before any job exists;
+    `scanclean submit` took it for a failed job (exit 5) at once. Now it is retried like a
+    503, and a disk that stays full past max_wait is "unavailable" (exit 4)."""
+    from scanclean._submit import EXIT_UNAVAILABLE, exit_status
+
+    calls = 0
+    full_for = 2
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        nonlocal calls
+        calls += 1
+        if calls <= full_for:
+            return _refusal(507, "insufficient-storage")
+        return httpx.Response(202, json={"id": "the-job", "status": "queued"})
+
+    policy = RetryPolicy(max_wait_s=2, backoff_s=0.01)
+    with Client("http://station.test", policy=policy, transport=httpx.MockTransport(handler)) as c:
+        assert c.submit(make_ply(100))["id"] == "the-job"
+        assert calls == 3
+        calls, full_for = 0, 10**9
+        with pytest.raises(RemoteError) as info:
+            c.submit(make_ply(100))
+    assert info.value.kind == "unavailable"
+    assert "insufficient-storage" in str(info.value)
+    assert exit_status(info.value) == EXIT_UNAVAILABLE
