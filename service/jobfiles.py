@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable, Iterator
 from enum import StrEnum
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -97,6 +97,15 @@ class JobStatus(StrEnum):
         return self in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 
 
+#: Latest time stamp a state may hold: 9999-12-31T23:59:59Z, the last second ``datetime`` has.
+MAX_TIMESTAMP = 253_402_300_799.0
+#: A time stamp of a state file (seconds since the epoch). A file that validated but held
+#: ``finished_at: 1e308`` made every GET of its job a 500 (``datetime.fromtimestamp``
+#: overflows); out of this range, or not finite, the file is damaged instead (quarantined,
+#: 410 ``job-damaged``).
+Timestamp = Annotated[float, Field(ge=0, le=MAX_TIMESTAMP, allow_inf_nan=False)]
+
+
 class JobState(BaseModel):
     """Content of ``state.json``."""
 
@@ -105,9 +114,9 @@ class JobState(BaseModel):
     id: str
     owner: str = Field(description="Hash of the API key that created the job ('' when open).")
     status: JobStatus = JobStatus.QUEUED
-    created_at: float
-    started_at: float | None = None
-    finished_at: float | None = None
+    created_at: Timestamp
+    started_at: Timestamp | None = None
+    finished_at: Timestamp | None = None
     filename: str | None = None
     input_bytes: int = 0
     input_points: int = 0
@@ -278,6 +287,8 @@ def expiry_of(expired_dir: Path, job_id: str) -> tuple[str, float] | None:
         return None
     owner, finished_at = record.get("owner"), record.get("finished_at")
     if not isinstance(owner, str) or not isinstance(finished_at, (int, float)):
+        return None
+    if not 0 <= finished_at <= MAX_TIMESTAMP:  # a damaged record: as if there were none
         return None
     return owner, float(finished_at)
 

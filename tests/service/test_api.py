@@ -6,6 +6,7 @@ import asyncio
 import gzip
 import io
 import json
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from fastapi import FastAPI
 
 from scanclean.core.params import DenoiseParams
 from scanclean.core.plyio import read_ply
+from scanclean.service.jobs import new_job_id
 from scanclean.service.problems import MAX_DETAIL_CHARS
 
 pytestmark = pytest.mark.anyio
@@ -673,6 +675,25 @@ async def test_a_refused_upload_releases_its_idempotency_key(client: httpx.Async
     good = await client.post("/v1/jobs", files=upload(make_ply(seed=12)), headers=key)
     assert good.status_code == 202
     await wait_finished(client, good.json()["id"])
+
+
+@pytest.mark.parametrize("stamps", [{"finished_at": 1e308}, {"created_at": -1e308}])
+async def test_a_state_with_an_impossible_time_is_damaged(
+    client: httpx.AsyncClient, data_dir: Path, stamps: dict[str, float]
+) -> None:
+    """A state.json that validated but held finished_at 1e308 made GET /v1/jobs/{id} a 500
+    (OverflowError in job_view); out-of-range times now make the file damaged: 410
+    job-damaged, and the folder is quarantined like any other damaged state."""
+    job_id = new_job_id()
+    folder = data_dir / "jobs" / job_id
+    folder.mkdir()
+    now = time.time()  # not expired: the times are read
+    state = {"id": job_id, "owner": "", "status": "succeeded", "created_at": now}
+    (folder / "state.json").write_text(json.dumps(state | {"finished_at": now} | stamps))
+    r = await client.get(f"/v1/jobs/{job_id}")
+    assert_problem(r, 410, "job-damaged")
+    assert not folder.exists()
+    assert any(p.name.startswith(job_id) for p in (data_dir / "quarantine").iterdir())
 
 
 async def test_delete_finished_job_removes_files(client: httpx.AsyncClient, data_dir: Path) -> None:
