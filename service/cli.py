@@ -149,7 +149,7 @@ class _CannotStartError(Exception):
 
 
 def _claim(settings: Settings) -> socket.socket:
-    """Check that the data folder is free and bind the port, before anything starts.
+    """Bind the port and check that the data folder is free, before anything starts.
 
     uvicorn would bind the port only after the app's start-up, which takes the data folder
     (:func:`service.jobfiles.exclusive_data_dir`: taken again there, for good; a race in
@@ -162,20 +162,24 @@ def _claim(settings: Settings) -> socket.socket:
     """
     from scanclean.service import jobfiles
 
+    # The port first: checking the folder creates it when missing, and a server that cannot
+    # listen must leave no trace (a typo'd DATA_DIR became an empty folder).
+    try:
+        listener = _listen(settings.host, settings.port)
+    except OSError as exc:
+        raise _CannotStartError(str(exc.strerror)) from None
     try:
         with jobfiles.exclusive_data_dir(settings.data_dir):
             pass
-    except jobfiles.DataDirInUseError as exc:
-        raise _CannotStartError(str(exc)) from None
-    except OSError as exc:
+    except (jobfiles.DataDirInUseError, OSError) as exc:
+        listener.close()
+        if isinstance(exc, jobfiles.DataDirInUseError):
+            raise _CannotStartError(str(exc)) from None
         raise _CannotStartError(
             f"cannot use the data folder {settings.data_dir} (SCANCLEAN_DATA_DIR): "
             f"{exc.strerror or exc}"
         ) from None
-    try:
-        return _listen(settings.host, settings.port)
-    except OSError as exc:
-        raise _CannotStartError(str(exc.strerror)) from None
+    return listener
 
 
 def _listen(host: str, port: int) -> socket.socket:

@@ -388,6 +388,19 @@ def test_a_port_in_use_is_said_before_the_data_folder_is_touched(tmp_path: Path)
     assert partial.exists()
 
 
+def test_a_port_in_use_creates_no_data_folder(tmp_path: Path) -> None:
+    """README: a server whose port is taken fails "before it touches the folder"; it created
+    a missing SCANCLEAN_DATA_DIR (with its parents) first, then said the port was taken."""
+    data = tmp_path / "not" / "yet"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        result = serve_that_cannot_start(data, taken.getsockname()[1])
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert "Address already in use" in result.stderr
+    assert not (tmp_path / "not").exists()
+
+
 @pytest.mark.parametrize("kind", ["a file", "uncreatable"])
 def test_a_data_folder_that_cannot_be_used_is_one_line_and_status_1(
     tmp_path: Path, kind: str
