@@ -32,13 +32,14 @@ import errno
 import fcntl
 import json
 import os
+import re
 import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator
 from enum import StrEnum
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -96,6 +97,15 @@ class JobStatus(StrEnum):
         return self in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 
 
+#: Latest time stamp a state may hold: 9999-12-31T23:59:59Z, the last second ``datetime`` has.
+MAX_TIMESTAMP = 253_402_300_799.0
+#: A time stamp of a state file (seconds since the epoch). A file that validated but held
+#: ``finished_at: 1e308`` made every GET of its job a 500 (``datetime.fromtimestamp``
+#: overflows); out of this range, or not finite, the file is damaged instead (quarantined,
+#: 410 ``job-damaged``).
+Timestamp = Annotated[float, Field(ge=0, le=MAX_TIMESTAMP, allow_inf_nan=False)]
+
+
 class JobState(BaseModel):
     """Content of ``state.json``."""
 
@@ -104,9 +114,9 @@ class JobState(BaseModel):
     id: str
     owner: str = Field(description="Hash of the API key that created the job ('' when open).")
     status: JobStatus = JobStatus.QUEUED
-    created_at: float
-    started_at: float | None = None
-    finished_at: float | None = None
+    created_at: Timestamp
+    started_at: Timestamp | None = None
+    finished_at: Timestamp | None = None
     filename: str | None = None
     input_bytes: int = 0
     input_points: int = 0
@@ -278,6 +288,8 @@ def expiry_of(expired_dir: Path, job_id: str) -> tuple[str, float] | None:
     owner, finished_at = record.get("owner"), record.get("finished_at")
     if not isinstance(owner, str) or not isinstance(finished_at, (int, float)):
         return None
+    if not 0 <= finished_at <= MAX_TIMESTAMP:  # a damaged record: as if there were none
+        return None
     return owner, float(finished_at)
 
 
@@ -306,15 +318,30 @@ def quarantine(job_dir: Path, quarantine_dir: Path) -> Path | None:
         return None
 
 
+#: numpy's message for a short write to a file (``ndarray.tofile``, hence ``np.save`` to a real
+#: file): "80000 requested and 3968 written", an ``OSError`` without ``errno``.
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+
+
 def is_disk_full(exc: BaseException) -> bool:
-    """Whether ``exc`` (or what it was raised from) is an out-of-space ``OSError``."""
-    return _raised_from(exc, DISK_FULL) is not None
+    """Whether ``exc`` (or what it was raised from) is an out-of-space ``OSError``.
+
+    That includes numpy's short write (:data:`_SHORT_WRITE`): ``fwrite`` reports no errno
+    there, and a regular file written short on the data disk means the disk (or the quota)
+    is full; read as anything else the job ended ``internal-error`` instead of
+    ``insufficient-storage``.
+    """
+    return _raised_from(exc, _out_of_space) is not None
+
+
+def _out_of_space(exc: OSError) -> bool:
+    return exc.errno in DISK_FULL or (exc.errno is None and bool(_SHORT_WRITE.search(str(exc))))
 
 
 def unwritable(exc: BaseException) -> OSError | None:
     """The ``OSError`` behind ``exc`` (itself or what it was raised from) that says the data
     folder cannot be written (:data:`UNWRITABLE`), if any."""
-    return _raised_from(exc, UNWRITABLE)
+    return _raised_from(exc, lambda e: e.errno in UNWRITABLE)
 
 
 def unwritable_reason(folder: Path) -> str | None:
@@ -332,12 +359,13 @@ def unwritable_reason(folder: Path) -> str | None:
     return "Read-only file system" if read_only else "Permission denied"
 
 
-def _raised_from(exc: BaseException, errnos: frozenset[int]) -> OSError | None:
+def _raised_from(exc: BaseException, matches: Callable[[OSError], bool]) -> OSError | None:
+    """The first ``OSError`` that ``matches`` in ``exc``'s chain of causes, if any."""
     seen: BaseException | None = exc
     for _ in range(10):
         if seen is None:
             return None
-        if isinstance(seen, OSError) and seen.errno in errnos:
+        if isinstance(seen, OSError) and matches(seen):
             return seen
         seen = seen.__cause__ or seen.__context__
     return None

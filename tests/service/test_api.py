@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import gzip
 import io
 import json
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,7 @@ from fastapi import FastAPI
 
 from scanclean.core.params import DenoiseParams
 from scanclean.core.plyio import read_ply
+from scanclean.service.jobs import new_job_id
 from scanclean.service.problems import MAX_DETAIL_CHARS
 
 pytestmark = pytest.mark.anyio
@@ -243,6 +246,27 @@ async def test_result_serves_one_byte_range_to_resume_a_download(
         problem = assert_problem(r, 416, "range-not-satisfiable")
         assert problem["job_id"] == done_job["id"]
         assert r.headers["content-range"] == f"bytes */{size}"
+
+
+async def test_a_range_with_a_huge_number_is_no_server_error(
+    client: httpx.AsyncClient, done_job: dict[str, Any]
+) -> None:
+    """Numbers of more than 4,300 digits made int() raise (Python's digit limit): 500
+    internal-error. Such a position lies past any file's end: a last byte is capped at the
+    end, a first byte is unsatisfiable (416), and a last byte before the first is ignored."""
+    url = f"/v1/jobs/{done_job['id']}/result"
+    body = (await client.get(url)).content
+    size = len(body)
+    huge, huger = "9" * 4301, "1" * 5000
+    for whole in (f"bytes=0-{huge}", f"bytes=-{huger}", f"bytes=000-{huge}"):
+        r = await client.get(url, headers={"Range": whole})
+        assert (r.status_code, r.content) == (206, body), whole
+        assert r.headers["content-range"] == f"bytes 0-{size - 1}/{size}"
+    for beyond in (f"bytes={huger}-", f"bytes={huge}-{huger}"):
+        r = await client.get(url, headers={"Range": beyond})
+        assert_problem(r, 416, "range-not-satisfiable")
+    r = await client.get(url, headers={"Range": f"bytes={huger}-{huge}"})
+    assert (r.status_code, r.content) == (200, body)
 
 
 async def test_params_are_used(client: httpx.AsyncClient) -> None:
@@ -610,6 +634,66 @@ async def test_idempotency_key_replays_and_detects_reuse(
     body = assert_problem(other, 422, "idempotency-key-reused")
     assert body["job_id"] == first.json()["id"]
     await wait_finished(client, first.json()["id"])
+
+
+async def test_concurrent_requests_with_one_idempotency_key_make_one_job(tmp_path: Path) -> None:
+    """Six simultaneous POSTs with one key each found the key free (it was recorded only once
+    its job was submitted) and made 2-6 jobs. Now the first holds the key while it is
+    admitted; the others get 409 idempotency-key-in-use with Retry-After, and their retry
+    replays the one job."""
+    async with running_app(settings_for(tmp_path, queue_size=16)) as (_, client):
+        await _one_job_for_one_key(client, tmp_path)
+
+
+async def _one_job_for_one_key(client: httpx.AsyncClient, data_dir: Path) -> None:
+    key = {"Idempotency-Key": "station-7-burst"}
+    ply = make_ply(seed=11, n=3000)
+    answers = await asyncio.gather(
+        *(client.post("/v1/jobs", files=upload(ply), headers=key) for _ in range(6))
+    )
+    made = job_folders(data_dir)
+    ids = {r.json()["id"] for r in answers if r.status_code == 202}
+    assert len(made) == 1, [r.status_code for r in answers]
+    assert ids == made
+    for r in answers:
+        if r.status_code != 202:
+            assert_problem(r, 409, "idempotency-key-in-use")
+            assert int(r.headers["retry-after"]) >= 1
+    retry = await client.post("/v1/jobs", files=upload(ply), headers=key)
+    assert retry.status_code == 202
+    assert retry.headers["idempotent-replayed"] == "true"
+    assert {retry.json()["id"]} == ids
+    await wait_finished(client, retry.json()["id"])
+
+
+async def test_a_refused_upload_releases_its_idempotency_key(client: httpx.AsyncClient) -> None:
+    key = {"Idempotency-Key": "station-7-refused"}
+    bad = await client.post(
+        "/v1/jobs", files=upload(make_ply(seed=12), params={"small_scale": {"k": 1}}), headers=key
+    )
+    assert bad.status_code == 422
+    good = await client.post("/v1/jobs", files=upload(make_ply(seed=12)), headers=key)
+    assert good.status_code == 202
+    await wait_finished(client, good.json()["id"])
+
+
+@pytest.mark.parametrize("stamps", [{"finished_at": 1e308}, {"created_at": -1e308}])
+async def test_a_state_with_an_impossible_time_is_damaged(
+    client: httpx.AsyncClient, data_dir: Path, stamps: dict[str, float]
+) -> None:
+    """A state.json that validated but held finished_at 1e308 made GET /v1/jobs/{id} a 500
+    (OverflowError in job_view); out-of-range times now make the file damaged: 410
+    job-damaged, and the folder is quarantined like any other damaged state."""
+    job_id = new_job_id()
+    folder = data_dir / "jobs" / job_id
+    folder.mkdir()
+    now = time.time()  # not expired: the times are read
+    state = {"id": job_id, "owner": "", "status": "succeeded", "created_at": now}
+    (folder / "state.json").write_text(json.dumps(state | {"finished_at": now} | stamps))
+    r = await client.get(f"/v1/jobs/{job_id}")
+    assert_problem(r, 410, "job-damaged")
+    assert not folder.exists()
+    assert any(p.name.startswith(job_id) for p in (data_dir / "quarantine").iterdir())
 
 
 async def test_delete_finished_job_removes_files(client: httpx.AsyncClient, data_dir: Path) -> None:
