@@ -378,7 +378,7 @@ def surface_outliers(
         times the cloud-wide one: a plane through a curved surface's neighbourhood is off it
         by the square of the neighbourhood's radius, so a part sampled q times more sparsely
         than the rest looks q² times as noisy. With the cap at 4 everywhere, a 300-point
-        sphere 100 units from a 3,000-point one lost 55-66 % of its points to this test
+        sphere 100 units from a 3,000-point one lost 52-68 % of its points to this test
         (alone, none).
 
     Returns
