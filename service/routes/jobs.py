@@ -172,8 +172,8 @@ async def get_result(
             request_headers=request.headers,
             job_id=job_id,
         )
-    except FileNotFoundError:  # deleted between the lookup and the open
-        raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
+    except FileNotFoundError:  # deleted between the lookup and the open, or lost
+        raise _gone(store.job_dir(job_id) / jobfiles.RESULT, job_id) from None
 
 
 @router.get(
@@ -222,19 +222,19 @@ async def get_labels(
     if wants_npy:
         name = jobfiles.REASONS if field == "reasons" else jobfiles.LABELS
         download = download_name(state, f".{field}.npy")
+        raw = await _read_job_file(job_dir / name, job_id)
+        _load_npy(raw, job_dir / name, job_id)  # a truncated file is damaged, not a 200
         return Response(
-            await _read_job_file(job_dir / name, job_id),
+            raw,
             media_type=NPY_MEDIA_TYPE,
             headers={"content-disposition": content_disposition(download)},
         )
-    labels = np.load(io.BytesIO(await _read_job_file(job_dir / jobfiles.LABELS, job_id)))
-    try:
+    labels_path = job_dir / jobfiles.LABELS
+    labels = _load_npy(await _read_job_file(labels_path, job_id), labels_path, job_id)
+    reasons: list[int] | None = None  # a job finished by a version that did not record them
+    if (job_dir / jobfiles.REASONS).exists():
         raw_reasons = await _read_job_file(job_dir / jobfiles.REASONS, job_id)
-        reasons: list[int] | None = np.load(io.BytesIO(raw_reasons)).tolist()
-    except ServiceError:
-        if not job_dir.exists():
-            raise
-        reasons = None  # a job finished by a version that did not record them
+        reasons = _load_npy(raw_reasons, job_dir / jobfiles.REASONS, job_id).tolist()
     body = Labels(
         job_id=job_id,
         count=int(labels.size),
@@ -252,12 +252,41 @@ async def _read_job_file(path: Path, job_id: str) -> bytes:
     Raises
     ------
     ServiceError
-        ``unknown-job`` when it is gone (deleted between the lookup and the read).
+        ``unknown-job`` when the job is gone (deleted between the lookup and the read),
+        ``job-damaged`` when its folder is there without this file (:func:`_gone`).
     """
     try:
         return await asyncio.to_thread(path.read_bytes)
     except FileNotFoundError:
-        raise ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id) from None
+        raise _gone(path, job_id) from None
+
+
+def _gone(path: Path, job_id: str) -> ServiceError:
+    """The error for a finished job's output file that is not there: ``unknown-job`` when the
+    whole folder went (a DELETE won the race), else ``job-damaged``. A succeeded job whose
+    result had been removed by hand answered 404 ``unknown-job`` while ``GET /v1/jobs/{id}``
+    said it succeeded."""
+    if not path.parent.exists():
+        return ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id)
+    return ServiceError(
+        "job-damaged",
+        f"job {job_id!r} finished but its {path.name} is missing; submit the scan again",
+        job_id=job_id,
+    )
+
+
+def _load_npy(raw: bytes, path: Path, job_id: str) -> np.ndarray:
+    """A job's ``.npy`` output, or ``job-damaged`` when it does not parse (a truncated
+    labels.npy made the JSON answer a 500 and the npy answer a 200 with the broken bytes)."""
+    try:
+        return np.asarray(np.load(io.BytesIO(raw), allow_pickle=False))
+    except (ValueError, EOFError, OSError) as exc:
+        raise ServiceError(
+            "job-damaged",
+            f"job {job_id!r} finished but its {path.name} is damaged ({exc}); submit the scan "
+            "again",
+            job_id=job_id,
+        ) from None
 
 
 @router.delete(

@@ -696,6 +696,27 @@ async def test_a_state_with_an_impossible_time_is_damaged(
     assert any(p.name.startswith(job_id) for p in (data_dir / "quarantine").iterdir())
 
 
+async def test_a_finished_jobs_damaged_outputs_are_job_damaged(
+    client: httpx.AsyncClient, data_dir: Path
+) -> None:
+    """A truncated labels.npy made GET /labels a 500 (ValueError) and ?format=npy a 200 with
+    the broken bytes; a result.ply removed by hand answered 404 unknown-job while the job
+    said succeeded. All three are 410 job-damaged now."""
+    job_id = (await client.post("/v1/jobs", files=upload(make_ply(seed=17)))).json()["id"]
+    await wait_finished(client, job_id)
+    folder = data_dir / "jobs" / job_id
+    labels = folder / "labels.npy"
+    labels.write_bytes(labels.read_bytes()[:40])
+    assert_problem(await client.get(f"/v1/jobs/{job_id}/labels"), 410, "job-damaged")
+    r = await client.get(f"/v1/jobs/{job_id}/labels?format=npy")
+    assert_problem(r, 410, "job-damaged")
+    (folder / "result.ply").unlink()
+    r = await client.get(f"/v1/jobs/{job_id}/result")
+    assert_problem(r, 410, "job-damaged")
+    assert "result.ply is missing" in r.json()["detail"]
+    assert (await client.get(f"/v1/jobs/{job_id}")).json()["status"] == "succeeded"
+
+
 async def test_delete_finished_job_removes_files(client: httpx.AsyncClient, data_dir: Path) -> None:
     r = await client.post("/v1/jobs", files=upload(make_ply(seed=7)))
     job_id = r.json()["id"]
