@@ -42,6 +42,7 @@ from scanclean.service.problems import problem, problem_from_core
 
 if TYPE_CHECKING:
     from scanclean.core.formats import Format
+    from scanclean.core.params import DenoiseParams
 
 #: Environment variable carrying a worker's memory budget in bytes (0 or unset: no limit).
 MEMORY_ENV = "SCANCLEAN_WORKER_MEMORY_BYTES"
@@ -205,6 +206,36 @@ class JobRefusedError(Exception):
         self.document = document
 
 
+def _job_inputs(job_dir: Path, job_id: str) -> tuple[DenoiseParams, Path]:
+    """The job's parameters and the path of its scan, as admission wrote them.
+
+    Raises
+    ------
+    JobRefusedError
+        ``job-damaged`` when the scan is missing or ``params.json`` cannot be read or does
+        not validate (files changed on disk while the job waited, e.g. across a restart):
+        they ended the job as ``internal-error`` ("Unexpected FileNotFoundError",
+        "ValidationError in the worker").
+    """
+    from pydantic import ValidationError
+
+    from scanclean.core.params import DenoiseParams
+
+    source = job_dir / jobfiles.INPUT
+    if not source.is_file():
+        detail = f"the job's {jobfiles.INPUT} is missing; submit the scan again"
+        raise JobRefusedError(problem("job-damaged", detail, job_id=job_id))
+    try:
+        params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
+    except (OSError, ValidationError) as exc:
+        detail = (
+            f"the job's {jobfiles.PARAMS} cannot be used ({type(exc).__name__}); submit the "
+            "scan again"
+        )
+        raise JobRefusedError(problem("job-damaged", detail, job_id=job_id)) from None
+    return params, source
+
+
 def _process(job_dir: Path, state: JobState, progress: Any) -> dict[str, Any]:
     """:func:`process_folder` for a local pool worker (its budget from the environment)."""
     budget = int(os.environ.get(MEMORY_ENV) or 0)
@@ -265,7 +296,6 @@ def process_folder(
         read_cloud,
         write_cloud,
     )
-    from scanclean.core.params import DenoiseParams
     from scanclean.core.pipeline import (
         EverythingRemovedWarning,
         cloud_output,
@@ -277,8 +307,7 @@ def process_folder(
     from scanclean.service.budget import tile_points_for_cloud
 
     threads = _numba_threads()  # given by the pool; may drop to one (_share_cores)
-    params = DenoiseParams.model_validate_json((job_dir / jobfiles.PARAMS).read_bytes())
-    source = job_dir / jobfiles.INPUT
+    params, source = _job_inputs(job_dir, job_id)
     cloud = read_cloud(source, format=input_format)
     limit = int(os.environ.get(MAX_POINTS_ENV) or 0)
     if limit and cloud.vertex_count > limit:

@@ -354,3 +354,29 @@ def test_the_worker_caps_formats_that_declare_no_count(
     assert state.error is not None
     assert (state.error["type"], state.error["points"]) == ("/problems/too-many-points", 410)
     assert not (tmp_path / jobfiles.RESULT).exists()
+
+
+@pytest.mark.parametrize(
+    ("damage", "named"),
+    [("no input", jobfiles.INPUT), ("no params", jobfiles.PARAMS), ("bad params", jobfiles.PARAMS)],
+)
+def test_a_queued_job_whose_files_were_damaged_is_job_damaged(
+    tmp_path: Path, damage: str, named: str
+) -> None:
+    # Changed on disk while the job waited (e.g. across a restart): they ended the job as
+    # internal-error ("Unexpected FileNotFoundError", "ValidationError in the worker").
+    (tmp_path / jobfiles.INPUT).write_bytes(make_ply(400))
+    (tmp_path / jobfiles.PARAMS).write_text(
+        '{"small_scale": {"k": 2}}' if damage == "bad params" else "{}"
+    )
+    if damage == "no input":
+        (tmp_path / jobfiles.INPUT).unlink()
+    if damage == "no params":
+        (tmp_path / jobfiles.PARAMS).unlink()
+    jobfiles.write_state(tmp_path, JobState(id="j" * 22, owner="", created_at=0, format="ply"))
+    assert run_job(tmp_path) == "failed"
+    state = jobfiles.read_state(tmp_path)
+    assert state is not None
+    assert state.error is not None
+    assert state.error["type"] == "/problems/job-damaged", state.error
+    assert named in state.error["detail"]
