@@ -166,8 +166,22 @@ def _join_parts(points: Points, normals: Normals, part: Indices) -> tuple[Floats
     a, b, vote = (np.concatenate(x) for x in zip(*pairs, strict=True))
     if not len(a):
         return np.ones(m), part
-    votes = coo_matrix((vote, (a, b)), shape=(n_parts, n_parts)).tocsr()
-    votes = (votes + votes.T).tocsr()  # symmetric; duplicates summed
+    flip, joined = signs_from_votes(a, b, vote, n_parts)
+    return flip[part], joined[part]
+
+
+def signs_from_votes(a: Indices, b: Indices, vote: Floats, n_nodes: int) -> tuple[Floats, Indices]:
+    """±1 per node and its connected group, from votes ``vote[i]`` (±1) on the relative sign
+    of nodes ``a[i]`` and ``b[i]``: the net vote of every pair, with self-pairs and pairs
+    whose votes cancel saying nothing, and the signs travelling along the spanning tree of
+    the strongest net votes (:func:`signs_along_tree`). Parts of one tile's graph joined
+    (:func:`_join_parts`), and the tiles' parts at the stitch (``core.tiling.stitch``)."""
+    votes = coo_matrix(
+        (np.concatenate([vote, vote]), (np.concatenate([a, b]), np.concatenate([b, a]))),
+        shape=(n_nodes, n_nodes),
+    ).tocsr()
+    votes.sum_duplicates()
+    votes.data[votes.indices == np.repeat(np.arange(n_nodes), np.diff(votes.indptr))] = 0.0
     votes.eliminate_zeros()
     strength = votes.copy()
     strength.data = 1.0 / (1.0 + np.abs(strength.data))  # the strongest votes are the tree's
@@ -175,8 +189,7 @@ def _join_parts(points: Points, normals: Normals, part: Indices) -> tuple[Floats
     def relation(child: Indices, parent: Indices) -> Floats:
         return np.where(np.asarray(votes[child, parent]).ravel() < 0, -1.0, 1.0)
 
-    flip, joined = signs_along_tree(strength, relation)
-    return flip[part], joined[part]
+    return signs_along_tree(strength, relation)
 
 
 def signs_along_tree(

@@ -10,9 +10,9 @@ import numpy.typing as npt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from scanclean.core._types import Floats, Indices, Normals, Points
+from scanclean.core._types import Indices, Normals, Points
 from scanclean.core.mean_shift import renumber
-from scanclean.core.orientation import face_outwards, signs_along_tree
+from scanclean.core.orientation import face_outwards, signs_from_votes
 from scanclean.core.params import ResolvedParams
 from scanclean.core.pipeline import Label, Reason, Result
 from scanclean.core.tiling._common import _ms
@@ -128,7 +128,7 @@ def _orient(
     Each tile's parts agree within themselves (``core.tiling.maps._tile_result``); a halo
     point's normal in one tile against the same point's in its owner is a vote on the two
     parts' relative sign. The signs travel along the maximum-vote spanning tree of the
-    parts (:func:`core.orientation.signs_along_tree`), and each connected group of parts
+    parts (:func:`core.orientation.signs_from_votes`), and each connected group of parts
     then faces outwards on the whole (:func:`core.orientation.face_outwards`).
     """
     offsets = np.cumsum([0, *(int(r.parts.max(initial=-1)) + 1 for r in results)])
@@ -147,21 +147,7 @@ def _orient(
         there.append(owner[ok])
         vote.append(np.where(agree < 0, -1.0, 1.0))
     a, b, v = np.concatenate(here), np.concatenate(there), np.concatenate(vote)
-    # Both directions summed: the net vote of every pair of parts that share points.
-    votes = coo_matrix(
-        (np.concatenate([v, v]), (np.concatenate([a, b]), np.concatenate([b, a]))),
-        shape=(n_nodes, n_nodes),
-    ).tocsr()
-    votes.sum_duplicates()
-    votes.data[votes.indices == np.repeat(np.arange(n_nodes), np.diff(votes.indptr))] = 0.0
-    votes.eliminate_zeros()  # self-pairs, and pairs whose votes cancel, say nothing
-    weights = votes.copy()
-    weights.data = 1.0 / (1.0 + np.abs(weights.data))  # the most shared points first
-
-    def relation(child: Indices, parent: Indices) -> Floats:
-        return np.where(np.asarray(votes[child, parent]).ravel() < 0, -1.0, 1.0)
-
-    sign, group = signs_along_tree(weights, relation)
+    sign, group = signs_from_votes(a, b, v, n_nodes)
     node = node_of[kept]
     return face_outwards(points, normals * sign[node][:, None], group[node], viewpoint)
 
