@@ -46,7 +46,7 @@ _JOIN_PARALLEL = 0.87
 _JOIN_TANGENT = 0.26
 #: Samples per neighbour query: bounds its (rows, _JOIN_K, 3) gathers to ~25 MB.
 _JOIN_CHUNK = 4096
-#: Samples over all parts (~0.5 s of neighbour queries at _JOIN_K).
+#: Samples over all parts (100,000 points in 5,000 parts: 3.4 s for the whole orientation).
 _JOIN_BUDGET = 20_000
 
 
@@ -131,7 +131,8 @@ def _join_parts(points: Points, normals: Normals, part: Indices) -> tuple[Floats
     sign (n_i · n_j); the signs travel along the tree of strongest votes
     (:func:`signs_along_tree`). Up to ``_JOIN_SAMPLES`` points of each part (fewer when
     there are more than ``_JOIN_BUDGET / _JOIN_SAMPLES`` parts) look through their
-    ``_JOIN_K`` nearest: a ring's nearest points are its own for up to ~170 neighbours.
+    ``_JOIN_K`` nearest: on 32 rings of 1,800 beams a point's first neighbour from another
+    ring was its 31st at the median and its 155th at most.
     """
     m, n_parts = len(points), int(part.max()) + 1
     order = np.argsort(part, kind="stable")
