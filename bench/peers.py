@@ -235,15 +235,17 @@ def scanclean(
     paper: bool = False,
     quadric: bool = False,
     plane: bool = False,
+    one_regime: bool = False,
     view: Normals | None = None,
     outliers: bool = True,
 ) -> MethodOutput:
     """``core.denoise`` with the default parameters, the paper's literal ones, or the
     defaults with ``small_scale.trilateral_order`` forced to 2 (``quadric``) or 1 (``plane``)
-    instead of chosen from the cloud."""
+    instead of chosen from the cloud, or with the whole cloud's parameters everywhere
+    (``one_regime``: ``noise_regimes`` off)."""
     from scanclean.core import DenoiseParams, denoise
 
-    params = DenoiseParams.paper() if paper else DenoiseParams()
+    params = DenoiseParams.paper() if paper else DenoiseParams(noise_regimes=not one_regime)
     if quadric or plane:
         small = params.small_scale.model_copy(update={"trilateral_order": 2 if quadric else 1})
         params = params.model_copy(update={"small_scale": small})
@@ -265,6 +267,7 @@ METHODS: dict[str, Method] = {
     "scanclean-paper": partial(scanclean, paper=True),
     "scanclean-quadric": partial(scanclean, quadric=True),
     "scanclean-order1": partial(scanclean, plane=True),
+    "scanclean-one-regime": partial(scanclean, one_regime=True),
 }
 
 

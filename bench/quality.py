@@ -28,11 +28,20 @@ import numpy as np
 from bench.common import header, machine, table, write_json
 from bench.metrics import evaluate
 from bench.peers import METHODS, get_method
-from bench.shapes import BUNNY_SCANS, Case, bunny_case, synthetic_case, wall_case
+from bench.shapes import (
+    BUNNY_SCANS,
+    Case,
+    bunny_case,
+    synthetic_case,
+    two_noise_case,
+    wall_case,
+)
 
 SHAPES = ("sphere", "torus", "cube", "fandisk")
 #: Thin walls: two noisy sheets this many grid spacings apart (σ = half a spacing).
 WALL_GAPS = (3, 5, 10)
+#: Noise ratios of the two halves of bench.shapes.two_noise_case's plane.
+TWO_NOISE = (10, 20)
 NOISES = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 10.0, 30.0)
 QUICK = (
@@ -53,6 +62,7 @@ def all_cases() -> list[str]:
     """Every case name, in run order."""
     names = [f"{s}-n{n:g}-o{o:g}" for s in SHAPES for n in NOISES for o in OUTLIERS]
     names += [f"wall-g{g}" for g in WALL_GAPS]
+    names += [f"twonoise-r{r}" for r in TWO_NOISE]
     return names + [f"bunny-{scan}{sfx}" for scan in BUNNY_SCANS for sfx in ("", "-o10")]
 
 
@@ -83,6 +93,8 @@ def build_case(name: str, n_points: int, seed: int) -> Case:
         return bunny_case(scan, outliers=float(outliers or 0) / 100, seed=seed)
     if name.startswith("wall-g"):
         return wall_case(float(name.removeprefix("wall-g")), n_points, seed=seed)
+    if name.startswith("twonoise-r"):
+        return two_noise_case(float(name.removeprefix("twonoise-r")), n_points, seed=seed)
     shape, noise, outliers = re.fullmatch(r"(\w+)-n([\d.]+)-o([\d.]+)", name).groups()  # type: ignore[union-attr]
     return synthetic_case(
         shape, n_points, noise=float(noise) / 100, outliers=float(outliers) / 100, seed=seed

@@ -569,6 +569,35 @@ def wall_case(gap_spacings: float, n_points: int, *, seed: int = 0) -> Case:
     )
 
 
+def two_noise_case(ratio: float, n_points: int, *, seed: int = 0) -> Case:
+    """A plane whose right half is ``ratio`` times as noisy as its left (core.regimes).
+
+    Case ``twonoise-r<ratio>``: the square ``z = 0``, ``|x|, |y| ≤ 1`` (:mod:`core.synthetic`'s
+    plane), ``n_points`` uniform samples (spacing ``s = sqrt(4 / n)``), isotropic noise of
+    σ = s / 10 where x < 0 and ``ratio`` · s / 10 where x ≥ 0, no outliers. The case's σ is the
+    noisy half's.
+    """
+    rng = np.random.default_rng(seed)
+    spacing = float(np.sqrt(4.0 / n_points))
+    clean = np.column_stack([rng.uniform(-1.0, 1.0, (n_points, 2)), np.zeros(n_points)])
+    quiet = 0.1 * spacing
+    sigma = np.where(clean[:, 0] >= 0.0, ratio * quiet, quiet)
+    points = clean + sigma[:, None] * rng.standard_normal((n_points, 3))
+    n_ref = max(4 * n_points, 100_000)
+    square = np.random.default_rng(seed + 1).uniform(-1.0, 1.0, (n_ref, 2))
+    reference = np.column_stack([square, np.zeros(n_ref)])
+    mask = np.zeros(n_points, dtype=bool)
+    return Case(
+        f"twonoise-r{ratio:g}",
+        points,
+        mask,
+        ratio * quiet,
+        float(np.sqrt(8.0)),
+        AnalyticTruth("plane"),
+        reference,
+    )
+
+
 def bunny_case(scan: str, *, outliers: float = 0.0, seed: int = 0) -> Case:
     """A raw bunny scan against ``bun_zipper.ply``, optionally with injected outliers.
 

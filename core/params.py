@@ -358,6 +358,16 @@ class DenoiseParams(_Model):
     large_scale: LargeScaleParams = Field(default_factory=LargeScaleParams)
     small_scale: SmallScaleParams = Field(default_factory=SmallScaleParams)
     output: OutputParams = Field(default_factory=OutputParams)
+    noise_regimes: bool = Field(
+        True,
+        description="Where a part of the scan is far noisier than the rest (at least five "
+        "times as noisy as its quietest quarter, over at least 2 % of the points and 2,000 "
+        "of them), denoise each part of like noise as a cloud of its own, with parameters "
+        "derived from its own noise level; the result's counts give the number of parts "
+        "(noise_regimes) and its parameters are those of the largest part. Unset lengths "
+        "follow each part; lengths given apply to every part. A tiled run keeps the whole "
+        "cloud's parameters everywhere.",
+    )
     user_data: dict[str, JsonValue] | None = Field(
         None,
         description="A small JSON object of the caller's (e.g. a station id), echoed unchanged "
@@ -395,6 +405,7 @@ class DenoiseParams(_Model):
                 residual_threshold=None,
             ),
             small_scale=SmallScaleParams(k=12, passes=1, trilateral_order=1),
+            noise_regimes=False,
         )
 
 

@@ -77,6 +77,7 @@ from scanclean.core.params import (
     SmallScaleParams,
 )
 from scanclean.core.plyio import PlyCloud
+from scanclean.core.regimes import noise_regimes
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
 #: Smallest cloud either stage accepts (a spacing and a plane need a few points).
@@ -407,6 +408,9 @@ def _denoise_distinct(
         check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
         resolved = resolve_params(params, scale, radius12, len(work))
         resolved = resolved.model_copy(update={"user_data": params.user_data})
+        regime = noise_regimes(work, tree) if params.noise_regimes else None
+        if regime is not None:
+            return _denoise_in_regimes(rows, source, regime, params, report, clock)
     report("scale", 1.0)
     scale = resolved.scale
     timings["scale"] = _ms(clock)
@@ -525,6 +529,101 @@ def _denoise_distinct(
         counts=counts,
         timings_ms=timings,
     )
+
+
+def _denoise_in_regimes(
+    rows: Distinct,
+    source: Indices,
+    regime: Indices,
+    params: DenoiseParams,
+    report: Progress,
+    clock: float,
+) -> Result:
+    """:func:`_denoise_distinct` of a cloud whose noise level varies severalfold: each noise
+    regime (:func:`core.regimes.noise_regimes`) denoised as a cloud of its own.
+
+    Parameters
+    ----------
+    rows : Distinct
+        The cloud's distinct rows.
+    source : (m,) int64 ndarray
+        Row of ``rows.points`` of each working point (:func:`_working_order`).
+    regime : (m,) int64 ndarray
+        Regime of each working point, 0..R−1.
+    params, report, clock
+        As in :func:`_denoise_distinct` (``clock``: its start).
+
+    Notes
+    -----
+    Each regime is denoised without the others: its border is a border of the scan to it
+    (measured on the two-regime plane of :mod:`core.regimes`, each half alone lost 0.2-0.6 %
+    of its points, as a whole plane of either noise does). The normals are oriented once
+    more over the whole output, so that the regimes agree. Progress runs through the
+    stages once per regime, each fraction over the whole cloud.
+    """
+    arr = rows.points
+    own = params.model_copy(update={"noise_regimes": False})
+    labels = np.full(len(arr), Label.INVALID, dtype=np.uint8)
+    reasons = np.full(len(arr), Reason.INVALID, dtype=np.uint8)
+    kept_rows, points, normals, segments = [], [], [], []
+    timings = {"scale": _ms(clock), "large_scale": 0.0, "small_scale": 0.0}
+    largest: tuple[int, ResolvedParams | None] = (0, None)
+    offset, done = 0, 0.0
+    for members in (np.sort(source[regime == g]) for g in range(int(regime.max()) + 1)):
+        share = len(members) / len(source)
+        part = Distinct(
+            points=arr[members],
+            rows=np.arange(len(members)),
+            of_row=np.arange(len(members)),
+            n_finite=len(members),
+        )
+        result = _denoise_distinct(part, own, _share_of(report, done, share))
+        done += share
+        labels[members], reasons[members] = result.labels, result.reasons
+        kept_rows.append(members[result.source_index])
+        points.append(result.points)
+        normals.append(result.normals)
+        segments.append(result.segments + offset)
+        offset += result.counts["segments"]
+        for stage in ("scale", "large_scale", "small_scale"):
+            timings[stage] += result.timings_ms.get(stage, 0.0)
+        if len(members) > largest[0]:
+            largest = (len(members), result.params)
+    order = np.argsort(np.concatenate(kept_rows), kind="stable")
+    kept = np.concatenate(kept_rows)[order]
+    assert largest[1] is not None
+    work = np.concatenate(points)[order]
+    oriented = orient_consistently(
+        work, np.concatenate(normals)[order], None, largest[1].output.viewpoint
+    )
+    timings["total"] = _ms(clock)
+    counts = {
+        "input": len(arr),
+        "kept": len(kept),
+        "outlier": int(np.count_nonzero(labels == Label.OUTLIER)),
+        "invalid": int(np.count_nonzero(labels == Label.INVALID)),
+        "segments": offset,
+        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
+        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
+        "noise_regimes": int(regime.max()) + 1,
+    }
+    return Result(
+        points=work,
+        source_index=kept.astype(np.int64),
+        labels=labels,
+        reasons=reasons,
+        segments=renumber(np.concatenate(segments)[order]),
+        normals=oriented,
+        params=largest[1],
+        counts=counts,
+        timings_ms=timings,
+    )
+
+
+def _share_of(report: Progress, done: float, share: float) -> Progress:
+    """``report`` for a part of the cloud: its fractions scaled to ``share``, after
+    ``done``."""
+    return lambda stage, fraction: report(stage, done + share * fraction)
 
 
 def denoise_after_stage_one(

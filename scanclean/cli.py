@@ -620,7 +620,12 @@ def denoise_summary(run: DenoiseRun) -> str:
         f"{c['outlier']:,} outlier   {c['invalid']:,} invalid"
         + (f"   {c['duplicates']:,} repeats" if c.get("duplicates") else ""),
         f"segments  {c['segments']:,}",
-        f"scale     spacing {p.scale.spacing:.4g}   noise {p.scale.noise:.4g}",
+        f"scale     spacing {p.scale.spacing:.4g}   noise {p.scale.noise:.4g}"
+        + (
+            f"   {c['noise_regimes']} parts of unlike noise (the largest part's parameters)"
+            if c.get("noise_regimes", 1) > 1
+            else ""
+        ),
     ]
     if ls.enabled:
         residual = "off" if ls.residual_threshold is None else f"{ls.residual_threshold:g} x noise"

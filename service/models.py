@@ -82,6 +82,12 @@ class Counts(BaseModel):
         "memory estimate exceeded the worker's budget (the result is the same up to the "
         "documented tiling differences).",
     )
+    noise_regimes: int = Field(
+        1,
+        description="Parts of like noise level the scan was denoised in, each with its own "
+        "derived parameters (params.noise_regimes): 1 when its noise level is about the "
+        "same throughout; more where a part is at least five times as noisy as another.",
+    )
 
 
 class Timings(BaseModel):

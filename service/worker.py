@@ -344,6 +344,7 @@ def process_folder(
             out = cloud_output(cloud, result, params.output)
     counts = {k: int(v) for k, v in result.counts.items()}
     counts.setdefault("tiles", 1)
+    counts.setdefault("noise_regimes", 1)
     if counts["kept"] == 0 and params.output.removed == "drop":
         raise JobRefusedError(_everything_removed(counts, job_id))
     labels, reasons = np.asarray(result.labels, np.uint8), np.asarray(result.reasons, np.uint8)
