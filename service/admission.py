@@ -196,8 +196,21 @@ class Admission:
         return ServiceError(
             "draining",
             "the service is shutting down and admits no new jobs",
-            headers={"Retry-After": str(max(1, math.ceil(self.settings.shutdown_grace_s)))},
+            headers={"Retry-After": self._drain_retry_after()},
         )
+
+    def stopped(self) -> ServiceError:
+        """The ``draining`` problem of an upload still being received when the server stops
+        (a retry of an admitted job's request: the job itself is kept)."""
+        return ServiceError(
+            "draining",
+            "the service stopped before this upload ended; retry after Retry-After seconds "
+            "with the same Idempotency-Key to get its job, which is kept",
+            headers={"Retry-After": self._drain_retry_after()},
+        )
+
+    def _drain_retry_after(self) -> str:
+        return str(max(1, math.ceil(self.settings.shutdown_grace_s)))
 
     def retry_after_s(self) -> int:
         """Seconds until a slot is likely free, for ``Retry-After``.

@@ -129,6 +129,10 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
         def _stop_when_drained(self, store: JobStore) -> None:
             # Bounded, so that a drain that hangs cannot keep the process up for ever.
             store.wait_drained(settings.shutdown_grace_s + _ANSWER_MARGIN_S)
+            # Uploads still being received are answered 503 by the app now (the drain's end
+            # did so already unless the drain hung): uvicorn's shutdown would cancel them
+            # after its margin, and uvicorn answers a cancelled request with a plain 500.
+            store.end_uploads()
             self.should_exit = True  # read by uvicorn's main loop every 0.1 s
 
     # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the

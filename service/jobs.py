@@ -31,6 +31,7 @@ from pathlib import Path
 from scanclean.core.params import DenoiseParams
 from scanclean.service import jobfiles, transitions
 from scanclean.service.admission import Admission
+from scanclean.service.cutoff import Cutoff
 from scanclean.service.errors import ServiceError, storage_unavailable
 from scanclean.service.executors import (
     BackendUnavailableError,
@@ -102,6 +103,8 @@ class JobStore:
         self._drain_thread: threading.Thread | None = None
         self._hurry = threading.Event()
         self.admission = Admission(settings, metrics, self.jobs_dir, lambda: len(self._futures))
+        self._refusing = Cutoff()  # uploads for new jobs: tripped when the drain begins
+        self._stopping = Cutoff()  # every upload: tripped when the server stops
 
     # -- life cycle -------------------------------------------------------------------------
 
@@ -168,14 +171,32 @@ class JobStore:
             self._draining.set()
             if self._drain_thread is not None:
                 return
-            self._drain_thread = threading.Thread(
-                target=self.executor.shutdown,
-                kwargs={"grace_s": self.settings.shutdown_grace_s, "hurry": self._hurry},
-                name="drain",
-                daemon=True,
-            )
+            self._drain_thread = threading.Thread(target=self._drain, name="drain", daemon=True)
+        # An upload for a new job could not be admitted any more: answered now, not after
+        # its whole body.
+        self._refusing.trip(self.admission.draining())
         log.info("draining", extra={"grace_s": self.settings.shutdown_grace_s})
         self._drain_thread.start()
+
+    def _drain(self) -> None:
+        try:
+            self.executor.shutdown(grace_s=self.settings.shutdown_grace_s, hurry=self._hurry)
+        finally:
+            self.end_uploads()
+
+    def end_uploads(self) -> None:
+        """End the uploads still being received with 503 ``draining``: the server is about to
+        stop (thread-safe, idempotent; called once the drain is over, and by ``scanclean
+        serve`` before it stops uvicorn, whose shutdown would cancel them: a cancelled
+        upload got uvicorn's plain-text 500)."""
+        self._stopping.trip(self.admission.stopped())
+
+    def upload_cutoff(self, *, replay: bool) -> Cutoff:
+        """What ends an upload still being received (:func:`service.uploads.receive_upload`):
+        for a new job, the start of the drain, after which it could not be admitted; for a
+        retry of an admitted job's request (``replay``, which a draining server still
+        answers with its job), the server's stop."""
+        return self._stopping if replay else self._refusing
 
     def hurry(self) -> None:
         """End the grace period now (a second stop signal): running jobs are stopped and

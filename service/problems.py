@@ -109,7 +109,8 @@ _TYPES = [
                 "the cluster was lost fails with this type."),
     ProblemType("draining", "Service shutting down", 503,
                 "The service is shutting down and admits no new jobs (retry after "
-                "Retry-After, elsewhere or later); a job it stopped stays queued and runs "
+                "Retry-After, elsewhere or later); an upload still being received is "
+                "stopped and nothing of it kept; a job it stopped stays queued and runs "
                 "after the next start."),
     ProblemType("insufficient-storage", "Not enough disk space", 507,
                 "The data disk has less free space than the upload and its outputs need (or "

@@ -5,8 +5,9 @@ streaming parser; the ``scan`` part goes to ``input.ply`` in a fresh folder unde
 ``DATA_DIR/tmp/`` and never sits in memory whole. The cap is checked against
 ``Content-Length`` before reading and against the bytes received while reading (chunked
 bodies). On any failure — too large, malformed, client gone, silent for longer than the
-body timeout or trickling below the minimum rate, disk full — the folder is removed, so a
-half-received upload leaves nothing behind. The caller moves a complete folder into
+body timeout or trickling below the minimum rate, disk full, cut off by a stopping server
+(:mod:`service.cutoff`) — the folder is removed, so a half-received upload leaves nothing
+behind. The caller moves a complete folder into
 ``DATA_DIR/jobs/`` with one rename.
 
 Parsing, hashing and writing run in a worker thread, a megabyte at a time, so a few large
@@ -26,12 +27,13 @@ from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
 
+from scanclean.service.cutoff import Cutoff
 from scanclean.service.errors import ServiceError, storage_unavailable
 from scanclean.service.jobfiles import INPUT, is_disk_full, unwritable
 
@@ -277,37 +279,89 @@ class _RateFloor:
 
 
 async def _batches(
-    request: Request, max_bytes: int, idle_timeout_s: float, min_bytes_per_s: float = 0.0
+    request: Request,
+    max_bytes: int,
+    idle_timeout_s: float,
+    min_bytes_per_s: float = 0.0,
+    cutoff: Cutoff | None = None,
 ) -> AsyncIterator[bytes]:
     """The body in batches of about :data:`_BATCH_BYTES`, enforcing the cap, the idle timeout
-    between chunks and the minimum rate over a window of ``idle_timeout_s``
-    (:class:`_RateFloor`)."""
+    between chunks, the minimum rate over a window of ``idle_timeout_s``
+    (:class:`_RateFloor`) and the ``cutoff`` (awaited beside each chunk)."""
     stream = request.stream().__aiter__()
     floor = _RateFloor(min_bytes_per_s, idle_timeout_s)
+    stopped = None if cutoff is None else asyncio.ensure_future(cutoff.wait())
     received = 0
     batch = bytearray()
-    while True:
-        t0 = time.monotonic()
-        try:
-            chunk = await asyncio.wait_for(anext(stream), idle_timeout_s)
-        except StopAsyncIteration:
-            break
-        except TimeoutError:
-            raise ServiceError(
-                "request-timeout",
-                f"the request body sent nothing for {idle_timeout_s:g} s; the upload was dropped",
-            ) from None
-        floor.wait(time.monotonic() - t0)
-        received += len(chunk)
-        if received > max_bytes:
-            raise _too_large(max_bytes)
-        floor.check(received)
-        batch += chunk
-        if len(batch) >= _BATCH_BYTES:
-            yield bytes(batch)
-            batch.clear()
+    try:
+        while True:
+            t0 = time.monotonic()
+            chunk = await _next_chunk(stream, idle_timeout_s, stopped)
+            if stopped is not None and stopped.done():
+                raise _cut_off(stopped.result(), received)
+            if chunk is None:
+                break
+            floor.wait(time.monotonic() - t0)
+            received += len(chunk)
+            if received > max_bytes:
+                raise _too_large(max_bytes)
+            floor.check(received)
+            batch += chunk
+            if len(batch) >= _BATCH_BYTES:
+                yield bytes(batch)
+                batch.clear()
+    finally:
+        if stopped is not None:
+            stopped.cancel()
     if batch:
         yield bytes(batch)
+
+
+async def _next_chunk(
+    stream: AsyncIterator[bytes], timeout_s: float, stopped: asyncio.Future[ServiceError] | None
+) -> bytes | None:
+    """The next chunk of the body, waiting at most ``timeout_s`` and not past ``stopped``;
+    ``None`` at the end of the body or once ``stopped`` is done (the chunk asked for is then
+    not read).
+
+    Raises
+    ------
+    ServiceError
+        ``request-timeout``.
+    """
+    pending = asyncio.ensure_future(anext(stream))
+    waited: set[asyncio.Future[Any]] = {pending} if stopped is None else {pending, stopped}
+    try:
+        await asyncio.wait(waited, timeout=timeout_s, return_when=asyncio.FIRST_COMPLETED)
+    finally:  # timed out, stopped or cancelled from outside: stop reading
+        if not pending.done():
+            pending.cancel()
+            await asyncio.wait({pending})
+    if stopped is not None and stopped.done():
+        return None
+    if pending.cancelled():
+        raise ServiceError(
+            "request-timeout",
+            f"the request body sent nothing for {timeout_s:g} s; the upload was dropped",
+        )
+    try:
+        return pending.result()
+    except StopAsyncIteration:
+        return None
+
+
+def _cut_off(error: ServiceError, received: int) -> ServiceError:
+    """``error`` (of a :class:`~service.cutoff.Cutoff`) for an upload stopped after
+    ``received`` body bytes: the detail says so, and the connection is closed after the answer
+    (the rest of the body is not read)."""
+    return ServiceError(
+        error.slug,
+        f"{error.detail} (the upload was stopped after {received} bytes of its body; nothing "
+        "of it was kept)",
+        job_id=error.job_id,
+        headers={**error.headers, "Connection": "close"},
+        **error.extra,
+    )
 
 
 async def receive_upload(
@@ -317,8 +371,10 @@ async def receive_upload(
     max_bytes: int,
     idle_timeout_s: float = 30.0,
     min_bytes_per_s: float = 0.0,
+    cutoff: Cutoff | None = None,
 ) -> Upload:
-    """Stream the multipart body of ``request`` into a new folder under ``tmp_root``.
+    """Stream the multipart body of ``request`` into a new folder under ``tmp_root``, until
+    its end or until ``cutoff`` is tripped.
 
     Raises
     ------
@@ -327,8 +383,10 @@ async def receive_upload(
         ``request-timeout`` (no body bytes for ``idle_timeout_s``, or fewer than
         ``min_bytes_per_s`` a second over the last ``idle_timeout_s`` once that long has
         passed), ``insufficient-storage``
-        (the disk filled up), or ``invalid-request`` (malformed multipart, missing ``scan``,
-        unknown field, client disconnected). The folder is removed in every case.
+        (the disk filled up), ``invalid-request`` (malformed multipart, missing ``scan``,
+        unknown field, client disconnected), or the ``cutoff``'s problem (with
+        ``Connection: close``: the rest of the body is not read). The folder is removed in
+        every case.
     """
     check_content_length(request, max_bytes)
     boundary = multipart_boundary(request)
@@ -353,7 +411,9 @@ async def receive_upload(
             },
         )
         try:
-            async for batch in _batches(request, max_bytes, idle_timeout_s, min_bytes_per_s):
+            async for batch in _batches(
+                request, max_bytes, idle_timeout_s, min_bytes_per_s, cutoff
+            ):
                 await asyncio.to_thread(parser.write, batch)
             await asyncio.to_thread(parser.finalize)
         except FormParserError as exc:

@@ -121,6 +121,7 @@ async def admit_job_request(
             max_bytes=store.settings.max_upload_bytes,
             idle_timeout_s=store.settings.body_timeout_s,
             min_bytes_per_s=store.settings.min_body_bytes_per_s,
+            cutoff=store.upload_cutoff(replay=admitted),
         )
         upload_ms = (time.perf_counter() - t0) * 1000
         try:

@@ -17,6 +17,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -449,6 +450,126 @@ def test_sigterm_answers_waiting_clients_and_requeues_within_grace(tmp_path: Pat
     with again.client() as client:
         assert poll(client, job_id)["status"] == "succeeded"
     assert stop_server(again) == 0
+
+
+@dataclass
+class SlowUpload:
+    """A ``POST /v1/jobs`` of ``body`` sent 1 KiB every 0.05 s (20 KB/s, 2.5 times the rate
+    floor) from a thread: its answer or transport error, and when it came."""
+
+    url: str
+    body: bytes
+    headers: dict[str, str] = field(default_factory=dict)
+    sent: int = 0
+    answer: httpx.Response | Exception | None = None
+    answered_at: float = 0.0
+    thread: threading.Thread | None = None
+
+    def start(self) -> SlowUpload:
+        self.thread = threading.Thread(target=self._post, daemon=True)
+        self.thread.start()
+        return self
+
+    def _chunks(self) -> Iterator[bytes]:
+        for at in range(0, len(self.body), 1024):
+            time.sleep(0.05)
+            self.sent = at
+            yield self.body[at : at + 1024]
+
+    def _post(self) -> None:
+        headers = self.headers | {
+            "content-type": "multipart/form-data; boundary=b0undary",
+            "content-length": str(len(self.body)),
+        }
+        try:
+            self.answer = httpx.post(
+                self.url + "/v1/jobs", content=self._chunks(), headers=headers, timeout=60
+            )
+        except httpx.HTTPError as exc:
+            self.answer = exc
+        self.answered_at = time.monotonic()
+
+    def response(self) -> httpx.Response:
+        assert self.thread is not None
+        self.thread.join(30)
+        assert isinstance(self.answer, httpx.Response), repr(self.answer)
+        return self.answer
+
+
+def multipart(scan: bytes) -> bytes:
+    """A form with the one part ``scan``, as :class:`SlowUpload` sends it."""
+    return (
+        b'--b0undary\r\ncontent-disposition: form-data; name="scan"; filename="big.ply"\r\n'
+        b"content-type: application/octet-stream\r\n\r\n" + scan + b"\r\n--b0undary--\r\n"
+    )
+
+
+def test_uploads_in_progress_at_sigterm_get_503_draining_not_500(tmp_path: Path) -> None:
+    """An upload still being received when uvicorn's shutdown timed out was cancelled, and
+    uvicorn answered it with its plain-text 500. Now an upload for a new job is answered
+    503 draining at the signal (it could not be admitted any more), and a retry of an
+    admitted job's request, which the drain still lets finish, once the drain is over; both
+    problem+json with Retry-After, nothing of them left in DATA_DIR/tmp, the admitted job
+    kept and run at the next start."""
+    grace = 3.0
+    # 320 kB: 16 s to send slowly, longer than the grace period + uvicorn's margin (8 s)
+    body = multipart(make_ply(20_000, outliers=0, encoding="binary_little_endian"))
+    with served(
+        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_SHUTDOWN_GRACE_S=str(grace),
+        SCANCLEAN_TEST_FAULT="hang-worker",
+    ) as srv:  # fmt: skip
+        key = {"Idempotency-Key": "station-7-scan-1"}
+        with srv.client() as client:
+            first = client.post("/v1/jobs", content=body, headers=key | {
+                "content-type": "multipart/form-data; boundary=b0undary",
+            })  # fmt: skip
+            assert first.status_code == 202, first.text
+            job_id = first.json()["id"]
+            wait_status(client, job_id, "running")  # hangs: the drain takes the grace period
+        new = SlowUpload(srv.url, body).start()
+        retry = SlowUpload(srv.url, body, key).start()  # the first's answer was lost
+        wait_for(lambda: min(new.sent, retry.sent) > 1 << 14, 20, "uploads stalled")
+        signalled = time.monotonic()
+        srv.proc.send_signal(signal.SIGTERM)
+        refused = new.response()
+        stopped = retry.response()
+        assert srv.proc.wait(grace + 10) == 0
+        exited = time.monotonic()
+    log = srv.log.read_text()
+    for r in (refused, stopped):
+        problem_of(r, 503, "draining")
+        assert int(r.headers["retry-after"]) >= 1
+        assert r.headers["connection"] == "close"
+        assert "upload was stopped after" in r.json()["detail"]
+    assert new.answered_at - signalled < 1.5  # at the signal, not after the whole body
+    assert "admits no new jobs" in refused.json()["detail"]
+    assert grace - 0.5 < retry.answered_at - signalled < exited - signalled  # at the drain's end
+    assert "same Idempotency-Key" in stopped.json()["detail"]
+    assert new.sent < len(body) // 2
+    assert retry.sent < len(body) // 2
+    assert "Exception in ASGI application" not in log
+    assert '"status": 500' not in log
+    assert list((srv.data_dir / "tmp").iterdir()) == []
+    assert [p.name for p in (srv.data_dir / "jobs").iterdir()] == [job_id]
+    state = jobfiles.read_state(srv.data_dir / "jobs" / job_id)
+    assert state is not None
+    assert state.status is JobStatus.QUEUED
+    again = start_server(tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_SHUTDOWN_GRACE_S="1")
+    try:
+        with again.client() as client:
+            wait_for(
+                lambda: (
+                    client.get(f"/v1/jobs/{job_id}").json()["status"] in ("running", "succeeded")
+                ),
+                60,
+                "the kept job did not run again",
+            )
+            replay = client.post("/v1/jobs", content=body, headers=key | {
+                "content-type": "multipart/form-data; boundary=b0undary",
+            })  # fmt: skip
+            assert (replay.status_code, replay.json()["id"]) == (202, job_id)
+    finally:
+        assert stop_server(again) == 0
 
 
 def test_numpy_short_writes_on_a_full_disk_are_disk_full(

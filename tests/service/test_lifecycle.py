@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import os
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -140,6 +142,24 @@ async def test_shutdown_requeues_running_jobs_after_grace_and_keeps_queued(tmp_p
             assert (await wait_finished(client, job_id))["status"] == "succeeded"
 
 
+def _post_scope(boundary: str) -> dict[str, Any]:
+    """The ASGI scope of a multipart ``POST /v1/jobs``."""
+    return {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/v1/jobs",
+        "raw_path": b"/v1/jobs",
+        "query_string": b"",
+        "root_path": "",
+        "headers": [(b"content-type", f"multipart/form-data; boundary={boundary}".encode())],
+        "client": ("127.0.0.1", 1),
+        "server": ("test", 80),
+    }
+
+
 async def test_half_received_upload_leaves_nothing(tmp_path: Path) -> None:
     settings = settings_for(tmp_path)
     app = create_app(settings)
@@ -159,22 +179,8 @@ async def test_half_received_upload_leaves_nothing(tmp_path: Path) -> None:
     async def send(message: dict[str, Any]) -> None:
         sent.append(message)
 
-    scope = {
-        "type": "http",
-        "asgi": {"version": "3.0"},
-        "http_version": "1.1",
-        "method": "POST",
-        "scheme": "http",
-        "path": "/v1/jobs",
-        "raw_path": b"/v1/jobs",
-        "query_string": b"",
-        "root_path": "",
-        "headers": [(b"content-type", f"multipart/form-data; boundary={boundary}".encode())],
-        "client": ("127.0.0.1", 1),
-        "server": ("test", 80),
-    }
     async with app.router.lifespan_context(app):
-        await app(scope, receive, send)
+        await app(_post_scope(boundary), receive, send)
     assert sent[0]["status"] == 422
     assert list((tmp_path / "jobs").iterdir()) == []
     assert list((tmp_path / "tmp").iterdir()) == []
@@ -197,3 +203,50 @@ async def test_a_second_app_on_the_same_data_folder_does_not_start(tmp_path: Pat
         assert done["status"] == "succeeded", done["error"]
     async with running_app(settings_for(tmp_path)) as (_app, client):  # released at the stop
         assert (await client.get(f"/v1/jobs/{was_queued}")).json()["status"] == "succeeded"
+
+
+async def test_an_upload_in_progress_when_the_drain_begins_is_answered_at_once(
+    tmp_path: Path,
+) -> None:
+    """An upload for a new job cannot be admitted once the drain has begun. It was read on
+    to its end for a 503 (and one still arriving when uvicorn's shutdown timed out got
+    uvicorn's plain-text 500); now the drain's start answers it 503 draining, with
+    Connection: close (the rest is not read) and its folder removed."""
+    app = create_app(settings_for(tmp_path))
+    boundary = "zz"
+    head = (
+        f'--{boundary}\r\nContent-Disposition: form-data; name="scan"; filename="a.ply"\r\n\r\n'
+    ).encode() + make_ply()[:5000]
+    chunks = 0
+
+    async def receive() -> dict[str, Any]:  # a body that keeps coming, slowly
+        nonlocal chunks
+        chunks += 1
+        await asyncio.sleep(0 if chunks == 1 else 0.05)
+        return {
+            "type": "http.request",
+            "body": head if chunks == 1 else b"0 0 0\n",
+            "more_body": True,
+        }
+
+    sent: list[dict[str, Any]] = []
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    async with app.router.lifespan_context(app):
+        threading.Timer(0.3, app.state.store.begin_drain).start()  # as from a signal
+        t0 = time.monotonic()
+        await asyncio.wait_for(app(_post_scope(boundary), receive, send), 10)
+        took = time.monotonic() - t0
+    assert sent[0]["status"] == 503
+    headers = dict(sent[0]["headers"])
+    assert headers[b"content-type"] == b"application/problem+json"
+    assert headers[b"connection"] == b"close"
+    assert int(headers[b"retry-after"]) >= 1
+    doc = json.loads(sent[1]["body"])
+    assert doc["type"] == "/problems/draining"
+    assert "the upload was stopped after" in doc["detail"]
+    assert took < 2
+    assert list((tmp_path / "jobs").iterdir()) == []
+    assert list((tmp_path / "tmp").iterdir()) == []

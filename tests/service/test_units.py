@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
 import threading
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from scanclean.core.errors import (
 from scanclean.service import jobfiles, uploads
 from scanclean.service.budget import FIXED_BYTES
 from scanclean.service.cli import _parser
+from scanclean.service.cutoff import Cutoff
 from scanclean.service.errors import ServiceError, problem_responses
 from scanclean.service.executors import ExecutorClosedError, QueueFullError, wait_grace
 from scanclean.service.executors.local import ProcessPool
@@ -342,8 +344,45 @@ def _body_of(chunks: list[tuple[float, bytes]]) -> Request:
     return Request({"type": "http", "method": "POST", "headers": []}, receive)
 
 
-async def _drain(request: Request, window_s: float, min_rate: float) -> int:
-    return sum([len(b) async for b in uploads._batches(request, 1 << 30, window_s, min_rate)])
+async def _drain(
+    request: Request, window_s: float, min_rate: float, cutoff: Cutoff | None = None
+) -> int:
+    batches = uploads._batches(request, 1 << 30, window_s, min_rate, cutoff)
+    return sum([len(b) async for b in batches])
+
+
+def test_a_silent_body_times_out() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(ServiceError, match=r"sent nothing for 0\.2 s") as info:
+        asyncio.run(_drain(_body_of([(0.0, b"x"), (5.0, b"y")]), 0.2, 0))
+    assert info.value.slug == "request-timeout"
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_a_cutoff_ends_a_body_between_chunks_with_its_problem() -> None:
+    """Tripped from another thread (the stop signal's handler, the drain's thread), a cut-off
+    ends a body at once, not at its end, with its problem, the bytes received and
+    Connection: close (the rest is not read); once tripped, it stops the next body before
+    its first chunk."""
+    cutoff = Cutoff()
+    body = [(0.05, b"x" * 100)] * 100  # 5 s
+    stop = ServiceError("draining", "stopping", headers={"Retry-After": "7"})
+    threading.Timer(0.3, cutoff.trip, [stop]).start()
+    t0 = time.monotonic()
+    with pytest.raises(ServiceError) as info:
+        asyncio.run(_drain(_body_of(body), 30, 0, cutoff))
+    assert time.monotonic() - t0 < 1.0
+    assert info.value.slug == "draining"
+    assert info.value.headers == {"Retry-After": "7", "Connection": "close"}
+    assert re.fullmatch(
+        r"stopping \(the upload was stopped after \d+00 bytes of its body; nothing of it was "
+        r"kept\)",
+        info.value.detail,
+    )
+    cutoff.trip(ServiceError("draining", "tripped twice"))  # the first problem stays
+    with pytest.raises(ServiceError, match=r"^stopping \(the upload was stopped after 0 bytes"):
+        asyncio.run(_drain(_body_of(body), 30, 0, cutoff))
+    assert asyncio.run(_drain(_body_of(body[:3]), 30, 0, Cutoff())) == 300  # never tripped
 
 
 def test_a_trickling_body_is_cut_off_after_the_window() -> None:
