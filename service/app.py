@@ -34,7 +34,8 @@ Point-cloud denoising (fuzzy c-means + mean shift) as a job service.
 Submit a PLY scan with `POST /v1/jobs` (or `POST /v1/denoise` for one call), poll
 `GET /v1/jobs/{id}`, fetch `/result` and `/labels`. Every error is
 `application/problem+json` (RFC 9457) with a stable relative `type` URI `/problems/<slug>`,
-described by `GET /problems/<slug>`.
+described by `GET /problems/<slug>`; a request that is not valid HTTP/1.1 gets 400
+`malformed-request` before it reaches any operation.
 """
 
 ExecutorFactory = Callable[[Settings, Metrics], Executor]

@@ -11,6 +11,9 @@ subclass of uvicorn's h11 one, adds:
   over the cap first evicts the longest-idle connection (no request in progress); when every
   connection is busy the newcomer gets a short 503 problem and is closed. So a pile of idle or
   half-open sockets cannot lock out ``/healthz``.
+* a **problem for malformed requests**: what h11 cannot parse (request line, header syntax,
+  framing) gets 400 ``malformed-request`` as ``application/problem+json``, not uvicorn's
+  plain-text "Invalid HTTP request received."; such a request never reaches the app.
 
 Body timeouts are enforced where bodies are read (:mod:`service.uploads`).
 """
@@ -28,6 +31,7 @@ import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from scanclean.service.metrics import Metrics
+from scanclean.service.problems import problem
 
 log = logging.getLogger("scanclean.service")
 
@@ -63,6 +67,26 @@ def _over_limit_response() -> bytes:
         f"content-length: {len(body)}\r\nretry-after: 1\r\nconnection: close\r\n\r\n"
     )
     return head.encode() + body
+
+
+def _malformed_request_events() -> list[h11.Event]:
+    body = json.dumps(
+        problem(
+            "malformed-request",
+            "the request is not valid HTTP/1.1: its request line, a header or its framing "
+            "could not be parsed",
+        )
+    ).encode()
+    headers = [
+        (b"content-type", b"application/problem+json"),
+        (b"content-length", str(len(body)).encode()),
+        (b"connection", b"close"),
+    ]
+    return [
+        h11.Response(status_code=400, headers=headers, reason=b"Bad Request"),
+        h11.Data(data=body),
+        h11.EndOfMessage(),
+    ]
 
 
 def limited_protocol(
@@ -110,6 +134,16 @@ def limited_protocol(
                     self._arm_head_timer()
             else:
                 self._cancel_head_timer()
+
+        def send_400_response(self, msg: str) -> None:
+            # uvicorn calls this when h11 cannot parse what the client sent (msg is its own
+            # "Invalid HTTP request received.", already logged).
+            try:
+                answer = b"".join(self.conn.send(e) or b"" for e in _malformed_request_events())
+            except h11.LocalProtocolError:  # an answer to an earlier request is under way
+                answer = b""
+            self.transport.write(answer)
+            self.transport.close()
 
         def on_response_complete(self) -> None:
             self.last_active = time.monotonic()

@@ -68,6 +68,10 @@ _TYPES = [
     ProblemType("invalid-request", "Invalid request", 422,
                 "The request is not shaped as documented (missing form field, bad header, "
                 "bad query parameter); `errors` lists what."),
+    ProblemType("malformed-request", "Malformed HTTP request", 400,
+                "The request is not valid HTTP/1.1 (its request line, a header or its "
+                "framing could not be parsed); it was answered before reaching the API, and "
+                "the connection closed."),
     ProblemType("idempotency-key-reused", "Idempotency-Key reused", 422,
                 "This Idempotency-Key was already used with a different request body."),
     ProblemType("idempotency-key-in-use", "Idempotency-Key in use", 409,

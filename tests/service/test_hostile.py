@@ -4,6 +4,7 @@ coordinates, downloads racing DELETE, early back-pressure, idle and slow connect
 
 from __future__ import annotations
 
+import json
 import socket
 import sys
 import threading
@@ -367,3 +368,36 @@ def test_idle_and_half_sent_connections_cannot_lock_out_health(tmp_path: Path) -
             s.close()
         srv.proc.kill()
         srv.proc.wait()
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b"GARBAGE\r\n\r\n",  # no request line
+        b"GET /healthz HTTP/1.1\r\nhost x\r\n\r\n",  # a header without its colon
+        b"GET /\x01 HTTP/1.1\r\nhost: x\r\n\r\n",  # a control character in the target
+        b"POST /v1/jobs HTTP/1.1\r\nhost: x\r\ncontent-length: 5\r\ncontent-length: 6\r\n\r\n",
+        b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\nNOT HTTP\r\n\r\n",  # the second, pipelined
+    ],
+)
+def test_a_request_that_is_not_http_gets_a_problem(server: Server, raw: bytes) -> None:
+    """What h11 cannot parse is answered by uvicorn before the app runs, as text/plain
+    "Invalid HTTP request received."; now as a 400 problem like every other error."""
+    host, port = server.url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(raw)
+        answers = b""
+        while chunk := s.recv(65536):  # to the close
+            answers += chunk
+    if raw.startswith(b"GET /healthz HTTP/1.1\r\nhost: x"):  # the valid one first
+        assert answers.startswith(b"HTTP/1.1 200"), answers[:200]
+        answers = answers[answers.index(b"HTTP/1.1 ", 1) :]
+    head, _, body = answers.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 400 Bad Request\r\n"), answers[:200]
+    assert f"\r\ncontent-length: {len(body)}\r\n".encode() in head  # and nothing after it
+    assert b"\r\ncontent-type: application/problem+json\r\n" in head
+    doc = json.loads(body)
+    assert doc["type"] == "/problems/malformed-request"
+    assert (doc["status"], doc["title"]) == (400, "Malformed HTTP request")
+    assert "not valid HTTP/1.1" in doc["detail"]
+    assert httpx.get(server.url + doc["type"], timeout=5).json()["status"] == 400
