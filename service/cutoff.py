@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
 
 from scanclean.service.errors import ServiceError
 
@@ -21,12 +20,13 @@ from scanclean.service.errors import ServiceError
 class Cutoff:
     """Ends every upload waiting on it with one problem, from the moment :meth:`trip` is called.
 
-    Thread-safe: :meth:`trip` is called from a signal handler or from the drain's thread,
-    :meth:`wait` from the event loop (of any number of loops).
+    :meth:`trip` may be called from any thread and from a signal handler; :meth:`wait` from
+    the event loop (of any number of loops). No lock is taken: a signal handler runs in the
+    event loop's thread, between two of its steps, and would wait for ever on a lock that
+    thread held when the signal came.
     """
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
         self._error: ServiceError | None = None
         self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]] = set()
 
@@ -38,28 +38,23 @@ class Cutoff:
     def trip(self, error: ServiceError) -> None:
         """End the uploads waiting now and every later one with ``error`` (the first call wins;
         later calls change nothing)."""
-        with self._lock:
-            if self._error is not None:
-                return
-            self._error = error
-            waiters, self._waiters = self._waiters, set()
-        for loop, future in waiters:
+        if self._error is not None:
+            return
+        self._error = error  # before the waiters are read: one added later sees it
+        for loop, future in list(self._waiters):  # one step of the interpreter: a snapshot
             with contextlib.suppress(RuntimeError):  # that loop is closed: nothing waits there
                 loop.call_soon_threadsafe(_wake, future)
 
     async def wait(self) -> ServiceError:
         """The problem, once :meth:`trip` has been called (at once if it has been)."""
-        loop = asyncio.get_running_loop()
-        future: asyncio.Future[None] = loop.create_future()
-        entry = (loop, future)
-        with self._lock:
-            if self._error is not None:
-                return self._error
+        if self._error is None:
+            loop = asyncio.get_running_loop()
+            entry = (loop, loop.create_future())
             self._waiters.add(entry)
-        try:
-            await future
-        finally:
-            with self._lock:
+            try:
+                if self._error is None:  # else tripped before the add, without waking it
+                    await entry[1]
+            finally:
                 self._waiters.discard(entry)
         assert self._error is not None  # set before any waiter is woken
         return self._error

@@ -17,6 +17,7 @@ uploads never stall the event loop (``/healthz`` stays fast).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import re
 import secrets
@@ -24,7 +25,7 @@ import shutil
 import time
 import unicodedata
 from collections import deque
-from collections.abc import AsyncIterator
+from collections.abc import AsyncGenerator, AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -284,7 +285,7 @@ async def _batches(
     idle_timeout_s: float,
     min_bytes_per_s: float = 0.0,
     cutoff: Cutoff | None = None,
-) -> AsyncIterator[bytes]:
+) -> AsyncGenerator[bytes, None]:
     """The body in batches of about :data:`_BATCH_BYTES`, enforcing the cap, the idle timeout
     between chunks, the minimum rate over a window of ``idle_timeout_s``
     (:class:`_RateFloor`) and the ``cutoff`` (awaited beside each chunk)."""
@@ -410,11 +411,11 @@ async def receive_upload(
                 "on_end": state.on_end,
             },
         )
+        batches = _batches(request, max_bytes, idle_timeout_s, min_bytes_per_s, cutoff)
         try:
-            async for batch in _batches(
-                request, max_bytes, idle_timeout_s, min_bytes_per_s, cutoff
-            ):
-                await asyncio.to_thread(parser.write, batch)
+            async with contextlib.aclosing(batches):  # its cut-off waiter ends with it
+                async for batch in batches:
+                    await asyncio.to_thread(parser.write, batch)
             await asyncio.to_thread(parser.finalize)
         except FormParserError as exc:
             raise ServiceError("invalid-request", f"malformed multipart body: {exc}") from None
