@@ -7,15 +7,23 @@ less the umask), a replaced file keeps its own. A symlink is written through (it
 replaced, the link stays). Anything else that exists — a FIFO, a character device such as
 ``/dev/null`` or ``/dev/stdout``, a socket — is opened and written directly: renaming over it
 would replace the device node or the pipe with a plain file.
+
+:func:`write_output` writes bytes held in memory; :func:`output_file` gives a file to write a
+big output into piece by piece (a download), with the same outcome.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import shutil
 import stat
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 #: The name meaning standard input (for a reader) or standard output (for a writer).
 STDIO = "-"
@@ -61,29 +69,77 @@ def write_output(path: str | os.PathLike[str], data: bytes) -> None:
         The file cannot be written; nothing is left behind for a regular file.
     """
     if is_stdio(path):
-        sys.stdout.flush()
-        sys.stdout.buffer.write(data)
-        sys.stdout.buffer.flush()
+        _write_stdout(io.BytesIO(data))
         return
-    target = Path(os.path.realpath(path))  # through symlinks, chains of them included
-    try:
-        mode = target.stat().st_mode
-    except FileNotFoundError:
-        mode = None
+    target, mode = _target(path)
     if mode is not None and not stat.S_ISREG(mode):
         with target.open("wb") as stream:  # FIFO, device, socket: write into it
             stream.write(data)
         return
-    _replace_atomically(target, data, None if mode is None else stat.S_IMODE(mode))
+    with _replacing(target, mode) as stream:
+        stream.write(data)
 
 
-def _replace_atomically(target: Path, data: bytes, keep_mode: int | None) -> None:
+@contextlib.contextmanager
+def output_file(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
+    """A file (binary, seekable) whose content becomes ``path``'s when the block ends without
+    an error (``-``: standard output); see the module docstring. Until then ``path`` is left
+    as it was.
+
+    A regular file is written beside ``path`` and renamed into place. Standard output, a
+    FIFO or a device get the content from an anonymous temporary file once the block is over:
+    a writer that must start over (a download whose server ignores ranges) can rewind it.
+
+    Raises
+    ------
+    OSError
+        The file cannot be written; nothing is left behind for a regular file.
+    """
+    if is_stdio(path):
+        with tempfile.TemporaryFile() as spool:
+            yield spool
+            spool.seek(0)
+            _write_stdout(spool)
+        return
+    target, mode = _target(path)
+    if mode is not None and not stat.S_ISREG(mode):
+        with tempfile.TemporaryFile() as spool:
+            yield spool
+            spool.seek(0)
+            with target.open("wb") as stream:  # FIFO, device, socket: write into it
+                shutil.copyfileobj(spool, stream)
+        return
+    with _replacing(target, mode) as stream:
+        yield stream
+
+
+def _target(path: str | os.PathLike[str]) -> tuple[Path, int | None]:
+    """The file ``path`` names, through symlinks (chains of them included), and its
+    ``st_mode`` (``None``: it does not exist yet)."""
+    target = Path(os.path.realpath(path))
+    try:
+        return target, target.stat().st_mode
+    except FileNotFoundError:
+        return target, None
+
+
+def _write_stdout(source: BinaryIO) -> None:
+    sys.stdout.flush()
+    shutil.copyfileobj(source, sys.stdout.buffer)
+    sys.stdout.buffer.flush()
+
+
+@contextlib.contextmanager
+def _replacing(target: Path, mode: int | None) -> Iterator[BinaryIO]:
+    """A temporary file beside ``target`` that replaces it when the block ends without an
+    error, with ``target``'s permissions (``mode``, ``None`` for a new file); removed
+    otherwise."""
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as stream:
-            stream.write(data)
+            yield stream
             # mkstemp creates 0600; give the file what open() would have given it.
-            os.chmod(stream.fileno(), _new_file_mode() if keep_mode is None else keep_mode)
+            os.chmod(stream.fileno(), _new_file_mode() if mode is None else stat.S_IMODE(mode))
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

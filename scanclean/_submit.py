@@ -362,27 +362,31 @@ async def _submit_one(
 
     try:
         scan = await asyncio.to_thread(task.scan.read_bytes)
-        outcome: Outcome = await client.denoise(
-            scan, filename=task.scan.name, params=_asking_for(params, task.output),
-            labels=task.labels is not None, on_job=on_job,
-        )  # fmt: skip
     except OSError as exc:
-        return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)
-    except RemoteError as exc:
-        in_flight.pop(task.scan, None)  # the job ended (failed) or never was
-        return _report(task, str(exc), exit_status(exc))
-    finally:
         display.close()
+        return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)
     try:
-        write_output(task.output, outcome.result)
+        try:
+            # The result streams to a file beside task.output, renamed to it once whole: not
+            # held in memory (a 2M-point ASCII result: 169 MB), and no half file if cut short.
+            outcome: Outcome = await client.denoise(
+                scan, filename=task.scan.name, params=_asking_for(params, task.output),
+                labels=task.labels is not None, on_job=on_job, output=task.output,
+            )  # fmt: skip
+        finally:
+            display.close()
         if task.labels is not None and outcome.labels is not None:
             buffer = io.BytesIO()
             np.save(buffer, outcome.labels)
             write_output(task.labels, buffer.getvalue())
-    except OSError as exc:
-        return _report(task, f"cannot write: {exc.strerror or exc}", EXIT_DATA)
-    finally:
+    except RemoteError as exc:  # the job ended (failed) or never was
         in_flight.pop(task.scan, None)
+        return _report(task, str(exc), exit_status(exc))
+    except OSError as exc:
+        in_flight.pop(task.scan, None)
+        return _report(task, f"cannot write: {exc.strerror or exc}", EXIT_DATA)
+    # (Left in in_flight when cancelled: Ctrl-C names the job that goes on.)
+    in_flight.pop(task.scan, None)
     counts = (outcome.job.get("stats") or {}).get("counts", {})
     print(
         f"{task.scan} -> {task.output}: {counts.get('kept', 0):,} of {counts.get('input', 0):,} "

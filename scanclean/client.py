@@ -6,8 +6,7 @@ labels, over a network and a service that may be busy, restarting or briefly unr
     from scanclean.client import Client
 
     with Client("http://scanclean:8000", api_key="...") as client:
-        outcome = client.denoise("scan.ply", params={"small_scale": {"k": 32}})
-    Path("clean.ply").write_bytes(outcome.result)
+        outcome = client.denoise("scan.ply", params={"small_scale": {"k": 32}}, output="clean.ply")
 
 What the client does for you
 ----------------------------
@@ -23,6 +22,8 @@ What the client does for you
 * Retries a download that breaks off (and one whose length does not match); a result that
   breaks off mid-body is resumed where it stopped (``Range``, checked by ``If-Range`` against
   its ``ETag``), not fetched again from its first byte.
+* Streams a result to a file (``output=``, :meth:`Client.save_result`) as it comes, into a
+  temporary file beside it that is renamed to it once whole (a 2M-point ASCII result: 169 MB).
 * A job that failed because the service restarted, its worker crashed or its Dask cluster was
   lost is submitted again (:attr:`RetryPolicy.resubmits` times, with a new key).
 * Every other problem document raises :class:`RemoteError`, one line naming its type.
@@ -34,6 +35,7 @@ pauses to make (:class:`_Flows`); :class:`Client` and :class:`AsyncClient` only 
 from __future__ import annotations
 
 import asyncio
+import functools
 import io
 import json
 import os
@@ -43,11 +45,12 @@ import time
 import urllib.parse
 import uuid
 from collections.abc import Callable, Generator, Mapping
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from email.utils import parsedate_to_datetime
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self, TypeVar
+from typing import Any, BinaryIO, Self, TypeVar
 
 import httpx
 import numpy as np
@@ -64,6 +67,10 @@ OnJob = Callable[[JobDocument], None]
 Scan = bytes | str | os.PathLike[str]
 #: Parameters: a JSON object, its text, or a :class:`~scanclean.core.params.DenoiseParams`.
 Params = Mapping[str, Any] | str | BaseModel | None
+#: Opens the file a download is written into (see :func:`scanclean._files.output_file`).
+Save = Callable[[], AbstractContextManager[BinaryIO]]
+#: Where a result is saved: a path (``-`` is standard output, as for ``scanclean submit -o``).
+Output = str | os.PathLike[str]
 
 FINISHED = frozenset({"succeeded", "failed", "cancelled"})
 #: Failures after which the same scan may well succeed when submitted again.
@@ -175,7 +182,8 @@ class Outcome:
     job : dict
         The final job document (``stats``, ``resolved_params``, timestamps, ...).
     result : bytes
-        The cleaned PLY file.
+        The cleaned cloud (in the scan's format unless the params name another); empty when
+        it was written to a file instead (``denoise(..., output=...)``).
     labels : (n,) uint8 ndarray or None
         One label per input point (0 kept, 1 outlier, 2 invalid), when asked for.
     submissions : int
@@ -194,81 +202,121 @@ class _Pause:
 
 
 class _BrokenBody(httpx.TransportError):
-    """A body cut off after its status line and headers: that response and the (raw) bytes of
-    its body that came. A transport error like any other, so every flow retries it."""
+    """A body cut off after its status line and headers (or of another length than its
+    Content-Length): that response, and the download whose file got the bytes that came
+    (``None``: they were read into memory). A transport error like any other, so every flow
+    retries it."""
 
-    def __init__(self, cause: httpx.TransportError, response: httpx.Response, received: bytes):
-        super().__init__(f"{cause} (after {len(received)} bytes of the body)")
-        self.response, self.received = response, received
+    def __init__(
+        self, cause: httpx.TransportError, response: httpx.Response, into: _Resume | None
+    ) -> None:
+        super().__init__(f"{cause} (after {response.num_bytes_downloaded} bytes of the body)")
+        self.response, self.into = response, into
 
 
-def _buffered(response: httpx.Response, raw: bytes) -> httpx.Response:
-    """``response`` with its body ``raw`` read (decoded as its Content-Encoding says).
+def _checked(response: httpx.Response, into: _Resume | None) -> httpx.Response:
+    """``response``, its body read to the end.
 
     Raises
     ------
     _BrokenBody
-        ``raw`` is shorter or longer than the Content-Length (which counts the bytes as sent,
-        before any Content-Encoding is undone): a broken download, retried like any other.
+        The bytes that came (counted as sent, before any Content-Encoding is undone) are
+        fewer or more than its Content-Length: a broken download, retried like any other. A
+        short body in a download's file is kept to be continued; a long one is not.
     """
     declared = response.headers.get("content-length", "")
-    if declared.isdigit() and int(declared) != len(raw):
-        cause = httpx.RemoteProtocolError(f"{len(raw)} bytes of a {declared}-byte body")
-        raise _BrokenBody(cause, response, raw[: int(declared)])
-    whole = httpx.Response(
-        response.status_code, headers=response.headers, content=raw, request=response.request
-    )
-    whole.read()
-    return whole
+    got = response.num_bytes_downloaded
+    if declared.isdigit() and int(declared) != got:
+        cause = httpx.RemoteProtocolError(f"{got} bytes of a {declared}-byte body")
+        raise _BrokenBody(cause, response, into if got < int(declared) else None)
+    return response
 
 
-@dataclass
 class _Resume:
-    """What a download has received so far, to ask only for the rest (RFC 9110 §14).
+    """A download into ``file`` (binary, seekable), and what it has received so far, to ask
+    only for the rest when its body breaks off (RFC 9110 §14).
 
-    A server that offers ranges (``Accept-Ranges: bytes``, an ``ETag``, no Content-Encoding)
-    is asked for ``bytes=<received>-`` with ``If-Range: <ETag>``: a 206 continues the bytes
-    received, a 200 (the file changed, or ranges are ignored) replaces them."""
+    The body of a 200 replaces what the file held. A server that offers ranges for it
+    (``Accept-Ranges: bytes``, an ``ETag``, no Content-Encoding) is then asked for
+    ``bytes=<received>-`` with ``If-Range: <ETag>``: the body of a 206 that continues the
+    bytes received is appended; a 200 (the file changed, or ranges are ignored) replaces
+    them. Any other answer is read into memory as usual (:meth:`take`)."""
 
-    received: bytes = b""
-    etag: str | None = None
+    def __init__(self, file: BinaryIO) -> None:
+        self.file = file
+        self.received = 0
+        self.etag: str | None = None
+        self._taken = False  # whether the last answer's body went into the file
 
     def reset(self) -> None:
         """Forget what was received: the next request asks for the whole file."""
-        self.received, self.etag = b"", None
+        self.received, self.etag = 0, None
+        self.file.seek(0)
+        self.file.truncate()
 
     def headers(self) -> dict[str, str]:
         if not self.received or self.etag is None:
             return {}
-        return {"Range": f"bytes={len(self.received)}-", "If-Range": self.etag}
+        return {"Range": f"bytes={self.received}-", "If-Range": self.etag}
+
+    def take(self, response: httpx.Response) -> bool:
+        """Whether the body of ``response``, whose head just came, goes into the file (then
+        through :meth:`write`): that of any success but a 206 that does not continue the
+        bytes received."""
+        if not response.is_success:
+            self._taken = False
+        elif response.status_code != 206:
+            self.reset()
+            self.etag = response.headers["etag"] if _offers_ranges(response) else None
+            self._taken = True
+        else:
+            self._taken = self._continues(response)
+        return self._taken
+
+    def write(self, data: bytes) -> None:
+        self.file.write(data)
+        self.received += len(data)
 
     def absorb(self, exc: httpx.TransportError) -> None:
-        """Keep what a broken body brought, when it can be continued."""
-        if not isinstance(exc, _BrokenBody):
-            return
-        response = exc.response
-        if response.status_code == 206 and self._continues(response):
-            self.received += exc.received
-        elif response.status_code == 200 and _offers_ranges(response):
-            self.received, self.etag = exc.received, response.headers["etag"]
-        else:
+        """After a transport error: keep what a broken body brought to the file when the
+        next request can continue it."""
+        if isinstance(exc, _BrokenBody) and (exc.into is not self or self.etag is None):
             self.reset()
 
-    def whole(self, response: httpx.Response) -> bytes | None:
-        """The whole file, given the answer to :meth:`headers`; ``None`` if it is not."""
-        if response.status_code != 206:
-            return response.content
+    def complete(self, response: httpx.Response) -> bool:
+        """Whether the file is whole once the body of ``response``, a success, was read; if
+        it is not, it is emptied (the next request asks for the whole file)."""
+        if self._taken and response.status_code != 206:
+            return True
         match = re.fullmatch(r"bytes \d+-\d+/(\d+)", response.headers.get("content-range", ""))
-        data = self.received + response.content
-        if not self._continues(response) or match is None or int(match.group(1)) != len(data):
-            self.reset()
-            return None
-        return data
+        if self._taken and match is not None and int(match.group(1)) == self.received:
+            return True
+        self.reset()
+        return False
 
     def _continues(self, response: httpx.Response) -> bool:
         start = re.match(r"bytes (\d+)-", response.headers.get("content-range", ""))
         same = response.headers.get("etag") == self.etag
-        return start is not None and int(start.group(1)) == len(self.received) and same
+        return start is not None and int(start.group(1)) == self.received and same
+
+
+@dataclass(frozen=True)
+class _Download:
+    """A request whose successful body goes into a file (:class:`_Resume`), not into
+    memory."""
+
+    request: httpx.Request
+    resume: _Resume
+
+
+def _request_of(step: httpx.Request | _Download) -> httpx.Request:
+    return step.request if isinstance(step, _Download) else step
+
+
+def _destination(step: httpx.Request | _Download, response: httpx.Response) -> _Resume | None:
+    """Where the body of ``response`` to ``step`` goes: the download's file, or ``None`` for
+    memory."""
+    return step.resume if isinstance(step, _Download) and step.resume.take(response) else None
 
 
 def _offers_ranges(response: httpx.Response) -> bool:
@@ -307,7 +355,7 @@ def service_url(text: str) -> str:
     )
 
 
-_Step = httpx.Request | _Pause
+_Step = httpx.Request | _Download | _Pause
 #: A flow: yields steps, receives the response to each request (None after a pause) or has
 #: the transport error thrown into it, returns its result.
 _Flow = Generator[_Step, httpx.Response | None, T]
@@ -335,7 +383,7 @@ class _Flows:
 
     def exchange(
         self,
-        build: Callable[[], httpx.Request],
+        build: Callable[[], httpx.Request | _Download],
         on_error: Callable[[httpx.TransportError], None] | None = None,
     ) -> _Flow[httpx.Response]:
         """Send the request ``build`` makes until the answer is not transient; return it.
@@ -347,9 +395,10 @@ class _Flows:
         """
         waited, backoff = 0.0, self.policy.backoff_s
         while True:
-            request = build()
+            step = build()
+            request = _request_of(step)
             try:
-                response = yield request
+                response = yield step
             except httpx.TransportError as exc:
                 if on_error is not None:
                     on_error(exc)
@@ -383,7 +432,7 @@ class _Flows:
 
     def fetch(self, path: str, accept: str | None = None) -> _Flow[httpx.Response]:
         """GET ``path``; a success, else :class:`RemoteError`. A body shorter or longer
-        than its ``Content-Length`` is a transport error (:func:`_buffered`): fetched again."""
+        than its ``Content-Length`` is a transport error (:func:`_checked`): fetched again."""
         headers = self.headers() | ({"Accept": accept} if accept else {})
         response = yield from self.exchange(
             lambda: httpx.Request("GET", self.url(path), headers=headers)
@@ -392,14 +441,18 @@ class _Flows:
             raise RemoteError.from_response(response)
         return response
 
-    def download(self, path: str) -> _Flow[bytes]:
-        """GET a file (a job's result): its bytes. Like :meth:`fetch`, but a body that breaks
-        off is resumed from where it stopped where the server allows (:class:`_Resume`)."""
-        resume = _Resume()
+    def download(self, path: str, file: BinaryIO) -> _Flow[None]:
+        """GET a file (a job's result) into ``file`` (binary, seekable; emptied first). Like
+        :meth:`fetch`, but the body goes to the file as it comes, not into memory, and a body
+        that breaks off is resumed from where it stopped where the server allows
+        (:class:`_Resume`)."""
+        resume = _Resume(file)
+        resume.reset()
         for _ in range(_DOWNLOAD_ATTEMPTS):
             response = yield from self.exchange(
-                lambda: httpx.Request(
-                    "GET", self.url(path), headers=self.headers() | resume.headers()
+                lambda: _Download(
+                    httpx.Request("GET", self.url(path), headers=self.headers() | resume.headers()),
+                    resume,
                 ),
                 on_error=resume.absorb,
             )
@@ -408,14 +461,25 @@ class _Flows:
                 continue
             if not response.is_success:
                 raise RemoteError.from_response(response)
-            data = resume.whole(response)
-            if data is not None:
-                return data
+            if resume.complete(response):
+                return
         raise RemoteError(
             "unavailable",
             f"unavailable: GET {self.url(path)}: {_DOWNLOAD_ATTEMPTS} answers in a row did not "
             "continue the bytes received",
         )
+
+    def result(self, job_id: str, save: Save | None) -> _Flow[bytes]:
+        """The result of a succeeded job: its bytes, or ``b""`` once it is in the file that
+        ``save`` opens (which is left alone unless the download is whole)."""
+        path = f"/v1/jobs/{job_id}/result"
+        if save is None:
+            buffer = io.BytesIO()
+            yield from self.download(path, buffer)
+            return buffer.getvalue()
+        with save() as file:
+            yield from self.download(path, file)
+        return b""
 
     # -- operations -------------------------------------------------------------------------
 
@@ -462,15 +526,17 @@ class _Flows:
         *,
         with_labels: bool,
         on_job: OnJob | None,
+        save: Save | None = None,
     ) -> _Flow[Outcome]:
-        """Submit, wait, download; submit again after a restart or a worker crash."""
+        """Submit, wait, download (the labels first: a result saved to a file is then the
+        last step); submit again after a restart or a worker crash."""
         key = uuid.uuid4().hex
         for attempt in range(self.policy.resubmits + 1):
             submitted = yield from self.submit(scan, filename, params, f"{key}-{attempt}")
             job = yield from self.wait(submitted["id"], on_job)
             if job["status"] == "succeeded":
-                result = yield from self.download(f"/v1/jobs/{job['id']}/result")
                 labels = (yield from self.labels(job["id"])) if with_labels else None
+                result = yield from self.result(job["id"], save)
                 return Outcome(job, result, labels, attempt + 1)
             error = job.get("error") or {}
             if error.get("type") not in RESUBMITTABLE or attempt == self.policy.resubmits:
@@ -553,12 +619,26 @@ class _Base:
         return self._flows.submit(data, name, _params_text(params), key or uuid.uuid4().hex)
 
     def _denoise_flow(
-        self, scan: Scan, params: Params, filename: str | None, labels: bool, on_job: OnJob | None
+        self,
+        scan: Scan,
+        params: Params,
+        filename: str | None,
+        labels: bool,
+        on_job: OnJob | None,
+        output: Output | None,
     ) -> _Flow[Outcome]:
         data, name = _scan_bytes(scan, filename)
         return self._flows.denoise(
-            data, name, _params_text(params), with_labels=labels, on_job=on_job
-        )
+            data, name, _params_text(params), with_labels=labels, on_job=on_job,
+            save=None if output is None else _saving(output),
+        )  # fmt: skip
+
+
+def _saving(output: Output) -> Save:
+    """Opens the file that becomes ``output`` once a download into it is whole."""
+    from scanclean._files import output_file
+
+    return functools.partial(output_file, output)
 
 
 class Client(_Base):
@@ -592,20 +672,23 @@ class Client(_Base):
         super().__init__(server, api_key, policy, seed)
         self._http = httpx.Client(timeout=timeout, transport=transport)
 
-    def _send(self, request: httpx.Request) -> httpx.Response:
-        """The answer to ``request``, its body read (:class:`_BrokenBody` if it breaks off)."""
-        response = self._http.send(request, stream=True)
-        if response.is_stream_consumed:  # a transport that read it already (tests, mocks)
-            return response
-        chunks: list[bytes] = []
+    def _send(self, step: httpx.Request | _Download) -> httpx.Response:
+        """The answer to ``step``, its body read into memory, or into the file of a download
+        as it comes (:class:`_BrokenBody` if it breaks off)."""
+        response = self._http.send(_request_of(step), stream=True)
+        into = _destination(step, response)
+        read = response.is_stream_consumed  # by a transport (tests, mocks)
         try:
-            for chunk in response.iter_raw():
-                chunks.append(chunk)
+            if into is not None:
+                for chunk in response.iter_bytes():
+                    into.write(chunk)
+            elif not read:
+                response.read()
         except httpx.TransportError as exc:
-            raise _BrokenBody(exc, response, b"".join(chunks)) from exc
+            raise _BrokenBody(exc, response, into) from exc
         finally:
             response.close()
-        return _buffered(response, b"".join(chunks))
+        return response if read else _checked(response, into)
 
     def _run(self, flow: _Flow[T]) -> T:
         try:
@@ -623,6 +706,8 @@ class Client(_Base):
                     step = flow.send(response)
         except StopIteration as stop:
             return stop.value  # type: ignore[no-any-return]
+        finally:  # stopped by an error here (Ctrl-C, a full disk): a file it opens is removed
+            flow.close()
 
     def submit(
         self,
@@ -646,8 +731,17 @@ class Client(_Base):
         return self._run(self._flows.wait(job_id, on_job))
 
     def result(self, job_id: str) -> bytes:
-        """The cleaned PLY of a succeeded job."""
-        return self._run(self._flows.download(f"/v1/jobs/{job_id}/result"))
+        """The cleaned cloud of a succeeded job, in memory (:meth:`save_result` writes a big
+        one to a file instead)."""
+        return self._run(self._flows.result(job_id, None))
+
+    def save_result(self, job_id: str, output: Output) -> None:
+        """Download the cleaned cloud of a succeeded job to the file ``output`` as it comes,
+        never holding it whole in memory: into a temporary file beside ``output``, renamed to
+        it once whole (a download that fails leaves ``output`` as it was; a FIFO, a device or
+        ``-`` for standard output get it once whole). A download that breaks off is resumed
+        where it stopped, as for :meth:`result`."""
+        self._run(self._flows.result(job_id, _saving(output)))
 
     def labels(self, job_id: str) -> npt.NDArray[np.uint8]:
         """One label per input point of a succeeded job."""
@@ -671,9 +765,12 @@ class Client(_Base):
         filename: str | None = None,
         labels: bool = True,
         on_job: OnJob | None = None,
+        output: Output | None = None,
     ) -> Outcome:
-        """Submit, wait and download (see the module docstring)."""
-        return self._run(self._denoise_flow(scan, params, filename, labels, on_job))
+        """Submit, wait and download (see the module docstring). With ``output``, the result
+        goes to that file as :meth:`save_result` writes it, and ``Outcome.result`` is
+        empty."""
+        return self._run(self._denoise_flow(scan, params, filename, labels, on_job, output))
 
     def close(self) -> None:
         self._http.close()
@@ -706,20 +803,23 @@ class AsyncClient(_Base):
         limits = httpx.Limits(max_connections=max_connections)
         self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=limits)
 
-    async def _send(self, request: httpx.Request) -> httpx.Response:
-        """The answer to ``request``, its body read (:class:`_BrokenBody` if it breaks off)."""
-        response = await self._http.send(request, stream=True)
-        if response.is_stream_consumed:  # a transport that read it already (tests, mocks)
-            return response
-        chunks: list[bytes] = []
+    async def _send(self, step: httpx.Request | _Download) -> httpx.Response:
+        """See :meth:`Client._send` (the file is written from the event loop, a chunk of
+        the body at a time)."""
+        response = await self._http.send(_request_of(step), stream=True)
+        into = _destination(step, response)
+        read = response.is_stream_consumed
         try:
-            async for chunk in response.aiter_raw():
-                chunks.append(chunk)
+            if into is not None:
+                async for chunk in response.aiter_bytes():
+                    into.write(chunk)
+            elif not read:
+                await response.aread()
         except httpx.TransportError as exc:
-            raise _BrokenBody(exc, response, b"".join(chunks)) from exc
+            raise _BrokenBody(exc, response, into) from exc
         finally:
             await response.aclose()
-        return _buffered(response, b"".join(chunks))
+        return response if read else _checked(response, into)
 
     async def _run(self, flow: _Flow[T]) -> T:
         try:
@@ -743,6 +843,8 @@ class AsyncClient(_Base):
                     step = flow.send(response)
         except StopIteration as stop:
             return stop.value  # type: ignore[no-any-return]
+        finally:  # stopped by an error here (Ctrl-C, a full disk): a file it opens is removed
+            flow.close()
 
     async def submit(
         self,
@@ -766,7 +868,11 @@ class AsyncClient(_Base):
 
     async def result(self, job_id: str) -> bytes:
         """See :meth:`Client.result`."""
-        return await self._run(self._flows.download(f"/v1/jobs/{job_id}/result"))
+        return await self._run(self._flows.result(job_id, None))
+
+    async def save_result(self, job_id: str, output: Output) -> None:
+        """See :meth:`Client.save_result`."""
+        await self._run(self._flows.result(job_id, _saving(output)))
 
     async def labels(self, job_id: str) -> npt.NDArray[np.uint8]:
         """See :meth:`Client.labels`."""
@@ -780,9 +886,10 @@ class AsyncClient(_Base):
         filename: str | None = None,
         labels: bool = True,
         on_job: OnJob | None = None,
+        output: Output | None = None,
     ) -> Outcome:
         """See :meth:`Client.denoise`."""
-        return await self._run(self._denoise_flow(scan, params, filename, labels, on_job))
+        return await self._run(self._denoise_flow(scan, params, filename, labels, on_job, output))
 
     async def aclose(self) -> None:
         await self._http.aclose()

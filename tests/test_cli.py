@@ -611,6 +611,51 @@ def test_a_fifo_output_is_written_into_not_replaced(
     assert read_ply(received[0]).vertex_count > 0
 
 
+def test_an_output_file_becomes_the_output_only_when_whole(
+    tmp_path: Path, capfdbinary: pytest.CaptureFixture[bytes]
+) -> None:
+    """output_file (a download written piece by piece, scanclean submit): the output keeps
+    its old content and mode until the block ends, and keeps them when the block fails; a
+    FIFO and standard output get the content once, at the end, after a rewind."""
+    from scanclean._files import output_file
+
+    target = tmp_path / "o.ply"
+    target.write_bytes(b"old")
+    target.chmod(0o604)
+
+    def cut_off() -> None:
+        with output_file(target) as f:
+            f.write(b"half a download")
+            assert target.read_bytes() == b"old"
+            raise RuntimeError("cut off")
+
+    with pytest.raises(RuntimeError, match="cut off"):
+        cut_off()
+    assert target.read_bytes() == b"old"
+    with output_file(target) as f:
+        f.write(b"first try")
+        f.seek(0)
+        f.truncate()  # started over
+        f.write(b"new")
+    assert (target.read_bytes(), stat.S_IMODE(target.stat().st_mode)) == (b"new", 0o604)
+    assert [p.name for p in tmp_path.iterdir()] == ["o.ply"]  # no temporary left
+    fifo = tmp_path / "out.fifo"
+    os.mkfifo(fifo)
+    received: list[bytes] = []
+    reader = threading.Thread(target=lambda: received.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    for path in (fifo, "-"):
+        with output_file(path) as f:
+            f.write(b"a first try")
+            f.seek(0)
+            f.truncate()  # started over: what went before never reaches the reader
+            f.write(b"whole")
+    reader.join(30)
+    assert received == [b"whole"]
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+    assert capfdbinary.readouterr().out == b"whole"
+
+
 def test_dev_null_stays_a_device(scan_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = os.stat("/dev/null")
     code, _, err = _run(capsys, "denoise", str(scan_file), "-o", "/dev/null", "-q")

@@ -715,3 +715,205 @@ def test_a_full_disk_at_submission_is_waited_out_then_unavailable() -> None:
     assert info.value.kind == "unavailable"
     assert "insufficient-storage" in str(info.value)
     assert exit_status(info.value) == EXIT_UNAVAILABLE
+
+
+# ------------------------------------------------------------------------- streamed results
+
+MiB = 1 << 20
+
+
+_CYCLE = bytes(range(251)) * (MiB // 251 + 2)
+
+
+def _pattern(start: int, stop: int) -> bytes:
+    """Bytes ``start:stop`` of a result that is not the same in any two MiB: byte i is
+    (i + i // MiB) mod 251 (made without a temporary larger than the bytes asked for)."""
+    parts = []
+    for block in range(start // MiB, (stop - 1) // MiB + 1 if stop > start else 0):
+        lo, hi = max(start, block * MiB), min(stop, (block + 1) * MiB)
+        offset = (lo + block) % 251
+        parts.append(_CYCLE[offset : offset + hi - lo])
+    return b"".join(parts)
+
+
+class _Pattern(httpx.SyncByteStream, httpx.AsyncByteStream):
+    """Bytes ``start:stop`` of :func:`_pattern`, made a MiB at a time as they are sent; broken
+    off (ReadError) after ``cut`` bytes."""
+
+    def __init__(self, start: int, stop: int, cut: int | None = None) -> None:
+        self.start, self.stop, self.cut = start, stop, cut
+
+    def __iter__(self) -> Iterator[bytes]:
+        end = self.stop if self.cut is None else self.start + self.cut
+        for at in range(self.start, end, MiB):
+            yield _pattern(at, min(at + MiB, end))
+        if self.cut is not None:
+            raise httpx.ReadError("connection reset mid-body (injected)")
+
+    async def __aiter__(self) -> AsyncIterator[bytes]:
+        for chunk in self:
+            yield chunk
+
+
+def _result_service(
+    size: int, cuts: list[int | None], asked: list[str | None], *, ranges: bool = True
+) -> httpx.MockTransport:
+    """A service with one succeeded job whose result is ``size`` bytes of :func:`_pattern`,
+    answering ``Range: bytes=a-`` (when ``ranges``); the n-th answer is broken off after
+    ``cuts[n]`` bytes (the last entry for every later one). ``asked`` gets each Range."""
+    etag = '"r1"'
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        path = request.url.path
+        if request.method == "POST":
+            return httpx.Response(202, json={"id": "j", "status": "queued"})
+        if path == "/v1/jobs/j":
+            return httpx.Response(200, json={"id": "j", "status": "succeeded"})
+        if path == "/v1/jobs/j/labels":
+            buffer = io.BytesIO()
+            np.save(buffer, np.zeros(5, np.uint8))
+            return httpx.Response(200, content=buffer.getvalue())
+        asked.append(request.headers.get("range"))
+        cut = cuts[min(len(asked) - 1, len(cuts) - 1)]
+        headers = {"accept-ranges": "bytes", "etag": etag} if ranges else {}
+        start = 0
+        if ranges and request.headers.get("if-range") == etag:
+            start = int(request.headers["range"].removeprefix("bytes=").rstrip("-"))
+        headers["content-length"] = str(size - start)
+        if start:
+            headers["content-range"] = f"bytes {start}-{size - 1}/{size}"
+        return httpx.Response(
+            206 if start else 200, headers=headers, stream=_Pattern(start, size, cut)
+        )
+
+    return httpx.MockTransport(handler)
+
+
+def _peak_bytes(call: Any) -> int:
+    """The most memory Python held at once (tracemalloc) while ``call()`` ran."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        call()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_a_saved_result_streams_to_its_file_and_resumes_where_it_was_cut(
+    tmp_path: Path,
+) -> None:
+    """save_result writes the body as it comes: a 48 MiB result cut after 20 MiB, then
+    resumed with Range, ends byte for byte in the file while Python holds under 6 MiB at
+    once; result() holds it all (the same measure sees it)."""
+    size, asked = 48 * MiB, []
+    transport = _result_service(size, [20 * MiB, None], asked)
+    target = tmp_path / "out" / "clean.ply"
+    target.parent.mkdir()
+    with Client("http://station.test", policy=FAST, transport=transport) as c:
+        peak = _peak_bytes(lambda: c.save_result("j", target))
+        assert asked == [None, f"bytes={20 * MiB}-"]
+        assert peak < 6 * MiB, f"{peak / MiB:.1f} MiB held while saving"
+        with target.open("rb") as saved:
+            for at in range(0, size, 8 * MiB):
+                assert saved.read(8 * MiB) == _pattern(at, min(at + 8 * MiB, size)), at
+        assert [p.name for p in target.parent.iterdir()] == ["clean.ply"]  # no temporary left
+        held: list[bytes] = []
+        assert _peak_bytes(lambda: held.append(c.result("j"))) > size
+    assert len(held[0]) == size
+
+
+def test_an_interrupted_download_never_leaves_a_half_file(tmp_path: Path) -> None:
+    """A result whose every answer breaks off (no ranges, so each starts over) until the
+    client gives up: the output is left as it was (or never made), with no temporary file
+    beside it, through save_result and through denoise(output=...) (scanclean submit)."""
+    policy = RetryPolicy(max_wait_s=0.5, backoff_s=0.05, max_backoff_s=0.1, poll_s=0.01)
+    kept, new = tmp_path / "kept.ply", tmp_path / "new.ply"
+    kept.write_bytes(b"the last run's result")
+    asked: list[str | None] = []
+    transport = _result_service(8 * MiB, [3 * MiB], asked, ranges=False)
+    with Client("http://station.test", policy=policy, transport=transport) as c:
+        with pytest.raises(RemoteError, match="gave up after waiting"):
+            c.save_result("j", kept)
+        assert len(asked) > 1
+        assert set(asked) == {None}  # nothing to resume from without ranges
+        with pytest.raises(RemoteError, match="gave up after waiting"):
+            c.denoise(make_ply(100), output=new)
+    assert kept.read_bytes() == b"the last run's result"
+    assert not new.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["kept.ply"]
+
+
+def test_the_async_client_saves_and_resumes_a_result_too(tmp_path: Path) -> None:
+    asked: list[str | None] = []
+    transport = _result_service(5 * MiB, [2 * MiB, None], asked)
+
+    async def main() -> None:
+        async with AsyncClient("http://station.test", policy=FAST, transport=transport) as c:
+            await c.save_result("j", tmp_path / "clean.ply")
+
+    asyncio.run(main())
+    assert asked == [None, f"bytes={2 * MiB}-"]
+    assert (tmp_path / "clean.ply").read_bytes() == _pattern(0, 5 * MiB)
+    assert [p.name for p in tmp_path.iterdir()] == ["clean.ply"]
+
+
+def test_denoise_with_an_output_saves_the_result_there(tmp_path: Path) -> None:
+    asked: list[str | None] = []
+    transport = _result_service(3 * MiB + 5, [MiB, None], asked)
+    with Client("http://station.test", policy=FAST, transport=transport) as c:
+        outcome = c.denoise(make_ply(100), output=tmp_path / "clean.ply")
+    assert outcome.result == b""
+    assert outcome.labels is not None
+    assert outcome.labels.shape == (5,)
+    assert (tmp_path / "clean.ply").read_bytes() == _pattern(0, 3 * MiB + 5)
+    assert asked == [None, f"bytes={MiB}-"]
+
+
+def test_submit_writes_the_servers_result_to_its_output(
+    open_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """scanclean submit streams the result to -o (through a temporary file beside it):
+    what is there at the end is the server's result, byte for byte, and nothing else is."""
+    (scan,) = _scans(tmp_path / "in", [2000])
+    out = tmp_path / "out"
+    out.mkdir()
+    code, said, err = _run(
+        capsys, "submit", str(scan), "--server", open_server.url, "-q",
+        "-o", str(out / "clean.ply"), "--labels", str(out / "labels.npy"),
+    )  # fmt: skip
+    assert code == 0, err
+    found = re.search(r"\(job ([\w-]+)\)", said)
+    assert found is not None, said
+    assert sorted(p.name for p in out.iterdir()) == ["clean.ply", "labels.npy"]
+    with Client(open_server.url, policy=FAST) as c:
+        assert (out / "clean.ply").read_bytes() == c.result(found.group(1))
+        assert np.array_equal(np.load(out / "labels.npy"), c.labels(found.group(1)))
+
+
+def test_submit_holds_no_result_in_memory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """scanclean submit of a scan whose result is 48 MiB, on a mock service: under 6 MiB held
+    at once (it held the whole result, twice, before it wrote it), the file as sent."""
+    import scanclean.client
+
+    transport = _result_service(48 * MiB, [None], [])
+
+    class OnTheMock(scanclean.client.AsyncClient):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs, transport=transport)
+
+    monkeypatch.setattr(scanclean.client, "AsyncClient", OnTheMock)
+    scan, out = tmp_path / "scan.ply", tmp_path / "clean.ply"
+    scan.write_bytes(make_ply(100))
+    codes: list[int] = []
+    argv = ["submit", str(scan), "--server", "http://station.test", "-o", str(out), "-q"]
+    peak = _peak_bytes(lambda: codes.append(main(argv)))
+    assert codes == [0], capsys.readouterr().err
+    assert peak < 6 * MiB, f"{peak / MiB:.1f} MiB held"
+    assert out.stat().st_size == 48 * MiB
+    with out.open("rb") as saved:
+        for at in range(0, 48 * MiB, 8 * MiB):
+            assert saved.read(8 * MiB) == _pattern(at, at + 8 * MiB), at
