@@ -30,7 +30,7 @@ Measuring the noise locally has three pitfalls, and the measurement guards again
 
 None of ``bench.quality``'s 51 cases (shapes with up to 30 % stray points, thin walls, raw
 scans) and none of ``bench.sampled``'s 72 is split; the two-noise plane above is, and in two
-regimes its right half lost 1.51 % and came out at 0.0032.
+regimes its right half lost 1.71 % and came out at 0.0031.
 """
 
 from __future__ import annotations

@@ -44,9 +44,9 @@ def test_the_noisy_half_of_a_plane_is_its_own_regime(
 def test_the_noisy_half_of_a_plane_is_denoised_and_kept(
     rng: np.random.Generator, noisy: float
 ) -> None:
-    """Seeds 0-1: the noisy half lost 0.70-0.73 % / 1.36-1.51 % of its points (3.4-3.7 % /
-    19.5-20.1 % in one regime), RMS height 0.0013-0.0014 / 0.0031-0.0032 (0.0067-0.0070 /
-    0.0142-0.0143); the quiet half lost 0.23-0.24 % (0.01-0.02 %): its border with the other
+    """Seeds 0-1: the noisy half lost 0.86-0.88 % / 1.56-1.71 % of its points (3.4-3.7 % /
+    19.5-20.1 % in one regime), RMS height 0.0014 / 0.0031-0.0032 (0.0067-0.0070 /
+    0.0142-0.0143); the quiet half lost 0.25-0.26 % (0.01-0.02 %): its border with the other
     regime is a border of the scan to it."""
     points, right = _two_noise_plane(rng, noisy)
     r = denoise(points)
