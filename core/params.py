@@ -360,8 +360,8 @@ class DenoiseParams(_Model):
     output: OutputParams = Field(default_factory=OutputParams)
     noise_regimes: bool = Field(
         True,
-        description="Where a part of the scan is far noisier than the rest (at least five "
-        "times as noisy as its quietest quarter, over at least 2 % of the points and 2,000 "
+        description="Where a part of the scan is far noisier than the rest (its median noise "
+        "level at least five times the rest's, over at least 2 % of the points and 2,000 "
         "of them), denoise each part of like noise as a cloud of its own, with parameters "
         "derived from its own noise level; the result's counts give the number of parts "
         "(noise_regimes) and its parameters are those of the largest part. Unset lengths "

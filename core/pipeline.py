@@ -337,7 +337,9 @@ def denoise(
         order; disabled stages are skipped) and the completed fraction of that stage, in
         [0, 1] and non-decreasing within a stage: "large_scale" advances with the FCM batches,
         "small_scale" with each pass and its parts (normals, mean shift, segmentation,
-        filter), "residual" with the residual test's two rounds.
+        filter), "residual" with the residual test's two rounds. A cloud denoised in noise
+        regimes (``params.noise_regimes``) runs through the stages once per part, each
+        fraction over the whole cloud.
 
     Returns
     -------
