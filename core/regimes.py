@@ -198,7 +198,11 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
         dist, idx = knn(tree, query, k)
         chosen = np.full(len(dist), np.nan)
         for size in sizes:
-            nb = np.ascontiguousarray(idx[:, : size + 1])
+            # Only the rows no smaller neighbourhood has decided.
+            rows = np.flatnonzero(np.isnan(chosen))
+            if not len(rows):
+                break
+            nb = np.ascontiguousarray(idx[rows, : size + 1])
             mean, evals, evecs = neighborhood_pca(points, nb)
             normal = evecs[:, :, 0]
             evals = np.maximum(evals, 0.0)
@@ -206,7 +210,7 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
             robust = _MAD_TO_SIGMA * np.median(offsets, axis=1)
             # E[λ0] of a c-point plane fit is about σ²·(c−3)/c: undo that shrinkage.
             spread = np.sqrt(evals[:, 0] * (size + 1) / (size - 2))
-            own = np.abs(np.einsum("bd,bd->b", query - mean, normal))
+            own = np.abs(np.einsum("bd,bd->b", query[rows] - mean, normal))
             central = np.mean(offsets <= 0.5 * robust[:, None], axis=1)
             band = (
                 (evals[:, 0] < _FLAT * np.maximum(evals.sum(axis=1), 1e-300))
@@ -216,8 +220,8 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
             )
             # The smallest thin neighbourhood decides; where none is, the widest, whose level
             # is then a lower bound.
-            take = np.isnan(chosen) & ((dist[:, size] >= _THIN * robust) | (size == sizes[-1]))
-            chosen[take] = np.where(band[take], robust[take], -1.0)
+            take = (dist[rows, size] >= _THIN * robust) | (size == sizes[-1])
+            chosen[rows[take]] = np.where(band[take], robust[take], -1.0)
         # A level under a hundredth of the 32-neighbour radius is no noise (a noise-free
         # surface's rounding), and all such are alike.
         floor = _NOISE_FREE * dist[:, min(_KS[0], k - 1)]
