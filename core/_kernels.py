@@ -1233,3 +1233,50 @@ def plane_quadric_evidence(points, normals, idx, kth, spread):  # type: ignore[n
                 design, offset, weight, k, num / den, den, den2, buf
             )
     return out
+
+
+@njit(parallel=True, cache=_CACHE)
+def set_quadric_evidence(nb, mask, normals, least):  # type: ignore[no-untyped-def]
+    """(d, v) of :func:`_quadric_evidence` for every padded point set ((b, 2) float64), see
+    :func:`core.fuzzy.curvature_offset`: an unweighted quadric height field along
+    ``normals[s]`` over the set's real slots, centred on slot 0 (the point p), against the
+    set's mean offset; tangent coordinates in units of the set's farthest member (for
+    conditioning). NaN where the set has fewer than ``least`` real slots, a zero normal or a
+    degenerate fit.
+    """
+    b, k, _ = nb.shape
+    out = np.full((b, 2), np.nan)
+    for c in prange((b + _QUADRIC_CHUNK - 1) // _QUADRIC_CHUNK):
+        design = np.empty((k, 6))
+        offset = np.empty(k)
+        weight = np.ones(k)
+        buf = np.zeros((3, 6, 6))
+        for s in range(c * _QUADRIC_CHUNK, min(b, (c + 1) * _QUADRIC_CHUNK)):
+            nx, ny, nz = normals[s, 0], normals[s, 1], normals[s, 2]
+            px, py, pz = nb[s, 0, 0], nb[s, 0, 1], nb[s, 0, 2]
+            m = 0
+            far = 0.0
+            for t in range(k):
+                if mask[s, t]:
+                    dx, dy, dz = nb[s, t, 0] - px, nb[s, t, 1] - py, nb[s, t, 2] - pz
+                    far = max(far, dx * dx + dy * dy + dz * dz)
+                    m += 1
+            if m < least or far <= 0.0 or (nx == 0.0 and ny == 0.0 and nz == 0.0):
+                continue
+            frame = _tangent_frame(nx, ny, nz)
+            inv_unit = 1.0 / math.sqrt(far)
+            total = 0.0
+            m = 0
+            for t in range(k):
+                if mask[s, t]:
+                    dx, dy, dz = nb[s, t, 0] - px, nb[s, t, 1] - py, nb[s, t, 2] - pz
+                    h = dx * nx + dy * ny + dz * nz
+                    _design_row(design[m], dx, dy, dz, frame, inv_unit)
+                    offset[m] = h
+                    total += h
+                    m += 1
+            count = float(m)
+            d, v = _quadric_evidence(design, offset, weight, m, total / count, count, count, buf)
+            if d != 0.0 or v != 0.0:  # (0, 0): degenerate
+                out[s, 0], out[s, 1] = d, v
+    return out

@@ -13,6 +13,10 @@ Each iteration: distances ``d_ij`` to the centres; improved distances; membershi
 membership update: ``d̃_ij = d_ij · (d_ij / ρ_j)^γ`` with ``ρ_j`` the fuzzy radius of cluster
 ``j``. The centre update stays the membership-weighted mean.
 
+A centre is a mean, and the mean of a curved patch lies off the surface, inside its convex
+side: :func:`curvature_offset` measures by how much, for stage 1's correction
+(:func:`core.large_scale.remove_large_scale_noise`).
+
 References
 ----------
 .. [1] Ni, H., Gu, X., Wang, X. (2014). Fuzzy c-Means and Mean Shift Algorithm for 3D-Point
@@ -26,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanclean.core._kernels import fcm_sets, fcm_start
-from scanclean.core._types import Floats, Mask, Points
+from scanclean.core._kernels import fcm_sets, fcm_start, set_quadric_evidence
+from scanclean.core._types import Floats, Mask, Normals, Points
 
 
 @dataclass(frozen=True)
@@ -126,3 +130,57 @@ def fuzzy_c_means(
         floor,
     )
     return FuzzyResult(centres, memberships, int(iterations.max(initial=0)))
+
+
+def curvature_offset(
+    neighbors: Points, mask: Mask, normals: Normals, *, least: int
+) -> tuple[Floats, Floats]:
+    """How far each set's mean lies off its surface along the normal, and the evidence.
+
+    Parameters
+    ----------
+    neighbors : (b, K, 3) float64 ndarray
+        Points of each set, the point p itself in slot 0; padded slots hold anything finite.
+    mask : (b, K) bool ndarray
+        True on real points (slot 0 included).
+    normals : (b, 3) float64 ndarray
+        Unit normal of each set (any sign); a zero row gets no fit.
+    least : int
+        Fewest real points a set needs for its fit (≥ 7: the quadric has six coefficients).
+
+    Returns
+    -------
+    offset : (b,) float64 ndarray
+        d = c₀ − m along ``normals`` (cloud units): c₀ is the value at p of the least-squares
+        quadric height field h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v² over the set (u, v
+        tangent coordinates from p), m the set's mean offset h̄. NaN where the set has fewer
+        than ``least`` points or its fit is degenerate (collinear or coincident points).
+    evidence : (b,) float64 ndarray
+        z² = d² / v, v the variance of d on a flat surface (Hausman's test, as stage 2's
+        :func:`core.trilateral.quadric_evidence`, here unweighted); χ²₁ on a noisy plane,
+        inf where the quadric fits exactly and d ≠ 0 (a noise-free curved surface), NaN
+        where ``offset`` is.
+
+    Notes
+    -----
+    On a surface of curvature κ across the set, the offsets of the set's points from p's
+    tangent plane are about −κu²/2, so the mean m of a set of radius ρ sinks by κρ²/8 (a
+    disc) below the surface at p, while the quadric's c₀ does not: d is that bias, with the
+    sign that undoes it. Measured on a 5 cm pole (2 mm noise, sampled every 2.5 cm) in the
+    48 mm spheres of the ground around it, stage 1's moves sank the pole by 5.8 mm, κρ²/8
+    with ρ = 48 mm. c₀ has about four times the variance of m (six coefficients from the
+    same points), which is why d is an estimate of a bias to be used with its evidence, not
+    a replacement for m.
+    """
+    dv = set_quadric_evidence(
+        np.ascontiguousarray(neighbors),
+        np.ascontiguousarray(mask),
+        np.ascontiguousarray(normals),
+        int(least),
+    )
+    d, v = np.asarray(dv[:, 0], dtype=np.float64), np.asarray(dv[:, 1], dtype=np.float64)
+    evidence: Floats = np.full(len(d), np.nan)
+    exact = (v == 0) & (d != 0)
+    evidence[exact] = np.inf
+    np.divide(d * d, v, out=evidence, where=v > 0)
+    return d, evidence

@@ -26,7 +26,14 @@ whole neighbourhood cuts a curved surface (inside a thin tube it passes near the
 tangent planes of the nearest neighbours also judge the point.
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
-widens to ``radius_factor`` local spacings (``adaptive_radius``).
+widens to ``radius_factor`` local spacings (``adaptive_radius``). And where the surface curves
+within a sphere: a cluster centre is a mean, which lies inside a curved patch (by κρ²/8 for a
+sphere of radius ρ), so moving each point towards it shrinks whatever is thin compared with
+the sphere (a 5 cm pole in the 96 mm spheres of a ground sampled every 5 cm came out of the
+stage at 35.8 mm). With ``move="normal"`` each point's move is corrected by the difference
+between a quadric's value at the point and its sphere's mean offset
+(:func:`core.fuzzy.curvature_offset`), as far as its neighbourhood shows evidence of curvature
+beyond the noise (:func:`_bend_weight`).
 """
 
 from __future__ import annotations
@@ -46,11 +53,20 @@ from scanclean.core._kernels import (
 )
 from scanclean.core._types import Counts, Floats, Mask, Normals, Points
 from scanclean.core.features import local_frames
-from scanclean.core.fuzzy import fuzzy_c_means, initial_centres
+from scanclean.core.fuzzy import curvature_offset, fuzzy_c_means, initial_centres
 from scanclean.core.neighbors import NeighborIndex, chunks, self_knn
 
 #: Spheres per FCM batch: bounds the (b, K, 3) gathers to tens of MB.
 _FCM_CHUNK = 65_536
+#: Fewest points of a sphere whose quadric measures how far its FCM centre lies off a curved
+#: surface (core.fuzzy.curvature_offset). Six coefficients from few points follow the noise:
+#: on four raw bunny scans (spheres of 10-18 points, 10th-90th percentile) stage 1 came out
+#: 0.5-1.0 % farther from the reference mesh than uncorrected with 6, 0.2-0.8 % with 12; a
+#: 5 cm pole in 48 mm spheres (12 points on average) at 48.6 and 48.2 mm.
+_BEND_LEAST = 12
+#: Median evidence z² over a sphere from which its points' curvature corrections count, in
+#: part: the weight is max(0, 1 − _BEND_EVIDENCE / z̄²), see _bend_weight.
+_BEND_EVIDENCE = 9.0
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
 SPHERE_CAP = 32
@@ -95,7 +111,8 @@ class LargeScaleResult:
     Attributes
     ----------
     points : (n, 3) float64 ndarray
-        Mapped positions (cluster centres); outliers keep their input position.
+        Mapped positions (cluster centres, or the normal part of the move to them: see
+        ``move`` of :func:`remove_large_scale_noise`); outliers keep their input position.
     outlier : (n,) bool ndarray
         Points deleted by the count test.
     neighbor_count : (n,) int64 ndarray
@@ -157,7 +174,8 @@ def remove_large_scale_noise(
         "hard": the centre of ``p``'s highest-membership cluster.
     move : {"normal", "free"}
         "normal": ``p`` moves only along its sphere's PCA normal (the normal part of the way
-        to its target); "free": ``p`` becomes the target.
+        to its target), corrected where the surface curves within the sphere (Notes);
+        "free": ``p`` becomes the target (the paper's reading, uncorrected).
     tolerance : float
         FCM convergence, relative to ``radius``.
     progress : callable(fraction), optional
@@ -173,6 +191,22 @@ def remove_large_scale_noise(
     One k-nearest query of ``SPHERE_CAP`` neighbours serves the whole stage: the sphere is
     the part of it within ``radius``, so counts saturate at ``SPHERE_CAP − 1`` (far above any
     sensible ``min_neighbors``) and a denser sphere is clustered on its nearest points.
+
+    The move along the normal is a weighted mean of the sphere's offsets from ``p``: a plane
+    estimate, which sinks into a curved surface by about κρ²/8 (sphere radius ρ, curvature
+    κ across it). Each sphere of at least ``_BEND_LEAST`` points also gets a quadric height
+    field, whose value at ``p`` does not sink; their difference d
+    (:func:`core.fuzzy.curvature_offset`) is added to the move with the weight
+    max(0, 1 − 9 / z̄²), z̄² the median evidence of the sphere's members (:func:`_bend_weight`):
+    0 on a plane, so only a neighbourhood curved well beyond the noise is corrected. A 5 cm
+    pole with 2 mm noise, sampled every 2.5 cm, on ground sampled every 5 or 2.5 cm (spheres
+    of 96 or 48 mm) came out of the stage at 35.8 and 44.3 mm, now 49.8 and 48.2 mm; on
+    ``bench.quality`` the synthetic shapes and walls came out as before (walls to 1e-5 in
+    mean distance) and the raw bunny scans 0.0-0.7 % farther from the reference in mean
+    distance after the whole pipeline. With
+    the weight's median, each point depends on its sphere's members' spheres: two
+    ``SPHERE_CAP`` hops, not one (a tile's halo covers one; the gate is a median, and off
+    nearly everywhere).
     """
     report = progress or (lambda fraction: None)
     dist, idx = self_knn(points, SPHERE_CAP, tree)
@@ -221,6 +255,10 @@ def remove_large_scale_noise(
     outlier = (counts < min_neighbors) | unreachable
     kept = np.flatnonzero(~outlier)
     mapped = points.copy()
+    # With move="normal": each kept point's curvature correction (a vector along its normal)
+    # and the evidence for it, applied once every sphere has its evidence (see the Notes).
+    bend = np.zeros((len(kept), 3))
+    evidence = np.full(len(points), np.nan)
     report(0.2)
     for part in chunks(len(kept), _FCM_CHUNK):
         rows = kept[part]
@@ -247,10 +285,63 @@ def remove_large_scale_noise(
             along = np.einsum("bd,bd->b", target - points[rows], frames.normals)
             along = np.where(frames.valid, along, 0.0)
             target = points[rows] + along[:, None] * frames.normals
+            normals = np.where(frames.valid[:, None], frames.normals, 0.0)
+            offset, evidence[rows] = curvature_offset(nb, mask, normals, least=_BEND_LEAST)
+            bend[part] = np.where(np.isnan(offset), 0.0, offset)[:, None] * normals
         mapped[rows] = target
         report(0.2 + 0.8 * (part.stop / max(len(kept), 1)))
+    if move == "normal" and len(kept):
+        mapped[kept] += _bend_weight(evidence, idx, inside)[kept, None] * bend
     report(1.0)
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors)
+
+
+def _bend_weight(evidence: Floats, idx: NeighborIndex, inside: Mask) -> Floats:
+    """(n,) share of its curvature correction that each point's move gets, in [0, 1].
+
+    Parameters
+    ----------
+    evidence : (n,) float64 ndarray
+        z² of every point's sphere (:func:`core.fuzzy.curvature_offset`; NaN for the points
+        without a fit, deleted points included).
+    idx : (n, k) int32 ndarray
+        Neighbours of every point, itself first.
+    inside : (n, k) bool ndarray
+        Which of them lie in the point's sphere.
+
+    Returns
+    -------
+    (n,) float64 ndarray
+        Positive-part James–Stein on the median z̄² of the evidence of the sphere's members
+        (the point itself left out): max(0, 1 − _BEND_EVIDENCE / z̄²); 0 where no member has a
+        fit.
+
+    Notes
+    -----
+    One sphere's z² is too noisy to decide alone (χ²₁ on a plane): with a per-sphere test
+    (the quadric weighted as the FCM centre, corrected wherever its own z² passed 1) the
+    cube at 1 % noise came out 2.9-3.5 % farther from its surface (``bench.quality``, mean
+    distance) and the raw bunny scans 2.5-7.5 %. A thin pole's curvature is its whole
+    neighbourhood's, and so is its evidence: the median over a sphere of its members' z² is
+    17-70 (10th-90th percentile) on a 5 cm pole alone, sampled every 2.5 cm with 2 mm noise
+    (48 mm spheres), and 0.8-1.0 (90th percentile) on the synthetic shapes of
+    ``bench.quality`` measured (cube, sphere, torus and fandisk at 0.5-1 % noise, wall-g5),
+    whose stage 1 the correction leaves as it was (but for 0.02 % of wall-g5's points).
+    On three raw bunny scans the median exceeds 9 at 9-15 % of the points, and there the
+    quadric follows the scan's own shape more than the reference mesh's: on ear_back the
+    corrected points (7.4 %) came out of stage 1 at 77.7 µm from it on average, uncorrected
+    68.2 µm.
+    """
+    # The members other than the row itself (masked_row_median skips column 0); slots outside
+    # a row's sphere point at an extra entry (row n) that no row may use.
+    values = np.append(evidence, np.nan)
+    usable = ~np.isnan(values)  # inf counts: an exact fit is evidence
+    pooled = np.empty(len(idx))
+    for part in chunks(len(idx)):
+        members = np.where(inside[part], idx[part], len(evidence)).astype(idx.dtype)
+        pooled[part] = masked_row_median(values, members, usable)
+    strong = pooled > _BEND_EVIDENCE  # (False where NaN)
+    return np.where(strong, 1.0 - _BEND_EVIDENCE / np.where(strong, pooled, 1.0), 0.0)
 
 
 def _flatness(points: Points, idx: NeighborIndex) -> tuple[Floats, Floats]:

@@ -114,8 +114,10 @@ class LargeScaleParams(_Model):
         "normal",
         description="'normal': a point moves only along its sphere's PCA normal, by the normal "
         "part of the way to its cluster centre (noise lies across the surface; a tangential "
-        "move only resamples it, and shifts even a perfect plane); 'free': the point becomes "
-        "the centre itself (the paper's literal reading).",
+        "move only resamples it, and shifts even a perfect plane), corrected by a quadric fit "
+        "where the surface curves within the sphere beyond the noise (a centre lies inside a "
+        "curved patch, which shrank thin poles); 'free': the point becomes the centre itself "
+        "(the paper's literal reading).",
     )
     max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(

@@ -13,7 +13,10 @@ of hops over a surface uses typical radii):
   D₁ = ρ₃₂ + ρ₁ (over the input). A stray point far from the surface can depend on more: its
   32 nearest reach far, and a flat-looking set of them widens its sphere; near a border its
   count and position may differ from the untiled ones (a few per 10k points; most of them
-  are deleted either way);
+  are deleted either way). The curvature correction of the move also takes the median
+  evidence of the sphere's members, whose own spheres reach a ρ₃₂ further: left out of the
+  halo (a median, and a weight that is 0 but where a surface curves strongly within the
+  spheres);
 * the widths: the k-neighbourhood of ``p`` (1 hop: ρ_k, doubled for the points whose k-th
   neighbour lies beyond the 90th percentile), over stage 1's output;
 * stage 2 (:func:`core.pipeline.denoise`): one k-neighbour graph over stage 1's output

@@ -1,4 +1,4 @@
-"""core.large_scale: the residual test's planes."""
+"""core.large_scale: stage 1's move on curved surfaces, and the residual test's planes."""
 
 from __future__ import annotations
 
@@ -6,9 +6,66 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+import scanclean.core.large_scale as large_scale
 from scanclean.core._kernels import face_residuals
-from scanclean.core.large_scale import surface_outliers
+from scanclean.core._types import Floats, Mask, Normals, Points
+from scanclean.core.large_scale import LargeScaleResult, remove_large_scale_noise, surface_outliers
 from scanclean.core.neighbors import build_tree, knn
+from scanclean.core.synthetic import make_scan
+
+
+def _stage_one(points: Points, radius: float) -> LargeScaleResult:
+    """Stage 1 with the defaults' FCM settings and one sphere radius for every point."""
+    return remove_large_scale_noise(
+        points, None, radius=radius, min_neighbors=None, clusters=2, fuzziness=2.0, gamma=1.0,
+        mapping="soft", max_iterations=30, tolerance=1e-3,
+    )  # fmt: skip
+
+
+def _pole(rng: np.random.Generator, noise: float) -> Points:
+    """A pole of radius 1 along z, 20 long, sampled at random every 0.5 (12-13 points round
+    it: a 5 cm pole sampled every 2.5 cm), with isotropic Gaussian noise."""
+    n = round(2 * np.pi * 20 / 0.5**2)
+    angle, z = rng.uniform(0.0, 2 * np.pi, n), rng.uniform(0.0, 20.0, n)
+    clean = np.column_stack([np.cos(angle), np.sin(angle), z])
+    return np.asarray(clean + noise * rng.standard_normal((n, 3)))
+
+
+@pytest.mark.parametrize(("noise", "tolerance"), [(0.04, 0.02), (0.0, 0.05)])
+def test_a_thin_pole_keeps_its_radius_through_stage_one(
+    rng: np.random.Generator, noise: float, tolerance: float
+) -> None:
+    # Spheres twice as wide as the pole (a 5 cm pole in the 96 mm spheres of a ground sampled
+    # every 5 cm; noise 2 mm): a sphere's FCM centre lies inside the pole, and moving each
+    # point towards it along the normal sank the pole to 0.70-0.72 of its radius (suite seed
+    # 0-4 and the default, noisy or not). With the quadric's correction: 0.992-1.014 (noisy)
+    # and 1.022-1.035 (noise-free, where the evidence is complete and so is the correction,
+    # of the sphere's mean rather than of the FCM centre's, by a quadric over ±2 radians of
+    # a circle), over 30 draws. Away from the pole's ends, which are not a cylinder.
+    points = _pole(rng, noise)
+    r = _stage_one(points, 2.0)
+    middle = (points[:, 2] > 2.0) & (points[:, 2] < 18.0) & ~r.outlier
+    radius = float(np.mean(np.hypot(r.points[middle, 0], r.points[middle, 1])))
+    assert abs(radius - 1.0) <= tolerance, f"mean radius {radius:.3f} after stage 1"
+
+
+def test_the_curvature_correction_leaves_a_noisy_plane_as_it_was(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # On a flat surface a sphere's quadric and mean differ by noise only (z² is χ²₁), and
+    # the median over a sphere of its members' z² stays far below the line (9): stage 1 must
+    # come out as without the correction, but for a point or two near the patch's rim, where
+    # a sphere is one-sided (0-2 of 5,000 over seeds 0-9 and 0.5-2 % noise).
+    points = make_scan("plane", 5000, noise=0.01, rng=rng).points
+    corrected = _stage_one(points, 0.085)
+
+    def no_fit(nb: Points, mask: Mask, normals: Normals, *, least: int) -> tuple[Floats, Floats]:
+        return np.full(len(nb), np.nan), np.full(len(nb), np.nan)
+
+    monkeypatch.setattr(large_scale, "curvature_offset", no_fit)
+    plain = _stage_one(points, 0.085)
+    moved = np.any(corrected.points != plain.points, axis=1)
+    assert moved.sum() <= 5, f"{moved.sum()} points moved by the correction"
 
 
 def test_stray_points_left_in_place_cannot_tilt_the_plane_they_are_judged_by(

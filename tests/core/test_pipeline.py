@@ -522,6 +522,36 @@ def test_the_two_sides_of_a_thin_wall_stay_apart(
     assert loss <= MAX_SURFACE_LOSS, f"{loss:.2%} of the wall deleted"
 
 
+# ------------------------------------------------------------------------------ thin poles
+
+
+@pytest.mark.parametrize(
+    ("ground_spacing", "tolerance"), [(0.05, 0.02), (0.025, 0.05)]
+)  # fmt: skip
+def test_a_thin_pole_on_the_ground_keeps_its_radius(
+    rng: np.random.Generator, ground_spacing: float, tolerance: float
+) -> None:
+    # A pole of radius 5 cm and 2 m (sampled at random every 2.5 cm, 12-13 points round it)
+    # on ground sampled every 5 or 2.5 cm, 2 mm noise (units: metres). The ground sets
+    # stage 1's spheres (96 or 48 mm), twice or once as wide as the pole, and moving each
+    # point towards its FCM centre, which lies inside the pole, sank it to 35.7-36.4 and
+    # 44.2-44.8 mm (suite seed 0-4 and the default). With the quadric's correction:
+    # 50.1-50.5 and 47.9-48.7 mm over 20 draws. Points above 10 cm only (the foot is not a
+    # cylinder). (The residual test deletes 22-26 % of this pole, 15-20 % before the
+    # correction: its planes cut into the pole too; not asserted here.)
+    side, pole_radius = 120 * ground_spacing, 0.05
+    n = round((side / ground_spacing) ** 2)
+    ground = np.column_stack([rng.uniform(-side / 2, side / 2, (n, 2)), np.zeros(n)])
+    m = round(2 * np.pi * pole_radius * 2.0 / 0.025**2)
+    angle, height = rng.uniform(0.0, 2 * np.pi, m), rng.uniform(0.0, 2.0, m)
+    pole = np.column_stack([pole_radius * np.cos(angle), pole_radius * np.sin(angle), height])
+    points = np.vstack([ground, pole]) + 0.002 * rng.standard_normal((n + m, 3))
+    r = denoise(points)
+    up = (r.source_index >= n) & (r.points[:, 2] > 0.1)
+    radius = float(np.mean(np.hypot(r.points[up, 0], r.points[up, 1])))
+    assert abs(radius / pole_radius - 1.0) <= tolerance, f"mean radius {1e3 * radius:.1f} mm"
+
+
 # -------------------------------------------------------------------------------- creases
 
 
