@@ -13,7 +13,7 @@ points, residual test 1,648) and kept an RMS height there of 0.0143 against the 
 where a noise band is flat, and groups the points into regimes of like noise, at least fivefold
 apart; :func:`core.pipeline.denoise` then denoises each regime as a cloud of its own.
 
-Measuring the noise locally has three pitfalls, and the measurement guards against each
+Measuring the noise locally has four pitfalls, and the measurement guards against each
 (:func:`_sample_levels`):
 
 - A volumetric scatter of stray points is "noisy" by any plane fit. Only neighbourhoods that
@@ -27,6 +27,10 @@ Measuring the noise locally has three pitfalls, and the measurement guards again
   median), so a crease's few samples do not make a regime.
 - The two sheets of a thin wall spread a plane fit as a noise band would; but their offsets
   are bimodal, with few near the middle (``_CENTRAL``).
+- So does a thin pole, whose neighbourhoods wrap round it at every size: a 5 cm pole with
+  2 mm noise measured 16 mm at the median, and with 911 ground points round its foot it was a
+  regime of its own. But its offsets, or their magnitudes, follow a quadric over the plane,
+  which noise does not (``_CURVED``).
 
 None of ``bench.quality``'s 51 cases (shapes with up to 30 % stray points, thin walls, raw
 scans) and none of ``bench.sampled``'s 72 is split; the two-noise plane above is, and in two
@@ -62,6 +66,12 @@ _OWN = 3.0
 #: Fewest of a band's offsets within half a robust spread of its middle: 38 % for a Gaussian
 #: band, none for the two sheets of a thin wall, whose spread across both is no noise.
 _CENTRAL = 0.25
+#: Least share of a band's offset scatter that a quadric must leave unexplained
+#: (:func:`_unexplained_by_a_quadric`): noise leaves about (c − 6) / (c − 3) of it over c
+#: points (the ground of make_pole's scene, 2 mm noise: 0.72 / 0.82 at the 10th percentile /
+#: median over 33 points, 0.96 / 0.98 over 257); a 5 cm pole sampled every 2.5 cm leaves
+#: 0.10, 0.48, 0.16 and 0.11 at the median over 33, 65, 129 and 257 points.
+_CURVED = 0.5
 #: MAD → σ for a Gaussian (here of offsets from a plane through the band's middle).
 _MAD_TO_SIGMA = 1.4826
 #: Level, in 32-neighbour radii, below which a surface counts as noise-free.
@@ -186,9 +196,10 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
     band: flat (surface variation below ``_FLAT``), the plane fit's own spread √λ0 at most
     ``_CONSISTENT`` times the robust one (a surface among stray points has heavy tails: the
     stray points raise √λ0, not the median), at least ``_CENTRAL`` of the offsets within
-    half a spread of the middle (not the two sheets of a thin wall), and the sampled point
-    itself within ``_OWN`` spreads of the plane (a stray point near a surface measures the
-    surface).
+    half a spread of the middle (not the two sheets of a thin wall), at least ``_CURVED``
+    of their scatter left by a quadric (not a surface curved well beyond its noise,
+    :func:`_unexplained_by_a_quadric`), and the sampled point itself within ``_OWN`` spreads
+    of the plane (a stray point near a surface measures the surface).
     """
     level = np.full(len(sample), np.nan)
     k = min(_KS[-1] + 1, len(points))
@@ -215,6 +226,7 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
             band = (
                 (evals[:, 0] < _FLAT * np.maximum(evals.sum(axis=1), 1e-300))
                 & (central >= _CENTRAL)
+                & (_unexplained_by_a_quadric(points[nb] - mean[:, None], evecs) >= _CURVED)
                 & (spread <= _CONSISTENT * robust)
                 & (own <= _OWN * robust)
             )
@@ -227,3 +239,46 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
         floor = _NOISE_FREE * dist[:, min(_KS[0], k - 1)]
         level[part] = np.where(chosen >= 0, np.maximum(chosen, floor), np.nan)
     return level
+
+
+def _unexplained_by_a_quadric(centred: Points, evecs: Floats) -> Floats:
+    """(b,) share of each neighbourhood's offset scatter that a quadric over the plane leaves.
+
+    Parameters
+    ----------
+    centred : (b, c, 3) float64 ndarray
+        Each neighbourhood's points less their mean.
+    evecs : (b, 3, 3) float64 ndarray
+        Their PCA axes as columns, ascending (the normal first).
+
+    Returns
+    -------
+    (b,) float64 ndarray
+        In [0, 1], the smaller of two shares: of the squared offsets h from the PCA plane
+        that the least-squares quadric h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v² (u, v along
+        the plane) leaves, and of the scatter of |h| about its mean that a quadric in |h|
+        leaves. Noise leaves about (c − 6) / (c − 3) of either. A surface curved well beyond
+        its noise leaves little of h (one side of a pole sampled every 2.5 cm within its 33
+        nearest neighbours), and a neighbourhood round a whole thin pole, two-valued over the
+        plane through its axis, little of |h| (|h| = √(R² − u²)). 1 where the fit is
+        degenerate.
+    """
+    local = np.einsum("bkd,bde->bke", centred, evecs)  # (h, u, v) per point
+    h, u, v = local[:, :, 0], local[:, :, 1], local[:, :, 2]
+    scale = np.maximum(np.sqrt(np.mean(u * u + v * v, axis=1, keepdims=True)), 1e-300)
+    u, v = u / scale, v / scale
+    design = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=2)
+    gram = np.einsum("bki,bkj->bij", design, design)
+    magnitude = np.abs(h)
+    targets = np.stack([h, magnitude], axis=2)  # (b, c, 2)
+    rhs = np.einsum("bki,bkt->bit", design, targets)
+    spread = magnitude - magnitude.mean(axis=1, keepdims=True)
+    scatter = np.stack([np.sum(h * h, axis=1), np.sum(spread * spread, axis=1)], axis=1)
+    share = np.ones(len(h))
+    solvable = (np.linalg.cond(gram) < 1e10) & np.all(scatter > 0, axis=1)
+    if np.any(solvable):
+        coef = np.linalg.solve(gram[solvable], rhs[solvable])  # (s, 6, 2)
+        fit = np.einsum("bki,bit->bkt", design[solvable], coef)
+        rest = np.sum((targets[solvable] - fit) ** 2, axis=1)  # (s, 2)
+        share[solvable] = np.minimum(np.min(rest / scatter[solvable], axis=1), 1.0)
+    return share

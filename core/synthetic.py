@@ -373,3 +373,31 @@ def make_wall(
     sheet_z = np.repeat([0.0, float(gap)], [half, n_points - half])
     clean = np.column_stack([rng.uniform(-1.0, 1.0, size=(n_points, 2)), sheet_z])
     return clean + noise * rng.standard_normal(clean.shape), clean, sheet_z
+
+
+def make_pole(
+    *, ground_spacing: float, rng: np.random.Generator, noise: float = 0.002
+) -> tuple[Points, Mask]:
+    """A thin pole on the ground, in metres: radius 5 cm, 2 m tall, sampled every 2.5 cm
+    (12-13 points round it), standing on a square of ground 120 ``ground_spacing`` wide.
+
+    Both are sampled uniformly at random (``(120)²`` ground points, the pole's area over
+    2.5 cm²), with isotropic Gaussian noise ``noise`` (m). The pole is thin at the scale of
+    the neighbourhoods a ground sampled every 2.5-5 cm gives: its k nearest wrap a third of
+    the way round it.
+
+    Returns
+    -------
+    points : (n, 3) float64 ndarray
+        Ground first, then the pole (its axis is the z axis from 0 to 2).
+    pole : (n,) bool ndarray
+        Which points are the pole's.
+    """
+    side, radius = 120 * ground_spacing, 0.05
+    n = 120 * 120
+    ground = np.column_stack([rng.uniform(-side / 2, side / 2, (n, 2)), np.zeros(n)])
+    m = round(2 * np.pi * radius * 2.0 / 0.025**2)
+    angle, height = rng.uniform(0.0, 2 * np.pi, m), rng.uniform(0.0, 2.0, m)
+    pole = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), height])
+    points = np.vstack([ground, pole]) + noise * rng.standard_normal((n + m, 3))
+    return points, np.arange(n + m) >= n

@@ -15,7 +15,7 @@ import pytest
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, denoise
 from scanclean.core.regimes import noise_regimes
-from scanclean.core.synthetic import SurfaceName, make_scan, make_wall
+from scanclean.core.synthetic import SurfaceName, make_pole, make_scan, make_wall
 
 
 def _two_noise_plane(
@@ -96,6 +96,17 @@ def test_the_two_sheets_of_a_thin_wall_are_no_noise(rng: np.random.Generator) ->
     for gap in (1.5, 3.0, 5.0):
         points, _, _ = make_wall(20_000, gap=gap * spacing, noise=0.1 * spacing, rng=rng)
         assert noise_regimes(points) is None, f"a wall {gap} spacings thick"
+
+
+@pytest.mark.parametrize("ground_spacing", [0.05, 0.025])
+def test_a_thin_pole_is_no_noise(rng: np.random.Generator, ground_spacing: float) -> None:
+    """A neighbourhood round a thin pole is flat enough and wide enough for a plane fit,
+    whose offsets then spread like a noise band eight times the ground's (16 mm at the
+    median, for 2 mm noise): the pole and 911 ground points round its foot were a regime of
+    their own. But a quadric explains those offsets (one side of the pole) or their
+    magnitudes (the whole pole round its axis), which it cannot do for noise."""
+    points, _ = make_pole(ground_spacing=ground_spacing, rng=rng)
+    assert noise_regimes(points) is None
 
 
 def test_the_paper_settings_run_in_one_regime() -> None:
