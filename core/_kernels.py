@@ -745,20 +745,11 @@ def link_components(close, idx):  # type: ignore[no-untyped-def]
 _PLANE_TILT_COS = 0.906
 
 
-@njit(cache=_CACHE)
-def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ignore[no-untyped-def]
-    """Offset of ``query`` from the plane of surface[idx_row[t]] over slots with member[t].
-
-    The PCA plane, |n·(query − mean)|. Given ``normals`` (rows as ``surface``; shape (0, 3)
-    for none) it must agree with the members' normals where those agree on a direction (the
-    top eigenvalue of Σ n nᵀ above half the count): where it leans more than 25° from that
-    dominant direction e (its eigenvector, sign-free), a few members off the surface (stray
-    points stage 2 left where they were) have tilted it, and the plane is taken through the
-    median of the members' offsets along e instead, which those few neither tilt nor shift.
-    Where the two agree the PCA plane stays: the median plane everywhere deleted more of
-    clean surfaces (six raw bunny scans 0.75-1.35 % against 0.53-0.97 % with PCA planes
-    alone, 0.53-1.00 % with this check).
-    """
+@njit(cache=_CACHE, inline="always")
+def _member_scatter(surface, idx_row, member, count, a, v):  # type: ignore[no-untyped-def]
+    """Mean (mx, my, mz) of surface[idx_row[t]] over the slots with member[t]; ``a`` (3, 3)
+    becomes the eigenvalues of their scatter Σ d dᵀ about it (on the diagonal, see
+    :func:`_ascending`) and ``v`` (3, 3) its eigenvectors (columns)."""
     mx = my = mz = 0.0
     for t in range(len(idx_row)):
         if member[t]:
@@ -767,7 +758,7 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
             my += surface[j, 1]
             mz += surface[j, 2]
     mx, my, mz = mx / count, my / count, mz / count
-    a = np.zeros((3, 3))
+    a[:, :] = 0.0
     for t in range(len(idx_row)):
         if member[t]:
             j = idx_row[t]
@@ -779,13 +770,15 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
             a[1, 2] += d1 * d2
             a[2, 2] += d2 * d2
     a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
-    v = np.eye(3)
+    v[:, :] = np.eye(3)
     _jacobi(a, v)
-    c = _ascending(a)[0]
-    n0, n1, n2 = v[0, c], v[1, c], v[2, c]
-    off = (query[0] - mx) * n0 + (query[1] - my) * n1 + (query[2] - mz) * n2
-    if normals.shape[0] == 0:
-        return abs(off)
+    return mx, my, mz
+
+
+@njit(cache=_CACHE, inline="always")
+def _normal_scatter(normals, idx_row, member, a, v):  # type: ignore[no-untyped-def]
+    """``a`` and ``v`` become the eigenvalues and eigenvectors of Σ n nᵀ over the normals of
+    the slots with member[t] (as :func:`_member_scatter`)."""
     a[:, :] = 0.0
     for t in range(len(idx_row)):
         if member[t]:
@@ -796,12 +789,68 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
     a[1, 0], a[2, 0], a[2, 1] = a[0, 1], a[0, 2], a[1, 2]
     v[:, :] = np.eye(3)
     _jacobi(a, v)
+
+
+#: Fewest members of a face whose quadric may stand in for its plane (six coefficients from
+#: fewer follow the noise).
+_CURVED_LEAST = 12
+#: A face counts as curved where a quadric leaves at most this share of the squared offsets
+#: about its PCA plane (the noise alone leaves (m − 6) / (m − 3) of them, 0.8 at m = 18).
+_CURVED_RSS = 0.25
+#: Largest top eigenvalue of a curved face's Σ n nᵀ, as a share of its members: their normals
+#: turn by more than about 4° (rms) across it.
+_CURVED_TURN = 0.995
+
+
+@njit(cache=_CACHE)
+def _plane_offset(query, surface, idx_row, member, count, normals, bend):  # type: ignore[no-untyped-def]
+    """Offsets of ``query`` from the plane and the quadric of surface[idx_row[t]] over the
+    slots with member[t]: (plane, curved), curved −1 where the face is not curved.
+
+    The plane is the PCA plane, |n·(query − mean)|. Given ``normals`` (rows as ``surface``;
+    shape (0, 3) for none) it must agree with the members' normals where those agree on a
+    direction (the top eigenvalue of Σ n nᵀ above half the count): where it leans more than
+    25° from that dominant direction e (its eigenvector, sign-free), a few members off the
+    surface (stray points stage 2 left where they were) have tilted it, and the plane is
+    taken through the median of the members' offsets along e instead, which those few
+    neither tilt nor shift. Where the two agree the PCA plane stays: the median plane
+    everywhere deleted more of clean surfaces (six raw bunny scans 0.75-1.35 % against
+    0.53-0.97 % with PCA planes alone, 0.53-1.00 % with this check).
+
+    The face is curved where it has ``_CURVED_LEAST`` members or more, their normals agree
+    on a direction but turn across the face (the top eigenvalue below ``_CURVED_TURN`` of the
+    count: on a flat face they agree to within a few degrees), they lie farther than ``bend``
+    (rms, cloud units) from their PCA plane, and a quadric height field over that plane
+    leaves at most ``_CURVED_RSS`` of their squared offsets from it
+    (:func:`_quadric_offset`): a thin pole whose neighbourhood wraps a third of the way round
+    it, which the plane cuts into.
+    """
+    a = np.empty((3, 3))
+    v = np.empty((3, 3))
+    mx, my, mz = _member_scatter(surface, idx_row, member, count, a, v)
+    order = _ascending(a)
+    c = order[0]
+    n0, n1, n2 = v[0, c], v[1, c], v[2, c]
+    plane_ss, spread = a[c, c], a[order[1], order[1]] + a[order[2], order[2]]
+    off = (query[0] - mx) * n0 + (query[1] - my) * n1 + (query[2] - mz) * n2
+    if normals.shape[0] == 0:
+        return abs(off), -1.0
+    _normal_scatter(normals, idx_row, member, a, v)
     c = _ascending(a)[2]
     e0, e1, e2 = v[0, c], v[1, c], v[2, c]
     # Normals that agree on no direction (top eigenvalue at most half the count: random or
     # zero; or not finite) cannot correct a plane; nor is one that agrees with them tilted.
-    if not a[c, c] > 0.5 * count or abs(n0 * e0 + n1 * e1 + n2 * e2) >= _PLANE_TILT_COS:
-        return abs(off)
+    if not a[c, c] > 0.5 * count:
+        return abs(off), -1.0
+    curved = -1.0
+    turning = count >= _CURVED_LEAST and a[c, c] < _CURVED_TURN * count
+    if turning and plane_ss > bend * bend * count and spread > 0.0:
+        normal = (n0, n1, n2)
+        curved = _quadric_offset(
+            query, surface, idx_row, member, count, (mx, my, mz), normal, spread, plane_ss
+        )
+    if abs(n0 * e0 + n1 * e1 + n2 * e2) >= _PLANE_TILT_COS:
+        return abs(off), curved
     buf = np.empty(count)
     pos = np.empty(count, np.int64)
     m = 0
@@ -810,12 +859,64 @@ def _plane_offset(query, surface, idx_row, member, count, normals):  # type: ign
             j = idx_row[t]
             buf[m] = surface[j, 0] * e0 + surface[j, 1] * e1 + surface[j, 2] * e2
             m += 1
-    return abs(query[0] * e0 + query[1] * e1 + query[2] * e2 - _median(buf, pos, m))
+    return abs(query[0] * e0 + query[1] * e1 + query[2] * e2 - _median(buf, pos, m)), curved
+
+
+@njit(cache=_CACHE)
+def _quadric_offset(  # type: ignore[no-untyped-def]
+    query, surface, idx_row, member, count, mean, normal, spread, plane_ss
+):
+    """Offset of ``query`` from the least-squares quadric height field over the members'
+    PCA plane (``normal`` through ``mean``, 3-tuples; ``spread`` and ``plane_ss`` their
+    scatter along and across it), or −1 where the quadric leaves more than ``_CURVED_RSS``
+    of ``plane_ss`` or the fit is degenerate. The query is a zero-weight row of the design,
+    so it shares the members' principal frame (:func:`_principal_design`)."""
+    mx, my, mz = mean
+    n0, n1, n2 = normal
+    frame = _tangent_frame(n0, n1, n2)
+    inv_unit = 1.0 / math.sqrt(spread / count)
+    design = np.empty((count + 1, 6))
+    offset = np.empty(count + 1)
+    weight = np.ones(count + 1)
+    m = 0
+    for t in range(len(idx_row)):
+        if member[t]:
+            j = idx_row[t]
+            d0, d1, d2 = surface[j, 0] - mx, surface[j, 1] - my, surface[j, 2] - mz
+            _design_row(design[m], d0, d1, d2, frame, inv_unit)
+            offset[m] = d0 * n0 + d1 * n1 + d2 * n2
+            m += 1
+    d0, d1, d2 = query[0] - mx, query[1] - my, query[2] - mz
+    _design_row(design[count], d0, d1, d2, frame, inv_unit)
+    offset[count] = d0 * n0 + d1 * n1 + d2 * n2
+    weight[count] = 0.0
+    _principal_design(design, weight, count + 1)
+    gram = np.zeros((6, 6))
+    rhs = np.zeros(6)
+    for t in range(count):
+        for r in range(6):
+            rhs[r] += design[t, r] * offset[t]
+            for q in range(r, 6):
+                gram[r, q] += design[t, r] * design[t, q]
+    chol = np.zeros((6, 6))
+    if not _cholesky6(gram, chol):
+        return -1.0
+    coef = np.empty(6)
+    _cholesky_solve6(chol, rhs, coef)
+    rss = 0.0
+    for t in range(count + 1):
+        fit = 0.0
+        for r in range(6):
+            fit += design[t, r] * coef[r]
+        if t == count:
+            return abs(offset[t] - fit) if rss <= _CURVED_RSS * plane_ss else -1.0
+        rss += (offset[t] - fit) ** 2
+    return -1.0
 
 
 @njit(parallel=True, cache=_CACHE)
 def face_residuals(  # type: ignore[no-untyped-def]
-    original, surface, idx, usable, normals, tolerance, least, lonely, nearest
+    original, surface, idx, usable, normals, tolerance, least, lonely, nearest, bend
 ):
     """Residual test offsets (see :func:`core.large_scale.surface_outliers`), (m,) float64.
 
@@ -830,6 +931,11 @@ def face_residuals(  # type: ignore[no-untyped-def]
     from the tangent planes of its ``nearest`` nearest members (:func:`_tangent_offset`), and
     the offset is the larger of the best plane's and the best tangent median: a point must lie
     near the surface by both measures.
+
+    With normals, a face whose members lie farther than ``bend`` (rms, cloud units) from
+    their plane and curve beyond their scatter (:func:`_plane_offset`) gives the row's
+    offset from its quadric where that is smaller, for the plane and the tangent median
+    both; ``bend`` = inf never does.
     """
     m, k = idx.shape
     out = np.empty(m)
@@ -856,18 +962,27 @@ def face_residuals(  # type: ignore[no-untyped-def]
             else:
                 other[t] = True
                 n_other += 1
-        # min() and max() keep their first argument when it is NaN: a NaN ``lonely`` stays.
+        # The row's own face replaces ``lonely``, the other may only lower it; min() keeps its
+        # first argument when it is NaN, so a NaN ``lonely`` stays where the own face is small.
         plane = tangent = lonely
-        if n_same >= least:
-            plane = _plane_offset(original[i], surface, idx[i], same, n_same, normals)
+        for face in range(2):
+            member, count = (same, n_same) if face == 0 else (other, n_other)
+            if count < least:
+                continue
+            # A face that curves beyond the noise and its scatter may also be judged by its
+            # quadric, where that puts the row nearer: its plane (and its members' tangent
+            # planes) cut into a thin pole whose neighbourhood wraps a third of the way
+            # round it, and the residual test deleted 70 % of such a pole. Only nearer: two
+            # sheets of a thin wall a quadric bends across put their points farther off.
+            off, curved = _plane_offset(original[i], surface, idx[i], member, count, normals, bend)
+            if curved >= 0.0:
+                off = min(off, curved)
+            plane = off if face == 0 else min(plane, off)
             if tangents:
-                tangent = _tangent_offset(original[i], surface, normals, idx[i], same, nearest)
-        if n_other >= least:
-            off = _plane_offset(original[i], surface, idx[i], other, n_other, normals)
-            plane = min(plane, off)
-            if tangents:
-                off = _tangent_offset(original[i], surface, normals, idx[i], other, nearest)
-                tangent = min(tangent, off)
+                off = _tangent_offset(original[i], surface, normals, idx[i], member, nearest)
+                if curved >= 0.0:
+                    off = min(off, curved)
+                tangent = off if face == 0 else min(tangent, off)
         out[i] = max(plane, tangent) if tangents else plane
     return out
 

@@ -23,7 +23,10 @@ supporting point near, no plane at all. And since a stray point's neighbourhood 
 off the surface, the spread of its own neighbours' offsets overstates the noise there: σ̂
 comes from its neighbours' estimates instead (:func:`_surface_noise`). Where the plane of a
 whole neighbourhood cuts a curved surface (inside a thin tube it passes near the axis), the
-tangent planes of the nearest neighbours also judge the point.
+tangent planes of the nearest neighbours also judge the point. Where a face lies farther
+from its plane than the noise and a quadric explains it (a thin pole, whose neighbourhood
+wraps a third of the way round it), the quadric judges the point instead: with planes, the
+test deleted 70 % of a 5 cm pole sampled every 2.5 cm on a grid.
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
 widens to ``radius_factor`` local spacings (``adaptive_radius``). And where the surface curves
@@ -93,6 +96,13 @@ _ROUNDS = 3
 #: 0.974), perhaps through the normals' tilt times the members' lateral distance.
 _TANGENT = 16
 _TANGENT_GRAPH = 72
+#: A face is judged by its quadric (where it curves beyond its scatter) from this many times
+#: the cloud's σ̂ rms off its plane on (the later rounds; the first, which measures σ̂, keeps
+#: planes). Where a face's curvature is within the noise, its plane judges it as well as its
+#: quadric does, and σ̂, measured from plane residuals, keeps its meaning: with quadrics on
+#: every curved face the cloud's σ̂ fell by 29 % on the raw bunny scan bunny-chin and the
+#: test deleted 0.84 % of it instead of 0.61 %.
+_BEND = 1.0
 #: Share of a row's neighbours that may be not surface-like for its residual to count
 #: towards the second round's cloud-wide σ̂ (see surface_outliers).
 _STRAY_FREE = 0.02
@@ -494,7 +504,8 @@ def surface_outliers(
     # Without support every usable row defines planes, and a lonely row (fewer than three
     # usable neighbours) counts as on the surface (residual 0), as it always has; with it,
     # a row without supporting neighbours has no residual and does not count towards σ̂.
-    residual = _residuals(original, surface, idx, planes, face, 0.0 if support is None else np.nan)
+    lonely = 0.0 if support is None else np.nan
+    residual = _residuals(original, surface, idx, planes, face, lonely, np.inf)
     noise = _noise(residual, ok, min_noise)
     residual = np.where(np.isnan(residual), 0.0, residual)
     cap = _LOCAL_NOISE * (1.0 if sparseness is None else sparseness**2)
@@ -514,7 +525,7 @@ def surface_outliers(
     outlier = np.zeros(len(original), dtype=bool)
     for done in range(1, _ROUNDS):
         surface_like = planes & (residual <= limit)
-        residual = _residuals(original, surface, idx, surface_like, face, np.inf)
+        residual = _residuals(original, surface, idx, surface_like, face, np.inf, _BEND * noise)
         if done == 1:  # the floor again, away from the stray points in the noise band
             noise = min(noise, _stray_free_noise(residual, idx, surface_like, min_noise))
         # The local noise level again, from the surface-like neighbours alone: among many
@@ -632,9 +643,12 @@ def _residuals(
     usable: Mask,
     face: tuple[Normals, Floats] | None,
     lonely: float,
+    bend: float,
 ) -> Floats:
     """Offsets from the usable neighbours' plane (see :func:`surface_outliers`); a row with
-    fewer than three usable neighbours gets ``lonely``."""
+    fewer than three usable neighbours gets ``lonely``. A face whose members lie farther
+    than ``bend`` from their plane (rms, cloud units) and curve beyond their scatter is
+    judged by its quadric instead (:func:`core._kernels.face_residuals`)."""
     if face is None:
         normals, tolerance, least = np.zeros((0, 3)), np.zeros(0), 3
     else:
@@ -651,5 +665,6 @@ def _residuals(
         int(least),
         float(lonely),
         _TANGENT if idx.shape[1] >= _TANGENT_GRAPH else 0,
+        float(bend),
     )
     return residual

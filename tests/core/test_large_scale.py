@@ -115,9 +115,13 @@ def test_normals_without_a_direction_leave_the_pca_plane(
     _, idx = knn(build_tree(points), points, 24)
     idx = np.ascontiguousarray(idx)
     usable = np.ones(n, dtype=bool)
-    plain = face_residuals(points, points, idx, usable, np.zeros((0, 3)), np.zeros(0), 3, np.inf, 0)
+    plain = face_residuals(
+        points, points, idx, usable, np.zeros((0, 3)), np.zeros(0), 3, np.inf, 0, np.inf
+    )
     normals = np.full((n, 3), fill)
-    residual = face_residuals(points, points, idx, usable, normals, np.full(n, 0.25), 5, np.inf, 0)
+    residual = face_residuals(
+        points, points, idx, usable, normals, np.full(n, 0.25), 5, np.inf, 0, 0.0
+    )
     np.testing.assert_allclose(residual, plain, rtol=1e-12, atol=0.0)
 
 
@@ -128,7 +132,8 @@ def test_a_point_inside_a_thin_tube_is_judged_by_the_wall_nearest_to_it(
     # inside a torus whose tube radius is 4.5 σ): the 92 neighbours of such a point cover a
     # good part of the tube, whose PCA plane runs towards the axis and passes the point too
     # near (0.559 at the median here; on bench.quality's torus at 2 % noise, 2.57 σ for 3.35 σ).
-    # The nearest neighbours' tangent planes put it where it is.
+    # The nearest neighbours' tangent planes put it where it is. (The quadric of a curved
+    # face may only lower an offset: it cannot help here, nor does it hurt.)
     n, inside, depth = 2000, 200, 0.6
     phi = rng.uniform(0.0, 2.0 * np.pi, n)
     wall = np.column_stack([np.cos(phi), np.sin(phi), rng.uniform(-3.0, 3.0, n)])
@@ -145,7 +150,9 @@ def test_a_point_inside_a_thin_tube_is_judged_by_the_wall_nearest_to_it(
 
     def residuals(nearest: int) -> npt.NDArray[np.float64]:
         tolerance = np.ones(len(points))
-        out = face_residuals(points, points, idx, usable, normals, tolerance, 10, np.inf, nearest)
+        out = face_residuals(
+            points, points, idx, usable, normals, tolerance, 10, np.inf, nearest, 0.0
+        )
         return np.asarray(out[n:])
 
     assert np.median(residuals(0)) < 0.95 * depth  # the plane alone

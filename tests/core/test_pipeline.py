@@ -28,7 +28,7 @@ from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, Reason, Result, denoise, denoise_cloud
 from scanclean.core.plyio import PlyCloud, read_ply
-from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_scan, make_wall
+from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_pole, make_scan, make_wall
 
 MUG = (
     Path(__file__).resolve().parents[2].parent
@@ -537,19 +537,18 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # point towards its FCM centre, which lies inside the pole, sank it to 35.7-36.4 and
     # 44.2-44.8 mm (suite seed 0-4 and the default). With the quadric's correction:
     # 50.1-50.5 and 47.9-48.7 mm over 20 draws. Points above 10 cm only (the foot is not a
-    # cylinder). (The residual test deletes 22-26 % of this pole, 15-20 % before the
-    # correction: its planes cut into the pole too; not asserted here.)
-    side, pole_radius = 120 * ground_spacing, 0.05
-    n = round((side / ground_spacing) ** 2)
-    ground = np.column_stack([rng.uniform(-side / 2, side / 2, (n, 2)), np.zeros(n)])
-    m = round(2 * np.pi * pole_radius * 2.0 / 0.025**2)
-    angle, height = rng.uniform(0.0, 2 * np.pi, m), rng.uniform(0.0, 2.0, m)
-    pole = np.column_stack([pole_radius * np.cos(angle), pole_radius * np.sin(angle), height])
-    points = np.vstack([ground, pole]) + 0.002 * rng.standard_normal((n + m, 3))
+    # cylinder). The residual test's planes cut into the pole too: it deleted 22-26 % of the
+    # pole with the correction (15-20 % without). With a curved face's quadric where it puts
+    # a point nearer, the pole loses 2.7-6.6 % (most of it at its open top) and the ground
+    # 0.06-0.20 % (five draws of each spacing).
+    points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
-    up = (r.source_index >= n) & (r.points[:, 2] > 0.1)
+    kept_pole = pole[r.source_index]
+    up = kept_pole & (r.points[:, 2] > 0.1)
     radius = float(np.mean(np.hypot(r.points[up, 0], r.points[up, 1])))
-    assert abs(radius / pole_radius - 1.0) <= tolerance, f"mean radius {1e3 * radius:.1f} mm"
+    assert abs(radius / 0.05 - 1.0) <= tolerance, f"mean radius {1e3 * radius:.1f} mm"
+    pole_lost = 1.0 - np.count_nonzero(kept_pole) / np.count_nonzero(pole)
+    assert pole_lost <= 0.12, f"{pole_lost:.1%} of the pole deleted"
 
 
 # -------------------------------------------------------------------------------- creases
