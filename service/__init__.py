@@ -36,6 +36,7 @@ folder: atomic writes, locked state commits, quarantine), :mod:`~service.executo
 executor seam and the process pool), :mod:`~service.worker` (``run_job``, memory limit,
 parent watchdog), :mod:`~service.downloads` (files opened before the response starts),
 :mod:`~service.connections` (connection cap and head deadline for uvicorn),
+:mod:`~service.stopping` (stop signals: drain, then stop uvicorn),
 :mod:`~service.problems` and :mod:`~service.errors` (RFC 9457 problems, mapped in one place),
 :mod:`~service.metrics`, :mod:`~service.logs`, :mod:`~service.middleware`.
 """

@@ -7,16 +7,11 @@ import contextlib
 import signal
 import socket
 import sys
-import threading
 from collections.abc import Callable
-from types import FrameType
 
 from pydantic import ValidationError
 
 from scanclean.service.settings import Settings
-
-#: Seconds uvicorn waits for responses beyond the grace period before it cuts connections.
-_ANSWER_MARGIN_S = 5
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,8 +56,8 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
 
     from scanclean.service.app import create_app
     from scanclean.service.connections import LISTEN_BACKLOG, connection_cap, limited_protocol
-    from scanclean.service.jobs import JobStore
     from scanclean.service.logs import configure_logging, uvicorn_log_config
+    from scanclean.service.stopping import ANSWER_MARGIN_S, DrainingServer
 
     args = _parser().parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
@@ -99,41 +94,9 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
         # uvicorn stops only once the store's drain is over (DrainingServer): the requests
         # still open then (answers to waiting clients, downloads) get this margin, so the
         # process exits within the grace period + the margin.
-        timeout_graceful_shutdown=_ANSWER_MARGIN_S,
+        timeout_graceful_shutdown=ANSWER_MARGIN_S,
         lifespan="on",
     )
-
-    class DrainingServer(uvicorn.Server):
-        """Drains on a stop signal before uvicorn stops: while the running jobs get the
-        grace period the server keeps listening, so new jobs get 503 ``draining`` and
-        ``/readyz`` says so (a load balancer takes the instance out instead of meeting
-        refused connections), and waiting clients get their answers; uvicorn's own stop
-        follows once the drain is over. Ctrl-C once more (a second SIGINT) ends the grace
-        period at once: the running jobs are stopped and queued again, as when it runs out.
-        A repeated SIGTERM changes nothing: supervisors and scripts repeat it without
-        meaning to cut jobs short."""
-
-        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-            store = getattr(app.state, "store", None)
-            if store is None:  # not started yet (or gone): nothing to drain
-                super().handle_exit(sig, frame)
-            elif store.draining:
-                if sig == signal.SIGINT:
-                    store.hurry()
-            else:
-                store.begin_drain()
-                threading.Thread(
-                    target=self._stop_when_drained, args=(store,), name="stop", daemon=True
-                ).start()
-
-        def _stop_when_drained(self, store: JobStore) -> None:
-            # Bounded, so that a drain that hangs cannot keep the process up for ever.
-            store.wait_drained(settings.shutdown_grace_s + _ANSWER_MARGIN_S)
-            # Uploads still being received are answered 503 by the app now (the drain's end
-            # did so already unless the drain hung): uvicorn's shutdown would cancel them
-            # after its margin, and uvicorn answers a cancelled request with a plain 500.
-            store.end_uploads()
-            self.should_exit = True  # read by uvicorn's main loop every 0.1 s
 
     # uvicorn (>= 0.29) re-raises the stop signal after its graceful shutdown, so that the
     # handler installed before it runs; with a no-op one the process then exits with status 0
@@ -144,7 +107,7 @@ def serve_main(argv: list[str], on_listen: Callable[[], None] | None = None) -> 
         for stop in (signal.SIGTERM, signal.SIGINT):
             signal.signal(stop, lambda signum, frame: None)
     with listener:
-        DrainingServer(config).run(sockets=[listener])
+        DrainingServer(config, app, settings).run(sockets=[listener])
     return 0
 
 
