@@ -103,7 +103,9 @@ def create_app(
             try:
                 yield
             finally:
-                store.begin_drain()
+                # Refuse at once; the drain itself (which takes the store's lock and starts a
+                # thread) is begun by close, in a thread, not in the event loop's.
+                store.request_drain()
                 sweeper.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await sweeper

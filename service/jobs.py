@@ -24,6 +24,7 @@ import re
 import secrets
 import shutil
 import threading
+import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
@@ -99,7 +100,9 @@ class JobStore:
         self._damaged: set[str] = set()
         self._unwritten: dict[str, JobState] = {}
         self._lock = threading.Lock()
-        self._draining = threading.Event()
+        # When the drain was asked for (time.monotonic()); set without a lock, see
+        # request_drain. One assignment: atomic for every thread.
+        self._drain_asked_at: float | None = None
         self._drain_thread: threading.Thread | None = None
         self._hurry = threading.Event()
         self.admission = Admission(settings, metrics, self.jobs_dir, lambda: len(self._futures))
@@ -111,7 +114,7 @@ class JobStore:
     @property
     def draining(self) -> bool:
         """Whether the service is shutting down (admits nothing)."""
-        return self._draining.is_set()
+        return self._drain_asked_at is not None
 
     def open(self) -> None:
         """Create the folders, drop half-received uploads, recover jobs of a previous run
@@ -163,24 +166,41 @@ class JobStore:
                 )
         return state
 
+    def request_drain(self) -> None:
+        """Stop admitting now: :attr:`draining` is true and uploads for new jobs are answered
+        503 ``draining`` from this call on; the grace period starts now, once
+        :meth:`begin_drain` follows (idempotent).
+
+        Safe in a signal handler: takes no lock, starts no thread and logs nothing. A signal
+        handler runs in the event loop's thread between two of its bytecodes, and would wait
+        for ever for a lock that thread held when the signal came (the store's, the logging
+        handler's, or threading's own, which ``Thread.start`` takes).
+        """
+        if self._drain_asked_at is None:
+            self._drain_asked_at = time.monotonic()
+        # An upload for a new job could not be admitted any more: answered now, not after
+        # its whole body. (Cutoff.trip takes no lock either.)
+        self._refusing.trip(self.admission.draining())
+
     def begin_drain(self) -> None:
-        """Stop admitting now and start stopping the executor: running jobs get the grace
-        period, then they are stopped and queued again (thread-safe, idempotent; called from
-        the signal handler so the grace period starts with the signal)."""
+        """Stop admitting (:meth:`request_drain`) and start stopping the executor: running
+        jobs get what is left of the grace period counted from :meth:`request_drain`, then
+        they are stopped and queued again (thread-safe, idempotent; blocking: takes the
+        store's lock, so never from a signal handler)."""
+        self.request_drain()
         with self._lock:
-            self._draining.set()
             if self._drain_thread is not None:
                 return
             self._drain_thread = threading.Thread(target=self._drain, name="drain", daemon=True)
-        # An upload for a new job could not be admitted any more: answered now, not after
-        # its whole body.
-        self._refusing.trip(self.admission.draining())
         log.info("draining", extra={"grace_s": self.settings.shutdown_grace_s})
         self._drain_thread.start()
 
     def _drain(self) -> None:
+        asked_at = self._drain_asked_at
+        assert asked_at is not None  # set by request_drain before the thread exists
+        grace_s = max(0.0, self.settings.shutdown_grace_s - (time.monotonic() - asked_at))
         try:
-            self.executor.shutdown(grace_s=self.settings.shutdown_grace_s, hurry=self._hurry)
+            self.executor.shutdown(grace_s=grace_s, hurry=self._hurry)
         finally:
             self.end_uploads()
 
