@@ -17,7 +17,12 @@ from scanclean.service.executors import Executor
 from scanclean.service.executors.local import ProcessPool
 from scanclean.service.jobs import JobStore
 from scanclean.service.metrics import Metrics
-from scanclean.service.middleware import HeadAsGet, IgnoreTrailingSlash, RequestContextMiddleware
+from scanclean.service.middleware import (
+    CloseBeforeUnreadBody,
+    HeadAsGet,
+    IgnoreTrailingSlash,
+    RequestContextMiddleware,
+)
 from scanclean.service.models import Problem
 from scanclean.service.routes import denoise, health, jobs, reference
 from scanclean.service.routes.console import install_console
@@ -125,7 +130,8 @@ def create_app(
         app.include_router(module.router)
     if settings.console:
         install_console(app)
-    app.add_middleware(IgnoreTrailingSlash)  # innermost: the access log shows the path asked
+    app.add_middleware(CloseBeforeUnreadBody)  # sees the body as the routes read it
+    app.add_middleware(IgnoreTrailingSlash)  # inner: the access log shows the path asked
     app.add_middleware(HeadAsGet)  # inside the next: the access log shows HEAD
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

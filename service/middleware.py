@@ -1,5 +1,5 @@
 """Pure-ASGI middleware: request id, access log and request metrics; HEAD as GET; one trailing
-slash ignored.
+slash ignored; the connection closed after an answer sent before the request's body ended.
 
 Pure ASGI (not ``BaseHTTPMiddleware``) so streamed request and response bodies pass through
 untouched.
@@ -122,3 +122,57 @@ class IgnoreTrailingSlash:
                 "raw_path": raw[:-1] if raw and raw.endswith(b"/") else raw,
             }
         await self.app(scope, receive, send)
+
+
+class CloseBeforeUnreadBody:
+    """Close the connection after a response sent before the request's body was read to its
+    end: ``Connection: close`` in the response, which makes uvicorn (h11) close it once the
+    response is sent.
+
+    The service answers some uploads before their end: 413 ``upload-too-large`` (declared or
+    received), 408 ``request-timeout`` (silent or too slow), a body refused on its head
+    (``overloaded``, ``unauthorized``) or found malformed half-way. On a kept-alive
+    connection the rest of that body was then read, for nothing, as the refused request's:
+    the client had no reason to stop sending it, and a next request on the connection went
+    unanswered until the whole declared body had come (after a 413 for a 5 GB upload: 5 GB
+    later; after a 408 for a silent body: never). Closing is what RFC 9112 (section 9.3)
+    leaves a server that will not read a body.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not _has_body(scope):
+            await self.app(scope, receive, send)
+            return
+        ended = False
+
+        async def receive_watched() -> Message:
+            nonlocal ended
+            message = await receive()
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                ended = True  # the last chunk, or the client is gone: nothing left unread
+            return message
+
+        async def send_closing(message: Message) -> None:
+            if message["type"] == "http.response.start" and not ended:
+                headers = [
+                    (name, value)
+                    for name, value in message.get("headers", [])
+                    if name.lower() != b"connection"
+                ]
+                headers.append((b"connection", b"close"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive_watched, send_closing)
+
+
+def _has_body(scope: Scope) -> bool:
+    """Whether the request has a body (a ``Transfer-Encoding`` or a non-zero
+    ``Content-Length``: RFC 9112 section 6.3)."""
+    for name, value in scope.get("headers") or []:
+        if name == b"transfer-encoding" or (name == b"content-length" and value.strip() != b"0"):
+            return True
+    return False

@@ -263,6 +263,63 @@ def test_a_full_queue_refuses_before_the_body_and_spreads_retries(tmp_path: Path
         srv.proc.wait()
 
 
+def closed_by_server(s: socket.socket, timeout: float = 5) -> bool:
+    """Whether the server closes ``s`` (end of stream, or a reset for data it left unread)
+    within ``timeout``, reading and dropping whatever else comes."""
+    s.settimeout(timeout)
+    try:
+        while s.recv(65536):
+            pass
+    except TimeoutError:
+        return False
+    except ConnectionResetError:
+        pass
+    return True
+
+
+def test_answers_before_the_end_of_the_body_close_the_connection(tmp_path: Path) -> None:
+    """A 413 or 408 sent before the body was read to its end left the connection open: the
+    rest of the body was then read (for nothing) as this request's, and a next request on
+    the connection went unanswered until the whole declared body had come (3 s of silence for
+    a GET /healthz after a 413 of a 5 MB body). Now such an answer says ``Connection: close``
+    and the server closes the connection; a new connection is served as usual."""
+    srv = start_server(
+        tmp_path, SCANCLEAN_WORKERS="1", SCANCLEAN_MAX_UPLOAD_BYTES="1000000",
+        SCANCLEAN_BODY_TIMEOUT_S="1.5",
+    )  # fmt: skip
+    host, port = srv.url.removeprefix("http://").split(":")
+    part = b'--b\r\ncontent-disposition: form-data; name="scan"; filename="a.ply"\r\n\r\n'
+    head = b"POST /v1/jobs HTTP/1.1\r\nhost: x\r\ncontent-type: multipart/form-data; boundary=b\r\n"
+    chunk = part + b"ply\n" * 100_000  # 400 kB, as one chunk of a chunked body
+    cases = {
+        # declared too large: refused on its head
+        "413 declared": (head + b"content-length: 5000000\r\n\r\n", 413),
+        # chunked, no length declared: refused once 1 MB has come
+        "413 received": (
+            head + b"transfer-encoding: chunked\r\n\r\n"
+            + (b"%x\r\n" % len(chunk) + chunk + b"\r\n") * 3,
+            413,
+        ),
+        # a body that stops: refused after the body timeout
+        "408 silent": (head + b"content-length: 500000\r\n\r\n" + part + b"ply\n", 408),
+    }  # fmt: skip
+    try:
+        for case, (request, status) in cases.items():
+            with socket.create_connection((host, int(port)), timeout=10) as s:
+                s.sendall(request)
+                answer = read_answer(s)
+                assert answer.startswith(b"HTTP/1.1 %d" % status), (case, answer[:300])
+                headers = answer.split(b"\r\n\r\n")[0].lower().split(b"\r\n")
+                assert b"connection: close" in headers, (case, headers)
+                assert closed_by_server(s), f"{case}: the connection stayed open"
+            with srv.client() as client:  # a new connection is served
+                assert client.get("/healthz").status_code == 200
+                assert client.post("/v1/jobs", files=files(make_ply(300))).status_code == 202
+    finally:
+        srv.proc.kill()
+        srv.proc.wait()
+
+
 def test_trickling_uploads_are_cut_off_and_readyz_counts_them(tmp_path: Path) -> None:
     """Bodies sending a byte every 0.25 s were never silent for the body timeout, so they
     held every admission slot (503 overloaded for everyone) for as long as they liked while
