@@ -23,7 +23,8 @@ What the client does for you
   breaks off mid-body is resumed where it stopped (``Range``, checked by ``If-Range`` against
   its ``ETag``), not fetched again from its first byte.
 * Streams a result to a file (``output=``, :meth:`Client.save_result`) as it comes, into a
-  temporary file beside it that is renamed to it once whole (a 2M-point ASCII result: 169 MB).
+  temporary file beside it that is renamed to it once whole (a 2M-point ASCII result: 169 MB);
+  :class:`AsyncClient` opens, writes and renames it in other threads, off the event loop.
 * A job that failed because the service restarted, its worker crashed or its Dask cluster was
   lost is submitted again (:attr:`RetryPolicy.resubmits` times, with a new key).
 * Every other problem document raises :class:`RemoteError`, one line naming its type.
@@ -35,6 +36,7 @@ pauses to make (:class:`_Flows`); :class:`Client` and :class:`AsyncClient` only 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import io
 import json
@@ -86,6 +88,8 @@ _TRANSIENT_PROBLEMS = frozenset({"/problems/idempotency-key-in-use"})
 #: body cut short, or of another length than its Content-Length, is a transport error: retried
 #: in ``exchange``).
 _DOWNLOAD_ATTEMPTS = 5
+#: Bytes of a download :class:`AsyncClient` hands to a thread to write at a time.
+_WRITE_BYTES = 1 << 20
 
 T = TypeVar("T")
 
@@ -277,6 +281,11 @@ class _Resume:
         self.file.write(data)
         self.received += len(data)
 
+    def write_all(self, chunks: list[bytes]) -> None:
+        """:meth:`write` each of ``chunks``, in order."""
+        for chunk in chunks:
+            self.write(chunk)
+
     def absorb(self, exc: httpx.TransportError) -> None:
         """After a transport error: keep what a broken body brought to the file when the
         next request can continue it."""
@@ -327,6 +336,15 @@ def _offers_ranges(response: httpx.Response) -> bool:
     )
 
 
+@dataclass(frozen=True)
+class _Blocking:
+    """A call that may block on the disk (opening the file a result is saved to, making it
+    the output): :class:`Client` makes it, :class:`AsyncClient` makes it in a thread, off the
+    event loop. Its value is sent to the flow, an exception it raises thrown into it."""
+
+    call: Callable[[], Any]
+
+
 #: What a flow yields: a request to send, or a pause.
 def service_url(text: str) -> str:
     """``text`` if it is a service's base URL: ``http://`` or ``https://``, a host, maybe a
@@ -355,10 +373,11 @@ def service_url(text: str) -> str:
     )
 
 
-_Step = httpx.Request | _Download | _Pause
-#: A flow: yields steps, receives the response to each request (None after a pause) or has
-#: the transport error thrown into it, returns its result.
-_Flow = Generator[_Step, httpx.Response | None, T]
+_Step = httpx.Request | _Download | _Pause | _Blocking
+#: A flow: yields steps, receives the response to each request (None after a pause, the value
+#: of a blocking call) or has the transport error (the call's exception) thrown into it,
+#: returns its result.
+_Flow = Generator[_Step, Any, T]
 
 
 @dataclass
@@ -398,7 +417,7 @@ class _Flows:
             step = build()
             request = _request_of(step)
             try:
-                response = yield step
+                response: httpx.Response | None = yield step
             except httpx.TransportError as exc:
                 if on_error is not None:
                     on_error(exc)
@@ -477,8 +496,21 @@ class _Flows:
             buffer = io.BytesIO()
             yield from self.download(path, buffer)
             return buffer.getvalue()
-        with save() as file:
+        # Opening the file and making it the output once whole (a rename, or a copy to
+        # standard output) are steps: they may block on the disk (see _Blocking).
+        opened = save()
+        file: BinaryIO = yield _Blocking(opened.__enter__)
+        finishing = False
+        try:
             yield from self.download(path, file)
+            finishing = True
+            yield _Blocking(functools.partial(opened.__exit__, None, None, None))
+        except BaseException as exc:
+            # Stopped before the file was whole (an error, or the flow closed: no step can
+            # be yielded then), it is removed now; once finishing, its own exit did that.
+            if not finishing:
+                opened.__exit__(type(exc), exc, exc.__traceback__)
+            raise
         return b""
 
     # -- operations -------------------------------------------------------------------------
@@ -698,6 +730,14 @@ class Client(_Base):
                     time.sleep(step.seconds)
                     step = flow.send(None)
                     continue
+                if isinstance(step, _Blocking):
+                    try:
+                        value = step.call()
+                    except Exception as exc:
+                        step = flow.throw(exc)
+                    else:
+                        step = flow.send(value)
+                    continue
                 try:
                     response = self._send(step)
                 except httpx.TransportError as exc:
@@ -784,6 +824,41 @@ class Client(_Base):
         self.close()
 
 
+async def _write_body(response: httpx.Response, into: _Resume) -> None:
+    """Write the body of ``response`` into the download ``into`` as it comes, in other threads
+    about :data:`_WRITE_BYTES` at a time. What came before a transport error is written before
+    it is raised on: a resumed download asks for exactly the rest."""
+    batch: list[bytes] = []
+    size = 0
+    try:
+        async for chunk in response.aiter_bytes():
+            batch.append(chunk)
+            size += len(chunk)
+            if size >= _WRITE_BYTES:
+                full, batch, size = batch, [], 0
+                await asyncio.to_thread(into.write_all, full)
+    except httpx.TransportError:
+        await asyncio.to_thread(into.write_all, batch)
+        raise
+    await asyncio.to_thread(into.write_all, batch)
+
+
+async def _call_off_the_loop(step: _Blocking, flow: _Flow[Any]) -> Any:
+    """The value of ``step``'s call, made in a thread (raises what it raises). Cancelled
+    meanwhile, the call goes on in its thread: once it is over, ``flow`` is sent its value (a
+    file it opened, which the flow removes when it is closed after this) before the
+    cancellation goes on."""
+    call = asyncio.ensure_future(asyncio.to_thread(step.call))
+    try:
+        return await asyncio.shield(call)
+    except asyncio.CancelledError:
+        await asyncio.wait({call})
+        if not call.cancelled() and call.exception() is None:
+            with contextlib.suppress(Exception):  # StopIteration, or what the flow raises
+                flow.send(call.result())
+        raise
+
+
 class AsyncClient(_Base):
     """:meth:`Client.submit`, :meth:`Client.wait` and :meth:`Client.denoise` for asyncio (one
     ``httpx.AsyncClient``; ``max_connections`` bounds the requests in flight)."""
@@ -804,15 +879,16 @@ class AsyncClient(_Base):
         self._http = httpx.AsyncClient(timeout=timeout, transport=transport, limits=limits)
 
     async def _send(self, step: httpx.Request | _Download) -> httpx.Response:
-        """See :meth:`Client._send` (the file is written from the event loop, a chunk of
-        the body at a time)."""
+        """See :meth:`Client._send`. The file is emptied and written in other threads
+        (:func:`_write_body`): never from the event loop, which a slow disk would stall."""
         response = await self._http.send(_request_of(step), stream=True)
-        into = _destination(step, response)
         read = response.is_stream_consumed
+        into = None
         try:
+            if isinstance(step, _Download):  # a 200 empties the file first
+                into = await asyncio.to_thread(_destination, step, response)
             if into is not None:
-                async for chunk in response.aiter_bytes():
-                    into.write(chunk)
+                await _write_body(response, into)
             elif not read:
                 await response.aread()
         except httpx.TransportError as exc:
@@ -828,6 +904,14 @@ class AsyncClient(_Base):
                 if isinstance(step, _Pause):
                     await asyncio.sleep(step.seconds)
                     step = flow.send(None)
+                    continue
+                if isinstance(step, _Blocking):
+                    try:
+                        value = await _call_off_the_loop(step, flow)
+                    except Exception as exc:
+                        step = flow.throw(exc)
+                    else:
+                        step = flow.send(value)
                     continue
                 try:
                     response = await self._send(step)

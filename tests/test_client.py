@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import importlib
 import inspect
 import io
+import itertools
 import json
 import os
 import re
@@ -857,6 +859,114 @@ def test_the_async_client_saves_and_resumes_a_result_too(tmp_path: Path) -> None
     assert asked == [None, f"bytes={2 * MiB}-"]
     assert (tmp_path / "clean.ply").read_bytes() == _pattern(0, 5 * MiB)
     assert [p.name for p in tmp_path.iterdir()] == ["clean.ply"]
+
+
+class _SlowDisk:
+    """A file whose writes take :attr:`WRITE_S` each (a slow or busy disk), recording the
+    thread of each write."""
+
+    WRITE_S = 0.2
+
+    def __init__(self, file: Any, threads: dict[str, set[int]]) -> None:
+        self._file, self._threads = file, threads
+
+    def write(self, data: bytes) -> int:
+        self._threads["write"].add(threading.get_ident())
+        time.sleep(self.WRITE_S)
+        written: int = self._file.write(data)
+        return written
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._file, name)
+
+
+def test_the_async_client_writes_a_result_off_the_event_loop(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """AsyncClient wrote each chunk of a saved result from the event loop, and opened and
+    renamed its file there: on a disk taking 0.2 s a write, every other task on the loop
+    (another scan's upload, its progress) stood still for 0.2 s a MiB. Now the file is
+    opened, written and renamed in other threads, and a ticker task on the loop keeps
+    ticking while 4 MiB are saved (0.8 s of writes)."""
+    import scanclean._files
+
+    transport = _result_service(4 * MiB, [None], [])
+    threads: dict[str, set[int]] = {"open": set(), "write": set(), "rename": set()}
+    real_output_file, real_replace = scanclean._files.output_file, os.replace
+
+    @contextlib.contextmanager
+    def slow_output_file(path: Path) -> Iterator[Any]:
+        threads["open"].add(threading.get_ident())
+        with real_output_file(path) as file:
+            yield _SlowDisk(file, threads)
+
+    def replace(src: Any, dst: Any) -> None:
+        threads["rename"].add(threading.get_ident())
+        real_replace(src, dst)
+
+    monkeypatch.setattr(scanclean._files, "output_file", slow_output_file)
+    monkeypatch.setattr(scanclean._files.os, "replace", replace)
+
+    async def main() -> tuple[int, float]:
+        stop, ticks = asyncio.Event(), []
+
+        async def ticker() -> None:
+            while not stop.is_set():
+                ticks.append(time.monotonic())
+                await asyncio.sleep(0.005)
+
+        ticking = asyncio.create_task(ticker())
+        await asyncio.sleep(0)  # it ticks once
+        async with AsyncClient("http://station.test", policy=FAST, transport=transport) as c:
+            start = time.monotonic()
+            await c.save_result("j", tmp_path / "clean.ply")
+            end = time.monotonic()
+        stop.set()
+        await ticking
+        marks = [start, *(t for t in ticks if start < t < end), end]
+        return threading.get_ident(), max(b - a for a, b in itertools.pairwise(marks))
+
+    loop_thread, longest_gap = asyncio.run(main())
+    assert (tmp_path / "clean.ply").read_bytes() == _pattern(0, 4 * MiB)
+    assert [p.name for p in tmp_path.iterdir()] == ["clean.ply"]
+    assert {what: loop_thread in seen for what, seen in threads.items()} == {
+        "open": False, "write": False, "rename": False,
+    }, "ran in the event loop's thread"  # fmt: skip
+    assert all(threads.values())
+    assert longest_gap < _SlowDisk.WRITE_S / 2, f"the loop stood still for {longest_gap:.2f} s"
+
+
+def test_a_cancelled_async_download_leaves_no_temporary_file(tmp_path: Path) -> None:
+    """A save_result task cancelled mid-body (Ctrl-C in scanclean submit) removes the
+    temporary file it was writing, now that the file is opened and written in threads; the
+    output is left as it was."""
+
+    class Trickle(httpx.AsyncByteStream):
+        async def __aiter__(self) -> AsyncIterator[bytes]:
+            for _ in range(100):
+                yield b"x" * 1000
+                await asyncio.sleep(0.05)
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, headers={"content-length": "100000"}, stream=Trickle())
+
+    kept = tmp_path / "clean.ply"
+    kept.write_bytes(b"the last run's result")
+
+    async def main() -> None:
+        transport = httpx.MockTransport(handler)
+        async with AsyncClient("http://station.test", policy=FAST, transport=transport) as c:
+            saving = asyncio.create_task(c.save_result("j", kept))
+            while len(list(tmp_path.iterdir())) < 2:  # the temporary file beside it
+                await asyncio.sleep(0.01)
+            await asyncio.sleep(0.1)
+            saving.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await saving
+
+    asyncio.run(main())
+    assert [p.name for p in tmp_path.iterdir()] == ["clean.ply"]
+    assert kept.read_bytes() == b"the last run's result"
 
 
 def test_denoise_with_an_output_saves_the_result_there(tmp_path: Path) -> None:
