@@ -361,7 +361,9 @@ async def _submit_one(
         display(str(progress.get("stage", job["status"])), float(progress.get("fraction", 0)))
 
     try:
-        scan = await asyncio.to_thread(task.scan.read_bytes)
+        # Opened to be refused now if it cannot be read; the upload reads it as it is sent
+        # (never whole in memory: it was held three times, 320 MB for a 112 MB scan).
+        await asyncio.to_thread(_check_readable, task.scan)
     except OSError as exc:
         display.close()
         return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)
@@ -370,7 +372,7 @@ async def _submit_one(
             # The result streams to a file beside task.output, renamed to it once whole: not
             # held in memory (a 2M-point ASCII result: 169 MB), and no half file if cut short.
             outcome: Outcome = await client.denoise(
-                scan, filename=task.scan.name, params=_asking_for(params, task.output),
+                task.scan, filename=task.scan.name, params=_asking_for(params, task.output),
                 labels=task.labels is not None, on_job=on_job, output=task.output,
             )  # fmt: skip
         finally:
@@ -384,6 +386,9 @@ async def _submit_one(
         return _report(task, str(exc), exit_status(exc))
     except OSError as exc:
         in_flight.pop(task.scan, None)
+        if exc.filename is not None and os.fspath(exc.filename) == os.fspath(task.scan):
+            # the scan changed, or could no longer be read, while it was being sent
+            return _report(task, f"cannot read {task.scan}: {exc.strerror or exc}", EXIT_DATA)
         return _report(task, f"cannot write: {exc.strerror or exc}", EXIT_DATA)
     # (Left in in_flight when cancelled: Ctrl-C names the job that goes on.)
     in_flight.pop(task.scan, None)
@@ -395,6 +400,12 @@ async def _submit_one(
         flush=True,
     )
     return 0
+
+
+def _check_readable(path: Path) -> None:
+    """Raise the :class:`OSError` of opening ``path`` to read it, if any."""
+    with path.open("rb"):
+        pass
 
 
 def _report(task: _Task, message: str, status: int) -> int:

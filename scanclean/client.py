@@ -22,6 +22,8 @@ What the client does for you
 * Retries a download that breaks off (and one whose length does not match); a result that
   breaks off mid-body is resumed where it stopped (``Range``, checked by ``If-Range`` against
   its ``ETag``), not fetched again from its first byte.
+* Sends a scan given as a path from its file, read as it is sent (never whole in memory),
+  and read again for each retry.
 * Streams a result to a file (``output=``, :meth:`Client.save_result`) as it comes, into a
   temporary file beside it that is renamed to it once whole (a 2M-point ASCII result: 169 MB);
   :class:`AsyncClient` opens, writes and renames it in other threads, off the event loop.
@@ -58,6 +60,8 @@ import httpx
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel
+
+from scanclean._upload import upload_request
 
 __all__ = ["AsyncClient", "Client", "Outcome", "RemoteError", "RetryPolicy"]
 
@@ -516,15 +520,19 @@ class _Flows:
     # -- operations -------------------------------------------------------------------------
 
     def submit(
-        self, scan: bytes, filename: str, params: str | None, key: str
+        self, scan: bytes | Path, filename: str, params: str | None, key: str
     ) -> _Flow[JobDocument]:
-        """``POST /v1/jobs`` with ``Idempotency-Key: key`` on every attempt; the job."""
+        """``POST /v1/jobs`` with ``Idempotency-Key: key`` on every attempt; the job. A scan
+        given as a path is read from its file as it is sent, again for each attempt
+        (:mod:`scanclean._upload`)."""
 
         def build() -> httpx.Request:
+            headers = self.headers() | {"Idempotency-Key": key}
+            if isinstance(scan, Path):
+                return upload_request(self.url("/v1/jobs"), headers, scan, filename, params)
             files: dict[str, Any] = {"scan": (filename, scan, "application/octet-stream")}
             if params is not None:
                 files["params"] = (None, params, "application/json")
-            headers = self.headers() | {"Idempotency-Key": key}
             return httpx.Request("POST", self.url("/v1/jobs"), headers=headers, files=files)
 
         response = yield from self.exchange(build)
@@ -552,7 +560,7 @@ class _Flows:
 
     def denoise(
         self,
-        scan: bytes,
+        scan: bytes | Path,
         filename: str,
         params: str | None,
         *,
@@ -621,11 +629,12 @@ def _retry_after(response: httpx.Response) -> float | None:
         return None
 
 
-def _scan_bytes(scan: Scan, filename: str | None) -> tuple[bytes, str]:
+def _scan_source(scan: Scan, filename: str | None) -> tuple[bytes | Path, str]:
+    """What to upload (bytes, or the path of a file read as it is sent) and its name."""
     if isinstance(scan, bytes):
         return scan, filename or "scan.ply"
     path = Path(scan)
-    return path.read_bytes(), filename or path.name
+    return path, filename or path.name
 
 
 def _params_text(params: Params) -> str | None:
@@ -647,7 +656,7 @@ class _Base:
     def _submit_flow(
         self, scan: Scan, params: Params, filename: str | None, key: str | None
     ) -> _Flow[JobDocument]:
-        data, name = _scan_bytes(scan, filename)
+        data, name = _scan_source(scan, filename)
         return self._flows.submit(data, name, _params_text(params), key or uuid.uuid4().hex)
 
     def _denoise_flow(
@@ -659,7 +668,7 @@ class _Base:
         on_job: OnJob | None,
         output: Output | None,
     ) -> _Flow[Outcome]:
-        data, name = _scan_bytes(scan, filename)
+        data, name = _scan_source(scan, filename)
         return self._flows.denoise(
             data, name, _params_text(params), with_labels=labels, on_job=on_job,
             save=None if output is None else _saving(output),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import importlib
 import inspect
 import io
@@ -979,6 +980,96 @@ def test_denoise_with_an_output_saves_the_result_there(tmp_path: Path) -> None:
     assert outcome.labels.shape == (5,)
     assert (tmp_path / "clean.ply").read_bytes() == _pattern(0, 3 * MiB + 5)
     assert asked == [None, f"bytes={MiB}-"]
+
+
+class _CountingUploads(httpx.AsyncBaseTransport):
+    """``service`` (a mock), but for ``POST /v1/jobs``, whose body is parsed as it comes (the
+    multipart parser the service uses), never held: the scan part's bytes and sha256 of each
+    upload go to ``uploads``. The first upload is answered 503 (retried), the next 202."""
+
+    def __init__(self, service: httpx.MockTransport, uploads: list[tuple[int, str]]) -> None:
+        self.service, self.uploads = service, uploads
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        if request.method != "POST":
+            return await self.service.handle_async_request(request)
+        from python_multipart.multipart import MultipartParser, parse_options_header
+
+        _, options = parse_options_header(request.headers["content-type"])
+        digest, names, size, received = hashlib.sha256(), [], [0], 0
+
+        def on_header_value(data: bytes, start: int, end: int) -> None:
+            names.append(data[start:end].decode())
+
+        def on_part_data(data: bytes, start: int, end: int) -> None:
+            if 'name="scan"' in " ".join(names):
+                digest.update(data[start:end])
+                size[0] += end - start
+
+        parser = MultipartParser(
+            options[b"boundary"],
+            {"on_header_value": on_header_value, "on_part_data": on_part_data,
+             "on_part_end": lambda: names.clear()},
+        )  # fmt: skip
+        assert isinstance(request.stream, httpx.AsyncByteStream)
+        async for chunk in request.stream:
+            received += len(chunk)
+            parser.write(chunk)
+        parser.finalize()
+        assert received == int(request.headers["content-length"])
+        self.uploads.append((size[0], digest.hexdigest()))
+        if len(self.uploads) == 1:
+            problem = {"type": "/problems/overloaded", "status": 503, "detail": "busy"}
+            return httpx.Response(503, json=problem, headers={"retry-after": "0"})
+        return httpx.Response(202, json={"id": "j", "status": "queued"})
+
+
+def test_submit_streams_the_scan_from_its_file_and_again_for_a_retry(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """scanclean submit read the scan into memory and httpx sent those bytes: a 48 MiB scan
+    was held whole (at least once more inside a real connection; 320 MB of RSS over its
+    baseline for a 112 MB scan on a real server). Now the upload reads the file as it is
+    sent: under 6 MiB held at once (the same bound as a streamed result), and a retried
+    upload (503 first) sends the file whole again, byte for byte."""
+    import scanclean.client
+
+    uploads: list[tuple[int, str]] = []
+    transport = _CountingUploads(_result_service(MiB, [None], []), uploads)
+
+    class OnTheMock(scanclean.client.AsyncClient):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs, transport=transport)
+
+    monkeypatch.setattr(scanclean.client, "AsyncClient", OnTheMock)
+    scan, out = tmp_path / "scan.ply", tmp_path / "clean.ply"
+    with scan.open("wb") as file:
+        for at in range(0, 48 * MiB, 8 * MiB):
+            file.write(_pattern(at, at + 8 * MiB))
+    expected = (48 * MiB, hashlib.sha256(scan.read_bytes()).hexdigest())
+    codes: list[int] = []
+    argv = ["submit", str(scan), "--server", "http://station.test", "-o", str(out), "-q"]
+    peak = _peak_bytes(lambda: codes.append(main(argv)))
+    assert codes == [0], capsys.readouterr().err
+    assert uploads == [expected, expected]
+    assert peak < 6 * MiB, f"{peak / MiB:.1f} MiB held"
+
+
+def test_a_scan_that_changes_size_while_it_is_sent_is_said_so(tmp_path: Path) -> None:
+    """The upload declares the file's length when it begins: a file that is shorter or longer
+    by the time it is read is an error naming it, not a body of another length."""
+    scan = tmp_path / "scan.ply"
+    for changed in (make_ply(100)[:50], make_ply(100) + b"more rows"):
+        scan.write_bytes(make_ply(100))
+        with Client("http://station.test", policy=FAST) as c:
+            flow = c._submit_flow(scan, None, None, "k")
+            request = next(flow)  # built, its length declared: nothing sent yet
+            assert isinstance(request, httpx.Request)
+            scan.write_bytes(changed)
+            with pytest.raises(OSError, match="changed size while it was being sent") as info:
+                request.read()
+            flow.close()
+        assert info.value.filename == str(scan)
 
 
 def test_submit_writes_the_servers_result_to_its_output(
