@@ -133,10 +133,10 @@ class CloseBeforeUnreadBody:
     received), 408 ``request-timeout`` (silent or too slow), a body refused on its head
     (``overloaded``, ``unauthorized``) or found malformed half-way. On a kept-alive
     connection the rest of that body was then read, for nothing, as the refused request's:
-    the client had no reason to stop sending it, and a next request on the connection went
-    unanswered until the whole declared body had come (after a 413 for a 5 GB upload: 5 GB
-    later; after a 408 for a silent body: never). Closing is what RFC 9112 (section 9.3)
-    leaves a server that will not read a body.
+    the client had no reason to stop sending it, and a next request on the connection was
+    taken for more of that body, unanswered until the whole declared body had come or the
+    keep-alive timeout closed the connection (after a 413 for a 5 GB upload: 5 GB later).
+    Closing the connection is the one way to stop a body the server will not read.
     """
 
     def __init__(self, app: ASGIApp) -> None:
