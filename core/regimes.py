@@ -226,13 +226,15 @@ def _sample_levels(points: Points, tree: cKDTree, sample: Indices) -> Floats:
             band = (
                 (evals[:, 0] < _FLAT * np.maximum(evals.sum(axis=1), 1e-300))
                 & (central >= _CENTRAL)
-                & (_unexplained_by_a_quadric(points[nb] - mean[:, None], evecs) >= _CURVED)
                 & (spread <= _CONSISTENT * robust)
                 & (own <= _OWN * robust)
             )
             # The smallest thin neighbourhood decides; where none is, the widest, whose level
             # is then a lower bound.
             take = (dist[rows, size] >= _THIN * robust) | (size == sizes[-1])
+            fit = np.flatnonzero(take & band)  # the quadric only where it may still decide
+            centred = points[nb[fit]] - mean[fit, None]
+            band[fit] = _unexplained_by_a_quadric(centred, evecs[fit]) >= _CURVED
             chosen[rows[take]] = np.where(band[take], robust[take], -1.0)
         # A level under a hundredth of the 32-neighbour radius is no noise (a noise-free
         # surface's rounding), and all such are alike.
@@ -260,25 +262,25 @@ def _unexplained_by_a_quadric(centred: Points, evecs: Floats) -> Floats:
         leaves. Noise leaves about (c − 6) / (c − 3) of either. A surface curved well beyond
         its noise leaves little of h (one side of a pole sampled every 2.5 cm within its 33
         nearest neighbours), and a neighbourhood round a whole thin pole, two-valued over the
-        plane through its axis, little of |h| (|h| = √(R² − u²)). 1 where the fit is
-        degenerate.
+        plane through its axis, little of |h| (|h| = √(R² − u²)). 1 where the offsets
+        do not scatter at all (a noise-free plane).
     """
-    local = np.einsum("bkd,bde->bke", centred, evecs)  # (h, u, v) per point
+    local = centred @ evecs  # (h, u, v) per point
     h, u, v = local[:, :, 0], local[:, :, 1], local[:, :, 2]
     scale = np.maximum(np.sqrt(np.mean(u * u + v * v, axis=1, keepdims=True)), 1e-300)
     u, v = u / scale, v / scale
     design = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=2)
-    gram = np.einsum("bki,bkj->bij", design, design)
+    transposed = design.transpose(0, 2, 1)
+    # A ridge of 1e-9 of the mean pivot: collinear points (a line along a pole) fit the
+    # quadric along their line, instead of a singular system.
+    gram = transposed @ design
+    gram += 1e-9 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / 6 * np.eye(6)
     magnitude = np.abs(h)
     targets = np.stack([h, magnitude], axis=2)  # (b, c, 2)
-    rhs = np.einsum("bki,bkt->bit", design, targets)
+    coef = np.linalg.solve(gram, transposed @ targets)  # (b, 6, 2)
+    rest = np.sum((targets - design @ coef) ** 2, axis=1)  # (b, 2)
     spread = magnitude - magnitude.mean(axis=1, keepdims=True)
     scatter = np.stack([np.sum(h * h, axis=1), np.sum(spread * spread, axis=1)], axis=1)
-    share = np.ones(len(h))
-    solvable = (np.linalg.cond(gram) < 1e10) & np.all(scatter > 0, axis=1)
-    if np.any(solvable):
-        coef = np.linalg.solve(gram[solvable], rhs[solvable])  # (s, 6, 2)
-        fit = np.einsum("bki,bit->bkt", design[solvable], coef)
-        rest = np.sum((targets[solvable] - fit) ** 2, axis=1)  # (s, 2)
-        share[solvable] = np.minimum(np.min(rest / scatter[solvable], axis=1), 1.0)
-    return share
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = np.min(np.where(scatter > 0, rest / scatter, 1.0), axis=1)
+    return np.asarray(np.minimum(share, 1.0))
