@@ -78,12 +78,21 @@ def test_the_two_sides_of_a_thin_wall_face_apart(rng: np.random.Generator) -> No
 
 def test_a_scan_faces_the_viewpoint_it_records(rng: np.random.Generator) -> None:
     """A single-view scene seen from the origin, whose parts the outward rule gets backwards
-    (a table under an object): with output.viewpoint every normal faces the sensor."""
+    (a table under an object): with output.viewpoint every normal faces the sensor.
+
+    Only what the sensor sees: the half of the ball facing it, less the band by its rim whose
+    surface turns away from the sensor (n · (sensor − p) < 0: 10 % of that half, which a
+    single view does not record). With that band in, exact normals would face the sensor at
+    97.8 % of the points. The test passed while the denoised rim was rounded (radius 0.2986,
+    normals 2.9° off at the median by the rim): the band's normals faced the sensor by that
+    error. With stage 1's curvature correction (0.3000, 2.0°) 1.1-1.2 % of all normals faced
+    away on three suite seeds of ten."""
     xy = rng.uniform(-1, 1, size=(6000, 2))
     table = np.column_stack([xy, np.full(len(xy), 3.0)])  # the sensor at 0 looks along +z
     g = rng.normal(size=(3000, 3))
-    cap = g / np.linalg.norm(g, axis=1, keepdims=True) * 0.3
-    cap = cap[cap[:, 2] < 0] + [0.0, 0.0, 2.9]  # the visible half of a ball on the table
+    outward = g / np.linalg.norm(g, axis=1, keepdims=True)
+    cap = 0.3 * outward + [0.0, 0.0, 2.9]  # a ball in front of the table
+    cap = cap[np.einsum("nd,nd->n", outward, -cap) > 0]  # its part facing the sensor
     points = np.vstack([table, cap])
     params = DenoiseParams.model_validate({"output": {"viewpoint": [0, 0, 0]}})
     r = denoise(points, params)
