@@ -116,6 +116,11 @@ class JobStore:
         """Whether the service is shutting down (admits nothing)."""
         return self._drain_asked_at is not None
 
+    def deleting(self, job_id: str) -> bool:
+        """Whether a ``DELETE`` of the job is under way (its folder is being removed)."""
+        with self._lock:
+            return job_id in self._deleting
+
     def open(self) -> None:
         """Create the folders, drop half-received uploads, recover jobs of a previous run
         (and remember the ones it quarantined)."""

@@ -173,7 +173,7 @@ async def get_result(
             job_id=job_id,
         )
     except FileNotFoundError:  # deleted between the lookup and the open, or lost
-        raise _gone(store.job_dir(job_id) / jobfiles.RESULT, job_id) from None
+        raise _gone(store, store.job_dir(job_id) / jobfiles.RESULT, job_id) from None
 
 
 @router.get(
@@ -222,7 +222,7 @@ async def get_labels(
     if wants_npy:
         name = jobfiles.REASONS if field == "reasons" else jobfiles.LABELS
         download = download_name(state, f".{field}.npy")
-        raw = await _read_job_file(job_dir / name, job_id)
+        raw = await _read_job_file(store, job_dir / name, job_id)
         _load_npy(raw, job_dir / name, job_id)  # a truncated file is damaged, not a 200
         return Response(
             raw,
@@ -230,10 +230,10 @@ async def get_labels(
             headers={"content-disposition": content_disposition(download)},
         )
     labels_path = job_dir / jobfiles.LABELS
-    labels = _load_npy(await _read_job_file(labels_path, job_id), labels_path, job_id)
+    labels = _load_npy(await _read_job_file(store, labels_path, job_id), labels_path, job_id)
     reasons: list[int] | None = None  # a job finished by a version that did not record them
     if (job_dir / jobfiles.REASONS).exists():
-        raw_reasons = await _read_job_file(job_dir / jobfiles.REASONS, job_id)
+        raw_reasons = await _read_job_file(store, job_dir / jobfiles.REASONS, job_id)
         reasons = _load_npy(raw_reasons, job_dir / jobfiles.REASONS, job_id).tolist()
     body = Labels(
         job_id=job_id,
@@ -246,7 +246,7 @@ async def get_labels(
     return Response(body.model_dump_json(), media_type=JSON_MEDIA_TYPE)
 
 
-async def _read_job_file(path: Path, job_id: str) -> bytes:
+async def _read_job_file(store: JobStore, path: Path, job_id: str) -> bytes:
     """A job file's bytes.
 
     Raises
@@ -258,15 +258,17 @@ async def _read_job_file(path: Path, job_id: str) -> bytes:
     try:
         return await asyncio.to_thread(path.read_bytes)
     except FileNotFoundError:
-        raise _gone(path, job_id) from None
+        raise _gone(store, path, job_id) from None
 
 
-def _gone(path: Path, job_id: str) -> ServiceError:
-    """The error for a finished job's output file that is not there: ``unknown-job`` when the
-    whole folder went (a DELETE won the race), else ``job-damaged``. A succeeded job whose
-    result had been removed by hand answered 404 ``unknown-job`` while ``GET /v1/jobs/{id}``
-    said it succeeded."""
-    if not path.parent.exists():
+def _gone(store: JobStore, path: Path, job_id: str) -> ServiceError:
+    """The error for a finished job's output file that is not there: ``unknown-job`` when a
+    DELETE won the race (the folder is gone, or being removed: a download racing the DELETE
+    met a folder without its result and answered 410 ``job-damaged``, 1 in 3-4 runs of
+    test_hostile's race under load), else ``job-damaged``. A succeeded job whose result had
+    been removed by hand answered 404 ``unknown-job`` while ``GET /v1/jobs/{id}`` said it
+    succeeded."""
+    if store.deleting(job_id) or not path.parent.exists():
         return ServiceError("unknown-job", f"no job {job_id!r}", job_id=job_id)
     return ServiceError(
         "job-damaged",
