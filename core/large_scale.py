@@ -25,8 +25,9 @@ comes from its neighbours' estimates instead (:func:`_surface_noise`). Where the
 whole neighbourhood cuts a curved surface (inside a thin tube it passes near the axis), the
 tangent planes of the nearest neighbours also judge the point. Where a face lies farther
 from its plane than the noise and a quadric explains it (a thin pole, whose neighbourhood
-wraps a third of the way round it), the quadric judges the point instead: with planes, the
-test deleted 70 % of a 5 cm pole sampled every 2.5 cm on a grid.
+wraps a third of the way round it), the quadric judges the point too, and the nearer of the
+two counts: with planes alone, the test deleted 70-82 % of a 5 cm pole sampled every 2.5 cm
+on a grid (now 1.5-3.7 %).
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
 widens to ``radius_factor`` local spacings (``adaptive_radius``). And where the surface curves
@@ -96,12 +97,12 @@ _ROUNDS = 3
 #: 0.974), perhaps through the normals' tilt times the members' lateral distance.
 _TANGENT = 16
 _TANGENT_GRAPH = 72
-#: A face is judged by its quadric (where it curves beyond its scatter) from this many times
-#: the cloud's σ̂ rms off its plane on (the later rounds; the first, which measures σ̂, keeps
-#: planes). Where a face's curvature is within the noise, its plane judges it as well as its
-#: quadric does, and σ̂, measured from plane residuals, keeps its meaning: with quadrics on
-#: every curved face the cloud's σ̂ fell by 29 % on the raw bunny scan bunny-chin and the
-#: test deleted 0.84 % of it instead of 0.61 %.
+#: A face is also judged by its quadric (where it curves beyond its scatter, and the nearer
+#: counts) from this many times the cloud's σ̂ rms off its plane on (the later rounds; the
+#: first, which measures σ̂, keeps planes). Where a face's curvature is within the noise, its
+#: plane judges it as well as its quadric does, and σ̂, measured from plane residuals, keeps
+#: its meaning: with quadrics on every curved face the cloud's σ̂ fell by 29 % on the raw
+#: bunny scan bunny-chin and the test deleted 0.84 % of it instead of 0.61 %.
 _BEND = 1.0
 #: Share of a row's neighbours that may be not surface-like for its residual to count
 #: towards the second round's cloud-wide σ̂ (see surface_outliers).
@@ -647,8 +648,8 @@ def _residuals(
 ) -> Floats:
     """Offsets from the usable neighbours' plane (see :func:`surface_outliers`); a row with
     fewer than three usable neighbours gets ``lonely``. A face whose members lie farther
-    than ``bend`` from their plane (rms, cloud units) and curve beyond their scatter is
-    judged by its quadric instead (:func:`core._kernels.face_residuals`)."""
+    than ``bend`` from their plane (rms, cloud units) and curve beyond their scatter is also
+    judged by its quadric, where that puts the row nearer (:func:`core._kernels.face_residuals`)."""
     if face is None:
         normals, tolerance, least = np.zeros((0, 3)), np.zeros(0), 3
     else:

@@ -381,8 +381,8 @@ def make_pole(
     """A thin pole on the ground, in metres: radius 5 cm, 2 m tall, sampled every 2.5 cm
     (12-13 points round it), standing on a square of ground 120 ``ground_spacing`` wide.
 
-    Both are sampled uniformly at random (``(120)²`` ground points, the pole's area over
-    2.5 cm²), with isotropic Gaussian noise ``noise`` (m). The pole is thin at the scale of
+    Both are sampled uniformly at random (120² ground points; the pole's area over (2.5 cm)²),
+    with isotropic Gaussian noise ``noise`` (m). The pole is thin at the scale of
     the neighbourhoods a ground sampled every 2.5-5 cm gives: its k nearest wrap a third of
     the way round it.
 
