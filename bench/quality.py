@@ -32,6 +32,7 @@ from bench.shapes import (
     BUNNY_SCANS,
     Case,
     bunny_case,
+    pole_case,
     synthetic_case,
     two_noise_case,
     wall_case,
@@ -42,6 +43,8 @@ SHAPES = ("sphere", "torus", "cube", "fandisk")
 WALL_GAPS = (3, 5, 10)
 #: Noise ratios of the two halves of bench.shapes.two_noise_case's plane.
 TWO_NOISE = (10, 20)
+#: Ground spacings (cm) of bench.shapes.pole_case's scene of nine thin poles.
+POLE_GROUNDS = (5, 2.5)
 NOISES = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 10.0, 30.0)
 QUICK = (
@@ -63,6 +66,7 @@ def all_cases() -> list[str]:
     names = [f"{s}-n{n:g}-o{o:g}" for s in SHAPES for n in NOISES for o in OUTLIERS]
     names += [f"wall-g{g}" for g in WALL_GAPS]
     names += [f"twonoise-r{r}" for r in TWO_NOISE]
+    names += [f"poles-g{g:g}" for g in POLE_GROUNDS]
     return names + [f"bunny-{scan}{sfx}" for scan in BUNNY_SCANS for sfx in ("", "-o10")]
 
 
@@ -93,6 +97,8 @@ def build_case(name: str, n_points: int, seed: int) -> Case:
         return bunny_case(scan, outliers=float(outliers or 0) / 100, seed=seed)
     if name.startswith("wall-g"):
         return wall_case(float(name.removeprefix("wall-g")), n_points, seed=seed)
+    if name.startswith("poles-g"):
+        return pole_case(float(name.removeprefix("poles-g")), seed=seed)
     if name.startswith("twonoise-r"):
         return two_noise_case(float(name.removeprefix("twonoise-r")), n_points, seed=seed)
     shape, noise, outliers = re.fullmatch(r"(\w+)-n([\d.]+)-o([\d.]+)", name).groups()  # type: ignore[union-attr]

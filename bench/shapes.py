@@ -569,6 +569,90 @@ def wall_case(gap_spacings: float, n_points: int, *, seed: int = 0) -> Case:
     )
 
 
+#: The poles of :func:`pole_case`: radius, height and sampling (m), as core.synthetic.make_pole.
+POLE_RADIUS, POLE_HEIGHT, POLE_SPACING, POLE_NOISE = 0.05, 2.0, 0.025, 0.002
+
+
+@dataclass(frozen=True)
+class PoleTruth:
+    """Truth of :func:`pole_case`: the ground ``z = 0`` and open cylinders of radius
+    ``POLE_RADIUS`` from z = 0 to ``POLE_HEIGHT`` round the vertical axes through ``axes``."""
+
+    axes: tuple[tuple[float, float], ...]
+
+    def nearest(self, query: Points) -> tuple[Floats, Normals]:
+        q = np.asarray(query, dtype=np.float64)
+        dist = np.abs(q[:, 2])
+        normal = np.tile([0.0, 0.0, 1.0], (len(q), 1))
+        for x, y in self.axes:
+            dx, dy = q[:, 0] - x, q[:, 1] - y
+            r = np.hypot(dx, dy)
+            beyond = np.maximum(q[:, 2] - POLE_HEIGHT, 0.0) + np.maximum(-q[:, 2], 0.0)
+            wall = np.hypot(r - POLE_RADIUS, beyond)
+            nearer = wall < dist
+            dist = np.where(nearer, wall, dist)
+            radial = np.column_stack([dx, dy, np.zeros(len(q))]) / np.maximum(r, 1e-12)[:, None]
+            normal = np.where(nearer[:, None], radial, normal)
+        return dist, normal
+
+    def crease_distance(self, query: Points) -> Floats | None:
+        return None
+
+
+def _pole_scene(
+    ground_spacing: float,
+    axes: tuple[tuple[float, float], ...],
+    noise: float,
+    rng: np.random.Generator,
+) -> Points:
+    """The ground (120² uniform samples over a square 120 ``ground_spacing`` wide) and the
+    poles round ``axes`` (uniform samples every ``POLE_SPACING``), with noise ``noise``."""
+    side = 120 * ground_spacing
+    ground = np.column_stack(
+        [rng.uniform(-side / 2, side / 2, (120 * 120, 2)), np.zeros(120 * 120)]
+    )
+    per_pole = round(2 * np.pi * POLE_RADIUS * POLE_HEIGHT / POLE_SPACING**2)
+    parts = [ground]
+    for x, y in axes:
+        angle, height = (
+            rng.uniform(0.0, 2 * np.pi, per_pole),
+            rng.uniform(0.0, POLE_HEIGHT, per_pole),
+        )
+        parts.append(
+            np.column_stack(
+                [x + POLE_RADIUS * np.cos(angle), y + POLE_RADIUS * np.sin(angle), height]
+            )
+        )
+    points = np.vstack(parts)
+    return points + noise * rng.standard_normal(points.shape)
+
+
+def pole_case(ground_cm: float, *, seed: int = 0) -> Case:
+    """Nine thin poles on the ground (core.regimes, the residual test's curved faces, stage 1's
+    curvature correction).
+
+    Case ``poles-g<cm>``: poles of radius 5 cm and 2 m, sampled at random every 2.5 cm (12-13
+    points round each, 1,005 per pole), on a 3 × 3 grid a quarter of the ground's width apart,
+    on ground sampled every ``ground_cm`` cm (14,400 points), 2 mm noise, no outliers. The
+    poles hold 39 % of the points, so their radius and their points lost show in the mean
+    distance and in the surface deleted. Lengths in metres.
+    """
+    spacing = ground_cm / 100
+    step = 120 * spacing / 4
+    axes = tuple((float(i * step), float(j * step)) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    points = _pole_scene(spacing, axes, POLE_NOISE, np.random.default_rng(seed))
+    # Four noise-free draws of the scene: a reference four times as dense.
+    reference = np.vstack(
+        [_pole_scene(spacing, axes, 0.0, np.random.default_rng(seed + 1 + i)) for i in range(4)]
+    )
+    side = 120 * spacing
+    diagonal = float(np.sqrt(2 * side**2 + POLE_HEIGHT**2))
+    mask = np.zeros(len(points), dtype=bool)
+    return Case(
+        f"poles-g{ground_cm:g}", points, mask, POLE_NOISE, diagonal, PoleTruth(axes), reference
+    )
+
+
 def two_noise_case(ratio: float, n_points: int, *, seed: int = 0) -> Case:
     """A plane whose right half is ``ratio`` times as noisy as its left (core.regimes).
 
