@@ -28,7 +28,15 @@ from scipy.spatial import cKDTree
 from bench.common import SHARED, median_spacing, nearest_distance
 from scanclean.core._types import Floats, Indices, Mask, Normals, Points
 from scanclean.core.plyio import ListProperty, read_ply
-from scanclean.core.synthetic import TORUS_MAJOR, make_scan, make_wall, surface_distance
+from scanclean.core.synthetic import (
+    POLE_HEIGHT,
+    POLE_RADIUS,
+    TORUS_MAJOR,
+    make_pole,
+    make_scan,
+    make_wall,
+    surface_distance,
+)
 
 FANDISK = SHARED / "reference" / "fandisk.obj"
 BUNNY_RAW = SHARED / "stanford_bunny" / "raw"
@@ -569,8 +577,8 @@ def wall_case(gap_spacings: float, n_points: int, *, seed: int = 0) -> Case:
     )
 
 
-#: The poles of :func:`pole_case`: radius, height and sampling (m), as core.synthetic.make_pole.
-POLE_RADIUS, POLE_HEIGHT, POLE_SPACING, POLE_NOISE = 0.05, 2.0, 0.025, 0.002
+#: The noise of :func:`pole_case` (m), as core.synthetic.make_pole's default.
+POLE_NOISE = 0.002
 
 
 @dataclass(frozen=True)
@@ -599,51 +607,34 @@ class PoleTruth:
         return None
 
 
-def _pole_scene(
-    ground_spacing: float,
-    axes: tuple[tuple[float, float], ...],
-    noise: float,
-    rng: np.random.Generator,
-) -> Points:
-    """The ground (120² uniform samples over a square 120 ``ground_spacing`` wide) and the
-    poles round ``axes`` (uniform samples every ``POLE_SPACING``), with noise ``noise``."""
-    side = 120 * ground_spacing
-    ground = np.column_stack(
-        [rng.uniform(-side / 2, side / 2, (120 * 120, 2)), np.zeros(120 * 120)]
-    )
-    per_pole = round(2 * np.pi * POLE_RADIUS * POLE_HEIGHT / POLE_SPACING**2)
-    parts = [ground]
-    for x, y in axes:
-        angle, height = (
-            rng.uniform(0.0, 2 * np.pi, per_pole),
-            rng.uniform(0.0, POLE_HEIGHT, per_pole),
-        )
-        parts.append(
-            np.column_stack(
-                [x + POLE_RADIUS * np.cos(angle), y + POLE_RADIUS * np.sin(angle), height]
-            )
-        )
-    points = np.vstack(parts)
-    return points + noise * rng.standard_normal(points.shape)
-
-
 def pole_case(ground_cm: float, *, seed: int = 0) -> Case:
     """Nine thin poles on the ground (core.regimes, the residual test's curved faces, stage 1's
     curvature correction).
 
-    Case ``poles-g<cm>``: poles of radius 5 cm and 2 m, sampled at random every 2.5 cm (12-13
-    points round each, 1,005 per pole), on a 3 × 3 grid a quarter of the ground's width apart,
-    on ground sampled every ``ground_cm`` cm (14,400 points), 2 mm noise, no outliers. The
+    Case ``poles-g<cm>``: :func:`core.synthetic.make_pole` with nine poles (radius 5 cm, 2 m,
+    sampled at random every 2.5 cm: 12-13 points round each, 1,005 per pole) on a 3 × 3 grid
+    a quarter of the ground's width apart, on ground sampled every ``ground_cm`` cm (14,400
+    points), 2 mm noise, no outliers. The
     poles hold 39 % of the points, so their radius and their points lost show in the mean
     distance and in the surface deleted. Lengths in metres.
     """
     spacing = ground_cm / 100
     step = 120 * spacing / 4
     axes = tuple((float(i * step), float(j * step)) for i in (-1, 0, 1) for j in (-1, 0, 1))
-    points = _pole_scene(spacing, axes, POLE_NOISE, np.random.default_rng(seed))
+    points, _ = make_pole(
+        ground_spacing=spacing, rng=np.random.default_rng(seed), noise=POLE_NOISE, axes=axes
+    )
     # Four noise-free draws of the scene: a reference four times as dense.
     reference = np.vstack(
-        [_pole_scene(spacing, axes, 0.0, np.random.default_rng(seed + 1 + i)) for i in range(4)]
+        [
+            make_pole(
+                ground_spacing=spacing,
+                rng=np.random.default_rng(seed + 1 + i),
+                noise=0.0,
+                axes=axes,
+            )[0]
+            for i in range(4)
+        ]
     )
     side = 120 * spacing
     diagonal = float(np.sqrt(2 * side**2 + POLE_HEIGHT**2))

@@ -375,29 +375,55 @@ def make_wall(
     return clean + noise * rng.standard_normal(clean.shape), clean, sheet_z
 
 
-def make_pole(
-    *, ground_spacing: float, rng: np.random.Generator, noise: float = 0.002
-) -> tuple[Points, Mask]:
-    """A thin pole on the ground, in metres: radius 5 cm, 2 m tall, sampled every 2.5 cm
-    (12-13 points round it), standing on a square of ground 120 ``ground_spacing`` wide.
+#: make_pole's poles: radius, height and sampling (m).
+POLE_RADIUS, POLE_HEIGHT, POLE_SPACING = 0.05, 2.0, 0.025
 
-    Both are sampled uniformly at random (120² ground points; the pole's area over (2.5 cm)²),
-    with isotropic Gaussian noise ``noise`` (m). The pole is thin at the scale of
-    the neighbourhoods a ground sampled every 2.5-5 cm gives: its k nearest wrap a third of
-    the way round it.
+
+def make_pole(
+    *,
+    ground_spacing: float,
+    rng: np.random.Generator,
+    noise: float = 0.002,
+    axes: tuple[tuple[float, float], ...] = ((0.0, 0.0),),
+) -> tuple[Points, Mask]:
+    """Thin poles on the ground, in metres: radius 5 cm, 2 m tall, sampled every 2.5 cm
+    (12-13 points round each), standing on a square of ground 120 ``ground_spacing`` wide.
+
+    Both are sampled uniformly at random (120² ground points; each pole's area over
+    (2.5 cm)²: 1,005 points), with isotropic Gaussian noise ``noise`` (m). A pole is thin at
+    the scale of the neighbourhoods a ground sampled every 2.5-5 cm gives: its k nearest wrap
+    a third of the way round it.
+
+    Parameters
+    ----------
+    ground_spacing : float
+        Mean spacing of the ground's samples (m).
+    rng : numpy.random.Generator
+    noise : float
+        Absolute σ per axis (m).
+    axes : tuple of (x, y)
+        Where the poles stand (m); one at the origin by default.
 
     Returns
     -------
     points : (n, 3) float64 ndarray
-        Ground first, then the pole (its axis is the z axis from 0 to 2).
+        Ground first, then each pole's points in the order of ``axes`` (vertical axes, z
+        from 0 to 2).
     pole : (n,) bool ndarray
-        Which points are the pole's.
+        Which points are the poles'.
     """
-    side, radius = 120 * ground_spacing, 0.05
-    n = 120 * 120
+    side, n = 120 * ground_spacing, 120 * 120
     ground = np.column_stack([rng.uniform(-side / 2, side / 2, (n, 2)), np.zeros(n)])
-    m = round(2 * np.pi * radius * 2.0 / 0.025**2)
-    angle, height = rng.uniform(0.0, 2 * np.pi, m), rng.uniform(0.0, 2.0, m)
-    pole = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), height])
-    points = np.vstack([ground, pole]) + noise * rng.standard_normal((n + m, 3))
-    return points, np.arange(n + m) >= n
+    per_pole = round(2 * np.pi * POLE_RADIUS * POLE_HEIGHT / POLE_SPACING**2)
+    parts = [ground]
+    for x, y in axes:
+        angle = rng.uniform(0.0, 2 * np.pi, per_pole)
+        height = rng.uniform(0.0, POLE_HEIGHT, per_pole)
+        parts.append(
+            np.column_stack(
+                [x + POLE_RADIUS * np.cos(angle), y + POLE_RADIUS * np.sin(angle), height]
+            )
+        )
+    points = np.vstack(parts)
+    points = points + noise * rng.standard_normal(points.shape)
+    return points, np.arange(len(points)) >= n
