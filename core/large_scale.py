@@ -30,8 +30,10 @@ two counts: with planes alone, the test deleted 70-82 % of a 5 cm pole sampled e
 on a grid (now 1.5-3.7 %).
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
-widens to ``radius_factor`` local spacings (``adaptive_radius``). And where the surface curves
-within a sphere: a cluster centre is a mean, which lies inside a curved patch (by κρ²/8 for a
+widens to ``radius_factor`` local spacings (``adaptive_radius``), and a derived count
+threshold follows the median count of the flat points round it where that is lower than the
+cloud's (:func:`count_threshold`, ``local_min_neighbors``: a denser part raises the cloud's
+median). And where the surface curves within a sphere: a cluster centre is a mean, which lies inside a curved patch (by κρ²/8 for a
 sphere of radius ρ), so moving each point towards it shrinks whatever is thin compared with
 the sphere (a 5 cm pole in the 96 mm spheres of a ground sampled every 5 cm came out of the
 stage at 35.8 mm). With ``move="normal"`` each point's move is corrected by the difference
@@ -44,9 +46,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from scanclean.core._kernels import (
@@ -131,7 +134,11 @@ class LargeScaleResult:
     neighbors : (n, SPHERE_CAP) int32 ndarray
         The k-nearest query the stage used (itself first).
     min_neighbors : int
-        The ``size`` used (given or derived).
+        The ``size`` used (given or derived), before :func:`count_threshold` lowers it on
+        sparse flat parts.
+    surface_count, flatness : (n,) float64 ndarray
+        What :func:`count_threshold` took: the median count of the flat points round each
+        point (NaN where none is flat) and how flat its neighbourhood is.
     """
 
     points: Points
@@ -139,6 +146,8 @@ class LargeScaleResult:
     neighbor_count: Counts
     neighbors: NeighborIndex
     min_neighbors: int
+    surface_count: Floats
+    flatness: Floats
 
 
 def remove_large_scale_noise(
@@ -158,6 +167,8 @@ def remove_large_scale_noise(
     max_iterations: int,
     tolerance: float,
     progress: Callable[[float], None] | None = None,
+    counts_only: bool = False,
+    local_threshold: bool = False,
 ) -> LargeScaleResult:
     """Stage 1 of the denoiser (Sec. 3.1).
 
@@ -192,6 +203,12 @@ def remove_large_scale_noise(
     progress : callable(fraction), optional
         Called with the completed fraction of the stage (after the neighbour query, then
         after each FCM batch).
+    counts_only : bool
+        Stop after the count test: no fuzzy c-means, ``points`` returned as they are (what a
+        tiled run's first map needs).
+    local_threshold : bool
+        With ``local_factor``, lower ``min_neighbors`` on sparse flat parts
+        (:func:`count_threshold`; the parameter ``local_min_neighbors``).
 
     Returns
     -------
@@ -259,11 +276,21 @@ def remove_large_scale_noise(
             wide = np.maximum(wide, radius * local / spacing)
         inside = dist <= (radius + flat * (wide - radius))[:, None]
     else:
+        flat = np.zeros(len(points))
         inside = dist <= radius
     counts = inside.sum(axis=1).astype(np.int64) - 1
     if min_neighbors is None:
         min_neighbors = max(2, int(min_neighbors_fraction * float(np.median(counts))))
-    outlier = (counts < min_neighbors) | unreachable
+    surface = _surface_count(counts, idx, flat)
+    least = (
+        count_threshold(min_neighbors, min_neighbors_fraction, surface, flat)
+        if local_threshold
+        else min_neighbors
+    )
+    outlier = (counts < least) | unreachable
+    if counts_only:
+        report(1.0)
+        return LargeScaleResult(points, outlier, counts, idx, min_neighbors, surface, flat)
     kept = np.flatnonzero(~outlier)
     mapped = points.copy()
     # With move="normal": each kept point's curvature correction (a vector along its normal)
@@ -304,7 +331,55 @@ def remove_large_scale_noise(
     if move == "normal" and len(kept):
         mapped[kept] += _bend_weight(evidence, idx, inside)[kept, None] * bend
     report(1.0)
-    return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors)
+    return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors, surface, flat)
+
+
+def count_threshold(
+    min_neighbors: int,
+    fraction: float,
+    surface_count: npt.NDArray[np.floating[Any]],
+    flatness: npt.NDArray[np.floating[Any]],
+) -> Floats:
+    """(n,) the count test's threshold of every point: a point with fewer neighbours in its
+    sphere is an outlier.
+
+    ``min_neighbors`` everywhere, but on a flat neighbourhood (``flatness`` 1, a ramp to 0)
+    at most ``fraction`` times the median count of the flat points round it (never below 2):
+    a sparse part of a scan is judged against its own surface, not against the cloud's
+    median count, which a denser part can raise. Nine 5 cm poles sampled every 2.5 cm on a
+    ground sampled every 5 cm raised the median count from the ground's 15 to 22, and the
+    count test deleted 0.82 % of the ground far from the poles (``bench.quality``'s
+    poles-g5; one pole: 0.06-0.15 %). A sphere widened on a sparse flat part (see
+    :func:`remove_large_scale_noise`) holds about as many points as r does at the median
+    density, but spheres only widen: a denser part's keep r and hold more. Where the
+    neighbourhood is not flat (a scatter of stray points) the cloud's ``min_neighbors``
+    stays: with the lowering there too, at 1 % noise and 30 % outliers fandisk's far-outlier
+    recall fell from 0.994 to 0.972.
+
+    Parameters
+    ----------
+    min_neighbors : int
+        The cloud's threshold (the paper's ``size``).
+    fraction : float
+        ``min_neighbors_fraction``.
+    surface_count : (n,) float ndarray
+        Median sphere count of the flat points among each point's neighbours (NaN where none
+        is flat; :func:`remove_large_scale_noise`).
+    flatness : (n,) float64 ndarray
+        How flat each point's neighbourhood is, in [0, 1] (0 without ``adaptive_radius``).
+    """
+    own = np.floor(fraction * np.nan_to_num(surface_count, nan=np.inf))
+    lowered = np.minimum(np.maximum(own, 2.0), float(min_neighbors))
+    return np.asarray(min_neighbors + flatness * (lowered - min_neighbors))
+
+
+def _surface_count(counts: Counts, idx: NeighborIndex, flatness: Floats) -> Floats:
+    """(n,) median count of the flat neighbours (flatness ≥ 0.5, column 0 skipped) of every
+    point, NaN where none is flat (or no point is: the adaptive sphere is off)."""
+    if not np.any(flatness >= 0.5):
+        return np.full(len(counts), np.nan)
+    values = counts.astype(np.float64)
+    return np.asarray(masked_row_median(values, np.ascontiguousarray(idx), flatness >= 0.5))
 
 
 def _bend_weight(evidence: Floats, idx: NeighborIndex, inside: Mask) -> Floats:

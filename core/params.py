@@ -60,7 +60,8 @@ class LargeScaleParams(_Model):
         "radius_factor local spacings (the median nearest-neighbour distance of its 8 nearest "
         "neighbours) and to r · local spacing / s̄, so sparsely sampled parts of a scan (far "
         "from a stereo or ToF sensor, a sparser object beside a dense one) are not taken for "
-        "outliers. false: one radius r for every point, as in the paper.",
+        "outliers (see also local_min_neighbors). false: one radius r for every point, as in "
+        "the paper.",
     )
     noise_radius_factor: float = Field(
         3.0,
@@ -75,13 +76,21 @@ class LargeScaleParams(_Model):
         le=10_000,
         description="The paper's `size`: a point with fewer neighbours (other than itself) "
         "inside the sphere is deleted as an outlier. Unset: max(2, ⌊min_neighbors_fraction · "
-        "median ball count⌋).",
+        "median ball count⌋), lowered on sparse flat parts (local_min_neighbors).",
     )
     min_neighbors_fraction: float = Field(
         0.25,
         gt=0,
         le=1,
         description="min_neighbors as a fraction of the median neighbour count (when unset).",
+    )
+    local_min_neighbors: bool | None = Field(
+        None,
+        description="A point on a flat neighbourhood needs only ⌊min_neighbors_fraction · the "
+        "median count of the flat points round it⌋ (at least 2) where that is fewer than "
+        "min_neighbors: a sparse part of a scan is judged against its own surface, not "
+        "against a median count that a denser part raised. Unset: on where min_neighbors is "
+        "unset and adaptive_radius is on, off where min_neighbors is given (then it is exact).",
     )
     residual_threshold: float | None = Field(
         3.0,

@@ -46,7 +46,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from scanclean.core._types import Counts, Floats, Indices, Mask, Normals, Points
+from scanclean.core._types import Floats, Indices, Mask, Normals, Points
 from scanclean.core.defaults import (
     SUPPORT_FACTOR,
     check_lengths,
@@ -59,7 +59,7 @@ from scanclean.core.errors import DegenerateInputError, InvalidPointsError, Para
 from scanclean.core.features import LocalFrames, crease_normals, local_frames
 from scanclean.core.formats._common import get_record
 from scanclean.core.large_scale import (
-    SPHERE_CAP,
+    LargeScaleResult,
     remove_large_scale_noise,
     sampling_sparseness,
     surface_outliers,
@@ -424,9 +424,8 @@ def _denoise_distinct(
     stage_one_idx = None
     if resolved.large_scale.enabled:
         report("large_scale", 0.0)
-        work, outlier, stage_one_idx, resolved, _ = _stage_one(
-            work, tree, resolved, functools.partial(report, "large_scale")
-        )
+        one, resolved = _stage_one(work, tree, resolved, functools.partial(report, "large_scale"))
+        work, outlier, stage_one_idx = one.points, one.outlier, one.neighbors
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
@@ -754,17 +753,13 @@ def resolve_stage_params(
     if ls.enabled:
         tree = build_tree(points)
         if ls.min_neighbors is None:
-            # The sphere counts alone: with a threshold above their cap every point is an
-            # outlier, so the stage skips its fuzzy c-means. Same rule as the stage's own.
-            counting = ls.model_copy(update={"min_neighbors": SPHERE_CAP})
-            counts = _stage_one(
-                points, tree, resolved.model_copy(update={"large_scale": counting})
-            )[4]
+            # The sphere counts alone (no fuzzy c-means). Same rule as the stage's own.
+            counts = _stage_one(points, tree, resolved, counts_only=True)[0].neighbor_count
             size = max(2, int(ls.min_neighbors_fraction * float(np.median(counts[judged]))))
             ls = ls.model_copy(update={"min_neighbors": size})
             resolved = resolved.model_copy(update={"large_scale": ls})
-        mapped, outlier, _, resolved, _ = _stage_one(points, tree, resolved)
-        points, judged = mapped[~outlier], judged[~outlier]
+        one, resolved = _stage_one(points, tree, resolved)
+        points, judged = one.points[~one.outlier], judged[~one.outlier]
     ss = resolved.small_scale
     assert ss.k is not None  # filled by resolve_params
     if ss.enabled and len(points) > ss.k:
@@ -810,8 +805,11 @@ def _stage_one(
     tree: cKDTree | None,
     resolved: ResolvedParams,
     progress: Callable[[float], None] | None = None,
-) -> tuple[Points, npt.NDArray[np.bool_], NeighborIndex, ResolvedParams, Counts]:
-    """Run stage 1; fills in ``min_neighbors`` when it was derived; also the sphere counts."""
+    *,
+    counts_only: bool = False,
+) -> tuple[LargeScaleResult, ResolvedParams]:
+    """Run stage 1 (:func:`core.large_scale.remove_large_scale_noise`); the parameters with
+    ``min_neighbors`` filled in when it was derived."""
     ls = resolved.large_scale
     assert ls.radius is not None  # filled by resolve_params
     result = remove_large_scale_noise(
@@ -830,10 +828,11 @@ def _stage_one(
         max_iterations=ls.max_iterations,
         tolerance=ls.tolerance,
         progress=progress,
+        counts_only=counts_only,
+        local_threshold=bool(ls.local_min_neighbors),
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
-    resolved = resolved.model_copy(update={"large_scale": ls})
-    return result.points, result.outlier, result.neighbors, resolved, result.neighbor_count
+    return result, resolved.model_copy(update={"large_scale": ls})
 
 
 @dataclass(frozen=True)

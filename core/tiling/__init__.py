@@ -11,7 +11,10 @@ segmentation's connected components. A tiled run (DESIGN §6) therefore
    dependence D₁): every owned point's sphere count and fuzzy c-means position. Its
    ``min_neighbors`` threshold is the cloud-wide median count's fraction, so the tiles map
    every point that any threshold could keep (count ≥ 2) and the driver then applies the
-   threshold of the *whole cloud's* median count: the outliers are exactly the untiled ones;
+   threshold of the *whole cloud's* median count (lowered on sparse flat parts as untiled,
+   from what each tile measured: :func:`core.large_scale.count_threshold`): the outliers
+   are the untiled ones but where a halo cuts that lowering's median short (the plan's
+   docstring);
 3. measures the stage-2 widths (:func:`core.defaults.widths_from_statistics`) on the whole
    stage-1 output: per-point statistics gathered tile by tile (:func:`width_statistics_tile`,
    halo 2 ρ_k over stage 1's output), so they are the untiled widths, not a sample's;

@@ -17,7 +17,6 @@ import numpy.typing as npt
 from scanclean.core._types import Floats, Indices, Normals, Points
 from scanclean.core.defaults import offset_std_per_point
 from scanclean.core.features import local_frames
-from scanclean.core.large_scale import SPHERE_CAP
 from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.orientation import propagate_orientation
 from scanclean.core.params import ResolvedParams
@@ -48,12 +47,17 @@ class StageOneTile:
     mapped : (m, 3) float64 ndarray
         Fuzzy c-means positions (the input position for outliers); empty with
         ``counts_only``.
+    surface_count, flatness : (m,) float64 ndarray
+        What the cloud's threshold is lowered by on sparse flat parts
+        (:func:`core.large_scale.count_threshold`).
     timings_ms : dict[str, float]
     """
 
     counts: npt.NDArray[np.int32]
     outlier: npt.NDArray[np.bool_]
     mapped: Points
+    surface_count: Floats
+    flatness: Floats
     timings_ms: dict[str, float]
 
 
@@ -141,22 +145,20 @@ def stage_one_tile(
     order = build_tree(arr).indices  # kd order, as denoise works (cache-friendly gathers)
     work = arr[order]
     ls = params.large_scale
-    threshold = ls.min_neighbors
-    if counts_only:
-        threshold = SPHERE_CAP  # above every count: everything an outlier, no FCM
-    elif threshold is None:
-        threshold = _LEAST_THRESHOLD
+    threshold = _LEAST_THRESHOLD if ls.min_neighbors is None else ls.min_neighbors
     probe = params.model_copy(
         update={"large_scale": ls.model_copy(update={"min_neighbors": threshold})}
     )
-    mapped, outlier, _, _, counts = _stage_one(work, build_tree(work), probe)
+    one, _ = _stage_one(work, build_tree(work), probe, counts_only=counts_only)
     own = np.empty(len(arr), dtype=np.int64)
     own[order] = np.arange(len(arr))  # working row of every input row
     rows = own[:n_owned]
     return StageOneTile(
-        counts=counts[rows].astype(np.int32),
-        outlier=outlier[rows],
-        mapped=np.zeros((0, 3)) if counts_only else mapped[rows],
+        counts=one.neighbor_count[rows].astype(np.int32),
+        outlier=one.outlier[rows],
+        mapped=np.zeros((0, 3)) if counts_only else one.points[rows],
+        surface_count=one.surface_count[rows],
+        flatness=one.flatness[rows],
         timings_ms={"large_scale": _ms(start)},
     )
 

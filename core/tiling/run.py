@@ -9,9 +9,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from scanclean.core._types import Points
+from scanclean.core._types import Floats, Points
 from scanclean.core.defaults import widths_from_statistics
 from scanclean.core.duplicates import distinct
+from scanclean.core.large_scale import count_threshold
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, Reason, Result, restore_repeats, validate_points
 from scanclean.core.tiling._common import _ms
@@ -111,6 +112,9 @@ def run_tiles(
         counts_only = not plan.two_phase
         counts = np.zeros(len(owned), dtype=np.int32)  # in the order of `owned`
         outlier = np.zeros(len(owned), dtype=bool)
+        # What lowers the threshold on sparse flat parts (float32: 8 bytes a point).
+        surface_count = np.zeros(len(owned), dtype=np.float32)
+        flatness = np.zeros(len(owned), dtype=np.float32)
         if plan.two_phase:
             mapped = np.full_like(points, np.nan)
         report("large_scale", 0.0)
@@ -125,6 +129,8 @@ def run_tiles(
         for i, (tile, one) in enumerate(zip(plan.tiles, done, strict=True), start=1):
             counts[at : at + len(tile.owned)] = one.counts
             outlier[at : at + len(tile.owned)] = one.outlier
+            surface_count[at : at + len(tile.owned)] = one.surface_count
+            flatness[at : at + len(tile.owned)] = one.flatness
             if plan.two_phase:
                 mapped[tile.owned] = one.mapped
             at += len(tile.owned)
@@ -138,10 +144,14 @@ def run_tiles(
         params = params.model_copy(update={"large_scale": ls})
         timings["large_scale"] = round(spent, 3)
         if plan.two_phase:
-            outlier |= counts < threshold
+            least: int | Floats = threshold
+            if ls.local_min_neighbors:  # as untiled (core.large_scale.count_threshold)
+                fraction = ls.min_neighbors_fraction
+                least = count_threshold(threshold, fraction, surface_count, flatness)
+            outlier |= counts < least
             labels[owned[outlier]] = Label.OUTLIER
             reasons[owned[outlier]] = Reason.COUNT_TEST
-        del counts, outlier
+        del counts, outlier, surface_count, flatness
     del owned
 
     if not plan.two_phase:

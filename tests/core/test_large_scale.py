@@ -31,6 +31,23 @@ def _pole(rng: np.random.Generator, noise: float) -> Points:
     return np.asarray(clean + noise * rng.standard_normal((n, 3)))
 
 
+def test_the_count_threshold_is_lowered_only_on_flat_sparse_parts(
+    rng: np.random.Generator,
+) -> None:
+    # Never above the cloud's threshold nor below 2; the cloud's where the neighbourhood is
+    # not flat or no flat point is near; on a flat one the fraction of its surface's count.
+    n = 1_000
+    surface = rng.uniform(0.0, 60.0, n)
+    surface[rng.random(n) < 0.2] = np.nan
+    flatness = np.clip(rng.uniform(-0.5, 1.5, n), 0.0, 1.0)
+    least = large_scale.count_threshold(5, 0.25, surface, flatness)
+    assert np.all((least >= 2.0) & (least <= 5.0))
+    assert np.all(least[(flatness == 0.0) | np.isnan(surface)] == 5.0)
+    flat = (flatness == 1.0) & ~np.isnan(surface)
+    expected = np.clip(np.floor(0.25 * surface[flat]), 2.0, 5.0)
+    np.testing.assert_array_equal(least[flat], expected)
+
+
 @pytest.mark.parametrize(("noise", "tolerance"), [(0.04, 0.02), (0.0, 0.05)])
 def test_a_thin_pole_keeps_its_radius_through_stage_one(
     rng: np.random.Generator, noise: float, tolerance: float

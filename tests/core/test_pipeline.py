@@ -336,6 +336,23 @@ def test_a_far_sparser_flat_object_in_the_scan_keeps_its_points(
     assert lost.mean() <= 0.08, f"{lost.mean():.1%} of the sparse plane deleted"
 
 
+def test_a_sparse_ground_among_denser_poles_keeps_its_points(rng: np.random.Generator) -> None:
+    """Nine thin poles sampled every 2.5 cm on ground sampled every 5 cm (bench.quality's
+    poles-g5): the poles raise the cloud's median sphere count from the ground's 15 to 22,
+    and with the cloud's threshold alone the count test deleted 0.82-0.92 % of the ground
+    far from the poles (two draws). Judged against the median count of the flat points round
+    it: 0.11-0.13 %."""
+    step = 1.5  # a quarter of the ground's 6 m
+    axes = tuple((i * step, j * step) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
+    r = denoise(points)
+    xy = np.array(axes)
+    off_poles = np.min(np.hypot(*(points[:, None, :2] - xy[None]).transpose(2, 0, 1)), axis=1)
+    far_ground = ~pole & (off_poles > 0.3)
+    lost = float(np.mean(r.reasons[far_ground] == Reason.COUNT_TEST))
+    assert lost <= 0.003, f"{lost:.2%} of the ground deleted by the count test"
+
+
 @pytest.mark.parametrize("bandwidth", [0.1, 0.02])
 def test_a_narrow_normal_bandwidth_does_not_delete_the_surface(
     rng: np.random.Generator, bandwidth: float
@@ -969,4 +986,12 @@ def test_real_stereo_scene_keeps_its_far_background() -> None:
     far = points[finite, 2] > 1.5
     assert deleted.mean() <= 0.05, f"{deleted.mean():.1%} of the finite points deleted"
     assert deleted[far].mean() <= 0.10, f"{deleted[far].mean():.1%} of the background deleted"
-    assert deleted.sum() >= 0.005 * finite.sum()  # the stray stereo points do go
+    # The stray stereo points do go. This bound was 0.5 %, set when the count threshold was
+    # the whole cloud's (1,209 points deleted, 0.58 %); the table, twice as dense as the
+    # background, raised the median count. Judged against the background's own median count
+    # (core.large_scale.count_threshold), 890 go (0.43 %): of the points more than 3 spreads
+    # off the plane of their 31 nearest, 121 of 614 go (122 before); those kept in addition
+    # are isolated points (8th neighbour beyond 4 × the median: 277 of 816 go, 450 before),
+    # the kind that on the raw bunny scans lies on the reference surface (bench.quality:
+    # surface deleted 0.48-0.89 % → 0.24-0.49 %).
+    assert deleted.sum() >= 0.004 * finite.sum()
