@@ -70,6 +70,20 @@ def test_given_values_are_kept() -> None:
     assert resolved.small_scale.k == 40
 
 
+@pytest.mark.parametrize(
+    ("large_scale", "expected"),
+    [({}, True), ({"min_neighbors": 8}, False), ({"adaptive_radius": False}, False),
+     ({"min_neighbors": 8, "local_min_neighbors": True}, True)],
+)  # fmt: skip
+def test_the_count_threshold_follows_the_surface_only_where_it_is_derived(
+    large_scale: dict[str, object], expected: bool
+) -> None:
+    # A min_neighbors given is exact unless asked otherwise; so is the paper's single sphere.
+    params = DenoiseParams.model_validate({"large_scale": large_scale})
+    resolved = resolve_params(params, Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
+    assert resolved.large_scale.local_min_neighbors is expected
+
+
 def test_low_noise_runs_one_pass_and_high_noise_two() -> None:
     quiet = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
     # Quadric fits on a shape with some detail (smooth ones run a pass more: next test).
