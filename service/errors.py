@@ -211,12 +211,16 @@ def _methods_at(routes: Sequence[BaseRoute], path: str, root_path: str) -> set[s
 
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.error("unhandled %s", type(exc).__name__, exc_info=exc)
+    # Starlette answers this outside every middleware (ServerErrorMiddleware), so the one
+    # that closes a connection whose request body is unread never sees it; and after an
+    # error no one foresaw, the connection's state is unknown either way.
     return problem_response(
         problem(
             "internal-error",
             "an unexpected error occurred; it has been logged",
             instance=request.url.path,
-        )
+        ),
+        headers={"Connection": "close"},
     )
 
 

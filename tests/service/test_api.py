@@ -24,9 +24,11 @@ from _svc import (
     wait_finished,
 )
 from fastapi import FastAPI
+from fastapi.routing import APIRoute
 
 from scanclean.core.params import DenoiseParams
 from scanclean.core.plyio import read_ply
+from scanclean.service.app import create_app
 from scanclean.service.jobs import new_job_id
 from scanclean.service.problems import MAX_DETAIL_CHARS
 
@@ -823,3 +825,24 @@ async def test_extreme_params_are_a_client_error_not_a_500(
     assert r.status_code in (200, 422), r.text
     if r.status_code == 422:
         assert r.json()["type"] in ("/problems/invalid-params", "/problems/degenerate-input")
+
+
+async def test_an_unexpected_error_is_a_problem_that_closes_the_connection(
+    tmp_path: Path,
+) -> None:
+    """A bug in a handler answers 500 `internal-error` (problem+json, without the exception's
+    text) and closes the connection: Starlette sends that answer outside every middleware, so
+    the one that closes a connection whose request body is unread never saw it."""
+    app = create_app(settings_for(tmp_path))
+
+    async def broken() -> None:
+        raise RuntimeError("a secret from the stack")
+
+    app.router.routes.insert(0, APIRoute("/broken", broken, methods=["POST"]))
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+            r = await client.post("/broken", content=b"x" * 10_000)
+    assert_problem(r, 500, "internal-error")
+    assert "secret" not in r.text
+    assert r.headers["connection"] == "close"
