@@ -243,9 +243,9 @@ def resolve_params(
             ls.radius_factor * scale.spacing, ls.noise_radius_factor * scale.noise, radius12
         )
         ls = ls.model_copy(update={"radius": radius})
-    if ls.local_min_neighbors is None:
-        local = ls.min_neighbors is None and ls.adaptive_radius
-        ls = ls.model_copy(update={"local_min_neighbors": local})
+    # Only a derived threshold follows the surface (a given one is exact).
+    local = ls.local_min_neighbors and ls.min_neighbors is None and ls.adaptive_radius
+    ls = ls.model_copy(update={"local_min_neighbors": local})
     ss = params.small_scale
     # Grow a plane fit's neighbourhood until it spans about three noise widths: a plane fitted
     # to a neighbourhood thinner than the noise band is noise itself.

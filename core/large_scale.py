@@ -30,14 +30,14 @@ two counts: with planes alone, the test deleted 70-82 % of a 5 cm pole sampled e
 on a grid (now 1.5-3.7 %).
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
-widens to ``radius_factor`` local spacings (``adaptive_radius``), and a derived count
-threshold follows the median count of the flat points round it where that is lower than the
-cloud's (:func:`count_threshold`, ``local_min_neighbors``: a denser part raises the cloud's
-median). And where the surface curves within a sphere: a cluster centre is a mean, which lies inside a curved patch (by κρ²/8 for a
-sphere of radius ρ), so moving each point towards it shrinks whatever is thin compared with
-the sphere (a 5 cm pole in the 96 mm spheres of a ground sampled every 5 cm came out of the
-stage at 35.8 mm). With ``move="normal"`` each point's move is corrected by the difference
-between a quadric's value at the point and its sphere's mean offset
+widens to ``radius_factor`` local spacings (``adaptive_radius``), and a derived count threshold
+follows the median count of the flat points round it where that is lower than the cloud's
+(:func:`count_threshold`, ``local_min_neighbors``: a denser part raises the cloud's median).
+And where the surface curves within a sphere: a cluster centre is a mean, which lies inside a
+curved patch (by κρ²/8 for a sphere of radius ρ), so moving each point towards it shrinks
+whatever is thin compared with the sphere (a 5 cm pole in the 96 mm spheres of a ground sampled
+every 5 cm came out of the stage at 35.8 mm). With ``move="normal"`` each point's move is
+corrected by the difference between a quadric's value at the point and its sphere's mean offset
 (:func:`core.fuzzy.curvature_offset`), as far as its neighbourhood shows evidence of curvature
 beyond the noise (:func:`_bend_weight`).
 """

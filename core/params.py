@@ -84,13 +84,13 @@ class LargeScaleParams(_Model):
         le=1,
         description="min_neighbors as a fraction of the median neighbour count (when unset).",
     )
-    local_min_neighbors: bool | None = Field(
-        None,
-        description="A point on a flat neighbourhood needs only ⌊min_neighbors_fraction · the "
-        "median count of the flat points round it⌋ (at least 2) where that is fewer than "
-        "min_neighbors: a sparse part of a scan is judged against its own surface, not "
-        "against a median count that a denser part raised. Unset: on where min_neighbors is "
-        "unset and adaptive_radius is on, off where min_neighbors is given (then it is exact).",
+    local_min_neighbors: bool = Field(
+        True,
+        description="Where min_neighbors is unset and adaptive_radius on, a point on a flat "
+        "neighbourhood needs only ⌊min_neighbors_fraction · the median count of the flat "
+        "points round it⌋ (at least 2) where that is fewer: a sparse part of a scan is judged "
+        "against its own surface, not against a median count that a denser part raised. A "
+        "min_neighbors given is exact (resolved: false). false: one threshold for all.",
     )
     residual_threshold: float | None = Field(
         3.0,

@@ -73,12 +73,12 @@ def test_given_values_are_kept() -> None:
 @pytest.mark.parametrize(
     ("large_scale", "expected"),
     [({}, True), ({"min_neighbors": 8}, False), ({"adaptive_radius": False}, False),
-     ({"min_neighbors": 8, "local_min_neighbors": True}, True)],
+     ({"local_min_neighbors": False}, False)],
 )  # fmt: skip
 def test_the_count_threshold_follows_the_surface_only_where_it_is_derived(
     large_scale: dict[str, object], expected: bool
 ) -> None:
-    # A min_neighbors given is exact unless asked otherwise; so is the paper's single sphere.
+    # A min_neighbors given is exact; so is the paper's single sphere.
     params = DenoiseParams.model_validate({"large_scale": large_scale})
     resolved = resolve_params(params, Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
     assert resolved.large_scale.local_min_neighbors is expected
