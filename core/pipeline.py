@@ -426,6 +426,7 @@ def _denoise_distinct(
         report("large_scale", 0.0)
         one, resolved = _stage_one(work, tree, resolved, functools.partial(report, "large_scale"))
         work, outlier, stage_one_idx = one.points, one.outlier, one.neighbors
+        del one  # its per-point arrays (mapped points, counts) would outlive `work` below
         report("large_scale", 1.0)
     timings["large_scale"] = _ms(start) if resolved.large_scale.enabled else 0.0
 
@@ -760,6 +761,7 @@ def resolve_stage_params(
             resolved = resolved.model_copy(update={"large_scale": ls})
         one, resolved = _stage_one(points, tree, resolved)
         points, judged = one.points[~one.outlier], judged[~one.outlier]
+        del one  # the (n, 32) neighbour table and the mapped points: not needed below
     ss = resolved.small_scale
     assert ss.k is not None  # filled by resolve_params
     if ss.enabled and len(points) > ss.k:
