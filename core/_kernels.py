@@ -935,7 +935,8 @@ def face_residuals(  # type: ignore[no-untyped-def]
     With normals, a face whose members lie farther than ``bend`` (rms, cloud units) from
     their plane and curve beyond their scatter (:func:`_plane_offset`) gives the row's
     offset from its quadric where that is smaller, for the plane and the tangent median
-    both; ``bend`` = inf never does.
+    both; so do the two faces together, where they make one such curved face; ``bend`` =
+    inf never does.
     """
     m, k = idx.shape
     out = np.empty(m)
@@ -983,6 +984,19 @@ def face_residuals(  # type: ignore[no-untyped-def]
                 if curved >= 0.0:
                     off = min(off, curved)
                 tangent = off if face == 0 else min(tangent, off)
+        # The two faces together, by their quadric alone: on a pole 12 points round, the
+        # mode normals split a neighbourhood that wraps a third of the way round into a
+        # column and two strips, neither of which a plane or a quadric fits, and the test
+        # deleted 3.4 % of the poles' middles (bench.quality poles-g5), points 0.84 σ off
+        # the true surface at the median. Only nearer, as above; where a crease splits the
+        # neighbourhood evenly its normals agree on no direction and no quadric is fitted.
+        if split and math.isfinite(bend) and n_same > 0 and n_other > 0:
+            both = same | other
+            count = n_same + n_other
+            _, curved = _plane_offset(original[i], surface, idx[i], both, count, normals, bend)
+            if curved >= 0.0:
+                plane = min(plane, curved)
+                tangent = min(tangent, curved)
         out[i] = max(plane, tangent) if tangents else plane
     return out
 

@@ -336,12 +336,16 @@ def test_a_far_sparser_flat_object_in_the_scan_keeps_its_points(
     assert lost.mean() <= 0.08, f"{lost.mean():.1%} of the sparse plane deleted"
 
 
-def test_a_sparse_ground_among_denser_poles_keeps_its_points(rng: np.random.Generator) -> None:
+def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
+    rng: np.random.Generator,
+) -> None:
     """Nine thin poles sampled every 2.5 cm on ground sampled every 5 cm (bench.quality's
-    poles-g5): the poles raise the cloud's median sphere count from the ground's 15 to 22,
+    poles-g5). The poles raise the cloud's median sphere count from the ground's 15 to 22,
     and with the cloud's threshold alone the count test deleted 0.82-0.92 % of the ground
-    far from the poles (two draws). Judged against the median count of the flat points round
-    it: 0.11-0.13 %."""
+    far from the poles (two draws); judged against the median count of the flat points round
+    it, 0.11-0.13 %. The residual test deleted 2.8-3.6 % of the poles' middles (six draws),
+    whose neighbourhoods the normals split into a column and two strips; judged also by the
+    quadric of the two together, 1.4-2.4 %."""
     step = 1.5  # a quarter of the ground's 6 m
     axes = tuple((i * step, j * step) for i in (-1, 0, 1) for j in (-1, 0, 1))
     points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
@@ -351,6 +355,9 @@ def test_a_sparse_ground_among_denser_poles_keeps_its_points(rng: np.random.Gene
     far_ground = ~pole & (off_poles > 0.3)
     lost = float(np.mean(r.reasons[far_ground] == Reason.COUNT_TEST))
     assert lost <= 0.003, f"{lost:.2%} of the ground deleted by the count test"
+    middle = pole & (points[:, 2] > 0.3) & (points[:, 2] < 1.7)
+    lost = float(np.mean(r.labels[middle] != Label.KEPT))
+    assert lost <= 0.027, f"{lost:.2%} of the poles' middles deleted"
 
 
 @pytest.mark.parametrize("bandwidth", [0.1, 0.02])
@@ -557,7 +564,7 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # cylinder). The residual test's planes cut into the pole too: it deleted 22-26 % of the
     # pole with the correction (15-20 % without). With a curved face's quadric where it puts
     # a point nearer, the pole loses 2.7-6.6 % (most of it at its open top) and the ground
-    # 0.06-0.20 % (five draws of each spacing).
+    # 0.06-0.20 % (five draws of each spacing); with the two faces' quadric too, 1.6-5.0 %.
     points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
     kept_pole = pole[r.source_index]
