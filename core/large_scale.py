@@ -350,7 +350,7 @@ def count_threshold(
     median count, which a denser part can raise. Nine 5 cm poles sampled every 2.5 cm on a
     ground sampled every 5 cm raised the median count from the ground's 15 to 22, and the
     count test deleted 0.82 % of the ground far from the poles (``bench.quality``'s
-    poles-g5; one pole: 0.06-0.15 %). A sphere widened on a sparse flat part (see
+    poles-g5; now 0.13 %). A sphere widened on a sparse flat part (see
     :func:`remove_large_scale_noise`) holds about as many points as r does at the median
     density, but spheres only widen: a denser part's keep r and hold more. Where the
     neighbourhood is not flat (a scatter of stray points) the cloud's ``min_neighbors``
