@@ -197,8 +197,12 @@ class JobStore:
             if self._drain_thread is not None:
                 return
             self._drain_thread = threading.Thread(target=self._drain, name="drain", daemon=True)
+            # Started under the lock: a wait_drained in another thread may take the thread as
+            # soon as the lock is free, and joining one not yet started raises (CI, once in
+            # test_lifecycle's drain during an upload). start() returns once the thread runs,
+            # before its target does, so the lock is not held through the drain.
+            self._drain_thread.start()
         log.info("draining", extra={"grace_s": self.settings.shutdown_grace_s})
-        self._drain_thread.start()
 
     def _drain(self) -> None:
         asked_at = self._drain_asked_at

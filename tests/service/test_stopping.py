@@ -112,3 +112,35 @@ async def test_a_stop_signal_while_the_main_thread_holds_the_store_lock_drains_a
                 hurried = signalled(signal.SIGINT)
             assert hurried < HANDLER_S, f"the SIGINT handler took {hurried:.2f} s"
             wait_for(store._hurry.is_set, 5)
+
+
+async def test_waiting_for_a_drain_another_thread_begins_never_meets_an_unstarted_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """begin_drain created the drain thread under the store's lock and started it after: a
+    wait_drained in another thread (the lifespan's close) could take it in between, and
+    joining a thread not yet started raises "cannot join thread before it is started" (CI,
+    once). Here the start is slowed by 0.3 s to hold that window open."""
+    real_start = threading.Thread.start
+
+    def slow_start(thread: threading.Thread) -> None:
+        if thread.name == "drain":
+            time.sleep(0.3)
+        real_start(thread)
+
+    settings = settings_for(tmp_path)
+    async with running_app(settings) as (app, _client):
+        store: JobStore = app.state.store
+        monkeypatch.setattr(threading.Thread, "start", slow_start)
+        beginner = threading.Thread(target=store.begin_drain)
+        real_start(beginner)
+        time.sleep(0.1)  # begin_drain is inside slow_start now
+        errors: list[BaseException] = []
+        try:
+            store.wait_drained(10)
+        except RuntimeError as error:
+            errors.append(error)
+        beginner.join(10)
+        monkeypatch.undo()
+        assert not errors, errors
+        assert store.wait_drained(10)
