@@ -35,6 +35,7 @@ from scanclean.core.synthetic import (
     make_pole,
     make_scan,
     make_wall,
+    pole_grid,
     surface_distance,
 )
 
@@ -619,8 +620,7 @@ def pole_case(ground_cm: float, *, seed: int = 0) -> Case:
     distance and in the surface deleted. Lengths in metres.
     """
     spacing = ground_cm / 100
-    step = 120 * spacing / 4
-    axes = tuple((float(i * step), float(j * step)) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    axes = pole_grid(spacing)
     points, _ = make_pole(
         ground_spacing=spacing, rng=np.random.default_rng(seed), noise=POLE_NOISE, axes=axes
     )

@@ -139,7 +139,8 @@ class LargeScaleResult:
         sparse flat parts.
     surface_count, flatness : (n,) float64 ndarray
         What :func:`count_threshold` took: the median count of the flat points round each
-        point (NaN where none is flat) and how flat its neighbourhood is.
+        point (NaN where none is flat, and everywhere without ``local_threshold``) and how
+        flat its neighbourhood is.
     """
 
     points: Points
@@ -282,12 +283,11 @@ def remove_large_scale_noise(
     counts = inside.sum(axis=1).astype(np.int64) - 1
     if min_neighbors is None:
         min_neighbors = max(2, int(min_neighbors_fraction * float(np.median(counts))))
-    surface = _surface_count(counts, idx, flat)
-    least = (
-        count_threshold(min_neighbors, min_neighbors_fraction, surface, flat)
-        if local_threshold
-        else min_neighbors
-    )
+    least: int | Floats = min_neighbors
+    surface = np.full(len(points), np.nan)  # only measured where it lowers the threshold
+    if local_threshold:
+        surface = _surface_count(counts, idx, flat)
+        least = count_threshold(min_neighbors, min_neighbors_fraction, surface, flat)
     outlier = (counts < least) | unreachable
     if counts_only:
         report(1.0)

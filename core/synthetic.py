@@ -379,6 +379,13 @@ def make_wall(
 POLE_RADIUS, POLE_HEIGHT, POLE_SPACING = 0.05, 2.0, 0.025
 
 
+def pole_grid(ground_spacing: float) -> tuple[tuple[float, float], ...]:
+    """Axes (x, y) of nine poles on a 3 × 3 grid a quarter of :func:`make_pole`'s ground
+    apart (m): ``bench.quality``'s ``poles-g<cm>`` scene."""
+    step = 120 * ground_spacing / 4
+    return tuple((float(i * step), float(j * step)) for i in (-1, 0, 1) for j in (-1, 0, 1))
+
+
 def make_pole(
     *,
     ground_spacing: float,

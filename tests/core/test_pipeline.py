@@ -28,7 +28,14 @@ from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Label, Reason, Result, denoise, denoise_cloud
 from scanclean.core.plyio import PlyCloud, read_ply
-from scanclean.core.synthetic import SurfaceName, SyntheticScan, make_pole, make_scan, make_wall
+from scanclean.core.synthetic import (
+    SurfaceName,
+    SyntheticScan,
+    make_pole,
+    make_scan,
+    make_wall,
+    pole_grid,
+)
 
 MUG = (
     Path(__file__).resolve().parents[2].parent
@@ -346,8 +353,7 @@ def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
     it, 0.11-0.13 %. The residual test deleted 2.8-3.6 % of the poles' middles (six draws),
     whose neighbourhoods the normals split into a column and two strips; judged also by the
     quadric of the two together, 1.4-2.4 %."""
-    step = 1.5  # a quarter of the ground's 6 m
-    axes = tuple((i * step, j * step) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    axes = pole_grid(0.05)
     points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
     r = denoise(points)
     xy = np.array(axes)
