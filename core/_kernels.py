@@ -1189,7 +1189,8 @@ def _quadric_evidence(design, offset, weight, k, mean, den, den2, buf):  # type:
     ``buf`` is (3, 6, 6) scratch. m is the efficient estimate on a flat surface, so
     var(d) = var(c₀) − var(m) there (Hausman 1978); both use the quadric fit's weighted
     residual variance, with Kish's effective count den²/den2 for its degrees of freedom.
-    A degenerate fit (too few or too collinear samples) gives (0, 0).
+    A degenerate fit (too few or too collinear samples) gives (0, 0); otherwise ``buf[2, 1]``
+    holds the fit's six coefficients on return (:func:`set_quadric_evidence` reads them).
     """
     _principal_design(design, weight, k)
     gram, chol = buf[0], buf[1]
@@ -1366,20 +1367,23 @@ def plane_quadric_evidence(points, normals, idx, kth, spread):  # type: ignore[n
 
 @njit(parallel=True, cache=_CACHE)
 def set_quadric_evidence(nb, mask, normals, least):  # type: ignore[no-untyped-def]
-    """(d, v) of :func:`_quadric_evidence` for every padded point set ((b, 2) float64), see
-    :func:`core.fuzzy.curvature_offset`: an unweighted quadric height field along
-    ``normals[s]`` over the set's real slots, centred on slot 0 (the point p), against the
-    set's mean offset; tangent coordinates in units of the set's farthest member (for
-    conditioning). NaN where the set has fewer than ``least`` real slots, a zero normal or a
-    degenerate fit.
+    """(d, v, misfit) for every padded point set ((b, 3) float64), see
+    :func:`core.fuzzy.curvature_offset`: (d, v) of :func:`_quadric_evidence` for an
+    unweighted quadric height field along ``normals[s]`` over the set's real slots, centred
+    on slot 0 (the point p), against the set's mean offset, and the median |h − fit| of the
+    set's offsets h from that quadric; tangent coordinates in units of the set's farthest
+    member (for conditioning). NaN where the set has fewer than ``least`` real slots, a zero
+    normal or a degenerate fit.
     """
     b, k, _ = nb.shape
-    out = np.full((b, 2), np.nan)
+    out = np.full((b, 3), np.nan)
     for c in prange((b + _QUADRIC_CHUNK - 1) // _QUADRIC_CHUNK):
         design = np.empty((k, 6))
         offset = np.empty(k)
         weight = np.ones(k)
         buf = np.zeros((3, 6, 6))
+        misfit = np.empty(k)
+        pos = np.empty(k, np.int64)
         for s in range(c * _QUADRIC_CHUNK, min(b, (c + 1) * _QUADRIC_CHUNK)):
             nx, ny, nz = normals[s, 0], normals[s, 1], normals[s, 2]
             px, py, pz = nb[s, 0, 0], nb[s, 0, 1], nb[s, 0, 2]
@@ -1406,6 +1410,14 @@ def set_quadric_evidence(nb, mask, normals, least):  # type: ignore[no-untyped-d
                     m += 1
             count = float(m)
             d, v = _quadric_evidence(design, offset, weight, m, total / count, count, count, buf)
-            if d != 0.0 or v != 0.0:  # (0, 0): degenerate
-                out[s, 0], out[s, 1] = d, v
+            if d == 0.0 and v == 0.0:  # degenerate
+                continue
+            out[s, 0], out[s, 1] = d, v
+            coef = buf[2, 1]
+            for t in range(m):
+                fit = 0.0
+                for r in range(6):
+                    fit += design[t, r] * coef[r]
+                misfit[t] = abs(offset[t] - fit)
+            out[s, 2] = _median(misfit, pos, m)
     return out

@@ -132,10 +132,30 @@ def fuzzy_c_means(
     return FuzzyResult(centres, memberships, int(iterations.max(initial=0)))
 
 
-def curvature_offset(
-    neighbors: Points, mask: Mask, normals: Normals, *, least: int
-) -> tuple[Floats, Floats]:
-    """How far each set's mean lies off its surface along the normal, and the evidence.
+@dataclass(frozen=True)
+class SetQuadric:
+    """:func:`curvature_offset` of ``b`` point sets ((b,) float64 arrays, NaN without a fit).
+
+    Attributes
+    ----------
+    offset : (b,) float64 ndarray
+        d = c₀ − m along the set's normal (cloud units).
+    evidence : (b,) float64 ndarray
+        Hausman's z² = d² / var(d) on a flat surface.
+    misfit : (b,) float64 ndarray
+        Median |h − fit| of the set's offsets from the quadric (cloud units): about 0.67 σ
+        where the noise is all that is left; far more where no one smooth surface runs
+        through the set (a crease, or where a thin pole meets the ground).
+    """
+
+    offset: Floats
+    evidence: Floats
+    misfit: Floats
+
+
+def curvature_offset(neighbors: Points, mask: Mask, normals: Normals, *, least: int) -> SetQuadric:
+    """How far each set's mean lies off its surface along the normal, the evidence, and how
+    much of the set the quadric leaves unexplained.
 
     Parameters
     ----------
@@ -150,16 +170,15 @@ def curvature_offset(
 
     Returns
     -------
-    offset : (b,) float64 ndarray
-        d = c₀ − m along ``normals`` (cloud units): c₀ is the value at p of the least-squares
-        quadric height field h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v² over the set (u, v
-        tangent coordinates from p), m the set's mean offset h̄. NaN where the set has fewer
-        than ``least`` points or its fit is degenerate (collinear or coincident points).
-    evidence : (b,) float64 ndarray
-        z² = d² / v, v the variance of d on a flat surface (Hausman's test, as stage 2's
-        :func:`core.trilateral.quadric_evidence`, here unweighted); χ²₁ on a noisy plane,
-        inf where the quadric fits exactly and d ≠ 0 (a noise-free curved surface), NaN
-        where ``offset`` is.
+    SetQuadric
+        ``offset``: d = c₀ − m along ``normals`` (cloud units): c₀ is the value at p of the
+        least-squares quadric height field h ≈ c₀ + c₁u + c₂v + c₃u² + c₄uv + c₅v² over the
+        set (u, v tangent coordinates from p), m the set's mean offset h̄. NaN where the set
+        has fewer than ``least`` points or its fit is degenerate (collinear or coincident
+        points). ``evidence``: z² = d² / v, v the variance of d on a flat surface (Hausman's
+        test, as stage 2's :func:`core.trilateral.quadric_evidence`, here unweighted); χ²₁
+        on a noisy plane, inf where the quadric fits exactly and d ≠ 0 (a noise-free curved
+        surface), NaN where ``offset`` is. ``misfit``: the median |h − fit| (cloud units).
 
     Notes
     -----
@@ -183,4 +202,4 @@ def curvature_offset(
     exact = (v == 0) & (d != 0)
     evidence[exact] = np.inf
     np.divide(d * d, v, out=evidence, where=v > 0)
-    return d, evidence
+    return SetQuadric(d, evidence, np.asarray(dv[:, 2], dtype=np.float64))

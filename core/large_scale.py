@@ -40,7 +40,10 @@ whatever is thin compared with the sphere (a 5 cm pole in the 96 mm spheres of a
 every 5 cm came out of the stage at 35.8 mm). With ``move="normal"`` each point's move is
 corrected by the difference between a quadric's value at the point and its sphere's mean offset
 (:func:`core.fuzzy.curvature_offset`), as far as its neighbourhood shows evidence of curvature
-beyond the noise (:func:`_bend_weight`).
+beyond the noise (:func:`_bend_weight`). Where that quadric leaves offsets of several σ̂, no one
+smooth surface runs through the sphere (a junction far sharper than the noise and the sphere,
+as where a thin pole meets the ground): its centres lie between the surfaces, and the point
+stays where it is (:func:`_move_share`).
 """
 
 from __future__ import annotations
@@ -75,6 +78,18 @@ _BEND_LEAST = 12
 #: Median evidence z² over a sphere from which its points' curvature corrections count, in
 #: part: the weight is max(0, 1 − _BEND_EVIDENCE / z̄²), see _bend_weight.
 _BEND_EVIDENCE = 9.0
+#: Robust scale of a sphere's offsets about its quadric (1.4826 · their median, in units of
+#: the cloud's σ̂) from which stage 1's move shrinks, and at which it is none (a ramp
+#: between). Beyond it no one smooth surface runs through the sphere (a crease or a junction
+#: much sharper than the noise and the sphere): its FCM centres lie between the surfaces, and
+#: moving a point to them cuts the corner. Where a 5 cm pole meets ground sampled every 5 cm
+#: (bench.quality poles-g5), stage 1 took the pole's lowest 5 cm from 0.73 σ off the true
+#: surface to 3.5 σ (median), and the output stayed at 3.0 σ (now 1.0 σ). The scale stays
+#: below 3 σ̂ at every surface point of the cube (0.5 % noise; 2 % with 30 % outliers),
+#: fandisk (0.5 %, 10 % outliers), the torus (2 %, 30 %) and wall-g3, and at 99.87-99.98 % of
+#: three raw bunny scans' (bench.quality's cases): there a crease is within the noise of a
+#: sphere.
+_UNEXPLAINED = (3.0, 5.0)
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
 SPHERE_CAP = 32
@@ -171,6 +186,7 @@ def remove_large_scale_noise(
     progress: Callable[[float], None] | None = None,
     counts_only: bool = False,
     local_threshold: bool = False,
+    noise: float = 0.0,
 ) -> LargeScaleResult:
     """Stage 1 of the denoiser (Sec. 3.1).
 
@@ -211,6 +227,10 @@ def remove_large_scale_noise(
     local_threshold : bool
         With ``local_factor``, lower ``min_neighbors`` on sparse flat parts
         (:func:`count_threshold`; the parameter ``local_min_neighbors``).
+    noise : float
+        The cloud's σ̂ (cloud units). Where positive, with ``move="normal"``, a point whose
+        sphere no quadric explains to within a few σ̂ moves less, or not at
+        all (:func:`_move_share`); 0 moves every point.
 
     Returns
     -------
@@ -237,6 +257,11 @@ def remove_large_scale_noise(
     the weight's median, each point depends on its sphere's members' spheres: two
     ``SPHERE_CAP`` hops, not one (a tile's halo covers one; the gate is a median, and off
     nearly everywhere).
+
+    The same quadric shows where a sphere holds no one smooth surface: where it leaves
+    offsets of several σ̂, the whole move (towards the centre, and its correction) shrinks
+    by :func:`_move_share`, and stage 2, whose filter keeps to a segment, smooths the point
+    instead.
     """
     report = progress or (lambda fraction: None)
     dist, idx = self_knn(points, SPHERE_CAP, tree)
@@ -298,6 +323,7 @@ def remove_large_scale_noise(
     # and the evidence for it, applied once every sphere has its evidence (see the Notes).
     bend = np.zeros((len(kept), 3))
     evidence = np.full(len(points), np.nan)
+    misfit = np.full(len(kept), np.nan)
     report(0.2)
     for part in chunks(len(kept), _FCM_CHUNK):
         rows = kept[part]
@@ -325,12 +351,16 @@ def remove_large_scale_noise(
             along = np.where(frames.valid, along, 0.0)
             target = points[rows] + along[:, None] * frames.normals
             normals = np.where(frames.valid[:, None], frames.normals, 0.0)
-            offset, evidence[rows] = curvature_offset(nb, mask, normals, least=_BEND_LEAST)
-            bend[part] = np.where(np.isnan(offset), 0.0, offset)[:, None] * normals
+            fit = curvature_offset(nb, mask, normals, least=_BEND_LEAST)
+            evidence[rows], misfit[part] = fit.evidence, fit.misfit
+            bend[part] = np.where(np.isnan(fit.offset), 0.0, fit.offset)[:, None] * normals
         mapped[rows] = target
         report(0.2 + 0.8 * (part.stop / max(len(kept), 1)))
     if move == "normal" and len(kept):
         mapped[kept] += _bend_weight(evidence, idx, inside)[kept, None] * bend
+        if noise > 0:
+            share = _move_share(misfit, noise)
+            mapped[kept] = points[kept] + share[:, None] * (mapped[kept] - points[kept])
     report(1.0)
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors, surface, flat)
 
@@ -381,6 +411,17 @@ def _surface_count(counts: Counts, idx: NeighborIndex, flatness: Floats) -> Floa
         return np.full(len(counts), np.nan)
     values = counts.astype(np.float64)
     return np.asarray(masked_row_median(values, np.ascontiguousarray(idx), flatness >= 0.5))
+
+
+def _move_share(misfit: Floats, noise: float) -> Floats:
+    """(b,) share of its stage-1 move each point makes, in [0, 1]: 1 where its sphere's
+    robust scale about its quadric (1.4826 · ``misfit``, the median |offset| from it,
+    :func:`core.fuzzy.curvature_offset`; NaN without a fit) is at most ``_UNEXPLAINED[0]``
+    · ``noise``, 0 from ``_UNEXPLAINED[1]`` · ``noise`` on, linear between (a ramp, so that
+    rounding cannot flip a point)."""
+    scale = _MAD_TO_SIGMA * np.nan_to_num(misfit, nan=0.0) / noise
+    low, high = _UNEXPLAINED
+    return np.asarray(np.clip((high - scale) / (high - low), 0.0, 1.0))
 
 
 def _bend_weight(evidence: Floats, idx: NeighborIndex, inside: Mask) -> Floats:

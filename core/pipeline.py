@@ -832,6 +832,7 @@ def _stage_one(
         progress=progress,
         counts_only=counts_only,
         local_threshold=bool(ls.local_min_neighbors),
+        noise=max(resolved.scale.noise, _MIN_NOISE * resolved.scale.spacing),
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
     return result, resolved.model_copy(update={"large_scale": ls})

@@ -8,7 +8,8 @@ import pytest
 
 import scanclean.core.large_scale as large_scale
 from scanclean.core._kernels import face_residuals
-from scanclean.core._types import Floats, Mask, Normals, Points
+from scanclean.core._types import Mask, Normals, Points
+from scanclean.core.fuzzy import SetQuadric
 from scanclean.core.large_scale import LargeScaleResult, remove_large_scale_noise, surface_outliers
 from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.synthetic import make_scan
@@ -76,8 +77,8 @@ def test_the_curvature_correction_leaves_a_noisy_plane_as_it_was(
     points = make_scan("plane", 5000, noise=0.01, rng=rng).points
     corrected = _stage_one(points, 0.085)
 
-    def no_fit(nb: Points, mask: Mask, normals: Normals, *, least: int) -> tuple[Floats, Floats]:
-        return np.full(len(nb), np.nan), np.full(len(nb), np.nan)
+    def no_fit(nb: Points, mask: Mask, normals: Normals, *, least: int) -> SetQuadric:
+        return SetQuadric(*(np.full(len(nb), np.nan) for _ in range(3)))
 
     monkeypatch.setattr(large_scale, "curvature_offset", no_fit)
     plain = _stage_one(points, 0.085)

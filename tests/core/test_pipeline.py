@@ -581,6 +581,21 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     assert pole_lost <= 0.12, f"{pole_lost:.1%} of the pole deleted"
 
 
+def test_where_a_thin_pole_meets_the_ground_the_corner_stays(rng: np.random.Generator) -> None:
+    """A sphere at the foot of a 5 cm pole on ground sampled every 5 cm holds pole and ground,
+    and its FCM centres lie between them: moving its points there cut the corner, and the
+    kept points of the pole's lowest 5 cm came out 1.4-8.2 σ off the true surface (median;
+    suite seeds 0-9, 2.5 σ or more on nine). Stage 1 now leaves a point where its sphere's
+    quadric leaves offsets of several σ̂: 0.6-1.9 σ (seeds 0-29)."""
+    points, pole = make_pole(ground_spacing=0.05, rng=rng)
+    r = denoise(points)
+    foot = pole[r.source_index] & (points[r.source_index, 2] < 0.05)
+    x, y, z = r.points[foot].T
+    off = np.minimum(np.abs(z), np.abs(np.hypot(x, y) - 0.05))  # from the ground or the pole
+    assert np.count_nonzero(foot) >= 3, f"{np.count_nonzero(foot)} foot points kept"
+    assert np.median(off) <= 2.5 * 0.002, f"median {np.median(off) / 0.002:.2f} σ off"
+
+
 # -------------------------------------------------------------------------------- creases
 
 
