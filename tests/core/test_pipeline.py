@@ -570,7 +570,8 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # cylinder). The residual test's planes cut into the pole too: it deleted 22-26 % of the
     # pole with the correction (15-20 % without). With a curved face's quadric where it puts
     # a point nearer, the pole loses 2.7-6.6 % (most of it at its open top) and the ground
-    # 0.06-0.20 % (five draws of each spacing); with the two faces' quadric too, 1.6-5.0 %.
+    # 0.06-0.20 % (five draws of each spacing); with the two faces' quadric too, 1.6-5.0 %;
+    # with stage 1 leaving the corner at the foot (the next test), 1.9-5.1 %.
     points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
     kept_pole = pole[r.source_index]
