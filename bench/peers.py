@@ -45,6 +45,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from bench.common import MethodOutput, Stopwatch, median_spacing
+
+# Before Open3D, whose wheel bundles an older libtbb.so.12: whichever loads first is the one
+# the process uses, and numba refuses that one (TBB_INTERFACE_VERSION 12050 < 12060) and
+# falls back to its workqueue layer, so scanclean ran under another layer than it ships with
+# wherever a peer's Open3D was imported first (bench.quality, bench.sampled's sampling).
+from scanclean.core import _kernels  # noqa: F401  (it loads the tbb wheel's library)
 from scanclean.core._types import Indices, Normals, Points
 
 Method = Callable[..., MethodOutput]
