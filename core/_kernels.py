@@ -935,8 +935,9 @@ def face_residuals(  # type: ignore[no-untyped-def]
     With normals, a face whose members lie farther than ``bend`` (rms, cloud units) from
     their plane and curve beyond their scatter (:func:`_plane_offset`) gives the row's
     offset from its quadric where that is smaller, for the plane and the tangent median
-    both; so do the two faces together, where they make one such curved face; ``bend`` =
-    inf never does.
+    both; so do the two faces together, where they make one such curved face, and the row's
+    ``_CURVED_LEAST`` nearest usable neighbours, whatever their faces; ``bend`` = inf never
+    does.
     """
     m, k = idx.shape
     out = np.empty(m)
@@ -997,6 +998,26 @@ def face_residuals(  # type: ignore[no-untyped-def]
             if curved >= 0.0:
                 plane = min(plane, curved)
                 tangent = min(tangent, curved)
+        # The nearest usable neighbours alone, whatever their faces, by their quadric: where a
+        # thin pole meets the ground, or ends, the normals split a neighbourhood into a column
+        # too small to count and the rest, which holds the ground or the other side, and the
+        # test deleted a sixth of the poles' lowest 10 cm and a tenth of their top (poles-g5),
+        # points 0.6-0.8 σ off the true surface at the median. Twelve points reach a step or
+        # two round a pole, where a quadric height field holds. Only nearer, as above.
+        if split and math.isfinite(bend):
+            near = np.zeros(k, np.bool_)
+            n_near = 0
+            for t in range(1, k):
+                if n_near == _CURVED_LEAST:
+                    break
+                if same[t] or other[t]:
+                    near[t] = True
+                    n_near += 1
+            if n_near == _CURVED_LEAST:
+                _, curved = _plane_offset(original[i], surface, idx[i], near, n_near, normals, bend)
+                if curved >= 0.0:
+                    plane = min(plane, curved)
+                    tangent = min(tangent, curved)
         out[i] = max(plane, tangent) if tangents else plane
     return out
 

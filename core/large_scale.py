@@ -27,8 +27,9 @@ tangent planes of the nearest neighbours also judge the point. Where a face lies
 from its plane than the noise and a quadric explains it (a thin pole, whose neighbourhood
 wraps a third of the way round it), the quadric judges the point too, and the nearer of the
 two counts; so does the quadric of the neighbourhood's two faces together, which the normals
-may split across a pole. With planes alone, the test deleted 70-82 % of a 5 cm pole sampled
-every 2.5 cm on a grid (now 1.2-2.9 %).
+may split across a pole, and that of the point's twelve nearest neighbours, whatever their
+faces (where a pole meets the ground, or ends). With planes alone, the test deleted 70-82 % of
+a 5 cm pole sampled every 2.5 cm on a grid (1.2-2.9 % with the faces' quadrics).
 
 Also beyond the paper: where a scan thins out, the sphere of a point on a flat neighbourhood
 widens to ``radius_factor`` local spacings (``adaptive_radius``), and a derived count threshold

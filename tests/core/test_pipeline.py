@@ -352,7 +352,9 @@ def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
     far from the poles (two draws); judged against the median count of the flat points round
     it, 0.11-0.13 %. The residual test deleted 2.8-3.6 % of the poles' middles (six draws),
     whose neighbourhoods the normals split into a column and two strips; judged also by the
-    quadric of the two together, 1.4-2.4 %."""
+    quadric of the two together, 1.4-2.4 %; and by that of the twelve nearest neighbours
+    whatever their faces, 0.7-1.1 % (suite seeds 0-19; 1.5-2.2 % without, seeds 0-9), and
+    1.9-6.3 % of their top 10 cm (5.4-10.5 % without)."""
     axes = pole_grid(0.05)
     points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
     r = denoise(points)
@@ -363,7 +365,10 @@ def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
     assert lost <= 0.003, f"{lost:.2%} of the ground deleted by the count test"
     middle = pole & (points[:, 2] > 0.3) & (points[:, 2] < 1.7)
     lost = float(np.mean(r.labels[middle] != Label.KEPT))
-    assert lost <= 0.027, f"{lost:.2%} of the poles' middles deleted"
+    assert lost <= 0.015, f"{lost:.2%} of the poles' middles deleted"
+    top = pole & (points[:, 2] > 1.9)
+    lost = float(np.mean(r.labels[top] != Label.KEPT))
+    assert lost <= 0.08, f"{lost:.2%} of the poles' top 10 cm deleted"
 
 
 @pytest.mark.parametrize("bandwidth", [0.1, 0.02])
