@@ -592,7 +592,7 @@ def test_where_a_thin_pole_meets_the_ground_the_corner_stays(rng: np.random.Gene
     and its FCM centres lie between them: moving its points there cut the corner, and the
     kept points of the pole's lowest 5 cm came out 1.4-8.2 σ off the true surface (median;
     suite seeds 0-9, 2.5 σ or more on nine). Stage 1 now leaves a point where its sphere's
-    quadric leaves offsets of several σ̂: 0.6-1.9 σ (seeds 0-29)."""
+    quadric leaves offsets of several σ̂: 0.5-1.9 σ (seeds 0-29)."""
     points, pole = make_pole(ground_spacing=0.05, rng=rng)
     r = denoise(points)
     foot = pole[r.source_index] & (points[r.source_index, 2] < 0.05)
