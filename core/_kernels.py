@@ -1001,9 +1001,10 @@ def face_residuals(  # type: ignore[no-untyped-def]
         # The nearest usable neighbours alone, whatever their faces, by their quadric: where a
         # thin pole meets the ground, or ends, the normals split a neighbourhood into a column
         # too small to count and the rest, which holds the ground or the other side, and the
-        # test deleted a sixth of the poles' lowest 10 cm and a tenth of their top (poles-g5),
-        # points 0.6-0.8 σ off the true surface at the median. Twelve points reach a step or
-        # two round a pole, where a quadric height field holds. Only nearer, as above.
+        # test deleted a sixth of the poles' lowest 10 cm and a tenth of their top (poles-g5;
+        # now a seventh and a twentieth), points 0.6-0.8 σ off the true surface at the
+        # median. Twelve points reach a step or two round a pole, where a quadric height
+        # field holds. Only nearer, as above.
         if split and math.isfinite(bend):
             near = np.zeros(k, np.bool_)
             n_near = 0

@@ -1024,9 +1024,10 @@ def test_real_stereo_scene_keeps_its_far_background() -> None:
     # the whole cloud's (1,209 points deleted, 0.58 %); the table, twice as dense as the
     # background, raised the median count. Judged against the background's own median count
     # (core.large_scale.count_threshold), 890 go (0.43 %; 866 with the residual test's
-    # quadric of two faces together): of the points more than 3 spreads off the plane of
-    # their 31 nearest, 121 (119) of 614 go, 122 before; those kept in addition are isolated
-    # points (8th neighbour beyond 4 × the median: 277 (272) of 816 go, 450 before), the kind
+    # quadric of two faces together, 842 with that of the twelve nearest too): of the points
+    # more than 3 spreads off the plane of their 31 nearest, 121 (119, 118) of 614 go, 122
+    # before; those kept in addition are isolated points (8th neighbour beyond 4 × the
+    # median: 277 (272, 271) of 816 go, 450 before), the kind
     # that on the raw bunny scans lies within about a spacing of the reference surface
     # (bench.quality: surface deleted 0.48-0.89 % → 0.24-0.49 %).
     assert deleted.sum() >= 0.004 * finite.sum()
