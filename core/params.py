@@ -125,8 +125,10 @@ class LargeScaleParams(_Model):
         "part of the way to its cluster centre (noise lies across the surface; a tangential "
         "move only resamples it, and shifts even a perfect plane), corrected by a quadric fit "
         "where the surface curves within the sphere beyond the noise (a centre lies inside a "
-        "curved patch, which shrank thin poles); 'free': the point becomes the centre itself "
-        "(the paper's literal reading).",
+        "curved patch, which shrank thin poles), and less or not at all where that quadric "
+        "leaves offsets of several noise widths (a junction far sharper than the noise, such "
+        "as a thin pole's foot: the centres lie between the surfaces); 'free': the point "
+        "becomes the centre itself (the paper's literal reading).",
     )
     max_iterations: int = Field(30, ge=1, le=500, description="FCM iteration cap.")
     tolerance: float = Field(
