@@ -576,7 +576,8 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # pole with the correction (15-20 % without). With a curved face's quadric where it puts
     # a point nearer, the pole loses 2.7-6.6 % (most of it at its open top) and the ground
     # 0.06-0.20 % (five draws of each spacing); with the two faces' quadric too, 1.6-5.0 %;
-    # with stage 1 leaving the corner at the foot (the next test), 1.9-5.1 %.
+    # with stage 1 leaving the corner at the foot (the next test), 1.9-5.1 %; with the
+    # twelve nearest neighbours' quadric too, 0.7-3.6 %.
     points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
     kept_pole = pole[r.source_index]
@@ -1027,7 +1028,7 @@ def test_real_stereo_scene_keeps_its_far_background() -> None:
     # quadric of two faces together, 842 with that of the twelve nearest too): of the points
     # more than 3 spreads off the plane of their 31 nearest, 121 (119, 118) of 614 go, 122
     # before; those kept in addition are isolated points (8th neighbour beyond 4 × the
-    # median: 277 (272, 271) of 816 go, 450 before), the kind
-    # that on the raw bunny scans lies within about a spacing of the reference surface
-    # (bench.quality: surface deleted 0.48-0.89 % → 0.24-0.49 %).
+    # median: 277 (272, 271) of 816 go, 450 before), the kind that on the raw bunny scans
+    # lies within about a spacing of the reference surface (bench.quality: surface deleted
+    # 0.48-0.89 % → 0.24-0.49 %).
     assert deleted.sum() >= 0.004 * finite.sum()
