@@ -143,9 +143,11 @@ class SetQuadric:
     evidence : (b,) float64 ndarray
         Hausman's z² = d² / var(d) on a flat surface.
     misfit : (b,) float64 ndarray
-        Median |h − fit| of the set's offsets from the quadric (cloud units): about 0.67 σ
-        where the noise is all that is left; far more where no one smooth surface runs
-        through the set (a crease, or where a thin pole meets the ground).
+        Median |h − fit| of the set's offsets from the quadric (cloud units): about half the
+        noise σ where the noise is all that is left (0.46-0.52 σ̂ at the median on
+        bench.quality's cube, fandisk and sphere; the six coefficients take up part of it);
+        far more where no one smooth surface runs through the set (a crease, or where a thin
+        pole meets the ground).
     """
 
     offset: Floats

@@ -86,10 +86,10 @@ _BEND_EVIDENCE = 9.0
 #: moving a point to them cuts the corner. Where a 5 cm pole meets ground sampled every 5 cm
 #: (bench.quality poles-g5), stage 1 took the pole's lowest 5 cm from 0.73 σ off the true
 #: surface to 3.5 σ (median), and the output stayed at 3.0 σ (now 1.0 σ). The scale stays
-#: below 3 σ̂ at every surface point of the cube (0.5 % noise; 2 % with 30 % outliers),
-#: fandisk (0.5 %, 10 % outliers), the torus (2 %, 30 %) and wall-g3, and at 99.87-99.98 % of
-#: three raw bunny scans' (bench.quality's cases): there a crease is within the noise of a
-#: sphere.
+#: below 3 σ̂ at every surface point of the cube (0.5 % noise; 2 % with 30 % outliers), the
+#: torus (2 %, 30 %) and wall-g3, at all but one of fandisk's (0.5 %, 10 % outliers) and at
+#: 99.87-99.98 % of three raw bunny scans' (bench.quality's cases): there a crease is within
+#: the noise of a sphere.
 _UNEXPLAINED = (3.0, 5.0)
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
