@@ -1021,14 +1021,19 @@ def test_real_stereo_scene_keeps_its_far_background() -> None:
     far = points[finite, 2] > 1.5
     assert deleted.mean() <= 0.05, f"{deleted.mean():.1%} of the finite points deleted"
     assert deleted[far].mean() <= 0.10, f"{deleted[far].mean():.1%} of the background deleted"
-    # The stray stereo points do go. This bound was 0.5 %, set when the count threshold was
-    # the whole cloud's (1,209 points deleted, 0.58 %); the table, twice as dense as the
-    # background, raised the median count. Judged against the background's own median count
-    # (core.large_scale.count_threshold), 890 go (0.43 %; 866 with the residual test's
-    # quadric of two faces together, 842 with that of the twelve nearest too): of the points
-    # more than 3 spreads off the plane of their 31 nearest, 121 (119, 118) of 614 go, 122
-    # before; those kept in addition are isolated points (8th neighbour beyond 4 × the
-    # median: 277 (272, 271) of 816 go, 450 before), the kind that on the raw bunny scans
-    # lies within about a spacing of the reference surface (bench.quality: surface deleted
-    # 0.48-0.89 % → 0.24-0.49 %).
-    assert deleted.sum() >= 0.004 * finite.sum()
+    # The stray stereo points do go: those off the surface round them, more than 3 spreads off
+    # the plane of their 31 nearest (614). Of those, 122 went when the count threshold was the
+    # whole cloud's (1,209 points deleted in all), 121 against the background's own median
+    # count (core.large_scale.count_threshold; 890 in all), 119 with the residual test's
+    # quadric of two faces together (866), 118 with that of the twelve nearest too (842). The
+    # total moved with the isolated points (8th neighbour beyond 4 × the median: 450, then
+    # 277-271 of 816 go), the kind that on the raw bunny scans lies within about a spacing of
+    # the reference surface, so it was a poor measure of stray points (a bound of 0.4 % of the
+    # scene had 0.6 % of margin at 842); the off-plane share is steady.
+    p = points[finite]
+    nearest = knn(build_tree(p), p, 32)[1][:, 1:]
+    frames = local_frames(p, nearest)
+    offset = np.abs(np.einsum("ij,ij->i", p - p[nearest].mean(axis=1), frames.normals))
+    off_plane = offset > 3.0 * np.sqrt(frames.eigenvalues[:, 0])
+    assert off_plane.sum() == 614
+    assert deleted[off_plane].sum() >= 0.15 * off_plane.sum(), f"{deleted[off_plane].sum()} of 614"
