@@ -82,7 +82,9 @@ from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
 #: Smallest cloud either stage accepts (a spacing and a plane need a few points).
 MIN_POINTS = 4
-#: Floor of the residual test's noise level, as a fraction of the spacing.
+#: Floor of the noise level the residual test and stage 1's misfit ramp use, as a fraction
+#: of the spacing: on a noise-free cloud the residual test would otherwise delete every point
+#: off its plane by a rounding error, and the ramp would hold every point where it is.
 _MIN_NOISE = 0.1
 
 Progress = Callable[[str, float], None]
@@ -202,6 +204,11 @@ def _working_order(arr: Points, finite: npt.NDArray[np.bool_]) -> tuple[Indices,
     source = np.flatnonzero(finite)
     source = source[build_tree(arr[source]).indices]
     return source, arr[source]
+
+
+def _noise_floor(scale: Scale) -> float:
+    """The least noise level the tests assume, ``_MIN_NOISE`` · s̄ (cloud units)."""
+    return _MIN_NOISE * scale.spacing
 
 
 def measure(points: npt.ArrayLike) -> Scale:
@@ -452,7 +459,7 @@ def _denoise_distinct(
     threshold = resolved.large_scale.residual_threshold
     if resolved.large_scale.enabled and threshold is not None and len(kept):
         report("residual", 0.0)
-        floor = _MIN_NOISE * scale.spacing
+        floor = _noise_floor(scale)
         rounds = functools.partial(report, "residual")
         if stage_two_idx is not None:
             far, _, _ = surface_outliers(
@@ -688,7 +695,7 @@ def denoise_after_stage_one(
             two.reference,
             two.plane_graph,
             threshold,
-            min_noise=_MIN_NOISE * resolved.scale.spacing,
+            min_noise=_noise_floor(resolved.scale),
             normals=normals,
             progress=functools.partial(report, "residual"),
             support=two.support,
@@ -832,7 +839,7 @@ def _stage_one(
         progress=progress,
         counts_only=counts_only,
         local_threshold=bool(ls.local_min_neighbors),
-        noise=max(resolved.scale.noise, _MIN_NOISE * resolved.scale.spacing),
+        noise=max(resolved.scale.noise, _noise_floor(resolved.scale)),
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
     return result, resolved.model_copy(update={"large_scale": ls})
