@@ -615,8 +615,8 @@ def pole_case(ground_cm: float, *, seed: int = 0) -> Case:
     Case ``poles-g<cm>``: :func:`core.synthetic.make_pole` with nine poles (radius 5 cm, 2 m,
     sampled at random every 2.5 cm: 12-13 points round each, 1,005 per pole) on a 3 × 3 grid
     a quarter of the ground's width apart, on ground sampled every ``ground_cm`` cm (14,400
-    points), 2 mm noise, no outliers. The
-    poles hold 39 % of the points, so their radius and their points lost show in the mean
+    points, less those inside a pole: 31 at 5 cm, 120 at 2.5 cm), 2 mm noise, no outliers.
+    The poles hold 39 % of the points, so their radius and their points lost show in the mean
     distance and in the surface deleted. Lengths in metres.
     """
     spacing = ground_cm / 100

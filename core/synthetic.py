@@ -396,8 +396,9 @@ def make_pole(
     """Thin poles on the ground, in metres: radius 5 cm, 2 m tall, sampled every 2.5 cm
     (12-13 points round each), standing on a square of ground 120 ``ground_spacing`` wide.
 
-    Both are sampled uniformly at random (120² ground points; each pole's area over
-    (2.5 cm)²: 1,005 points), with isotropic Gaussian noise ``noise`` (m). A pole is thin at
+    Both are sampled uniformly at random (120² ground points, less those inside a pole;
+    each pole's area over (2.5 cm)²: 1,005 points), with isotropic Gaussian noise ``noise``
+    (m). A pole is thin at
     the scale of the neighbourhoods a ground sampled every 2.5-5 cm gives: its k nearest wrap
     a third of the way round it.
 
@@ -421,6 +422,11 @@ def make_pole(
     """
     side, n = 120 * ground_spacing, 120 * 120
     ground = np.column_stack([rng.uniform(-side / 2, side / 2, (n, 2)), np.zeros(n)])
+    # A scanner cannot see the ground inside a pole (the draws stay those of the whole square,
+    # so the rest of the scene does not depend on where the poles stand).
+    inside = np.zeros(n, dtype=bool)
+    for x, y in axes:
+        inside |= np.hypot(ground[:, 0] - x, ground[:, 1] - y) < POLE_RADIUS
     per_pole = round(2 * np.pi * POLE_RADIUS * POLE_HEIGHT / POLE_SPACING**2)
     parts = [ground]
     for x, y in axes:
@@ -433,4 +439,5 @@ def make_pole(
         )
     points = np.vstack(parts)
     points = points + noise * rng.standard_normal(points.shape)
-    return points, np.arange(len(points)) >= n
+    keep = np.concatenate([~inside, np.ones(len(points) - n, dtype=bool)])
+    return points[keep], np.arange(len(points))[keep] >= n

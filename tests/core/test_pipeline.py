@@ -354,7 +354,8 @@ def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
     whose neighbourhoods the normals split into a column and two strips; judged also by the
     quadric of the two together, 1.4-2.4 %; and by that of the twelve nearest neighbours
     whatever their faces, 0.7-1.1 % (suite seeds 0-19; 1.5-2.2 % without, seeds 0-9), and
-    1.9-6.3 % of their top 10 cm (5.4-10.5 % without)."""
+    1.9-6.3 % of their top 10 cm (5.4-10.5 % without). Without the ground inside the poles,
+    which no scanner sees (make_pole had sampled it): 0.7-1.1 % and 2.1-5.9 % (seeds 0-19)."""
     axes = pole_grid(0.05)
     points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
     r = denoise(points)
@@ -577,7 +578,8 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # a point nearer, the pole loses 2.7-6.6 % (most of it at its open top) and the ground
     # 0.06-0.20 % (five draws of each spacing); with the two faces' quadric too, 1.6-5.0 %;
     # with stage 1 leaving the corner at the foot (the next test), 1.9-5.1 %; with the
-    # twelve nearest neighbours' quadric too, 0.7-3.6 %.
+    # twelve nearest neighbours' quadric too, 0.7-3.6 %; without the ground inside the pole,
+    # which no scanner sees, 0.3-2.6 %.
     points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
     kept_pole = pole[r.source_index]
@@ -593,7 +595,8 @@ def test_where_a_thin_pole_meets_the_ground_the_corner_stays(rng: np.random.Gene
     and its FCM centres lie between them: moving its points there cut the corner, and the
     kept points of the pole's lowest 5 cm came out 1.4-8.2 σ off the true surface (median;
     suite seeds 0-9, 2.5 σ or more on nine). Stage 1 now leaves a point where its sphere's
-    quadric leaves offsets of several σ̂: 0.5-1.9 σ (seeds 0-29)."""
+    quadric leaves offsets of several σ̂: 0.5-1.9 σ (seeds 0-29); without the ground inside
+    the pole, 0.5-1.5 σ (seeds 0-19)."""
     points, pole = make_pole(ground_spacing=0.05, rng=rng)
     r = denoise(points)
     foot = pole[r.source_index] & (points[r.source_index, 2] < 0.05)
