@@ -162,6 +162,25 @@ class Result:
     output_names: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
+def outcome_counts(
+    labels: npt.NDArray[np.uint8], reasons: npt.NDArray[np.uint8], segments: int | None = None
+) -> dict[str, int]:
+    """The counts of :attr:`Result.counts` that follow from the labels and reasons of all
+    ``n`` input points: ``input``, ``kept``, ``outlier``, ``invalid``, ``segments`` (when
+    given) and the outliers by test, ``count_test`` and ``residual_test``."""
+    counts = {
+        "input": len(labels),
+        "kept": int(np.count_nonzero(labels == Label.KEPT)),
+        "outlier": int(np.count_nonzero(labels == Label.OUTLIER)),
+        "invalid": int(np.count_nonzero(labels == Label.INVALID)),
+    }
+    if segments is not None:
+        counts["segments"] = segments
+    counts["count_test"] = int(np.count_nonzero(reasons == Reason.COUNT_TEST))
+    counts["residual_test"] = int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST))
+    return counts
+
+
 def restore_repeats(result: Result, rows: Distinct) -> Result:
     """A result over the distinct rows of a cloud (:func:`core.duplicates.distinct`) as one
     over all its rows: every row as the distinct row it repeats, in input order (and
@@ -171,16 +190,7 @@ def restore_repeats(result: Result, rows: Distinct) -> Result:
     slot = np.empty(len(rows.rows), dtype=np.int64)
     slot[result.source_index] = np.arange(len(result.source_index))
     take = slot[rows.of_row[kept]]
-    counts = {
-        **result.counts,
-        "input": len(labels),
-        "kept": len(kept),
-        "outlier": int(np.count_nonzero(labels == Label.OUTLIER)),
-        "invalid": int(np.count_nonzero(labels == Label.INVALID)),
-        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
-        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
-        "duplicates": rows.repeats,
-    }
+    counts = {**result.counts, **outcome_counts(labels, reasons), "duplicates": rows.repeats}
     return replace(
         result,
         points=result.points[take],
@@ -518,15 +528,7 @@ def _denoise_distinct(
     reasons = np.full(len(arr), Reason.INVALID, dtype=np.uint8)
     reasons[source] = np.where(residual, Reason.RESIDUAL_TEST, Reason.COUNT_TEST)
     reasons[kept_source] = Reason.NONE
-    counts = {
-        "input": len(arr),
-        "kept": len(kept),
-        "outlier": int(outlier.sum()),
-        "invalid": int((~finite).sum()),
-        "segments": int(segments.max()) + 1 if len(segments) else 0,
-        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
-        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
-    }
+    counts = outcome_counts(labels, reasons, int(segments.max()) + 1 if len(segments) else 0)
     return Result(
         points=work,
         source_index=kept_source,
@@ -606,16 +608,7 @@ def _denoise_in_regimes(
         work, np.concatenate(normals)[order], None, largest[1].output.viewpoint
     )
     timings["total"] = _ms(clock)
-    counts = {
-        "input": len(arr),
-        "kept": len(kept),
-        "outlier": int(np.count_nonzero(labels == Label.OUTLIER)),
-        "invalid": int(np.count_nonzero(labels == Label.INVALID)),
-        "segments": offset,
-        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
-        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
-        "noise_regimes": int(regime.max()) + 1,
-    }
+    counts = {**outcome_counts(labels, reasons, offset), "noise_regimes": int(regime.max()) + 1}
     return Result(
         points=work,
         source_index=kept.astype(np.int64),

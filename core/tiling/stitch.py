@@ -14,7 +14,7 @@ from scanclean.core._types import Indices, Normals, Points
 from scanclean.core.mean_shift import renumber
 from scanclean.core.orientation import face_outwards, signs_from_votes
 from scanclean.core.params import ResolvedParams
-from scanclean.core.pipeline import Label, Reason, Result
+from scanclean.core.pipeline import Label, Reason, Result, outcome_counts
 from scanclean.core.tiling._common import _ms
 from scanclean.core.tiling.maps import TileResult
 from scanclean.core.tiling.plan import Tile, TilePlan
@@ -91,16 +91,8 @@ def stitch(
         summed = sum(r.timings_ms.get(stage, 0.0) for r in results)
         timings[stage] = round(timings.get(stage, 0.0) + summed, 3)
     timings["stitch"] = _ms(start)
-    counts = {
-        "input": plan.n_points,
-        "kept": len(kept),
-        "outlier": int((labels == Label.OUTLIER).sum()),
-        "invalid": int((labels == Label.INVALID).sum()),
-        "segments": int(segments.max()) + 1 if len(segments) else 0,
-        "count_test": int(np.count_nonzero(reasons == Reason.COUNT_TEST)),
-        "residual_test": int(np.count_nonzero(reasons == Reason.RESIDUAL_TEST)),
-        "tiles": len(plan.tiles),
-    }
+    n_segments = int(segments.max()) + 1 if len(segments) else 0
+    counts = {**outcome_counts(labels, reasons, n_segments), "tiles": len(plan.tiles)}
     return Result(
         points=points,
         source_index=kept.astype(np.int64),
