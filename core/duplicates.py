@@ -24,9 +24,22 @@ import numpy.typing as npt
 
 from scanclean.core._types import Indices, Points
 
+#: Largest coordinate magnitude a point may have to be denoised. Beyond it the squared
+#: distance between two points may overflow float64 (from about 1.3e154): a kd-tree then
+#: reports the point's neighbours as missing, and it would have crashed the noise regimes'
+#: sampling. Such a row is as unusable as a NaN one, and is labelled invalid.
+MAX_COORDINATE = 1e150
+
 #: Odd 64-bit multipliers of the row hash (golden ratio and two of xxHash's primes): each
 #: coordinate's bits are spread over the whole word before the three are combined.
 _MIX = tuple(np.uint64(c) for c in (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9))
+
+
+def usable_rows(points: Points) -> npt.NDArray[np.bool_]:
+    """(n,) bool: rows whose coordinates are finite and within ±``MAX_COORDINATE`` (the
+    others are the cloud's invalid points)."""
+    with np.errstate(invalid="ignore"):
+        return np.asarray((np.abs(points) <= MAX_COORDINATE).all(axis=1))
 
 
 @dataclass(frozen=True)
@@ -36,14 +49,14 @@ class Distinct:
     Attributes
     ----------
     points : (u, 3) float64 ndarray
-        The distinct finite positions in canonical order, then every non-finite row as it is
-        (in input order; each stays a row of its own).
+        The distinct usable positions (:func:`usable_rows`) in canonical order, then every
+        other row as it is (in input order; each stays a row of its own).
     rows : (u,) int64 ndarray
         An input row holding each of ``points``.
     of_row : (n,) int64 ndarray
         The row of ``points`` that each input row maps to.
     n_finite : int
-        How many of ``points`` are finite (they come first).
+        How many of ``points`` are usable (they come first).
     """
 
     points: Points
@@ -53,7 +66,7 @@ class Distinct:
 
     @property
     def finite(self) -> npt.NDArray[np.bool_]:
-        """(u,) bool: which of ``points`` are finite."""
+        """(u,) bool: which of ``points`` are usable (finite, within ±``MAX_COORDINATE``)."""
         return np.arange(len(self.rows)) < self.n_finite
 
     @property
@@ -68,7 +81,8 @@ def distinct(points: Points) -> Distinct:
     Parameters
     ----------
     points : (n, 3) float64 ndarray
-        Any coordinates; rows with NaN/Inf are never merged.
+        Any coordinates; rows that are not usable (NaN/Inf, beyond ±``MAX_COORDINATE``) are
+        never merged.
 
     Returns
     -------
@@ -88,7 +102,7 @@ def distinct(points: Points) -> Distinct:
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {points.shape}")
-    ok = np.isfinite(points).all(axis=1)
+    ok = usable_rows(points)
     finite, invalid = np.flatnonzero(ok), np.flatnonzero(~ok)
     bits, key = _row_hash(points[finite])
     order = np.argsort(key)

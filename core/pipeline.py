@@ -5,7 +5,9 @@
 
 Steps
 -----
-1. Convert and validate: NaN/Inf rows are labelled ``invalid`` and set aside.
+1. Convert and validate: NaN/Inf rows, and rows beyond ±1e150 (whose squared distances
+   overflow float64, :data:`core.duplicates.MAX_COORDINATE`), are labelled ``invalid`` and
+   set aside.
 2. Measure the cloud (:func:`core.defaults.measure_scale`): median spacing s̄ and noise level
    σ̂, from which every unset parameter is derived (:func:`core.defaults.resolve_params`).
 3. Stage 1, large-scale noise (:mod:`core.large_scale`): outliers deleted, the rest mapped to
@@ -54,7 +56,7 @@ from scanclean.core.defaults import (
     resolve_params,
     resolve_widths,
 )
-from scanclean.core.duplicates import Distinct, distinct
+from scanclean.core.duplicates import MAX_COORDINATE, Distinct, distinct, usable_rows
 from scanclean.core.errors import DegenerateInputError, InvalidPointsError, ParameterError
 from scanclean.core.features import LocalFrames, crease_normals, local_frames
 from scanclean.core.formats._common import get_record
@@ -108,7 +110,8 @@ class Reason(IntEnum):
     COUNT_TEST = 1
     #: After stage 2: farther from the denoised surface than ``residual_threshold`` σ̂.
     RESIDUAL_TEST = 2
-    #: NaN/Inf coordinates, set aside before anything.
+    #: NaN/Inf coordinates, or beyond ±1e150 (core.duplicates.MAX_COORDINATE), set aside
+    #: before anything.
     INVALID = 3
 
 
@@ -272,7 +275,8 @@ def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> i
 
 
 def validate_points(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
-    """``points`` as ``(n, 3)`` float64 and its finite rows.
+    """``points`` as ``(n, 3)`` float64 and its usable rows (finite, within ±1e150:
+    :func:`core.duplicates.usable_rows`).
 
     Raises
     ------
@@ -281,7 +285,7 @@ def validate_points(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_
         through (a ragged list, strings) and dropped the imaginary part of complex values
         after a bare ComplexWarning, so the dtype is checked before converting.
     DegenerateInputError
-        No points (``[]`` too), no finite point, fewer than ``MIN_POINTS``.
+        No points (``[]`` too), no usable point, fewer than ``MIN_POINTS``.
     """
     try:
         given = np.asarray(points)
@@ -316,15 +320,18 @@ def validate_points(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_
     arr = np.asarray(given, dtype=np.float64)  # no copy of a float64 array
     if len(arr) == 0:
         raise DegenerateInputError("the cloud has no points", n_points=0, required=MIN_POINTS)
-    finite = np.asarray(np.isfinite(arr).all(axis=1))
+    finite = usable_rows(arr)
     n_finite = int(finite.sum())
     if n_finite == 0:
         raise DegenerateInputError(
-            "the cloud has no finite point (all NaN/Inf)", n_points=0, required=MIN_POINTS
+            f"the cloud has no usable point: all are NaN/Inf or beyond ±{MAX_COORDINATE:g}",
+            n_points=0,
+            required=MIN_POINTS,
         )
     if n_finite < MIN_POINTS:
         raise DegenerateInputError(
-            f"too few finite points ({n_finite}); at least {MIN_POINTS} are needed",
+            f"too few usable points ({n_finite}; NaN/Inf rows and rows beyond "
+            f"±{MAX_COORDINATE:g} do not count); at least {MIN_POINTS} are needed",
             n_points=n_finite,
             required=MIN_POINTS,
         )
@@ -342,7 +349,8 @@ def denoise(
     Parameters
     ----------
     points : (n, 3) array_like of float
-        Coordinates in any unit; rows with NaN/Inf are labelled ``invalid``. Rows that
+        Coordinates in any unit; rows with NaN/Inf, or beyond ±1e150, are labelled
+        ``invalid``. Rows that
         repeat a position are denoised as one point, and the order of the rows does not
         change the result (:mod:`core.duplicates`).
     params : DenoiseParams, optional

@@ -65,7 +65,7 @@ class Counts(BaseModel):
     input: int = Field(description="Input vertices.")
     kept: int = Field(description="Points kept (label 0).")
     outlier: int = Field(description="Points removed (label 1): count_test + residual_test.")
-    invalid: int = Field(description="Points with NaN/Inf coordinates (label 2).")
+    invalid: int = Field(description="Points with NaN/Inf coordinates, or beyond ±1e150 (label 2).")
     count_test: int = Field(0, description="Outliers removed by stage 1's count test (reason 1).")
     residual_test: int = Field(
         0, description="Outliers removed by the residual test after stage 2 (reason 2)."

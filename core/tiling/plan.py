@@ -172,7 +172,8 @@ def plan_tiles(
     Parameters
     ----------
     points : (n, 3) array_like of float
-        The whole cloud; NaN/Inf rows belong to no tile (they are ``invalid``).
+        The whole cloud; NaN/Inf rows, and rows beyond ±1e150, belong to no tile (they are
+        ``invalid``).
     params : DenoiseParams, optional
     tile_points : int
         Most points a tile owns (≥ 1000).
