@@ -17,6 +17,11 @@ precision, recall
     recall_far = recall over the outliers farther than 3σ from the true surface (the ones that
     matter); surface_deleted = % of true surface points deleted. None where undefined (nothing
     deleted, no outliers, or a method that moves points without saying which it kept).
+crease deleted, crease mean
+    For surfaces with creases (cube, fandisk): of the surface's input points within 3σ of a
+    crease edge, the % deleted and the mean distance to the true surface of the output points
+    they became (the noisy input's row is the reference: a filter that rounds a crease comes
+    out above it).
 crease normal error
     For surfaces with creases (cube, fandisk): output points within 2σ of a crease edge (exact
     3-D distance to the crease segments). Their normals are estimated by PCA over the k = 12
@@ -138,9 +143,23 @@ def evaluate(case: Case, out: MethodOutput) -> dict[str, float | int | None]:
         surface_deleted = _ratio(int((deleted & ~truth).sum()), int((~truth).sum()))
         row["surface_deleted_pct"] = None if surface_deleted is None else 100 * surface_deleted
 
-    # Normals near creases (PCA on the output), and the method's own normals.
+    # Near creases: the share of the input there deleted, the output's distance and normals
+    # (PCA on the output).
     crease = case.truth.crease_distance(pts)
-    row["crease_normal_error"] = row["crease_points"] = None
+    row["crease_normal_error"] = row["crease_points"] = row["crease_mean"] = None
+    row["crease_deleted_pct"] = None
+    if crease is not None and deleted is not None:
+        surface = ~case.is_outlier
+        near = np.zeros(len(case.points), dtype=bool)
+        to_crease = case.truth.crease_distance(case.points[surface])
+        assert to_crease is not None  # the truth has creases (crease is not None)
+        near[surface] = to_crease <= FAR * case.sigma
+        if near.any():
+            row["crease_deleted_pct"] = 100.0 * float(deleted[near].mean())
+            source = np.arange(len(pts)) if out.kept_index is None else out.kept_index
+            became = near[source]
+            if became.any():
+                row["crease_mean"] = float(dist[became].mean())
     if crease is not None and len(pts) >= PCA_K:
         band = crease <= CREASE_BAND * case.sigma
         row["crease_points"] = int(band.sum())

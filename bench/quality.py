@@ -47,6 +47,10 @@ TWO_NOISE = (10, 20)
 POLE_GROUNDS = (5, 2.5)
 NOISES = (0.5, 1.0, 2.0)
 OUTLIERS = (0.0, 10.0, 30.0)
+#: Shapes with creases at the noise of a metrology scanner (no outliers): there stage 1's
+#: spheres are many σ wide, and what they do at a crease shows (crease del %, crease mean).
+CREASE_SHAPES = ("cube", "fandisk")
+LOW_NOISES = (0.05, 0.2)
 QUICK = (
     "sphere-n1-o10",
     "torus-n1-o30",
@@ -64,6 +68,7 @@ PEERS = tuple(m for m in METHODS if m not in ("noisy",) and not m.startswith("sc
 def all_cases() -> list[str]:
     """Every case name, in run order."""
     names = [f"{s}-n{n:g}-o{o:g}" for s in SHAPES for n in NOISES for o in OUTLIERS]
+    names += [f"{s}-n{n:g}-o0" for s in CREASE_SHAPES for n in LOW_NOISES]
     names += [f"wall-g{g}" for g in WALL_GAPS]
     names += [f"twonoise-r{r}" for r in TWO_NOISE]
     names += [f"poles-g{g:g}" for g in POLE_GROUNDS]
@@ -125,6 +130,8 @@ COLUMNS = [
     ("surface_deleted_pct", "surf del %", ".2f"),
     ("dropped_pct", "drop %", ".2f"),
     ("crease_normal_error", "crease °", ".1f"),
+    ("crease_deleted_pct", "crease del %", ".2f"),
+    ("crease_mean_u", "crease mean", ".3f"),
     ("time_s", "time s", ".2f"),
 ]
 
@@ -149,7 +156,7 @@ def run_case(case: Case, methods: Sequence[str]) -> list[dict[str, Any]]:
             traceback.print_exc(file=sys.stderr)
             row["error"] = f"{type(exc).__name__}: {exc}"
             row["method"] = f"{name} (failed)"
-        for key in ("mean", "p95", "chamfer"):
+        for key in ("mean", "p95", "chamfer", "crease_mean"):
             value = row.get(key)
             row[f"{key}_u"] = None if value is None else value * scale
         rows.append(row)

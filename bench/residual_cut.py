@@ -35,8 +35,10 @@ from scipy.spatial import cKDTree
 from bench.common import header, table
 from bench.metrics import FAR
 from bench.shapes import synthetic_case
-from scanclean.core import _kernels  # noqa: F401  (numba's TBB layer before anything else)
-from scanclean.core import pipeline
+from scanclean.core import (
+    _kernels,  # noqa: F401  (numba's TBB layer before anything else)
+    pipeline,
+)
 from scanclean.core.params import DenoiseParams
 from scanclean.core.pipeline import Reason, denoise
 
@@ -45,21 +47,22 @@ CUTS = (2.7, 2.8, 2.9, 3.0)
 
 
 def _residuals_of(points: np.ndarray, params: DenoiseParams) -> tuple[Any, np.ndarray, float]:
-    """``denoise(points)`` and the residual test's residual of every input point (NaN where
-    it was not judged) and its cloud-wide σ̂ (of the largest call, with noise regimes)."""
+    """``denoise(points)``, the residual test's residual of every input point (NaN where it
+    was not judged, inf where no surface is near) and its cloud-wide σ̂ (of the largest call,
+    with noise regimes)."""
     calls: list[tuple[np.ndarray, np.ndarray, float]] = []
-    judged = pipeline.surface_outliers
+    judged = getattr(pipeline, "surface_outliers")  # noqa: B009
 
     def recording(original: np.ndarray, *args: Any, **kwargs: Any) -> Any:
         outlier, residual, noise = judged(original, *args, **kwargs)
         calls.append((np.array(original), np.array(residual), float(noise)))
         return outlier, residual, noise
 
-    pipeline.surface_outliers = recording  # type: ignore[assignment]
+    setattr(pipeline, "surface_outliers", recording)  # noqa: B010 (the name the pipeline calls)
     try:
         result = denoise(points, params)
     finally:
-        pipeline.surface_outliers = judged  # type: ignore[assignment]
+        setattr(pipeline, "surface_outliers", judged)  # noqa: B010
     residual = np.full(len(points), np.nan)
     tree = cKDTree(points)
     for original, values, _ in calls:
@@ -79,8 +82,8 @@ def run_case(name: str, n_points: int, seed: int, cuts: Sequence[float]) -> dict
     far = case.is_outlier & (distance > FAR * sigma)
     counted = result.reasons == Reason.COUNT_TEST
     deleted = result.reasons != Reason.NONE
-    judged = np.isfinite(residual)
-    oracle = 1.4826 * float(np.median(residual[surface & judged]))
+    judged = ~np.isnan(residual)  # inf: too few surface-like neighbours, an outlier at any cut
+    oracle = 1.4826 * float(np.median(residual[surface & np.isfinite(residual)]))
     row: dict[str, Any] = {
         "case": name,
         "noise": noise / sigma,
@@ -124,8 +127,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         ("deleted", "surf del %", ".2f"),
     ]
     for t in args.cuts:
-        columns += [(f"recall_{t:g}", f"rec @{t:g}", ".4f"), (f"deleted_{t:g}", f"del % @{t:g}", ".2f")]
-    print(f"\ndefaults, then every row cut at t · oracle ({args.points} surface points, seed {args.seed})\n")
+        columns += [(f"recall_{t:g}", f"rec @{t:g}", ".4f")]
+        columns += [(f"deleted_{t:g}", f"del % @{t:g}", ".2f")]
+    print(f"\nDefaults, then every row cut at t · oracle (seed {args.seed})\n")
     print(table(rows, columns))
 
 
