@@ -17,6 +17,7 @@ import math
 from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 
 #: Largest ``user_data`` accepted, in bytes of compact JSON.
 USER_DATA_MAX_BYTES = 4096
@@ -29,6 +30,11 @@ PlyName = Annotated[str, Field(pattern=r"^[!-~]+$", max_length=64)]
 #: judges a point against a plane through at least three others, and with k = 3 it found no
 #: surface anywhere and deleted every point.
 MIN_K = 4
+#: Fewest neighbours (the point included) a given k or residual_k may leave the residual
+#: test. Clean 5,000-point clouds (0.5 % noise) lost 28-30 % of their points to it at k = 4
+#: (a sphere, a cube; a torus with 10 % outliers 78 %), 0.2-9.2 % at 5-6, 0.2-1.0 % at 8,
+#: and 0.2-0.8 % at the automatic k; without the test such a k is the user's choice.
+RESIDUAL_MIN_K = 8
 
 
 class _Model(BaseModel):
@@ -388,6 +394,29 @@ class DenoiseParams(_Model):
         "bytes as compact JSON.",
         examples=[{"station": "line-3", "operator": 17}],
     )
+
+    @model_validator(mode="after")
+    def _enough_for_the_residual_test(self) -> Self:
+        """A k or residual_k given below ``RESIDUAL_MIN_K`` while the residual test runs is
+        refused, naming the field (it would delete a large share of any cloud). Resolved
+        parameters are not checked: the automatic k of a cloud of a few points is smaller."""
+        if isinstance(self, ResolvedParams):
+            return self
+        if not self.large_scale.enabled or self.large_scale.residual_threshold is None:
+            return self
+        for name in ("k", "residual_k"):
+            value = getattr(self.small_scale, name)
+            if value is not None and value < RESIDUAL_MIN_K:
+                message = (
+                    f"small_scale.{name} = {value} leaves the residual test "
+                    "(large_scale.residual_threshold) too few neighbours: it needs at least "
+                    f"{RESIDUAL_MIN_K} (at 4 it deleted 28-78 % of clean test clouds); give "
+                    f"{RESIDUAL_MIN_K} or more, or turn the test off (residual_threshold: null)"
+                )
+                error = PydanticCustomError("value_error", message)
+                line = InitErrorDetails(type=error, loc=("small_scale", name), input=value)
+                raise ValidationError.from_exception_data(type(self).__name__, [line])
+        return self
 
     @field_validator("user_data")
     @classmethod

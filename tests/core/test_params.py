@@ -85,7 +85,7 @@ def test_bounds_are_enforced_with_the_field_named(path: str, value: Any, message
         ("large_scale.clusters", 1),
         ("large_scale.clusters", 4),
         ("large_scale.gamma", 0.0),
-        ("small_scale.k", 4),
+        ("small_scale.k", 8),  # 4 with the residual test off (below)
         ("small_scale.k", 256),
         ("small_scale.passes", 5),
         ("output.encoding", "binary_big_endian"),
@@ -95,6 +95,26 @@ def test_values_at_the_bounds_are_accepted(path: str, value: Any) -> None:
     params = DenoiseParams.model_validate(_nested(path, value))
     section, name = path.split(".")
     assert getattr(getattr(params, section), name) == value
+
+
+@pytest.mark.parametrize(("name", "value"), [("k", 4), ("k", 7), ("residual_k", 6)])
+def test_a_k_too_small_for_the_residual_test_is_refused_unless_it_is_off(
+    name: str, value: int
+) -> None:
+    # At k = 4 the residual test deleted 28-30 % of clean 5,000-point spheres and cubes.
+    with pytest.raises(ValidationError) as info:
+        DenoiseParams.model_validate({"small_scale": {name: value}})
+    (error,) = info.value.errors()
+    assert error["loc"] == ("small_scale", name)
+    assert "residual_threshold: null" in error["msg"]
+    off = DenoiseParams.model_validate(
+        {"small_scale": {name: value}, "large_scale": {"residual_threshold": None}}
+    )
+    assert getattr(off.small_scale, name) == value
+    no_stage_one = DenoiseParams.model_validate(
+        {"small_scale": {name: value}, "large_scale": {"enabled": False}}
+    )
+    assert getattr(no_stage_one.small_scale, name) == value
 
 
 def test_defaults_are_scale_free_and_complete() -> None:
