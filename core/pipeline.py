@@ -322,9 +322,15 @@ def validate_points(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_
         raise DegenerateInputError("the cloud has no points", n_points=0, required=MIN_POINTS)
     finite = usable_rows(arr)
     n_finite = int(finite.sum())
+    if n_finite == 0 and not np.isfinite(arr).all(axis=1).any():
+        raise DegenerateInputError(
+            "the cloud has no finite point (all NaN/Inf)", n_points=0, required=MIN_POINTS
+        )
     if n_finite == 0:
         raise DegenerateInputError(
-            f"the cloud has no usable point: all are NaN/Inf or beyond ±{MAX_COORDINATE:g}",
+            f"every finite point lies beyond ±{MAX_COORDINATE:g}, where squared distances "
+            "between points overflow float64; rescale the coordinates (e.g. to millimetres "
+            "or metres)",
             n_points=0,
             required=MIN_POINTS,
         )

@@ -684,7 +684,6 @@ def test_nan_rows_are_invalid_dropped_and_change_nothing_else(rng: np.random.Gen
     assert r.points.tobytes() == clean.points.tobytes()
 
 
-
 @pytest.mark.parametrize("far", [1e155, 1e300, 1.7e308])
 def test_a_point_beyond_float64s_reach_is_invalid_and_changes_nothing_else(
     rng: np.random.Generator, far: float
@@ -708,11 +707,12 @@ def test_a_stray_point_far_off_but_within_float64s_reach_is_an_outlier(
     r = denoise(np.vstack([scan.points, [[1e150, -1e150, 1e150]]]))
     assert r.reasons[-1] == Reason.COUNT_TEST
 
+
 @pytest.mark.parametrize(
     ("points", "match", "n_points"),
     [
         (np.zeros((0, 3)), "no points", 0),
-        (np.full((50, 3), np.nan), "no usable point", 0),
+        (np.full((50, 3), np.nan), "no finite point", 0),
         (np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), "at least 4", 3),
         (np.vstack([np.eye(3), np.full((10, 3), np.nan)]), "at least 4", 3),
         (np.tile([[0.5, -2.0, 3.0]], (100, 1)), "coincide", 100),

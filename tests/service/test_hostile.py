@@ -140,7 +140,7 @@ def test_non_finite_params_are_refused_naming_the_field(server: Server, value: s
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server, dtype: str) -> None:
+def test_a_point_at_the_float64_limit_is_labelled_invalid(server: Server, dtype: str) -> None:
     if dtype == "float32":  # make_ply's sphere, stored as float32
         cloud = sphere()
     else:  # the same shape in full float64: there the far point's PCA is NaN, not inf
@@ -152,7 +152,7 @@ def test_a_point_at_the_float64_limit_is_labelled_an_outlier(server: Server, dty
         job = poll(client, client.post("/v1/jobs", files=files(xyz_ply(points))).json()["id"])
         assert job["status"] == "succeeded", job["error"]
         labels = client.get(f"/v1/jobs/{job['id']}/labels").json()["labels"]
-    assert labels[-1] == 1
+    assert labels[-1] == 2  # beyond ±1e150, as a NaN row (it was an outlier, with warnings)
 
 
 @pytest.mark.parametrize(("factor", "word"), [(1e200, "overflow"), (1e-200, "underflow")])
