@@ -91,6 +91,15 @@ _BEND_EVIDENCE = 9.0
 #: 99.87-99.98 % of three raw bunny scans' (bench.quality's cases): there a crease is within
 #: the noise of a sphere.
 _UNEXPLAINED = (3.0, 5.0)
+#: Longest stage-1 move, in σ̂ (move="normal"). A sphere many σ̂ wide rounds every crease it
+#: straddles: its FCM centres lie inside the corner, a few tenths of the sphere's radius off
+#: both faces, and no quadric misfit shows it (a crease fits a quadric to about 1 σ̂ at the
+#: median). At 0.05 % noise (bench.quality cube-n0.05-o0, spheres 30 σ̂ wide) stage 1 moved
+#: the points within 3 σ of the cube's edges by 8.5 σ (median; elsewhere 0.65 σ), they came
+#: out 3.8 σ off the true surface, and the residual test deleted 55 % of them. Noise moves a
+#: point by about σ̂, and one farther off than the residual test allows is judged by its input
+#: position anyway, so a longer move only bends the surface.
+_MOVE_CAP = 2.0
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
 SPHERE_CAP = 32
@@ -229,9 +238,10 @@ def remove_large_scale_noise(
         With ``local_factor``, lower ``min_neighbors`` on sparse flat parts
         (:func:`count_threshold`; the parameter ``local_min_neighbors``).
     noise : float
-        The cloud's σ̂ (cloud units). Where positive, with ``move="normal"``, a point whose
-        sphere no quadric explains to within a few σ̂ moves less, or not at
-        all (:func:`_move_share`); 0 moves every point.
+        The cloud's σ̂ (cloud units). Where positive, with ``move="normal"``, no point moves
+        farther than ``_MOVE_CAP`` σ̂, and a point whose sphere no quadric explains to within
+        a few σ̂ moves less, or not at all (:func:`_move_share`); 0 moves every point as far
+        as its centre (and curvature correction) says.
 
     Returns
     -------
@@ -262,7 +272,8 @@ def remove_large_scale_noise(
     The same quadric shows where a sphere holds no one smooth surface: where it leaves
     offsets of several σ̂, the whole move (towards the centre, and its correction) shrinks
     by :func:`_move_share`, and stage 2, whose filter keeps to a segment, smooths the point
-    instead.
+    instead. And no point moves farther than ``_MOVE_CAP`` σ̂: a sphere much wider than the
+    noise rounds a crease by more (its centres lie inside the corner), which no quadric shows.
     """
     report = progress or (lambda fraction: None)
     dist, idx = self_knn(points, SPHERE_CAP, tree)
@@ -360,8 +371,11 @@ def remove_large_scale_noise(
     if move == "normal" and len(kept):
         mapped[kept] += _bend_weight(evidence, idx, inside)[kept, None] * bend
         if noise > 0:
-            share = _move_share(misfit, noise)
-            mapped[kept] = points[kept] + share[:, None] * (mapped[kept] - points[kept])
+            move_by = mapped[kept] - points[kept]
+            length = np.linalg.norm(move_by, axis=1)
+            capped = np.minimum(1.0, _MOVE_CAP * noise / np.maximum(length, 1e-300))
+            share = _move_share(misfit, noise) * capped
+            mapped[kept] = points[kept] + share[:, None] * move_by
     report(1.0)
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors, surface, flat)
 

@@ -89,6 +89,10 @@ MIN_POINTS = 4
 #: off its plane by a rounding error, and the ramp would hold every point where it is.
 _MIN_NOISE = 0.1
 
+#: Noise level, in spacings, below which the residual test also judges each point with
+#: crease-aware normals (see _residual_outliers).
+_SHARP_NOISE = 1.0
+
 Progress = Callable[[str, float], None]
 #: Start of the output comment that echoes ``params.user_data``.
 USER_DATA_COMMENT = "scanclean user_data"
@@ -486,17 +490,7 @@ def _denoise_distinct(
         floor = _noise_floor(scale)
         rounds = functools.partial(report, "residual")
         if stage_two_idx is not None:
-            far, _, _ = surface_outliers(
-                original[kept],
-                two.reference,
-                two.plane_graph,
-                threshold,
-                min_noise=floor,
-                normals=normals,
-                progress=rounds,
-                support=two.support,
-                sparseness=two.sparseness,
-            )
+            far = _residual_outliers(original[kept], two, rounds)
         else:
             assert stage_one_idx is not None
             far_all, _, _ = surface_outliers(
@@ -697,17 +691,7 @@ def denoise_after_stage_one(
     if resolved.large_scale.enabled and threshold is not None:
         start = time.perf_counter()
         report("residual", 0.0)
-        far, _, _ = surface_outliers(
-            start_points,
-            two.reference,
-            two.plane_graph,
-            threshold,
-            min_noise=_noise_floor(resolved.scale),
-            normals=normals,
-            progress=functools.partial(report, "residual"),
-            support=two.support,
-            sparseness=two.sparseness,
-        )
+        far = _residual_outliers(start_points, two, functools.partial(report, "residual"))
         timings["large_scale"] = _ms(start)
     kept = np.flatnonzero(~far)
     start = time.perf_counter()
@@ -865,6 +849,51 @@ class _StageTwo:
     support: Mask
     plane_graph: NeighborIndex
     sparseness: Floats
+
+
+def _residual_outliers(
+    original: Points, two: _StageTwo, progress: Callable[[float], None]
+) -> npt.NDArray[np.bool_]:
+    """The residual test (:func:`core.large_scale.surface_outliers`) on stage 2's points:
+    which of them lie too far off the surface stage 2 made.
+
+    ``original`` holds their input positions, in the rows of ``two``. Each neighbourhood's
+    faces are told apart by the mode normals; where the noise is below ``_SHARP_NOISE``
+    spacings a point must also fail with crease-aware normals of the filtered points
+    (:func:`core.features.crease_normals`, as the output's). There a neighbourhood is many σ̂
+    wide, and near a crease its mode normals lie between the faces: at 0.05 % noise
+    (bench.quality cube-n0.05-o0, fandisk-n0.05-o0) the test deleted 55 % / 35 % of the points
+    within 3 σ of a crease, 5-30 % farther off, with the mode normals 30-60° off the true
+    ones; with true normals, none. Only there: at 2 % noise with 30 % outliers the stray
+    points' thick neighbourhoods get shifted normals too, and that second chance cost far-
+    outlier recall (cube 0.942 → 0.932).
+    """
+    resolved = two.resolved
+    threshold = resolved.large_scale.residual_threshold
+    assert threshold is not None
+    scale = resolved.scale
+
+    def judged_by(normals: Normals, report: Callable[[float], None] | None) -> Mask:
+        outlier, _, _ = surface_outliers(
+            original,
+            two.reference,
+            two.plane_graph,
+            threshold,
+            min_noise=_noise_floor(scale),
+            normals=normals,
+            progress=report,
+            support=two.support,
+            sparseness=two.sparseness,
+        )
+        return outlier
+
+    far = judged_by(two.normals, progress)
+    sharp = scale.noise < _SHARP_NOISE * scale.spacing
+    if sharp and far.any() and len(two.points) > two.plane_graph.shape[1]:
+        none = np.zeros(len(two.points), dtype=bool)
+        crease, _ = _final_normals(two.points, two.normals, two.plane_graph, none, scale.noise)
+        far &= judged_by(crease, None)
+    return far
 
 
 def _stage_two(points: Points, resolved: ResolvedParams, report: Progress) -> _StageTwo:

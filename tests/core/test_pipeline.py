@@ -35,6 +35,7 @@ from scanclean.core.synthetic import (
     make_scan,
     make_wall,
     pole_grid,
+    surface_distance,
 )
 
 MUG = (
@@ -588,6 +589,26 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     assert abs(radius / 0.05 - 1.0) <= tolerance, f"mean radius {1e3 * radius:.1f} mm"
     pole_lost = 1.0 - np.count_nonzero(kept_pole) / np.count_nonzero(pole)
     assert pole_lost <= 0.12, f"{pole_lost:.1%} of the pole deleted"
+
+
+def test_at_a_metrology_scanners_noise_a_cubes_edges_keep_their_points_and_shape(
+    rng: np.random.Generator,
+) -> None:
+    """0.05 % noise: stage 1's spheres are tens of σ wide, and their FCM centres lie inside
+    every edge they straddle. Moving points there rounded the edges, whose points came out
+    4.9-6.7 σ off the true surface (median; suite seeds 0-4), and the residual test, whose
+    faces the mode normals (30-60° off there) no longer told apart, deleted 67-76 % of them
+    (3.7-4.2 % of the cube). Now no stage-1 move exceeds 2 σ̂ and, below a spacing of noise,
+    a point must also fail with crease-aware normals: 1.3-1.8 σ, 0-4.4 % lost (seeds 0-9)."""
+    scan = make_scan("cube", 8000, noise=0.0005, rng=rng)
+    sigma = scan.noise_sigma
+    r = denoise(scan.points)
+    near = np.sort(np.abs(scan.clean), axis=1)[:, 1] > 1.0 - 3.0 * sigma  # within 3σ of an edge
+    lost = float(np.mean(r.labels[near] != Label.KEPT))
+    assert lost <= 0.10, f"{lost:.1%} of the points near the edges deleted"
+    assert np.mean(r.labels != Label.KEPT) <= 0.01
+    off = surface_distance("cube", r.points[near[r.source_index]])
+    assert np.median(off) <= 2.5 * sigma, f"median {np.median(off) / sigma:.2f} σ off"
 
 
 def test_where_a_thin_pole_meets_the_ground_the_corner_stays(rng: np.random.Generator) -> None:
