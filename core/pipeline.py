@@ -90,7 +90,11 @@ MIN_POINTS = 4
 _MIN_NOISE = 0.1
 
 #: Noise level, in spacings, below which the residual test also judges each point with
-#: crease-aware normals (see _residual_outliers).
+#: crease-aware normals (see _residual_outliers). Up to a spacing the points within 3 σ of a
+#: crease keep more of theirs (bench.quality cube-n0.5-o0, σ̂ ≈ 0.8 s̄: 1.29 → 0.39 % deleted;
+#: fandisk-n0.2-o0: 3.19 → 0.69 %; with the bound at half a spacing, 3.13 %), at a far-outlier
+#: recall 0.0004 lower (cube-n0.5-o10); at 2 % noise with 30 % outliers (σ̂ ≈ 1.6 s̄) the
+#: stray points would gain.
 _SHARP_NOISE = 1.0
 
 Progress = Callable[[str, float], None]
