@@ -364,9 +364,8 @@ def denoise(
     ----------
     points : (n, 3) array_like of float
         Coordinates in any unit; rows with NaN/Inf, or beyond ±1e150, are labelled
-        ``invalid``. Rows that
-        repeat a position are denoised as one point, and the order of the rows does not
-        change the result (:mod:`core.duplicates`).
+        ``invalid``. Rows that repeat a position are denoised as one point, and the order of
+        the rows does not change the result (:mod:`core.duplicates`).
     params : DenoiseParams, optional
         Defaults derived from the cloud's own spacing when omitted. A
         :class:`~core.params.ResolvedParams` is used as it is, scale included, without
@@ -867,10 +866,10 @@ def _residual_outliers(
     (:func:`core.features.crease_normals`, as the output's). There a neighbourhood is many σ̂
     wide, and near a crease its mode normals lie between the faces: at 0.05 % noise
     (bench.quality cube-n0.05-o0, fandisk-n0.05-o0) the test deleted 55 % / 35 % of the points
-    within 3 σ of a crease, 5-30 % farther off, with the mode normals 30-60° off the true
-    ones; with true normals, none. Only there: at 2 % noise with 30 % outliers the stray
-    points' thick neighbourhoods get shifted normals too, and that second chance cost far-
-    outlier recall (cube 0.942 → 0.932).
+    within 3 σ of a crease (the cube: 25 % of those 3-10 σ off), with the mode normals 30-60°
+    off the true ones; judged by the true normals, 0-3 %. Only there: at 2 % noise with 30 %
+    outliers the stray points' thick neighbourhoods get shifted normals too, and that second
+    chance cost far-outlier recall (cube 0.942 → 0.932).
     """
     resolved = two.resolved
     threshold = resolved.large_scale.residual_threshold
