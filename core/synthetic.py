@@ -398,9 +398,8 @@ def make_pole(
 
     Both are sampled uniformly at random (120² ground points, less those inside a pole;
     each pole's area over (2.5 cm)²: 1,005 points), with isotropic Gaussian noise ``noise``
-    (m). A pole is thin at
-    the scale of the neighbourhoods a ground sampled every 2.5-5 cm gives: its k nearest wrap
-    a third of the way round it.
+    (m). A pole is thin at the scale of the neighbourhoods a ground sampled every 2.5-5 cm
+    gives: its k nearest wrap a third of the way round it.
 
     Parameters
     ----------

@@ -356,7 +356,9 @@ def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
     quadric of the two together, 1.4-2.4 %; and by that of the twelve nearest neighbours
     whatever their faces, 0.7-1.1 % (suite seeds 0-19; 1.5-2.2 % without, seeds 0-9), and
     1.9-6.3 % of their top 10 cm (5.4-10.5 % without). Without the ground inside the poles,
-    which no scanner sees (make_pole had sampled it): 0.7-1.1 % and 2.1-5.9 % (seeds 0-19)."""
+    which no scanner sees (make_pole had sampled it): 0.7-1.1 % and 2.1-5.9 % (seeds 0-19);
+    with stage 1's moves capped at 2 σ̂ and the crease-aware residual test, 0.4-0.6 % and
+    0.9-3.5 % (seeds 0-9)."""
     axes = pole_grid(0.05)
     points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
     r = denoise(points)
@@ -580,7 +582,8 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # 0.06-0.20 % (five draws of each spacing); with the two faces' quadric too, 1.6-5.0 %;
     # with stage 1 leaving the corner at the foot (the next test), 1.9-5.1 %; with the
     # twelve nearest neighbours' quadric too, 0.7-3.6 %; without the ground inside the pole,
-    # which no scanner sees, 0.3-2.6 %.
+    # which no scanner sees, 0.3-2.6 %; with stage 1's moves capped at 2 σ̂ and the
+    # crease-aware residual test, 0.1-0.6 % (radius 50.1-50.4 / 48.3-48.7 mm).
     points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
     kept_pole = pole[r.source_index]
@@ -617,7 +620,8 @@ def test_where_a_thin_pole_meets_the_ground_the_corner_stays(rng: np.random.Gene
     kept points of the pole's lowest 5 cm came out 1.4-8.2 σ off the true surface (median;
     suite seeds 0-9, 2.5 σ or more on nine). Stage 1 now leaves a point where its sphere's
     quadric leaves offsets of several σ̂: 0.5-1.9 σ (seeds 0-29); without the ground inside
-    the pole, 0.5-1.5 σ (seeds 0-19)."""
+    the pole, 0.5-1.5 σ (seeds 0-19); with stage 1's moves capped at 2 σ̂ too, 0.6-1.0 σ
+    (seeds 0-9)."""
     points, pole = make_pole(ground_spacing=0.05, rng=rng)
     r = denoise(points)
     foot = pole[r.source_index] & (points[r.source_index, 2] < 0.05)
