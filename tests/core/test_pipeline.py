@@ -178,11 +178,17 @@ def test_equivariance_under_similarity_transforms(
     np.testing.assert_allclose(b.points, transform(a.points), rtol=0, atol=tol)
     # Resolved lengths scale with the cloud; counts do not.
     assert b.params.scale.spacing == pytest.approx(factor * a.params.scale.spacing, rel=1e-9)
-    for section, name in [("large_scale", "radius"), ("small_scale", "spatial_bandwidth"),
-                          ("small_scale", "sigma_offset")]:  # fmt: skip
+    for section, name in [("large_scale", "radius"), ("small_scale", "spatial_bandwidth")]:
         value_a = getattr(getattr(a.params, section), name)
         value_b = getattr(getattr(b.params, section), name)
         assert value_b == pytest.approx(factor * value_a, rel=1e-9), name
+    # σ2 is measured on stage 1's output, whose moves stop at 2 σ̂ (core.large_scale
+    # _MOVE_CAP), and σ̂ is exact only up to the PCA of a stray point's volumetric
+    # neighbourhood, whose normal a rounding can turn: under ×1000 at suite seed 6 one such
+    # point's own-side count changed, σ̂ moved by 1.2e-4 of itself and σ2 by 6.4e-6 (the
+    # labels stayed equal, the positions within 1.3e-4 spacings).
+    sigma_a, sigma_b = a.params.small_scale.sigma_offset, b.params.small_scale.sigma_offset
+    assert sigma_b == pytest.approx(factor * sigma_a, rel=1e-4), "sigma_offset"
     assert b.params.small_scale.k == a.params.small_scale.k
     assert b.params.large_scale.min_neighbors == a.params.large_scale.min_neighbors
 
