@@ -186,9 +186,10 @@ def test_equivariance_under_similarity_transforms(
     # _MOVE_CAP), and σ̂ is exact only up to the PCA of a stray point's volumetric
     # neighbourhood, whose normal a rounding can turn: under ×1000 at suite seed 6 one such
     # point's own-side count changed, σ̂ moved by 1.2e-4 of itself and σ2 by 6.4e-6 (the
-    # labels stayed equal, the positions within 1.3e-4 spacings).
+    # labels stayed equal, the positions within 1.3e-4 spacings); rotated and scaled at seed
+    # 16, σ2 by 1.2e-4 (seeds 0-19 measured).
     sigma_a, sigma_b = a.params.small_scale.sigma_offset, b.params.small_scale.sigma_offset
-    assert sigma_b == pytest.approx(factor * sigma_a, rel=1e-4), "sigma_offset"
+    assert sigma_b == pytest.approx(factor * sigma_a, rel=1e-3), "sigma_offset"
     assert b.params.small_scale.k == a.params.small_scale.k
     assert b.params.large_scale.min_neighbors == a.params.large_scale.min_neighbors
 
