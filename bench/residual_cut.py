@@ -17,10 +17,11 @@ test's last-round residuals (by wrapping the function the pipeline calls), and r
   that cannot tell surface from stray points can beat (the residuals of a shape come out
   smaller or larger than its true offsets: creases are judged by the nearer of two planes);
 * the default's far-outlier recall and surface deleted, as ``bench.quality`` counts them;
-* for each cut t: recall and surface deleted were every row cut at t · oracle (the count
+* for each cut t: recall and surface deleted if every row were cut at t · oracle (the count
   test's deletions included; the last round's residuals stand for all three rounds').
 
-If no single t meets the target on every shape with the oracle's σ, no estimate of σ can.
+If no single t meets the target on every shape with the oracle's σ, no estimate of σ can with
+these residuals: only a better residual could.
 """
 
 from __future__ import annotations
