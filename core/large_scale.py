@@ -92,13 +92,14 @@ _BEND_EVIDENCE = 9.0
 #: the noise of a sphere.
 _UNEXPLAINED = (3.0, 5.0)
 #: Longest stage-1 move, in σ̂ (move="normal"). A sphere many σ̂ wide rounds every crease it
-#: straddles: its FCM centres lie inside the corner, a few tenths of the sphere's radius off
-#: both faces, and no quadric misfit shows it (a crease fits a quadric to about 1 σ̂ at the
-#: median). At 0.05 % noise (bench.quality cube-n0.05-o0, spheres of a 30 σ̂ radius) stage 1
-#: moved the points within 3 σ of the cube's edges by 6.8-8.5 σ (median; elsewhere 0.65 σ),
-#: they came out 3.8 σ off the true surface, and the residual test deleted 55 % of them.
-#: Noise moves a point by about σ̂, and one farther off than the residual test allows is
-#: judged by its input position anyway, so a longer move only bends the surface.
+#: straddles: its FCM centres lie inside the corner, a few tenths of the sphere's radius off both
+#: faces, and the quadric misfit does not show it (a sphere at a cube's edge left 1.0-2.2 σ̂ at the
+#: median at 0.2-0.05 % noise, below the misfit ramp's 3). At 0.05 % noise (bench.quality
+#: cube-n0.05-o0, spheres of a 30 σ̂ radius) stage 1 moved the points within 3 σ of the cube's edges
+#: by 6.8-8.5 σ (median; elsewhere 0.65 σ), they came out 3.8 σ off the true surface, and the
+#: residual test deleted 55 % of them. Noise moves a point by about σ̂, and one farther off than the
+#: residual test allows is judged by its input position anyway, so a longer move only bends the
+#: surface.
 _MOVE_CAP = 2.0
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.

@@ -490,7 +490,6 @@ def _denoise_distinct(
     threshold = resolved.large_scale.residual_threshold
     if resolved.large_scale.enabled and threshold is not None and len(kept):
         report("residual", 0.0)
-        floor = _noise_floor(scale)
         rounds = functools.partial(report, "residual")
         if stage_two_idx is not None:
             far = _residual_outliers(original[kept], two, rounds)
@@ -502,7 +501,7 @@ def _denoise_distinct(
                 stage_one_idx,
                 threshold,
                 ~outlier,
-                floor,
+                _noise_floor(scale),
                 progress=rounds,
             )
             far = far_all[kept]

@@ -1082,13 +1082,14 @@ def test_real_stereo_scene_keeps_its_far_background() -> None:
     assert deleted[far].mean() <= 0.10, f"{deleted[far].mean():.1%} of the background deleted"
     # The stray stereo points do go: those off the surface round them, more than 3 spreads off
     # the plane of their 31 nearest (614). Of those, 122 went when the count threshold was the
-    # whole cloud's (1,209 points deleted in all), 121 against the background's own median
-    # count (core.large_scale.count_threshold; 890 in all), 119 with the residual test's
-    # quadric of two faces together (866), 118 with that of the twelve nearest too (842). The
-    # total moved with the isolated points (8th neighbour beyond 4 × the median: 450, then
-    # 277-271 of 816 go), the kind that on the raw bunny scans lies within about a spacing of
-    # the reference surface, so it was a poor measure of stray points (a bound of 0.4 % of the
-    # scene had 0.6 % of margin at 842); the off-plane share is steady.
+    # whole cloud's (1,209 points deleted in all), 121 against the background's own median count
+    # (core.large_scale.count_threshold; 890 in all), 119 with the residual test's quadric of
+    # two faces together (866), 118 with that of the twelve nearest too (842), 107 since a point
+    # below a spacing of noise must also fail with crease-aware normals (725 in all). The total
+    # moved with the isolated points (8th neighbour beyond 4 × the median: 450, then 277-271 of
+    # 816 go), the kind that on the raw bunny scans lies within about a spacing of the reference
+    # surface, so it was a poor measure of stray points (a bound of 0.4 % of the scene had 0.6 %
+    # of margin at 842, and would have failed at 725); the off-plane share moved far less.
     p = points[finite]
     nearest = knn(build_tree(p), p, 32)[1][:, 1:]
     frames = local_frames(p, nearest)
