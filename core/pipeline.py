@@ -19,7 +19,7 @@ Steps
 Degenerate input
 ----------------
 * no points, or no finite point: :class:`~core.errors.DegenerateInputError`;
-* fewer finite points than a stage needs (stage 2: ``k + 1``; stage 1: ``MIN_POINTS``):
+* fewer finite points than a stage needs (``MIN_POINTS``, 5; stage 2: ``k + 1``):
   :class:`~core.errors.DegenerateInputError` naming the requirement;
 * all points coincide (zero spacing): :class:`~core.errors.DegenerateInputError`;
 * every point removed (all of them outliers or invalid): not an error; :func:`denoise` returns
@@ -82,8 +82,11 @@ from scanclean.core.plyio import PlyCloud
 from scanclean.core.regimes import noise_regimes
 from scanclean.core.trilateral import TrilateralWidths, trilateral_filter
 
-#: Smallest cloud either stage accepts (a spacing and a plane need a few points).
-MIN_POINTS = 4
+#: Smallest cloud :func:`denoise` accepts: stage 2's smallest neighbourhood (``MIN_K``
+#: neighbours and the point). A 4-point cloud passed this check with 4 and was then refused by
+#: stage 2 ("stage 2 needs at least k + 1 = 5 points, 4 remain"), after the 3-point cloud's
+#: error had said that 4 were enough.
+MIN_POINTS = MIN_K + 1
 #: Floor of the noise level the residual test and stage 1's misfit ramp use, as a fraction
 #: of the spacing: on a noise-free cloud the residual test would otherwise delete every point
 #: off its plane by a rounding error, and the ramp would hold every point where it is.

@@ -745,11 +745,12 @@ def test_a_stray_point_far_off_but_within_float64s_reach_is_an_outlier(
     [
         (np.zeros((0, 3)), "no points", 0),
         (np.full((50, 3), np.nan), "no finite point", 0),
-        (np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), "at least 4", 3),
-        (np.vstack([np.eye(3), np.full((10, 3), np.nan)]), "at least 4", 3),
+        (np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), "at least 5", 3),
+        (np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.1]]), "at least 5", 4),
+        (np.vstack([np.eye(3), np.full((10, 3), np.nan)]), "at least 5", 3),
         (np.tile([[0.5, -2.0, 3.0]], (100, 1)), "coincide", 100),
     ],
-    ids=["empty", "all-nan", "three-points", "three-finite", "all-coincident"],
+    ids=["empty", "all-nan", "three-points", "four-points", "three-finite", "all-coincident"],
 )
 def test_degenerate_input_raises_a_specific_error(
     points: np.ndarray, match: str, n_points: int
