@@ -92,6 +92,32 @@ _LAZY: dict[str, str] = {
     "write_ply": "scanclean.core.plyio",
 }
 
+#: Submodules that ``core.<name>`` imports on first access, as the names above are: the
+#: docstrings refer to them so (``core.synthetic.make_scan``), and without this an attribute
+#: access failed unless something had imported the module before.
+_SUBMODULES = frozenset(
+    {
+        "defaults",
+        "duplicates",
+        "errors",
+        "features",
+        "formats",
+        "fuzzy",
+        "large_scale",
+        "mean_shift",
+        "neighbors",
+        "orientation",
+        "params",
+        "pipeline",
+        "plyio",
+        "regimes",
+        "synthetic",
+        "tile_agreement",
+        "tiling",
+        "trilateral",
+    }
+)
+
 #: File name of the bundled example scan inside ``core/data``.
 EXAMPLE_FILE = "example.ply"
 
@@ -119,6 +145,8 @@ def example_path() -> Path:
 
 
 def __getattr__(name: str) -> Any:
+    if name in _SUBMODULES:
+        return importlib.import_module(f"scanclean.core.{name}")  # sets the attribute itself
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module 'scanclean.core' has no attribute {name!r}")

@@ -37,6 +37,26 @@ def test_unknown_attributes_raise_attribute_error() -> None:
         _ = core.frobnicate
 
 
+def test_every_public_submodule_is_an_attribute_on_first_use() -> None:
+    """``from scanclean import core; core.synthetic`` was an AttributeError in a fresh
+    process unless something had imported ``core.synthetic`` before."""
+    package = Path(core.__file__).parent
+    public = {
+        p.stem if p.is_file() else p.name
+        for p in package.iterdir()
+        if not p.name.startswith("_") and (p.suffix == ".py" or (p / "__init__.py").is_file())
+    }
+    assert public == core._SUBMODULES
+    code = (
+        "from scanclean import core; "
+        f"print(all(getattr(core, m).__name__ == 'scanclean.core.' + m for m in {sorted(public)}))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "True"
+
+
 def test_importing_core_is_light() -> None:
     code = (
         "import sys, scanclean, scanclean.core; "
