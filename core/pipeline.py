@@ -1148,7 +1148,7 @@ def with_scan_viewpoint(cloud: PlyCloud, params: DenoiseParams) -> DenoiseParams
         return params
     origin = np.asarray([float(v) for v in record["viewpoint"][:3]])
     points = cloud.points()
-    points = points[np.isfinite(points).all(axis=1)]
+    points = points[usable_rows(points)]  # an invalid point's box would hold any viewpoint
     if not len(points) or np.all((points.min(axis=0) <= origin) & (origin <= points.max(axis=0))):
         return params
     output = params.output.model_copy(update={"viewpoint": tuple(origin.tolist())})

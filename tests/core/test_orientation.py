@@ -100,14 +100,17 @@ def test_a_scan_faces_the_viewpoint_it_records(rng: np.random.Generator) -> None
     assert facing.mean() >= 0.99, facing.mean()
 
 
-def _pcd(points: np.ndarray, viewpoint: str) -> bytes:
-    """An ASCII PCD of ``points`` whose header records ``viewpoint`` (``tx ty tz qw qx qy qz``)."""
+def _pcd(points: np.ndarray, viewpoint: str, size: int = 4) -> bytes:
+    """An ASCII PCD of ``points`` whose header records ``viewpoint`` (``tx ty tz qw qx qy qz``),
+    its coordinates ``size``-byte floats."""
     header = (
-        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        f"VERSION 0.7\nFIELDS x y z\nSIZE {size} {size} {size}\nTYPE F F F\nCOUNT 1 1 1\n"
         f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT {viewpoint}\n"
         f"POINTS {len(points)}\nDATA ascii\n"
     )
-    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in points)
+    body = "\n".join(
+        " ".join(f"{v:.6g}" if abs(v) > 1e6 else f"{v:.6f}" for v in row) for row in points
+    )
     return (header + body + "\n").encode()
 
 
@@ -123,6 +126,17 @@ def test_a_pcd_scans_viewpoint_orients_its_normals(
     assert result.params.output.viewpoint == (0.0, 0.0, sensor_z)
     facing = np.einsum("nd,nd->n", result.normals, [0.0, 0.0, sensor_z] - result.points) > 0
     assert facing.mean() >= 0.99, facing.mean()
+
+
+def test_an_invalid_point_does_not_hide_a_pcd_scans_viewpoint(rng: np.random.Generator) -> None:
+    """The cloud's box is that of its usable points: with a point at 1e200 (invalid, beyond
+    ±1e150) in the box, every viewpoint lay inside it and was dropped."""
+    xy = rng.uniform(-1, 1, size=(4000, 2))
+    points = np.column_stack([xy, 3.0 + 0.3 * np.sin(2 * xy[:, 0])])
+    points = np.vstack([points, [[1e200, 1e200, 1e200], [-1e200, -1e200, -1e200]]])
+    _, result = denoise_cloud(read_cloud(_pcd(points, "0 0 10 1 0 0 0", size=8)))
+    assert result.counts["invalid"] == 2
+    assert result.params.output.viewpoint == (0.0, 0.0, 10.0)
 
 
 def test_a_pcd_viewpoint_inside_the_cloud_is_not_a_sensor(rng: np.random.Generator) -> None:
