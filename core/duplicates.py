@@ -8,11 +8,15 @@ neighbourhoods collapsed. So :func:`core.pipeline.denoise` runs on the distinct 
 only, and every repeat gets the label, position, normal and segment of the position it
 repeats (its own other properties are kept as they are).
 
-The distinct positions are also put in a canonical order, by a hash of their coordinates'
-bits. The denoiser works in a kd-tree's order of its input, and a kd-tree built on the same
-points listed in another order is another tree, which changed the sampled noise estimate:
-on a 21,000-point scan whose rows were shuffled, σ̂ moved by 0.3-0.6 % and two labels
-flipped. In the canonical order the result no longer depends on the order of the rows.
+The distinct positions are also put in a canonical order. The denoiser works in a kd-tree's
+order of its input, and a kd-tree built on the same points listed in another order is
+another tree, which changed the sampled noise estimate: on a 21,000-point scan whose rows
+were shuffled, σ̂ moved by 0.3-0.6 % and two labels flipped. In the canonical order the
+result no longer depends on the order of the rows. The order is that of a fixed linear
+projection of the positions (ties by x, y, z), which a change of unit or origin leaves as
+it is: with an order by a hash of the coordinates' bits, the same 22,000-point sphere in
+metres and in millimetres was sampled differently, its spacing came out 0.19 % apart and two
+labels differed.
 """
 
 from __future__ import annotations
@@ -30,9 +34,10 @@ from scanclean.core._types import Indices, Points
 #: sampling. Such a row is as unusable as a NaN one, and is labelled invalid.
 MAX_COORDINATE = 1e150
 
-#: Odd 64-bit multipliers of the row hash (golden ratio and two of xxHash's primes): each
-#: coordinate's bits are spread over the whole word before the three are combined.
-_MIX = tuple(np.uint64(c) for c in (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9))
+#: Weights of the projection that orders the rows (1, 1/φ, 1/φ²): irrational ratios, so that
+#: points of an integer grid (LAS) rarely share a value, and far from the axes' own order,
+#: which ties on every scan line of a grid.
+_AXIS_WEIGHTS = (1.0, 0.6180339887498949, 0.3819660112501051)
 
 
 def usable_rows(points: Points) -> npt.NDArray[np.bool_]:
@@ -95,24 +100,20 @@ def distinct(points: Points) -> Distinct:
 
     Notes
     -----
-    One sort of a 64-bit hash per row (about 2 s for 10⁷ rows on one core), then an exact
-    comparison of the rows whose hashes are equal. Two different positions whose hashes
-    collide (chance about n² / 2⁶⁵) may stay in input order, or stay two rows where they
-    repeat each other; neither changes a result beyond that order.
+    One sort of a projection of the rows (:func:`canonical_order`), then an exact comparison
+    of the rows whose projections are equal: repeats are among them.
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {points.shape}")
     ok = usable_rows(points)
     finite, invalid = np.flatnonzero(ok), np.flatnonzero(~ok)
-    bits, key = _row_hash(points[finite])
-    order = np.argsort(key)
-    sorted_key = key[order]
+    usable = points[finite]
+    order, tied = _sorted_projection(usable)
     first = np.ones(len(order), dtype=bool)
-    # Equal rows have equal hashes: only rows whose hash equals the previous one's can
-    # repeat it, and only those are compared in full.
-    candidate = np.flatnonzero(sorted_key[1:] == sorted_key[:-1]) + 1
-    same = (bits[order[candidate]] == bits[order[candidate - 1]]).all(axis=1)
-    first[candidate[same]] = False
+    # Equal rows project to equal values and the ties are sorted by x, y, z: only a row tied
+    # with the one before it can repeat it, and only those are compared in full (-0.0 == 0.0).
+    same = (usable[order[tied]] == usable[order[tied - 1]]).all(axis=1)
+    first[tied[same]] = False
     group = np.cumsum(first) - 1
     rows = np.concatenate([finite[order[first]], invalid]).astype(np.int64)
     of_row = np.empty(len(points), dtype=np.int64)
@@ -124,8 +125,8 @@ def distinct(points: Points) -> Distinct:
 
 def canonical_order(points: Points) -> Indices:
     """The order :func:`distinct` lists finite ``points`` in (rows of distinct positions
-    keep it when no position repeats): by a hash of their coordinates, so it is the same
-    whatever the order of the rows.
+    keep it when no position repeats): the same whatever the order of the rows, and whatever
+    the unit or origin of the coordinates (but for rounding).
 
     Parameters
     ----------
@@ -135,15 +136,32 @@ def canonical_order(points: Points) -> Indices:
     Returns
     -------
     (n,) int64 ndarray
-        A permutation of the rows.
+        A permutation of the rows: by x + y/φ + z/φ², ties by x, then y, then z.
+
+    Notes
+    -----
+    A projection's order survives a positive scale and a shift of the origin, and a sort of
+    one float64 key costs about as much as the 64-bit hash of the coordinates' bits that it
+    replaced (whose order every unit changed); ``np.lexsort`` of the three coordinates took
+    2.5 times as long on 10⁷ rows.
     """
-    return np.argsort(_row_hash(points)[1]).astype(np.int64)
+    return _sorted_projection(points)[0]
 
 
-def _row_hash(points: Points) -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.uint64]]:
-    """The (n, 3) bits of finite ``points`` and a 64-bit hash of each row (multiplications
-    wrap around)."""
-    # + 0.0 turns -0.0 into 0.0: the same position with other bits.
-    bits = np.ascontiguousarray(points + 0.0).view(np.uint64)
-    key = (bits[:, 0] * _MIX[0]) ^ (bits[:, 1] * _MIX[1]) ^ (bits[:, 2] * _MIX[2])
-    return bits, key
+def _sorted_projection(points: Points) -> tuple[Indices, Indices]:
+    """:func:`canonical_order`, and the positions in it of the rows whose projection equals
+    that of the row before (sorted)."""
+    a, b, c = _AXIS_WEIGHTS
+    # + 0.0 turns -0.0 into 0.0 (the same position); elementwise, so no BLAS summation order.
+    x, y, z = (points[:, i] + 0.0 for i in range(3))
+    key = x * a + y * b + z * c
+    order = np.argsort(key).astype(np.int64)
+    sorted_key = key[order]
+    tied = np.flatnonzero(sorted_key[1:] == sorted_key[:-1]) + 1
+    if len(tied):
+        # Each run of equal keys is contiguous: sorting its positions by (key, x, y, z) keeps
+        # every run in place and puts its rows in an order of their own.
+        runs = np.unique(np.concatenate([tied - 1, tied]))
+        rows = order[runs]
+        order[runs] = rows[np.lexsort((z[rows], y[rows], x[rows], sorted_key[runs]))]
+    return order, tied

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanclean.core.duplicates import distinct
+from scanclean.core.duplicates import canonical_order, distinct
 
 
 def test_repeats_map_to_one_row_and_every_row_maps_back(rng: np.random.Generator) -> None:
@@ -33,6 +33,25 @@ def test_the_distinct_rows_do_not_depend_on_the_input_order(rng: np.random.Gener
     a = distinct(points)
     b = distinct(points[rng.permutation(1000)])
     np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_the_order_does_not_depend_on_the_unit_or_the_origin(rng: np.random.Generator) -> None:
+    points = rng.normal(size=(5000, 3))
+    order = canonical_order(points)
+    np.testing.assert_array_equal(canonical_order(points * 1000.0), order)
+    np.testing.assert_array_equal(canonical_order(points * 0.001 + [12.5, -300.0, 7.0]), order)
+
+
+def test_repeats_on_an_integer_grid_are_found_whatever_the_order(
+    rng: np.random.Generator,
+) -> None:
+    """Grid points share many coordinates; equal projections are sorted by x, y, z."""
+    cloud = rng.integers(0, 12, size=(4000, 3)).astype(np.float64)
+    rows = distinct(cloud)
+    assert len(rows.points) == len(np.unique(cloud, axis=0))
+    np.testing.assert_array_equal(rows.points[rows.of_row], cloud)
+    shuffled = distinct(cloud[rng.permutation(len(cloud))])
+    np.testing.assert_array_equal(shuffled.points, rows.points)
 
 
 def test_a_cloud_of_another_shape_is_refused() -> None:

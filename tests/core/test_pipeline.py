@@ -26,7 +26,7 @@ from scanclean.core.errors import DegenerateInputError
 from scanclean.core.features import local_frames
 from scanclean.core.neighbors import build_tree, knn
 from scanclean.core.params import DenoiseParams
-from scanclean.core.pipeline import Label, Reason, Result, denoise, denoise_cloud
+from scanclean.core.pipeline import Label, Reason, Result, denoise, denoise_cloud, measure
 from scanclean.core.plyio import PlyCloud, read_ply
 from scanclean.core.synthetic import (
     SurfaceName,
@@ -192,6 +192,18 @@ def test_equivariance_under_similarity_transforms(
     assert sigma_b == pytest.approx(factor * sigma_a, rel=1e-3), "sigma_offset"
     assert b.params.small_scale.k == a.params.small_scale.k
     assert b.params.large_scale.min_neighbors == a.params.large_scale.min_neighbors
+
+
+def test_a_sampled_scale_is_the_same_in_any_unit(rng: np.random.Generator) -> None:
+    """Above 20,000 points the spacing and σ̂ are measured on a sample of the working order,
+    which a change of unit used to change (a 22,000-point sphere's spacing 0.19 % apart in
+    metres and millimetres, two labels different)."""
+    points = make_scan("sphere", 30000, noise=0.005, outliers=0.05, rng=rng).points
+    metres = measure(points)
+    for factor, shift in [(1000.0, 0.0), (0.001, 0.0), (1.0, 250.0)]:
+        other = measure(points * factor + shift)
+        assert other.spacing == pytest.approx(factor * metres.spacing, rel=1e-9)
+        assert other.noise == pytest.approx(factor * metres.noise, rel=1e-9)
 
 
 def test_equivariance_under_point_order(base_scan: SyntheticScan, rng: np.random.Generator) -> None:
