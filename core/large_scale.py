@@ -44,7 +44,11 @@ corrected by the difference between a quadric's value at the point and its spher
 beyond the noise (:func:`_bend_weight`). Where that quadric leaves offsets of several σ̂, no one
 smooth surface runs through the sphere (a junction far sharper than the noise and the sphere,
 as where a thin pole meets the ground): its centres lie between the surfaces, and the point
-stays where it is (:func:`_move_share`).
+stays where it is (:func:`_move_share`). And where the sphere is wider than the surface's radius
+of curvature (a sphere that wraps a thin cable), neither the centre nor the quadric is near the
+surface: what is left of the bias then shows in the moves of the sphere's members, which share it
+while their noise averages out, and each point moves by the share of its move that the noise
+explains (:func:`_bias_share`).
 """
 
 from __future__ import annotations
@@ -275,6 +279,9 @@ def remove_large_scale_noise(
     by :func:`_move_share`, and stage 2, whose filter keeps to a segment, smooths the point
     instead. And no point moves farther than ``_MOVE_CAP`` σ̂: a sphere much wider than the
     noise rounds a crease by more (its centres lie inside the corner), which no quadric shows.
+    Last, the whole move shrinks by σ̂² / (σ̂² + b²), b the part of it that the sphere's members
+    share (:func:`_bias_share`): noise moves the members apart, a bias that the correction
+    leaves moves them alike. Like the weight's median, b takes two hops.
     """
     report = progress or (lambda fraction: None)
     dist, idx = self_knn(points, SPHERE_CAP, tree)
@@ -335,6 +342,7 @@ def remove_large_scale_noise(
     # With move="normal": each kept point's curvature correction (a vector along its normal)
     # and the evidence for it, applied once every sphere has its evidence (see the Notes).
     bend = np.zeros((len(kept), 3))
+    sphere_normals = np.zeros((len(kept), 3))
     evidence = np.full(len(points), np.nan)
     misfit = np.full(len(kept), np.nan)
     report(0.2)
@@ -367,18 +375,109 @@ def remove_large_scale_noise(
             fit = curvature_offset(nb, mask, normals, least=_BEND_LEAST)
             evidence[rows], misfit[part] = fit.evidence, fit.misfit
             bend[part] = np.where(np.isnan(fit.offset), 0.0, fit.offset)[:, None] * normals
+            sphere_normals[part] = normals
         mapped[rows] = target
         report(0.2 + 0.8 * (part.stop / max(len(kept), 1)))
     if move == "normal" and len(kept):
-        mapped[kept] += _bend_weight(evidence, idx, inside)[kept, None] * bend
+        weight = _bend_weight(evidence, idx, inside)[kept]
+        plain = mapped[kept] - points[kept]
+        mapped[kept] += weight[:, None] * bend
         if noise > 0:
             move_by = mapped[kept] - points[kept]
             length = np.linalg.norm(move_by, axis=1)
             capped = np.minimum(1.0, _MOVE_CAP * noise / np.maximum(length, 1e-300))
             share = _move_share(misfit, noise) * capped
+            # Where the surface curves more within the sphere than a quadric corrects (a
+            # sphere that wraps a thin cable or pole, a crease), the move's bias is shared by
+            # the sphere's members, its noise is not: see _bias_share.
+            bias = _shared_move(plain, weight, bend, sphere_normals, kept, idx, inside)
+            share = share * _bias_share(bias, noise)
             mapped[kept] = points[kept] + share[:, None] * move_by
     report(1.0)
     return LargeScaleResult(mapped, outlier, counts, idx, min_neighbors, surface, flat)
+
+
+def _shared_move(
+    plain: Points,
+    weight: Floats,
+    bend: Points,
+    normals: Normals,
+    kept: npt.NDArray[np.intp],
+    idx: NeighborIndex,
+    inside: Mask,
+) -> Floats:
+    """(b,) the part of each kept point's stage-1 move that its sphere's members share.
+
+    Parameters
+    ----------
+    plain : (b, 3) float64 ndarray
+        Each kept point's move towards its FCM target along its sphere's normal (cloud
+        units), in the rows of ``kept``.
+    weight : (b,) float64 ndarray
+        Each kept point's curvature-correction weight (:func:`_bend_weight`).
+    bend : (b, 3) float64 ndarray
+        Each kept point's unweighted curvature correction (a vector along its normal, cloud
+        units; 0 without a fit).
+    normals : (b, 3) float64 ndarray
+        Each kept point's sphere normal (0 where its sphere is degenerate).
+    kept : (b,) int ndarray
+        Rows of the kept points among the ``n`` points.
+    idx : (n, k) int32 ndarray
+        Neighbours of every point, itself first.
+    inside : (n, k) bool ndarray
+        Which of them lie in the point's sphere.
+
+    Returns
+    -------
+    (b,) float64 ndarray
+        n_p · the mean over the kept members j ≠ p of p's sphere of (plain_j + w_p bend_j),
+        cloud units: the members' moves corrected as p's is (by p's weight, so that the
+        value depends on the members' spheres alone, two hops as the weight's median; 0
+        where no member is kept).
+    """
+    n = len(idx)
+    moves = np.zeros((n + 1, 3))  # row n: the slot of the members outside a sphere
+    corrections = np.zeros((n + 1, 3))
+    moves[kept], corrections[kept] = plain, bend
+    usable = np.zeros(n + 1, dtype=bool)
+    usable[kept] = True
+    shared = np.zeros(len(kept))
+    for part in chunks(len(kept)):
+        rows = kept[part]
+        members = np.where(inside[rows, 1:], idx[rows, 1:], n)
+        use = usable[members][..., None]
+        count = np.maximum(use.sum(axis=1), 1)
+        mean = (moves[members] * use).sum(axis=1) / count
+        mean += weight[part, None] * (corrections[members] * use).sum(axis=1) / count
+        shared[part] = np.einsum("bd,bd->b", mean, normals[part])
+    return shared
+
+
+def _bias_share(bias: Floats, noise: float) -> Floats:
+    """(b,) share of its stage-1 move each point makes for the bias its sphere's members share,
+    in (0, 1]: σ̂² / (σ̂² + b²), b the shared move (:func:`_shared_move`, cloud units) and σ̂
+    ``noise`` (cloud units).
+
+    Notes
+    -----
+    A point's move along its normal is −e + b: its noise offset e undone (about σ̂), plus a bias
+    b that the surface's curvature within the sphere puts into every member's move alike (the
+    sphere's centre lies inside a curved patch by about κρ²/8, less what the quadric
+    correction undoes). Moving by t times that leaves an error of (1 − t) e + t b, whose mean
+    square (1 − t)² σ² + t² b² is least at t = σ² / (σ² + b²). The members' moves estimate b:
+    their noise parts average out over the sphere (on a plane, median |b| = 0.10 σ̂, so t =
+    0.97 on average), their bias does not. A cable of radius 1 sampled once per unit area
+    (spheres of 1.93, which wrap it) with σ = 0.05 has a median |b| of 2.7 σ̂ (FCM move of
+    −7.9 σ̂ at the median, its quadric correction gated off at 84 % of the points), and the
+    stage took its radius to 0.969 (0.904 at σ = 0.1) with the moves capped at 2 σ̂; with
+    this share, 1.000 (0.977). It also rounds creases less, whose members all move into the
+    corner: on ``bench.quality`` the mean distance fell by 15 % / 20 % at 0.05 % noise (cube /
+    fandisk), 11 % at 0.2 % (cube) and 17 % on poles-g2.5; the synthetic shapes at 0.5-2 %
+    noise changed by −1.0 to +0.8 %, the raw bunny scans by +0.4 to +1.8 % (the spheres'
+    members share part of a scan's noise, which is correlated), with far-outlier recall equal
+    or higher.
+    """
+    return np.asarray(1.0 / (1.0 + (bias / noise) ** 2))
 
 
 def count_threshold(

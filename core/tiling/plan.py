@@ -16,7 +16,9 @@ of hops over a surface uses typical radii):
   are deleted either way). The curvature correction of the move also takes the median
   evidence of the sphere's members, whose own spheres reach a ρ₃₂ further: left out of the
   halo (a median, and a weight that is 0 but where a surface curves strongly within the
-  spheres). So is the count threshold of a point on a flat part, lowered to a fraction of
+  spheres), and so is the share of the move its members' moves decide
+  (:func:`core.large_scale._bias_share`: a mean of up to 31 moves, 1 − 3 % off 1 on a plane).
+  So is the count threshold of a point on a flat part, lowered to a fraction of
   the median count of the flat points among its 32 nearest
   (:func:`core.large_scale.count_threshold`), whose spheres reach ρ₃₂ + ρ₁ further: a
   median of up to 31 counts, which near a border may count a few cut-short spheres;
