@@ -102,8 +102,9 @@ def _no_spacing(points: Points) -> DegenerateInputError:
     )
 
 
-def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, float]:
-    """Median spacing s̄, noise level σ̂ and median 12-neighbour radius of a cloud.
+def measure_scale(points: Points, tree: cKDTree | None = None) -> Scale:
+    """Median spacing s̄, noise level σ̂, facing share and median 12-neighbour radius of a
+    cloud.
 
     Parameters
     ----------
@@ -122,8 +123,7 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
         ``facing`` = share of the sampled points, stray points left out, whose
         K_QUADRIC-neighbourhood holds a second sheet (:func:`_facing_share`); None where
         ``noise`` < _QUADRIC_NOISE · ``spacing``, which keeps plane fits whatever it is.
-    radius12 : float
-        Median distance to the 12th nearest other point.
+        ``radius12`` = median distance to the 12th nearest other point.
 
     Raises
     ------
@@ -184,7 +184,7 @@ def measure_scale(points: Points, tree: cKDTree | None = None) -> tuple[Scale, f
     # (resolve_params); below that its 121-neighbour queries of up to _SCALE_SAMPLE rows
     # would decide nothing.
     facing = _facing_share(points, tree, sample) if noise >= _QUADRIC_NOISE * spacing else None
-    return Scale(spacing=spacing, noise=noise, facing=facing), radius12
+    return Scale(spacing=spacing, noise=noise, facing=facing, radius12=radius12)
 
 
 def _facing_share(points: Points, tree: cKDTree, sample: Points) -> float:
@@ -225,10 +225,9 @@ def _facing_sheets(points: Points, nb: NeighborIndex) -> tuple[Mask, Mask]:
     return walled, own
 
 
-def resolve_params(
-    params: DenoiseParams, scale: Scale, radius12: float, n_points: int
-) -> ResolvedParams:
-    """Fill every unset length and count of ``params`` from the cloud's scale.
+def resolve_params(params: DenoiseParams, scale: Scale, n_points: int) -> ResolvedParams:
+    """Fill every unset length and count of ``params`` from the cloud's scale (a ``Scale``
+    without ``radius12`` counts it as twice the spacing, a raster's).
 
     Lengths that depend on stage 1's output (mean-shift and filter widths) are filled in by
     :func:`denoise` once known. Stage 2's k is a plane fit's (growing with σ̂) or, where the
@@ -236,6 +235,7 @@ def resolve_params(
     normals keep the plane fit's (``residual_k``).
     """
     ls = params.large_scale
+    radius12 = scale.radius12 if scale.radius12 is not None else 2.0 * scale.spacing
     if ls.radius is None:
         # The 12-neighbour radius keeps the median sphere count near 12 or more whatever the
         # sampling (randomly sampled surfaces have far more gaps than a scanner's raster).

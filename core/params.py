@@ -464,6 +464,12 @@ class Scale(_Model):
         "the spacing, where stage 2 fits planes whatever it is); null given with more noise "
         "keeps plane fits too.",
     )
+    radius12: float | None = Field(
+        None,
+        description="Median distance to the 12th nearest other point (cloud units): with the "
+        "spacing, how the cloud is sampled (2 s̄ on a square raster, about 4 s̄ where the points "
+        "lie at random). null where not measured.",
+    )
 
 
 class ResolvedParams(DenoiseParams):

@@ -252,7 +252,7 @@ def measure(points: npt.ArrayLike) -> Scale:
     arr, _ = validate_points(points)
     rows = distinct(arr)
     _, work = _working_order(rows.points, rows.finite)
-    return measure_scale(work, build_tree(work))[0]
+    return measure_scale(work, build_tree(work))
 
 
 def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> int | None:
@@ -279,10 +279,10 @@ def automatic_k(points: npt.ArrayLike, params: DenoiseParams | None = None) -> i
     try:
         arr, finite = validate_points(points)
         _, work = _working_order(arr, finite)
-        scale, radius12 = measure_scale(work, build_tree(work))
+        scale = measure_scale(work, build_tree(work))
     except (DegenerateInputError, ValueError):
         return None
-    return resolve_params(params, scale, radius12, len(work)).small_scale.k
+    return resolve_params(params, scale, len(work)).small_scale.k
 
 
 def validate_points(points: npt.ArrayLike) -> tuple[Points, npt.NDArray[np.bool_]]:
@@ -447,9 +447,9 @@ def _denoise_distinct(
     if isinstance(params, ResolvedParams):
         resolved = params
     else:
-        scale, radius12 = measure_scale(work, tree)
+        scale = measure_scale(work, tree)
         check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
-        resolved = resolve_params(params, scale, radius12, len(work))
+        resolved = resolve_params(params, scale, len(work))
         resolved = resolved.model_copy(update={"user_data": params.user_data})
         regime = noise_regimes(work, tree) if params.noise_regimes else None
         if regime is not None:
@@ -836,6 +836,7 @@ def _stage_one(
         counts_only=counts_only,
         local_threshold=bool(ls.local_min_neighbors),
         noise=max(resolved.scale.noise, _noise_floor(resolved.scale)),
+        radius12=resolved.scale.radius12 or 0.0,
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
     return result, resolved.model_copy(update={"large_scale": ls})

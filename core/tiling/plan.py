@@ -205,9 +205,9 @@ def plan_tiles(
     finite = finite[build_tree(arr[finite]).indices]
     work = arr[finite]
     tree = build_tree(work)
-    scale, radius12 = measure_scale(work, tree)
+    scale = measure_scale(work, tree)
     check_lengths(params, scale, float(np.linalg.norm(np.ptp(work, axis=0))))
-    resolved = resolve_params(params, scale, radius12, len(work))
+    resolved = resolve_params(params, scale, len(work))
     resolved = resolved.model_copy(update={"user_data": params.user_data})
     sample = work[:: -(-len(work) // _SAMPLE)]
     assert resolved.small_scale.k is not None

@@ -19,11 +19,11 @@ def _grid(step: float, n: int = 60) -> np.ndarray:
 
 def test_spacing_of_a_grid_is_its_step() -> None:
     points = _grid(0.25)
-    scale, radius12 = measure_scale(points, build_tree(points))
+    scale = measure_scale(points, build_tree(points))
     assert scale.spacing == pytest.approx(0.25)
     assert scale.noise == pytest.approx(0.0, abs=1e-12)
     # The 12th neighbour of a square grid point lies at distance 2 steps.
-    assert radius12 == pytest.approx(0.5)
+    assert scale.radius12 == pytest.approx(0.5)
 
 
 @pytest.mark.parametrize("sigma_in_spacings", [0.2, 1.0, 2.0])
@@ -33,7 +33,7 @@ def test_noise_along_the_normal_is_measured(
     points = _grid(1.0, 120)
     sigma = sigma_in_spacings * 1.0
     points[:, 2] = rng.normal(scale=sigma, size=len(points))
-    scale, _ = measure_scale(points, build_tree(points))
+    scale = measure_scale(points, build_tree(points))
     # Within 30 %: enough to set neighbourhood sizes and the residual floor.
     assert scale.noise == pytest.approx(sigma, rel=0.3)
 
@@ -51,8 +51,8 @@ def test_resolved_lengths_scale_with_the_cloud(rng: np.random.Generator) -> None
     resolved = []
     for factor in (1.0, 1000.0):
         scaled = points * factor
-        scale, radius12 = measure_scale(scaled, build_tree(scaled))
-        resolved.append(resolve_params(params, scale, radius12, len(scaled)))
+        scale = measure_scale(scaled, build_tree(scaled))
+        resolved.append(resolve_params(params, scale, len(scaled)))
     small, large = resolved
     assert large.large_scale.radius == pytest.approx(1000 * small.large_scale.radius)
     assert large.scale.noise == pytest.approx(1000 * small.scale.noise)
@@ -65,7 +65,7 @@ def test_given_values_are_kept() -> None:
     params = DenoiseParams.model_validate(
         {"large_scale": {"radius": 7.0}, "small_scale": {"k": 40}}
     )
-    resolved = resolve_params(params, scale, 2.0, 10_000)
+    resolved = resolve_params(params, scale, 10_000)
     assert resolved.large_scale.radius == 7.0
     assert resolved.small_scale.k == 40
 
@@ -80,14 +80,16 @@ def test_the_count_threshold_follows_the_surface_only_where_it_is_derived(
 ) -> None:
     # A min_neighbors given is exact; so is the paper's single sphere.
     params = DenoiseParams.model_validate({"large_scale": large_scale})
-    resolved = resolve_params(params, Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
+    resolved = resolve_params(params, Scale(spacing=1.0, noise=0.1, radius12=2.0), 10_000)
     assert resolved.large_scale.local_min_neighbors is expected
 
 
 def test_low_noise_runs_one_pass_and_high_noise_two() -> None:
-    quiet = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=0.1), 2.0, 10_000)
+    quiet = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=0.1, radius12=2.0), 10_000)
     # Quadric fits on a shape with some detail (smooth ones run a pass more: next test).
-    noisy = resolve_params(DenoiseParams(), Scale(spacing=1.0, noise=1.0, facing=0.1), 2.0, 10_000)
+    noisy = resolve_params(
+        DenoiseParams(), Scale(spacing=1.0, noise=1.0, facing=0.1, radius12=2.0), 10_000
+    )
     assert (quiet.small_scale.passes, noisy.small_scale.passes) == (1, 2)
     assert quiet.small_scale.k is not None
     assert noisy.small_scale.k is not None
@@ -140,7 +142,7 @@ def test_a_facing_sheet_does_not_inflate_the_noise_level(
     spacing = np.sqrt(8.0 / n)
     sigma = sigma_in_spacings * spacing
     points, _, _ = make_wall(n, gap=gap_in_spacings * spacing, noise=sigma, rng=rng)
-    scale, _ = measure_scale(points, build_tree(points))
+    scale = measure_scale(points, build_tree(points))
     assert 0.8 <= scale.noise / sigma <= 1.25
 
 
@@ -153,7 +155,7 @@ def test_stray_points_do_not_count_as_a_facing_sheet(rng: np.random.Generator) -
         make_scan("sphere", 5000, noise=0.02, outliers=o, rng=np.random.default_rng(seed)).points
         for o in (0.0, 0.3)
     )
-    facing_clean, facing_strays = (measure_scale(p)[0].facing for p in (clean, strays))
+    facing_clean, facing_strays = (measure_scale(p).facing for p in (clean, strays))
     assert facing_strays - facing_clean < 0.07, (facing_clean, facing_strays)
 
 
@@ -168,8 +170,8 @@ def test_stage_two_fits_quadrics_over_many_neighbours_only_clear_of_a_facing_she
     n = 20_000
     spacing = np.sqrt(8.0 / n)
     points, _, _ = make_wall(n, gap=gap_in_spacings * spacing, noise=0.5 * spacing, rng=rng)
-    scale, radius12 = measure_scale(points, build_tree(points))
-    ss = resolve_params(DenoiseParams(), scale, radius12, n).small_scale
+    scale = measure_scale(points, build_tree(points))
+    ss = resolve_params(DenoiseParams(), scale, n).small_scale
     assert (ss.k == K_QUADRIC) is quadric, scale.facing
     if quadric:
         assert (ss.k, ss.trilateral_order) == (K_QUADRIC, 2)
@@ -188,17 +190,17 @@ def test_the_facing_share_is_measured_only_where_it_can_decide(rng: np.random.Ge
         make_scan("sphere", 5000, noise=n, rng=np.random.default_rng(seed)).points
         for n in (0.002, 0.02)
     )
-    quiet_scale, quiet_r12 = measure_scale(quiet)
+    quiet_scale = measure_scale(quiet)
     assert quiet_scale.noise < 0.5 * quiet_scale.spacing
     assert quiet_scale.facing is None
-    assert resolve_params(DenoiseParams(), quiet_scale, quiet_r12, 5000).small_scale.k < K_QUADRIC
-    noisy_scale, _ = measure_scale(noisy)
+    assert resolve_params(DenoiseParams(), quiet_scale, 5000).small_scale.k < K_QUADRIC
+    noisy_scale = measure_scale(noisy)
     assert noisy_scale.noise >= 0.5 * noisy_scale.spacing
     assert noisy_scale.facing is not None
     unknown = Scale(spacing=1.0, noise=1.0, facing=None)
     measured = unknown.model_copy(update={"facing": 0.0})
-    assert resolve_params(DenoiseParams(), unknown, 2.0, 10_000).small_scale.k < K_QUADRIC
-    assert resolve_params(DenoiseParams(), measured, 2.0, 10_000).small_scale.k == K_QUADRIC
+    assert resolve_params(DenoiseParams(), unknown, 10_000).small_scale.k < K_QUADRIC
+    assert resolve_params(DenoiseParams(), measured, 10_000).small_scale.k == K_QUADRIC
 
 
 @pytest.mark.parametrize("noise", [0.5, 1.0, 1.4, 2.0])
@@ -208,7 +210,7 @@ def test_quadric_fits_on_a_smooth_shape_run_one_pass_more(noise: float) -> None:
     not, and a given number of passes is kept."""
     passes = {
         facing: resolve_params(
-            DenoiseParams(), Scale(spacing=1.0, noise=noise, facing=facing), 2.0, 10_000
+            DenoiseParams(), Scale(spacing=1.0, noise=noise, facing=facing, radius12=2.0), 10_000
         ).small_scale
         for facing in (0.0, 0.1, 0.5)
     }
@@ -216,5 +218,5 @@ def test_quadric_fits_on_a_smooth_shape_run_one_pass_more(noise: float) -> None:
     assert passes[0.5].trilateral_order is None  # plane fits; the order is decided later
     assert passes[0.0].passes == passes[0.1].passes + 1 == passes[0.5].passes + 1
     given = DenoiseParams.model_validate({"small_scale": {"passes": 2}})
-    kept = resolve_params(given, Scale(spacing=1.0, noise=noise, facing=0.0), 2.0, 10_000)
+    kept = resolve_params(given, Scale(spacing=1.0, noise=noise, facing=0.0, radius12=2.0), 10_000)
     assert kept.small_scale.passes == 2
