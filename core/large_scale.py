@@ -105,6 +105,15 @@ _UNEXPLAINED = (3.0, 5.0)
 #: residual test allows is judged by its input position anyway, so a longer move only bends the
 #: surface.
 _MOVE_CAP = 2.0
+#: Part of (b/σ̂)², b the move a sphere's members share, that stage 1 counts as shared noise
+#: rather than bias (_bias_share). bench.quality's mean distance with the share and the local
+#: spacing from 12th neighbours, against the code before both (5f0a08b), on the raw bunny scans
+#: bun000-o10, chin-o10, ear_back and ear_back-o10, on cube-n0.05-o0 and poles-g2.5, and the
+#: output's distance from a cable of radius 3 u with σ 0.1 u over a plane (input 0.080-0.082 u;
+#: 0.098-0.100 u before): τ = 0 +0.8 / +0.7 / +1.6 / +2.1 %, −14 %, −15 %, 0.071 u; τ = 0.5
+#: +0.2 / −0.5 / +0.4 / +1.0 %, −9 %, −7 %, 0.080 u; τ = 1 −0.1 / −0.8 / 0.0 / +0.6 %, −9 %,
+#: −1 %, 0.092 u.
+_SHARED_NOISE = 0.5
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
 SPHERE_CAP = 32
@@ -474,8 +483,8 @@ def _shared_move(
 
 def _bias_share(bias: Floats, noise: float) -> Floats:
     """(b,) share of its stage-1 move each point makes for the bias its sphere's members share,
-    in (0, 1]: σ̂² / (σ̂² + b²), b the shared move (:func:`_shared_move`, cloud units) and σ̂
-    ``noise`` (cloud units).
+    in (0, 1]: σ̂² / (σ̂² + max(0, b² − τ σ̂²)), b the shared move (:func:`_shared_move`, cloud
+    units), σ̂ ``noise`` (cloud units) and τ ``_SHARED_NOISE``.
 
     Notes
     -----
@@ -484,19 +493,21 @@ def _bias_share(bias: Floats, noise: float) -> Floats:
     sphere's centre lies inside a curved patch by about κρ²/8, less what the quadric
     correction undoes). Moving by t times that leaves an error of (1 − t) e + t b, whose mean
     square (1 − t)² σ² + t² b² is least at t = σ² / (σ² + b²). The members' moves estimate b:
-    their noise parts average out over the sphere (on a plane, median |b| = 0.10 σ̂, so t =
-    0.97 on average), their bias does not. A cable of radius 1 sampled once per unit area
-    (spheres of 1.93, which wrap it) with σ = 0.05 has a median |b| of 2.7 σ̂ (FCM move of
-    −7.9 σ̂ at the median, its quadric correction gated off at 84 % of the points), and the
-    stage took its radius to 0.969 (0.904 at σ = 0.1) with the moves capped at 2 σ̂; with
-    this share, 1.000 (0.977). It also rounds creases less, whose members all move into the
-    corner: on ``bench.quality`` the mean distance fell by 15 % / 20 % at 0.05 % noise (cube /
-    fandisk), 11 % at 0.2 % (cube) and 17 % on poles-g2.5; the synthetic shapes at 0.5-2 %
-    noise changed by −1.0 to +0.8 %, the raw bunny scans by +0.4 to +1.8 % (the spheres'
-    members share part of a scan's noise, which is correlated), with far-outlier recall equal
-    or higher.
+    their noise parts average out over the sphere (on a plane, median |b| = 0.10 σ̂), their
+    bias does not. But a real scan's noise is correlated between neighbours, and part of it is
+    shared: on the raw bunny scans the median (b/σ̂)² is 0.11-0.15, on bench.quality's synthetic
+    shapes 0.01-0.04. The share therefore takes only the part of (b/σ̂)² beyond τ
+    (``_SHARED_NOISE``) for bias.
+
+    A cable of radius 1 sampled once per unit area (spheres of 1.93, which wrap it) with σ =
+    0.05 has a median |b| of 2.7 σ̂ (FCM move of −7.9 σ̂ at the median, its quadric correction
+    gated off at 84 % of the points), and the stage took its radius to 0.969 (0.904 at σ =
+    0.1) with the moves capped at 2 σ̂; with this share and τ = 0, 1.000 (0.977). It rounds creases
+    less, whose members all move into the corner: on ``bench.quality`` the mean distance fell
+    by 9 % / 18 % at 0.05 % noise (cube / fandisk), with far-outlier recall equal or higher.
     """
-    return np.asarray(1.0 / (1.0 + (bias / noise) ** 2))
+    excess = np.maximum((bias / noise) ** 2 - _SHARED_NOISE, 0.0)
+    return np.asarray(1.0 / (1.0 + excess))
 
 
 def count_threshold(
