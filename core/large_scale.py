@@ -121,8 +121,7 @@ SPHERE_CAP = 32
 _LOCAL_NOISE = 4.0
 #: Neighbours whose spacing defines a point's local spacing.
 _LOCAL = 8
-#: The neighbour whose distance measures a neighbour's spacing (see remove_large_scale_noise):
-#: the 12th, whose cloud-wide median the scale measurement keeps (Scale.radius12).
+#: The neighbour whose distance measures a neighbour's spacing (see remove_large_scale_noise).
 _LOCAL_RANK = 12
 #: Neighbours of the flatness test, and the surface variation below which a neighbourhood is
 #: a piece of surface and above which it is not, with a linear ramp between (a volumetric
@@ -214,7 +213,6 @@ def remove_large_scale_noise(
     counts_only: bool = False,
     local_threshold: bool = False,
     noise: float = 0.0,
-    radius12: float = 0.0,
 ) -> LargeScaleResult:
     """Stage 1 of the denoiser (Sec. 3.1).
 
@@ -260,10 +258,6 @@ def remove_large_scale_noise(
         farther than ``_MOVE_CAP`` σ̂, and a point whose sphere no quadric explains to within
         a few σ̂ moves less, or not at all (:func:`_move_share`); 0 moves every point as far
         as its centre (and curvature correction) says.
-    radius12 : float
-        The cloud's median distance to the 12th nearest neighbour (cloud units;
-        ``Scale.radius12``), with ``spacing`` the scale of the local spacing (see the code);
-        0 measures both on ``points`` (a tile must be given the whole cloud's).
 
     Returns
     -------
@@ -316,19 +310,22 @@ def remove_large_scale_noise(
         # to local_factor local spacings, but only where the neighbourhood is a piece of
         # surface (flat PCA): a sparse cloud of stray points is as thin, yet volumetric, and
         # keeps r. The local spacing is the median over the 8 nearest neighbours of their
-        # distance to their own 12th neighbour, in units of the cloud's spacing (s̄ / its
-        # median). Their nearest-neighbour distance, which it was, varies far more on a
-        # randomly sampled surface, and close pairs pull its median down: beside a part 4 or
-        # 10 times as dense, a plane sampled at random lost 1.4 / 2.8 % of its interior to
-        # the count test with it (alone, 0.2 %), 0.2 / 0.1 % with this.
+        # distance to their own 12th neighbour, in units of the neighbourhood's (the median
+        # over all SPHERE_CAP − 1 of their nearest-neighbour distance over that of their 12th):
+        # the median of the 8 neighbours' nearest-neighbour distances, which it was, varies
+        # far more on a randomly sampled surface, and close pairs pull it down. Beside a half
+        # 4 / 10 times as dense, a plane sampled at random lost 1.4 / 2.9 % of its interior to
+        # the count test with it, 0.5 / 0.8 % with this (alone, 0.2 %). A cloud-wide unit (the
+        # cloud's median ratio) did better there, 0.2 / 0.1 %, but mixes sampling patterns:
+        # nine poles sampled more densely than their ground raised it, the ground's spheres
+        # shrank and bench.quality's poles-g5 came out 2.7 % farther from its surface.
         nearest = dist[:, 1]
         rank = min(_LOCAL_RANK, idx.shape[1] - 1)
         reach = np.ascontiguousarray(dist[:, rank])
-        if radius12 <= 0 or spacing <= 0 or rank != _LOCAL_RANK:
-            spacing_of = float(np.median(nearest)) / max(float(np.median(reach)), 1e-300)
-        else:
-            spacing_of = spacing / radius12
-        local = spacing_of * row_median(reach, idx, 1, min(_LOCAL + 1, idx.shape[1]))
+        unit = row_median(nearest, idx, 1, idx.shape[1]) / np.maximum(
+            row_median(reach, idx, 1, idx.shape[1]), 1e-300
+        )
+        local = unit * row_median(reach, idx, 1, min(_LOCAL + 1, idx.shape[1]))
         # A ramp rather than a cut, so that rounding cannot flip a point's sphere.
         curvature, offset = _flatness(points, idx[:, : _LOCAL_PCA + 1])
         flat = np.clip((_FLAT[1] - curvature) / (_FLAT[1] - _FLAT[0]), 0.0, 1.0)

@@ -836,7 +836,6 @@ def _stage_one(
         counts_only=counts_only,
         local_threshold=bool(ls.local_min_neighbors),
         noise=max(resolved.scale.noise, _noise_floor(resolved.scale)),
-        radius12=resolved.scale.radius12 or 0.0,
     )
     ls = ls.model_copy(update={"min_neighbors": result.min_neighbors})
     return result, resolved.model_copy(update={"large_scale": ls})
