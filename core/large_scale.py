@@ -105,14 +105,15 @@ _UNEXPLAINED = (3.0, 5.0)
 #: residual test allows is judged by its input position anyway, so a longer move only bends the
 #: surface.
 _MOVE_CAP = 2.0
-#: Part of (b/σ̂)², b the move a sphere's members share, that stage 1 counts as shared noise
-#: rather than bias (_bias_share). bench.quality's mean distance with the share and the local
-#: spacing from 12th neighbours, against the code before both (5f0a08b), on the raw bunny scans
+#: Part of (b/σ̂)², b the move a sphere's members share, that stage 1 counts as shared noise rather
+#: than bias (_bias_share). bench.quality's mean distance with the share and the local spacing from
+#: 12th neighbours (in the cloud's unit then), against the code before both, on the raw bunny scans
 #: bun000-o10, chin-o10, ear_back and ear_back-o10, on cube-n0.05-o0 and poles-g2.5, and the
 #: output's distance from a cable of radius 3 u with σ 0.1 u over a plane (input 0.080-0.082 u;
-#: 0.098-0.100 u before): τ = 0 +0.8 / +0.7 / +1.6 / +2.1 %, −14 %, −15 %, 0.071 u; τ = 0.5
-#: +0.2 / −0.5 / +0.4 / +1.0 %, −9 %, −7 %, 0.080 u; τ = 1 −0.1 / −0.8 / 0.0 / +0.6 %, −9 %,
-#: −1 %, 0.092 u.
+#: 0.098-0.100 u before): τ = 0 +0.8 / +0.7 / +1.6 / +2.1 %, −14 %, −15 %, 0.071 u; τ = 0.5 +0.2 /
+#: −0.5 / +0.4 / +1.0 %, −9 %, −7 %, 0.080 u; τ = 1 −0.1 / −0.8 / 0.0 / +0.6 %, −9 %, −1 %, 0.092 u.
+#: With the local spacing in its neighbourhood's unit and τ = 0.5: +0.5 / +0.1 / +0.4 / +0.5 %,
+#: −14 %, −8 %, 0.079-0.080 u.
 _SHARED_NOISE = 0.5
 #: Nearest neighbours queried per point: the sphere is their part within r, and the residual
 #: test fits a plane to all of them.
@@ -290,9 +291,9 @@ def remove_large_scale_noise(
     by :func:`_move_share`, and stage 2, whose filter keeps to a segment, smooths the point
     instead. And no point moves farther than ``_MOVE_CAP`` σ̂: a sphere much wider than the
     noise rounds a crease by more (its centres lie inside the corner), which no quadric shows.
-    Last, the whole move shrinks by σ̂² / (σ̂² + b²), b the part of it that the sphere's members
-    share (:func:`_bias_share`): noise moves the members apart, a bias that the correction
-    leaves moves them alike. Like the weight's median, b takes two hops.
+    Last, the whole move shrinks by σ̂² / (σ̂² + max(0, b² − σ̂²/2)), b the part of it that the
+    sphere's members share (:func:`_bias_share`): noise moves the members apart, a bias that the
+    correction leaves moves them alike. Like the weight's median, b takes two hops.
     """
     report = progress or (lambda fraction: None)
     dist, idx = self_knn(points, SPHERE_CAP, tree)
@@ -499,9 +500,9 @@ def _bias_share(bias: Floats, noise: float) -> Floats:
     A cable of radius 1 sampled once per unit area (spheres of 1.93, which wrap it) with σ =
     0.05 has a median |b| of 2.7 σ̂ (FCM move of −7.9 σ̂ at the median, its quadric correction
     gated off at 84 % of the points), and the stage took its radius to 0.969 (0.904 at σ =
-    0.1) with the moves capped at 2 σ̂; with this share and τ = 0, 1.000 (0.977). It rounds creases
-    less, whose members all move into the corner: on ``bench.quality`` the mean distance fell
-    by 9 % / 18 % at 0.05 % noise (cube / fandisk), with far-outlier recall equal or higher.
+    0.1) with the moves capped at 2 σ̂; with this share and τ = 0, 1.000 (0.977). It rounds
+    creases less, whose members all move into the corner: on ``bench.quality`` the mean
+    distance fell by 14 % / 19 % at 0.05 % noise (cube / fandisk).
     """
     excess = np.maximum((bias / noise) ** 2 - _SHARED_NOISE, 0.0)
     return np.asarray(1.0 / (1.0 + excess))
