@@ -462,20 +462,21 @@ def _shared_move(
         where no member is kept).
     """
     n = len(idx)
-    moves = np.zeros((n + 1, 3))  # row n: the slot of the members outside a sphere
-    corrections = np.zeros((n + 1, 3))
-    moves[kept], corrections[kept] = plain, bend
+    # Per coordinate, so that no (b, k, 3) gather is built (a numba row mean over the members;
+    # row n: the slot of the members outside a sphere, never usable).
+    moves = np.zeros((3, n + 1))
+    corrections = np.zeros((3, n + 1))
+    moves[:, kept], corrections[:, kept] = plain.T, bend.T
     usable = np.zeros(n + 1, dtype=bool)
     usable[kept] = True
     shared = np.zeros(len(kept))
     for part in chunks(len(kept)):
         rows = kept[part]
-        members = np.where(inside[rows, 1:], idx[rows, 1:], n)
-        use = usable[members][..., None]
-        count = np.maximum(use.sum(axis=1), 1)
-        mean = (moves[members] * use).sum(axis=1) / count
-        mean += weight[part, None] * (corrections[members] * use).sum(axis=1) / count
-        shared[part] = np.einsum("bd,bd->b", mean, normals[part])
+        members = np.where(inside[rows], idx[rows], n).astype(idx.dtype)
+        for d in range(3):
+            move, _ = masked_row_mean(moves[d], members, usable)
+            correction, _ = masked_row_mean(corrections[d], members, usable)
+            shared[part] += normals[part, d] * (move + weight[part] * correction)
     return shared
 
 
