@@ -397,7 +397,7 @@ def test_nine_thin_poles_and_their_sparser_ground_keep_their_points(
     1.9-6.3 % of their top 10 cm (5.4-10.5 % without). Without the ground inside the poles,
     which no scanner sees (make_pole had sampled it): 0.7-1.1 % and 2.1-5.9 % (seeds 0-19);
     with stage 1's moves capped at 2 σ̂ and the crease-aware residual test, 0.4-0.6 % and
-    0.9-3.5 % (seeds 0-9)."""
+    0.9-3.5 % (seeds 0-9; before stage 1's bias share)."""
     axes = pole_grid(0.05)
     points, pole = make_pole(ground_spacing=0.05, rng=rng, axes=axes)
     r = denoise(points)
@@ -622,7 +622,8 @@ def test_a_thin_pole_on_the_ground_keeps_its_radius(
     # with stage 1 leaving the corner at the foot (the next test), 1.9-5.1 %; with the
     # twelve nearest neighbours' quadric too, 0.7-3.6 %; without the ground inside the pole,
     # which no scanner sees, 0.3-2.6 %; with stage 1's moves capped at 2 σ̂ and the
-    # crease-aware residual test, 0.1-0.6 % (radius 50.1-50.4 / 48.3-48.7 mm).
+    # crease-aware residual test, 0.1-0.6 % (radius 50.1-50.4 / 48.3-48.7 mm; before stage 1's
+    # bias share).
     points, pole = make_pole(ground_spacing=ground_spacing, rng=rng)
     r = denoise(points)
     kept_pole = pole[r.source_index]
@@ -641,7 +642,9 @@ def test_at_a_metrology_scanners_noise_a_cubes_edges_keep_their_points_and_shape
     4.9-6.7 σ off the true surface (median; suite seeds 0-4), and the residual test, whose
     faces the mode normals (30-60° off there) no longer told apart, deleted 67-76 % of them
     (3.7-4.2 % of the cube). Now no stage-1 move exceeds 2 σ̂ and, below a spacing of noise,
-    a point must also fail with crease-aware normals: 1.3-1.8 σ, 0-4.4 % lost (seeds 0-9)."""
+    a point must also fail with crease-aware normals: 1.3-1.8 σ, 0-4.4 % lost (seeds 0-9);
+    since stage 1's moves also shrink where a sphere's members share them, 0.58-0.88 σ,
+    0-3.5 % (seeds 0-9)."""
     scan = make_scan("cube", 8000, noise=0.0005, rng=rng)
     sigma = scan.noise_sigma
     r = denoise(scan.points)
@@ -660,7 +663,7 @@ def test_where_a_thin_pole_meets_the_ground_the_corner_stays(rng: np.random.Gene
     suite seeds 0-9, 2.5 σ or more on nine). Stage 1 now leaves a point where its sphere's
     quadric leaves offsets of several σ̂: 0.5-1.9 σ (seeds 0-29); without the ground inside
     the pole, 0.5-1.5 σ (seeds 0-19); with stage 1's moves capped at 2 σ̂ too, 0.6-1.0 σ
-    (seeds 0-9)."""
+    (seeds 0-9; before stage 1's bias share)."""
     points, pole = make_pole(ground_spacing=0.05, rng=rng)
     r = denoise(points)
     foot = pole[r.source_index] & (points[r.source_index, 2] < 0.05)
